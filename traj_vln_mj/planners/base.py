@@ -1,0 +1,108 @@
+"""The planner interface every planner implements (teacher, pixel-goal, VLM, remote).
+
+A planner answers two kinds of requests with TEXT; the episode loop parses every answer with
+:mod:`traj_vln_mj.grammar`, so a checkpoint, a server and the teacher are interchangeable and the
+parser is exercised on every run.
+
+- :class:`Stage1Request`: instruction + history images + current forward view -> ``STOP`` | ``↓`` |
+  a run of ``←``/``→``.
+- :class:`Stage2Request`: the same conversation plus the stage-1 answer and the down-looking view ->
+  ``[u1,v1] [u2,v2] ...`` (coordinates normalized with the planner's ``coord_scale``).
+
+Images are RGB uint8 (H, W, 3) arrays exactly as the planner was given them (already resized by the
+loop to the sizes of :class:`ImageConfig`, which the loop records). ``privileged`` carries the
+simulator's truth for planners that are allowed it (the teacher); a VLM must ignore it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from traj_vln_mj.geometry import round_to_multiple
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImageConfig:
+    """Image sizes (width, height) a planner wants, before rounding to ``patch_multiple``.
+
+    Defaults are the paper's: 8 history frames at 392x392, current and down-looking views at
+    640x480; sides are rounded to the backbone's merged patch multiple (32 for Qwen3-VL, 28 for
+    Qwen2.5-VL).
+    """
+
+    history_count: int = 8
+    history_size: tuple[int, int] = (392, 392)
+    current_size: tuple[int, int] = (640, 480)
+    down_size: tuple[int, int] = (640, 480)
+    patch_multiple: int = 32
+
+    def rounded(self, size: tuple[int, int]) -> tuple[int, int]:
+        """``size`` with both sides rounded to the nearest multiple of ``patch_multiple``."""
+        return (
+            round_to_multiple(size[0], self.patch_multiple),
+            round_to_multiple(size[1], self.patch_multiple),
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Privileged:
+    """Simulator truth handed to planners that may use it (the teacher). Frames: world, z up.
+
+    ``base_pose2d``: (x, y, yaw) of the robot base. ``goal``: (3,) goal position or None.
+    ``down_frame``: the full-resolution down-looking :class:`~traj_vln_mj.sensors.Frame` (stage 2
+    only). ``base_T_cam``: the down-looking camera in the base frame as the ROBOT believes it.
+    ``scene``: the :class:`~traj_vln_mj.scene.Scene` (walkable grid, objects).
+    """
+
+    base_pose2d: np.ndarray
+    goal: np.ndarray | None = None
+    down_frame: Any = None
+    base_T_cam: np.ndarray | None = None
+    scene: Any = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Stage1Request:
+    """The first turn of a conversation."""
+
+    instruction: str
+    history: tuple[np.ndarray, ...]
+    current: np.ndarray
+    call_index: int = 0
+    privileged: Privileged | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Stage2Request:
+    """The second turn: stage 1 plus its answer and the down-looking view."""
+
+    stage1: Stage1Request
+    stage1_answer: str
+    down: np.ndarray
+    privileged: Privileged | None = None
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What the episode loop needs from a planner."""
+
+    name: str
+    images: ImageConfig
+    #: The number that stands for 1.0 in this planner's trajectory text (1.0 or e.g. 1000).
+    coord_scale: float
+
+    def reset(self, instruction: str) -> None:
+        """Start a new episode."""
+
+    def stage1(self, request: Stage1Request) -> str:
+        """Answer STOP, ↓ or a run of arrows (raw text, parsed by the loop)."""
+
+    def stage2(self, request: Stage2Request) -> str:
+        """Answer a pixel trajectory (raw text, parsed by the loop)."""
+
+    def close(self) -> None:
+        """Release resources (models, connections)."""
