@@ -1,0 +1,158 @@
+"""Camera geometry: conventions, projection/deprojection round trips, the paper's supervision."""
+
+import math
+
+import numpy as np
+import pytest
+
+from traj_vln_mj import geometry as g
+from traj_vln_mj.errors import ConfigError
+
+
+def random_pose(rng: np.random.Generator) -> np.ndarray:
+    rot = g.rpy_to_matrix(rng.uniform(-math.pi, math.pi, 3) * np.array([0.5, 0.45, 1.0]))
+    return g.make_transform(rot, rng.uniform(-3, 3, 3))
+
+
+def random_intrinsics(rng: np.random.Generator) -> g.Intrinsics:
+    w, h = int(rng.integers(160, 800)), int(rng.integers(120, 600))
+    return g.Intrinsics(
+        fx=rng.uniform(200, 800), fy=rng.uniform(200, 800),
+        cx=w / 2 + rng.uniform(-20, 20), cy=h / 2 + rng.uniform(-20, 20), width=w, height=h,
+    )
+
+
+def test_frame_conversions_are_proper_rotations_with_documented_axes():
+    for t in (g.MJCAM_T_CAM, g.CAMLINK_T_CAM):
+        r = t[:3, :3]
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-15)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+    # optical z (forward) is MuJoCo's -z and the ROS body's +x
+    np.testing.assert_array_equal(g.MJCAM_T_CAM[:3, 2], [0, 0, -1])
+    np.testing.assert_array_equal(g.CAMLINK_T_CAM[:3, 2], [1, 0, 0])
+    # optical y (down) is the ROS body's -z
+    np.testing.assert_array_equal(g.CAMLINK_T_CAM[:3, 1], [0, 0, -1])
+
+
+def test_rpy_and_quaternion_round_trips():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        rpy = rng.uniform(-1.5, 1.5, 3)
+        r = g.rpy_to_matrix(rpy)
+        np.testing.assert_allclose(g.matrix_to_rpy(r), rpy, atol=1e-12)
+        np.testing.assert_allclose(g.quat_wxyz_to_matrix(g.matrix_to_quat_wxyz(r)), r, atol=1e-12)
+
+
+def test_rpy_pitch_positive_tilts_forward_axis_down():
+    r = g.rpy_to_matrix((0.0, 0.8307767239493009, 0.0))
+    forward = r @ np.array([1.0, 0, 0])
+    assert forward[2] == pytest.approx(-math.sin(0.8307767239493009))
+
+
+def test_invert_transform_matches_numpy_inverse():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        t = random_pose(rng)
+        np.testing.assert_allclose(g.invert_transform(t), np.linalg.inv(t), atol=1e-12)
+
+
+def test_intrinsics_from_fovy_matches_mujoco_convention():
+    k = g.Intrinsics.from_fovy(45.0, 640, 480)
+    assert k.fy == pytest.approx(240 / math.tan(math.radians(22.5)))
+    assert (k.cx, k.cy) == (319.5, 239.5)
+    assert k.fovy_deg == pytest.approx(45.0)
+    np.testing.assert_allclose(k.K4[:3, :3], k.K)
+
+
+def test_intrinsics_reject_bad_values():
+    with pytest.raises(ConfigError, match="fx"):
+        g.Intrinsics(fx=-1, fy=1, cx=0, cy=0, width=10, height=10)
+    with pytest.raises(ConfigError, match="fovy"):
+        g.Intrinsics.from_fovy(190, 10, 10)
+
+
+def test_project_deproject_round_trip_on_synthetic_depth():
+    """Random poses and intrinsics: 3D points -> pixels + z-depth -> eq. 3 -> same points (1e-6 m)."""
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        k = random_intrinsics(rng)
+        base_T_cam = random_pose(rng)
+        uv = np.stack([rng.uniform(0, k.width - 1, 40), rng.uniform(0, k.height - 1, 40)], axis=1)
+        z = rng.uniform(0.3, 8.0, 40)
+        points_base = g.deproject_pixels(uv, z, k, base_T_cam)
+        cam_points = g.transform_points(g.invert_transform(base_T_cam), points_base)
+        uv2, z2 = g.project_points(cam_points, k)
+        np.testing.assert_allclose(uv2, uv, atol=1e-7)
+        np.testing.assert_allclose(z2, z, atol=1e-9)
+        # and the paper's matrix form of eq. 3 gives the same points
+        hom = np.concatenate([uv, np.ones((40, 1)), 1 / z[:, None]], axis=1)
+        paper = (z[:, None] * (base_T_cam @ np.linalg.inv(k.K4) @ hom.T).T)[:, :3]
+        np.testing.assert_allclose(paper, points_base, atol=1e-6)
+
+
+def test_deproject_from_depth_image_uses_nearest_pixel_and_skips_nan():
+    k = g.Intrinsics.from_fovy(60, 64, 48)
+    depth = np.full((48, 64), 2.0, dtype=np.float32)
+    depth[10, 20] = np.nan
+    pts = g.deproject_pixels(np.array([[20.2, 9.8], [32, 24]]), depth, k, np.eye(4))
+    assert np.isnan(pts[0]).all()
+    np.testing.assert_allclose(pts[1, 2], 2.0)
+
+
+def test_project_base_path_reports_why_points_are_dropped():
+    k = g.Intrinsics.from_fovy(60, 64, 48)
+    world_T_cam = g.make_transform(g.rot_x(0.0), (0, 0, 0))  # optical frame = world axes
+    pts = np.array(
+        [
+            [0.0, 0.0, 2.0],   # kept (image centre)
+            [0.0, 0.0, 2.001],  # same rounded pixel -> duplicate
+            [0.0, 0.0, -1.0],  # behind
+            [50.0, 0.0, 1.0],  # outside
+            [0.3, 0.0, 3.0],   # occluded by the depth image below
+            [0.0, 0.3, 2.0],   # kept
+        ]
+    )
+    depth = np.full((48, 64), 10.0)
+    uv_occ, _ = g.project_points(pts[4:5], k)
+    c, r = np.rint(uv_occ[0]).astype(int)
+    depth[r, c] = 1.0
+    res = g.project_base_path(pts, world_T_cam, k, depth=depth, depth_tolerance=0.1)
+    assert res.reasons == ("kept", "duplicate", "behind", "outside", "occluded", "kept")
+    np.testing.assert_array_equal(res.kept, [0, 5])
+    np.testing.assert_allclose(res.pixels[0], [k.cx, k.cy])
+
+
+def test_project_base_path_min_pixel_gap_and_height():
+    k = g.Intrinsics.from_fovy(60, 64, 48)
+    pts = np.array([[0.0, 0.0, 3.0], [0.01, 0.0, 3.0], [0.5, 0.0, 3.0]])
+    res = g.project_base_path(pts, np.eye(4), k, min_pixel_gap=3.0)
+    assert res.reasons == ("kept", "duplicate", "kept")
+    lifted = pts + np.array([0, 0, 1.0])
+    res2 = g.project_base_path(lifted, np.eye(4), k, height=1.0, min_pixel_gap=3.0)
+    np.testing.assert_allclose(res2.pixels, res.pixels)
+
+
+def test_normalize_round_trip_and_patch_rounding():
+    k = g.Intrinsics.from_fovy(60, 640, 480)
+    uv = np.array([[-0.5, -0.5], [639.5, 479.5], [319.5, 239.5]])
+    n = g.normalize_pixels(uv, k)
+    np.testing.assert_allclose(n, [[0, 0], [1, 1], [0.5, 0.5]])
+    np.testing.assert_allclose(g.denormalize_pixels(n, k), uv)
+    assert g.round_to_multiple(392, 28) == 392
+    assert g.round_to_multiple(392, 32) == 384
+    assert g.round_to_multiple(10, 32) == 32
+
+
+def test_scaled_intrinsics_preserve_rays():
+    k = g.Intrinsics(fx=613.8, fy=613.9, cx=317.1, cy=248.8, width=640, height=480)
+    k2 = k.scaled(320, 240)
+    ray = g.pixel_rays(np.array([[100.0, 50.0]]), k)
+    uv2 = (np.array([100.0, 50.0]) + 0.5) * 0.5 - 0.5
+    np.testing.assert_allclose(g.pixel_rays(uv2[None], k2), ray, atol=1e-12)
+
+
+def test_base_frame_from_body_keeps_yaw_only():
+    body = g.make_transform(g.rpy_to_matrix((0.1, -0.2, 0.7)), (1.0, 2.0, 0.79))
+    base = g.world_T_base_from_body(body)
+    np.testing.assert_allclose(base[:3, 3], [1.0, 2.0, 0.0])
+    np.testing.assert_allclose(base[:3, :3], g.rot_z(g.yaw_of(body[:3, :3])))
