@@ -1,0 +1,193 @@
+"""The simulated plant: realise a base :class:`~traj_vln_mj.control.follower.Twist` kinematically.
+
+Simulation only (a hardware backend replaces it behind the same ``apply(twist, dt)``). Each control
+period the commanded twist is integrated into a planar base pose; the move is checked against the
+scene's walkable grid (free floor inflated by the robot radius): a move into an obstacle is refused,
+or reduced to its sliding component along the obstacle, and counted as a collision, so the robot
+never passes through walls or furniture. The whole-body pose is then solved with mink: a
+``FrameTask`` on the pelvis (at standing height over the new base pose), ``FrameTask``s on both feet
+(kept on the floor, alternately lifted by a small stepping gait), and a ``PostureTask`` holding the
+stand posture.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import mink
+import mujoco
+import numpy as np
+
+from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.geometry import (
+    invert_transform,
+    make_transform,
+    rot_z,
+    transform_points,
+    world_T_base_from_pose2d,
+)
+from traj_vln_mj.robot.constants import G1
+
+
+class PlantStep(NamedTuple):
+    """Outcome of one control period: the new base pose (x, y, yaw) and whether it collided."""
+
+    pose2d: np.ndarray
+    collided: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantConfig:
+    """Whole-body IK settings of the kinematic plant."""
+
+    use_ik: bool = True
+    ik_iterations: int = 2
+    pelvis_cost: float = 10.0
+    foot_cost: float = 4.0
+    posture_cost: float = 0.05
+    step_height: float = 0.04
+    step_length: float = 0.25
+    damping: float = 1e-3
+    solver: str = "daqp"
+
+
+class KinematicPlant:
+    """Moves the G1's floating base through the world; refuses motion into obstacles."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        walkable,
+        *,
+        stand_qpos: np.ndarray,
+        pelvis_height: float = G1.STAND_PELVIS_HEIGHT,
+        floor_z: float = 0.0,
+        free_joint: str = G1.FREE_JOINT,
+        config: PlantConfig | None = None,
+    ) -> None:
+        self.model = model
+        self.data = data
+        self.walkable = walkable
+        self.config = config or PlantConfig()
+        self.pelvis_height = pelvis_height
+        self.floor_z = floor_z
+        self._stand = np.asarray(stand_qpos, dtype=np.float64).copy()
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, free_joint)
+        self._qadr = int(model.jnt_qposadr[jid])
+        self._pose = np.zeros(3)
+        self._distance = 0.0
+        self.collisions = 0
+        self._configuration = mink.Configuration(model) if self.config.use_ik else None
+        self._tasks = self._make_tasks() if self.config.use_ik else []
+        self._foot_offsets: dict[str, np.ndarray] = {}
+
+    # -- public -----------------------------------------------------------------------------------
+
+    @property
+    def pose2d(self) -> np.ndarray:
+        """Current base pose (x, y, yaw), world metres / radians."""
+        return self._pose.copy()
+
+    def reset(self, pose2d: np.ndarray) -> None:
+        """Place the robot standing at ``pose2d`` (x, y, yaw)."""
+        self._pose = np.asarray(pose2d, dtype=np.float64).copy()
+        self._distance = 0.0
+        self.collisions = 0
+        self.data.qpos[:] = self._stand
+        self._write_pelvis(self._pose)
+        self._forward()
+        if self._configuration is not None:
+            self._configuration.update(self.data.qpos)
+            world_T_base = world_T_base_from_pose2d(*self._pose)
+            base_T_world = invert_transform(world_T_base)
+            for site in G1.FOOT_SITES:
+                sid = self.model.site(site).id
+                p = transform_points(base_T_world, self.data.site_xpos[sid][None])[0]
+                self._foot_offsets[site] = p
+
+    def apply(self, twist: Twist, dt: float) -> PlantStep:
+        """Integrate ``twist`` for ``dt`` seconds (refusing obstacle penetration) and pose the body."""
+        x, y, yaw = self._pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx = (c * twist.vx - s * twist.vy) * dt
+        dy = (s * twist.vx + c * twist.vy) * dt
+        new_yaw = yaw + twist.wz * dt
+        start = np.array([x, y])
+        target, collided = self._allowed_move(start, start + (dx, dy))
+        if collided:
+            self.collisions += 1
+        self._distance += float(np.linalg.norm(target - start)) + 0.15 * abs(twist.wz * dt)
+        self._pose = np.array([target[0], target[1], math.atan2(math.sin(new_yaw),
+                                                                math.cos(new_yaw))])
+        self._pose_body()
+        self.data.time += dt
+        return PlantStep(self.pose2d, collided)
+
+    # -- internals --------------------------------------------------------------------------------
+
+    def _allowed_move(self, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, bool]:
+        if np.allclose(start, end) or self.walkable.segment_free(start, end):
+            return end, False
+        delta = end - start
+        for slide in (np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
+            if np.linalg.norm(slide) > 1e-9 and self.walkable.segment_free(start, start + slide):
+                return start + slide, True
+        return start, True
+
+    def _write_pelvis(self, pose2d: np.ndarray) -> None:
+        x, y, yaw = pose2d
+        q = self.data.qpos
+        q[self._qadr : self._qadr + 3] = (x, y, self.floor_z + self.pelvis_height)
+        q[self._qadr + 3 : self._qadr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+    def _forward(self) -> None:
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
+    def _make_tasks(self) -> list:
+        cfg = self.config
+        pelvis = mink.FrameTask(
+            G1.ROOT_BODY, "body", position_cost=cfg.pelvis_cost, orientation_cost=cfg.pelvis_cost
+        )
+        feet = [
+            mink.FrameTask(site, "site", position_cost=cfg.foot_cost, orientation_cost=cfg.foot_cost)
+            for site in G1.FOOT_SITES
+        ]
+        posture = mink.PostureTask(self.model, cost=cfg.posture_cost)
+        posture.set_target(self._stand)
+        self._pelvis_task, self._foot_tasks = pelvis, feet
+        return [pelvis, *feet, posture]
+
+    def _pose_body(self) -> None:
+        if self._configuration is None:
+            self.data.qpos[:] = self._stand
+            self._write_pelvis(self._pose)
+            self._forward()
+            return
+        cfg = self.config
+        world_T_base = world_T_base_from_pose2d(*self._pose)
+        world_T_pelvis = world_T_base.copy()
+        world_T_pelvis[2, 3] = self.floor_z + self.pelvis_height
+        self._pelvis_task.set_target(mink.SE3.from_matrix(world_T_pelvis))
+        phase = 2 * math.pi * self._distance / (2 * cfg.step_length)
+        for k, (site, task) in enumerate(zip(G1.FOOT_SITES, self._foot_tasks, strict=True)):
+            p = transform_points(world_T_base, self._foot_offsets[site][None])[0]
+            p[2] += cfg.step_height * max(0.0, math.sin(phase + k * math.pi))
+            task.set_target(mink.SE3.from_matrix(make_transform(rot_z(self._pose[2]), p)))
+        # start from the exact pelvis pose; IK then places the legs
+        q = self._configuration.q.copy()
+        q[self._qadr : self._qadr + 3] = world_T_pelvis[:3, 3]
+        yaw = self._pose[2]
+        q[self._qadr + 3 : self._qadr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        self._configuration.update(q)
+        for _ in range(cfg.ik_iterations):
+            vel = mink.solve_ik(
+                self._configuration, self._tasks, 1.0, solver=cfg.solver, damping=cfg.damping
+            )
+            self._configuration.integrate_inplace(vel, 1.0)
+        self.data.qpos[:] = self._configuration.q
+        self._forward()

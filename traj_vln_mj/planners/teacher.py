@@ -1,0 +1,220 @@
+"""The teacher planner: the paper's own supervision, computed from the geodesic path.
+
+It is privileged (it reads :class:`~traj_vln_mj.planners.base.Privileged`: the base pose, the goal or
+the ordered subgoals, the scene's walkable grid and the full down-looking RGB-D frame) and answers
+in exactly the text a fine-tuned VLM would, so its answers go through the same parser:
+
+- stage 1: ``STOP`` within ``stop_distance`` of the (last) goal; a run of arrows when the geodesic
+  path leaves the view (bearing of a look-ahead point beyond ``turn_threshold``); else ``↓``;
+- stage 2: the future path (resampled every ``step`` metres, as VLN-CE's 0.25 m forward actions)
+  projected into the down-looking image with :func:`~traj_vln_mj.geometry.project_base_path`,
+  occluded, off-image and duplicate points removed, formatted as ``[u,v] ...``.
+
+:class:`PixelGoalPlanner` answers only the final visible point (the InternVLA-N1-style pixel goal).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from traj_vln_mj.errors import PlannerError
+from traj_vln_mj.geometry import normalize_pixels, project_base_path, wrap_angle
+from traj_vln_mj.grammar import (
+    LOOK_DOWN_TEXT,
+    STOP_TEXT,
+    TURN_STEP_DEG,
+    Turn,
+    format_stage1,
+    format_trajectory,
+)
+from traj_vln_mj.planners.base import ImageConfig, Privileged, Stage1Request, Stage2Request
+
+
+def resample_path(path_xy: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` metres along an (N, 2) polyline, excluding its start, ending at its end."""
+    p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    if len(p) < 2:
+        return p.copy()
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    if total <= 1e-9:
+        return p[-1:].copy()
+    s = np.arange(step, total, step)
+    s = np.append(s, total)
+    x = np.interp(s, cum, p[:, 0])
+    y = np.interp(s, cum, p[:, 1])
+    return np.stack([x, y], axis=1)
+
+
+class TeacherPlanner:
+    """Privileged planner writing the paper's supervision. See the module doc."""
+
+    name = "teacher"
+
+    def __init__(
+        self,
+        spec: str = "teacher",
+        *,
+        stop_distance: float = 0.6,
+        turn_threshold_deg: float = 25.0,
+        lookahead: float = 1.2,
+        step: float = 0.25,
+        max_distance: float = 4.0,
+        min_pixel_gap: float = 8.0,
+        depth_tolerance: float = 0.15,
+        subgoal_radius: float = 0.8,
+        coord_scale: float = 1.0,
+        decimals: int = 3,
+        images: ImageConfig | None = None,
+        **_: Any,
+    ) -> None:
+        self.stop_distance = stop_distance
+        self.turn_threshold = math.radians(turn_threshold_deg)
+        self.lookahead = lookahead
+        self.step = step
+        self.max_distance = max_distance
+        self.min_pixel_gap = min_pixel_gap
+        self.depth_tolerance = depth_tolerance
+        self.subgoal_radius = subgoal_radius
+        self.coord_scale = coord_scale
+        self.decimals = decimals
+        self.images = images or ImageConfig()
+        self._subgoal_index = 0
+
+    # -- protocol ---------------------------------------------------------------------------------
+
+    def reset(self, instruction: str) -> None:
+        """New episode: start from the first subgoal."""
+        self._subgoal_index = 0
+
+    def stage1(self, request: Stage1Request) -> str:
+        """STOP near the goal, arrows toward the path, else ↓."""
+        priv = self._privileged(request.privileged)
+        pose = np.asarray(priv.base_pose2d, dtype=np.float64)
+        path = self._future_path(priv)
+        final = self._goals(priv)[-1]
+        on_last = self._subgoal_index >= len(self._goals(priv)) - 1
+        if on_last and np.linalg.norm(pose[:2] - final[:2]) <= self.stop_distance:
+            return STOP_TEXT
+        if len(path) == 0:
+            return STOP_TEXT
+        target = self._lookahead_point(path)
+        bearing = wrap_angle(math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2])
+        if abs(bearing) > self.turn_threshold:
+            steps = int(round(math.degrees(bearing) / TURN_STEP_DEG))
+            steps = steps if steps != 0 else (1 if bearing > 0 else -1)
+            return format_stage1(Turn(steps))
+        return LOOK_DOWN_TEXT
+
+    def stage2(self, request: Stage2Request) -> str:
+        """The future geodesic path projected into the down-looking image (eqs. 5-10)."""
+        priv = self._privileged(request.privileged)
+        frame = priv.down_frame
+        if frame is None:
+            raise PlannerError("the teacher needs the down-looking frame in privileged.down_frame")
+        pixels = self.project(priv)
+        if len(pixels) == 0:
+            # nothing of the path is visible (e.g. it turns right at the robot's feet): step to the
+            # bottom centre, the trajectory's start, so the next call sees the path again
+            uv_norm = np.array([[0.5, 1.0]])
+        else:
+            uv_norm = normalize_pixels(self._select(pixels), frame.intrinsics)
+        return format_trajectory(uv_norm, scale=self.coord_scale, decimals=self.decimals)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    # -- helpers ----------------------------------------------------------------------------------
+
+    def _select(self, pixels: np.ndarray) -> np.ndarray:
+        return pixels
+
+    def project(self, priv: Privileged) -> np.ndarray:
+        """(k, 2) pixel coordinates of the visible future path in ``priv.down_frame``."""
+        frame = priv.down_frame
+        path = self._future_path(priv)
+        if len(path) == 0:
+            return np.zeros((0, 2))
+        floor_z = float(getattr(priv.scene, "floor_z", 0.0) or 0.0)
+        pts = np.concatenate([path, np.full((len(path), 1), floor_z)], axis=1)
+        res = project_base_path(
+            pts,
+            frame.world_T_cam,
+            frame.intrinsics,
+            depth=frame.depth,
+            depth_tolerance=self.depth_tolerance,
+            min_pixel_gap=self.min_pixel_gap,
+        )
+        # keep the visible prefix: a point seen again behind an occluder is not part of a
+        # trajectory the robot can draw from the bottom centre
+        if len(res.kept) == 0:
+            return res.pixels
+        hidden = [i for i, r in enumerate(res.reasons) if r == "occluded" and i > res.kept[0]]
+        return res.pixels[res.kept < hidden[0]] if hidden else res.pixels
+
+    @staticmethod
+    def _privileged(priv: Privileged | None) -> Privileged:
+        if priv is None or priv.scene is None:
+            raise PlannerError(
+                "the teacher is a privileged planner: the episode loop must pass the scene, pose "
+                "and goal (it does for every built-in run); use a VLM planner without them"
+            )
+        return priv
+
+    @staticmethod
+    def _goals(priv: Privileged) -> list[np.ndarray]:
+        subgoals = priv.extra.get("subgoals")
+        if subgoals is not None and len(subgoals):
+            return [np.asarray(g, dtype=np.float64) for g in subgoals]
+        if priv.goal is None:
+            raise PlannerError("the teacher needs a goal: an episode, --goal X Y, or an instruction "
+                               "naming objects of the scene")
+        return [np.asarray(priv.goal, dtype=np.float64)]
+
+    def _future_path(self, priv: Privileged) -> np.ndarray:
+        """Geodesic path from the robot through the remaining subgoals, resampled, capped."""
+        pose = np.asarray(priv.base_pose2d, dtype=np.float64)
+        goals = self._goals(priv)
+        while (
+            self._subgoal_index < len(goals) - 1
+            and np.linalg.norm(pose[:2] - goals[self._subgoal_index][:2]) < self.subgoal_radius
+        ):
+            self._subgoal_index += 1
+        grid = priv.scene.walkable
+        pieces = []
+        start = pose[:2]
+        for goal in goals[self._subgoal_index:]:
+            piece = np.asarray(grid.shortest_path(start, goal[:2]), dtype=np.float64).reshape(-1, 2)
+            if len(piece) == 0:
+                break
+            pieces.append(piece if not pieces else piece[1:])
+            start = piece[-1]
+            if sum(_length(p) for p in pieces) > self.max_distance + self.lookahead:
+                break
+        if not pieces:
+            return np.zeros((0, 2))
+        path = np.concatenate([pose[None, :2], np.concatenate(pieces)], axis=0)
+        pts = resample_path(path, self.step)
+        dist = np.cumsum(np.linalg.norm(np.diff(np.vstack([pose[:2], pts]), axis=0), axis=1))
+        return pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
+
+    def _lookahead_point(self, path: np.ndarray) -> np.ndarray:
+        idx = min(len(path) - 1, max(0, int(round(self.lookahead / self.step)) - 1))
+        return path[idx]
+
+
+class PixelGoalPlanner(TeacherPlanner):
+    """Teacher answering only the final visible point: the pixel-goal baseline (Table II)."""
+
+    name = "pixel-goal"
+
+    def _select(self, pixels: np.ndarray) -> np.ndarray:
+        return pixels[-1:]
+
+
+def _length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0

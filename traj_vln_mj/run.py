@@ -1,0 +1,171 @@
+"""``python -m traj_vln_mj.run SCENE "INSTRUCTION"``: run one navigation episode headless.
+
+SCENE is a shipped scene name (``python -m traj_vln_mj.run --help`` lists them), a scene folder or
+``scene.toml``, or a path to a mesh file (then give ``--start X Y YAW`` and ``--goal X Y``, world
+metres, z up). The run folder (``episode.json``, ``metrics.json``, ``video.mp4``, ``map.png``) is
+printed last. Options may also come from a TOML file (``--config FILE``, keys as the options with
+underscores); command-line options win. The resolved configuration is saved in ``episode.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+
+DEFAULT_SCENE = "apartment_1"
+
+
+@dataclass(kw_only=True)
+class RunArgs:
+    """Run one Traj-VLN episode in a MuJoCo scene with the G1 and write a run folder."""
+
+    scene: Annotated[str, tyro.conf.Positional] = DEFAULT_SCENE
+    """Shipped scene name, scene folder / scene.toml, or a mesh file (.glb .gltf .obj .ply .stl)."""
+    instruction: Annotated[str | None, tyro.conf.Positional] = None
+    """The navigation instruction (default: the episode's, with --episode)."""
+    planner: str = "teacher"
+    """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
+    episode: str | None = None
+    """Episode id from the scene's episodes (start, goal, instruction, reference path)."""
+    start: tuple[float, float, float] | None = None
+    """Start pose X Y YAW (world metres, radians)."""
+    goal: tuple[float, float] | None = None
+    """Goal X Y (world metres); otherwise the episode's or the instruction's objects."""
+    out: Path | None = None
+    """Run folder (default runs/<time>-<scene>)."""
+    seed: int = 0
+    max_calls: int = 80
+    """Most planner calls in the episode."""
+    waypoints_per_call: int = 1
+    """Waypoints executed per trajectory prediction (the paper's best: 1)."""
+    max_moves_per_call: int = 8
+    """Pixel-goal execution: most 0.25 m moves per conversation."""
+    execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
+    mounts: Path | None = None
+    """Camera mounts TOML the simulator renders with (default assets/g1/mounts.toml)."""
+    believed_mounts: Path | None = None
+    """Mounts TOML the robot plans and deprojects with (calibration-error study)."""
+    robot_xml: Path | None = None
+    """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
+    depth_noise: bool = False
+    """Add D435-like stereo depth noise."""
+    video: bool = True
+    config: Path | None = None
+    """TOML file with any of these options."""
+    up_axis: Literal["z", "y"] | None = None
+    """Up axis of a bare mesh file (glTF defaults to y)."""
+    scale: float | None = None
+    """Scale of a bare mesh file."""
+
+
+def _load_config_file(path: Path) -> dict:
+    try:
+        with path.open("rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    valid = {f.name for f in dataclasses.fields(RunArgs)}
+    unknown = sorted(set(raw) - valid)
+    if unknown:
+        raise ConfigError(f"{path}: unknown option(s) {', '.join(unknown)}; valid: "
+                          f"{', '.join(sorted(valid))}")
+    return raw
+
+
+def parse_args(argv: list[str] | None) -> RunArgs:
+    """Command line (and an optional --config TOML underneath it) -> :class:`RunArgs`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    defaults = RunArgs()
+    if "--config" in argv:
+        i = argv.index("--config")
+        if i + 1 >= len(argv):
+            raise ConfigError("--config needs a TOML file path")
+        raw = _load_config_file(Path(argv[i + 1]))
+        for key in ("start", "goal"):
+            if key in raw:
+                raw[key] = tuple(raw[key])
+        for key in ("out", "mounts", "believed_mounts", "robot_xml"):
+            if key in raw:
+                raw[key] = Path(raw[key])
+        defaults = dataclasses.replace(defaults, **raw)
+    return tyro.cli(RunArgs, args=argv, default=defaults)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code (0 ok, 2 bad input)."""
+    try:
+        args = parse_args(argv)
+        out = execute(args)
+    except TrajVlnError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+def execute(args: RunArgs) -> Path:
+    """Run the episode the arguments describe; returns the run folder."""
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.robot import load_mounts
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.world import build_world
+
+    overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
+    scene = load_scene(args.scene, **overrides)
+    episode = None
+    if args.episode is not None:
+        by_id = {e.episode_id: e for e in scene.episodes}
+        if args.episode not in by_id:
+            raise UnknownNameError("episode", args.episode, by_id)
+        episode = by_id[args.episode]
+    if args.instruction is None and episode is None:
+        raise ConfigError("give an INSTRUCTION, or --episode ID to take the episode's")
+    config = EpisodeConfig(
+        max_calls=args.max_calls,
+        waypoints_per_call=args.waypoints_per_call,
+        max_moves_per_call=args.max_moves_per_call,
+        execution=args.execution,
+        seed=args.seed,
+    )
+    mounts = load_mounts(args.mounts) if args.mounts else None
+    believed = load_mounts(args.believed_mounts) if args.believed_mounts else None
+    out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
+    planner = make_planner(args.planner)
+    world = build_world(scene, mounts=mounts, robot_xml=args.robot_xml,
+                        depth_noise=args.depth_noise, seed=args.seed)
+    try:
+        print(f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
+              file=sys.stderr)
+        result = run_episode(
+            world, planner, config, episode=episode, instruction=args.instruction,
+            start=args.start, goal=args.goal, out_dir=out, believed_mounts=believed,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+            run_config={"run": dataclasses.asdict(args)}, video=args.video,
+        )
+    finally:
+        world.close()
+        planner.close()
+    if result.metrics is not None:
+        m = result.metrics
+        print(f"{result.termination}: NE={m.ne:.2f} SR={m.sr:.0f} OS={m.os:.0f} SPL={m.spl:.2f} "
+              f"nDTW={m.ndtw:.2f} collisions={m.collisions} calls={m.planner_calls}",
+              file=sys.stderr)
+    else:
+        print(f"{result.termination}", file=sys.stderr)
+    return result.out_dir
+
+
+if __name__ == "__main__":
+    sys.exit(main())
