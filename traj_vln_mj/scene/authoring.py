@@ -1,0 +1,54 @@
+"""Author a shipped scene's ``episodes.json`` from its ``[[episode_specs]]`` (reference paths).
+
+``python -m traj_vln_mj.scene.authoring apartment_1 [more names]`` loads the scene, turns every
+spec ``{id, instruction, start = [x, y], yaw_deg, goal = [x, y]}`` (world m, deg) into an
+:class:`~traj_vln_mj.scene.episodes.Episode` whose reference path is the geodesic shortest path
+(z = floor), validates it, and writes the file named by ``[episodes] file`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.scene.episodes import Episode, make_episode, save_episodes
+from traj_vln_mj.scene.loader import Scene, load_scene
+
+
+def episodes_from_specs(scene: Scene) -> tuple[Episode, ...]:
+    """Build the episodes described by the scene config's ``episode_specs``."""
+    assert scene.config is not None
+    out = []
+    for k, s in enumerate(scene.config.episode_specs):
+        missing = [f for f in ("id", "instruction", "start", "goal") if f not in s]
+        if missing:
+            raise ConfigError(f"{scene.name} episode_specs[{k}]: missing {missing}")
+        out.append(make_episode(scene.walkable, str(s["id"]), scene.name, str(s["instruction"]),
+                                s["start"], math.radians(float(s.get("yaw_deg", 0.0))),
+                                s["goal"], scene.floor_z, trajectory_id=str(s["id"])))
+    return tuple(out)
+
+
+def author(name: str) -> Path:
+    """Regenerate the episodes file of scene ``name``; returns its path."""
+    scene = load_scene(name, episodes=None)
+    cfg = scene.config
+    if cfg is None or cfg.episodes is None:
+        raise ConfigError(f"scene {name}: no [episodes] file in scene.toml")
+    eps = episodes_from_specs(scene)
+    save_episodes(cfg.episodes, eps, up_axis="z")
+    return cfg.episodes
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line entry point."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("scenes", nargs="+")
+    for name in ap.parse_args(argv).scenes:
+        print(author(name))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+"""Specific scene and episode errors (all subclass :mod:`traj_vln_mj.errors` base classes)."""
+
+from __future__ import annotations
+
+from traj_vln_mj.errors import EpisodeError, SceneError
+
+
+class SceneFileNotFoundError(SceneError):
+    """A scene, mesh or episode file does not exist."""
+
+
+class UnsupportedFormatError(SceneError):
+    """A mesh file has a format the importer cannot read (the message lists supported ones)."""
+
+
+class EmptyMeshError(SceneError):
+    """A mesh file holds no triangles (e.g. a point cloud or an empty scene)."""
+
+
+class NonFiniteMeshError(SceneError):
+    """A mesh has NaN or infinite vertex coordinates."""
+
+
+class NoWalkableFloorError(SceneError):
+    """No free floor cell was found for the robot's footprint."""
+
+
+class EpisodeFormatError(EpisodeError):
+    """An episode file is malformed (missing field, wrong shape, unknown up axis)."""
+
+
+class StartPoseError(EpisodeError):
+    """An episode start (or goal) lies inside furniture/walls or outside the walkable floor."""
+
+
+class UnreachableGoalError(EpisodeError):
+    """An episode goal cannot be reached from its start on the walkable floor."""
