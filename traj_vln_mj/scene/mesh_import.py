@@ -41,7 +41,7 @@ from traj_vln_mj.scene.errors import (
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".glb", ".gltf", ".obj", ".ply", ".stl")
 DEFAULT_UP_AXIS: dict[str, str] = {".glb": "y", ".gltf": "y"}  # others: z
-IMPORTER_VERSION = "3"
+IMPORTER_VERSION = "4"
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 
 
@@ -352,7 +352,7 @@ def _chunk(name: str, verts: np.ndarray, faces: np.ndarray, uvs: np.ndarray | No
 
 
 def estimate_floor_z(triangles: np.ndarray, bin_m: float = 0.02) -> float:
-    """Floor height (m): lowest z bin of upward-facing area holding >= 25 % of the largest bin.
+    """Floor height (m): area-weighted median z of the lowest up-facing bin with >= 25 % of the max.
 
     triangles: (F, 3, 3) world (z up). Falls back to the minimum z if nothing faces up.
     """
@@ -369,7 +369,10 @@ def estimate_floor_z(triangles: np.ndarray, bin_m: float = 0.02) -> float:
     hist = np.bincount(idx, weights=w)
     first = int(np.nonzero(hist >= 0.25 * hist.max())[0][0])
     sel = idx == first
-    return float(np.average(z[sel], weights=w[sel]))
+    zs, ws = z[sel], w[sel]
+    order = np.argsort(zs)
+    cum = np.cumsum(ws[order])
+    return float(zs[order][np.searchsorted(cum, 0.5 * cum[-1])])  # area-weighted median
 
 
 # ----------------------------------------------------------------------------- cache I/O
