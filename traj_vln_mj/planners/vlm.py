@@ -1,0 +1,487 @@
+"""A Traj-VLN planner on transformers: a local Qwen3-VL or Qwen2.5-VL checkpoint (+ optional LoRA).
+
+``VlmPlanner(spec, **options)`` with ``spec`` a checkpoint directory (``config.json`` inside; the
+paper's defaults are used), a policy card ``.toml`` or a card name in ``policies/`` (see
+:mod:`traj_vln_mj.planners.card`). ``options`` override card fields (``device``, ``dtype``,
+``adapter``, ``checkpoint``, ``max_new_tokens_stage2``, ...); unknown ones raise
+:class:`~traj_vln_mj.errors.ConfigError` listing the valid ones.
+
+Loading (:func:`load_vlm`): the architecture comes from ``config.json`` (``model_type`` /
+``architectures``: ``Qwen3VLForConditionalGeneration`` or ``Qwen2_5_VLForConditionalGeneration``);
+weights are safetensors only, local files only, no remote code; a missing file is a
+:class:`~traj_vln_mj.errors.PlannerError` naming it. CUDA bfloat16 when a GPU is present, CPU
+float32 otherwise (the card or the options may say otherwise). An adapter directory (PEFT LoRA) is
+loaded on top and merged.
+
+No torchvision: the processor is built with the PIL image backend (``Qwen2VLImageProcessorPil``)
+on any install, and the video processor that the Qwen-VL processors require is the real one when it
+can be imported (it needs torchvision for Qwen2.5-VL) or a placeholder that refuses videos (the
+planner never sends videos). See :func:`load_processor`.
+
+Each call renders the paper's conversation (:mod:`traj_vln_mj.planners.chat`) with
+``processor.apply_chat_template`` and decodes greedily under the answer grammar
+(:mod:`traj_vln_mj.planners.constrained`). Stage 2 re-renders stage 1's conversation with its answer
+and the down-looking image (stateless, so a server can answer any client). torch and transformers
+are imported inside functions: importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from traj_vln_mj.errors import ConfigError, PlannerError, UnknownNameError
+from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
+from traj_vln_mj.planners.card import (
+    BACKBONES,
+    PolicyCard,
+    card_for_checkpoint,
+    load_card,
+)
+from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
+
+#: config.json ``model_type`` -> (backbone key, model class name, processor class name).
+SUPPORTED_MODEL_TYPES: dict[str, tuple[str, str, str]] = {
+    "qwen3_vl": ("qwen3vl", "Qwen3VLForConditionalGeneration", "Qwen3VLProcessor"),
+    "qwen2_5_vl": ("qwen25vl", "Qwen2_5_VLForConditionalGeneration", "Qwen2_5_VLProcessor"),
+}
+_ARCH_TO_TYPE = {v[1]: k for k, v in SUPPORTED_MODEL_TYPES.items()}
+_VIDEO_PROCESSORS = {
+    "qwen3vl": ("transformers.models.qwen3_vl.video_processing_qwen3_vl", "Qwen3VLVideoProcessor"),
+    "qwen25vl": ("transformers.models.qwen2_vl.video_processing_qwen2_vl", "Qwen2VLVideoProcessor"),
+}
+
+
+def resolve_card(spec: str | Path, **options: Any) -> PolicyCard:
+    """The card a spec names (checkpoint dir, ``.toml`` or card name), with ``options`` applied."""
+    path = Path(str(spec)).expanduser()
+    if path.is_dir():
+        card = card_for_checkpoint(path)
+    elif path.suffix == ".toml" or not path.exists():
+        card = load_card(str(spec))
+    else:
+        raise ConfigError(
+            f"planner spec {spec!r} is a file but not a policy card; give a checkpoint directory "
+            "(with config.json), a .toml card or a card name in policies/"
+        )
+    if options:
+        valid = {f.name for f in fields(PolicyCard)} - {"source"}
+        unknown = sorted(set(options) - valid)
+        if unknown:
+            raise ConfigError(
+                f"unknown VLM planner option(s) {', '.join(unknown)}; "
+                f"valid: {', '.join(sorted(valid))}"
+            )
+        card = card.with_overrides(**options)
+    return card
+
+
+def read_model_config(checkpoint: Path) -> tuple[str, dict[str, Any]]:
+    """``(model_type, config dict)`` of a checkpoint, checked against the supported backbones."""
+    cfg_path = checkpoint / "config.json"
+    if not checkpoint.is_dir():
+        raise PlannerError(f"checkpoint directory {checkpoint} does not exist")
+    if not cfg_path.is_file():
+        raise PlannerError(f"checkpoint file {cfg_path} is missing (config.json)")
+    try:
+        cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PlannerError(f"checkpoint file {cfg_path} is not valid JSON: {exc}") from exc
+    model_type = cfg.get("model_type")
+    if model_type not in SUPPORTED_MODEL_TYPES:
+        for arch in cfg.get("architectures") or []:
+            if arch in _ARCH_TO_TYPE:
+                model_type = _ARCH_TO_TYPE[arch]
+                break
+    if model_type not in SUPPORTED_MODEL_TYPES:
+        name = str(model_type or (cfg.get("architectures") or ["?"])[0])
+        raise UnknownNameError(
+            "checkpoint architecture", name,
+            [f"{k} ({v[1]})" for k, v in SUPPORTED_MODEL_TYPES.items()],
+        )
+    return model_type, cfg
+
+
+def check_checkpoint_files(checkpoint: Path) -> None:
+    """Raise :class:`PlannerError` naming the first missing file a checkpoint needs."""
+    index = checkpoint / "model.safetensors.index.json"
+    if index.is_file():
+        try:
+            shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        except (OSError, KeyError, json.JSONDecodeError) as exc:
+            raise PlannerError(f"checkpoint file {index} is unreadable: {exc}") from exc
+        for shard in shards:
+            if not (checkpoint / shard).is_file():
+                raise PlannerError(f"checkpoint file {checkpoint / shard} is missing (listed in "
+                                   f"{index.name})")
+    elif not (checkpoint / "model.safetensors").is_file():
+        bins = sorted(p.name for p in checkpoint.glob("*.bin"))
+        hint = (f"; found {', '.join(bins)}: only safetensors weights are loaded (convert them "
+                "with save_pretrained(safe_serialization=True))") if bins else ""
+        raise PlannerError(
+            f"checkpoint file {checkpoint / 'model.safetensors'} is missing (nor "
+            f"model.safetensors.index.json){hint}"
+        )
+    if not (checkpoint / "preprocessor_config.json").is_file() and not _nested_image_processor(
+        checkpoint
+    ):
+        raise PlannerError(f"checkpoint file {checkpoint / 'preprocessor_config.json'} is missing "
+                           "(the image processor config)")
+    if not (checkpoint / "tokenizer.json").is_file() and not (
+        (checkpoint / "vocab.json").is_file() and (checkpoint / "merges.txt").is_file()
+    ):
+        raise PlannerError(f"checkpoint file {checkpoint / 'tokenizer.json'} is missing (nor "
+                           "vocab.json + merges.txt)")
+    has_template = (checkpoint / "chat_template.jinja").is_file() or (
+        checkpoint / "chat_template.json").is_file()
+    if not has_template:
+        tok_cfg = checkpoint / "tokenizer_config.json"
+        try:
+            has_template = tok_cfg.is_file() and "chat_template" in json.loads(tok_cfg.read_text())
+        except (OSError, json.JSONDecodeError):
+            has_template = False
+    if not has_template:
+        raise PlannerError(
+            f"checkpoint file {checkpoint / 'chat_template.jinja'} is missing (nor "
+            "chat_template.json, nor a chat_template in tokenizer_config.json)"
+        )
+
+
+def _nested_image_processor(checkpoint: Path) -> bool:
+    """True if processor_config.json holds an ``image_processor`` section (transformers 5)."""
+    path = checkpoint / "processor_config.json"
+    try:
+        return path.is_file() and "image_processor" in json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _ensure_video_mixin_exported() -> None:
+    """Let ProcessorMixin's class check find ``VideoProcessorMixin`` without torchvision.
+
+    transformers exports ``VideoProcessorMixin`` at top level only when torchvision is installed,
+    and ``ProcessorMixin.check_argument_for_proper_class`` looks it up there; the class itself
+    lives in ``transformers.video_processing_utils`` and imports fine. With torchvision this is a
+    no-op.
+    """
+    import transformers
+    from transformers import video_processing_utils
+
+    if not hasattr(transformers, "VideoProcessorMixin"):
+        transformers.VideoProcessorMixin = video_processing_utils.VideoProcessorMixin
+
+
+def _images_only_video_processor(patch_size: int, merge_size: int, temporal_patch_size: int) -> Any:
+    """A video processor placeholder for installs where the real one needs torchvision."""
+    from transformers.video_processing_utils import BaseVideoProcessor
+
+    class ImagesOnlyVideoProcessor(BaseVideoProcessor):
+        """Stands in for the Qwen-VL video processor; refuses videos (they need torchvision)."""
+
+        def __call__(self, *args: Any, **kwargs: Any) -> Any:
+            raise PlannerError("this planner processes images only; videos need torchvision")
+
+    return ImagesOnlyVideoProcessor(
+        patch_size=patch_size, merge_size=merge_size, temporal_patch_size=temporal_patch_size
+    )
+
+
+def load_processor(checkpoint: Path, backbone: str) -> Any:
+    """The checkpoint's processor with the PIL image backend (works with or without torchvision)."""
+    import importlib
+
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    _ensure_video_mixin_exported()
+    try:
+        image_processor = Qwen2VLImageProcessorPil.from_pretrained(
+            str(checkpoint), local_files_only=True
+        )
+    except (OSError, ValueError) as exc:
+        raise PlannerError(f"cannot read the image processor of {checkpoint}: {exc}") from exc
+    module, cls_name = _VIDEO_PROCESSORS[backbone]
+    video_cfg = checkpoint / "video_preprocessor_config.json"
+    try:
+        video_cls = getattr(importlib.import_module(module), cls_name)
+        if video_cfg.is_file():
+            video_processor = video_cls.from_pretrained(str(checkpoint), local_files_only=True)
+        else:
+            video_processor = video_cls(
+                patch_size=image_processor.patch_size, merge_size=image_processor.merge_size,
+                temporal_patch_size=image_processor.temporal_patch_size,
+            )
+    except ImportError:
+        video_processor = _images_only_video_processor(
+            image_processor.patch_size, image_processor.merge_size,
+            image_processor.temporal_patch_size,
+        )
+    model_type = next(k for k, v in SUPPORTED_MODEL_TYPES.items() if v[0] == backbone)
+    processor_cls = getattr(importlib.import_module("transformers"),
+                            SUPPORTED_MODEL_TYPES[model_type][2])
+    try:
+        return processor_cls.from_pretrained(
+            str(checkpoint),
+            image_processor=image_processor,
+            video_processor=video_processor,
+            local_files_only=True,
+            trust_remote_code=False,
+        )
+    except (OSError, ValueError, TypeError) as exc:
+        raise PlannerError(f"cannot load the processor of {checkpoint}: {exc}") from exc
+
+
+def resolve_device_dtype(device: str, dtype: str) -> tuple[str, Any]:
+    """``auto`` -> CUDA bf16 when available, else CPU fp32. Raises if CUDA is asked but absent."""
+    import torch
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise PlannerError(f"device {device!r} was asked for but CUDA is not available; "
+                           "use device = \"cpu\" or \"auto\"")
+    if dtype == "auto":
+        dtype = "bfloat16" if device.startswith("cuda") else "float32"
+    return device, getattr(torch, dtype)
+
+
+def check_adapter_files(adapter: Path) -> None:
+    """Raise :class:`PlannerError` naming a missing PEFT adapter file."""
+    if not adapter.is_dir():
+        raise PlannerError(f"adapter directory {adapter} does not exist")
+    if not (adapter / "adapter_config.json").is_file():
+        raise PlannerError(f"adapter file {adapter / 'adapter_config.json'} is missing")
+    if not (adapter / "adapter_model.safetensors").is_file():
+        bins = sorted(p.name for p in adapter.glob("*.bin"))
+        hint = f"; found {', '.join(bins)}: only safetensors adapters are loaded" if bins else ""
+        raise PlannerError(f"adapter file {adapter / 'adapter_model.safetensors'} is missing{hint}")
+
+
+@dataclass(frozen=True)
+class LoadedVlm:
+    """What :func:`load_vlm` returns."""
+
+    model: Any
+    processor: Any
+    backbone: str
+    model_type: str
+    device: str
+    dtype: Any
+
+
+def load_vlm(card: PolicyCard, *, merge_adapter: bool = True, trainable: bool = False) -> LoadedVlm:
+    """Load the card's checkpoint (+ adapter) and processor. See the module doc."""
+    checkpoint = card.checkpoint
+    model_type, _ = read_model_config(checkpoint)
+    backbone, model_cls_name, _ = SUPPORTED_MODEL_TYPES[model_type]
+    if card.backbone is not None and card.backbone != backbone:
+        raise ConfigError(
+            f"card {card.source or card.name} says backbone {card.backbone!r} "
+            f"({BACKBONES[card.backbone]}) but {checkpoint / 'config.json'} is {model_type!r}"
+        )
+    check_checkpoint_files(checkpoint)
+    if card.adapter is not None:
+        check_adapter_files(card.adapter)
+    device, dtype = resolve_device_dtype(card.device, card.dtype)
+
+    import transformers
+
+    processor = load_processor(checkpoint, backbone)
+    model_cls = getattr(transformers, model_cls_name)
+    try:
+        model = model_cls.from_pretrained(
+            str(checkpoint),
+            dtype=dtype,
+            use_safetensors=True,
+            local_files_only=True,
+            trust_remote_code=False,
+        )
+    except (OSError, ValueError) as exc:
+        raise PlannerError(f"cannot load the model weights of {checkpoint}: {exc}") from exc
+    if card.adapter is not None:
+        from peft import PeftModel
+
+        try:
+            model = PeftModel.from_pretrained(model, str(card.adapter), is_trainable=trainable)
+        except (OSError, ValueError, KeyError, RuntimeError) as exc:
+            raise PlannerError(f"cannot load the LoRA adapter {card.adapter}: {exc}") from exc
+        if merge_adapter and not trainable:
+            model = model.merge_and_unload()
+    model = model.to(device)
+    if not trainable:
+        model.eval()
+    return LoadedVlm(model, processor, backbone, model_type, device, dtype)
+
+
+def to_pil(image: np.ndarray, what: str) -> Any:
+    """An RGB uint8 (H, W, 3) array as a PIL image; PlannerError otherwise."""
+    from PIL import Image
+
+    arr = np.asarray(image)
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+        raise PlannerError(
+            f"{what} image must be an RGB uint8 (H, W, 3) array, got {arr.dtype} {arr.shape}"
+        )
+    return Image.fromarray(np.ascontiguousarray(arr), mode="RGB")
+
+
+def eos_token_ids(tokenizer: Any, model: Any = None) -> list[int]:
+    """End tokens of a Qwen chat answer: ``<|im_end|>``, ``<|endoftext|>`` and the model's EOS."""
+    ids: set[int] = set()
+    for tok in ("<|im_end|>", "<|endoftext|>"):
+        idx = tokenizer.convert_tokens_to_ids(tok)
+        if isinstance(idx, int) and idx != tokenizer.unk_token_id and idx >= 0:
+            ids.add(idx)
+    if tokenizer.eos_token_id is not None:
+        ids.add(int(tokenizer.eos_token_id))
+    gen_eos = getattr(getattr(model, "generation_config", None), "eos_token_id", None)
+    if isinstance(gen_eos, int):
+        ids.add(gen_eos)
+    elif isinstance(gen_eos, list | tuple):
+        ids.update(int(i) for i in gen_eos)
+    return sorted(ids)
+
+
+class VlmPlanner:
+    """A Traj-VLN checkpoint as a :class:`~traj_vln_mj.planners.base.Planner`. See the module doc.
+
+    ``last_call`` holds the figures of the latest stage call: ``stage``, ``prompt_tokens``,
+    ``new_tokens``, ``seconds`` (generate only) and ``text``.
+    """
+
+    def __init__(self, spec: str, **options: Any) -> None:
+        from traj_vln_mj.planners.constrained import (
+            Stage1Grammar,
+            TokenConstraint,
+            TrajectoryGrammar,
+            token_bytes,
+        )
+
+        self.card = resolve_card(spec, **options)
+        self.loaded = load_vlm(self.card)
+        self.model = self.loaded.model
+        self.processor = self.loaded.processor
+        self.tokenizer = self.processor.tokenizer
+        ip = self.processor.image_processor
+        self.name = self.card.name
+        self.coord_scale = float(self.card.coord_scale)
+        self.images = ImageConfig(
+            history_count=self.card.history_count,
+            history_size=self.card.history_size,
+            current_size=self.card.current_size,
+            down_size=self.card.down_size,
+            patch_multiple=int(ip.patch_size) * int(ip.merge_size),
+        )
+        self.eos_ids = eos_token_ids(self.tokenizer, self.model)
+        pad = self.tokenizer.pad_token_id
+        self.pad_id = int(pad) if pad is not None else self.eos_ids[0]
+        vocab = token_bytes(self.tokenizer)
+        self._stage1_constraint = TokenConstraint(
+            Stage1Grammar(self.card.max_turn_steps), vocab, self.eos_ids
+        )
+        self._stage2_constraint = TokenConstraint(
+            TrajectoryGrammar(scale=self.card.coord_scale, decimals=self.card.decimals,
+                              max_points=self.card.max_points),
+            vocab, self.eos_ids,
+        )
+        self.instruction = ""
+        self.last_call: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    # -- the conversation ------------------------------------------------------------------
+    def stage1_conversation(self, request: Stage1Request) -> tuple[list[dict[str, Any]], list[Any]]:
+        """The stage-1 messages and the images in the order they appear."""
+        history = [to_pil(h, f"history[{i}]") for i, h in enumerate(request.history)]
+        messages = stage1_messages(self.card, request.instruction, len(history))
+        return messages, [*history, to_pil(request.current, "current")]
+
+    def stage2_conversation(self, request: Stage2Request) -> tuple[list[dict[str, Any]], list[Any]]:
+        """Stage 1's messages + its answer + the down-looking turn, and all images in order."""
+        s1 = request.stage1
+        history = [to_pil(h, f"history[{i}]") for i, h in enumerate(s1.history)]
+        messages = stage2_messages(
+            self.card, s1.instruction, len(history), request.stage1_answer.strip()
+        )
+        return messages, [*history, to_pil(s1.current, "current"), to_pil(request.down, "down")]
+
+    def render(self, messages: list[dict[str, Any]]) -> str:
+        """The prompt text of ``messages`` through the checkpoint's chat template."""
+        return self.processor.apply_chat_template(
+            messages, tokenize=False, add_generation_prompt=True
+        )
+
+    def encode(self, messages: list[dict[str, Any]], images: list[Any]) -> Any:
+        """Processor inputs (input_ids with expanded image pads, pixel_values, grid_thw)."""
+        text = self.render(messages)
+        return self.processor(text=[text], images=images or None, return_tensors="pt")
+
+    # -- decoding --------------------------------------------------------------------------
+    def _generate(self, inputs: Any, constraint: Any, max_new_tokens: int, stage: int) -> str:
+        import torch
+        from transformers import GenerationConfig, LogitsProcessorList
+
+        inputs = inputs.to(self.loaded.device)
+        if "pixel_values" in inputs:
+            inputs["pixel_values"] = inputs["pixel_values"].to(self.loaded.dtype)
+        prompt_len = int(inputs["input_ids"].shape[1])
+        processors = LogitsProcessorList()
+        if self.card.constrained:
+            processors.append(constraint.logits_processor(prompt_len, max_new_tokens))
+        gen_cfg = GenerationConfig(
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            eos_token_id=self.eos_ids,
+            pad_token_id=self.pad_id,
+        )
+        with self._lock, torch.inference_mode():
+            t0 = time.perf_counter()
+            out = self.model.generate(
+                **inputs, generation_config=gen_cfg, logits_processor=processors
+            )
+            if str(self.loaded.device).startswith("cuda"):
+                torch.cuda.synchronize()
+            seconds = time.perf_counter() - t0
+        new = out[0, prompt_len:].tolist()
+        text = self.tokenizer.decode(new, skip_special_tokens=True)
+        self.last_call = {
+            "stage": stage,
+            "prompt_tokens": prompt_len,
+            "new_tokens": len(new),
+            "seconds": seconds,
+            "text": text,
+        }
+        return text
+
+    # -- the Planner protocol --------------------------------------------------------------
+    def reset(self, instruction: str) -> None:
+        """Start an episode (the planner is stateless between calls)."""
+        self.instruction = instruction
+
+    def stage1(self, request: Stage1Request) -> str:
+        """STOP, ↓ or a run of arrows (constrained greedy decoding; raw text)."""
+        messages, images = self.stage1_conversation(request)
+        return self._generate(self.encode(messages, images), self._stage1_constraint,
+                              self.card.max_new_tokens_stage1, 1)
+
+    def stage2(self, request: Stage2Request) -> str:
+        """A pixel trajectory ``[u,v] ...`` (constrained greedy decoding; raw text)."""
+        messages, images = self.stage2_conversation(request)
+        return self._generate(self.encode(messages, images), self._stage2_constraint,
+                              self.card.max_new_tokens_stage2, 2)
+
+    def close(self) -> None:
+        """Drop the model (and free CUDA memory)."""
+        self.model = None
+        self.loaded = None  # type: ignore[assignment]
+        try:
+            import torch
+
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+        except ImportError:  # pragma: no cover
+            pass
