@@ -74,7 +74,8 @@ def test_marker_lands_on_the_predicted_pixel(camera):
         rows, cols = np.nonzero((ids == gid) & (types == mujoco.mjtObj.mjOBJ_GEOM))
         assert len(rows) > 20, name
         centroid = np.array([cols.mean(), rows.mean()])
-        assert np.linalg.norm(centroid - uv_pred[i]) < 1.0, (name, centroid, uv_pred[i])
+        # measured: < 0.2 px; 0.5 px catches a half-pixel convention slip
+        assert np.linalg.norm(centroid - uv_pred[i]) < 0.5, (name, centroid, uv_pred[i])
         np.testing.assert_allclose(uv_pred[i], TARGETS[i], atol=1e-6)
 
 
