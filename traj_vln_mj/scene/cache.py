@@ -39,7 +39,7 @@ def hash_bytes(chunks: Iterable[bytes]) -> str:
 
 
 def hash_files(paths: Iterable[Path], extra: str = "") -> str:
-    """Content hash of files (their bytes, streamed, in the given order) plus an ``extra`` string."""
+    """Content hash of files (bytes streamed, in the given order) plus an ``extra`` string."""
     h = hashlib.sha256(extra.encode())
     for p in paths:
         h.update(b"\0file\0")

@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from traj_vln_mj.scene import cache as cache_mod
 from traj_vln_mj.scene.errors import (
+    EpisodeFileNotFoundError,
     EpisodeFormatError,
-    SceneFileNotFoundError,
     StartPoseError,
     UnreachableGoalError,
 )
@@ -106,7 +106,8 @@ def quat_to_yaw(q_xyzw: Sequence[float]) -> float:
 
 def _read_json(path: Path) -> Any:
     if not path.is_file():
-        raise SceneFileNotFoundError(f"episode file not found: {path}")
+        raise EpisodeFileNotFoundError(f"episode file not found: {path}; give an existing "
+                                       "episodes .json or VLN-CE .json.gz")
     try:
         if path.name.endswith(".gz"):
             with gzip.open(path, "rt") as f:

@@ -25,6 +25,10 @@ class NoWalkableFloorError(SceneError):
     """No free floor cell was found for the robot's footprint."""
 
 
+class EpisodeFileNotFoundError(EpisodeError):
+    """An episode file does not exist."""
+
+
 class EpisodeFormatError(EpisodeError):
     """An episode file is malformed (missing field, wrong shape, unknown up axis)."""
 

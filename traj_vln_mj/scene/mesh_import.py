@@ -168,7 +168,8 @@ def check_mesh_path(path: str | os.PathLike) -> Path:
                                      f"{'/'.join(SUPPORTED_FORMATS)} file")
     if p.suffix.lower() not in SUPPORTED_FORMATS:
         raise UnsupportedFormatError(
-            f"unsupported mesh format {p.suffix!r} for {p}; supported: {', '.join(SUPPORTED_FORMATS)}"
+            f"unsupported mesh format {p.suffix!r} for {p}; "
+            f"supported: {', '.join(SUPPORTED_FORMATS)}"
         )
     return p
 
@@ -412,7 +413,8 @@ def _load_parts(dirpath: Path) -> tuple[list[MeshPart], float]:
         tex = None
         if m["texture"]:
             if m["texture"] not in textures:
-                textures[m["texture"]] = np.asarray(Image.open(dirpath / m["texture"]).convert("RGB"))
+                img = Image.open(dirpath / m["texture"]).convert("RGB")
+                textures[m["texture"]] = np.asarray(img)
             tex = textures[m["texture"]]
         parts.append(MeshPart(m["name"], data[f"v{i}"], data[f"f{i}"],
                               data[f"t{i}"] if m["uv"] else None, tuple(m["rgba"]), tex))

@@ -17,7 +17,7 @@ RGB = tuple[int, int, int]
 
 
 def _value_noise(size: int, cells: int, rng: np.random.Generator) -> np.ndarray:
-    """Tileable smooth value noise in [0, 1], shape (size, size); ``cells`` lattice cells per side."""
+    """Tileable smooth value noise in [0, 1], shape (size, size), ``cells`` lattice cells a side."""
     lattice = rng.random((cells, cells))
     t = np.arange(size) * cells / size
     i0 = np.floor(t).astype(int)

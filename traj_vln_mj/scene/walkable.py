@@ -27,6 +27,8 @@ from skimage import draw
 from traj_vln_mj.scene.errors import NoWalkableFloorError
 
 _NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
+_DIAGONALS = (0, 2, 5, 7)
+_DIAGONAL_SIDES = {0: (1, 3), 2: (1, 4), 5: (3, 6), 7: (4, 6)}  # orthogonal neighbours' indices
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,8 @@ def _clip_polygon_z(poly: np.ndarray, z: float, keep_above: bool) -> np.ndarray:
 
 
 def rasterize_triangles(tris: np.ndarray, shape: tuple[int, int], origin: np.ndarray,
-                        resolution: float, z_range: tuple[float, float] | None = None) -> np.ndarray:
+                        resolution: float,
+                        z_range: tuple[float, float] | None = None) -> np.ndarray:
     """Bool (H, W) mask of the cells touched by the xy footprint of triangles (F, 3, 3), world m.
 
     With ``z_range`` each triangle is first clipped to z_lo <= z <= z_hi. Triangles smaller than
@@ -179,13 +182,17 @@ class DistanceField:
             nb = cur + _NEIGHBOURS
             ok = (nb[:, 0] >= 0) & (nb[:, 0] < g.shape[0]) & (nb[:, 1] >= 0) & \
                 (nb[:, 1] < g.shape[1])
-            nb = nb[ok]
-            vals = self.values[nb[:, 0], nb[:, 1]]
+            nbc = np.clip(nb, 0, np.array(g.shape) - 1)
+            vals = np.where(ok, self.values[nbc[:, 0], nbc[:, 1]], np.inf)
+            for k in _DIAGONALS:  # no corner cutting: both orthogonal cells must be reachable
+                a, b = _DIAGONAL_SIDES[k]
+                if not (np.isfinite(vals[a]) and np.isfinite(vals[b])):
+                    vals[k] = np.inf
             k = int(np.argmin(vals))
             if not vals[k] < self.values[cur[0], cur[1]]:
                 break
             cur = nb[k]
-            cells.append(tuple(cur))
+            cells.append(tuple(int(c) for c in cur))
         pts = [start] if g.is_free(start) else []
         pts += [g.cell_to_world(c) for c in cells]
         pts.append(self.goal)
