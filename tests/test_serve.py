@@ -1,0 +1,113 @@
+"""The planner server on loopback with the tiny VLM, and its client."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+from tiny_support import rgb, stage1_request, stage2_request, tiny_card
+
+from traj_vln_mj.errors import PlannerError, PlanParseError
+from traj_vln_mj.grammar import parse_stage1, parse_trajectory
+from traj_vln_mj.planners.base import ImageConfig
+from traj_vln_mj.serve import decode_image, encode_image, serve_in_thread
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    from traj_vln_mj.planners.vlm import VlmPlanner
+
+    planner = VlmPlanner(str(tiny_card(tmp_path_factory, "qwen3vl")))
+    handle = serve_in_thread(planner, max_request_bytes=2 << 20, timeout_s=60)
+    yield planner, handle.url
+    handle.stop()
+    planner.close()
+
+
+def test_health_and_remote_planner(served):
+    from traj_vln_mj.planners import make_planner
+
+    planner, url = served
+    health = httpx.get(url + "/health").json()
+    assert health["planner"] == planner.name and health["images"]["patch_multiple"] == 32
+    remote = make_planner(url)
+    assert remote.images == planner.images and remote.coord_scale == planner.coord_scale
+    req = stage1_request(remote.images)
+    remote.reset(req.instruction)
+    text = remote.stage1(req)
+    parse_stage1(text)
+    assert text == planner.stage1(req)  # same answer as in-process (PNG is lossless)
+    traj = remote.stage2(stage2_request(remote.images, req))
+    try:
+        parse_trajectory(traj, scale=remote.coord_scale)
+    except PlanParseError:
+        pass
+    remote.close()
+
+
+def test_malformed_requests_get_4xx_with_reason(served):
+    _, url = served
+    r = httpx.post(url + "/stage1", json={"history": []})
+    assert r.status_code == 422 and "instruction" in r.json()["error"]
+    r = httpx.post(url + "/stage1", content=b"{not json", headers={"content-type":
+                                                                  "application/json"})
+    assert r.status_code == 422 and r.json()["error"]
+    r = httpx.post(url + "/stage1", json={"instruction": "x", "current": "%%%"})
+    assert r.status_code == 400 and "current" in r.json()["error"]
+    r = httpx.post(url + "/stage1", json={"instruction": "x", "current": "aGVsbG8="})
+    assert r.status_code == 400 and "PNG or JPEG" in r.json()["error"]
+
+
+def test_oversize_gets_413(served):
+    _, url = served
+    big = encode_image(rgb(1400, 1000, seed=3))  # random pixels: PNG barely compresses
+    r = httpx.post(url + "/stage1", json={"instruction": "x", "current": big})
+    assert r.status_code == 413 and "limit" in r.json()["error"]
+
+
+class _Slow:
+    name = "slow"
+    images = ImageConfig()
+    coord_scale = 1.0
+
+    def reset(self, instruction):
+        pass
+
+    def stage1(self, request):
+        time.sleep(1.5)
+        return "STOP"
+
+    def stage2(self, request):
+        raise PlannerError("no down view today")
+
+    def close(self):
+        pass
+
+
+def test_timeout_504_and_planner_error_500():
+    from traj_vln_mj.planners.remote import RemotePlanner
+
+    handle = serve_in_thread(_Slow(), timeout_s=0.3)
+    url = handle.url
+    try:
+        remote = RemotePlanner(url)
+        req = stage1_request(ImageConfig(history_count=1, history_size=(32, 32),
+                                         current_size=(32, 32), down_size=(32, 32)))
+        with pytest.raises(PlannerError, match="504.*did not answer"):
+            remote.stage1(req)
+        time.sleep(1.4)  # the timed-out call still holds the planner until it returns
+        with pytest.raises(PlannerError, match="500.*no down view today"):
+            remote.stage2(stage2_request(remote.images, req))
+    finally:
+        handle.stop()
+    with pytest.raises(PlannerError, match="cannot reach"):
+        RemotePlanner(url, connect_timeout_s=1)
+
+
+def test_image_codec_roundtrip():
+    img = rgb(40, 30)
+    assert np.array_equal(decode_image(encode_image(img), "x"), img)
+    jpg = decode_image(encode_image(img, "jpeg"), "x")
+    assert jpg.shape == img.shape and jpg.dtype == np.uint8
