@@ -28,7 +28,8 @@ def planner(request, tmp_path_factory):
 
 
 def test_import_is_light():
-    code = ("import sys, traj_vln_mj.planners.vlm, traj_vln_mj.planners.remote, traj_vln_mj.serve, traj_vln_mj.tiny; "
+    code = ("import sys, traj_vln_mj.planners.vlm, traj_vln_mj.planners.remote, "
+            "traj_vln_mj.serve, traj_vln_mj.tiny; "
             "print(sorted(m for m in ('torch', 'transformers', 'peft') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import httpx
@@ -40,10 +41,8 @@ def test_health_and_remote_planner(served):
     parse_stage1(text)
     assert text == planner.stage1(req)  # same answer as in-process (PNG is lossless)
     traj = remote.stage2(stage2_request(remote.images, req))
-    try:
+    with contextlib.suppress(PlanParseError):  # allowed by the contract
         parse_trajectory(traj, scale=remote.coord_scale)
-    except PlanParseError:
-        pass
     remote.close()
 
 

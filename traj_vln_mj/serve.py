@@ -44,7 +44,7 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 
 
-class BadImage(ValueError):
+class BadImageError(ValueError):
     """An image field could not be decoded."""
 
 
@@ -66,22 +66,22 @@ def encode_image(image: np.ndarray, fmt: str = "png", quality: int = 95) -> str:
 
 
 def decode_image(text: str, field: str) -> np.ndarray:
-    """Base64 PNG/JPEG text -> RGB uint8 (H, W, 3); :class:`BadImage` naming the field."""
+    """Base64 PNG/JPEG text -> RGB uint8 (H, W, 3); :class:`BadImageError` naming the field."""
     from PIL import Image, UnidentifiedImageError
 
     if not isinstance(text, str) or not text:
-        raise BadImage(f"{field}: expected base64 PNG or JPEG text")
+        raise BadImageError(f"{field}: expected base64 PNG or JPEG text")
     try:
         raw = base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError) as exc:
-        raise BadImage(f"{field}: not valid base64 ({exc})") from exc
+        raise BadImageError(f"{field}: not valid base64 ({exc})") from exc
     try:
         with Image.open(io.BytesIO(raw)) as img:
             if img.format not in ("PNG", "JPEG"):
-                raise BadImage(f"{field}: image format {img.format} is not PNG or JPEG")
+                raise BadImageError(f"{field}: image format {img.format} is not PNG or JPEG")
             return np.asarray(img.convert("RGB"), dtype=np.uint8)
     except (UnidentifiedImageError, OSError) as exc:
-        raise BadImage(f"{field}: not a PNG or JPEG image ({exc})") from exc
+        raise BadImageError(f"{field}: not a PNG or JPEG image ({exc})") from exc
 
 
 def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: float = 120.0) -> Any:
@@ -132,7 +132,7 @@ def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: fl
     async def answer(fn: Any, build: Any) -> JSONResponse:
         try:
             request = build()
-        except BadImage as exc:
+        except BadImageError as exc:
             return error(400, str(exc))
 
         def call() -> tuple[str, float]:
@@ -212,7 +212,7 @@ class _BodyLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge()
+                    raise _TooLargeError()
             return message
 
         async def tracking_send(message: dict) -> None:
@@ -223,7 +223,7 @@ class _BodyLimit:
 
         try:
             await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
+        except _TooLargeError:
             if not started:
                 await self._reject(send)
 
@@ -236,7 +236,7 @@ class _BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-class _TooLarge(Exception):
+class _TooLargeError(Exception):
     pass
 
 
