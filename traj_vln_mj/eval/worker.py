@@ -1,0 +1,211 @@
+"""What one evaluation worker does, whatever runs it (a local process or a Ray actor).
+
+A worker owns ONE planner for its lifetime and one world at a time: the world of the scene it
+last ran, rebuilt only when a job of another scene arrives (one GL context per scene, not per
+episode). Before every episode it resets the simulation state and reseeds every random source
+from the job's seed, so an episode's result depends on the job alone, never on which worker ran
+it or what that worker ran before.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from traj_vln_mj.eval.jobs import Job
+from traj_vln_mj.eval.results import SCHEMA
+
+PlannerFactory = Callable[[], Any]
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorkerSettings:
+    """Everything a worker needs besides its jobs (picklable; sent once per worker).
+
+    ``planner_factory`` builds the worker's planner (default: ``make_planner(planner)``); a
+    picklable top-level callable, so it can be replaced in tests or by a caller's own planner.
+    ``episode`` holds :class:`traj_vln_mj.episode.EpisodeConfig` fields other than
+    ``waypoints_per_call`` and ``seed`` (which come from the job).
+    """
+
+    planner: str = "teacher"
+    planner_factory: PlannerFactory | None = None
+    episode: tuple[tuple[str, Any], ...] = ()
+    depth_noise: bool = False
+    runs_dir: str | None = None
+    video: bool = False
+
+    def make_planner(self) -> Any:
+        """Build the planner this worker uses for all its episodes."""
+        if self.planner_factory is not None:
+            return self.planner_factory()
+        from traj_vln_mj.planners import make_planner
+
+        return make_planner(self.planner)
+
+
+def planner_factory_for(spec: str) -> PlannerFactory:
+    """The default factory: ``make_planner(spec)`` (picklable)."""
+    from traj_vln_mj.planners import make_planner
+
+    return partial(make_planner, spec)
+
+
+def _reseed(world: Any, seed: int) -> None:
+    """Reset the simulation and every random source an episode may draw from."""
+    import mujoco
+    import numpy as np
+
+    mujoco.mj_resetData(world.model, world.data)
+    sensors = world.sensors
+    reseed = getattr(sensors, "reseed", None)
+    if callable(reseed):
+        reseed(seed)
+    else:  # RgbdSensors keeps its noise generator here (no public reseed yet)
+        sensors._rng = np.random.default_rng(seed)
+    random.seed(seed)
+    np.random.seed(seed)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.manual_seed(seed)
+
+
+class EvalWorker:
+    """Runs jobs one at a time; :meth:`run` never raises for a failing episode."""
+
+    def __init__(self, settings: WorkerSettings) -> None:
+        self.settings = settings
+        self.planner = settings.make_planner()
+        self.planner_name = str(getattr(self.planner, "name", settings.planner))
+        self._scene_source: str | None = None
+        self._scene: Any = None
+        self._world: Any = None
+        self._scene_error: str | None = None
+
+    def _world_for(self, job: Job) -> Any:
+        if job.scene_source != self._scene_source:
+            self._close_world()
+            self._scene_source = job.scene_source
+            self._scene_error = None
+            try:
+                from traj_vln_mj.scene import load_scene
+                from traj_vln_mj.world import build_world
+
+                self._scene = load_scene(job.scene_source)
+                self._world = build_world(self._scene, depth_noise=self.settings.depth_noise,
+                                          seed=job.seed)
+            except Exception as exc:  # one bad scene fails its episodes, not the run
+                self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
+                raise
+        elif self._scene_error is not None:
+            raise _SceneUnavailableError(self._scene_error)
+        return self._world
+
+    def _close_world(self) -> None:
+        if self._world is not None:
+            try:
+                self._world.close()
+            finally:
+                self._world = None
+                self._scene = None
+
+    def run(self, job: Job, attempt: int = 1) -> dict[str, Any]:
+        """Run one job and return its result record (``status`` ok or error)."""
+        from traj_vln_mj.episode import EpisodeConfig, run_episode
+        from traj_vln_mj.scene.episodes import validate_episode
+
+        record = base_record(job, attempt)
+        record["planner"] = self.planner_name
+        record["worker"] = f"{os.uname().nodename}:{os.getpid()}"
+        t0 = time.perf_counter()
+        try:
+            world = self._world_for(job)
+            validate_episode(job.episode, world.scene.walkable,
+                             f"{job.source} episode {job.episode_id!r}")
+            config = EpisodeConfig(**dict(self.settings.episode),
+                                   waypoints_per_call=job.waypoints_per_call, seed=job.seed)
+            _reseed(world, job.seed)
+            out_dir = None
+            if self.settings.runs_dir is not None:
+                out_dir = Path(self.settings.runs_dir) / job.scene / job.episode_id / (
+                    f"w{job.waypoints_per_call}")
+            result = run_episode(world, self.planner, config, episode=job.episode,
+                                 out_dir=out_dir, video=self.settings.video)
+        except _SceneUnavailableError as exc:
+            record.update(status="error", error=str(exc))
+        except Exception as exc:
+            record.update(status="error", error=_describe(exc),
+                          traceback=traceback.format_exc(limit=20))
+        else:
+            record.update(
+                status="ok",
+                termination=result.termination,
+                metrics=result.metrics.as_dict() if result.metrics is not None else None,
+                run_dir=str(result.out_dir) if result.out_dir is not None else None,
+            )
+            if result.metrics is None:
+                record.update(status="error", error="the episode has no goal, so no metrics")
+        record["wall_s"] = round(time.perf_counter() - t0, 4)
+        return record
+
+    def close(self) -> None:
+        """Free the world's renderers and the planner."""
+        try:
+            self._close_world()
+        finally:
+            close = getattr(self.planner, "close", None)
+            if callable(close):
+                close()
+
+
+class _SceneUnavailableError(Exception):
+    """The job's scene failed to load earlier in this worker (message: that error)."""
+
+
+def _describe(exc: BaseException, context: str | None = None) -> str:
+    text = f"{type(exc).__name__}: {exc}"
+    return f"{context}: {text}" if context else text
+
+
+def base_record(job: Job, attempt: int) -> dict[str, Any]:
+    """The identity fields every result line carries."""
+    return {
+        "schema": SCHEMA,
+        "key": job.job_id,
+        "split": job.split,
+        "scene": job.scene,
+        "episode_id": job.episode_id,
+        "waypoints_per_call": job.waypoints_per_call,
+        "seed": job.seed,
+        "source": job.source,
+        "instruction": job.episode.instruction,
+        "attempts": attempt,
+        "status": None,
+        "termination": None,
+        "metrics": None,
+        "error": None,
+    }
+
+
+def crashed_record(job: Job, attempt: int, reason: str) -> dict[str, Any]:
+    """The record of a job whose worker died on it on every attempt."""
+    record = base_record(job, attempt)
+    record.update(status="crashed", error=reason)
+    return record
+
+
+def episode_settings(config: Any) -> tuple[tuple[str, Any], ...]:
+    """EpisodeConfig -> the (name, value) pairs a worker rebuilds it from (job fields dropped)."""
+    from dataclasses import fields
+
+    base = replace(config, waypoints_per_call=1, seed=0)
+    return tuple((f.name, getattr(base, f.name)) for f in fields(base)
+                 if f.name not in ("waypoints_per_call", "seed"))
