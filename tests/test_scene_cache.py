@@ -76,3 +76,13 @@ def test_atomic_write_bytes_failure_keeps_old(tmp_path, monkeypatch):
         cache_mod.atomic_write_bytes(target, b"new")
     assert target.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
+
+
+def test_corrupt_complete_entry_is_rebuilt(tmp_path):
+    glb = write_glb(tmp_path / "r.glb", room_mesh())
+    first = import_mesh(glb, cache_dir=tmp_path / "c")
+    entry = cache_mod.lookup(tmp_path / "c", "mesh", first.key)
+    (entry / "parts.npy.npz").write_bytes(b"garbage")
+    again = import_mesh(glb, cache_dir=tmp_path / "c")
+    assert not again.from_cache and again.n_faces == first.n_faces
+    assert import_mesh(glb, cache_dir=tmp_path / "c").from_cache

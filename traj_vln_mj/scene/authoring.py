@@ -33,7 +33,7 @@ def episodes_from_specs(scene: Scene) -> tuple[Episode, ...]:
 
 def author(name: str) -> Path:
     """Regenerate the episodes file of scene ``name``; returns its path."""
-    scene = load_scene(name, episodes=None)
+    scene = load_scene(name, with_episodes=False)
     cfg = scene.config
     if cfg is None or cfg.episodes is None:
         raise ConfigError(f"scene {name}: no [episodes] file in scene.toml")

@@ -124,12 +124,13 @@ def _default_start(grid: WalkableGrid) -> tuple[float, float, float]:
 def load_scene(source: str | os.PathLike, *, up_axis: str | None = None,
                scale: float | None = None, episodes: str | os.PathLike | None = None,
                walkable: WalkableParams | None = None,
-               cache_dir: str | os.PathLike | None = None) -> Scene:
+               cache_dir: str | os.PathLike | None = None, with_episodes: bool = True) -> Scene:
     """Load a scene: a shipped name, a scene folder, a scene.toml, or a mesh file path.
 
     up_axis / scale override a bare mesh's (or a [mesh] config's) placement; ``episodes`` is an
     episodes file (ours or VLN-CE .json.gz) that replaces the config's; ``walkable`` overrides the
-    grid parameters. Episodes are validated against the walkable grid (EpisodeError subclasses).
+    grid parameters; ``with_episodes=False`` skips episodes. Episodes are validated against the
+    walkable grid (EpisodeError subclasses).
     """
     config, mesh_path = _resolve(source)
     if config is None:
@@ -161,8 +162,7 @@ def load_scene(source: str | os.PathLike, *, up_axis: str | None = None,
                   episodes=(), default_start=start, floor_z=mesh.floor_z, rooms=config.rooms,
                   config=config, has_floor_mesh=True)
     ep_path = Path(episodes) if episodes is not None else config.episodes
-    if ep_path is not None and (episodes is not None or ep_path.is_file() or not
-                                config.episode_specs):
+    if with_episodes and ep_path is not None:
         eps = load_episodes(ep_path, scene)
         scene = Scene(**{**scene.__dict__, "episodes": eps})
     return scene

@@ -23,6 +23,8 @@ import io
 import json
 import os
 import re
+import shutil
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -437,8 +439,8 @@ def import_mesh(path: str | os.PathLike, options: ImportOptions | None = None, *
             try:
                 parts, floor_z = _load_parts(entry)
                 return ImportedMesh(p, tuple(parts), floor_z, key, True)
-            except (OSError, KeyError, ValueError):
-                pass  # unreadable entry: rebuild below (write_entry replaces it)
+            except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # unreadable
+                shutil.rmtree(entry, ignore_errors=True)  # entry: drop it and rebuild below
     parts, floor_z = _read_parts(p, opts)
     if use_cache:
         cache_mod.write_entry(root, "mesh", key, lambda d: _save_parts(d, parts, floor_z))
