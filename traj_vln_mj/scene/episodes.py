@@ -264,6 +264,6 @@ def save_episodes(path: str | Path, episodes: Sequence[Episode], up_axis: str = 
     if up_axis not in UP_AXES:
         raise EpisodeFormatError(f"up_axis {up_axis!r} invalid; valid: {', '.join(UP_AXES)}")
     p = Path(path)
-    doc = {"up_axis": up_axis, "episodes": [episode_to_dict(e, up_axis) for e in episodes]}
-    text = json.dumps(doc, indent=1).encode()
+    rows = ",\n".join(json.dumps(episode_to_dict(e, up_axis)) for e in episodes)
+    text = f'{{"up_axis": "{up_axis}", "episodes": [\n{rows}\n]}}\n'.encode()  # one per line
     cache_mod.atomic_write_bytes(p, gzip.compress(text) if p.name.endswith(".gz") else text)
