@@ -110,3 +110,25 @@ def test_image_codec_roundtrip():
     assert np.array_equal(decode_image(encode_image(img), "x"), img)
     jpg = decode_image(encode_image(img, "jpeg"), "x")
     assert jpg.shape == img.shape and jpg.dtype == np.uint8
+
+
+def test_episode_through_the_server(served):
+    """A whole (short) episode of the tiny random VLM through the server on loopback."""
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.scene import load_scene
+
+    _, url = served
+    scene = load_scene("plain_room")
+    remote = make_planner(url)
+    seen = []
+    result = run_episode(scene, remote, EpisodeConfig(max_calls=4, max_parse_retries=0),
+                         episode=scene.episodes[0], on_call=seen.append)
+    remote.close()
+    assert 1 <= len(result.calls) <= 4 and len(seen) == len(result.calls)
+    assert result.termination in ("stop", "max_calls", "parse_failure", "stuck")
+    for record in result.calls:
+        parse_stage1(record.stage1_text)  # constrained: stage 1 always parses
+        assert record.stage1_request is not None
+        if record.stage1_parsed == "LookDown":
+            assert record.stage2_text is not None

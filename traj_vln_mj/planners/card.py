@@ -255,17 +255,22 @@ def find_card(spec: str) -> Path:
     raise UnknownNameError("policy card", spec, card_names())
 
 
-def load_card(spec: str | Path) -> PolicyCard:
-    """Parse a policy card (a ``.toml`` path or a name in ``policies/``); see the module doc."""
+def load_card(spec: str | Path, *, resolve_paths: bool = True) -> PolicyCard:
+    """Parse a policy card (a ``.toml`` path or a name in ``policies/``); see the module doc.
+
+    ``resolve_paths=False`` keeps checkpoint/adapter as written (no env expansion, no error for
+    unset variables): for tools that need only the prompts and image sizes (dataset export).
+    """
     path = find_card(str(spec))
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"policy card {path} is not valid TOML: {exc}") from exc
-    return card_from_dict(data, source=path)
+    return card_from_dict(data, source=path, resolve_paths=resolve_paths)
 
 
-def card_from_dict(data: dict[str, Any], *, source: Path | None = None) -> PolicyCard:
+def card_from_dict(data: dict[str, Any], *, source: Path | None = None,
+                   resolve_paths: bool = True) -> PolicyCard:
     """Build a :class:`PolicyCard` from parsed TOML (keys checked, paths resolved)."""
     where = f" in {source}" if source else ""
     valid_top = (*_TOP_KEYS, *_SECTIONS)
@@ -310,8 +315,12 @@ def card_from_dict(data: dict[str, Any], *, source: Path | None = None) -> Polic
     if not kw.get("checkpoint"):
         raise ConfigError(f"policy card{where} needs `checkpoint` (the checkpoint directory)")
     base = source.parent if source else Path.cwd()
-    kw["checkpoint"] = _resolve_path(kw["checkpoint"], base, "checkpoint", source)
-    kw["adapter"] = _resolve_path(kw.get("adapter", ""), base, "adapter", source)
+    if resolve_paths:
+        kw["checkpoint"] = _resolve_path(kw["checkpoint"], base, "checkpoint", source)
+        kw["adapter"] = _resolve_path(kw.get("adapter", ""), base, "adapter", source)
+    else:
+        kw["checkpoint"] = Path(kw["checkpoint"])
+        kw["adapter"] = Path(kw["adapter"]) if kw.get("adapter") else None
     kw.setdefault("name", source.stem if source else kw["checkpoint"].name)
     if kw.get("backbone") == "":
         kw["backbone"] = None

@@ -1,0 +1,255 @@
+"""LoRA fine-tuning (PEFT) of a Qwen-VL planner on exported samples.
+
+``python -m traj_vln_mj.finetune MODEL DATA_DIR --out ADAPTER_DIR [--steps 100 --rank 32]``
+
+``MODEL`` is any VLM planner spec (checkpoint directory, card ``.toml`` or card name), loaded by
+exactly the code that loads it for inference (:func:`traj_vln_mj.planners.vlm.load_vlm`);
+``DATA_DIR`` is a folder written by ``python -m traj_vln_mj.dataset``. As in the paper's ablation
+the LoRA adapters go on the LLM only (attention and MLP projections of ``language_model``; rank 32
+by default) and the vision encoder stays frozen. Each sample's conversation is rendered with the
+checkpoint's chat template and its images go through the processor, as at inference; the loss
+covers the assistant turns only (``↓`` and the trajectory, or the turns, or ``STOP``, each with its
+``<|im_end|>``). The adapter is saved with ``save_pretrained`` (safetensors): give it to a card's
+``adapter`` field or ``--planner ... adapter=DIR``.
+
+On a GPU use ``--device cuda --dtype bfloat16``; the same code runs on CPU with a tiny model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from traj_vln_mj.errors import ConfigError
+
+#: LoRA targets: the LLM's projections (the vision tower's modules live under ``visual``).
+LLM_LORA_TARGETS = (
+    r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
+)
+IGNORE_INDEX = -100
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoraSettings:
+    """Training settings (defaults: the paper's ablation rank; small steps for smoke runs)."""
+
+    steps: int = 100
+    lr: float = 1e-4
+    rank: int = 32
+    alpha: int = 64
+    dropout: float = 0.05
+    grad_accum: int = 1
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
+    seed: int = 0
+    target_modules: str = LLM_LORA_TARGETS
+
+    def __post_init__(self) -> None:
+        for key in ("steps", "rank", "alpha", "grad_accum"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"LoRA setting {key} must be >= 1, got {getattr(self, key)}")
+        if not self.lr > 0 or not 0 <= self.dropout < 1:
+            raise ConfigError(f"LoRA lr must be > 0 and dropout in [0, 1), got {self.lr}, "
+                              f"{self.dropout}")
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train_lora` returns."""
+
+    losses: list[float]
+    adapter_dir: Path | None
+    trainable_params: int
+    total_params: int
+    seconds: float
+    samples: int
+    #: mean loss over all samples before / after training (no dropout)
+    initial_loss: float = float("nan")
+    final_loss: float = float("nan")
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def assistant_labels(input_ids: Any, tokenizer: Any) -> Any:
+    """Labels = ``input_ids`` on the assistant turns (header excluded, ``<|im_end|>`` included),
+    ``IGNORE_INDEX`` elsewhere. ``input_ids``: (1, L) tensor."""
+    import torch
+
+    ids = input_ids[0].tolist()
+    im_start = tokenizer.convert_tokens_to_ids("<|im_start|>")
+    im_end = tokenizer.convert_tokens_to_ids("<|im_end|>")
+    header = tokenizer("assistant\n", add_special_tokens=False)["input_ids"]
+    labels = torch.full_like(input_ids, IGNORE_INDEX)
+    i = 0
+    while i < len(ids):
+        if ids[i] == im_start and ids[i + 1:i + 1 + len(header)] == header:
+            start = i + 1 + len(header)
+            end = start
+            while end < len(ids) and ids[end] != im_end:
+                end += 1
+            stop = min(end + 1, len(ids))
+            labels[0, start:stop] = input_ids[0, start:stop]
+            i = stop
+        else:
+            i += 1
+    return labels
+
+
+def encode_sample(sample: dict[str, Any], folder: Path, processor: Any) -> Any:
+    """Processor inputs + labels of one exported sample (images loaded from ``folder``)."""
+    from PIL import Image
+
+    images = []
+    messages = []
+    for msg in sample["messages"]:
+        content = msg["content"]
+        if isinstance(content, str):
+            messages.append(msg)
+            continue
+        items = []
+        for item in content:
+            if item.get("type") == "image":
+                path = folder / item["image"]
+                if not path.is_file():
+                    raise ConfigError(f"sample {sample.get('id')}: image {path} is missing")
+                with Image.open(path) as img:
+                    images.append(img.convert("RGB"))
+                items.append({"type": "image"})
+            else:
+                items.append(item)
+        messages.append({"role": msg["role"], "content": items})
+    text = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=False)
+    inputs = processor(text=[text], images=images or None, return_tensors="pt")
+    inputs["labels"] = assistant_labels(inputs["input_ids"], processor.tokenizer)
+    return inputs
+
+
+def train_lora(model_spec: str, data_dir: str | Path, *, out_dir: str | Path | None = None,
+               settings: LoraSettings | None = None, max_samples: int | None = None,
+               log: Callable[[str], None] | None = print, **model_options: Any) -> TrainResult:
+    """LoRA-train ``model_spec`` on the samples of ``data_dir``; see the module doc."""
+    import torch
+    from peft import LoraConfig, get_peft_model
+
+    from traj_vln_mj.dataset import read_samples
+    from traj_vln_mj.planners.vlm import load_vlm, resolve_card
+
+    settings = settings or LoraSettings()
+    folder = Path(data_dir)
+    samples = read_samples(folder)
+    if max_samples is not None:
+        samples = samples[:max_samples]
+    if not samples:
+        raise ConfigError(f"{folder / 'samples.jsonl'} has no samples")
+    random.seed(settings.seed)
+    torch.manual_seed(settings.seed)
+    card = resolve_card(model_spec, **model_options)
+    loaded = load_vlm(card, trainable=True)
+    model = loaded.model
+    for p in model.parameters():
+        p.requires_grad_(False)
+    if card.adapter is None:
+        model = get_peft_model(model, LoraConfig(
+            r=settings.rank, lora_alpha=settings.alpha, lora_dropout=settings.dropout,
+            target_modules=settings.target_modules, bias="none",
+        ))
+    else:  # continue training the card's adapter
+        for name, p in model.named_parameters():
+            if "lora_" in name:
+                p.requires_grad_(True)
+    model.train()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    n_train = sum(p.numel() for p in trainable)
+    n_total = sum(p.numel() for p in model.parameters())
+    if log:
+        log(f"trainable: {n_train} of {n_total} parameters ({100 * n_train / n_total:.2f} %)")
+    optim = torch.optim.AdamW(trainable, lr=settings.lr, weight_decay=settings.weight_decay)
+    encoded = [encode_sample(s, folder, loaded.processor) for s in samples]
+
+    def mean_loss() -> float:
+        model.eval()
+        with torch.no_grad():
+            values = []
+            for enc in encoded:
+                batch = enc.to(loaded.device)
+                if "pixel_values" in batch:
+                    batch["pixel_values"] = batch["pixel_values"].to(loaded.dtype)
+                values.append(float(model(**batch).loss))
+        model.train()
+        return sum(values) / len(values)
+
+    initial = mean_loss()
+    order: list[int] = []
+    losses: list[float] = []
+    t0 = time.perf_counter()
+    for step in range(settings.steps):
+        optim.zero_grad(set_to_none=True)
+        total = 0.0
+        for _ in range(settings.grad_accum):
+            if not order:
+                order = list(range(len(encoded)))
+                random.shuffle(order)
+            batch = encoded[order.pop()].to(loaded.device)
+            if "pixel_values" in batch:
+                batch["pixel_values"] = batch["pixel_values"].to(loaded.dtype)
+            loss = model(**batch).loss / settings.grad_accum
+            loss.backward()
+            total += float(loss.detach())
+        torch.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm)
+        optim.step()
+        if not math.isfinite(total):
+            raise ConfigError(f"loss became {total} at step {step}; lower --lr")
+        losses.append(total)
+        if log:
+            log(f"step {step + 1}/{settings.steps}: loss {total:.4f}")
+    seconds = time.perf_counter() - t0
+    final = mean_loss()
+    if log:
+        log(f"mean loss over the samples: {initial:.4f} -> {final:.4f}")
+    adapter_dir = None
+    if out_dir is not None:
+        adapter_dir = Path(out_dir)
+        model.save_pretrained(adapter_dir, safe_serialization=True)
+    return TrainResult(losses=losses, adapter_dir=adapter_dir, trainable_params=n_train,
+                       total_params=n_total, seconds=seconds, samples=len(samples),
+                       initial_loss=initial, final_loss=final)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI (see the module doc)."""
+    parser = argparse.ArgumentParser(prog="python -m traj_vln_mj.finetune",
+                                     description="LoRA fine-tuning on exported samples.")
+    parser.add_argument("model", help="checkpoint directory, card .toml or card name")
+    parser.add_argument("data", help="folder written by python -m traj_vln_mj.dataset")
+    parser.add_argument("--out", required=True, help="adapter directory to write")
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--rank", type=int, default=32)
+    parser.add_argument("--alpha", type=int, default=64)
+    parser.add_argument("--grad-accum", type=int, default=1)
+    parser.add_argument("--max-samples", type=int, default=None)
+    parser.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N")
+    parser.add_argument("--dtype", default=None, help="auto | bfloat16 | float32")
+    args = parser.parse_args(argv)
+    options = {k: v for k, v in (("device", args.device), ("dtype", args.dtype)) if v}
+    result = train_lora(
+        args.model, args.data, out_dir=args.out, max_samples=args.max_samples,
+        settings=LoraSettings(steps=args.steps, lr=args.lr, rank=args.rank, alpha=args.alpha,
+                              grad_accum=args.grad_accum),
+        **options,
+    )
+    print(f"initial_loss: {result.initial_loss:.4f}")
+    print(f"final_loss: {result.final_loss:.4f}")
+    print(f"seconds: {result.seconds:.1f}")
+    print(f"adapter: {result.adapter_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
