@@ -407,3 +407,129 @@ def round_to_multiple(size: int, multiple: int) -> int:
     if multiple <= 1:
         return int(size)
     return max(multiple, int(round(size / multiple)) * multiple)
+
+
+# --- rotation distance and robust plane fitting ---------------------------------------------------
+
+
+def rotation_angle(a_R_b: np.ndarray, a_R_c: np.ndarray | None = None) -> float:
+    """Angle (radians, in [0, pi]) of the rotation ``a_R_b`` or, with two, between ``b`` and ``c``.
+
+    Accepts 3x3 rotations or 4x4 transforms (their rotation parts are used).
+    """
+    r = np.asarray(a_R_b, dtype=np.float64)[:3, :3]
+    if a_R_c is not None:
+        r = r.T @ np.asarray(a_R_c, dtype=np.float64)[:3, :3]
+    c = (np.trace(r) - 1.0) / 2.0
+    return float(math.acos(max(-1.0, min(1.0, c))))
+
+
+class Plane(NamedTuple):
+    """A plane ``normal . p + offset = 0`` with a unit ``normal`` oriented so that ``offset >= 0``
+    (the normal points from the plane towards the coordinate origin, which lies ``offset`` metres
+    from it). ``inliers``: (N,) bool mask over the input points (non-finite points are never
+    inliers); ``rms``: RMS point-to-plane
+    distance of the inliers (metres)."""
+
+    normal: np.ndarray
+    offset: float
+    inliers: np.ndarray
+    rms: float
+
+
+def _oriented(normal: np.ndarray, offset: float) -> tuple[np.ndarray, float]:
+    if offset < 0:
+        return -normal, -offset
+    return normal, offset
+
+
+def fit_plane_lsq(
+    points: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
+    """Weighted least-squares plane through (N >= 3, 3) points: ``(normal, offset)``, oriented as
+    :class:`Plane` (normal towards the origin). Minimises the weighted squared orthogonal
+    distances (the smallest eigenvector of the weighted scatter about the weighted centroid)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 3:
+        raise ValueError(f"a plane needs at least 3 points, got {len(pts)}")
+    w = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+    w = w / w.sum()
+    centroid = w @ pts
+    d = pts - centroid
+    scatter = (d * w[:, None]).T @ d
+    _, vecs = np.linalg.eigh(scatter)
+    normal = vecs[:, 0]
+    return _oriented(normal, -float(normal @ centroid))
+
+
+def fit_plane_ransac(
+    points: np.ndarray,
+    tolerance: float | np.ndarray,
+    *,
+    iterations: int = 300,
+    refine_steps: int = 3,
+    normal_prior: np.ndarray | None = None,
+    max_angle: float | None = None,
+    offset_range: tuple[float, float] | None = None,
+    rng: np.random.Generator | None = None,
+) -> Plane | None:
+    """Robust plane fit (RANSAC on 3-point samples, then iterated weighted least squares).
+
+    ``points``: (N, 3) metres. ``tolerance``: inlier distance (metres), one value or (N,) per
+    point (e.g. a depth-dependent sensor noise bound); least-squares weights are ``1/tol^2``.
+    Hypotheses are kept only if their oriented normal is within ``max_angle`` (radians) of
+    ``normal_prior`` and their offset inside ``offset_range`` (metres) where given, so a wall is
+    not taken for the floor. Returns the plane with the most inliers, or ``None`` if no hypothesis
+    is admissible (too few points, or none matches the prior).
+    """
+    all_pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    finite = np.all(np.isfinite(all_pts), axis=1)
+    pts = all_pts[finite]
+    n = len(pts)
+    if n < 3:
+        return None
+    tol = np.broadcast_to(np.asarray(tolerance, dtype=np.float64), (len(all_pts),))[finite]
+    rng = rng or np.random.default_rng(0)
+    idx = rng.integers(0, n, size=(iterations, 3))
+    p0, p1, p2 = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    normals = np.cross(p1 - p0, p2 - p0)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-9
+    normals[ok] /= norm[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, p0)
+    flip = offsets < 0
+    normals[flip] *= -1
+    offsets[flip] *= -1
+    if normal_prior is not None and max_angle is not None:
+        prior = np.asarray(normal_prior, dtype=np.float64)
+        prior = prior / np.linalg.norm(prior)
+        ok &= normals @ prior >= math.cos(max_angle)
+    if offset_range is not None:
+        ok &= (offsets >= offset_range[0]) & (offsets <= offset_range[1])
+    if not np.any(ok):
+        return None
+    # score admissible hypotheses on a subsample (fast), keep the best
+    sub = pts if n <= 20000 else pts[rng.choice(n, 20000, replace=False)]
+    sub_tol = tol if n <= 20000 else np.full(len(sub), float(np.median(tol)))
+    cand = np.flatnonzero(ok)
+    best, best_count = -1, -1
+    for start in range(0, len(cand), 64):
+        c = cand[start : start + 64]
+        dist = np.abs(sub @ normals[c].T + offsets[c])
+        counts = (dist <= sub_tol[:, None]).sum(axis=0)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best, best_count = int(c[k]), int(counts[k])
+    normal, offset = normals[best], float(offsets[best])
+    inliers = np.abs(pts @ normal + offset) <= tol
+    for _ in range(max(refine_steps, 0)):
+        if inliers.sum() < 3:
+            return None
+        normal, offset = fit_plane_lsq(pts[inliers], 1.0 / tol[inliers] ** 2)
+        inliers = np.abs(pts @ normal + offset) <= tol
+    if inliers.sum() < 3:
+        return None
+    resid = pts[inliers] @ normal + offset
+    mask = np.zeros(len(all_pts), dtype=bool)
+    mask[np.flatnonzero(finite)[inliers]] = True
+    return Plane(normal, offset, mask, float(np.sqrt(np.mean(resid**2))))

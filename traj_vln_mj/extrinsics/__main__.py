@@ -1,0 +1,270 @@
+"""``python -m traj_vln_mj.extrinsics check|fit|sensitivity|target|capture``.
+
+- ``check``: does a mount config put the calibration markers where they are? (exit 0 pass, 1 fail)
+- ``fit``: estimate the camera's mount from RGB-D frames; writes an updated mounts TOML + report.
+- ``sensitivity``: waypoint error and teacher-episode effect of each parameter's error.
+- ``target``: write the printable calibration mat (PNG) for the real robot.
+- ``capture``: grab a frame folder from a RealSense camera (needs pyrealsense2).
+
+Frames come from ``--frames FOLDER`` (recorded: color.png, depth.png in mm, intrinsics.json) or,
+by default, from a render of the calibration scene with the TRUE mounts ``--render-with``
+(default assets/g1/mounts.toml). Errors exit 2 with a message and write nothing.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from traj_vln_mj.errors import TrajVlnError
+
+
+@dataclass(kw_only=True)
+class _Common:
+    mounts: Path | None = None
+    """Mount config to check / start from (the robot's believed mounts; default the shipped)."""
+    camera: str = "head"
+    """Camera name in the mounts."""
+    frames: Path | None = None
+    """Recorded frame folder (color.png, depth.png, intrinsics.json[, joints.json])."""
+    render_with: Path | None = None
+    """Without --frames: render the calibration scene with these TRUE mounts (default shipped)."""
+    target: Path | None = None
+    """Calibration mat layout TOML (default: the built-in layout, see `target`)."""
+    robot_xml: Path | None = None
+    """Another G1 MJCF with the official body names."""
+    depth_noise: bool = False
+    """Rendered frames: add D435-like stereo depth noise."""
+    seed: int = 0
+
+
+@dataclass(kw_only=True)
+class Check(_Common):
+    """Detect the mat's markers, deproject them with the configured K and base_T_cam, report."""
+
+    out: Path | None = None
+    """Folder for check.json, check.md, check_overlay.png (optional)."""
+    tolerance_mm: float = 20.0
+    """Largest acceptable marker 3D error."""
+    min_markers: int = 4
+    expected_fov_deg: tuple[float, float] | None = None
+    """Expected (horizontal, vertical) field of view, e.g. from the datasheet."""
+
+
+@dataclass(kw_only=True)
+class Fit(_Common):
+    """Fit height, roll, pitch from the floor plane (and x, y, yaw from the mat) and write a new
+    mounts TOML with a before/after report."""
+
+    out: Path = Path("calibration")
+    """Output folder: mounts.toml, report.json, report.md, overlay_before/after.png."""
+    mode: Literal["auto", "plane", "6dof"] = "auto"
+    """plane: height/roll/pitch only; 6dof: needs the mat; auto: 6dof when the mat is seen."""
+    min_points: int = 12
+    """Fewest detected target points (4 per marker + board corners) for a 6-DoF fit."""
+    save_frames: bool = False
+    """Also write the frame used (rendered frames: to re-run on them with --frames)."""
+
+
+@dataclass(kw_only=True)
+class Sensitivity:
+    """Perturb each parameter, report waypoint error at given ranges and teacher episodes."""
+
+    out: Path = Path("sensitivity")
+    """Output folder: sensitivity.md, sensitivity.csv, sensitivity.png, sensitivity.json."""
+    mounts: Path | None = None
+    """The TRUE mounts (default shipped)."""
+    camera: str = "head"
+    amounts: list[str] = field(default_factory=list)
+    """NAME=VALUE overrides (m, deg, px), e.g. pitch=2 z=0.05; default x,y,z 0.02 m, angles 1
+    deg, fx,fy,cx,cy 10 px. Give only some names with --only."""
+    only: list[str] = field(default_factory=list)
+    """Restrict to these parameters."""
+    ranges: list[float] = field(default_factory=lambda: [1.0, 2.0, 3.0])
+    """Floor ranges ahead of the robot (m)."""
+    scene: str = "plain_room"
+    episodes: int = 2
+    """Teacher episodes per perturbation (0 = skip)."""
+    episode_scale: float = 3.0
+    """Episodes use the amounts times this (small errors rarely change an episode)."""
+    max_calls: int = 40
+
+
+@dataclass(kw_only=True)
+class Target:
+    """Write the printable calibration mat PNG and its layout TOML."""
+
+    out: Path = Path("calibration_target")
+    target: Path | None = None
+
+
+@dataclass(kw_only=True)
+class Capture:
+    """Grab color.png + depth.png + intrinsics.json from a RealSense (needs pyrealsense2)."""
+
+    out: Path = Path("frames")
+    width: int = 640
+    height: int = 480
+
+
+Command = (
+    Annotated[Check, tyro.conf.subcommand("check")]
+    | Annotated[Fit, tyro.conf.subcommand("fit")]
+    | Annotated[Sensitivity, tyro.conf.subcommand("sensitivity")]
+    | Annotated[Target, tyro.conf.subcommand("target")]
+    | Annotated[Capture, tyro.conf.subcommand("capture")]
+)
+
+
+def _target(path):
+    from traj_vln_mj.extrinsics.target import CalibrationTarget, load_target
+
+    return load_target(path) if path else CalibrationTarget()
+
+
+def _inputs(args: _Common, target):
+    from traj_vln_mj.extrinsics.commands import default_mounts_path, gather
+
+    return gather(args.camera, args.mounts or default_mounts_path(), frames=args.frames,
+                  render_with=args.render_with, target=target, robot_xml=args.robot_xml,
+                  depth_noise=args.depth_noise, seed=args.seed)
+
+
+def _check(args: Check) -> int:
+    from traj_vln_mj.extrinsics.check import check_markdown
+    from traj_vln_mj.extrinsics.commands import run_check
+
+    target = _target(args.target)
+    res = run_check(_inputs(args, target), target, out=args.out,
+                    tolerance_m=args.tolerance_mm / 1000, min_markers=args.min_markers,
+                    expected_fov_deg=args.expected_fov_deg, robot_xml=args.robot_xml)
+    print(check_markdown(res))
+    return 0 if res.ok else 1
+
+
+def _fit(args: Fit) -> int:
+    from traj_vln_mj.extrinsics.commands import fit_markdown, run_fit
+
+    target = _target(args.target)
+    rep = run_fit(_inputs(args, target), target, args.out, mode=args.mode,
+                  min_points=args.min_points, save_frames=args.save_frames)
+    print(fit_markdown(rep))
+    print(args.out)
+    return 0
+
+
+def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
+    """NAME=VALUE strings over the defaults, restricted to ``only`` if given."""
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.extrinsics.sensitivity import DEFAULT_AMOUNTS
+
+    amounts = dict(DEFAULT_AMOUNTS)
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in DEFAULT_AMOUNTS:
+            raise ConfigError(f"--amounts {item!r}: expected NAME=VALUE with NAME one of "
+                              f"{', '.join(DEFAULT_AMOUNTS)}")
+        try:
+            amounts[name] = float(value)
+        except ValueError:
+            raise ConfigError(f"--amounts {item!r}: {value!r} is not a number") from None
+    if only:
+        bad = sorted(set(only) - set(DEFAULT_AMOUNTS))
+        if bad:
+            raise ConfigError(f"--only {bad}: valid names {', '.join(DEFAULT_AMOUNTS)}")
+        amounts = {k: v for k, v in amounts.items() if k in only}
+    return amounts
+
+
+def _sensitivity(args: Sensitivity) -> int:
+    from traj_vln_mj.extrinsics.commands import default_mounts_path
+    from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable
+    from traj_vln_mj.extrinsics.sensitivity import (
+        episode_effects,
+        markdown_tables,
+        plot_png,
+        sensitivity_table,
+        waypoint_csv,
+    )
+    from traj_vln_mj.geometry import invert_transform
+    from traj_vln_mj.robot import PinocchioCameras, load_mounts
+
+    amounts = parse_amounts(args.amounts, args.only)
+    mounts = load_mounts(args.mounts or default_mounts_path())
+    if args.camera not in mounts:
+        from traj_vln_mj.errors import UnknownNameError
+
+        raise UnknownNameError("camera", args.camera, mounts)
+    base_T_cam = PinocchioCameras(mounts=mounts).base_T_cam(args.camera)
+    base_T_parent = base_T_cam @ invert_transform(mounts[args.camera].parent_T_cam)
+    rows = sensitivity_table(mounts[args.camera], base_T_parent, amounts, args.ranges)
+    eps = None
+    if args.episodes > 0:
+        scaled = {k: v * args.episode_scale for k, v in amounts.items()}
+        eps = episode_effects(args.scene, args.camera, mounts, scaled, episodes=args.episodes,
+                              max_calls=args.max_calls)
+    md = "# Extrinsics sensitivity: camera `" + args.camera + "`\n\n" + markdown_tables(
+        rows, eps, args.scene)
+    import json
+    from dataclasses import asdict
+
+    files = {
+        "sensitivity.md": md.encode(),
+        "sensitivity.csv": waypoint_csv(rows).encode(),
+        "sensitivity.png": encode_png(plot_png(rows)),
+        "sensitivity.json": (json.dumps(jsonable({
+            "waypoints": [asdict(r) for r in rows],
+            "episodes": [asdict(e) for e in eps] if eps else None,
+        }), indent=2) + "\n").encode(),
+    }
+    for name, data in files.items():
+        atomic_write_bytes(args.out / name, data)
+    print(md)
+    print(args.out)
+    return 0
+
+
+def _target_cmd(args: Target) -> int:
+    from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png
+
+    t = _target(args.target)
+    w, h = t.mat_size_px
+    atomic_write_bytes(args.out / "mat.png", encode_png(t.mat_image()))
+    print(f"{args.out / 'mat.png'}: {w}x{h} px; print at {1000 * t.res:g} mm per pixel "
+          f"({w * t.res:.2f} x {h * t.res:.2f} m), lay it flat with its near edge {t.near_x} m "
+          "in front of the point under the pelvis, centred, text upright seen from the robot")
+    return 0
+
+
+def _capture(args: Capture) -> int:
+    from traj_vln_mj.extrinsics.frames_io import capture_realsense
+
+    capture_realsense(args.out, width=args.width, height=args.height)
+    print(args.out)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 0 ok, 1 check failed, 2 bad input."""
+    args = tyro.cli(Command, args=argv)  # type: ignore[call-overload]
+    try:
+        if isinstance(args, Check):
+            return _check(args)
+        if isinstance(args, Fit):
+            return _fit(args)
+        if isinstance(args, Sensitivity):
+            return _sensitivity(args)
+        if isinstance(args, Target):
+            return _target_cmd(args)
+        return _capture(args)
+    except TrajVlnError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""The calibration scene in MuJoCo: a floor, the printed mat (markers + ChArUco board), the G1.
+
+A thin wrapper around MuJoCo (built with ``mujoco.MjSpec``, no XML): the mat is one textured quad
+mesh whose texture is :meth:`CalibrationTarget.mat_image` (generated with ``cv2.aruco`` at build
+time, nothing binary is committed). The robot stands at the world origin with yaw 0, so the world
+frame IS the base frame of the target layout. Frames are rendered with the mounts the rig was
+built with (the "true" mounts of a simulated check).
+"""
+
+# ruff: noqa: N802 - transforms are named a_T_b (docs/architecture.md)
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from traj_vln_mj.extrinsics.target import CalibrationTarget
+from traj_vln_mj.robot import CameraMount, RobotState, attach_robot, base_T_cam_mujoco
+from traj_vln_mj.sensors import CameraSpec, DepthNoise, Frame, RgbdSensors
+
+_MAT = "calib/mat"
+
+
+def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
+    img = np.ascontiguousarray(target.mat_image())
+    h, w = img.shape[:2]
+    tex = spec.add_texture(name=f"{_MAT}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                           width=w, height=h, nchannel=3)
+    tex.data = img.tobytes()
+    mat = spec.add_material(name=f"{_MAT}_mat", specular=0.0, shininess=0.0, reflectance=0.0)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+    # corners in mat edge coordinates -> base points; texcoord (s, t) = (a / W, b / H)
+    ab = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)
+    verts = target.mat_to_base(ab)
+    st = ab / np.array([w, h], dtype=np.float64)
+    mesh = spec.add_mesh(name=_MAT)
+    mesh.uservert = verts.astype(np.float32).ravel()
+    # counter-clockwise seen from above (+z): TL(0) BL(3) BR(2), TL(0) BR(2) TR(1)
+    mesh.userface = np.array([0, 3, 2, 0, 2, 1], dtype=np.int32)
+    mesh.usertexcoord = st.astype(np.float32).ravel()
+    mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    spec.worldbody.add_geom(name=_MAT, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=_MAT,
+                            material=mat.name, contype=0, conaffinity=0, mass=0.0, density=0.0)
+
+
+def calibration_spec(target: CalibrationTarget, *, floor_rgb=(0.45, 0.45, 0.43)) -> mujoco.MjSpec:
+    """MjSpec of the calibration scene without the robot: grey floor, the mat, even lighting."""
+    spec = mujoco.MjSpec()
+    spec.modelname = "calibration"
+    spec.compiler.degree = False
+    spec.visual.global_.offwidth = 1280
+    spec.visual.global_.offheight = 960
+    spec.visual.quality.shadowsize = 0
+    spec.visual.headlight.ambient = [0.5, 0.5, 0.5]
+    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
+    spec.visual.headlight.specular = [0.0, 0.0, 0.0]
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, 0],
+                            size=[6.0, 6.0, 0.1], rgba=[*floor_rgb, 1.0])
+    spec.worldbody.add_light(name="calib/sun", pos=[1.5, 0, 4.0], dir=[0, 0, -1],
+                             diffuse=[0.4, 0.4, 0.4], specular=[0, 0, 0], castshadow=False,
+                             type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    _add_mat(spec, target)
+    return spec
+
+
+@dataclass
+class CalibrationRig:
+    """The compiled calibration scene with the G1 standing at the origin (base = world).
+
+    ``mounts``: the mounts the scene renders with. Call :meth:`render` for an RGB-D frame;
+    :meth:`base_T_cam` gives MuJoCo's ``base_T_cam`` of the rendered camera (the truth).
+    """
+
+    target: CalibrationTarget
+    mounts: dict[str, CameraMount]
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    robot: RobotState
+    sensors: RgbdSensors
+
+    def render(self, camera: str) -> Frame:
+        """RGB-D frame of ``camera`` (depth metres, NaN where invalid)."""
+        return self.sensors.render(self.data, camera, depth=True)
+
+    def base_T_cam(self, camera: str) -> np.ndarray:
+        """4x4 optical frame of ``camera`` in the base frame, from MuJoCo's kinematics."""
+        return base_T_cam_mujoco(self.model, self.data, camera)
+
+    def joint_positions(self) -> dict[str, float]:
+        """The robot's joint pose (radians by joint name) the frames were rendered in."""
+        return self.robot.joint_positions()
+
+    def close(self) -> None:
+        """Free the GL contexts."""
+        self.sensors.close()
+
+    def __enter__(self) -> CalibrationRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def build_rig(
+    mounts: Mapping[str, CameraMount],
+    target: CalibrationTarget | None = None,
+    *,
+    robot_xml=None,
+    depth_noise: bool = False,
+    seed: int = 0,
+    joints: Mapping[str, float] | None = None,
+) -> CalibrationRig:
+    """Compile the calibration scene with the G1 carrying ``mounts`` (the truth it renders).
+
+    A mount whose parent body the robot lacks raises :class:`~traj_vln_mj.errors.ConfigError`
+    (listing the bodies). ``joints``: joint positions (radians) other than the stand pose.
+    """
+    target = target or CalibrationTarget()
+    spec = calibration_spec(target)
+    attach_robot(spec, mounts, robot_xml=robot_xml)
+    width = max(m.intrinsics.width for m in mounts.values())
+    height = max(m.intrinsics.height for m in mounts.values())
+    spec.visual.global_.offwidth = max(int(spec.visual.global_.offwidth), width)
+    spec.visual.global_.offheight = max(int(spec.visual.global_.offheight), height)
+    model = spec.compile()
+    model.vis.map.znear = 0.02 / max(model.stat.extent, 1e-6)
+    data = mujoco.MjData(model)
+    robot = RobotState(model, data)
+    if joints:
+        robot.set_joint_positions(joints)
+    robot.set_base_pose2d(0.0, 0.0, 0.0)
+    noise = DepthNoise() if depth_noise else None
+    cams = {
+        name: CameraSpec(name=name, intrinsics=m.intrinsics, depth_min=m.depth_min,
+                         depth_max=m.depth_max, noise=noise)
+        for name, m in mounts.items()
+    }
+    sensors = RgbdSensors(model, cams, seed=seed)
+    return CalibrationRig(target=target, mounts=dict(mounts), model=model, data=data,
+                          robot=robot, sensors=sensors)

@@ -1,0 +1,281 @@
+"""The calibration target: ArUco markers and a ChArUco board printed on a floor mat (pure, cv2).
+
+Everything is laid out on one rectangular mat lying flat on the floor in front of the robot. The
+mat is described in the robot's ``base`` frame (on the floor under the pelvis, x forward, y left,
+z up, metres) with the robot standing at the base origin, so every printed corner has a KNOWN base
+position: that is what :mod:`check` compares deprojected pixels against and what the 6-DoF fit
+solves for.
+
+Mat image conventions: continuous "edge" coordinates ``(a, b)`` in mat pixels, ``a`` along the
+image columns, ``b`` along the rows, ``(0, 0)`` the top-left corner of the top-left pixel. The
+mat's top edge is its FAR edge (largest base x) and its left edge is the robot's left (largest
+base y), so the printed markers appear upright in the down-looking camera:
+``x = far_x - b * res``, ``y = left_y - a * res`` (``res`` metres per mat pixel).
+
+On the real robot, print the mat (``python -m traj_vln_mj.extrinsics target --out mat.png``) at
+``res`` metres per pixel, lay it with its near edge ``near_x`` metres in front of the point under
+the pelvis, centred left-right, and measure: the check is only as good as this placement.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from traj_vln_mj.errors import ConfigError
+
+#: ArUco dictionaries the target may use (OpenCV names).
+DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_100", "DICT_6X6_250")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FloorMarker:
+    """One ArUco marker on the mat: ``id``, centre ``(x, y)`` in the base frame (metres)."""
+
+    id: int
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class BoardSpec:
+    """A ChArUco board printed on the mat, upright in the camera image.
+
+    ``squares``: (columns, rows) of chessboard squares; ``square_px`` / ``marker_px``: sizes in mat
+    pixels; ``center``: board centre (x, y) in the base frame, metres. Board marker ids are
+    ``0 .. n-1`` (floor markers must use other ids).
+    """
+
+    squares: tuple[int, int] = (5, 4)
+    square_px: int = 60
+    marker_px: int = 45
+    center: tuple[float, float] = (1.30, 0.0)
+
+
+def _default_markers() -> tuple[FloorMarker, ...]:
+    rows = (
+        (0.80, (-0.40, 0.0, 0.40)),
+        (1.30, (-0.70, 0.70)),
+        (1.85, (-0.90, -0.30, 0.30, 0.90)),
+        (2.35, (-1.00, -0.35, 0.35, 1.00)),
+    )
+    out: list[FloorMarker] = []
+    for x, ys in rows:
+        for y in ys:
+            out.append(FloorMarker(id=20 + len(out), x=x, y=y))
+    return tuple(out)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrationTarget:
+    """Layout of the floor mat (base frame, metres; see the module docstring).
+
+    ``res``: metres per mat pixel. ``near_x`` / ``far_x``: base x of the mat's near / far edge;
+    ``half_width``: half the mat's extent in y. ``marker_px``: side of every floor marker in mat
+    pixels (a multiple of the marker's bit count + 2). ``thickness``: height of the printed
+    surface above the floor (metres).
+    """
+
+    dictionary: str = "DICT_4X4_100"
+    res: float = 0.002
+    near_x: float = 0.45
+    far_x: float = 2.75
+    half_width: float = 1.40
+    marker_px: int = 84
+    thickness: float = 0.001
+    markers: tuple[FloorMarker, ...] = field(default_factory=_default_markers)
+    board: BoardSpec | None = field(default_factory=BoardSpec)
+
+    def __post_init__(self) -> None:
+        if self.dictionary not in DICTIONARIES:
+            raise ConfigError(
+                f"target dictionary {self.dictionary!r} is not one of {', '.join(DICTIONARIES)}"
+            )
+        if not (self.res > 0 and self.far_x > self.near_x and self.half_width > 0):
+            raise ConfigError(
+                "target needs res > 0, far_x > near_x and half_width > 0 (metres), got "
+                f"res={self.res}, near_x={self.near_x}, far_x={self.far_x}, "
+                f"half_width={self.half_width}"
+            )
+        ids = [m.id for m in self.markers]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"target marker ids must be unique, got {ids}")
+        low = self.n_board_markers
+        bad = [i for i in ids if i < low or i >= self.dictionary_size]
+        if bad:
+            raise ConfigError(
+                f"target floor marker ids {bad} must lie in [{low}, {self.dictionary_size}) "
+                f"(ids below {low} belong to the ChArUco board)"
+            )
+
+    # --- sizes -----------------------------------------------------------------------------------
+
+    @property
+    def dictionary_size(self) -> int:
+        """Number of markers in the ArUco dictionary."""
+        return int(self.dictionary.rsplit("_", 1)[1])
+
+    @property
+    def n_board_markers(self) -> int:
+        """Number of ArUco markers in the ChArUco board (0 without a board)."""
+        if self.board is None:
+            return 0
+        cols, rows = self.board.squares
+        return (cols * rows) // 2
+
+    @property
+    def mat_size_px(self) -> tuple[int, int]:
+        """Mat image (width, height) in pixels."""
+        return (
+            int(round(2 * self.half_width / self.res)),
+            int(round((self.far_x - self.near_x) / self.res)),
+        )
+
+    @property
+    def marker_size_m(self) -> float:
+        """Side of a floor marker (outer black border), metres."""
+        return self.marker_px * self.res
+
+    # --- mat <-> base ----------------------------------------------------------------------------
+
+    def mat_to_base(self, ab: np.ndarray) -> np.ndarray:
+        """(N, 2) mat edge coordinates (a, b) -> (N, 3) base-frame points on the mat surface."""
+        ab = np.asarray(ab, dtype=np.float64).reshape(-1, 2)
+        x = self.far_x - ab[:, 1] * self.res
+        y = self.half_width - ab[:, 0] * self.res
+        return np.stack([x, y, np.full(len(ab), self.thickness)], axis=1)
+
+    def base_to_mat(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) base (x, y) -> (N, 2) mat edge coordinates (a, b)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return np.stack(
+            [(self.half_width - xy[:, 1]) / self.res, (self.far_x - xy[:, 0]) / self.res], axis=1
+        )
+
+    def _marker_origin_px(self, marker: FloorMarker) -> tuple[int, int]:
+        a, b = self.base_to_mat([[marker.x, marker.y]])[0]
+        return int(round(a - self.marker_px / 2)), int(round(b - self.marker_px / 2))
+
+    def _board_origin_px(self) -> tuple[int, int]:
+        if self.board is None:
+            raise ConfigError("this calibration target has no ChArUco board")
+        cols, rows = self.board.squares
+        a, b = self.base_to_mat([self.board.center])[0]
+        return (
+            int(round(a - cols * self.board.square_px / 2)),
+            int(round(b - rows * self.board.square_px / 2)),
+        )
+
+    # --- known 3D points ------------------------------------------------------------------------
+
+    def marker_corners_base(self) -> dict[int, np.ndarray]:
+        """Floor marker id -> (4, 3) base points of its corners in ArUco order (TL, TR, BR, BL)."""
+        out = {}
+        n = self.marker_px
+        for m in self.markers:
+            a0, b0 = self._marker_origin_px(m)
+            ab = np.array([[a0, b0], [a0 + n, b0], [a0 + n, b0 + n], [a0, b0 + n]], float)
+            out[m.id] = self.mat_to_base(ab)
+        return out
+
+    def marker_centers_base(self) -> dict[int, np.ndarray]:
+        """Floor marker id -> (3,) base point of its centre (as printed, pixel-snapped)."""
+        return {k: v.mean(axis=0) for k, v in self.marker_corners_base().items()}
+
+    def board_corners_base(self) -> np.ndarray:
+        """(M, 3) base points of the ChArUco chessboard corners, indexed by charuco corner id."""
+        if self.board is None:
+            return np.zeros((0, 3))
+        a0, b0 = self._board_origin_px()
+        obj = np.asarray(self.cv_board().getChessboardCorners(), dtype=np.float64)
+        # board frame: x along image columns, y along rows, metres of the board's own square size
+        scale = self.board.square_px / self._cv_square_len()
+        ab = np.stack([a0 + obj[:, 0] * scale, b0 + obj[:, 1] * scale], axis=1)
+        return self.mat_to_base(ab)
+
+    # --- OpenCV objects and the printed image -------------------------------------------------
+
+    def cv_dictionary(self) -> cv2.aruco.Dictionary:
+        """The OpenCV ArUco dictionary."""
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+
+    def _cv_square_len(self) -> float:
+        if self.board is None:
+            raise ConfigError("this calibration target has no ChArUco board")
+        return self.board.square_px * self.res
+
+    def cv_board(self) -> cv2.aruco.CharucoBoard:
+        """The OpenCV ChArUco board (square / marker lengths in metres)."""
+        if self.board is None:
+            raise ConfigError("this calibration target has no ChArUco board")
+        return cv2.aruco.CharucoBoard(
+            tuple(self.board.squares),
+            self._cv_square_len(),
+            self.board.marker_px * self.res,
+            self.cv_dictionary(),
+        )
+
+    def mat_image(self) -> np.ndarray:
+        """The printable mat: (H, W, 3) uint8, white background, markers and board in black."""
+        w, h = self.mat_size_px
+        img = np.full((h, w), 255, dtype=np.uint8)
+        d = self.cv_dictionary()
+        for m in self.markers:
+            a0, b0 = self._marker_origin_px(m)
+            n = self.marker_px
+            if a0 < 0 or b0 < 0 or a0 + n > w or b0 + n > h:
+                raise ConfigError(
+                    f"floor marker {m.id} at ({m.x}, {m.y}) m does not fit on the mat "
+                    f"(x {self.near_x}..{self.far_x}, y +-{self.half_width} m)"
+                )
+            img[b0 : b0 + n, a0 : a0 + n] = cv2.aruco.generateImageMarker(d, m.id, n)
+        if self.board is not None:
+            cols, rows = self.board.squares
+            bw, bh = cols * self.board.square_px, rows * self.board.square_px
+            a0, b0 = self._board_origin_px()
+            if a0 < 0 or b0 < 0 or a0 + bw > w or b0 + bh > h:
+                raise ConfigError("the ChArUco board does not fit on the mat")
+            img[b0 : b0 + bh, a0 : a0 + bw] = self.cv_board().generateImage((bw, bh), marginSize=0)
+        return np.repeat(img[:, :, None], 3, axis=2)
+
+
+def load_target(path: str | Path) -> CalibrationTarget:
+    """Read a target layout TOML: the :class:`CalibrationTarget` fields, ``[[markers]]`` tables
+    (id, x, y) and an optional ``[board]`` table (squares, square_px, marker_px, center)."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the target file ({err.strerror})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    valid = {"dictionary", "res", "near_x", "far_x", "half_width", "marker_px", "thickness",
+             "markers", "board"}
+    unknown = sorted(set(raw) - valid)
+    if unknown:
+        raise ConfigError(f"{path}: unknown keys {', '.join(unknown)}; valid: {sorted(valid)}")
+    kwargs = {k: v for k, v in raw.items() if k not in ("markers", "board")}
+    try:
+        if "markers" in raw:
+            kwargs["markers"] = tuple(FloorMarker(**m) for m in raw["markers"])
+        if "board" in raw:
+            b = dict(raw["board"])
+            for key in ("squares", "center"):
+                if key in b:
+                    b[key] = tuple(b[key])
+            kwargs["board"] = BoardSpec(**b) if b else None
+        return CalibrationTarget(**kwargs)
+    except TypeError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (degrees) between two 3-vectors."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
