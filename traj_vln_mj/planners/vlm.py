@@ -355,6 +355,17 @@ class VlmPlanner:
     """
 
     def __init__(self, spec: str, **options: Any) -> None:
+        card = resolve_card(spec, **options)
+        self._setup(card, load_vlm(card))
+
+    @classmethod
+    def from_loaded(cls, card: PolicyCard, loaded: LoadedVlm) -> VlmPlanner:
+        """A planner around an already loaded model + processor (benchmarks, training loops)."""
+        planner = cls.__new__(cls)
+        planner._setup(card, loaded)
+        return planner
+
+    def _setup(self, card: PolicyCard, loaded: LoadedVlm) -> None:
         from traj_vln_mj.planners.constrained import (
             Stage1Grammar,
             TokenConstraint,
@@ -362,8 +373,8 @@ class VlmPlanner:
             token_bytes,
         )
 
-        self.card = resolve_card(spec, **options)
-        self.loaded = load_vlm(self.card)
+        self.card = card
+        self.loaded = loaded
         self.model = self.loaded.model
         self.processor = self.loaded.processor
         self.tokenizer = self.processor.tokenizer
