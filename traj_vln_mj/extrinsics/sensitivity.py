@@ -198,13 +198,16 @@ def markdown_tables(rows: Sequence[WaypointRow], episodes: Sequence[EpisodeRow] 
     ranges = sorted({r.range_m for r in rows})
     params = list(dict.fromkeys((r.parameter, r.amount, r.unit) for r in rows))
     head = "| parameter | error | " + " | ".join(f"at {g:g} m (cm)" for g in ranges) + " |"
-    lines = ["## Waypoint error (horizontal; * = outside the image)", "", head,
+    lines = ["## Waypoint error, horizontal / 3D (cm; * = outside the image)", "",
+             "A floor point straight ahead is seen by the true camera and deprojected with its "
+             "true depth by the believed one. Horizontal is what the follower walks to.", "", head,
              "|---|---:|" + "---:|" * len(ranges)]
     for p, a, u in params:
         cells = []
         for g in ranges:
             r = next(x for x in rows if (x.parameter, x.amount, x.range_m) == (p, a, g))
-            cells.append(f"{100 * r.error_xy_m:.1f}{'' if r.in_view else '*'}")
+            cells.append(f"{100 * r.error_xy_m:.1f} / {100 * r.error_3d_m:.1f}"
+                         f"{'' if r.in_view else '*'}")
         lines.append(f"| {p} | {a:+g} {u} | " + " | ".join(cells) + " |")
     if episodes:
         lines += ["", f"## Teacher episodes ({scene}, {episodes[0].episodes} per row; true "
