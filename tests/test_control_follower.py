@@ -12,8 +12,13 @@ from traj_vln_mj.errors import ConfigError
 def integrate(pose, twist: Twist, dt):
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([x + (c * twist.vx - s * twist.vy) * dt, y + (s * twist.vx + c * twist.vy) * dt,
-                     yaw + twist.wz * dt])
+    return np.array(
+        [
+            x + (c * twist.vx - s * twist.vy) * dt,
+            y + (s * twist.vx + c * twist.vy) * dt,
+            yaw + twist.wz * dt,
+        ]
+    )
 
 
 def run(follower, pose, max_steps=2000):

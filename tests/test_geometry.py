@@ -17,8 +17,12 @@ def random_pose(rng: np.random.Generator) -> np.ndarray:
 def random_intrinsics(rng: np.random.Generator) -> g.Intrinsics:
     w, h = int(rng.integers(160, 800)), int(rng.integers(120, 600))
     return g.Intrinsics(
-        fx=rng.uniform(200, 800), fy=rng.uniform(200, 800),
-        cx=w / 2 + rng.uniform(-20, 20), cy=h / 2 + rng.uniform(-20, 20), width=w, height=h,
+        fx=rng.uniform(200, 800),
+        fy=rng.uniform(200, 800),
+        cx=w / 2 + rng.uniform(-20, 20),
+        cy=h / 2 + rng.uniform(-20, 20),
+        width=w,
+        height=h,
     )
 
 
@@ -72,7 +76,7 @@ def test_intrinsics_reject_bad_values():
 
 
 def test_project_deproject_round_trip_on_synthetic_depth():
-    """Random poses and intrinsics: 3D points -> pixels + z-depth -> eq. 3 -> same points (1e-6 m)."""
+    """Random poses and intrinsics: points -> pixels + z-depth -> eq. 3 -> same points (1e-6 m)."""
     rng = np.random.default_rng(2)
     for _ in range(50):
         k = random_intrinsics(rng)
@@ -104,12 +108,12 @@ def test_project_base_path_reports_why_points_are_dropped():
     world_T_cam = g.make_transform(g.rot_x(0.0), (0, 0, 0))  # optical frame = world axes
     pts = np.array(
         [
-            [0.0, 0.0, 2.0],   # kept (image centre)
+            [0.0, 0.0, 2.0],  # kept (image centre)
             [0.0, 0.0, 2.001],  # same rounded pixel -> duplicate
             [0.0, 0.0, -1.0],  # behind
             [50.0, 0.0, 1.0],  # outside
-            [0.3, 0.0, 3.0],   # occluded by the depth image below
-            [0.0, 0.3, 2.0],   # kept
+            [0.3, 0.0, 3.0],  # occluded by the depth image below
+            [0.0, 0.3, 2.0],  # kept
         ]
     )
     depth = np.full((48, 64), 10.0)

@@ -1,5 +1,7 @@
 """The plan grammar: accepted and rejected answers, round trips, fuzzing."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -17,8 +19,14 @@ from traj_vln_mj.grammar import (
 
 @pytest.mark.parametrize(
     ("text", "action"),
-    [("STOP", Stop()), (" STOP\n", Stop()), ("↓", LookDown()), ("←", Turn(1)),
-     ("→→→", Turn(-3)), ("← ← ←", Turn(3))],
+    [
+        ("STOP", Stop()),
+        (" STOP\n", Stop()),
+        ("↓", LookDown()),
+        ("←", Turn(1)),
+        ("→→→", Turn(-3)),
+        ("← ← ←", Turn(3)),
+    ],
 )
 def test_stage1_accepts(text, action):
     assert parse_stage1(text) == action
@@ -81,10 +89,8 @@ def test_fuzzed_strings_raise_only_parse_errors():
     for _ in range(3000):
         text = "".join(rng.choice(alphabet, size=int(rng.integers(0, 30))))
         for parse in (parse_stage1, parse_trajectory):
-            try:
+            with contextlib.suppress(PlanParseError):
                 parse(text)
-            except PlanParseError:
-                pass
     # mutate valid answers too
     valid = format_trajectory(rng.uniform(0, 1, (5, 2)))
     for _ in range(2000):

@@ -28,24 +28,28 @@ def test_dtw_hand_computed():
 def test_success_needs_stop_and_distance():
     pos = np.array([[0, 0], [4, 0], [8, 0]], dtype=float)
     goal = np.array([9.0, 0.0])
-    m = compute_metrics(positions=pos, goal=goal, geodesic=euclid, reference_path=pos,
-                        called_stop=True)
+    m = compute_metrics(
+        positions=pos, goal=goal, geodesic=euclid, reference_path=pos, called_stop=True
+    )
     assert (m.ne, m.sr, m.os) == (1.0, 1.0, 1.0)
     assert m.spl == pytest.approx(9.0 / 9.0 * 1.0 * min(1, 9.0 / 8.0))
     assert m.ndtw == 1.0 and m.sdtw == 1.0
-    m2 = compute_metrics(positions=pos, goal=goal, geodesic=euclid, reference_path=pos,
-                         called_stop=False)
+    m2 = compute_metrics(
+        positions=pos, goal=goal, geodesic=euclid, reference_path=pos, called_stop=False
+    )
     assert m2.sr == 0.0 and m2.os == 1.0 and m2.sdtw == 0.0
 
 
 def test_spl_penalises_detours_and_oracle_success_counts_any_step():
     pos = np.array([[0, 0], [0, 10], [10, 0], [0, 0]], dtype=float)
     goal = np.array([10.0, 0.0])
-    m = compute_metrics(positions=pos, goal=goal, geodesic=euclid, reference_path=None,
-                        called_stop=True)
+    m = compute_metrics(
+        positions=pos, goal=goal, geodesic=euclid, reference_path=None, called_stop=True
+    )
     assert m.sr == 0.0 and m.os == 1.0 and m.ndtw == 0.0
     pos2 = np.array([[0, 0], [0, 5], [9, 0]], dtype=float)
-    m2 = compute_metrics(positions=pos2, goal=goal, geodesic=euclid, reference_path=None,
-                         called_stop=True)
+    m2 = compute_metrics(
+        positions=pos2, goal=goal, geodesic=euclid, reference_path=None, called_stop=True
+    )
     assert m2.sr == 1.0
     assert m2.spl == pytest.approx(10.0 / path_length(pos2))

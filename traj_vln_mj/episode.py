@@ -26,8 +26,8 @@ import numpy as np
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
 from traj_vln_mj.errors import EpisodeError, PlanParseError, TrajVlnError
 from traj_vln_mj.geometry import (
-    deproject_pixels,
     denormalize_pixels,
+    deproject_pixels,
     transform_points,
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
@@ -206,8 +206,18 @@ def run_episode(
             from traj_vln_mj.recorder import RunRecorder
 
             recorder = RunRecorder(Path(out_dir), video=video)
-        loop = _Loop(world, planner, config, text, goal_pt, subgoals, believed_mounts, recorder,
-                     on_call, progress)
+        loop = _Loop(
+            world,
+            planner,
+            config,
+            text,
+            goal_pt,
+            subgoals,
+            believed_mounts,
+            recorder,
+            on_call,
+            progress,
+        )
         try:
             result = loop.run(start_pose, episode)
         except BaseException:
@@ -216,7 +226,11 @@ def run_episode(
             raise
         if recorder is not None:
             result.out_dir = recorder.finish(
-                result, scene=scene, episode=episode, config=config, run_config=run_config or {},
+                result,
+                scene=scene,
+                episode=episode,
+                config=config,
+                run_config=run_config or {},
                 planner=planner,
             )
         return result
@@ -246,8 +260,19 @@ def _resolve_start(scene, episode, start) -> np.ndarray:
 class _Loop:
     """The stateful loop of one episode (see :func:`run_episode`)."""
 
-    def __init__(self, world, planner, config, instruction, goal, subgoals, believed_mounts,
-                 recorder, on_call, progress) -> None:
+    def __init__(
+        self,
+        world,
+        planner,
+        config,
+        instruction,
+        goal,
+        subgoals,
+        believed_mounts,
+        recorder,
+        on_call,
+        progress,
+    ) -> None:
         self.world = world
         self.planner = planner
         self.config = config
@@ -345,8 +370,9 @@ class _Loop:
             extra={"subgoals": self.subgoals},
         )
 
-    def _ask(self, record: CallRecord, ask: Callable[[], str], parse: Callable[[str], Any],
-             stage: str):
+    def _ask(
+        self, record: CallRecord, ask: Callable[[], str], parse: Callable[[str], Any], stage: str
+    ):
         """Ask the planner, parse; retry malformed answers up to ``max_parse_retries`` times."""
         last_error = ""
         for attempt in range(1, self.config.max_parse_retries + 2):
@@ -371,8 +397,10 @@ class _Loop:
         forward = self.world.sensors.render(self.world.data, cfg.forward_camera, depth=False)
         self.clock.add("rendering", time.perf_counter() - t0)
         current = resize_rgb(forward.rgb, images.rounded(images.current_size))
-        hist = [resize_rgb(h, images.rounded(images.history_size))
-                for h in uniform_history(self.history, images.history_count)]
+        hist = [
+            resize_rgb(h, images.rounded(images.history_size))
+            for h in uniform_history(self.history, images.history_count)
+        ]
         self.history.append(forward.rgb)
         req1 = Stage1Request(
             instruction=self.instruction,
@@ -386,8 +414,8 @@ class _Loop:
         self._video(forward.rgb)
         if action is None:
             return "parse_failure"
-        record.stage1_parsed = type(action).__name__ if not isinstance(action, Turn) else (
-            f"Turn({action.steps})"
+        record.stage1_parsed = (
+            type(action).__name__ if not isinstance(action, Turn) else (f"Turn({action.steps})")
         )
         if isinstance(action, Stop):
             record.executed = "stop"
@@ -411,8 +439,10 @@ class _Loop:
         record.stage2_request = req2
         scale = float(getattr(self.planner, "coord_scale", 1.0))
         uv_norm = self._ask(
-            record, lambda: self.planner.stage2(req2),
-            lambda t: parse_trajectory(t, scale=scale), "stage2",
+            record,
+            lambda: self.planner.stage2(req2),
+            lambda t: parse_trajectory(t, scale=scale),
+            "stage2",
         )
         if uv_norm is None:
             return "parse_failure"
@@ -481,8 +511,9 @@ class _Loop:
         if self._step_count % max(1, self.config.video_every) == 0:
             t0 = time.perf_counter()
             if self.recorder is not None and self.recorder.video:
-                fwd = self.world.sensors.render(self.world.data, self.config.forward_camera,
-                                                depth=False)
+                fwd = self.world.sensors.render(
+                    self.world.data, self.config.forward_camera, depth=False
+                )
                 self._video(fwd.rgb)
             self.clock.add("rendering", time.perf_counter() - t0)
         moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0

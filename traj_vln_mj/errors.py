@@ -24,7 +24,9 @@ class UnknownNameError(TrajVlnError, KeyError):
         self.kind = kind
         self.name = name
         self.known = sorted(known)
-        super().__init__(f"unknown {kind} {name!r}; known {kind}s: {', '.join(self.known) or '(none)'}")
+        super().__init__(
+            f"unknown {kind} {name!r}; known {kind}s: {', '.join(self.known) or '(none)'}"
+        )
 
     def __str__(self) -> str:  # KeyError would quote the message otherwise
         return self.args[0]

@@ -40,7 +40,7 @@ CAMLINK_T_CAM = np.array(
 )
 
 
-# --- rigid transforms -------------------------------------------------------------------------------
+# --- rigid transforms -----------------------------------------------------------------------------
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -147,7 +147,7 @@ def wrap_angle(angle: float) -> float:
     return float((angle + math.pi) % (2 * math.pi) - math.pi)
 
 
-# --- robot base frame -------------------------------------------------------------------------------
+# --- robot base frame -----------------------------------------------------------------------------
 
 
 def world_T_base_from_pose2d(x: float, y: float, yaw: float) -> np.ndarray:
@@ -168,7 +168,7 @@ def world_T_base_from_body(world_T_body: np.ndarray, floor_z: float = 0.0) -> np
     return out
 
 
-# --- intrinsics -------------------------------------------------------------------------------------
+# --- intrinsics -----------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -190,9 +190,7 @@ class Intrinsics:
         if self.fx <= 0 or self.fy <= 0:
             raise ConfigError(f"intrinsics need fx, fy > 0 pixels, got fx={self.fx}, fy={self.fy}")
         if self.width <= 0 or self.height <= 0:
-            raise ConfigError(
-                f"intrinsics need width, height > 0, got {self.width}x{self.height}"
-            )
+            raise ConfigError(f"intrinsics need width, height > 0, got {self.width}x{self.height}")
 
     @classmethod
     def from_fovy(cls, fovy_deg: float, width: int, height: int) -> Intrinsics:
@@ -205,7 +203,9 @@ class Intrinsics:
         if not 0.0 < fovy_deg < 180.0:
             raise ConfigError(f"fovy must be in (0, 180) degrees, got {fovy_deg}")
         f = height / (2.0 * math.tan(math.radians(fovy_deg) / 2.0))
-        return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height)
+        return cls(
+            fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height
+        )
 
     @property
     def fovy_deg(self) -> float:
@@ -244,12 +244,16 @@ class Intrinsics:
     def as_dict(self) -> dict[str, float | int]:
         """Plain dict (for JSON / TOML)."""
         return {
-            "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
-            "width": self.width, "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
         }
 
 
-# --- projection -------------------------------------------------------------------------------------
+# --- projection -----------------------------------------------------------------------------------
 
 
 def project_points(points_cam: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

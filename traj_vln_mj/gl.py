@@ -45,9 +45,9 @@ def _egl_works() -> bool:
     query_devices = ctypes.CFUNCTYPE(
         ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_int)
     )(query_ptr)
-    get_display = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p)(
-        display_ptr
-    )
+    get_display = ctypes.CFUNCTYPE(
+        ctypes.c_void_p, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p
+    )(display_ptr)
     devices = (ctypes.c_void_p * 8)()
     count = ctypes.c_int()
     if not query_devices(8, devices, ctypes.byref(count)) or count.value < 1:
@@ -92,7 +92,9 @@ def require_backend() -> str:
     """The backend in use; raises :class:`RenderBackendError` if no headless backend works."""
     chosen = os.environ.get("MUJOCO_GL") or select_backend()
     if not chosen:
-        raise RenderBackendError(f"no headless OpenGL backend works: tried {BACKENDS}; {_INSTALL_HINT}")
+        raise RenderBackendError(
+            f"no headless OpenGL backend works: tried {BACKENDS}; {_INSTALL_HINT}"
+        )
     return chosen
 
 

@@ -88,9 +88,7 @@ def parse_stage1(text: str) -> Stage1Action:
             )
         sign = 1 if arrows[0] == LEFT_TEXT else -1
         return Turn(sign * len(arrows))
-    raise PlanParseError(
-        f"stage-1 answer {_clip(s)} is not STOP, ↓, or a run of ← or →"
-    )
+    raise PlanParseError(f"stage-1 answer {_clip(s)} is not STOP, ↓, or a run of ← or →")
 
 
 def format_stage1(action: Stage1Action) -> str:
@@ -101,8 +99,10 @@ def format_stage1(action: Stage1Action) -> str:
         return LOOK_DOWN_TEXT
     if isinstance(action, Turn):
         if action.steps == 0 or abs(action.steps) > MAX_TURN_STEPS:
-            raise PlanParseError(f"Turn.steps must be in [-{MAX_TURN_STEPS}, -1] or [1, "
-                                 f"{MAX_TURN_STEPS}], got {action.steps}")
+            raise PlanParseError(
+                f"Turn.steps must be in [-{MAX_TURN_STEPS}, -1] or [1, "
+                f"{MAX_TURN_STEPS}], got {action.steps}"
+            )
         return (LEFT_TEXT if action.steps > 0 else RIGHT_TEXT) * abs(action.steps)
     raise PlanParseError(f"not a stage-1 action: {action!r}")
 
@@ -150,7 +150,7 @@ def parse_trajectory(text: str, *, scale: float = 1.0, max_points: int = 64) -> 
         for name, value in (("u", u), ("v", v)):
             if not math.isfinite(value) or not 0.0 <= value <= scale:
                 raise PlanParseError(
-                    f"trajectory point {len(points) + 1} has {name}={match.group(1 if name == 'u' else 2)}"
+                    f"trajectory point {len(points) + 1} has {name}={value:g}"
                     f" outside [0, {scale:g}]"
                 )
         points.append((u / scale, v / scale))

@@ -67,7 +67,9 @@ def dtw_distance(path: np.ndarray, reference: np.ndarray) -> float:
     return float(acc[-1, -1])
 
 
-def ndtw(path: np.ndarray, reference: np.ndarray, success_distance: float = SUCCESS_DISTANCE) -> float:
+def ndtw(
+    path: np.ndarray, reference: np.ndarray, success_distance: float = SUCCESS_DISTANCE
+) -> float:
     """Normalized DTW: ``exp(-DTW(P, R) / (|R| * success_distance))``."""
     r = np.asarray(reference)
     if len(r) == 0 or len(path) == 0:
@@ -99,11 +101,23 @@ def compute_metrics(
     sr = float(called_stop and ne < success_distance)
     os_ = float(np.any(dists < success_distance))
     spl = sr * d0 / max(d0, pl) if max(d0, pl) > 0 else sr
-    ref = np.asarray(reference_path, dtype=np.float64)[:, :2] if reference_path is not None else None
+    ref = (
+        np.asarray(reference_path, dtype=np.float64)[:, :2] if reference_path is not None else None
+    )
     nd = ndtw(pos[:, :2], ref, success_distance) if ref is not None and len(ref) else 0.0
     return EpisodeMetrics(
-        ne=ne, os=os_, sr=sr, spl=float(spl), ndtw=nd, sdtw=sr * nd, path_length=pl,
-        geodesic_start_goal=d0, collisions=collisions, planner_calls=planner_calls,
-        parse_failures=parse_failures, wall_time_s=wall_time_s, sim_time_s=sim_time_s,
+        ne=ne,
+        os=os_,
+        sr=sr,
+        spl=float(spl),
+        ndtw=nd,
+        sdtw=sr * nd,
+        path_length=pl,
+        geodesic_start_goal=d0,
+        collisions=collisions,
+        planner_calls=planner_calls,
+        parse_failures=parse_failures,
+        wall_time_s=wall_time_s,
+        sim_time_s=sim_time_s,
         called_stop=called_stop,
     )

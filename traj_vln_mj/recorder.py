@@ -14,6 +14,7 @@ interrupted run leaves no half-written run folder.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -73,23 +74,28 @@ def draw_trajectory(rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return img
 
 
-def draw_map(walkable, *, executed_xy, reference_xy=None, start=None, goal=None,
-             scale: int = 4) -> np.ndarray:
+def draw_map(
+    walkable, *, executed_xy, reference_xy=None, start=None, goal=None, scale: int = 4
+) -> np.ndarray:
     """Top-down RGB map (world x right, y up) with paths; ``scale`` pixels per grid cell."""
     base = walkable.to_image()
-    img = cv2.resize(base, (base.shape[1] * scale, base.shape[0] * scale),
-                     interpolation=cv2.INTER_NEAREST)
+    img = cv2.resize(
+        base, (base.shape[1] * scale, base.shape[0] * scale), interpolation=cv2.INTER_NEAREST
+    )
 
     def px(xy) -> np.ndarray:
-        return (np.asarray(walkable.world_to_image(np.asarray(xy)[..., :2])) * scale
-                + scale / 2).astype(np.int32)
+        return (
+            np.asarray(walkable.world_to_pixel(np.asarray(xy)[..., :2])) * scale + scale / 2
+        ).astype(np.int32)
 
     if reference_xy is not None and len(reference_xy) > 1:
-        cv2.polylines(img, [px(reference_xy).reshape(-1, 1, 2)], False, (40, 90, 255), 2,
-                      cv2.LINE_AA)
+        cv2.polylines(
+            img, [px(reference_xy).reshape(-1, 1, 2)], False, (40, 90, 255), 2, cv2.LINE_AA
+        )
     if executed_xy is not None and len(executed_xy) > 1:
-        cv2.polylines(img, [px(executed_xy).reshape(-1, 1, 2)], False, (230, 30, 30), 2,
-                      cv2.LINE_AA)
+        cv2.polylines(
+            img, [px(executed_xy).reshape(-1, 1, 2)], False, (230, 30, 30), 2, cv2.LINE_AA
+        )
     if start is not None:
         cv2.circle(img, tuple(int(v) for v in px(start)), 6, (30, 200, 30), -1)
     if goal is not None:
@@ -105,7 +111,9 @@ class RunRecorder:
     def __init__(self, out_dir: Path, *, video: bool = True) -> None:
         out_dir = Path(out_dir)
         if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-            raise ConfigError(f"output folder {out_dir} exists and is not empty; choose another --out")
+            raise ConfigError(
+                f"output folder {out_dir} exists and is not empty; choose another --out"
+            )
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         self.out_dir = out_dir
         self.tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
@@ -128,8 +136,12 @@ class RunRecorder:
             import imageio.v2 as imageio
 
             self._writer = imageio.get_writer(
-                self.tmp / "video.mp4", fps=VIDEO_FPS, codec="libx264", quality=6,
-                macro_block_size=16, ffmpeg_log_level="error",
+                self.tmp / "video.mp4",
+                fps=VIDEO_FPS,
+                codec="libx264",
+                quality=6,
+                macro_block_size=16,
+                ffmpeg_log_level="error",
             )
         self._writer.append_data(frame)
 
@@ -179,9 +191,7 @@ class RunRecorder:
     def abort(self) -> None:
         """Drop the partial run folder."""
         if self._writer is not None:
-            try:
+            with contextlib.suppress(Exception):  # best effort while failing
                 self._writer.close()
-            except Exception:  # noqa: BLE001 - best effort while failing
-                pass
             self._writer = None
         shutil.rmtree(self.tmp, ignore_errors=True)

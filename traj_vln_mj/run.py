@@ -78,8 +78,9 @@ def _load_config_file(path: Path) -> dict:
     valid = {f.name for f in dataclasses.fields(RunArgs)}
     unknown = sorted(set(raw) - valid)
     if unknown:
-        raise ConfigError(f"{path}: unknown option(s) {', '.join(unknown)}; valid: "
-                          f"{', '.join(sorted(valid))}")
+        raise ConfigError(
+            f"{path}: unknown option(s) {', '.join(unknown)}; valid: {', '.join(sorted(valid))}"
+        )
     return raw
 
 
@@ -143,25 +144,38 @@ def execute(args: RunArgs) -> Path:
     believed = load_mounts(args.believed_mounts) if args.believed_mounts else None
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
     planner = make_planner(args.planner)
-    world = build_world(scene, mounts=mounts, robot_xml=args.robot_xml,
-                        depth_noise=args.depth_noise, seed=args.seed)
+    world = build_world(
+        scene, mounts=mounts, robot_xml=args.robot_xml, depth_noise=args.depth_noise, seed=args.seed
+    )
     try:
-        print(f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
-              file=sys.stderr)
+        print(
+            f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
+            file=sys.stderr,
+        )
         result = run_episode(
-            world, planner, config, episode=episode, instruction=args.instruction,
-            start=args.start, goal=args.goal, out_dir=out, believed_mounts=believed,
+            world,
+            planner,
+            config,
+            episode=episode,
+            instruction=args.instruction,
+            start=args.start,
+            goal=args.goal,
+            out_dir=out,
+            believed_mounts=believed,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
-            run_config={"run": dataclasses.asdict(args)}, video=args.video,
+            run_config={"run": dataclasses.asdict(args)},
+            video=args.video,
         )
     finally:
         world.close()
         planner.close()
     if result.metrics is not None:
         m = result.metrics
-        print(f"{result.termination}: NE={m.ne:.2f} SR={m.sr:.0f} OS={m.os:.0f} SPL={m.spl:.2f} "
-              f"nDTW={m.ndtw:.2f} collisions={m.collisions} calls={m.planner_calls}",
-              file=sys.stderr)
+        print(
+            f"{result.termination}: NE={m.ne:.2f} SR={m.sr:.0f} OS={m.os:.0f} SPL={m.spl:.2f} "
+            f"nDTW={m.ndtw:.2f} collisions={m.collisions} calls={m.planner_calls}",
+            file=sys.stderr,
+        )
     else:
         print(f"{result.termination}", file=sys.stderr)
     return result.out_dir

@@ -31,7 +31,10 @@ class Frame:
 
     def __post_init__(self) -> None:
         h, w = self.depth.shape
-        if self.rgb.shape[:2] != (h, w) or (w, h) != (self.intrinsics.width, self.intrinsics.height):
+        if self.rgb.shape[:2] != (h, w) or (w, h) != (
+            self.intrinsics.width,
+            self.intrinsics.height,
+        ):
             raise ValueError(
                 f"frame {self.camera}: rgb {self.rgb.shape[:2]}, depth {(h, w)} and intrinsics "
                 f"{self.intrinsics.width}x{self.intrinsics.height} disagree"

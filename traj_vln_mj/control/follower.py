@@ -2,8 +2,8 @@
 
 This module is hardware-agnostic logic, the part a team deploys: it reads a planar base pose
 ``(x, y, yaw)`` (world or odometry frame, metres and radians) and emits a :class:`Twist` in the base
-frame (``vx`` forward, ``vy`` left, ``wz`` counter-clockwise), clipped to the G1's limits, at a fixed
-control rate. That twist is what the G1's high-level locomotion API takes
+frame (``vx`` forward, ``vy`` left, ``wz`` counter-clockwise), clipped to the G1's limits, at a
+fixed control rate. That twist is what the G1's high-level locomotion API takes
 (``LocoClient.Move(vx, vy, vyaw)`` / ``SetVelocity``), so the simulated plant and a hardware backend
 are interchangeable behind it. The follower targets the first unreached waypoint (near to far, as
 the paper executes them) and marks it reached within ``reach_tolerance``.

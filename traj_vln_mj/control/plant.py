@@ -30,6 +30,8 @@ from traj_vln_mj.geometry import (
 )
 from traj_vln_mj.robot.constants import G1
 
+_SLIDE_ANGLES = tuple(math.radians(a) for a in (15, 30, 45, 60, 75, 85))
+
 
 class PlantStep(NamedTuple):
     """Outcome of one control period: the new base pose (x, y, yaw) and whether it collided."""
@@ -80,6 +82,7 @@ class KinematicPlant:
         self._pose = np.zeros(3)
         self._distance = 0.0
         self.collisions = 0
+        self._normals: np.ndarray | None = None
         self._configuration = mink.Configuration(model) if self.config.use_ik else None
         self._tasks = self._make_tasks() if self.config.use_ik else []
         self._foot_offsets: dict[str, np.ndarray] = {}
@@ -109,7 +112,7 @@ class KinematicPlant:
                 self._foot_offsets[site] = p
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
-        """Integrate ``twist`` for ``dt`` seconds (refusing obstacle penetration) and pose the body."""
+        """Integrate ``twist`` for ``dt`` seconds (refusing penetration) and pose the body."""
         x, y, yaw = self._pose
         c, s = math.cos(yaw), math.sin(yaw)
         dx = (c * twist.vx - s * twist.vy) * dt
@@ -120,8 +123,9 @@ class KinematicPlant:
         if collided:
             self.collisions += 1
         self._distance += float(np.linalg.norm(target - start)) + 0.15 * abs(twist.wz * dt)
-        self._pose = np.array([target[0], target[1], math.atan2(math.sin(new_yaw),
-                                                                math.cos(new_yaw))])
+        self._pose = np.array(
+            [target[0], target[1], math.atan2(math.sin(new_yaw), math.cos(new_yaw))]
+        )
         self._pose_body()
         self.data.time += dt
         return PlantStep(self.pose2d, collided)
@@ -129,13 +133,64 @@ class KinematicPlant:
     # -- internals --------------------------------------------------------------------------------
 
     def _allowed_move(self, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, bool]:
-        if np.allclose(start, end) or self.walkable.segment_free(start, end):
-            return end, False
+        """Where a commanded move from ``start`` to ``end`` ends, and whether it hit an obstacle.
+
+        The move is split into sub-steps of at most a quarter grid cell. A sub-step whose segment
+        is free is taken; otherwise its sliding component along the obstacle (the sub-step rotated
+        by up to 90 degrees either way, shortened by the cosine of the rotation, smallest rotation
+        first); the robot stops where no sliding is possible.
+        """
         delta = end - start
-        for slide in (np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
-            if np.linalg.norm(slide) > 1e-9 and self.walkable.segment_free(start, start + slide):
-                return start + slide, True
-        return start, True
+        length = float(np.linalg.norm(delta))
+        if length < 1e-12:
+            return end, False
+        n = max(1, math.ceil(length / (0.25 * self.walkable.resolution)))
+        step = delta / n
+        pos = start.copy()
+        collided = False
+        for _ in range(n):
+            if self.walkable.segment_free(pos, pos + step):
+                pos = pos + step
+                continue
+            collided = True
+            slide = self._slide(pos, step)
+            if slide is None:
+                break
+            pos = pos + slide
+        return pos, collided
+
+    def _slide(self, pos: np.ndarray, step: np.ndarray) -> np.ndarray | None:
+        """Sliding component of a blocked sub-step, or None when no motion is possible.
+
+        First the step minus its component into the nearest obstacle (normal from the gradient of
+        the free-space distance transform); failing that, the least-rotated free step.
+        """
+        normal = self._normal_at(pos)
+        into = float(step @ normal)
+        if into < 0:
+            slide = step - into * normal
+            if np.linalg.norm(slide) > 1e-9 and self.walkable.segment_free(pos, pos + slide):
+                return slide
+        for angle in _SLIDE_ANGLES:
+            for signed in (angle, -angle):
+                c, s = math.cos(signed), math.sin(signed)
+                slide = c * np.array([c * step[0] - s * step[1], s * step[0] + c * step[1]])
+                if slide @ normal >= 0 and self.walkable.segment_free(pos, pos + slide):
+                    return slide
+        return None
+
+    def _normal_at(self, xy: np.ndarray) -> np.ndarray:
+        """Unit vector (world xy) pointing away from the nearest obstacle."""
+        if self._normals is None:
+            from scipy import ndimage
+
+            dist = ndimage.distance_transform_edt(self.walkable.free)
+            gi, gj = np.gradient(dist)  # along rows (y) and columns (x)
+            self._normals = np.stack([gj, gi], axis=-1)
+        i, j = np.clip(self.walkable.world_to_cell(xy), 0, np.array(self.walkable.shape) - 1)
+        n = self._normals[i, j]
+        norm = float(np.linalg.norm(n))
+        return n / norm if norm > 1e-9 else np.zeros(2)
 
     def _write_pelvis(self, pose2d: np.ndarray) -> None:
         x, y, yaw = pose2d
@@ -154,7 +209,9 @@ class KinematicPlant:
             G1.ROOT_BODY, "body", position_cost=cfg.pelvis_cost, orientation_cost=cfg.pelvis_cost
         )
         feet = [
-            mink.FrameTask(site, "site", position_cost=cfg.foot_cost, orientation_cost=cfg.foot_cost)
+            mink.FrameTask(
+                site, "site", position_cost=cfg.foot_cost, orientation_cost=cfg.foot_cost
+            )
             for site in G1.FOOT_SITES
         ]
         posture = mink.PostureTask(self.model, cost=cfg.posture_cost)

@@ -59,7 +59,9 @@ def make_planner(spec: str, **options: Any) -> Planner:
         if entry.matches(spec):
             return entry.factory()(spec, **options)
     raise UnknownNameError(
-        "planner", spec, [f"{e.name} ({e.description})" if e.description else e.name for e in _REGISTRY]
+        "planner",
+        spec,
+        [f"{e.name} ({e.description})" if e.description else e.name for e in _REGISTRY],
     )
 
 

@@ -1,8 +1,8 @@
 """The teacher planner: the paper's own supervision, computed from the geodesic path.
 
-It is privileged (it reads :class:`~traj_vln_mj.planners.base.Privileged`: the base pose, the goal or
-the ordered subgoals, the scene's walkable grid and the full down-looking RGB-D frame) and answers
-in exactly the text a fine-tuned VLM would, so its answers go through the same parser:
+It is privileged (it reads :class:`~traj_vln_mj.planners.base.Privileged`: the base pose, the goal
+or the ordered subgoals, the scene's walkable grid and the full down-looking RGB-D frame) and
+answers in exactly the text a fine-tuned VLM would, so its answers go through the same parser:
 
 - stage 1: ``STOP`` within ``stop_distance`` of the (last) goal; a run of arrows when the geodesic
   path leaves the view (bearing of a look-ahead point beyond ``turn_threshold``); else ``↓``;
@@ -34,7 +34,7 @@ from traj_vln_mj.planners.base import ImageConfig, Privileged, Stage1Request, St
 
 
 def resample_path(path_xy: np.ndarray, step: float) -> np.ndarray:
-    """Points every ``step`` metres along an (N, 2) polyline, excluding its start, ending at its end."""
+    """Points every ``step`` metres along an (N, 2) polyline: start excluded, end included."""
     p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
     if len(p) < 2:
         return p.copy()
@@ -67,6 +67,7 @@ class TeacherPlanner:
         min_pixel_gap: float = 8.0,
         depth_tolerance: float = 0.15,
         subgoal_radius: float = 0.8,
+        clearance: float = 0.15,
         coord_scale: float = 1.0,
         decimals: int = 3,
         images: ImageConfig | None = None,
@@ -80,6 +81,8 @@ class TeacherPlanner:
         self.min_pixel_gap = min_pixel_gap
         self.depth_tolerance = depth_tolerance
         self.subgoal_radius = subgoal_radius
+        self.clearance = clearance
+        self._clear_grids: dict[int, Any] = {}
         self.coord_scale = coord_scale
         self.decimals = decimals
         self.images = images or ImageConfig()
@@ -171,8 +174,10 @@ class TeacherPlanner:
         if subgoals is not None and len(subgoals):
             return [np.asarray(g, dtype=np.float64) for g in subgoals]
         if priv.goal is None:
-            raise PlannerError("the teacher needs a goal: an episode, --goal X Y, or an instruction "
-                               "naming objects of the scene")
+            raise PlannerError(
+                "the teacher needs a goal: an episode, --goal X Y, or an instruction "
+                "naming objects of the scene"
+            )
         return [np.asarray(priv.goal, dtype=np.float64)]
 
     def _future_path(self, priv: Privileged) -> np.ndarray:
@@ -184,11 +189,10 @@ class TeacherPlanner:
             and np.linalg.norm(pose[:2] - goals[self._subgoal_index][:2]) < self.subgoal_radius
         ):
             self._subgoal_index += 1
-        grid = priv.scene.walkable
         pieces = []
         start = pose[:2]
-        for goal in goals[self._subgoal_index:]:
-            piece = np.asarray(grid.shortest_path(start, goal[:2]), dtype=np.float64).reshape(-1, 2)
+        for goal in goals[self._subgoal_index :]:
+            piece = self._shortest_path(priv.scene.walkable, start, goal[:2])
             if len(piece) == 0:
                 break
             pieces.append(piece if not pieces else piece[1:])
@@ -200,7 +204,33 @@ class TeacherPlanner:
         path = np.concatenate([pose[None, :2], np.concatenate(pieces)], axis=0)
         pts = resample_path(path, self.step)
         dist = np.cumsum(np.linalg.norm(np.diff(np.vstack([pose[:2], pts]), axis=0), axis=1))
-        return pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
+        return (
+            pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
+        )
+
+    def _shortest_path(self, grid, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Geodesic path keeping ``clearance`` metres beyond the robot radius where it can."""
+        clear = self._clear_grids.get(id(grid))
+        if clear is None:
+            clear = grid_with_clearance(grid, self.clearance)
+            self._clear_grids = {id(grid): clear}
+        paths = []
+        for g in (clear, grid):
+            try:
+                path = np.asarray(g.shortest_path(start, goal), dtype=np.float64).reshape(-1, 2)
+            except ValueError:
+                continue
+            if len(path) and np.linalg.norm(path[-1] - goal) < 0.3:
+                paths.append(path)
+        if not paths:
+            return np.zeros((0, 2))
+        # the margin may close a narrow passage: never take a detour or another way round for it
+        if len(paths) == 2:
+            clear_path, plain = paths
+            gaps = np.linalg.norm(clear_path[:, None] - plain[None], axis=2).min(axis=1)
+            if _length(clear_path) > 1.1 * _length(plain) + 0.3 or gaps.max() > 0.5:
+                return plain
+        return paths[0]
 
     def _lookahead_point(self, path: np.ndarray) -> np.ndarray:
         idx = min(len(path) - 1, max(0, int(round(self.lookahead / self.step)) - 1))
@@ -214,6 +244,18 @@ class PixelGoalPlanner(TeacherPlanner):
 
     def _select(self, pixels: np.ndarray) -> np.ndarray:
         return pixels[-1:]
+
+
+def grid_with_clearance(grid, clearance: float):
+    """The walkable grid with free space shrunk by ``clearance`` metres (planning margin)."""
+    import dataclasses
+
+    from scipy import ndimage
+
+    if clearance <= 0:
+        return grid
+    dist = ndimage.distance_transform_edt(grid.free) * grid.resolution
+    return dataclasses.replace(grid, free=grid.free & (dist > clearance))
 
 
 def _length(path: np.ndarray) -> float:
