@@ -115,6 +115,7 @@ class EpisodeResult:
     instruction: str
     out_dir: Path | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    reference_path: np.ndarray | None = None
 
 
 class _Clock:
@@ -145,6 +146,17 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (rgb.shape[1], rgb.shape[0]) == tuple(size):
         return rgb
     return cv2.resize(rgb, tuple(size), interpolation=cv2.INTER_AREA)
+
+
+def reference_through(walkable, start_xy: np.ndarray, waypoints: list[np.ndarray]) -> np.ndarray:
+    """Geodesic reference path (N, 2) from ``start_xy`` through ``waypoints`` in order."""
+    pieces = []
+    start = np.asarray(start_xy, dtype=np.float64)[:2]
+    for goal in waypoints:
+        piece = np.asarray(walkable.shortest_path(start, np.asarray(goal)[:2]), dtype=np.float64)
+        pieces.append(piece if not pieces else piece[1:])
+        start = piece[-1]
+    return np.concatenate(pieces) if pieces else start[None]
 
 
 def resolve_goal(
@@ -295,6 +307,7 @@ class _Loop:
         self.mode = mode
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
+        self.reference: np.ndarray | None = None
 
     # -- top level --------------------------------------------------------------------------------
 
@@ -331,7 +344,8 @@ class _Loop:
             walkable = self.world.scene.walkable
             reference = episode.reference_path if episode is not None else None
             if reference is None:
-                reference = walkable.shortest_path(poses[0, 1:3], self.goal[:2])
+                reference = reference_through(walkable, poses[0, 1:3], self.subgoals)
+            self.reference = np.asarray(reference, dtype=np.float64)
             metrics = compute_metrics(
                 positions=poses[:, 1:3],
                 goal=self.goal,
@@ -353,6 +367,7 @@ class _Loop:
             subgoals=[list(map(float, g)) for g in self.subgoals],
             instruction=self.instruction,
             timing=dict(self.clock.totals),
+            reference_path=self.reference,
         )
 
     # -- one planner call -------------------------------------------------------------------------

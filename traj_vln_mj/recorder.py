@@ -161,6 +161,7 @@ class RunRecorder:
                 "images": getattr(planner, "images", None),
                 "goal": result.goal,
                 "subgoals": result.subgoals,
+                "reference_path": result.reference_path,
                 "termination": result.termination,
                 "calls": [c.to_json() for c in result.calls],
                 "poses": {"columns": ["t", "x", "y", "yaw"], "values": poses},
@@ -169,9 +170,7 @@ class RunRecorder:
             write_json(self.tmp / "episode.json", payload)
             if result.metrics is not None:
                 write_json(self.tmp / "metrics.json", result.metrics.as_dict())
-            reference = getattr(episode, "reference_path", None)
-            if reference is None and result.goal is not None and len(poses):
-                reference = scene.walkable.shortest_path(poses[0, 1:3], result.goal[:2])
+            reference = result.reference_path
             img = draw_map(
                 scene.walkable,
                 executed_xy=poses[:, 1:3] if len(poses) else None,

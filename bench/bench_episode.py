@@ -1,0 +1,100 @@
+"""Benchmark: the sensor path vs a bare ``mujoco.Renderer``, and a teacher episode's real-time factor.
+
+Run: ``python bench/bench_episode.py [--scene apartment_1] [--frames 60]``. Prints ``name: value``
+lines. (a) RGB-D frames/s through ``RgbdSensors.render`` (RGB + depth + NaN post-processing +
+pose) against a bare ``mujoco.Renderer`` doing the same two passes on the same model, camera and
+size, interleaved in one run, and their ratio. (b) The real-time factor of teacher episodes
+(simulated seconds / wall seconds) and the split of wall time between rendering, planning and
+control.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
+from traj_vln_mj.planners import make_planner  # noqa: E402
+from traj_vln_mj.scene import load_scene  # noqa: E402
+from traj_vln_mj.world import build_world  # noqa: E402
+
+
+def bare_rgbd(renderer: mujoco.Renderer, data: mujoco.MjData, cam_id: int) -> None:
+    """The minimum: one scene update, an RGB pass and a depth pass."""
+    renderer.update_scene(data, camera=cam_id)
+    renderer.render()
+    renderer.enable_depth_rendering()
+    renderer.render()
+    renderer.disable_depth_rendering()
+
+
+def bench_sensors(world, frames: int) -> dict[str, float]:
+    """Interleaved rounds of the sensor path and the bare renderer (same model, camera, size)."""
+    k = world.mounts["head"].intrinsics
+    cam_id = world.model.camera("head").id
+    bare = mujoco.Renderer(world.model, height=k.height, width=k.width)
+    ours_t, bare_t = 0.0, 0.0
+    world.sensors.render(world.data, "head")  # warm up both
+    bare_rgbd(bare, world.data, cam_id)
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        world.sensors.render(world.data, "head")
+        t1 = time.perf_counter()
+        bare_rgbd(bare, world.data, cam_id)
+        t2 = time.perf_counter()
+        ours_t += t1 - t0
+        bare_t += t2 - t1
+    bare.close()
+    return {
+        "sensor_rgbd_fps": frames / ours_t,
+        "bare_renderer_rgbd_fps": frames / bare_t,
+        "sensor_over_bare_fps_ratio": bare_t / ours_t,
+    }
+
+
+def bench_episodes(world, episodes) -> dict[str, float]:
+    """Teacher episodes without video: real-time factor and wall-time split."""
+    sim, wall = 0.0, 0.0
+    split = {"rendering": 0.0, "planning": 0.0, "control": 0.0}
+    for ep in episodes:
+        result = run_episode(world, make_planner("teacher"), EpisodeConfig(), episode=ep,
+                             video=False)
+        sim += result.metrics.sim_time_s
+        wall += result.timing["total"]
+        for key in split:
+            split[key] += result.timing.get(key, 0.0)
+    out = {"teacher_episodes": float(len(episodes)), "real_time_factor": sim / wall}
+    for key, value in split.items():
+        out[f"wall_share_{key}"] = value / wall
+    out["wall_share_other"] = 1.0 - sum(split.values()) / wall
+    out["wall_s_per_episode"] = wall / len(episodes)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", default="apartment_1")
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--episodes", type=int, default=3)
+    args = parser.parse_args()
+    scene = load_scene(args.scene)
+    world = build_world(scene)
+    world.plant.reset(np.asarray(scene.default_start, dtype=float))
+    print(f"scene: {scene.name}")
+    for name, value in bench_sensors(world, args.frames).items():
+        print(f"{name}: {value:.3f}")
+    for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
+        print(f"{name}: {value:.3f}")
+    world.close()
+
+
+if __name__ == "__main__":
+    main()
