@@ -18,7 +18,7 @@ from typing import Any
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.runner import Died, Done, Event, InitFailed
-from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings
+from traj_vln_mj.eval.worker import THREAD_VARS, EvalWorker, WorkerSettings
 
 LOCAL = "local"
 
@@ -77,7 +77,10 @@ class RayPool:
                         "cluster of this node) or 'local' to start Ray on this machine"
                     ) from exc
             self._owns_ray = True
-        self._cls = ray.remote(num_cpus=1, max_restarts=0)(_ActorBody)
+        # one CPU per actor, so one thread per pool (OpenBLAS threads busy-wait otherwise)
+        env = {name: "1" for name in THREAD_VARS}
+        self._cls = ray.remote(num_cpus=1, max_restarts=0)(_ActorBody).options(
+            runtime_env={"env_vars": env})
         self._settings = settings
         self._actors: list[Any] = [self._cls.remote(settings) for _ in range(size)]
         self._futures: dict[Any, int] = {}

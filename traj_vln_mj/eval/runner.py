@@ -31,7 +31,7 @@ from typing import Any, Protocol
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
-from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record
+from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record, thread_env
 
 #: Attempts per job when its worker process dies (the first try + one retry).
 MAX_ATTEMPTS = 2
@@ -124,6 +124,7 @@ class LocalPool:
         self._procs: list[Any] = [None] * size
         self._conns: list[Any] = [None] * size
         self._busy = [False] * size
+        self._env = thread_env(size)
         for slot in range(size):
             self._start(slot)
 
@@ -131,7 +132,8 @@ class LocalPool:
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(target=_worker_main, args=(child, self.settings),
                                  name=f"traj-vln-eval-{slot}", daemon=True)
-        proc.start()
+        with _environment(self._env):  # a spawned child copies os.environ when it starts
+            proc.start()
         child.close()
         self._procs[slot] = proc
         self._conns[slot] = parent
@@ -210,6 +212,21 @@ class LocalPool:
         for conn in self._conns:
             with contextlib.suppress(OSError):
                 conn.close()
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables for the duration of the block (restored afterwards)."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, old in saved.items():
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
 
 
 def _exit_reason(code: int | None) -> str:

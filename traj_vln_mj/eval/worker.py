@@ -25,6 +25,21 @@ from traj_vln_mj.eval.results import SCHEMA
 
 PlannerFactory = Callable[[], Any]
 
+#: Thread-pool sizes a worker gets (unless already set): OpenBLAS/OpenMP/MKL and Mesa's llvmpipe.
+#: OpenBLAS threads busy-wait: two workers with default pools on 2 cores ran each episode 2x
+#: slower (bench/bench_eval.py), with one thread each they run in parallel.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
+
+
+def thread_env(workers: int, cpus: int | None = None) -> dict[str, str]:
+    """Environment variables giving each of ``workers`` workers its share of the CPUs.
+
+    Variables the user already set are left alone.
+    """
+    cpus = cpus or os.cpu_count() or 1
+    threads = max(1, cpus // max(1, workers))
+    return {name: str(threads) for name in THREAD_VARS if name not in os.environ}
+
 
 @dataclass(frozen=True, kw_only=True)
 class WorkerSettings:
