@@ -1,4 +1,4 @@
-"""Benchmark: the sensor path vs a bare ``mujoco.Renderer``, and a teacher episode's real-time factor.
+"""Benchmark: sensor path vs a bare ``mujoco.Renderer``; a teacher episode's real-time factor.
 
 Run: ``python bench/bench_episode.py [--scene apartment_1] [--frames 60]``. Prints ``name: value``
 lines. (a) RGB-D frames/s through ``RgbdSensors.render`` (RGB + depth + NaN post-processing +
@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
 from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
 from traj_vln_mj.planners import make_planner  # noqa: E402
 from traj_vln_mj.scene import load_scene  # noqa: E402
@@ -65,8 +65,9 @@ def bench_episodes(world, episodes) -> dict[str, float]:
     sim, wall = 0.0, 0.0
     split = {"rendering": 0.0, "planning": 0.0, "control": 0.0}
     for ep in episodes:
-        result = run_episode(world, make_planner("teacher"), EpisodeConfig(), episode=ep,
-                             video=False)
+        result = run_episode(
+            world, make_planner("teacher"), EpisodeConfig(), episode=ep, video=False
+        )
         sim += result.metrics.sim_time_s
         wall += result.timing["total"]
         for key in split:

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import importlib
 import os
+import sys
 
 from traj_vln_mj.errors import RenderBackendError
 
@@ -76,16 +78,36 @@ _PROBES = {"egl": _egl_works, "osmesa": _osmesa_works}
 
 
 def select_backend() -> str | None:
-    """Set ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``) if unset; return the backend or None."""
+    """Set ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``) if unset; return the backend or None.
+
+    If mujoco was imported before this package with ``MUJOCO_GL`` unset (so it chose GLFW, which
+    needs a display), its context class is re-bound to the chosen headless backend.
+    """
     chosen = os.environ.get("MUJOCO_GL")
     if not chosen:
         chosen = next((name for name in BACKENDS if _PROBES[name]()), None)
         if chosen is None:
             return None
         os.environ["MUJOCO_GL"] = chosen
+        _rebind_imported_mujoco(chosen)
     if chosen in BACKENDS:
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
     return chosen
+
+
+def _rebind_imported_mujoco(backend: str) -> None:
+    gl_context = sys.modules.get("mujoco.rendering.classic.gl_context")
+    if gl_context is None or getattr(gl_context, "_MUJOCO_GL", "") not in ("", "glfw"):
+        return
+    if "OpenGL" in sys.modules and os.environ.get("PYOPENGL_PLATFORM", backend) != backend:
+        return  # PyOpenGL is bound to another platform already; require_backend will report it
+    os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    module = importlib.import_module(f"mujoco.{backend}")
+    gl_context.GLContext = module.GLContext
+    gl_context._MUJOCO_GL = backend
+    mujoco = sys.modules.get("mujoco")
+    if mujoco is not None and hasattr(mujoco, "GLContext"):
+        mujoco.GLContext = module.GLContext
 
 
 def require_backend() -> str:
