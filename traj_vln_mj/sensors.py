@@ -15,7 +15,8 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
-from traj_vln_mj.geometry import MJCAM_T_CAM, Intrinsics, make_transform
+from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.robot.model import world_T_cam_mujoco
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,9 +103,7 @@ class RgbdSensors:
         """Optical frame of camera ``name`` in the world, from MuJoCo's camera pose."""
         if name not in self._cam_ids:
             raise UnknownNameError("camera", name, self._cam_ids)
-        cam_id = self._cam_ids[name]
-        world_T_mjcam = make_transform(data.cam_xmat[cam_id].reshape(3, 3), data.cam_xpos[cam_id])
-        return world_T_mjcam @ MJCAM_T_CAM
+        return world_T_cam_mujoco(data, self._cam_ids[name])
 
     def render(self, data: mujoco.MjData, name: str, *, depth: bool = True) -> Frame:
         """Render camera ``name``: RGB uint8 (H, W, 3) and depth float32 (H, W) metres or NaN."""

@@ -16,25 +16,20 @@ from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
 from traj_vln_mj.geometry import (
     CAMLINK_T_CAM,
     invert_transform,
-    make_transform,
     world_T_base_from_pose2d,
 )
-from traj_vln_mj.robot import DEFAULT_MOUNTS_PATH, CameraMount, attach_robot, load_mounts
-from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot import (
+    DEFAULT_MOUNTS_PATH,
+    CameraMount,
+    attach_robot,
+    load_mounts,
+    stand_qpos,
+)
+from traj_vln_mj.robot.model import world_T_body_mujoco
 from traj_vln_mj.sensors import CameraSpec, DepthNoise, RgbdSensors
 
 #: Absolute near clipping distance (m) of every camera: nearer geometry is not rendered.
 NEAR_CLIP_M = 0.02
-
-
-def stand_qpos(model: mujoco.MjModel) -> np.ndarray:
-    """qpos of the G1 standing (joints at ``G1.STAND_JOINT_POSITIONS``, the rest at qpos0)."""
-    q = model.qpos0.copy()
-    for name, value in G1.STAND_JOINT_POSITIONS.items():
-        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        if jid >= 0:
-            q[model.jnt_qposadr[jid]] = value
-    return q
 
 
 @dataclass
@@ -50,8 +45,7 @@ class World:
 
     def world_T_body(self, body: str) -> np.ndarray:
         """Pose of a body in the world (after the plant posed the robot)."""
-        b = self.model.body(body)
-        return make_transform(self.data.xmat[b.id].reshape(3, 3), self.data.xpos[b.id])
+        return world_T_body_mujoco(self.data, self.model.body(body).id)
 
     def world_T_base(self) -> np.ndarray:
         """The base frame: on the floor under the pelvis, yaw only (the plant's base pose)."""
