@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +23,14 @@ class MisbehavingPlanner:
     ``crash_once``: the first time (a marker file in ``marker_dir`` remembers it, across worker
     processes) the worker process exits with ``os._exit(17)``; later attempts behave. ``crash``:
     exits every time. ``fail``: raises a RuntimeError (not a TrajVlnError: the episode loop does not
-    catch it, the worker must).
+    catch it, the worker must). ``hang_once``: the first time, sleeps for an hour (a hung planner
+    server); later attempts behave.
     """
 
     name = "misbehaving"
 
     def __init__(self, marker_dir: str, crash_once: str = "", crash: str = "",
-                 fail: str = "") -> None:
+                 fail: str = "", hang_once: str = "") -> None:
         from traj_vln_mj.planners.teacher import TeacherPlanner
 
         self._teacher = TeacherPlanner()
@@ -36,6 +38,7 @@ class MisbehavingPlanner:
         self.coord_scale = self._teacher.coord_scale
         self.marker_dir = Path(marker_dir)
         self.crash_once, self.crash, self.fail = crash_once, crash, fail
+        self.hang_once = hang_once
 
     def reset(self, instruction: str) -> None:
         """Misbehave on trigger instructions, else reset the teacher."""
@@ -48,6 +51,11 @@ class MisbehavingPlanner:
             with (self.marker_dir / "crash_log").open("a") as f:
                 f.write(f"{os.getpid()}\n")
             os._exit(17)
+        if self.hang_once and self.hang_once in instruction:
+            marker = self.marker_dir / "hung_once"
+            if not marker.exists():
+                marker.write_text(str(os.getpid()))
+                time.sleep(3600)
         if self.fail and self.fail in instruction:
             raise RuntimeError("the fake planner fails on purpose")
         self._teacher.reset(instruction)

@@ -186,3 +186,16 @@ def test_failing_episodes_are_recorded_and_the_run_goes_on(misbehaving_run):
     assert sorted(r["key"] for r in lines) == sorted(seen) == sorted(
         r["key"] for r in outcome.records)
     assert len(seen) == len(set(seen)) == 6
+
+
+def test_hung_episode_is_killed_at_the_timeout_and_retried(shipped_jobs, tmp_path):
+    job = shipped_jobs[-1]
+    factory = functools.partial(MisbehavingPlanner, str(tmp_path),
+                                hang_once=job.episode.instruction)
+    t0 = time.monotonic()
+    outcome = evaluate([job], WorkerSettings(planner="misbehaving", planner_factory=factory),
+                       tmp_path / "out", workers=1, progress=False, episode_timeout=12)
+    (rec,) = outcome.records
+    assert (tmp_path / "hung_once").is_file()
+    assert rec["status"] == "ok" and rec["attempts"] == 2
+    assert 12 <= time.monotonic() - t0 < 120

@@ -58,6 +58,9 @@ class EvalArgs:
     """Write a run folder per episode under OUT/runs (episode.json, map.png)."""
     video: bool = False
     """With --save-runs: also write each episode's video (slow)."""
+    episode_timeout: float | None = None
+    """Seconds an episode may take (a worker's first also pays its start); over it the worker is
+    killed and the episode retried once."""
     progress: bool = True
     """Show the progress bar (stderr)."""
 
@@ -99,7 +102,8 @@ def execute(args: EvalArgs) -> int:
     try:
         outcome = evaluate(jobs, settings, args.out, workers=args.workers, ray=args.ray,
                            identity=identity(args), limit=args.limit,
-                           retry_failed=args.retry_failed, progress=args.progress)
+                           retry_failed=args.retry_failed, progress=args.progress,
+                           episode_timeout=args.episode_timeout)
     except KeyboardInterrupt:
         print(f"interrupted; finished episodes are in {args.out / 'results.jsonl'}: rerun the "
               "same command to resume", file=sys.stderr)
@@ -128,7 +132,8 @@ def execute(args: EvalArgs) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     try:
-        args = tyro.cli(EvalArgs, args=list(sys.argv[1:] if argv is None else argv))
+        args = tyro.cli(EvalArgs, args=list(sys.argv[1:] if argv is None else argv),
+                        prog="python -m traj_vln_mj.eval")
         return execute(args)
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -12,12 +12,11 @@ On a cluster every node needs this package, the scenes and the episode files at 
 from __future__ import annotations
 
 import contextlib
-import traceback
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
-from traj_vln_mj.eval.runner import Died, Done, Event, InitFailed
+from traj_vln_mj.eval.runner import Died, Done, Event, InitFailed, describe_init_error
 from traj_vln_mj.eval.worker import THREAD_VARS, EvalWorker, WorkerSettings
 
 LOCAL = "local"
@@ -39,12 +38,12 @@ class _ActorBody:
     """The actor class body (wrapped with ``ray.remote`` lazily)."""
 
     def __init__(self, settings: WorkerSettings) -> None:
-        self.error: str | None = None
+        self.error: tuple[str, str] = ("", "")
         self.worker: EvalWorker | None = None
         try:
             self.worker = EvalWorker(settings)
         except Exception as exc:
-            self.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+            self.error = describe_init_error(exc)
 
     def run(self, job: Job, attempt: int) -> tuple[str, Any]:
         if self.worker is None:
@@ -106,11 +105,13 @@ class RayPool:
             except self._ray.exceptions.RayError as exc:
                 events.append(Died(slot, f"the Ray task failed ({type(exc).__name__})"))
                 continue
-            events.append(Done(slot, payload) if tag == "done" else InitFailed(slot, payload))
+            events.append(Done(slot, payload) if tag == "done" else InitFailed(slot, *payload))
         return events
 
     def restart(self, slot: int) -> None:
-        """Replace the dead actor ``slot``."""
+        """Replace actor ``slot`` (dead, or hung: then it is killed and its task forgotten)."""
+        for ref in [r for r, s in self._futures.items() if s == slot]:
+            del self._futures[ref]
         with contextlib.suppress(Exception):  # already gone
             self._ray.kill(self._actors[slot], no_restart=True)
         self._actors[slot] = self._cls.remote(self._settings)

@@ -60,10 +60,22 @@ class Died:
 
 @dataclass(frozen=True)
 class InitFailed:
-    """A worker could not start (its planner could not be built)."""
+    """A worker could not start (its planner could not be built).
+
+    ``message`` is the error; ``detail`` a traceback for an unexpected exception (else empty).
+    """
 
     slot: int
     message: str
+    detail: str = ""
+
+
+def describe_init_error(exc: BaseException) -> tuple[str, str]:
+    """(message, traceback or "") of an exception raised while a worker starts."""
+    from traj_vln_mj.errors import TrajVlnError
+
+    message = f"{type(exc).__name__}: {exc}"
+    return message, "" if isinstance(exc, TrajVlnError) else traceback.format_exc()
 
 
 Event = Done | Died | InitFailed
@@ -81,7 +93,7 @@ class Pool(Protocol):
         """Events that happened (possibly none within ``timeout`` seconds)."""
 
     def restart(self, slot: int) -> None:
-        """Replace the dead worker ``slot`` with a fresh one."""
+        """Replace worker ``slot`` (dead, or hung: then it is killed) with a fresh one."""
 
     def close(self, *, terminate: bool = False) -> None:
         """Stop every worker (at once with ``terminate``)."""
@@ -96,7 +108,7 @@ def _worker_main(conn: Any, settings: WorkerSettings) -> None:
     try:
         worker = EvalWorker(settings)
     except Exception as exc:
-        conn.send(("init_failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+        conn.send(("init_failed", describe_init_error(exc)))
         return
     try:
         while True:
@@ -175,7 +187,7 @@ class LocalPool:
                     self._busy[slot] = False
                     events.append(Done(slot, payload))
                 else:
-                    events.append(InitFailed(slot, payload))
+                    events.append(InitFailed(slot, *payload))
                 continue
             proc = self._procs[slot]
             if kind == "proc" or not proc.is_alive():
@@ -185,7 +197,11 @@ class LocalPool:
         return events
 
     def restart(self, slot: int) -> None:
-        """Start a fresh process in place of the dead one."""
+        """Start a fresh process in place of the old one (killed first if it still runs)."""
+        proc = self._procs[slot]
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=10)
         with contextlib.suppress(OSError):
             self._conns[slot].close()
         self._start(slot)
@@ -272,10 +288,18 @@ def run_jobs(
     jobs: Sequence[Job],
     pool: Pool,
     sink: Callable[[dict[str, Any]], None],
+    *,
+    timeout: float | None = None,
 ) -> None:
-    """Run every job on ``pool``; ``sink`` receives each final record (never raises for one)."""
+    """Run every job on ``pool``; ``sink`` receives each final record (never raises for one).
+
+    ``timeout``: seconds a job may hold its worker (from when it is handed over, so a worker's
+    first job also pays for the worker's start and its scene's loading); a job over it has its
+    worker killed and counts as a crash (retried once).
+    """
     queue = _Queue(jobs)
     in_flight: dict[int, tuple[Job, int]] = {}
+    started: dict[int, float] = {}
     slot_scene: dict[int, str | None] = dict.fromkeys(range(pool.size))
     while queue or in_flight:
         for slot in range(pool.size):
@@ -285,10 +309,19 @@ def run_jobs(
             job, attempt = queue.pop_for(slot_scene[slot], busy)
             pool.submit(slot, job, attempt)
             in_flight[slot] = (job, attempt)
+            started[slot] = time.monotonic()
             slot_scene[slot] = job.scene_source
-        for event in pool.wait(0.5):
+        events = pool.wait(0.5)
+        if timeout is not None:
+            now = time.monotonic()
+            late = {e.slot for e in events}
+            events += [Died(slot, f"the episode ran over --episode-timeout {timeout:g} s and its "
+                                  "worker was killed")
+                       for slot in in_flight if slot not in late and now - started[slot] > timeout]
+        for event in events:
             if isinstance(event, InitFailed):
-                raise PlannerError(f"a worker could not build the planner: {event.message}")
+                detail = f"\n{event.detail}" if event.detail else ""
+                raise PlannerError(f"a worker could not build the planner: {event.message}{detail}")
             if event.slot not in in_flight:
                 if isinstance(event, Died):  # an idle worker died: replace it quietly
                     pool.restart(event.slot)
@@ -371,17 +404,21 @@ def evaluate(
     retry_failed: bool = False,
     progress: bool = True,
     on_result: Callable[[dict[str, Any]], None] | None = None,
+    episode_timeout: float | None = None,
 ) -> EvalOutcome:
     """Evaluate ``jobs`` into ``out`` (``results.jsonl``), resuming what a previous run finished.
 
     A job is skipped when ``out`` holds a line with its key (with ``retry_failed`` only a line with
     status ``ok`` counts). ``limit`` runs at most that many of the remaining jobs. ``on_result`` is
     called after each line is on disk. ``ray`` is a Ray address or ``"local"``.
+    ``episode_timeout``: see :func:`run_jobs`.
     """
     from traj_vln_mj.eval.progress import Progress
 
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if episode_timeout is not None and episode_timeout <= 0:
+        raise ConfigError(f"--episode-timeout must be > 0 seconds, got {episode_timeout}")
     if limit is not None and limit < 0:
         raise ConfigError(f"--limit must be >= 0, got {limit}")
     out = Path(out)
@@ -422,7 +459,7 @@ def evaluate(
                 else:
                     pool = LocalPool(size, settings)
                 try:
-                    run_jobs(pending, pool, sink)
+                    run_jobs(pending, pool, sink, timeout=episode_timeout)
                 except BaseException:
                     pool.close(terminate=True)
                     raise
