@@ -199,3 +199,22 @@ def test_hung_episode_is_killed_at_the_timeout_and_retried(shipped_jobs, tmp_pat
     assert (tmp_path / "hung_once").is_file()
     assert rec["status"] == "ok" and rec["attempts"] == 2
     assert 12 <= time.monotonic() - t0 < 120
+
+
+def test_episode_result_does_not_depend_on_what_the_worker_ran_before(shipped_jobs):
+    """With depth noise the sensors' generator is reseeded per episode, the sim state reset."""
+    from traj_vln_mj.eval.worker import EvalWorker
+
+    a, b = shipped_jobs[0], shipped_jobs[1]
+    settings = WorkerSettings(planner="teacher", depth_noise=True)
+    first, second = EvalWorker(settings), EvalWorker(settings)
+    try:
+        ab = [stable(first.run(j)) for j in (a, b)]
+        ba = [stable(second.run(j)) for j in (b, a)]
+        again = stable(first.run(a))
+    finally:
+        first.close()
+        second.close()
+    assert ab[0]["status"] == ab[1]["status"] == "ok"
+    assert ab == ba[::-1]
+    assert again == ab[0]
