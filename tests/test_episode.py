@@ -213,3 +213,34 @@ def test_world_base_T_cam_matches_the_robot_kinematics(world):
     robot = RobotState(world.model, world.data)
     for cam in ("head", "neck"):
         np.testing.assert_allclose(world.base_T_cam(cam), robot.base_T_cam(cam), atol=1e-5)
+
+
+def test_cli_runs_on_a_bare_mesh_file(tmp_path):
+    import trimesh
+
+    from tests._scene_fixtures import room_mesh, write_glb
+
+    glb = write_glb(tmp_path / "room.glb", room_mesh(size=5.0))
+    out = tmp_path / "run"
+    rc = main(
+        [
+            str(glb),
+            "walk to the far corner",
+            "--start",
+            "1",
+            "1",
+            "0.0",
+            "--goal",
+            "4",
+            "4",
+            "--out",
+            str(out),
+            "--no-video",
+            "--max-calls",
+            "40",
+        ]
+    )
+    assert rc == 0 and trimesh is not None
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sr"] == 1.0
+    assert not (out / "video.mp4").exists()
