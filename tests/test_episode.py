@@ -244,3 +244,17 @@ def test_cli_runs_on_a_bare_mesh_file(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["sr"] == 1.0
     assert not (out / "video.mp4").exists()
+
+
+def test_cli_reads_a_toml_config_and_saves_it(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('episode = "plain_4"\nvideo = false\nmax_calls = 30\nseed = 7\n')
+    out = tmp_path / "run"
+    assert main(["plain_room", "--config", str(cfg), "--out", str(out), "--seed", "8"]) == 0
+    saved = json.loads((out / "episode.json").read_text())["config"]
+    assert saved["run"]["max_calls"] == 30 and saved["run"]["seed"] == 8  # command line wins
+    assert saved["episode"]["max_calls"] == 30
+    bad = tmp_path / "bad.toml"
+    bad.write_text("max_cals = 3\n")
+    assert main(["plain_room", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()

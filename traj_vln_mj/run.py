@@ -28,9 +28,11 @@ DEFAULT_SCENE = "apartment_1"
 class RunArgs:
     """Run one Traj-VLN episode in a MuJoCo scene with the G1 and write a run folder."""
 
-    scene: Annotated[str, tyro.conf.Positional] = DEFAULT_SCENE
+    scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")] = DEFAULT_SCENE
     """Shipped scene name, scene folder / scene.toml, or a mesh file (.glb .gltf .obj .ply .stl)."""
-    instruction: Annotated[str | None, tyro.conf.Positional] = None
+    instruction: Annotated[
+        str | None, tyro.conf.Positional, tyro.conf.arg(metavar="INSTRUCTION")
+    ] = None
     """The navigation instruction (default: the episode's, with --episode)."""
     planner: str = "teacher"
     """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
@@ -100,7 +102,16 @@ def parse_args(argv: list[str] | None) -> RunArgs:
             if key in raw:
                 raw[key] = Path(raw[key])
         defaults = dataclasses.replace(defaults, **raw)
-    return tyro.cli(RunArgs, args=argv, default=defaults)
+    from traj_vln_mj.scene import list_scenes
+
+    description = f"{RunArgs.__doc__}\n\nShipped scenes: {', '.join(list_scenes())}."
+    return tyro.cli(
+        RunArgs,
+        args=argv,
+        default=defaults,
+        description=description,
+        prog="python -m traj_vln_mj.run",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
