@@ -60,6 +60,18 @@ def bench_sensors(world, frames: int) -> dict[str, float]:
     }
 
 
+def bench_views(world, frames: int) -> dict[str, float]:
+    """Milliseconds per frame of each view as the loop renders it (neck RGB, head RGB-D)."""
+    out = {}
+    for name, depth in (("neck", False), ("head", True)):
+        world.sensors.render(world.data, name, depth=depth)
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            world.sensors.render(world.data, name, depth=depth)
+        out[f"{name}_{'rgbd' if depth else 'rgb'}_ms"] = 1000 * (time.perf_counter() - t0) / frames
+    return out
+
+
 def bench_episodes(world, episodes) -> dict[str, float]:
     """Teacher episodes without video: real-time factor and wall-time split."""
     sim, wall = 0.0, 0.0
@@ -90,7 +102,7 @@ def main() -> None:
     world = build_world(scene)
     world.plant.reset(np.asarray(scene.default_start, dtype=float))
     print(f"scene: {scene.name}")
-    for name, value in bench_sensors(world, args.frames).items():
+    for name, value in {**bench_sensors(world, args.frames), **bench_views(world, 20)}.items():
         print(f"{name}: {value:.3f}")
     for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
         print(f"{name}: {value:.3f}")
