@@ -109,3 +109,13 @@ def test_parse_sweep():
     for bad in ("", "0,1", "a,b", "1.5"):
         with pytest.raises(ConfigError, match="e.g. 1,2,4,8"):
             parse_sweep(bad)
+
+
+def test_forced_scene_names(tmp_path):
+    from traj_vln_mj.eval.jobs import forced_scene_name
+
+    (tmp_path / "my_flat").mkdir()
+    assert forced_scene_name("plain_room", ["plain_room"]) == "plain_room"
+    assert forced_scene_name(str(tmp_path / "my_flat" / "scene.toml"), []) == "my_flat"
+    assert forced_scene_name(str(tmp_path / "my_flat"), []) == "my_flat"
+    assert forced_scene_name("data/scan.glb", []) == "scan"

@@ -215,6 +215,7 @@ def test_episode_result_does_not_depend_on_what_the_worker_ran_before(shipped_jo
     finally:
         first.close()
         second.close()
-    assert ab[0]["status"] == ab[1]["status"] == "ok"
+    for rec in ab + ba:
+        assert rec["status"] == "ok", rec["error"]
     assert ab == ba[::-1]
     assert again == ab[0]

@@ -123,6 +123,19 @@ def resolve_scene_id(scene_id: str, scene_root: Path | None,
     )
 
 
+def forced_scene_name(scene: str, shipped: Sequence[str]) -> str:
+    """The name of a ``--scene`` argument: a shipped name, a folder's / scene.toml's folder name,
+    or a mesh file's stem."""
+    if scene in shipped:
+        return scene
+    p = Path(scene)
+    if p.suffix.lower() == ".toml":
+        return p.resolve().parent.name
+    if p.is_dir():
+        return p.resolve().name
+    return p.name.split(".")[0]
+
+
 def _episode_fingerprint(ep: Any) -> tuple:
     """What makes two episodes with the same key the same episode."""
     return (ep.instruction, tuple(np.round(np.asarray(ep.start, float), 4)),
@@ -163,9 +176,7 @@ def build_jobs(
             split = split_name(path)
             for ep in load_episodes(path):
                 if scene is not None:
-                    name, src = Path(scene).name.split(".")[0], str(scene)
-                    if scene in shipped:
-                        name = src = scene
+                    name, src = forced_scene_name(scene, shipped), str(scene)
                 else:
                     name, src = resolve_scene_id(ep.scene_id, scene_root, shipped)
                 entries.append((split, name, src, str(path), ep))

@@ -27,8 +27,10 @@ class Progress:
         if enabled:
             from tqdm import tqdm
 
+            tty = sys.stderr.isatty()
             self._bar = tqdm(total=total, initial=len(done), unit="ep", desc="eval",
-                             file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+                             file=sys.stderr, dynamic_ncols=True, smoothing=0.1,
+                             mininterval=0.5 if tty else 30.0)  # a log file gets few lines
             self._bar.set_postfix_str(self._postfix(), refresh=True)
 
     def _count(self, rec: dict[str, Any]) -> None:
