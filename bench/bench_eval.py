@@ -7,7 +7,10 @@ Each setting runs the same job list from scratch into a fresh folder through
 :func:`traj_vln_mj.eval.runner.evaluate` (worker start-up, scene loading and world building
 included: what a user waits for). Prints ``name: value`` lines: per worker count the wall time,
 episodes per hour, the time to the first finished episode (start-up), the mean episode time inside
-a worker; then the speed-up of the largest worker count over 1.
+a worker; then the speed-up of the largest worker count over 1. With ``--repeats R`` the worker
+counts are run R times, alternating, and the fastest run of each is reported (other processes on
+the machine only ever slow a run down); the 1-minute load average before each run is printed, as
+a shared machine makes the ratio meaningless.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--planner", default="teacher")
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--sweep", default="1", help="waypoints per call values, e.g. 1,2")
+    parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args(argv)
     jobs = build_jobs(args.episodes, waypoints=parse_sweep(args.sweep) or (1,))
     print(f"jobs: {len(jobs)}")
@@ -65,12 +69,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"cpus: {os.cpu_count()}")
     print(f"mujoco_gl: {os.environ.get('MUJOCO_GL')}")
     results: dict[int, dict[str, float]] = {}
+    for rep in range(max(1, args.repeats)):
+        order = args.workers if rep % 2 == 0 else list(reversed(args.workers))
+        for n in order:
+            print(f"run_{rep}_workers_{n}_load_before: {os.getloadavg()[0]:.2f}")
+            res = run(jobs, args.planner, n)
+            print(f"run_{rep}_workers_{n}_wall_s: {res['wall_s']:.4g}")
+            sys.stdout.flush()
+            if n not in results or res["wall_s"] < results[n]["wall_s"]:
+                results[n] = res
     for n in args.workers:
-        res = run(jobs, args.planner, n)
-        results[n] = res
-        for key, value in res.items():
+        for key, value in results[n].items():
             print(f"workers_{n}_{key}: {value:.4g}")
-        sys.stdout.flush()
     if 1 in results and len(results) > 1:
         top = max(results)
         ratio = results[top]["episodes_per_hour"] / results[1]["episodes_per_hour"]
