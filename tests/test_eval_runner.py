@@ -194,11 +194,11 @@ def test_hung_episode_is_killed_at_the_timeout_and_retried(shipped_jobs, tmp_pat
                                 hang_once=job.episode.instruction)
     t0 = time.monotonic()
     outcome = evaluate([job], WorkerSettings(planner="misbehaving", planner_factory=factory),
-                       tmp_path / "out", workers=1, progress=False, episode_timeout=12)
+                       tmp_path / "out", workers=1, progress=False, episode_timeout=10)
     (rec,) = outcome.records
     assert (tmp_path / "hung_once").is_file()
     assert rec["status"] == "ok" and rec["attempts"] == 2
-    assert 12 <= time.monotonic() - t0 < 120
+    assert 10 <= time.monotonic() - t0 < 120
 
 
 def test_episode_result_does_not_depend_on_what_the_worker_ran_before(shipped_jobs):

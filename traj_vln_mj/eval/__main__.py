@@ -59,8 +59,8 @@ class EvalArgs:
     video: bool = False
     """With --save-runs: also write each episode's video (slow)."""
     episode_timeout: float | None = None
-    """Seconds an episode may take (a worker's first also pays its start); over it the worker is
-    killed and the episode retried once."""
+    """Seconds an episode may take (the first of a scene in a worker also loads the scene); over
+    it the worker is killed and the episode retried once."""
     progress: bool = True
     """Show the progress bar (stderr)."""
 

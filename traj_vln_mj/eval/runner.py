@@ -51,6 +51,13 @@ class Done:
 
 
 @dataclass(frozen=True)
+class Started:
+    """A worker began the job it was given (the job's clock starts)."""
+
+    slot: int
+
+
+@dataclass(frozen=True)
 class Died:
     """A worker died while it held a job."""
 
@@ -78,7 +85,7 @@ def describe_init_error(exc: BaseException) -> tuple[str, str]:
     return message, "" if isinstance(exc, TrajVlnError) else traceback.format_exc()
 
 
-Event = Done | Died | InitFailed
+Event = Started | Done | Died | InitFailed
 
 
 class Pool(Protocol):
@@ -119,6 +126,7 @@ def _worker_main(conn: Any, settings: WorkerSettings) -> None:
             if msg is None:
                 break
             job, attempt = msg
+            conn.send(("started", None))
             conn.send(("done", worker.run(job, attempt)))
     finally:
         worker.close()
@@ -173,26 +181,27 @@ class LocalPool:
             kind, slot = watch[obj]
             if slot in handled:
                 continue
+            handled.add(slot)
             conn = self._conns[slot]
-            message = None
+            received = False
             try:
-                if conn.poll():
-                    message = conn.recv()
+                while conn.poll():
+                    tag, payload = conn.recv()
+                    received = True
+                    if tag == "started":
+                        events.append(Started(slot))
+                    elif tag == "done":
+                        self._busy[slot] = False
+                        events.append(Done(slot, payload))
+                    else:
+                        events.append(InitFailed(slot, *payload))
             except (EOFError, OSError):
-                message = None
-            if message is not None:
-                handled.add(slot)
-                tag, payload = message
-                if tag == "done":
-                    self._busy[slot] = False
-                    events.append(Done(slot, payload))
-                else:
-                    events.append(InitFailed(slot, *payload))
-                continue
+                pass  # the worker is gone; its sentinel tells
+            if received:
+                continue  # a death right after a message is reported by the next wait()
             proc = self._procs[slot]
             if kind == "proc" or not proc.is_alive():
                 proc.join(timeout=5)
-                handled.add(slot)
                 events.append(Died(slot, _exit_reason(proc.exitcode)))
         return events
 
@@ -293,9 +302,10 @@ def run_jobs(
 ) -> None:
     """Run every job on ``pool``; ``sink`` receives each final record (never raises for one).
 
-    ``timeout``: seconds a job may hold its worker (from when it is handed over, so a worker's
-    first job also pays for the worker's start and its scene's loading); a job over it has its
-    worker killed and counts as a crash (retried once).
+    ``timeout``: seconds a job may take, from when its worker starts it (a worker that reports no
+    start, e.g. a Ray actor, from when it is handed over); the first job of a scene in a worker
+    also pays for loading the scene. A job over it has its worker killed and counts as a crash
+    (retried once).
     """
     queue = _Queue(jobs)
     in_flight: dict[int, tuple[Job, int]] = {}
@@ -312,6 +322,10 @@ def run_jobs(
             started[slot] = time.monotonic()
             slot_scene[slot] = job.scene_source
         events = pool.wait(0.5)
+        for event in events:
+            if isinstance(event, Started) and event.slot in in_flight:
+                started[event.slot] = time.monotonic()
+        events = [e for e in events if not isinstance(e, Started)]
         if timeout is not None:
             now = time.monotonic()
             late = {e.slot for e in events}
