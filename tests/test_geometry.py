@@ -160,3 +160,13 @@ def test_base_frame_from_body_keeps_yaw_only():
     base = g.world_T_base_from_body(body)
     np.testing.assert_allclose(base[:3, 3], [1.0, 2.0, 0.0])
     np.testing.assert_allclose(base[:3, :3], g.rot_z(g.yaw_of(body[:3, :3])))
+
+
+def test_sample_depth_covers_the_whole_image_area_including_its_edges():
+    depth = np.arange(12, dtype=float).reshape(3, 4) + 1
+    uv = np.array([[-0.5, -0.5], [3.5, 2.5], [0.49, 0.51], [3.6, 0.0], [0.0, -0.6]])
+    np.testing.assert_array_equal(g.sample_depth(depth, uv)[:3], [1.0, 12.0, 5.0])
+    assert np.isnan(g.sample_depth(depth, uv)[3:]).all()
+    # the plan text's bottom centre [0.5, 1.0] has depth
+    k = g.Intrinsics.from_fovy(60, 4, 3)
+    assert np.isfinite(g.sample_depth(depth, g.denormalize_pixels([[0.5, 1.0]], k))).all()

@@ -134,3 +134,35 @@ def test_no_floor_raises():
         build_walkable(t, 0.0)
     with pytest.raises(NoWalkableFloorError, match="clearance"):
         build_walkable(tris(room_mesh(0.4, box=False)), 0.0)
+
+
+def test_safe_path_keeps_clear_of_walls_it_runs_along(empty_room):
+    g = empty_room
+    a, b = (0.3, 1.0), (0.3, 5.0)  # both 5 cm from the inflated wall x = 0
+    tight = g.shortest_path(a, b)
+    safe = g.safe_path(a, b, clearance=0.3)
+    np.testing.assert_allclose(safe[-1], b)
+    assert all(g.segment_free(p, q) for p, q in zip(safe[:-1], safe[1:], strict=True))
+
+    def clearance_at_middle(path):
+        i, j = g.world_to_cell(path[np.argmin(np.abs(path[:, 1] - 3.0))])
+        return g.clearance[i, j]
+
+    assert clearance_at_middle(tight) <= 0.1
+    assert clearance_at_middle(safe) >= 0.25
+    length = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()  # noqa: E731
+    assert length(tight) < length(safe) < 1.1 * length(tight)
+    assert g.safe_path(a, b, clearance=0.0).shape == tight.shape  # clearance 0 = shortest
+
+
+def test_safe_path_goes_through_a_narrow_door_in_the_middle():
+    m = room_mesh(6.0, box=False)
+    # a wall at x = 3 with a 0.8 m door centred at y = 3: free width 0.8 - 2 r = 0.3 m
+    parts = [m]
+    for y0, y1 in ((0.0, 2.6), (3.4, 6.0)):
+        t = trimesh.transformations.translation_matrix((3.0, (y0 + y1) / 2, 1.0))
+        parts.append(trimesh.creation.box((0.1, y1 - y0, 2.0), t))
+    g = build_walkable(tris(trimesh.util.concatenate(parts)), 0.0)
+    path = g.safe_path((1.0, 1.0), (5.0, 5.0), clearance=0.3)
+    at_door = path[np.argmin(np.abs(path[:, 0] - 3.0))]
+    assert abs(at_door[1] - 3.0) < 0.1

@@ -308,6 +308,7 @@ class _Loop:
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
         self.reference: np.ndarray | None = None
+        self.episode_reference: np.ndarray | None = None
 
     # -- top level --------------------------------------------------------------------------------
 
@@ -315,6 +316,8 @@ class _Loop:
         wall0 = time.perf_counter()
         plant = self.world.plant
         plant.reset(start_pose)
+        if episode is not None and self.goal is not None and self._episode_goal(episode):
+            self.episode_reference = np.asarray(episode.reference_path, dtype=np.float64)
         self._log_pose()
         self.planner.reset(self.instruction)
         termination = "max_calls"
@@ -370,6 +373,10 @@ class _Loop:
             reference_path=self.reference,
         )
 
+    def _episode_goal(self, episode) -> bool:
+        """True when the goal in use is the episode's own (its reference path then applies)."""
+        return bool(np.allclose(np.asarray(episode.goals[0])[:2], self.goal[:2]))
+
     # -- one planner call -------------------------------------------------------------------------
 
     def _privileged(self, down: Frame | None = None) -> Privileged:
@@ -382,7 +389,7 @@ class _Loop:
             down_frame=down,
             base_T_cam=base_T_cam,
             scene=self.world.scene,
-            extra={"subgoals": self.subgoals},
+            extra={"subgoals": self.subgoals, "reference_path": self.episode_reference},
         )
 
     def _ask(
@@ -483,6 +490,7 @@ class _Loop:
             return "empty"
         if self.mode == "pixel-goal":
             goal_xy = self.world.scene.walkable.snap(pts_world[-1, :2])
+            # the shortest-path follower of the paper's pixel-goal evaluation (Habitat's)
             path = self.world.scene.walkable.shortest_path(self.world.plant.pose2d[:2], goal_xy)
             from traj_vln_mj.planners.teacher import resample_path
 

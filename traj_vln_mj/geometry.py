@@ -293,16 +293,22 @@ def pixel_rays(uv: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
 
 
 def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Depth (metres) at the nearest pixel of each (u, v); NaN outside the image or if invalid."""
+    """Depth (metres) at the pixel containing each (u, v); NaN outside the image or if invalid.
+
+    The image covers ``[-0.5, w - 0.5] x [-0.5, h - 0.5]`` (pixel centres at integers); a point
+    on the outer edge (e.g. normalized v = 1.0, the bottom edge) belongs to the edge pixel.
+    """
     depth = np.asarray(depth)
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     h, w = depth.shape
     out = np.full(len(uv), np.nan)
     with np.errstate(invalid="ignore"):
-        col = np.rint(uv[:, 0])
-        row = np.rint(uv[:, 1])
-        ok = np.isfinite(col) & np.isfinite(row) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    out[ok] = depth[row[ok].astype(int), col[ok].astype(int)]
+        u, v = uv[:, 0], uv[:, 1]
+        ok = np.isfinite(u) & np.isfinite(v) & (u >= -0.5) & (u <= w - 0.5)
+        ok &= (v >= -0.5) & (v <= h - 0.5)
+    col = np.clip(np.floor(u[ok] + 0.5), 0, w - 1).astype(int)
+    row = np.clip(np.floor(v[ok] + 0.5), 0, h - 1).astype(int)
+    out[ok] = depth[row, col]
     out[~np.isfinite(out) | (out <= 0)] = np.nan
     return out
 

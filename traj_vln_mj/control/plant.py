@@ -163,7 +163,8 @@ class KinematicPlant:
         """Sliding component of a blocked sub-step, or None when no motion is possible.
 
         First the step minus its component into the nearest obstacle (normal from the gradient of
-        the free-space distance transform); failing that, the least-rotated free step.
+        the free-space distance transform); failing that, the least-rotated free step; failing
+        that (wedged on a cell corner), a small move along the normal, away from the obstacle.
         """
         normal = self._normal_at(pos)
         into = float(step @ normal)
@@ -177,6 +178,10 @@ class KinematicPlant:
                 slide = c * np.array([c * step[0] - s * step[1], s * step[0] + c * step[1]])
                 if slide @ normal >= 0 and self.walkable.segment_free(pos, pos + slide):
                     return slide
+        # wedged on a cell corner: give way along the normal (the obstacle pushes back)
+        push = 0.5 * float(np.linalg.norm(step)) * normal
+        if np.linalg.norm(push) > 1e-9 and self.walkable.segment_free(pos, pos + push):
+            return push
         return None
 
     def _normal_at(self, xy: np.ndarray) -> np.ndarray:

@@ -67,7 +67,8 @@ class TeacherPlanner:
         min_pixel_gap: float = 8.0,
         depth_tolerance: float = 0.15,
         subgoal_radius: float = 0.8,
-        clearance: float = 0.15,
+        clearance: float = 0.3,
+        rejoin_ahead: float = 1.25,
         coord_scale: float = 1.0,
         decimals: int = 3,
         images: ImageConfig | None = None,
@@ -82,7 +83,8 @@ class TeacherPlanner:
         self.depth_tolerance = depth_tolerance
         self.subgoal_radius = subgoal_radius
         self.clearance = clearance
-        self._clear_grids: dict[int, Any] = {}
+        self.rejoin_ahead = rejoin_ahead
+        self._ref_index = 0
         self.coord_scale = coord_scale
         self.decimals = decimals
         self.images = images or ImageConfig()
@@ -91,8 +93,9 @@ class TeacherPlanner:
     # -- protocol ---------------------------------------------------------------------------------
 
     def reset(self, instruction: str) -> None:
-        """New episode: start from the first subgoal."""
+        """New episode: start from the first subgoal and the start of the reference path."""
         self._subgoal_index = 0
+        self._ref_index = 0
 
     def stage1(self, request: Stage1Request) -> str:
         """STOP near the goal, arrows toward the path, else ↓."""
@@ -181,8 +184,41 @@ class TeacherPlanner:
         return [np.asarray(priv.goal, dtype=np.float64)]
 
     def _future_path(self, priv: Privileged) -> np.ndarray:
-        """Geodesic path from the robot through the remaining subgoals, resampled, capped."""
+        """The path ahead, resampled every ``step`` m and capped at ``max_distance``.
+
+        With an episode's reference path (``priv.extra["reference_path"]``) that is the rest of
+        the reference (the paper's future poses) from ``rejoin_ahead`` metres on, reached by a
+        clearance-keeping geodesic; otherwise the geodesic through the remaining subgoals.
+        """
         pose = np.asarray(priv.base_pose2d, dtype=np.float64)
+        reference = priv.extra.get("reference_path")
+        if reference is not None and len(reference) >= 2:
+            path = self._reference_ahead(priv, pose, np.asarray(reference, dtype=np.float64))
+        else:
+            path = self._geodesic_ahead(priv, pose)
+        if len(path) == 0:
+            return np.zeros((0, 2))
+        pts = resample_path(np.vstack([pose[None, :2], path]), self.step)
+        dist = np.cumsum(np.linalg.norm(np.diff(np.vstack([pose[:2], pts]), axis=0), axis=1))
+        return (
+            pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
+        )
+
+    def _reference_ahead(self, priv: Privileged, pose: np.ndarray, reference: np.ndarray):
+        ref = resample_path(reference[:, :2], self.step)
+        ref = np.vstack([reference[:1, :2], ref])
+        window = ref[self._ref_index : self._ref_index + int(3.0 / self.step) + 1]
+        k = self._ref_index + int(np.argmin(np.linalg.norm(window - pose[:2], axis=1)))
+        self._ref_index = k
+        # the next metres by a clearance-keeping geodesic to a reference point further on (the
+        # reference itself is a shortest path and grazes every corner), then the reference
+        rejoin = min(k + int(round(self.rejoin_ahead / self.step)), len(ref) - 1)
+        bridge = self._shortest_path(priv.scene.walkable, pose[:2], ref[rejoin])
+        if len(bridge) == 0:
+            return self._geodesic_ahead(priv, pose)
+        return np.vstack([bridge, ref[rejoin + 1 :]])
+
+    def _geodesic_ahead(self, priv: Privileged, pose: np.ndarray) -> np.ndarray:
         goals = self._goals(priv)
         while (
             self._subgoal_index < len(goals) - 1
@@ -199,38 +235,16 @@ class TeacherPlanner:
             start = piece[-1]
             if sum(_length(p) for p in pieces) > self.max_distance + self.lookahead:
                 break
-        if not pieces:
-            return np.zeros((0, 2))
-        path = np.concatenate([pose[None, :2], np.concatenate(pieces)], axis=0)
-        pts = resample_path(path, self.step)
-        dist = np.cumsum(np.linalg.norm(np.diff(np.vstack([pose[:2], pts]), axis=0), axis=1))
-        return (
-            pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
-        )
+        return np.concatenate(pieces) if pieces else np.zeros((0, 2))
 
     def _shortest_path(self, grid, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Geodesic path keeping ``clearance`` metres beyond the robot radius where it can."""
-        clear = self._clear_grids.get(id(grid))
-        if clear is None:
-            clear = grid_with_clearance(grid, self.clearance)
-            self._clear_grids = {id(grid): clear}
-        paths = []
-        for g in (clear, grid):
-            try:
-                path = np.asarray(g.shortest_path(start, goal), dtype=np.float64).reshape(-1, 2)
-            except ValueError:
-                continue
-            if len(path) and np.linalg.norm(path[-1] - goal) < 0.3:
-                paths.append(path)
-        if not paths:
+        """Geodesic path that keeps ``clearance`` metres from obstacles where there is room."""
+        try:
+            path = grid.safe_path(start, goal, clearance=self.clearance)
+        except ValueError:
             return np.zeros((0, 2))
-        # the margin may close a narrow passage: never take a detour or another way round for it
-        if len(paths) == 2:
-            clear_path, plain = paths
-            gaps = np.linalg.norm(clear_path[:, None] - plain[None], axis=2).min(axis=1)
-            if _length(clear_path) > 1.1 * _length(plain) + 0.3 or gaps.max() > 0.5:
-                return plain
-        return paths[0]
+        path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+        return path if len(path) and np.linalg.norm(path[-1] - goal) < 0.3 else np.zeros((0, 2))
 
     def _lookahead_point(self, path: np.ndarray) -> np.ndarray:
         idx = min(len(path) - 1, max(0, int(round(self.lookahead / self.step)) - 1))
@@ -244,18 +258,6 @@ class PixelGoalPlanner(TeacherPlanner):
 
     def _select(self, pixels: np.ndarray) -> np.ndarray:
         return pixels[-1:]
-
-
-def grid_with_clearance(grid, clearance: float):
-    """The walkable grid with free space shrunk by ``clearance`` metres (planning margin)."""
-    import dataclasses
-
-    from scipy import ndimage
-
-    if clearance <= 0:
-        return grid
-    dist = ndimage.distance_transform_edt(grid.free) * grid.resolution
-    return dataclasses.replace(grid, free=grid.free & (dist > clearance))
 
 
 def _length(path: np.ndarray) -> float:

@@ -133,6 +133,8 @@ class DistanceField:
     grid: WalkableGrid
     goal: np.ndarray
     values: np.ndarray = field(repr=False)
+    #: Smooth paths instead of shortcutting them (keeps a clearance-weighted path off the walls).
+    keep_clearance: bool = False
 
     def distance(self, xy: Sequence[float]) -> float:
         """Geodesic distance (m) from world ``xy`` to the goal; inf if unreachable/outside.
@@ -197,6 +199,8 @@ class DistanceField:
         pts += [g.cell_to_world(c) for c in cells]
         pts.append(self.goal)
         poly = _dedupe(np.asarray(pts, float))
+        if self.keep_clearance:
+            return resample(smooth_keeping_free(poly, g), spacing)
         return resample(shortcut(poly, g.segment_free), spacing)
 
 
@@ -219,6 +223,24 @@ def shortcut(poly: np.ndarray, visible) -> np.ndarray:
         out.append(poly[j])
         i = j
     return np.asarray(out)
+
+
+def smooth_keeping_free(poly: np.ndarray, grid: WalkableGrid, window: int = 9) -> np.ndarray:
+    """Moving-average smoothing of a cell-by-cell path (ends fixed), kept only if still free.
+
+    Unlike a line-of-sight shortcut it keeps the path where the field put it (clear of walls)
+    and only removes the 8-neighbourhood staircase.
+    """
+    if len(poly) <= 2 or window < 2:
+        return poly
+    pad = window // 2
+    padded = np.vstack([np.repeat(poly[:1], pad, 0), poly, np.repeat(poly[-1:], pad, 0)])
+    kernel = np.ones(window) / window
+    smooth = np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in (0, 1)], 1)
+    smooth[0], smooth[-1] = poly[0], poly[-1]
+    if all(grid.segment_free(a, b) for a, b in zip(smooth[:-1], smooth[1:], strict=True)):
+        return smooth
+    return poly
 
 
 def resample(poly: np.ndarray, spacing: float) -> np.ndarray:
@@ -311,11 +333,23 @@ class WalkableGrid:
     def _field_cache(self) -> dict:
         return {}
 
-    def distance_field(self, goal_xy: Sequence[float]) -> DistanceField:
-        """Geodesic distance field to ``goal_xy`` (snapped to the nearest free cell if needed)."""
+    @cached_property
+    def clearance(self) -> np.ndarray:
+        """(H, W) distance (m) from each free cell centre to the nearest non-free cell."""
+        return ndimage.distance_transform_edt(self.free) * self.resolution
+
+    def distance_field(self, goal_xy: Sequence[float], clearance: float = 0.0) -> DistanceField:
+        """Geodesic distance field to ``goal_xy`` (snapped to the nearest free cell if needed).
+
+        With ``clearance`` > 0 the field is a travel time (s at 1 m/s) whose speed falls from 1 to
+        0.6 as a cell's :attr:`clearance` drops below ``clearance`` metres, so paths descending
+        it run clear of the walls they follow where there is room (at most a few per cent
+        longer) and pass narrow doors in the middle; they are smoothed rather than shortcut,
+        so they stay where the field put them. Convex corners are still passed closely.
+        """
         goal = self.snap(goal_xy)
         gij = tuple(self.world_to_cell(goal))
-        key = (gij, tuple(np.round(goal, 6)))
+        key = (gij, tuple(np.round(goal, 6)), float(clearance))
         cache = self._field_cache
         if key in cache:
             return cache[key]
@@ -329,15 +363,29 @@ class WalkableGrid:
         phi = np.ma.MaskedArray(eucl - r0, mask=~comp)
         if np.all(phi[comp] > 0):  # make sure the zero level set exists
             phi[gij] = -r0
-        d = skfmm.distance(phi, dx=self.resolution, order=2)
+        if clearance > 0:
+            speed = 0.6 + 0.4 * np.clip(self.clearance / clearance, 0.0, 1.0)
+            d = skfmm.travel_time(phi, np.ma.MaskedArray(speed, mask=~comp), dx=self.resolution,
+                                  order=1)
+        else:
+            d = skfmm.distance(phi, dx=self.resolution, order=2)
         vals = np.where(comp, np.ma.filled(d, np.inf) + r0, np.inf)
         near = comp & (eucl <= r0)
         vals[near] = eucl[near]
-        field_ = DistanceField(self, goal, vals)
+        field_ = DistanceField(self, goal, vals, keep_clearance=clearance > 0)
         if len(cache) > 16:
             cache.pop(next(iter(cache)))
         cache[key] = field_
         return field_
+
+    def safe_path(self, a_xy: Sequence[float], b_xy: Sequence[float], clearance: float = 0.3,
+                  spacing: float = 0.2) -> np.ndarray:
+        """A free path (N, 2) from a to b that stays up to ``clearance`` m clear of walls.
+
+        Not the shortest: it trades a little length for distance to the walls it runs along
+        (see :meth:`distance_field`). ``clearance = 0`` gives :meth:`shortest_path`.
+        """
+        return self.distance_field(b_xy, clearance).path(a_xy, spacing)
 
     def geodesic_distance(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> float:
         """Geodesic distance (m) from a to b over free cells; inf if unreachable."""
