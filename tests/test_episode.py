@@ -258,3 +258,32 @@ def test_cli_reads_a_toml_config_and_saves_it(tmp_path):
     bad.write_text("max_cals = 3\n")
     assert main(["plain_room", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_plant_slides_along_an_obstacle_instead_of_sticking(world):
+    from traj_vln_mj.control import Twist
+
+    plant = world.plant
+    grid = world.scene.walkable
+    # the 0.6 m box at (1.5, 1.5), inflated by the robot radius, tops out near y = 2.05; drive
+    # east-south-east into its top edge: the plant must slide along it and come out past it
+    plant.reset(np.array([0.7, 2.15, -0.15]))
+    for _ in range(80):
+        step = plant.apply(Twist(0.5, 0.0, 0.0), 0.1)
+        assert grid.is_free(step.pose2d[:2])
+    assert plant.collisions > 0 and plant.pose2d[0] > 2.3
+
+
+def test_same_seed_same_episode_when_a_noisy_world_is_reused():
+    w = build_world(load_scene("plain_room"), depth_noise=True)
+    try:
+        ep = w.scene.episodes[1]
+        runs = [
+            run_episode(w, make_planner("teacher"), EpisodeConfig(seed=s), episode=ep, video=False)
+            for s in (5, 6, 5)
+        ]
+    finally:
+        w.close()
+    np.testing.assert_array_equal(runs[0].poses, runs[2].poses)
+    waypoints = [[c.waypoints_base for c in r.calls] for r in runs]
+    assert waypoints[0] == waypoints[2] and waypoints[0] != waypoints[1]

@@ -316,6 +316,7 @@ class _Loop:
         wall0 = time.perf_counter()
         plant = self.world.plant
         plant.reset(start_pose)
+        self.world.sensors.reseed(self.config.seed)
         if episode is not None and self.goal is not None and self._episode_goal(episode):
             self.episode_reference = np.asarray(episode.reference_path, dtype=np.float64)
         self._log_pose()

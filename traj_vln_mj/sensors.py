@@ -88,6 +88,10 @@ class RgbdSensors:
                 raise UnknownNameError("camera", name, known)
             self._cam_ids[name] = cam_id
 
+    def reseed(self, seed: int) -> None:
+        """Restart the depth-noise generator (episodes reseed it, so reusing sensors is exact)."""
+        self._rng = np.random.default_rng(seed)
+
     @property
     def names(self) -> tuple[str, ...]:
         """Camera names this sensor set renders."""

@@ -95,8 +95,9 @@ class KinematicPlant:
         return self._pose.copy()
 
     def reset(self, pose2d: np.ndarray) -> None:
-        """Place the robot standing at ``pose2d`` (x, y, yaw)."""
+        """Place the robot standing at ``pose2d`` (x, y, yaw); simulated time restarts at 0."""
         self._pose = np.asarray(pose2d, dtype=np.float64).copy()
+        self.data.time = 0.0
         self._distance = 0.0
         self.collisions = 0
         self.data.qpos[:] = self._stand

@@ -80,12 +80,7 @@ def _reseed(world: Any, seed: int) -> None:
     import numpy as np
 
     mujoco.mj_resetData(world.model, world.data)
-    sensors = world.sensors
-    reseed = getattr(sensors, "reseed", None)
-    if callable(reseed):
-        reseed(seed)
-    else:  # RgbdSensors keeps its noise generator here (no public reseed yet)
-        sensors._rng = np.random.default_rng(seed)
+    world.sensors.reseed(seed)
     random.seed(seed)
     np.random.seed(seed)
     torch = sys.modules.get("torch")
