@@ -209,3 +209,20 @@ def test_missing_adapter_files(tmp_path_factory, tmp_path):
     (tmp_path / "adapter").mkdir()
     with pytest.raises(PlannerError, match="adapter_config.json"):
         VlmPlanner(str(tiny_checkpoint(tmp_path_factory, "qwen3vl")), adapter=tmp_path / "adapter")
+
+
+def test_cli_episode_with_the_tiny_checkpoint(tmp_path_factory, tmp_path):
+    """The user's command with a policy card: a random model's episode ends cleanly, recorded."""
+    from traj_vln_mj.run import main
+
+    card = tiny_card(tmp_path_factory, "qwen3vl")
+    out = tmp_path / "run"
+    rc = main(["plain_room", "--episode", "plain_1", "--planner", str(card), "--max-calls", "3",
+               "--out", str(out), "--no-video"])
+    assert rc == 0
+    episode = json.loads((out / "episode.json").read_text())
+    assert episode["planner"] and 1 <= len(episode["calls"]) <= 3
+    assert episode["termination"] in ("stop", "max_calls", "parse_failure", "stuck")
+    for call in episode["calls"]:
+        parse_stage1(call["stage1_text"])
+    assert (out / "metrics.json").exists()
