@@ -64,20 +64,6 @@ def test_half_written_dir_without_mark_is_ignored(tmp_path):
     assert cache_mod.lookup(root, "ns", "key") == entry and (entry / "x").read_text() == "1"
 
 
-def test_atomic_write_bytes_failure_keeps_old(tmp_path, monkeypatch):
-    target = tmp_path / "f.json"
-    cache_mod.atomic_write_bytes(target, b"old")
-
-    def boom(src, dst):
-        raise OSError("disk full")
-
-    monkeypatch.setattr(cache_mod.os, "replace", boom)
-    with pytest.raises(OSError):
-        cache_mod.atomic_write_bytes(target, b"new")
-    assert target.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
-
-
 def test_corrupt_complete_entry_is_rebuilt(tmp_path):
     glb = write_glb(tmp_path / "r.glb", room_mesh())
     first = import_mesh(glb, cache_dir=tmp_path / "c")

@@ -15,51 +15,18 @@ interrupted run leaves no half-written run folder.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 
+from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError
 
 VIDEO_FPS = 10
-
-
-def _jsonable(obj: Any) -> Any:
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {k: _jsonable(v) for k, v in asdict(obj).items()}
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
-def write_json(path: Path, payload: Any) -> None:
-    """Write JSON atomically (temp file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(payload), f, indent=1, allow_nan=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def draw_trajectory(rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -167,9 +134,9 @@ class RunRecorder:
                 "poses": {"columns": ["t", "x", "y", "yaw"], "values": poses},
                 "timing_s": result.timing,
             }
-            write_json(self.tmp / "episode.json", payload)
+            atomic_write_json(self.tmp / "episode.json", payload)
             if result.metrics is not None:
-                write_json(self.tmp / "metrics.json", result.metrics.as_dict())
+                atomic_write_json(self.tmp / "metrics.json", result.metrics.as_dict())
             reference = result.reference_path
             img = draw_map(
                 scene.walkable,

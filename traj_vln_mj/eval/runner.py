@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
@@ -400,10 +401,7 @@ def check_manifest(out: Path, identity: dict[str, Any]) -> None:
                 "or give another --out"
             )
         return
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"identity": identity, "created": time.time()}, indent=1,
-                              sort_keys=True))
-    os.replace(tmp, path)
+    atomic_write_json(path, {"identity": identity, "created": time.time()}, sort_keys=True)
 
 
 def evaluate(

@@ -11,15 +11,15 @@ counted in ``failed`` and left out of the means (a row with failures is marked o
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from traj_vln_mj.atomic import atomic_write_json
 
 #: The summarised measures: (record field, column title, scale for the table, decimals).
 METRICS: tuple[tuple[str, str, float, int], ...] = (
@@ -149,8 +149,4 @@ def summary_json(rows: Sequence[GroupSummary]) -> dict[str, Any]:
 
 def write_summary(rows: Sequence[GroupSummary], path: str | Path) -> Path:
     """Write :func:`summary_json` atomically to ``path``."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(summary_json(rows), indent=1, sort_keys=True))
-    os.replace(tmp, p)
-    return p
+    return atomic_write_json(path, summary_json(rows), sort_keys=True)

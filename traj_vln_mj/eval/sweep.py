@@ -7,8 +7,6 @@ error bars) against the setting with OpenCV (already a dependency; no matplotlib
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from traj_vln_mj.atomic import atomic_write_bytes, atomic_write_json
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.summary import ALL, GroupSummary, Interval
 
@@ -46,11 +45,7 @@ def sweep_points(rows: Sequence[GroupSummary]) -> list[SweepPoint]:
 
 def write_sweep_json(points: Sequence[SweepPoint], path: str | Path) -> Path:
     """The sweep as JSON (``points``; rates as fractions)."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps({"points": [asdict(pt) for pt in points]}, indent=1))
-    os.replace(tmp, p)
-    return p
+    return atomic_write_json(path, {"points": [asdict(pt) for pt in points]})
 
 
 _COLORS = [(200, 90, 30), (40, 130, 240), (60, 160, 60), (40, 40, 200), (150, 80, 160),
@@ -124,10 +119,7 @@ def plot_sweep(points: Sequence[SweepPoint], path: str | Path, *,
     ok, buf = cv2.imencode(".png", img)
     if not ok:  # pragma: no cover - PNG encoding of a uint8 image does not fail
         raise ConfigError(f"could not encode the sweep plot for {p}")
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, p)
-    return p
+    return atomic_write_bytes(p, buf.tobytes())
 
 
 def _segment(img: np.ndarray, a: tuple[int, int], b: tuple[int, int], color: tuple[int, ...],

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from traj_vln_mj.scene import cache as cache_mod
+from traj_vln_mj.atomic import atomic_write_bytes
 from traj_vln_mj.scene.errors import (
     EpisodeFileNotFoundError,
     EpisodeFormatError,
@@ -266,4 +266,4 @@ def save_episodes(path: str | Path, episodes: Sequence[Episode], up_axis: str = 
     p = Path(path)
     rows = ",\n".join(json.dumps(episode_to_dict(e, up_axis)) for e in episodes)
     text = f'{{"up_axis": "{up_axis}", "episodes": [\n{rows}\n]}}\n'.encode()  # one per line
-    cache_mod.atomic_write_bytes(p, gzip.compress(text) if p.name.endswith(".gz") else text)
+    atomic_write_bytes(p, gzip.compress(text) if p.name.endswith(".gz") else text)

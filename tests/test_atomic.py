@@ -1,0 +1,39 @@
+"""Atomic writes and JSON conversion shared by every writer of the package."""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from traj_vln_mj import atomic
+
+
+def test_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "f.json"
+    atomic.atomic_write_bytes(target, b"old")
+
+    def boom(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(atomic.os, "replace", boom)
+    with pytest.raises(OSError):
+        atomic.atomic_write_bytes(target, b"new")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
+
+
+def test_jsonable_converts_numpy_dataclasses_paths_and_non_finite(tmp_path):
+    @dataclasses.dataclass
+    class D:
+        a: np.ndarray
+        b: float
+
+    value = {"d": D(np.array([1.0, np.nan]), math.inf), "p": Path("/x"), "n": np.float32(2.5),
+             "t": (np.int64(3), -np.inf)}
+    out = atomic.jsonable(value)
+    assert out == {"d": {"a": [1.0, None], "b": None}, "p": "/x", "n": 2.5, "t": [3, None]}
+    path = atomic.atomic_write_json(tmp_path / "x.json", value)
+    assert json.loads(path.read_text()) == out

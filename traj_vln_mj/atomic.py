@@ -1,0 +1,67 @@
+"""Atomic output files and JSON conversion: the one implementation every writer uses.
+
+A file is written to a temporary sibling (``.<name>.<random>.tmp``) and renamed into place with
+``os.replace``, so a reader sees the old file or the whole new one, never half of it, and a write
+that fails leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (parent folders are created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """UTF-8 text, atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON types from dataclasses, mappings, sequences, numpy arrays and scalars, paths.
+
+    Non-finite floats become ``None`` (JSON has no NaN or infinity).
+    """
+    if is_dataclass(value) and not isinstance(value, type):
+        return jsonable(asdict(value))
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def atomic_write_json(path: str | Path, data: Any, *, indent: int = 1, **dumps: Any) -> Path:
+    """``data`` as JSON (see :func:`jsonable`), atomically."""
+    text = json.dumps(jsonable(data), indent=indent, allow_nan=False, **dumps) + "\n"
+    return atomic_write_text(path, text)
