@@ -287,3 +287,18 @@ def test_same_seed_same_episode_when_a_noisy_world_is_reused():
     np.testing.assert_array_equal(runs[0].poses, runs[2].poses)
     waypoints = [[c.waypoints_base for c in r.calls] for r in runs]
     assert waypoints[0] == waypoints[2] and waypoints[0] != waypoints[1]
+
+
+def test_the_shipped_example_config_parses():
+    from pathlib import Path
+
+    from traj_vln_mj.run import parse_args
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "run.toml"
+    args = parse_args(["--config", str(cfg), "--max-calls", "3"])
+    assert (args.scene, args.episode, args.planner, args.max_calls) == (
+        "apartment_1",
+        "a1_0",
+        "teacher",
+        3,
+    )
