@@ -68,6 +68,46 @@ class World:
         self.sensors.close()
 
 
+def compile_with_robot(
+    spec: mujoco.MjSpec, mounts: dict[str, CameraMount], *, robot_xml: str | Path | None = None
+) -> mujoco.MjModel:
+    """Attach the G1 with ``mounts`` to a world spec and compile it for off-screen RGB-D.
+
+    The off-screen buffer is made large enough for every camera, and the near clipping plane is
+    set to :data:`NEAR_CLIP_M` metres (MuJoCo's ``znear`` is a fraction of the model extent).
+    """
+    attach_robot(spec, mounts, robot_xml=robot_xml)
+    width = max(m.intrinsics.width for m in mounts.values())
+    height = max(m.intrinsics.height for m in mounts.values())
+    spec.visual.global_.offwidth = max(int(spec.visual.global_.offwidth), width)
+    spec.visual.global_.offheight = max(int(spec.visual.global_.offheight), height)
+    model = spec.compile()
+    model.vis.map.znear = NEAR_CLIP_M / max(model.stat.extent, 1e-6)
+    return model
+
+
+def make_sensors(
+    model: mujoco.MjModel,
+    mounts: dict[str, CameraMount],
+    *,
+    depth_noise: bool = False,
+    seed: int = 0,
+) -> RgbdSensors:
+    """RGB-D sensors for every mounted camera, with its intrinsics and depth range."""
+    noise = DepthNoise() if depth_noise else None
+    cams = {
+        name: CameraSpec(
+            name=name,
+            intrinsics=m.intrinsics,
+            depth_min=m.depth_min,
+            depth_max=m.depth_max,
+            noise=noise,
+        )
+        for name, m in mounts.items()
+    }
+    return RgbdSensors(model, cams, seed=seed)
+
+
 def build_world(
     scene,
     *,
@@ -80,28 +120,9 @@ def build_world(
 ) -> World:
     """Compile ``scene`` with the G1 and the camera mounts (default ``assets/g1/mounts.toml``)."""
     mounts = mounts or load_mounts(mounts_path or DEFAULT_MOUNTS_PATH)
-    spec = scene.make_spec()
-    attach_robot(spec, mounts, robot_xml=robot_xml)
-    width = max(m.intrinsics.width for m in mounts.values())
-    height = max(m.intrinsics.height for m in mounts.values())
-    spec.visual.global_.offwidth = max(int(spec.visual.global_.offwidth), width)
-    spec.visual.global_.offheight = max(int(spec.visual.global_.offheight), height)
-    model = spec.compile()
-    # near plane as an absolute distance: MuJoCo's znear is a fraction of the model extent
-    model.vis.map.znear = NEAR_CLIP_M / max(model.stat.extent, 1e-6)
+    model = compile_with_robot(scene.make_spec(), mounts, robot_xml=robot_xml)
     data = mujoco.MjData(model)
-    noise = DepthNoise() if depth_noise else None
-    cams = {
-        name: CameraSpec(
-            name=name,
-            intrinsics=m.intrinsics,
-            depth_min=m.depth_min,
-            depth_max=m.depth_max,
-            noise=noise,
-        )
-        for name, m in mounts.items()
-    }
-    sensors = RgbdSensors(model, cams, seed=seed)
+    sensors = make_sensors(model, mounts, depth_noise=depth_noise, seed=seed)
     kin = KinematicPlant(
         model,
         data,

@@ -18,8 +18,9 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.extrinsics.target import CalibrationTarget
-from traj_vln_mj.robot import CameraMount, RobotState, attach_robot, base_T_cam_mujoco
-from traj_vln_mj.sensors import CameraSpec, DepthNoise, Frame, RgbdSensors
+from traj_vln_mj.robot import CameraMount, RobotState, base_T_cam_mujoco
+from traj_vln_mj.sensors import Frame, RgbdSensors
+from traj_vln_mj.world import compile_with_robot, make_sensors
 
 _MAT = "calib/mat"
 
@@ -119,25 +120,12 @@ def build_rig(
     (listing the bodies). ``joints``: joint positions (radians) other than the stand pose.
     """
     target = target or CalibrationTarget()
-    spec = calibration_spec(target)
-    attach_robot(spec, mounts, robot_xml=robot_xml)
-    width = max(m.intrinsics.width for m in mounts.values())
-    height = max(m.intrinsics.height for m in mounts.values())
-    spec.visual.global_.offwidth = max(int(spec.visual.global_.offwidth), width)
-    spec.visual.global_.offheight = max(int(spec.visual.global_.offheight), height)
-    model = spec.compile()
-    model.vis.map.znear = 0.02 / max(model.stat.extent, 1e-6)
+    model = compile_with_robot(calibration_spec(target), dict(mounts), robot_xml=robot_xml)
     data = mujoco.MjData(model)
     robot = RobotState(model, data)
     if joints:
         robot.set_joint_positions(joints)
     robot.set_base_pose2d(0.0, 0.0, 0.0)
-    noise = DepthNoise() if depth_noise else None
-    cams = {
-        name: CameraSpec(name=name, intrinsics=m.intrinsics, depth_min=m.depth_min,
-                         depth_max=m.depth_max, noise=noise)
-        for name, m in mounts.items()
-    }
-    sensors = RgbdSensors(model, cams, seed=seed)
+    sensors = make_sensors(model, dict(mounts), depth_noise=depth_noise, seed=seed)
     return CalibrationRig(target=target, mounts=dict(mounts), model=model, data=data,
                           robot=robot, sensors=sensors)
