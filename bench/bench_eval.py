@@ -38,9 +38,14 @@ def run(jobs, planner: str, workers: int) -> dict[str, float]:
     first: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bench_eval_") as tmp:
         t0 = time.perf_counter()
-        outcome = evaluate(jobs, WorkerSettings(planner=planner), Path(tmp), workers=workers,
-                           progress=False,
-                           on_result=lambda r: first or first.append(time.perf_counter()))
+        outcome = evaluate(
+            jobs,
+            WorkerSettings(planner=planner),
+            Path(tmp),
+            workers=workers,
+            progress=False,
+            on_result=lambda r: first or first.append(time.perf_counter()),
+        )
         wall = time.perf_counter() - t0
     ok = [r for r in outcome.records if r["status"] == "ok"]
     return {

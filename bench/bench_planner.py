@@ -40,10 +40,11 @@ def _requests(images, seed: int = 0):
         w, h = images.rounded(size)
         return rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
 
-    r1 = Stage1Request(instruction="Walk past the sofa, turn left at the kitchen and stop at "
-                       "the door.", history=tuple(img(images.history_size)
-                                                  for _ in range(images.history_count)),
-                       current=img(images.current_size))
+    r1 = Stage1Request(
+        instruction="Walk past the sofa, turn left at the kitchen and stop at the door.",
+        history=tuple(img(images.history_size) for _ in range(images.history_count)),
+        current=img(images.current_size),
+    )
     return r1, Stage2Request(stage1=r1, stage1_answer="↓", down=img(images.down_size))
 
 
@@ -68,7 +69,8 @@ def bench(planner, prefix: str, repeats: int) -> None:
         print(f"{prefix}.stage{stage}.new_tokens: {statistics.median(new):.0f}")
         print(f"{prefix}.stage{stage}.tokens_per_s: {sum(new) / max(sum(gen), 1e-9):.1f}")
     per_call = statistics.median([w for w, _ in rows[1]]) + statistics.median(
-        [w for w, _ in rows[2]])
+        [w for w, _ in rows[2]]
+    )
     print(f"{prefix}.call_latency_s: {per_call:.4f}")
 
 
@@ -76,17 +78,44 @@ def qwen3vl_8b_config(tokenizer):
     """Qwen3-VL-8B-Instruct's architecture, with the given tokenizer's special token ids."""
     from transformers import Qwen3VLConfig
 
-    text = dict(vocab_size=151936, hidden_size=4096, intermediate_size=12288,
-                num_hidden_layers=36, num_attention_heads=32, num_key_value_heads=8, head_dim=128,
-                max_position_embeddings=262144, rms_norm_eps=1e-6,
-                rope_parameters={"rope_type": "default", "rope_theta": 5_000_000.0,
-                                 "mrope_section": [24, 20, 20], "mrope_interleaved": True})
-    vision = dict(depth=27, hidden_size=1152, intermediate_size=4304, num_heads=16, patch_size=16,
-                  spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=4096,
-                  num_position_embeddings=2304, deepstack_visual_indexes=[8, 16, 24])
-    ids = {k: tokenizer.convert_tokens_to_ids(t) for k, t in (
-        ("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
-        ("vision_start_token_id", "<|vision_start|>"), ("vision_end_token_id", "<|vision_end|>"))}
+    text = dict(
+        vocab_size=151936,
+        hidden_size=4096,
+        intermediate_size=12288,
+        num_hidden_layers=36,
+        num_attention_heads=32,
+        num_key_value_heads=8,
+        head_dim=128,
+        max_position_embeddings=262144,
+        rms_norm_eps=1e-6,
+        rope_parameters={
+            "rope_type": "default",
+            "rope_theta": 5_000_000.0,
+            "mrope_section": [24, 20, 20],
+            "mrope_interleaved": True,
+        },
+    )
+    vision = dict(
+        depth=27,
+        hidden_size=1152,
+        intermediate_size=4304,
+        num_heads=16,
+        patch_size=16,
+        spatial_merge_size=2,
+        temporal_patch_size=2,
+        out_hidden_size=4096,
+        num_position_embeddings=2304,
+        deepstack_visual_indexes=[8, 16, 24],
+    )
+    ids = {
+        k: tokenizer.convert_tokens_to_ids(t)
+        for k, t in (
+            ("image_token_id", "<|image_pad|>"),
+            ("video_token_id", "<|video_pad|>"),
+            ("vision_start_token_id", "<|vision_start|>"),
+            ("vision_end_token_id", "<|vision_end|>"),
+        )
+    }
     return Qwen3VLConfig(text_config=text, vision_config=vision, **ids)
 
 
@@ -110,8 +139,13 @@ def main(argv=None) -> int:
     print(f"torch: {torch.__version__}")
     print(f"device: {device}")
     print(f"threads: {torch.get_num_threads()}")
-    paper = dict(history_count=8, history_size=(392, 392), current_size=(640, 480),
-                 down_size=(640, 480), max_new_tokens_stage2=args.max_new_tokens_stage2)
+    paper = dict(
+        history_count=8,
+        history_size=(392, 392),
+        current_size=(640, 480),
+        down_size=(640, 480),
+        max_new_tokens_stage2=args.max_new_tokens_stage2,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         ckpt = write_tiny_checkpoint(Path(tmp) / "tiny", args.arch)
@@ -139,15 +173,18 @@ def main(argv=None) -> int:
         torch.manual_seed(0)
         with torch.device("cuda"):
             model = Qwen3VLForConditionalGeneration._from_config(
-                qwen3vl_8b_config(processor.tokenizer), dtype=torch.bfloat16).eval()
+                qwen3vl_8b_config(processor.tokenizer), dtype=torch.bfloat16
+            ).eval()
         torch.cuda.synchronize()
         n_params = sum(p.numel() for p in model.parameters())
         print(f"qwen3vl_8b.params_b: {n_params / 1e9:.2f}")
         print(f"qwen3vl_8b.build_s: {time.perf_counter() - t0:.1f}")
-        card8 = load_card(str(write_tiny_card(Path(tmp) / "q3.toml", tiny_q3, "qwen3vl"))
-                          ).with_overrides(device="cuda", dtype="bfloat16", **paper)
-        planner = VlmPlanner.from_loaded(card8, LoadedVlm(model, processor, "qwen3vl", "qwen3_vl",
-                                                          "cuda", torch.bfloat16))
+        card8 = load_card(
+            str(write_tiny_card(Path(tmp) / "q3.toml", tiny_q3, "qwen3vl"))
+        ).with_overrides(device="cuda", dtype="bfloat16", **paper)
+        planner = VlmPlanner.from_loaded(
+            card8, LoadedVlm(model, processor, "qwen3vl", "qwen3_vl", "cuda", torch.bfloat16)
+        )
         bench(planner, "qwen3vl_8b_cuda_bf16", args.repeats)
         print(f"qwen3vl_8b.max_memory_gib: {torch.cuda.max_memory_allocated() / 2**30:.1f}")
     return 0

@@ -41,19 +41,24 @@ def make_glb(path: Path, n_side: int = 708) -> int:
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     uv = v[:, :2] / 1.6
     floor_mat = trimesh.visual.material.PBRMaterial(
-        baseColorTexture=Image.fromarray(make_texture("wood", (150, 105, 65), size=512)))
-    floor = trimesh.Trimesh(v, f, process=False,
-                            visual=trimesh.visual.TextureVisuals(uv=uv, material=floor_mat))
+        baseColorTexture=Image.fromarray(make_texture("wood", (150, 105, 65), size=512))
+    )
+    floor = trimesh.Trimesh(
+        v, f, process=False, visual=trimesh.visual.TextureVisuals(uv=uv, material=floor_mat)
+    )
     walls = []
     for p0, p1 in (((0, 0), (10, 0)), ((10, 0), (10, 10)), ((10, 10), (0, 10)), ((0, 10), (0, 0))):
-        walls.append(trimesh.Trimesh([[*p0, 0], [*p1, 0], [*p1, 2.6], [*p0, 2.6]],
-                                     [[0, 2, 1], [0, 3, 2]]))
+        walls.append(
+            trimesh.Trimesh([[*p0, 0], [*p1, 0], [*p1, 2.6], [*p0, 2.6]], [[0, 2, 1], [0, 3, 2]])
+        )
     wall = trimesh.util.concatenate(walls)
     wall_mat = trimesh.visual.material.PBRMaterial(
-        baseColorTexture=Image.fromarray(make_texture("wallpaper", (220, 210, 185), size=256)))
+        baseColorTexture=Image.fromarray(make_texture("wallpaper", (220, 210, 185), size=256))
+    )
     wv = np.asarray(wall.vertices)
     wall.visual = trimesh.visual.TextureVisuals(
-        uv=np.stack([wv[:, 0] + wv[:, 1], wv[:, 2]], 1), material=wall_mat)
+        uv=np.stack([wv[:, 0] + wv[:, 1], wv[:, 2]], 1), material=wall_mat
+    )
     sc = trimesh.Scene()
     sc.add_geometry(floor, geom_name="floor", node_name="floor", transform=YUP_T_ZUP)
     sc.add_geometry(wall, geom_name="walls", node_name="walls", transform=YUP_T_ZUP)

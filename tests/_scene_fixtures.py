@@ -21,8 +21,9 @@ def quadrant_texture(size: int = 64) -> np.ndarray:
     return img
 
 
-def room_mesh(size: float = 4.0, height: float = 2.5, wall: bool = True,
-              box: bool = True) -> trimesh.Trimesh:
+def room_mesh(
+    size: float = 4.0, height: float = 2.5, wall: bool = True, box: bool = True
+) -> trimesh.Trimesh:
     """A z-up room: floor quad [0, size]^2 at z = 0, four walls, an optional central box."""
     s, h = size, height
     parts = [trimesh.Trimesh([[0, 0, 0], [s, 0, 0], [s, s, 0], [0, s, 0]], [[0, 1, 2], [0, 2, 3]])]
@@ -58,8 +59,9 @@ def write_glb(path: Path, mesh: trimesh.Trimesh, node_offset=(0.0, 0.0, 0.0)) ->
 def write_obj(folder: Path, mesh: trimesh.Trimesh) -> Path:
     """OBJ + MTL + PNG (z-up) in ``folder``; returns the .obj path."""
     folder.mkdir(parents=True, exist_ok=True)
-    files = trimesh.exchange.obj.export_obj(mesh, include_texture=True, return_texture=True,
-                                            mtl_name="room.mtl")
+    files = trimesh.exchange.obj.export_obj(
+        mesh, include_texture=True, return_texture=True, mtl_name="room.mtl"
+    )
     text, extra = files
     (folder / "room.obj").write_text(text)
     for name, data in extra.items():

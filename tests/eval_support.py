@@ -29,8 +29,14 @@ class MisbehavingPlanner:
 
     name = "misbehaving"
 
-    def __init__(self, marker_dir: str, crash_once: str = "", crash: str = "",
-                 fail: str = "", hang_once: str = "") -> None:
+    def __init__(
+        self,
+        marker_dir: str,
+        crash_once: str = "",
+        crash: str = "",
+        fail: str = "",
+        hang_once: str = "",
+    ) -> None:
         from traj_vln_mj.planners.teacher import TeacherPlanner
 
         self._teacher = TeacherPlanner()
@@ -91,8 +97,14 @@ def write_episode_file(path: Path, episodes: list[dict[str, Any]], up_axis: str 
     return path
 
 
-def episode_dict(episode_id: str, scene_id: str, start: list[float], yaw_quat: list[float],
-                 goal: list[float], instruction: str) -> dict[str, Any]:
+def episode_dict(
+    episode_id: str,
+    scene_id: str,
+    start: list[float],
+    yaw_quat: list[float],
+    goal: list[float],
+    instruction: str,
+) -> dict[str, Any]:
     """One episode in VLN-CE field names."""
     return {
         "episode_id": episode_id,

@@ -31,8 +31,12 @@ def test_jsonable_converts_numpy_dataclasses_paths_and_non_finite(tmp_path):
         a: np.ndarray
         b: float
 
-    value = {"d": D(np.array([1.0, np.nan]), math.inf), "p": Path("/x"), "n": np.float32(2.5),
-             "t": (np.int64(3), -np.inf)}
+    value = {
+        "d": D(np.array([1.0, np.nan]), math.inf),
+        "p": Path("/x"),
+        "n": np.float32(2.5),
+        "t": (np.int64(3), -np.inf),
+    }
     out = atomic.jsonable(value)
     assert out == {"d": {"a": [1.0, None], "b": None}, "p": "/x", "n": 2.5, "t": [3, None]}
     path = atomic.atomic_write_json(tmp_path / "x.json", value)

@@ -65,8 +65,9 @@ def test_invalid_values(data, needle):
 def test_relative_paths_resolve_against_card(tmp_path):
     (tmp_path / "cards").mkdir()
     path = tmp_path / "cards" / "c.toml"
-    path.write_text('checkpoint = "../ckpt"\nadapter = "lora"\n[output]\ncoord_scale = 1000\n'
-                    'decimals = 0\n')
+    path.write_text(
+        'checkpoint = "../ckpt"\nadapter = "lora"\n[output]\ncoord_scale = 1000\ndecimals = 0\n'
+    )
     card = load_card(str(path))
     assert card.checkpoint == (tmp_path / "ckpt").resolve()
     assert card.adapter == (tmp_path / "cards" / "lora").resolve()

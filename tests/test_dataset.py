@@ -20,8 +20,9 @@ def exported(tmp_path_factory):
 
     card_path = tiny_card(tmp_path_factory, "qwen3vl")
     out = tmp_path_factory.mktemp("samples")
-    info = export_samples(load_scene("plain_room"), out, card=load_card(str(card_path)),
-                          max_episodes=1)
+    info = export_samples(
+        load_scene("plain_room"), out, card=load_card(str(card_path)), max_episodes=1
+    )
     return out, info, card_path
 
 
@@ -33,8 +34,13 @@ def test_layout_and_messages(exported):
     assert info["kinds"]["trajectory"] >= 1 and info["kinds"]["stop"] == 1
     for s in samples:
         assert {"id", "images", "messages", "target", "kind", "instruction"} <= set(s)
-        image_items = [c["image"] for m in s["messages"] if isinstance(m["content"], list)
-                       for c in m["content"] if c["type"] == "image"]
+        image_items = [
+            c["image"]
+            for m in s["messages"]
+            if isinstance(m["content"], list)
+            for c in m["content"]
+            if c["type"] == "image"
+        ]
         assert image_items == s["images"]
         assert all((out / p).is_file() for p in s["images"])
         roles = [m["role"] for m in s["messages"]]
@@ -52,8 +58,9 @@ def test_layout_and_messages(exported):
 
 def test_call_to_actions_mapping():
     def rec(parsed, before=(0, 0, 0), after=(0, 0, 0)):
-        return SimpleNamespace(stage1_parsed=parsed, pose_before=list(before),
-                               pose_after=list(after))
+        return SimpleNamespace(
+            stage1_parsed=parsed, pose_before=list(before), pose_after=list(after)
+        )
 
     assert call_actions(rec("Turn(-3)")) == 3
     assert call_actions(rec("Stop")) == 1
@@ -63,8 +70,22 @@ def test_call_to_actions_mapping():
 
 def test_every_call_export_has_more_samples(exported, tmp_path):
     _, info, card_path = exported
-    assert main(["plain_room", "--out", str(tmp_path), "--card", str(card_path),
-                 "--every-actions", "0", "--max-episodes", "1"]) == 0
+    assert (
+        main(
+            [
+                "plain_room",
+                "--out",
+                str(tmp_path),
+                "--card",
+                str(card_path),
+                "--every-actions",
+                "0",
+                "--max-episodes",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert len(read_samples(tmp_path)) >= info["samples"]
 
 
@@ -73,8 +94,13 @@ def test_lora_steps_lower_the_loss(exported, tmp_path):
     from traj_vln_mj.planners.vlm import VlmPlanner
 
     out, _, card_path = exported
-    result = train_lora(str(card_path), out, out_dir=tmp_path / "adapter", log=None,
-                        settings=LoraSettings(steps=16, lr=3e-3, rank=8, alpha=16, dropout=0.0))
+    result = train_lora(
+        str(card_path),
+        out,
+        out_dir=tmp_path / "adapter",
+        log=None,
+        settings=LoraSettings(steps=16, lr=3e-3, rank=8, alpha=16, dropout=0.0),
+    )
     assert result.trainable_params < 0.2 * result.total_params  # LoRA only, vision frozen
     assert result.final_loss < result.initial_loss - 0.05, (result.initial_loss, result.final_loss)
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()

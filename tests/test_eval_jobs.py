@@ -59,11 +59,24 @@ def test_sweep_multiplies_jobs_and_keeps_the_episode_seed(shipped):
 
 
 def test_episode_files_ours_and_vlnce_gz(tmp_path, shipped):
-    ours = write_episode_file(tmp_path / "val_seen.json", [
-        episode_dict("e1", SCENE, [3.0, 1.0, 0.0], _yaw_quat(1.57), [3.0, 5.0, 0.0], "go")])
-    habitat = {"episodes": [dict(episode_dict("7", "mp3d/plain_room/plain_room.glb",
-                                              [3.0, 0.0, -1.0], [0, 0, 0, 1], [3.0, 0.0, -5.0],
-                                              "walk"))]}
+    ours = write_episode_file(
+        tmp_path / "val_seen.json",
+        [episode_dict("e1", SCENE, [3.0, 1.0, 0.0], _yaw_quat(1.57), [3.0, 5.0, 0.0], "go")],
+    )
+    habitat = {
+        "episodes": [
+            dict(
+                episode_dict(
+                    "7",
+                    "mp3d/plain_room/plain_room.glb",
+                    [3.0, 0.0, -1.0],
+                    [0, 0, 0, 1],
+                    [3.0, 0.0, -5.0],
+                    "walk",
+                )
+            )
+        ]
+    }
     gz = tmp_path / "val_unseen.json.gz"
     gz.write_bytes(gzip.compress(json.dumps(habitat).encode()))
     jobs = build_jobs([str(ours), str(gz), SCENE])
@@ -77,13 +90,33 @@ def test_episode_files_ours_and_vlnce_gz(tmp_path, shipped):
 
 def test_same_episode_twice_is_kept_once_different_content_is_an_error(tmp_path, shipped):
     first = shipped[0].episode
-    same = write_episode_file(tmp_path / "same.json", [episode_dict(
-        first.episode_id, SCENE, list(first.start), _yaw_quat(first.start_yaw),
-        list(first.goals[0]), first.instruction)])
+    same = write_episode_file(
+        tmp_path / "same.json",
+        [
+            episode_dict(
+                first.episode_id,
+                SCENE,
+                list(first.start),
+                _yaw_quat(first.start_yaw),
+                list(first.goals[0]),
+                first.instruction,
+            )
+        ],
+    )
     assert len(build_jobs([SCENE, str(same)])) == len(shipped)
-    other = write_episode_file(tmp_path / "other.json", [episode_dict(
-        first.episode_id, SCENE, list(first.start), _yaw_quat(first.start_yaw),
-        list(first.goals[0]), "a different instruction")])
+    other = write_episode_file(
+        tmp_path / "other.json",
+        [
+            episode_dict(
+                first.episode_id,
+                SCENE,
+                list(first.start),
+                _yaw_quat(first.start_yaw),
+                list(first.goals[0]),
+                "a different instruction",
+            )
+        ],
+    )
     with pytest.raises(ConfigError, match="appears twice with different content"):
         build_jobs([SCENE, str(other)])
 
@@ -95,8 +128,10 @@ def test_errors_name_the_valid_inputs(tmp_path):
         build_jobs([str(tmp_path / "missing.json")])
     with pytest.raises(ConfigError, match="at least one EPISODES"):
         build_jobs([])
-    unknown = write_episode_file(tmp_path / "x.json", [episode_dict(
-        "1", "mp3d/abc/abc.glb", [0, 0, 0], [0, 0, 0, 1], [1, 0, 0], "go")])
+    unknown = write_episode_file(
+        tmp_path / "x.json",
+        [episode_dict("1", "mp3d/abc/abc.glb", [0, 0, 0], [0, 0, 0, 1], [1, 0, 0], "go")],
+    )
     with pytest.raises(ConfigError, match="--scene-root"):
         build_jobs([str(unknown)])
     forced = build_jobs([str(unknown)], scene=SCENE)

@@ -41,7 +41,8 @@ def test_episodes_through_local_ray_match_local_workers(local_ray, tmp_path):
     assert (again.ran, again.skipped) == (0, 3)
     local = evaluate(jobs, settings, tmp_path / "local", workers=1, progress=False)
     assert {r["key"]: stable(r) for r in via_ray.records} == {
-        r["key"]: stable(r) for r in local.records}
+        r["key"]: stable(r) for r in local.records
+    }
     assert ray.is_initialized()  # the pool did not shut down the Ray the caller started
 
 
@@ -53,10 +54,17 @@ def test_dead_ray_actor_episode_is_retried_once(local_ray, tmp_path):
 
     cloudpickle.register_pickle_by_value(eval_support)  # Ray workers do not see tests/
     jobs = build_jobs(["plain_room"])[:2]
-    factory = functools.partial(eval_support.MisbehavingPlanner, str(tmp_path),
-                                crash_once=jobs[0].episode.instruction)
-    out = evaluate(jobs, WorkerSettings(planner="misbehaving", planner_factory=factory),
-                   tmp_path / "out", workers=2, ray="local", progress=False)
+    factory = functools.partial(
+        eval_support.MisbehavingPlanner, str(tmp_path), crash_once=jobs[0].episode.instruction
+    )
+    out = evaluate(
+        jobs,
+        WorkerSettings(planner="misbehaving", planner_factory=factory),
+        tmp_path / "out",
+        workers=2,
+        ray="local",
+        progress=False,
+    )
     recs = {r["episode_id"]: r for r in out.records}
     assert (tmp_path / "crashed_once").is_file()
     assert recs[jobs[0].episode_id]["status"] == "ok"

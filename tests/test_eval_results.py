@@ -78,8 +78,9 @@ def test_concurrent_writers_never_interleave(tmp_path):
         assert p.exitcode == 0
     lines = path.read_bytes().splitlines()
     assert len(lines) == 120
-    assert {json.loads(line)["key"] for line in lines} == {f"{t}-{i}" for t in range(3)
-                                                           for i in range(40)}
+    assert {json.loads(line)["key"] for line in lines} == {
+        f"{t}-{i}" for t in range(3) for i in range(40)
+    }
 
 
 def test_read_results_of_a_folder_without_results(tmp_path):

@@ -63,8 +63,12 @@ def test_teacher_two_workers_jsonl_and_summary(two_worker_run, shipped_jobs):
         assert 0.0 <= m["sr"] <= m["os"] <= 1.0
     summary = json.loads((out / "summary.json").read_text())
     (group,) = summary["groups"]
-    assert (group["split"], group["scene"], group["n"], group["failed"]) == ("shipped", SCENE,
-                                                                            len(lines), 0)
+    assert (group["split"], group["scene"], group["n"], group["failed"]) == (
+        "shipped",
+        SCENE,
+        len(lines),
+        0,
+    )
     srs = [r["metrics"]["sr"] for r in lines]
     assert group["metrics"]["sr"]["mean"] == pytest.approx(sum(srs) / len(srs))
     ne = group["metrics"]["ne"]
@@ -100,11 +104,23 @@ def test_determinism_one_vs_two_workers(two_worker_run, tmp_path):
 def test_sigint_part_way_then_resume_runs_no_episode_twice(tmp_path):
     out = tmp_path / "out"
     results = out / "results.jsonl"
-    cmd = [sys.executable, "-m", "traj_vln_mj.eval", SCENE, "--workers", "2", "--sweep", "1,2",
-           "--out", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "traj_vln_mj.eval",
+        SCENE,
+        "--workers",
+        "2",
+        "--sweep",
+        "1,2",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:
         if results.is_file() and len(results.read_bytes().splitlines()) >= 2:
@@ -127,8 +143,9 @@ def test_sigint_part_way_then_resume_runs_no_episode_twice(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert sorted((g["waypoints_per_call"], g["n"]) for g in summary["groups"]) == [(1, 5), (2, 5)]
     assert (out / "sweep.png").stat().st_size > 1000
-    assert [p["waypoints_per_call"] for p in json.loads((out / "sweep.json").read_text())
-            ["points"]] == [1, 2]
+    assert [
+        p["waypoints_per_call"] for p in json.loads((out / "sweep.json").read_text())["points"]
+    ] == [1, 2]
 
 
 @pytest.fixture(scope="module")
@@ -138,16 +155,36 @@ def misbehaving_run(tmp_path_factory, shipped_jobs):
     by_id = {j.episode_id: j.episode.instruction for j in shipped_jobs}
     ids = sorted(by_id)
     triggers = {"crash_once": ids[1], "crash": ids[2], "fail": ids[3]}
-    bad = write_episode_file(tmp / "bad.json", [episode_dict(
-        "bad_start", SCENE, [1.5, 1.5, 0.0], [0.0, 0.0, 0.0, 1.0], [3.0, 3.0, 0.0],
-        "Start inside the box and walk to the middle.")])
-    factory = functools.partial(MisbehavingPlanner, str(tmp), crash_once=by_id[ids[1]],
-                                crash=by_id[ids[2]], fail=by_id[ids[3]])
+    bad = write_episode_file(
+        tmp / "bad.json",
+        [
+            episode_dict(
+                "bad_start",
+                SCENE,
+                [1.5, 1.5, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+                [3.0, 3.0, 0.0],
+                "Start inside the box and walk to the middle.",
+            )
+        ],
+    )
+    factory = functools.partial(
+        MisbehavingPlanner,
+        str(tmp),
+        crash_once=by_id[ids[1]],
+        crash=by_id[ids[2]],
+        fail=by_id[ids[3]],
+    )
     jobs = build_jobs([SCENE, str(bad)])
     seen: list[str] = []
-    outcome = evaluate(jobs, WorkerSettings(planner="misbehaving", planner_factory=factory),
-                       tmp / "out", workers=2, progress=False,
-                       on_result=lambda r: seen.append(r["key"]))
+    outcome = evaluate(
+        jobs,
+        WorkerSettings(planner="misbehaving", planner_factory=factory),
+        tmp / "out",
+        workers=2,
+        progress=False,
+        on_result=lambda r: seen.append(r["key"]),
+    )
     return tmp, outcome, triggers, seen
 
 
@@ -183,18 +220,26 @@ def test_failing_episodes_are_recorded_and_the_run_goes_on(misbehaving_run):
     ok = [r for r in outcome.records if r["status"] == "ok"]
     assert len(ok) == 3  # ids[0], ids[4] and the retried one
     lines = read_lines(tmp / "out" / "results.jsonl")
-    assert sorted(r["key"] for r in lines) == sorted(seen) == sorted(
-        r["key"] for r in outcome.records)
+    assert (
+        sorted(r["key"] for r in lines) == sorted(seen) == sorted(r["key"] for r in outcome.records)
+    )
     assert len(seen) == len(set(seen)) == 6
 
 
 def test_hung_episode_is_killed_at_the_timeout_and_retried(shipped_jobs, tmp_path):
     job = shipped_jobs[-1]
-    factory = functools.partial(MisbehavingPlanner, str(tmp_path),
-                                hang_once=job.episode.instruction)
+    factory = functools.partial(
+        MisbehavingPlanner, str(tmp_path), hang_once=job.episode.instruction
+    )
     t0 = time.monotonic()
-    outcome = evaluate([job], WorkerSettings(planner="misbehaving", planner_factory=factory),
-                       tmp_path / "out", workers=1, progress=False, episode_timeout=10)
+    outcome = evaluate(
+        [job],
+        WorkerSettings(planner="misbehaving", planner_factory=factory),
+        tmp_path / "out",
+        workers=1,
+        progress=False,
+        episode_timeout=10,
+    )
     (rec,) = outcome.records
     assert (tmp_path / "hung_once").is_file()
     assert rec["status"] == "ok" and rec["attempts"] == 2

@@ -20,10 +20,24 @@ from traj_vln_mj.eval.sweep import plot_sweep, sweep_points
 def _rec(split, scene, ep, wpc, sr, status="ok"):
     metrics = None
     if status == "ok":
-        metrics = {"ne": 1.0 + ep, "os": 1.0, "sr": sr, "spl": 0.5 * sr, "ndtw": 0.6,
-                   "sdtw": 0.6 * sr, "collisions": ep}
-    return {"key": f"{scene}/{ep}/w{wpc}", "split": split, "scene": scene, "episode_id": str(ep),
-            "waypoints_per_call": wpc, "status": status, "metrics": metrics}
+        metrics = {
+            "ne": 1.0 + ep,
+            "os": 1.0,
+            "sr": sr,
+            "spl": 0.5 * sr,
+            "ndtw": 0.6,
+            "sdtw": 0.6 * sr,
+            "collisions": ep,
+        }
+    return {
+        "key": f"{scene}/{ep}/w{wpc}",
+        "split": split,
+        "scene": scene,
+        "episode_id": str(ep),
+        "waypoints_per_call": wpc,
+        "status": status,
+        "metrics": metrics,
+    }
 
 
 def test_mean_interval():
@@ -54,8 +68,11 @@ def test_rows_per_split_scene_and_pooled():
     for word in ("split", "NE", "OS", "SR", "SPL", "nDTW", "SDTW", "Coll", "1!", "left out"):
         assert word in table
     js = summary_json(rows)
-    assert js["groups"][1]["metrics"]["sr"] == {"mean": 0.5, "lo": pytest.approx(0.0, abs=0.5),
-                                                "hi": pytest.approx(1.0, abs=0.5)}
+    assert js["groups"][1]["metrics"]["sr"] == {
+        "mean": 0.5,
+        "lo": pytest.approx(0.0, abs=0.5),
+        "hi": pytest.approx(1.0, abs=0.5),
+    }
 
 
 def test_single_scene_split_has_no_pooled_row(tmp_path):
@@ -66,11 +83,16 @@ def test_single_scene_split_has_no_pooled_row(tmp_path):
 
 
 def test_sweep_plot(tmp_path):
-    recs = [_rec(split, "a", i, w, float(i < 6 - w)) for split in ("r2r", "rxr")
-            for i in range(6) for w in (1, 2, 4, 8)]
+    recs = [
+        _rec(split, "a", i, w, float(i < 6 - w))
+        for split in ("r2r", "rxr")
+        for i in range(6)
+        for w in (1, 2, 4, 8)
+    ]
     points = sweep_points(summarise(recs))
     assert [(p.split, p.waypoints_per_call) for p in points] == [
-        (s, w) for s in ("r2r", "rxr") for w in (1, 2, 4, 8)]
+        (s, w) for s in ("r2r", "rxr") for w in (1, 2, 4, 8)
+    ]
     assert points[0].sr.mean == pytest.approx(5 / 6)
     png = plot_sweep(points, tmp_path / "sweep.png", size=(640, 400))
     img = cv2.imread(str(png))

@@ -37,8 +37,9 @@ def _no_output(out):
 def test_no_floor_visible(inputs, tmp_path):
     h, w = inputs.frame.depth.shape
     # a wall 1.5 m straight in front of the camera: every pixel at the same z-depth
-    wall = dataclasses.replace(inputs.frame, depth=np.full((h, w), 1.5, np.float32),
-                               rgb=np.full((h, w, 3), 200, np.uint8))
+    wall = dataclasses.replace(
+        inputs.frame, depth=np.full((h, w), 1.5, np.float32), rgb=np.full((h, w, 3), 200, np.uint8)
+    )
     bad = dataclasses.replace(inputs, frame=wall)
     with pytest.raises(CalibrationError, match="no floor visible"):
         run_fit(bad, TARGET, tmp_path / "out")
@@ -80,8 +81,9 @@ def test_image_and_depth_sizes_differ(inputs, tmp_path):
     cv2.imwrite(str(tmp_path / "f" / "depth.png"), np.full((240, 320), 1500, np.uint16))
     with pytest.raises(CalibrationError, match="640x480 but depth is 320x240"):
         read_frame(tmp_path / "f")
-    frame = RgbdFrame(rgb=inputs.frame.rgb, depth=inputs.frame.depth[:240],
-                      intrinsics=inputs.frame.intrinsics)
+    frame = RgbdFrame(
+        rgb=inputs.frame.rgb, depth=inputs.frame.depth[:240], intrinsics=inputs.frame.intrinsics
+    )
     bad = dataclasses.replace(inputs, frame=frame)
     with pytest.raises(CalibrationError, match="depth is 640x240"):
         run_fit(bad, TARGET, tmp_path / "out")
@@ -100,16 +102,22 @@ def test_intrinsics_json_missing_fields(inputs, tmp_path):
 
 
 def test_intrinsics_json_open3d_format():
-    k, model, coeffs, scale = parse_intrinsics_json({
-        "width": 640, "height": 480, "depth_scale": 1000.0,
-        "intrinsic_matrix": [613.8, 0, 0, 0, 613.9, 0, 317.1, 248.8, 1]})
+    k, model, coeffs, scale = parse_intrinsics_json(
+        {
+            "width": 640,
+            "height": 480,
+            "depth_scale": 1000.0,
+            "intrinsic_matrix": [613.8, 0, 0, 0, 613.9, 0, 317.1, 248.8, 1],
+        }
+    )
     assert (k.fx, k.fy, k.cx, k.cy) == (613.8, 613.9, 317.1, 248.8)
     assert scale == pytest.approx(0.001) and model == "none" and not any(coeffs)
 
 
 def test_mount_naming_a_body_the_robot_lacks(tmp_path):
-    text = DEFAULT_MOUNTS_PATH.read_text().replace('parent = "torso_link"', 'parent = "head_link"',
-                                                   1)
+    text = DEFAULT_MOUNTS_PATH.read_text().replace(
+        'parent = "torso_link"', 'parent = "head_link"', 1
+    )
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ConfigError, match="unknown body 'head_link'.*torso_link"):

@@ -16,8 +16,9 @@ TARGET = CalibrationTarget()
 
 
 def test_check_passes_the_right_mount(tmp_path):
-    res = run_check(gather("head", DEFAULT_MOUNTS_PATH, target=TARGET), TARGET,
-                    out=tmp_path / "out")
+    res = run_check(
+        gather("head", DEFAULT_MOUNTS_PATH, target=TARGET), TARGET, out=tmp_path / "out"
+    )
     assert res.ok, res.problems
     assert res.n_markers >= 10 and res.n_board_corners >= 6
     assert res.max_error_m < 0.01
@@ -25,8 +26,11 @@ def test_check_passes_the_right_mount(tmp_path):
     assert res.agreement["mujoco_vs_pinocchio"]["translation_mm"] < 1e-3
     assert res.agreement["mujoco_vs_pinocchio"]["rotation_deg"] < 1e-4
     assert res.intrinsics.ok
-    assert {p.name for p in (tmp_path / "out").iterdir()} == {"check.json", "check.md",
-                                                              "check_overlay.png"}
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {
+        "check.json",
+        "check.md",
+        "check_overlay.png",
+    }
 
 
 def test_check_detects_a_wrong_mount(tmp_path):
@@ -44,8 +48,7 @@ def test_check_flags_intrinsics_that_disagree_with_the_fov(tmp_path):
     wrong = perturbed_mounts(load_mounts(), "head", fx=40.0, fy=40.0)
     path = tmp_path / "wrong_k.toml"
     path.write_text(mounts_toml(wrong))
-    res = run_check(gather("head", path, target=TARGET), TARGET,
-                    expected_fov_deg=(55.1, 42.7))
+    res = run_check(gather("head", path, target=TARGET), TARGET, expected_fov_deg=(55.1, 42.7))
     assert not res.intrinsics.ok
     assert any("focal lengths differ" in p for p in res.problems)
     assert any("field of view" in p for p in res.problems)
@@ -59,8 +62,8 @@ def test_check_intrinsics_pure():
 
 
 def test_mujoco_and_pinocchio_agree_with_waist_bent():
-    d = mujoco_vs_pinocchio(load_mounts(), "head",
-                            joints={"waist_pitch_joint": 0.3, "waist_yaw_joint": -0.2})
+    d = mujoco_vs_pinocchio(
+        load_mounts(), "head", joints={"waist_pitch_joint": 0.3, "waist_yaw_joint": -0.2}
+    )
     assert d["mujoco_vs_pinocchio"]["translation_mm"] < 1e-3
     assert d["mujoco_vs_mount_formula"]["rotation_deg"] < 1e-4
-

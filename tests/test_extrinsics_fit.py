@@ -47,15 +47,21 @@ def test_fit_recovers_height_pitch_roll_and_reports_before_after(inputs, tmp_pat
     assert b["pitch_deg"] == pytest.approx(3.0, abs=0.01)
     assert rep["before"]["max_marker_error_mm"] > 50 > 10 > rep["after"]["max_marker_error_mm"]
     files = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert files == ["mounts.toml", "overlay_after.png", "overlay_before.png", "report.json",
-                     "report.md"]
+    assert files == [
+        "mounts.toml",
+        "overlay_after.png",
+        "overlay_before.png",
+        "report.json",
+        "report.md",
+    ]
     md = (tmp_path / "out" / "report.md").read_text()
     assert "before (believed)" in md and "after (fitted)" in md
     # the written mounts load, and put the camera where the truth is
     fitted = load_mounts(tmp_path / "out" / "mounts.toml")
     true = load_mounts()
-    np.testing.assert_allclose(fitted["head"].parent_T_camlink, true["head"].parent_T_camlink,
-                               atol=2e-3)
+    np.testing.assert_allclose(
+        fitted["head"].parent_T_camlink, true["head"].parent_T_camlink, atol=2e-3
+    )
     assert json.loads((tmp_path / "out" / "report.json").read_text())["mode"] == "6dof"
 
 
@@ -79,13 +85,13 @@ def test_plane_mode_keeps_x_y_yaw(inputs):
 
 
 def test_fit_with_depth_noise_and_xy_yaw_error(tmp_path):
-    wrong = perturbed_mounts(load_mounts(), "head", pitch=-2 * DEG, z=-0.03, x=0.03, y=-0.02,
-                             yaw=2 * DEG)
+    wrong = perturbed_mounts(
+        load_mounts(), "head", pitch=-2 * DEG, z=-0.03, x=0.03, y=-0.02, yaw=2 * DEG
+    )
     path = tmp_path / "wrong.toml"
     path.write_text(mounts_toml(wrong))
     inp = gather("head", path, target=TARGET, depth_noise=True, seed=3)
     res = fit_frame(inp.frame, inp.believed_base_T_cam, TARGET)
-    d = params_from_base_T_cam(res.fitted_base_T_cam) - params_from_base_T_cam(
-        inp.true_base_T_cam)
+    d = params_from_base_T_cam(res.fitted_base_T_cam) - params_from_base_T_cam(inp.true_base_T_cam)
     assert np.all(np.abs(d[:3]) < 0.005)
     assert np.all(np.abs(d[3:]) < 0.2 * DEG)

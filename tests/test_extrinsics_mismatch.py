@@ -30,8 +30,9 @@ def test_believed_mounts_move_the_waypoints():
     cfg = EpisodeConfig(max_calls=2)
     try:
         right = run_episode(world, make_planner("teacher"), cfg, episode=ep, video=False)
-        wrong = run_episode(world, make_planner("teacher"), cfg, episode=ep, video=False,
-                            believed_mounts=believed)
+        wrong = run_episode(
+            world, make_planner("teacher"), cfg, episode=ep, video=False, believed_mounts=believed
+        )
     finally:
         world.close()
     wp_right, c_right = _first_waypoints(right)
@@ -52,11 +53,24 @@ def test_run_cli_believed_mounts_end_to_end(tmp_path):
     outs = {}
     for name, extra in (("right", []), ("wrong", ["--believed-mounts", str(path)])):
         out = tmp_path / name
-        rc = run_main(["plain_room", "--episode", "plain_0", "--max-calls", "2", "--no-video",
-                       "--out", str(out), *extra])
+        rc = run_main(
+            [
+                "plain_room",
+                "--episode",
+                "plain_0",
+                "--max-calls",
+                "2",
+                "--no-video",
+                "--out",
+                str(out),
+                *extra,
+            ]
+        )
         assert rc == 0
         outs[name] = json.loads((out / "episode.json").read_text())
-    w = [np.asarray(next(c for c in outs[k]["calls"] if c["waypoints_world"])["waypoints_world"])
-         for k in ("right", "wrong")]
+    w = [
+        np.asarray(next(c for c in outs[k]["calls"] if c["waypoints_world"])["waypoints_world"])
+        for k in ("right", "wrong")
+    ]
     assert np.linalg.norm(w[0][0] - w[1][0]) > 0.02
     assert "believed.toml" in json.dumps(outs["wrong"]["config"])

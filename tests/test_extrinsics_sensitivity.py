@@ -61,11 +61,27 @@ def test_tables_and_plot(head):
 
 def test_cli_with_one_episode(tmp_path):
     out = tmp_path / "sens"
-    rc = main(["sensitivity", "--out", str(out), "--only", "pitch", "yaw", "--episodes", "1",
-               "--max-calls", "12"])
+    rc = main(
+        [
+            "sensitivity",
+            "--out",
+            str(out),
+            "--only",
+            "pitch",
+            "yaw",
+            "--episodes",
+            "1",
+            "--max-calls",
+            "12",
+        ]
+    )
     assert rc == 0
-    assert {p.name for p in out.iterdir()} == {"sensitivity.md", "sensitivity.csv",
-                                               "sensitivity.png", "sensitivity.json"}
+    assert {p.name for p in out.iterdir()} == {
+        "sensitivity.md",
+        "sensitivity.csv",
+        "sensitivity.png",
+        "sensitivity.json",
+    }
     md = (out / "sensitivity.md").read_text()
     assert "none (baseline)" in md and "pitch +3 deg" in md
 

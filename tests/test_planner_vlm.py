@@ -28,9 +28,11 @@ def planner(request, tmp_path_factory):
 
 
 def test_import_is_light():
-    code = ("import sys, traj_vln_mj.planners.vlm, traj_vln_mj.planners.remote, "
-            "traj_vln_mj.serve, traj_vln_mj.tiny; "
-            "print(sorted(m for m in ('torch', 'transformers', 'peft') if m in sys.modules))")
+    code = (
+        "import sys, traj_vln_mj.planners.vlm, traj_vln_mj.planners.remote, "
+        "traj_vln_mj.serve, traj_vln_mj.tiny; "
+        "print(sorted(m for m in ('torch', 'transformers', 'peft') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -134,8 +136,9 @@ def test_lora_adapter_loads(tmp_path_factory, tmp_path):
 
     ckpt = tiny_checkpoint(tmp_path_factory, "qwen25vl")
     base = Qwen2_5_VLForConditionalGeneration.from_pretrained(str(ckpt), use_safetensors=True)
-    cfg = LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"],
-                     init_lora_weights=False)
+    cfg = LoraConfig(
+        r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"], init_lora_weights=False
+    )
     peft_model = get_peft_model(base, cfg)
     peft_model.save_pretrained(tmp_path / "adapter", safe_serialization=True)
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
@@ -217,8 +220,20 @@ def test_cli_episode_with_the_tiny_checkpoint(tmp_path_factory, tmp_path):
 
     card = tiny_card(tmp_path_factory, "qwen3vl")
     out = tmp_path / "run"
-    rc = main(["plain_room", "--episode", "plain_1", "--planner", str(card), "--max-calls", "3",
-               "--out", str(out), "--no-video"])
+    rc = main(
+        [
+            "plain_room",
+            "--episode",
+            "plain_1",
+            "--planner",
+            str(card),
+            "--max-calls",
+            "3",
+            "--out",
+            str(out),
+            "--no-video",
+        ]
+    )
     assert rc == 0
     episode = json.loads((out / "episode.json").read_text())
     assert episode["planner"] and 1 <= len(episode["calls"]) <= 3

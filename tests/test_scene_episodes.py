@@ -30,7 +30,8 @@ def test_habitat_position_and_yaw_conventions():
     assert habitat_quat_to_yaw([0, 0, 0, 1]) == pytest.approx(math.pi / 2)
     th = 0.7  # rotation about habitat +y by th -> yaw = th + pi/2
     assert habitat_quat_to_yaw([0, math.sin(th / 2), 0, math.cos(th / 2)]) == pytest.approx(
-        th + math.pi / 2)
+        th + math.pi / 2
+    )
     for yaw in (-3.0, -1.0, 0.0, 0.5, 2.9):
         got = habitat_quat_to_yaw(yaw_to_habitat_quat(yaw))
         assert math.cos(got - yaw) == pytest.approx(1.0)
@@ -40,8 +41,9 @@ def test_habitat_position_and_yaw_conventions():
 def room_scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("scan")
     (d / "mp3d" / "roomscan").mkdir(parents=True)
-    glb = write_glb(d / "mp3d" / "roomscan" / "roomscan.glb",
-                    textured(room_mesh(6.0), quadrant_texture()))
+    glb = write_glb(
+        d / "mp3d" / "roomscan" / "roomscan.glb", textured(room_mesh(6.0), quadrant_texture())
+    )
     return d, load_scene(glb, cache_dir=d / "cache")
 
 
@@ -69,16 +71,22 @@ def test_real_vlnce_gz_loads_scene_and_episode(room_scene, tmp_path):
     yaw = 0.25
     ref_w = np.array([start_w, [1.0, 4.5, 0.0], goal_w])
     doc = {
-        "episodes": [{
-            "episode_id": 7, "trajectory_id": 41, "scene_id": "mp3d/roomscan/roomscan.glb",
-            "start_position": world_to_habitat(start_w).tolist(),
-            "start_rotation": yaw_to_habitat_quat(yaw),
-            "info": {"geodesic_distance": 7.5},
-            "goals": [{"position": world_to_habitat(goal_w).tolist(), "radius": 3.0}],
-            "instruction": {"instruction_text": "Walk past the box and stop in the corner.",
-                            "instruction_tokens": [1, 2, 3]},
-            "reference_path": world_to_habitat(ref_w).tolist(),
-        }],
+        "episodes": [
+            {
+                "episode_id": 7,
+                "trajectory_id": 41,
+                "scene_id": "mp3d/roomscan/roomscan.glb",
+                "start_position": world_to_habitat(start_w).tolist(),
+                "start_rotation": yaw_to_habitat_quat(yaw),
+                "info": {"geodesic_distance": 7.5},
+                "goals": [{"position": world_to_habitat(goal_w).tolist(), "radius": 3.0}],
+                "instruction": {
+                    "instruction_text": "Walk past the box and stop in the corner.",
+                    "instruction_tokens": [1, 2, 3],
+                },
+                "reference_path": world_to_habitat(ref_w).tolist(),
+            }
+        ],
         "instruction_vocab": {"word_list": ["walk", "past"]},
     }
     gz = tmp_path / "val_unseen.json.gz"
@@ -102,9 +110,14 @@ def test_real_vlnce_gz_loads_scene_and_episode(room_scene, tmp_path):
 
 
 def _write(tmp_path, start, goal, name="bad.json"):
-    ep = {"episode_id": "b", "scene_id": "x", "start_position": list(start),
-          "start_rotation": [0, 0, 0, 1], "goals": [{"position": list(goal), "radius": 3.0}],
-          "instruction": {"instruction_text": "go"}}
+    ep = {
+        "episode_id": "b",
+        "scene_id": "x",
+        "start_position": list(start),
+        "start_rotation": [0, 0, 0, 1],
+        "goals": [{"position": list(goal), "radius": 3.0}],
+        "instruction": {"instruction_text": "go"},
+    }
     p = tmp_path / name
     p.write_text(json.dumps({"up_axis": "z", "episodes": [ep]}))
     return p
@@ -125,8 +138,9 @@ def test_unreachable_goal(tmp_path):
     import trimesh
 
     m = room_mesh(6.0, box=False)
-    wall = trimesh.creation.box((0.1, 6.0, 2.0),
-                                trimesh.transformations.translation_matrix((3, 3, 1)))
+    wall = trimesh.creation.box(
+        (0.1, 6.0, 2.0), trimesh.transformations.translation_matrix((3, 3, 1))
+    )
     stl = tmp_path / "split.stl"
     stl.write_bytes(trimesh.util.concatenate([m, wall]).export(file_type="stl"))
     scene = load_scene(stl, cache_dir=tmp_path / "cache")

@@ -29,8 +29,9 @@ def test_list_scenes():
 def _camera_render(scene: Scene, x: float, y: float, yaw: float) -> np.ndarray:
     spec = scene.make_spec()
     c, s = np.cos(yaw), np.sin(yaw)
-    spec.worldbody.add_camera(name="eye", pos=[x, y, 1.25],
-                              xyaxes=[s, -c, 0, -0.3 * -c, -0.3 * -s, 1], fovy=55)
+    spec.worldbody.add_camera(
+        name="eye", pos=[x, y, 1.25], xyaxes=[s, -c, 0, -0.3 * -c, -0.3 * -s, 1], fovy=55
+    )
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -54,8 +55,9 @@ def test_shipped_scene_loads_compiles_renders(name, cache_dir):
     floor = model.geom("floor")
     assert floor.contype[0] == 1
     visual = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
-    assert visual and all(model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
-                          for g in visual)
+    assert visual and all(
+        model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0 for g in visual
+    )
     img = _camera_render(scene, *scene.default_start)
     assert img.shape == (480, 640, 3)
     gray = img.mean(axis=2)

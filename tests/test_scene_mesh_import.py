@@ -87,8 +87,9 @@ def test_obj_mtl_png(tmp_path, cache):
 
 def test_ply_vertex_colours_baked_to_palette(tmp_path, cache):
     mesh = room_mesh(wall=False, box=False)
-    colors = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 255], [255, 255, 0, 255]],
-                      np.uint8)
+    colors = np.array(
+        [[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 255], [255, 255, 0, 255]], np.uint8
+    )
     ply = write_ply(tmp_path / "scan.ply", mesh, colors)
     imp = import_mesh(ply, cache_dir=cache)
     part = imp.parts[0]
@@ -155,8 +156,10 @@ def test_errors_missing_unsupported_empty_nonfinite(tmp_path, cache):
     v = np.asarray(m.vertices).copy()
     v[3, 1] = np.nan
     obj = tmp_path / "nan.obj"
-    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in v) +
-                   "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in m.faces))
+    obj.write_text(
+        "".join(f"v {a} {b} {c}\n" for a, b, c in v)
+        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in m.faces)
+    )
     with pytest.raises(NonFiniteMeshError, match="NaN"):
         import_mesh(obj, cache_dir=cache)
     assert issubclass(NonFiniteMeshError, SceneError)

@@ -35,8 +35,9 @@ def test_textures_are_not_flat():
 
 def test_every_furniture_kind_builds_inside_its_footprint():
     room = RoomSpec("room", (0, 0), (25, 4))
-    furn = tuple(FurnitureSpec(k, (1.5 + 1.1 * i, 2.0), yaw=0.3 * i)
-                 for i, k in enumerate(FURNITURE))
+    furn = tuple(
+        FurnitureSpec(k, (1.5 + 1.1 * i, 2.0), yaw=0.3 * i) for i, k in enumerate(FURNITURE)
+    )
     builder, objects = build_apartment(ApartmentSpec((room,), furniture=furn))
     assert len(objects) == len(FURNITURE)
     for o in objects:
@@ -62,8 +63,11 @@ def test_bad_layouts():
     with pytest.raises(ConfigError, match="max"):
         build_apartment(ApartmentSpec((RoomSpec("r", (0, 0), (0, 3)),)))
     with pytest.raises(UnknownNameError, match="sofa"):
-        build_apartment(ApartmentSpec((RoomSpec("r", (0, 0), (3, 3)),),
-                                      furniture=(FurnitureSpec("spaceship", (1, 1)),)))
+        build_apartment(
+            ApartmentSpec(
+                (RoomSpec("r", (0, 0), (3, 3)),), furniture=(FurnitureSpec("spaceship", (1, 1)),)
+            )
+        )
 
 
 def test_shipped_configs_parse():

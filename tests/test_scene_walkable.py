@@ -26,8 +26,9 @@ def empty_room():
 def wall_room():
     """6 x 6 room with an interior wall x = 3, y in [0, 4] (gap at the top)."""
     m = room_mesh(6.0, box=False)
-    wall = trimesh.creation.box((0.1, 4.0, 2.0),
-                                trimesh.transformations.translation_matrix((3, 2, 1)))
+    wall = trimesh.creation.box(
+        (0.1, 4.0, 2.0), trimesh.transformations.translation_matrix((3, 2, 1))
+    )
     return build_walkable(tris(trimesh.util.concatenate([m, wall])), 0.0)
 
 
@@ -95,8 +96,9 @@ def test_segment_free(wall_room):
 
 def test_snap_and_unreachable():
     m = room_mesh(6.0, box=False)
-    wall = trimesh.creation.box((0.1, 6.0, 2.0),
-                                trimesh.transformations.translation_matrix((3, 3, 1)))
+    wall = trimesh.creation.box(
+        (0.1, 6.0, 2.0), trimesh.transformations.translation_matrix((3, 3, 1))
+    )
     g = build_walkable(tris(trimesh.util.concatenate([m, wall])), 0.0)
     s = g.snap((3.0, 3.0))
     assert g.is_free(s) and abs(s[0] - 3.0) == pytest.approx(0.35, abs=0.06)
@@ -112,8 +114,9 @@ def test_height_band_ignores_low_and_high_geometry():
     lamp = trimesh.creation.box((1, 1, 0.2), move((3, 3, 2.0)))
     g = build_walkable(tris(trimesh.util.concatenate([m, rug, lamp])), 0.0)
     assert g.is_free((3, 3))
-    g2 = build_walkable(tris(trimesh.util.concatenate([m, lamp])), 0.0,
-                        WalkableParams(height_band=(0.05, 2.5)))
+    g2 = build_walkable(
+        tris(trimesh.util.concatenate([m, lamp])), 0.0, WalkableParams(height_band=(0.05, 2.5))
+    )
     assert not g2.is_free((3, 3))
 
 

@@ -50,8 +50,9 @@ def test_malformed_requests_get_4xx_with_reason(served):
     _, url = served
     r = httpx.post(url + "/stage1", json={"history": []})
     assert r.status_code == 422 and "instruction" in r.json()["error"]
-    r = httpx.post(url + "/stage1", content=b"{not json", headers={"content-type":
-                                                                  "application/json"})
+    r = httpx.post(
+        url + "/stage1", content=b"{not json", headers={"content-type": "application/json"}
+    )
     assert r.status_code == 422 and r.json()["error"]
     r = httpx.post(url + "/stage1", json={"instruction": "x", "current": "%%%"})
     assert r.status_code == 400 and "current" in r.json()["error"]
@@ -92,8 +93,11 @@ def test_timeout_504_and_planner_error_500():
     url = handle.url
     try:
         remote = RemotePlanner(url)
-        req = stage1_request(ImageConfig(history_count=1, history_size=(32, 32),
-                                         current_size=(32, 32), down_size=(32, 32)))
+        req = stage1_request(
+            ImageConfig(
+                history_count=1, history_size=(32, 32), current_size=(32, 32), down_size=(32, 32)
+            )
+        )
         with pytest.raises(PlannerError, match="504.*did not answer"):
             remote.stage1(req)
         time.sleep(1.4)  # the timed-out call still holds the planner until it returns
@@ -122,8 +126,13 @@ def test_episode_through_the_server(served):
     scene = load_scene("plain_room")
     remote = make_planner(url)
     seen = []
-    result = run_episode(scene, remote, EpisodeConfig(max_calls=4, max_parse_retries=0),
-                         episode=scene.episodes[0], on_call=seen.append)
+    result = run_episode(
+        scene,
+        remote,
+        EpisodeConfig(max_calls=4, max_parse_retries=0),
+        episode=scene.episodes[0],
+        on_call=seen.append,
+    )
     remote.close()
     assert 1 <= len(result.calls) <= 4 and len(seen) == len(result.calls)
     assert result.termination in ("stop", "max_calls", "parse_failure", "stuck")

@@ -15,9 +15,15 @@ from traj_vln_mj.tiny import SPECIAL_TOKENS, main, write_tiny_card, write_tiny_c
 @pytest.mark.parametrize("arch", ["qwen3vl", "qwen25vl"])
 def test_files_and_config(tmp_path_factory, arch):
     ckpt = tiny_checkpoint(tmp_path_factory, arch)
-    for name in ("config.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json",
-                 "chat_template.jinja", "preprocessor_config.json",
-                 "video_preprocessor_config.json"):
+    for name in (
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "tokenizer_config.json",
+        "chat_template.jinja",
+        "preprocessor_config.json",
+        "video_preprocessor_config.json",
+    ):
         assert (ckpt / name).is_file(), name
     cfg = json.loads((ckpt / "config.json").read_text())
     text, vision = cfg["text_config"], cfg["vision_config"]
@@ -27,8 +33,9 @@ def test_files_and_config(tmp_path_factory, arch):
     assert sum(text["rope_parameters"]["mrope_section"]) == head_dim // 2
     if arch == "qwen3vl":
         assert cfg["model_type"] == "qwen3_vl"
-        assert math.isqrt(vision["num_position_embeddings"]) ** 2 == vision[
-            "num_position_embeddings"]
+        assert (
+            math.isqrt(vision["num_position_embeddings"]) ** 2 == vision["num_position_embeddings"]
+        )
         assert all(0 <= i < vision["depth"] for i in vision["deepstack_visual_indexes"])
     else:
         assert cfg["model_type"] == "qwen2_5_vl"

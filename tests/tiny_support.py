@@ -42,15 +42,20 @@ def stage1_request(images, instruction: str = "walk to the door and stop"):
     """A Stage1Request with synthetic images at the planner's (rounded) sizes."""
     from traj_vln_mj.planners.base import Stage1Request
 
-    hist = tuple(rgb(*images.rounded(images.history_size), seed=i)
-                 for i in range(images.history_count))
-    return Stage1Request(instruction=instruction, history=hist,
-                         current=rgb(*images.rounded(images.current_size), seed=99))
+    hist = tuple(
+        rgb(*images.rounded(images.history_size), seed=i) for i in range(images.history_count)
+    )
+    return Stage1Request(
+        instruction=instruction,
+        history=hist,
+        current=rgb(*images.rounded(images.current_size), seed=99),
+    )
 
 
 def stage2_request(images, stage1, answer: str = "↓"):
     """The Stage2Request following ``stage1``."""
     from traj_vln_mj.planners.base import Stage2Request
 
-    return Stage2Request(stage1=stage1, stage1_answer=answer,
-                         down=rgb(*images.rounded(images.down_size), seed=7))
+    return Stage2Request(
+        stage1=stage1, stage1_answer=answer, down=rgb(*images.rounded(images.down_size), seed=7)
+    )

@@ -69,8 +69,9 @@ def call_actions(record: Any) -> int:
         return abs(int(parsed[5:-1]))
     if parsed == "Stop" or record.pose_before is None or record.pose_after is None:
         return 1
-    moved = math.hypot(record.pose_after[0] - record.pose_before[0],
-                       record.pose_after[1] - record.pose_before[1])
+    moved = math.hypot(
+        record.pose_after[0] - record.pose_before[0], record.pose_after[1] - record.pose_before[1]
+    )
     return max(1, math.ceil(moved / FORWARD_STEP - 1e-6))
 
 
@@ -91,12 +92,21 @@ def sample_kind(record: Any) -> str | None:
 def _save_png(path: Path, rgb: np.ndarray) -> None:
     from PIL import Image
 
-    Image.fromarray(np.ascontiguousarray(rgb), mode="RGB").save(path, format="PNG",
-                                                                 compress_level=3)
+    Image.fromarray(np.ascontiguousarray(rgb), mode="RGB").save(
+        path, format="PNG", compress_level=3
+    )
 
 
-def sample_from_call(record: Any, *, card: PolicyCard, sample_id: str, out_dir: Path,
-                     scene: str, episode_id: str, actions: int) -> dict[str, Any] | None:
+def sample_from_call(
+    record: Any,
+    *,
+    card: PolicyCard,
+    sample_id: str,
+    out_dir: Path,
+    scene: str,
+    episode_id: str,
+    actions: int,
+) -> dict[str, Any] | None:
     """Write the images of one call and return its JSONL sample (None if not a sample)."""
     kind = sample_kind(record)
     if kind is None:
@@ -158,14 +168,24 @@ class _Sampler:
     def __call__(self, record: Any) -> None:
         kind = sample_kind(record)
         actions = call_actions(record)
-        due = (self._first or kind == "stop" or self.every_actions <= 0
-               or self._since >= self.every_actions)
+        due = (
+            self._first
+            or kind == "stop"
+            or self.every_actions <= 0
+            or self._since >= self.every_actions
+        )
         self._first = False
         if due and kind is not None:
             sid = f"{_safe(self.scene)}-{_safe(self.episode_id)}-c{record.index:03d}"
-            sample = sample_from_call(record, card=self.card, sample_id=sid, out_dir=self.out_dir,
-                                      scene=self.scene, episode_id=self.episode_id,
-                                      actions=actions)
+            sample = sample_from_call(
+                record,
+                card=self.card,
+                sample_id=sid,
+                out_dir=self.out_dir,
+                scene=self.scene,
+                episode_id=self.episode_id,
+                actions=actions,
+            )
             if sample is not None:
                 self.samples.append(sample)
                 self._since = 0
@@ -176,10 +196,18 @@ def _safe(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(text))
 
 
-def export_samples(scene: Any, out_dir: str | Path, *, episodes: Iterable[Any] | None = None,
-                   card: PolicyCard | None = None, every_actions: int = 4,
-                   patch_multiple: int = 32, config: Any = None,
-                   max_episodes: int | None = None, append: bool = False) -> dict[str, Any]:
+def export_samples(
+    scene: Any,
+    out_dir: str | Path,
+    *,
+    episodes: Iterable[Any] | None = None,
+    card: PolicyCard | None = None,
+    every_actions: int = 4,
+    patch_multiple: int = 32,
+    config: Any = None,
+    max_episodes: int | None = None,
+    append: bool = False,
+) -> dict[str, Any]:
     """Run the teacher on ``episodes`` of ``scene`` (default: all its episodes) and export samples.
 
     Returns the dataset info (also written to ``dataset_info.json``).
@@ -191,17 +219,24 @@ def export_samples(scene: Any, out_dir: str | Path, *, episodes: Iterable[Any] |
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card = card or card_from_dict({"checkpoint": "unused"})
-    images = ImageConfig(history_count=card.history_count, history_size=card.history_size,
-                         current_size=card.current_size, down_size=card.down_size,
-                         patch_multiple=patch_multiple)
-    teacher = make_planner("teacher", images=images, coord_scale=card.coord_scale,
-                           decimals=card.decimals)
+    images = ImageConfig(
+        history_count=card.history_count,
+        history_size=card.history_size,
+        current_size=card.current_size,
+        down_size=card.down_size,
+        patch_multiple=patch_multiple,
+    )
+    teacher = make_planner(
+        "teacher", images=images, coord_scale=card.coord_scale, decimals=card.decimals
+    )
     eps = list(episodes if episodes is not None else scene.episodes)
     if max_episodes is not None:
         eps = eps[:max_episodes]
     if not eps:
-        raise ConfigError(f"scene {getattr(scene, 'name', scene)!r} has no episodes to export; "
-                          "give an episodes file")
+        raise ConfigError(
+            f"scene {getattr(scene, 'name', scene)!r} has no episodes to export; "
+            "give an episodes file"
+        )
     scene_name = str(getattr(scene, "name", "scene"))
     counts: dict[str, int] = {"trajectory": 0, "turn": 0, "stop": 0}
     terminations: list[str] = []
@@ -209,8 +244,9 @@ def export_samples(scene: Any, out_dir: str | Path, *, episodes: Iterable[Any] |
     with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
         for ep in eps:
             sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-            result = run_episode(scene, teacher, config or EpisodeConfig(), episode=ep,
-                                 on_call=sampler)
+            result = run_episode(
+                scene, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
+            )
             terminations.append(result.termination)
             for s in sampler.samples:
                 counts[s["kind"]] += 1
@@ -218,16 +254,18 @@ def export_samples(scene: Any, out_dir: str | Path, *, episodes: Iterable[Any] |
     teacher.close()
     info = {
         "format": "jsonl+images; messages in the Hugging Face multimodal chat format "
-                  "(see traj_vln_mj.dataset)",
+        "(see traj_vln_mj.dataset)",
         "samples": sum(counts.values()),
         "kinds": counts,
         "episodes": len(eps),
         "terminations": terminations,
         "every_actions": every_actions,
-        "images": {"history_count": images.history_count,
-                   "history_size": list(images.rounded(images.history_size)),
-                   "current_size": list(images.rounded(images.current_size)),
-                   "down_size": list(images.rounded(images.down_size))},
+        "images": {
+            "history_count": images.history_count,
+            "history_size": list(images.rounded(images.history_size)),
+            "current_size": list(images.rounded(images.current_size)),
+            "down_size": list(images.rounded(images.down_size)),
+        },
         "coord_scale": card.coord_scale,
         "decimals": card.decimals,
         "card": str(card.source) if card.source else None,
@@ -240,25 +278,37 @@ def read_samples(folder: str | Path) -> list[dict[str, Any]]:
     """The samples of an exported folder (``samples.jsonl``)."""
     path = Path(folder) / "samples.jsonl"
     if not path.is_file():
-        raise ConfigError(f"{path} does not exist; export samples with python -m "
-                          "traj_vln_mj.dataset first")
+        raise ConfigError(
+            f"{path} does not exist; export samples with python -m traj_vln_mj.dataset first"
+        )
     with path.open(encoding="utf-8") as fh:
         return [json.loads(line) for line in fh if line.strip()]
 
 
 def main(argv: list[str] | None = None) -> int:
     """CLI (see the module doc)."""
-    parser = argparse.ArgumentParser(prog="python -m traj_vln_mj.dataset",
-                                     description="Export teacher samples for fine-tuning.")
-    parser.add_argument("source", help="a scene name or scene path (its episodes), or an "
-                        "episodes .json/.json.gz with --scene")
+    parser = argparse.ArgumentParser(
+        prog="python -m traj_vln_mj.dataset", description="Export teacher samples for fine-tuning."
+    )
+    parser.add_argument(
+        "source",
+        help="a scene name or scene path (its episodes), or an "
+        "episodes .json/.json.gz with --scene",
+    )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--scene", default=None, help="the scene of an episodes file")
-    parser.add_argument("--card", default=None,
-                        help="policy card whose prompts/image sizes to use (default: paper's)")
+    parser.add_argument(
+        "--card",
+        default=None,
+        help="policy card whose prompts/image sizes to use (default: paper's)",
+    )
     parser.add_argument("--every-actions", type=int, default=4)
-    parser.add_argument("--patch-multiple", type=int, default=32,
-                        help="image side multiple: 32 (Qwen3-VL) or 28 (Qwen2.5-VL)")
+    parser.add_argument(
+        "--patch-multiple",
+        type=int,
+        default=32,
+        help="image side multiple: 32 (Qwen3-VL) or 28 (Qwen2.5-VL)",
+    )
     parser.add_argument("--max-episodes", type=int, default=None)
     args = parser.parse_args(argv)
 
@@ -272,8 +322,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         scene = load_scene(args.source)
     card = load_card(args.card, resolve_paths=False) if args.card else None
-    info = export_samples(scene, args.out, card=card, every_actions=args.every_actions,
-                          patch_multiple=args.patch_multiple, max_episodes=args.max_episodes)
+    info = export_samples(
+        scene,
+        args.out,
+        card=card,
+        every_actions=args.every_actions,
+        patch_multiple=args.patch_multiple,
+        max_episodes=args.max_episodes,
+    )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")
     for kind, n in info["kinds"].items():

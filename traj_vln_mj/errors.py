@@ -58,3 +58,7 @@ class PlannerError(TrajVlnError, RuntimeError):
 
 class CalibrationError(TrajVlnError, ValueError):
     """Camera calibration input is unusable (no floor, too few markers, bad depth, ...)."""
+
+
+class UnreachableGoalError(EpisodeError):
+    """A goal (or a point to walk to) is free floor but cannot be reached from the start."""

@@ -30,9 +30,7 @@ from typing import Any
 from traj_vln_mj.errors import ConfigError
 
 #: LoRA targets: the LLM's projections (the vision tower's modules live under ``visual``).
-LLM_LORA_TARGETS = (
-    r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
-)
+LLM_LORA_TARGETS = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
 IGNORE_INDEX = -100
 
 
@@ -56,8 +54,9 @@ class LoraSettings:
             if getattr(self, key) < 1:
                 raise ConfigError(f"LoRA setting {key} must be >= 1, got {getattr(self, key)}")
         if not self.lr > 0 or not 0 <= self.dropout < 1:
-            raise ConfigError(f"LoRA lr must be > 0 and dropout in [0, 1), got {self.lr}, "
-                              f"{self.dropout}")
+            raise ConfigError(
+                f"LoRA lr must be > 0 and dropout in [0, 1), got {self.lr}, {self.dropout}"
+            )
 
 
 @dataclass
@@ -88,7 +87,7 @@ def assistant_labels(input_ids: Any, tokenizer: Any) -> Any:
     labels = torch.full_like(input_ids, IGNORE_INDEX)
     i = 0
     while i < len(ids):
-        if ids[i] == im_start and ids[i + 1:i + 1 + len(header)] == header:
+        if ids[i] == im_start and ids[i + 1 : i + 1 + len(header)] == header:
             start = i + 1 + len(header)
             end = start
             while end < len(ids) and ids[end] != im_end:
@@ -130,9 +129,16 @@ def encode_sample(sample: dict[str, Any], folder: Path, processor: Any) -> Any:
     return inputs
 
 
-def train_lora(model_spec: str, data_dir: str | Path, *, out_dir: str | Path | None = None,
-               settings: LoraSettings | None = None, max_samples: int | None = None,
-               log: Callable[[str], None] | None = print, **model_options: Any) -> TrainResult:
+def train_lora(
+    model_spec: str,
+    data_dir: str | Path,
+    *,
+    out_dir: str | Path | None = None,
+    settings: LoraSettings | None = None,
+    max_samples: int | None = None,
+    log: Callable[[str], None] | None = print,
+    **model_options: Any,
+) -> TrainResult:
     """LoRA-train ``model_spec`` on the samples of ``data_dir``; see the module doc."""
     import torch
     from peft import LoraConfig, get_peft_model
@@ -155,10 +161,16 @@ def train_lora(model_spec: str, data_dir: str | Path, *, out_dir: str | Path | N
     for p in model.parameters():
         p.requires_grad_(False)
     if card.adapter is None:
-        model = get_peft_model(model, LoraConfig(
-            r=settings.rank, lora_alpha=settings.alpha, lora_dropout=settings.dropout,
-            target_modules=settings.target_modules, bias="none",
-        ))
+        model = get_peft_model(
+            model,
+            LoraConfig(
+                r=settings.rank,
+                lora_alpha=settings.alpha,
+                lora_dropout=settings.dropout,
+                target_modules=settings.target_modules,
+                bias="none",
+            ),
+        )
     else:  # continue training the card's adapter
         for name, p in model.named_parameters():
             if "lora_" in name:
@@ -216,15 +228,23 @@ def train_lora(model_spec: str, data_dir: str | Path, *, out_dir: str | Path | N
     if out_dir is not None:
         adapter_dir = Path(out_dir)
         model.save_pretrained(adapter_dir, safe_serialization=True)
-    return TrainResult(losses=losses, adapter_dir=adapter_dir, trainable_params=n_train,
-                       total_params=n_total, seconds=seconds, samples=len(samples),
-                       initial_loss=initial, final_loss=final)
+    return TrainResult(
+        losses=losses,
+        adapter_dir=adapter_dir,
+        trainable_params=n_train,
+        total_params=n_total,
+        seconds=seconds,
+        samples=len(samples),
+        initial_loss=initial,
+        final_loss=final,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     """CLI (see the module doc)."""
-    parser = argparse.ArgumentParser(prog="python -m traj_vln_mj.finetune",
-                                     description="LoRA fine-tuning on exported samples.")
+    parser = argparse.ArgumentParser(
+        prog="python -m traj_vln_mj.finetune", description="LoRA fine-tuning on exported samples."
+    )
     parser.add_argument("model", help="checkpoint directory, card .toml or card name")
     parser.add_argument("data", help="folder written by python -m traj_vln_mj.dataset")
     parser.add_argument("--out", required=True, help="adapter directory to write")
@@ -239,9 +259,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     options = {k: v for k, v in (("device", args.device), ("dtype", args.dtype)) if v}
     result = train_lora(
-        args.model, args.data, out_dir=args.out, max_samples=args.max_samples,
-        settings=LoraSettings(steps=args.steps, lr=args.lr, rank=args.rank, alpha=args.alpha,
-                              grad_accum=args.grad_accum),
+        args.model,
+        args.data,
+        out_dir=args.out,
+        max_samples=args.max_samples,
+        settings=LoraSettings(
+            steps=args.steps,
+            lr=args.lr,
+            rank=args.rank,
+            alpha=args.alpha,
+            grad_accum=args.grad_accum,
+        ),
         **options,
     )
     print(f"initial_loss: {result.initial_loss:.4f}")

@@ -176,8 +176,11 @@ def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: fl
     async def stage2(body: Stage2Body) -> JSONResponse:
         return await answer(
             planner.stage2,
-            lambda: Stage2Request(stage1=to_stage1(body.stage1), stage1_answer=body.stage1_answer,
-                                  down=decode_image(body.down, "down")),
+            lambda: Stage2Request(
+                stage1=to_stage1(body.stage1),
+                stage1_answer=body.stage1_answer,
+                down=decode_image(body.down, "down"),
+            ),
         )
 
     return _BodyLimit(app, max_request_bytes)
@@ -228,11 +231,20 @@ class _BodyLimit:
                 await self._reject(send)
 
     async def _reject(self, send: Any) -> None:
-        body = (f'{{"error": "request body exceeds the limit of {self.limit} bytes '
-                f'({self.limit / 2**20:g} MiB)"}}').encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode())]})
+        body = (
+            f'{{"error": "request body exceeds the limit of {self.limit} bytes '
+            f'({self.limit / 2**20:g} MiB)"}}'
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -254,8 +266,14 @@ class ServerHandle:
         self.thread.join(timeout_s)
 
 
-def serve_in_thread(planner: Any, *, host: str = DEFAULT_HOST, port: int = 0,
-                    max_request_bytes: int = 32 << 20, timeout_s: float = 120.0) -> ServerHandle:
+def serve_in_thread(
+    planner: Any,
+    *,
+    host: str = DEFAULT_HOST,
+    port: int = 0,
+    max_request_bytes: int = 32 << 20,
+    timeout_s: float = 120.0,
+) -> ServerHandle:
     """Serve ``planner`` from a daemon thread (``port=0`` picks a free port); call ``.stop()``."""
     import socket
 
@@ -289,17 +307,29 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point (see the module doc)."""
-    parser = argparse.ArgumentParser(prog="python -m traj_vln_mj.serve",
-                                     description="Serve a planner over HTTP.")
-    parser.add_argument("--planner", required=True,
-                        help="planner spec: checkpoint dir, card .toml, card name, teacher, ...")
-    parser.add_argument("--host", default=DEFAULT_HOST,
-                        help="address to bind (default 127.0.0.1: this machine only)")
+    parser = argparse.ArgumentParser(
+        prog="python -m traj_vln_mj.serve", description="Serve a planner over HTTP."
+    )
+    parser.add_argument(
+        "--planner",
+        required=True,
+        help="planner spec: checkpoint dir, card .toml, card name, teacher, ...",
+    )
+    parser.add_argument(
+        "--host",
+        default=DEFAULT_HOST,
+        help="address to bind (default 127.0.0.1: this machine only)",
+    )
     parser.add_argument("--port", type=int, default=DEFAULT_PORT)
     parser.add_argument("--max-request-mb", type=float, default=32.0)
     parser.add_argument("--timeout-s", type=float, default=120.0)
-    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                        help="planner option, e.g. device=cpu (repeatable)")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="planner option, e.g. device=cpu (repeatable)",
+    )
     args = parser.parse_args(argv)
     if args.max_request_mb <= 0 or args.timeout_s <= 0:
         parser.error("--max-request-mb and --timeout-s must be > 0")
@@ -309,8 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     from traj_vln_mj.planners import make_planner
 
     planner = make_planner(args.planner, **_parse_options(args.option))
-    app = create_app(planner, max_request_bytes=int(args.max_request_mb * 2**20),
-                     timeout_s=args.timeout_s)
+    app = create_app(
+        planner, max_request_bytes=int(args.max_request_mb * 2**20), timeout_s=args.timeout_s
+    )
     print(f"serving planner {planner.name!r} on http://{args.host}:{args.port}", flush=True)
     try:
         uvicorn.run(app, host=args.host, port=args.port, log_level="info")

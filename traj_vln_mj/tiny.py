@@ -146,8 +146,11 @@ def _configs(arch: str, tokenizer: Any) -> Any:
         "max_position_embeddings": 4096,
         "pad_token_id": pad,
         # mrope sections (temporal, height, width) sum to head_dim / 2
-        "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0,
-                            "mrope_section": [4, 2, 2]},
+        "rope_parameters": {
+            "rope_type": "default",
+            "rope_theta": 10000.0,
+            "mrope_section": [4, 2, 2],
+        },
     }
     if arch == "qwen3vl":
         from transformers import Qwen3VLConfig
@@ -219,8 +222,12 @@ def _processor(arch: str, tokenizer: Any) -> Any:
     except ImportError:  # Qwen2VLVideoProcessor needs torchvision
         video = _images_only_video_processor(patch, 2, 2)
     cls = Qwen3VLProcessor if arch == "qwen3vl" else Qwen2_5_VLProcessor
-    return cls(image_processor=image_processor, tokenizer=tokenizer, video_processor=video,
-               chat_template=CHAT_TEMPLATE)
+    return cls(
+        image_processor=image_processor,
+        tokenizer=tokenizer,
+        video_processor=video,
+        chat_template=CHAT_TEMPLATE,
+    )
 
 
 def _save_processor(processor: Any, out: Path, arch: str) -> None:
@@ -267,12 +274,18 @@ def write_tiny_checkpoint(path: str | Path, arch: str = "qwen3vl", *, seed: int 
     return out
 
 
-def write_tiny_card(card_path: str | Path, checkpoint: str | Path, arch: str = "qwen3vl",
-                    *, adapter: str | Path | None = None, history_count: int = 2,
-                    history_size: tuple[int, int] = (64, 64),
-                    current_size: tuple[int, int] = (96, 64),
-                    down_size: tuple[int, int] = (96, 64),
-                    max_new_tokens_stage2: int = 24) -> Path:
+def write_tiny_card(
+    card_path: str | Path,
+    checkpoint: str | Path,
+    arch: str = "qwen3vl",
+    *,
+    adapter: str | Path | None = None,
+    history_count: int = 2,
+    history_size: tuple[int, int] = (64, 64),
+    current_size: tuple[int, int] = (96, 64),
+    down_size: tuple[int, int] = (96, 64),
+    max_new_tokens_stage2: int = 24,
+) -> Path:
     """Write a policy card for a tiny checkpoint (small images so CPU tests stay fast)."""
     card = Path(card_path)
     card.parent.mkdir(parents=True, exist_ok=True)
@@ -308,13 +321,15 @@ def write_tiny_card(card_path: str | Path, checkpoint: str | Path, arch: str = "
 
 def main(argv: list[str] | None = None) -> int:
     """CLI: ``python -m traj_vln_mj.tiny OUT_DIR --arch qwen3vl|qwen25vl [--card CARD.toml]``."""
-    parser = argparse.ArgumentParser(prog="python -m traj_vln_mj.tiny", description=__doc__.split(
-        "\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m traj_vln_mj.tiny", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("out_dir", help="checkpoint directory to write")
     parser.add_argument("--arch", default="qwen3vl", choices=sorted(ARCHES))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--card", default=None,
-                        help="also write a policy card (.toml) pointing at the checkpoint")
+    parser.add_argument(
+        "--card", default=None, help="also write a policy card (.toml) pointing at the checkpoint"
+    )
     args = parser.parse_args(argv)
     out = write_tiny_checkpoint(args.out_dir, args.arch, seed=args.seed)
     print(f"checkpoint: {out}")

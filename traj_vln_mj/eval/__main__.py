@@ -87,26 +87,51 @@ def execute(args: EvalArgs) -> int:
     from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
 
     sweep = parse_sweep(args.sweep)
-    config = EpisodeConfig(max_calls=args.max_calls, max_moves_per_call=args.max_moves_per_call,
-                           execution=args.execution, waypoints_per_call=args.waypoints_per_call)
-    jobs = build_jobs(args.episodes, waypoints=sweep or (args.waypoints_per_call,),
-                      seed=args.seed, scene=args.scene, scene_root=args.scene_root)
+    config = EpisodeConfig(
+        max_calls=args.max_calls,
+        max_moves_per_call=args.max_moves_per_call,
+        execution=args.execution,
+        waypoints_per_call=args.waypoints_per_call,
+    )
+    jobs = build_jobs(
+        args.episodes,
+        waypoints=sweep or (args.waypoints_per_call,),
+        seed=args.seed,
+        scene=args.scene,
+        scene_root=args.scene_root,
+    )
     settings = WorkerSettings(
-        planner=args.planner, episode=episode_settings(config), depth_noise=args.depth_noise,
-        runs_dir=str(args.out / "runs") if args.save_runs else None, video=args.video,
+        planner=args.planner,
+        episode=episode_settings(config),
+        depth_noise=args.depth_noise,
+        runs_dir=str(args.out / "runs") if args.save_runs else None,
+        video=args.video,
     )
     n_scenes = len({j.scene for j in jobs})
-    print(f"{len(jobs)} episode runs in {n_scenes} scene(s), planner {args.planner}, "
-          f"{args.workers} worker(s){' on Ray ' + args.ray if args.ray else ''} -> {args.out}",
-          file=sys.stderr)
+    print(
+        f"{len(jobs)} episode runs in {n_scenes} scene(s), planner {args.planner}, "
+        f"{args.workers} worker(s){' on Ray ' + args.ray if args.ray else ''} -> {args.out}",
+        file=sys.stderr,
+    )
     try:
-        outcome = evaluate(jobs, settings, args.out, workers=args.workers, ray=args.ray,
-                           identity=identity(args), limit=args.limit,
-                           retry_failed=args.retry_failed, progress=args.progress,
-                           episode_timeout=args.episode_timeout)
+        outcome = evaluate(
+            jobs,
+            settings,
+            args.out,
+            workers=args.workers,
+            ray=args.ray,
+            identity=identity(args),
+            limit=args.limit,
+            retry_failed=args.retry_failed,
+            progress=args.progress,
+            episode_timeout=args.episode_timeout,
+        )
     except KeyboardInterrupt:
-        print(f"interrupted; finished episodes are in {args.out / 'results.jsonl'}: rerun the "
-              "same command to resume", file=sys.stderr)
+        print(
+            f"interrupted; finished episodes are in {args.out / 'results.jsonl'}: rerun the "
+            "same command to resume",
+            file=sys.stderr,
+        )
         return 130
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
     rows = summarise(outcome.records)
@@ -121,8 +146,9 @@ def execute(args: EvalArgs) -> int:
     for rec in failed[:10]:
         print(f"failed {rec['key']} ({rec['status']}): {rec.get('error')}", file=sys.stderr)
     if len(failed) > 10:
-        print(f"... and {len(failed) - 10} more failed episodes (see results.jsonl)",
-              file=sys.stderr)
+        print(
+            f"... and {len(failed) - 10} more failed episodes (see results.jsonl)", file=sys.stderr
+        )
     missing = len(jobs) - len(outcome.records)
     if missing:
         print(f"{missing} episode runs not run yet (--limit); rerun to continue", file=sys.stderr)
@@ -132,8 +158,11 @@ def execute(args: EvalArgs) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     try:
-        args = tyro.cli(EvalArgs, args=list(sys.argv[1:] if argv is None else argv),
-                        prog="python -m traj_vln_mj.eval")
+        args = tyro.cli(
+            EvalArgs,
+            args=list(sys.argv[1:] if argv is None else argv),
+            prog="python -m traj_vln_mj.eval",
+        )
         return execute(args)
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)

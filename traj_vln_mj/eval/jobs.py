@@ -80,8 +80,9 @@ def parse_sweep(text: str | None) -> tuple[int, ...] | None:
             f"--sweep {text!r}: expected comma-separated whole numbers >= 1, e.g. 1,2,4,8"
         ) from None
     if not values or values[0] < 1:
-        raise ConfigError(f"--sweep {text!r}: expected comma-separated whole numbers >= 1, "
-                          "e.g. 1,2,4,8")
+        raise ConfigError(
+            f"--sweep {text!r}: expected comma-separated whole numbers >= 1, e.g. 1,2,4,8"
+        )
     return tuple(values)
 
 
@@ -99,8 +100,9 @@ def split_name(path: str | Path) -> str:
     return name
 
 
-def resolve_scene_id(scene_id: str, scene_root: Path | None,
-                     shipped: Sequence[str]) -> tuple[str, str]:
+def resolve_scene_id(
+    scene_id: str, scene_root: Path | None, shipped: Sequence[str]
+) -> tuple[str, str]:
     """An episode's ``scene_id`` -> ``(scene name, load_scene source)``.
 
     A shipped scene whose name the scene_id names (``plain_room``, ``mp3d/X/X.glb`` -> ``X``) wins;
@@ -138,9 +140,12 @@ def forced_scene_name(scene: str, shipped: Sequence[str]) -> str:
 
 def _episode_fingerprint(ep: Any) -> tuple:
     """What makes two episodes with the same key the same episode."""
-    return (ep.instruction, tuple(np.round(np.asarray(ep.start, float), 4)),
-            round(float(ep.start_yaw), 4),
-            tuple(tuple(np.round(np.asarray(g, float), 4)) for g in ep.goals))
+    return (
+        ep.instruction,
+        tuple(np.round(np.asarray(ep.start, float), 4)),
+        round(float(ep.start_yaw), 4),
+        tuple(tuple(np.round(np.asarray(g, float), 4)) for g in ep.goals),
+    )
 
 
 def build_jobs(
@@ -161,8 +166,10 @@ def build_jobs(
 
     args = list(episodes)
     if not args:
-        raise ConfigError("give at least one EPISODES argument: an episode file (.json, VLN-CE "
-                          ".json.gz) or a shipped scene name")
+        raise ConfigError(
+            "give at least one EPISODES argument: an episode file (.json, VLN-CE "
+            ".json.gz) or a shipped scene name"
+        )
     wpcs = sorted({int(w) for w in waypoints})
     if not wpcs or wpcs[0] < 1:
         raise ConfigError(f"waypoints per call must be >= 1, got {list(waypoints)}")
@@ -208,9 +215,16 @@ def build_jobs(
         seen[k] = (fp, origin)
         unique.append(entry)
     jobs = [
-        Job(split=split, scene=name, scene_source=src, episode_id=str(ep.episode_id),
-            waypoints_per_call=w, seed=episode_seed(seed, name, str(ep.episode_id)),
-            source=origin, episode=ep)
+        Job(
+            split=split,
+            scene=name,
+            scene_source=src,
+            episode_id=str(ep.episode_id),
+            waypoints_per_call=w,
+            seed=episode_seed(seed, name, str(ep.episode_id)),
+            source=origin,
+            episode=ep,
+        )
         for (split, name, src, origin, ep) in unique
         for w in wpcs
     ]

@@ -14,8 +14,9 @@ class Progress:
     beside it. tqdm's ETA uses this session's rate only (resumed episodes do not distort it).
     """
 
-    def __init__(self, total: int, done: Iterable[dict[str, Any]] = (), *,
-                 enabled: bool = True) -> None:
+    def __init__(
+        self, total: int, done: Iterable[dict[str, Any]] = (), *, enabled: bool = True
+    ) -> None:
         self.enabled = enabled
         self._sr_sum = 0.0
         self._ok = 0
@@ -28,9 +29,16 @@ class Progress:
             from tqdm import tqdm
 
             tty = sys.stderr.isatty()
-            self._bar = tqdm(total=total, initial=len(done), unit="ep", desc="eval",
-                             file=sys.stderr, dynamic_ncols=True, smoothing=0.1,
-                             mininterval=0.5 if tty else 30.0)  # a log file gets few lines
+            self._bar = tqdm(
+                total=total,
+                initial=len(done),
+                unit="ep",
+                desc="eval",
+                file=sys.stderr,
+                dynamic_ncols=True,
+                smoothing=0.1,
+                mininterval=0.5 if tty else 30.0,
+            )  # a log file gets few lines
             self._bar.set_postfix_str(self._postfix(), refresh=True)
 
     def _count(self, rec: dict[str, Any]) -> None:

@@ -79,7 +79,8 @@ class RayPool:
         # one CPU per actor, so one thread per pool (OpenBLAS threads busy-wait otherwise)
         env = {name: "1" for name in THREAD_VARS}
         self._cls = ray.remote(num_cpus=1, max_restarts=0)(_ActorBody).options(
-            runtime_env={"env_vars": env})
+            runtime_env={"env_vars": env}
+        )
         self._settings = settings
         self._actors: list[Any] = [self._cls.remote(settings) for _ in range(size)]
         self._futures: dict[Any, int] = {}
@@ -99,8 +100,13 @@ class RayPool:
             try:
                 tag, payload = self._ray.get(ref)
             except self._ray.exceptions.RayActorError as exc:
-                events.append(Died(slot, f"the Ray actor died ({type(exc).__name__}: "
-                                         f"{str(exc).splitlines()[0] if str(exc) else ''})"))
+                events.append(
+                    Died(
+                        slot,
+                        f"the Ray actor died ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''})",
+                    )
+                )
                 continue
             except self._ray.exceptions.RayError as exc:
                 events.append(Died(slot, f"the Ray task failed ({type(exc).__name__})"))

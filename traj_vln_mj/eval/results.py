@@ -129,8 +129,7 @@ class ResultsFile:
             try:
                 rec = json.loads(line)
             except (json.JSONDecodeError, UnicodeDecodeError):
-                warnings.warn(f"{self.path}:{number}: skipping a corrupt result line",
-                              stacklevel=2)
+                warnings.warn(f"{self.path}:{number}: skipping a corrupt result line", stacklevel=2)
                 continue
             if isinstance(rec, dict) and "key" in rec:
                 yield rec

@@ -151,8 +151,12 @@ class LocalPool:
 
     def _start(self, slot: int) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_worker_main, args=(child, self.settings),
-                                 name=f"traj-vln-eval-{slot}", daemon=True)
+        proc = self._ctx.Process(
+            target=_worker_main,
+            args=(child, self.settings),
+            name=f"traj-vln-eval-{slot}",
+            daemon=True,
+        )
         with _environment(self._env):  # a spawned child copies os.environ when it starts
             proc.start()
         child.close()
@@ -289,8 +293,10 @@ class _Queue:
         if scene is not None and self.by_scene.get(scene):
             return self.by_scene[scene].popleft()
         # the scene with the most pending jobs per worker already on it
-        best = max((s for s, q in self.by_scene.items() if q),
-                   key=lambda s: len(self.by_scene[s]) / (1 + busy_scenes.count(s)))
+        best = max(
+            (s for s, q in self.by_scene.items() if q),
+            key=lambda s: len(self.by_scene[s]) / (1 + busy_scenes.count(s)),
+        )
         return self.by_scene[best].popleft()
 
 
@@ -330,9 +336,15 @@ def run_jobs(
         if timeout is not None:
             now = time.monotonic()
             late = {e.slot for e in events}
-            events += [Died(slot, f"the episode ran over --episode-timeout {timeout:g} s and its "
-                                  "worker was killed")
-                       for slot in in_flight if slot not in late and now - started[slot] > timeout]
+            events += [
+                Died(
+                    slot,
+                    f"the episode ran over --episode-timeout {timeout:g} s and its "
+                    "worker was killed",
+                )
+                for slot in in_flight
+                if slot not in late and now - started[slot] > timeout
+            ]
         for event in events:
             if isinstance(event, InitFailed):
                 detail = f"\n{event.detail}" if event.detail else ""
@@ -351,8 +363,7 @@ def run_jobs(
             if attempt < MAX_ATTEMPTS:
                 queue.push_front(job, attempt + 1)
             else:
-                sink(crashed_record(job, attempt,
-                                    f"{event.reason} on each of {attempt} attempts"))
+                sink(crashed_record(job, attempt, f"{event.reason} on each of {attempt} attempts"))
 
 
 # ----------------------------------------------------------------------------- the evaluation
@@ -448,8 +459,9 @@ def evaluate(
         skipped = len(jobs) - len(pending)
         if limit is not None:
             pending = pending[:limit]
-        bar = Progress(total=len(jobs), done=[latest[j.job_id] for j in jobs if finished(j)],
-                       enabled=progress)
+        bar = Progress(
+            total=len(jobs), done=[latest[j.job_id] for j in jobs if finished(j)], enabled=progress
+        )
         ran = 0
 
         def sink(record: dict[str, Any]) -> None:

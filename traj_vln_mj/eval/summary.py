@@ -57,8 +57,13 @@ class GroupSummary:
     metrics: dict[str, Interval]
 
 
-def mean_interval(values: Sequence[float], *, confidence: float = 0.95,
-                  resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> Interval:
+def mean_interval(
+    values: Sequence[float],
+    *,
+    confidence: float = 0.95,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> Interval:
     """Mean and percentile-bootstrap interval of ``values``."""
     x = np.asarray([v for v in values if v is not None and math.isfinite(float(v))], float)
     if len(x) == 0:
@@ -76,11 +81,20 @@ def mean_interval(values: Sequence[float], *, confidence: float = 0.95,
 
 def _summarise(split: str, scene: str, wpc: int, records: list[dict[str, Any]]) -> GroupSummary:
     ok = [r for r in records if r.get("status") == "ok" and r.get("metrics")]
-    metrics = {name: mean_interval([float(r["metrics"][name]) for r in ok
-                                    if r["metrics"].get(name) is not None])
-               for name, *_ in METRICS}
-    return GroupSummary(split=split, scene=scene, waypoints_per_call=wpc, n=len(ok),
-                        failed=len(records) - len(ok), metrics=metrics)
+    metrics = {
+        name: mean_interval(
+            [float(r["metrics"][name]) for r in ok if r["metrics"].get(name) is not None]
+        )
+        for name, *_ in METRICS
+    }
+    return GroupSummary(
+        split=split,
+        scene=scene,
+        waypoints_per_call=wpc,
+        n=len(ok),
+        failed=len(records) - len(ok),
+        metrics=metrics,
+    )
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[GroupSummary]:
@@ -98,8 +112,11 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[GroupSummary]:
         split, scene, wpc = key
         if split == ALL and len(splits) < 2:
             continue
-        if split != ALL and scene == ALL and len({k[1] for k in groups if k[0] == split
-                                                  and k[1] != ALL}) < 2:
+        if (
+            split != ALL
+            and scene == ALL
+            and len({k[1] for k in groups if k[0] == split and k[1] != ALL}) < 2
+        ):
             continue
         rows.append(_summarise(split, scene, wpc, groups[key]))
     return rows
@@ -118,17 +135,29 @@ def format_table(rows: Sequence[GroupSummary]) -> str:
     """A plain-text table: rates in percent, NE in metres, collisions per episode, 95% intervals."""
     head = ["split", "scene", "wpc", "n", "failed"] + [title for _, title, *_ in METRICS]
     body = [
-        [row.split, row.scene, str(row.waypoints_per_call), str(row.n),
-         f"{row.failed}!" if row.failed else "0"]
+        [
+            row.split,
+            row.scene,
+            str(row.waypoints_per_call),
+            str(row.n),
+            f"{row.failed}!" if row.failed else "0",
+        ]
         + [_fmt(row.metrics[name], scale, dec) for name, _, scale, dec in METRICS]
         for row in rows
     ]
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
-    lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in
-                       enumerate(zip(r, widths, strict=True))).rstrip() for r in [head, *body]]
+    lines = [
+        "  ".join(
+            c.ljust(w) if i < 2 else c.rjust(w)
+            for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        ).rstrip()
+        for r in [head, *body]
+    ]
     lines.insert(1, "-" * len(lines[0]))
-    note = ("NE m; OS SR SPL nDTW SDTW %; Coll per episode; mean [95% bootstrap interval]; "
-            "wpc = waypoints executed per prediction")
+    note = (
+        "NE m; OS SR SPL nDTW SDTW %; Coll per episode; mean [95% bootstrap interval]; "
+        "wpc = waypoints executed per prediction"
+    )
     if any(r.failed for r in rows):
         note += "; failed! = episodes without metrics, left out of the means"
     return "\n".join([*lines, note])
@@ -138,10 +167,12 @@ def summary_json(rows: Sequence[GroupSummary]) -> dict[str, Any]:
     """JSON-ready summary (``groups`` list; each metric {mean, lo, hi} in its own units)."""
     return {
         "interval": f"95% percentile bootstrap, {BOOTSTRAP_RESAMPLES} resamples, "
-                    f"seed {BOOTSTRAP_SEED}",
+        f"seed {BOOTSTRAP_SEED}",
         "groups": [
-            {**{k: v for k, v in asdict(row).items() if k != "metrics"},
-             "metrics": {name: asdict(iv) for name, iv in row.metrics.items()}}
+            {
+                **{k: v for k, v in asdict(row).items() if k != "metrics"},
+                "metrics": {name: asdict(iv) for name, iv in row.metrics.items()},
+            }
             for row in rows
         ],
     }

@@ -39,8 +39,10 @@ def sweep_points(rows: Sequence[GroupSummary]) -> list[SweepPoint]:
         key = (row.split, row.waypoints_per_call)
         if row.scene == ALL or key not in by_split:
             by_split[key] = row
-    return [SweepPoint(split=s, waypoints_per_call=w, n=r.n, sr=r.metrics["sr"],
-                       os=r.metrics["os"]) for (s, w), r in sorted(by_split.items())]
+    return [
+        SweepPoint(split=s, waypoints_per_call=w, n=r.n, sr=r.metrics["sr"], os=r.metrics["os"])
+        for (s, w), r in sorted(by_split.items())
+    ]
 
 
 def write_sweep_json(points: Sequence[SweepPoint], path: str | Path) -> Path:
@@ -48,13 +50,23 @@ def write_sweep_json(points: Sequence[SweepPoint], path: str | Path) -> Path:
     return atomic_write_json(path, {"points": [asdict(pt) for pt in points]})
 
 
-_COLORS = [(200, 90, 30), (40, 130, 240), (60, 160, 60), (40, 40, 200), (150, 80, 160),
-           (30, 160, 170)]  # BGR
+_COLORS = [
+    (200, 90, 30),
+    (40, 130, 240),
+    (60, 160, 60),
+    (40, 40, 200),
+    (150, 80, 160),
+    (30, 160, 170),
+]  # BGR
 
 
-def plot_sweep(points: Sequence[SweepPoint], path: str | Path, *,
-               title: str = "SR and OS vs waypoints executed per prediction",
-               size: tuple[int, int] = (900, 560)) -> Path:
+def plot_sweep(
+    points: Sequence[SweepPoint],
+    path: str | Path,
+    *,
+    title: str = "SR and OS vs waypoints executed per prediction",
+    size: tuple[int, int] = (900, 560),
+) -> Path:
     """Draw the sweep to a PNG (x: settings evenly spaced; y: percent, 0-100)."""
     import cv2
 
@@ -84,8 +96,16 @@ def plot_sweep(points: Sequence[SweepPoint], path: str | Path, *,
     for w in settings:
         cv2.line(img, (px(w), y1), (px(w), y1 + 6), black, 1)
         cv2.putText(img, str(w), (px(w) - 6, y1 + 24), font, 0.55, black, 1, cv2.LINE_AA)
-    cv2.putText(img, "waypoints executed per prediction", (x0 + (x1 - x0) // 2 - 150, height - 20),
-                font, 0.6, black, 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "waypoints executed per prediction",
+        (x0 + (x1 - x0) // 2 - 150, height - 20),
+        font,
+        0.6,
+        black,
+        1,
+        cv2.LINE_AA,
+    )
     cv2.putText(img, "%", (x0 - 60, y0 + (y1 - y0) // 2), font, 0.6, black, 1, cv2.LINE_AA)
     cv2.putText(img, title, (x0, 30), font, 0.65, black, 1, cv2.LINE_AA)
     legend_y = y0 + 10
@@ -95,8 +115,11 @@ def plot_sweep(points: Sequence[SweepPoint], path: str | Path, *,
         for metric, dashed in (("sr", False), ("os", True)):
             color = _COLORS[k % len(_COLORS)]
             k += 1
-            xy = [(px(p.waypoints_per_call), getattr(p, metric)) for p in pts
-                  if getattr(p, metric).mean is not None]
+            xy = [
+                (px(p.waypoints_per_call), getattr(p, metric))
+                for p in pts
+                if getattr(p, metric).mean is not None
+            ]
             line = [(x, py(iv.mean * 100.0)) for x, iv in xy]
             for a, b in zip(line, line[1:], strict=False):
                 _segment(img, a, b, color, dashed)
@@ -122,8 +145,9 @@ def plot_sweep(points: Sequence[SweepPoint], path: str | Path, *,
     return atomic_write_bytes(p, buf.tobytes())
 
 
-def _segment(img: np.ndarray, a: tuple[int, int], b: tuple[int, int], color: tuple[int, ...],
-             dashed: bool) -> None:
+def _segment(
+    img: np.ndarray, a: tuple[int, int], b: tuple[int, int], color: tuple[int, ...], dashed: bool
+) -> None:
     import cv2
 
     if not dashed:
@@ -133,8 +157,10 @@ def _segment(img: np.ndarray, a: tuple[int, int], b: tuple[int, int], color: tup
     n = max(1, int(length // 8))
     for i in range(0, n, 2):
         p0 = (int(a[0] + (b[0] - a[0]) * i / n), int(a[1] + (b[1] - a[1]) * i / n))
-        p1 = (int(a[0] + (b[0] - a[0]) * min(n, i + 1) / n),
-              int(a[1] + (b[1] - a[1]) * min(n, i + 1) / n))
+        p1 = (
+            int(a[0] + (b[0] - a[0]) * min(n, i + 1) / n),
+            int(a[1] + (b[1] - a[1]) * min(n, i + 1) / n),
+        )
         cv2.line(img, p0, p1, color, 2, cv2.LINE_AA)
 
 

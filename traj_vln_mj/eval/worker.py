@@ -110,8 +110,9 @@ class EvalWorker:
                 from traj_vln_mj.world import build_world
 
                 self._scene = load_scene(job.scene_source)
-                self._world = build_world(self._scene, depth_noise=self.settings.depth_noise,
-                                          seed=job.seed)
+                self._world = build_world(
+                    self._scene, depth_noise=self.settings.depth_noise, seed=job.seed
+                )
             except Exception as exc:  # one bad scene fails its episodes, not the run
                 self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
                 raise
@@ -138,22 +139,37 @@ class EvalWorker:
         t0 = time.perf_counter()
         try:
             world = self._world_for(job)
-            validate_episode(job.episode, world.scene.walkable,
-                             f"{job.source} episode {job.episode_id!r}")
-            config = EpisodeConfig(**dict(self.settings.episode),
-                                   waypoints_per_call=job.waypoints_per_call, seed=job.seed)
+            validate_episode(
+                job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
+            )
+            config = EpisodeConfig(
+                **dict(self.settings.episode),
+                waypoints_per_call=job.waypoints_per_call,
+                seed=job.seed,
+            )
             _reseed(world, job.seed)
             out_dir = None
             if self.settings.runs_dir is not None:
-                out_dir = Path(self.settings.runs_dir) / job.scene / job.episode_id / (
-                    f"w{job.waypoints_per_call}")
-            result = run_episode(world, self.planner, config, episode=job.episode,
-                                 out_dir=out_dir, video=self.settings.video)
+                out_dir = (
+                    Path(self.settings.runs_dir)
+                    / job.scene
+                    / job.episode_id
+                    / (f"w{job.waypoints_per_call}")
+                )
+            result = run_episode(
+                world,
+                self.planner,
+                config,
+                episode=job.episode,
+                out_dir=out_dir,
+                video=self.settings.video,
+            )
         except _SceneUnavailableError as exc:
             record.update(status="error", error=str(exc))
         except Exception as exc:
-            record.update(status="error", error=_describe(exc),
-                          traceback=traceback.format_exc(limit=20))
+            record.update(
+                status="error", error=_describe(exc), traceback=traceback.format_exc(limit=20)
+            )
         else:
             record.update(
                 status="ok",
@@ -217,5 +233,8 @@ def episode_settings(config: Any) -> tuple[tuple[str, Any], ...]:
     from dataclasses import fields
 
     base = replace(config, waypoints_per_call=1, seed=0)
-    return tuple((f.name, getattr(base, f.name)) for f in fields(base)
-                 if f.name not in ("waypoints_per_call", "seed"))
+    return tuple(
+        (f.name, getattr(base, f.name))
+        for f in fields(base)
+        if f.name not in ("waypoints_per_call", "seed")
+    )

@@ -129,9 +129,16 @@ def _target(path):
 def _inputs(args: _Common, target):
     from traj_vln_mj.extrinsics.commands import default_mounts_path, gather
 
-    return gather(args.camera, args.mounts or default_mounts_path(), frames=args.frames,
-                  render_with=args.render_with, target=target, robot_xml=args.robot_xml,
-                  depth_noise=args.depth_noise, seed=args.seed)
+    return gather(
+        args.camera,
+        args.mounts or default_mounts_path(),
+        frames=args.frames,
+        render_with=args.render_with,
+        target=target,
+        robot_xml=args.robot_xml,
+        depth_noise=args.depth_noise,
+        seed=args.seed,
+    )
 
 
 def _check(args: Check) -> int:
@@ -139,9 +146,15 @@ def _check(args: Check) -> int:
     from traj_vln_mj.extrinsics.commands import run_check
 
     target = _target(args.target)
-    res = run_check(_inputs(args, target), target, out=args.out,
-                    tolerance_m=args.tolerance_mm / 1000, min_markers=args.min_markers,
-                    expected_fov_deg=args.expected_fov_deg, robot_xml=args.robot_xml)
+    res = run_check(
+        _inputs(args, target),
+        target,
+        out=args.out,
+        tolerance_m=args.tolerance_mm / 1000,
+        min_markers=args.min_markers,
+        expected_fov_deg=args.expected_fov_deg,
+        robot_xml=args.robot_xml,
+    )
     print(check_markdown(res))
     return 0 if res.ok else 1
 
@@ -150,8 +163,14 @@ def _fit(args: Fit) -> int:
     from traj_vln_mj.extrinsics.commands import fit_markdown, run_fit
 
     target = _target(args.target)
-    rep = run_fit(_inputs(args, target), target, args.out, mode=args.mode,
-                  min_points=args.min_points, save_frames=args.save_frames)
+    rep = run_fit(
+        _inputs(args, target),
+        target,
+        args.out,
+        mode=args.mode,
+        min_points=args.min_points,
+        save_frames=args.save_frames,
+    )
     print(fit_markdown(rep))
     print(args.out)
     return 0
@@ -166,8 +185,10 @@ def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
     for item in items:
         name, sep, value = item.partition("=")
         if not sep or name not in DEFAULT_AMOUNTS:
-            raise ConfigError(f"--amounts {item!r}: expected NAME=VALUE with NAME one of "
-                              f"{', '.join(DEFAULT_AMOUNTS)}")
+            raise ConfigError(
+                f"--amounts {item!r}: expected NAME=VALUE with NAME one of "
+                f"{', '.join(DEFAULT_AMOUNTS)}"
+            )
         try:
             amounts[name] = float(value)
         except ValueError:
@@ -205,10 +226,20 @@ def _sensitivity(args: Sensitivity) -> int:
     eps = None
     if args.episodes > 0:
         scaled = {k: v * args.episode_scale for k, v in amounts.items()}
-        eps = episode_effects(args.scene, args.camera, mounts, scaled, episodes=args.episodes,
-                              max_calls=args.max_calls)
-    md = "# Extrinsics sensitivity: camera `" + args.camera + "`\n\n" + markdown_tables(
-        rows, eps, args.scene)
+        eps = episode_effects(
+            args.scene,
+            args.camera,
+            mounts,
+            scaled,
+            episodes=args.episodes,
+            max_calls=args.max_calls,
+        )
+    md = (
+        "# Extrinsics sensitivity: camera `"
+        + args.camera
+        + "`\n\n"
+        + markdown_tables(rows, eps, args.scene)
+    )
     import json
     from dataclasses import asdict
 
@@ -216,10 +247,18 @@ def _sensitivity(args: Sensitivity) -> int:
         "sensitivity.md": md.encode(),
         "sensitivity.csv": waypoint_csv(rows).encode(),
         "sensitivity.png": encode_png(plot_png(rows)),
-        "sensitivity.json": (json.dumps(jsonable({
-            "waypoints": [asdict(r) for r in rows],
-            "episodes": [asdict(e) for e in eps] if eps else None,
-        }), indent=2) + "\n").encode(),
+        "sensitivity.json": (
+            json.dumps(
+                jsonable(
+                    {
+                        "waypoints": [asdict(r) for r in rows],
+                        "episodes": [asdict(e) for e in eps] if eps else None,
+                    }
+                ),
+                indent=2,
+            )
+            + "\n"
+        ).encode(),
     }
     for name, data in files.items():
         atomic_write_bytes(args.out / name, data)
@@ -234,9 +273,11 @@ def _target_cmd(args: Target) -> int:
     t = _target(args.target)
     w, h = t.mat_size_px
     atomic_write_bytes(args.out / "mat.png", encode_png(t.mat_image()))
-    print(f"{args.out / 'mat.png'}: {w}x{h} px; print at {1000 * t.res:g} mm per pixel "
-          f"({w * t.res:.2f} x {h * t.res:.2f} m), lay it flat with its near edge {t.near_x} m "
-          "in front of the point under the pelvis, centred, text upright seen from the robot")
+    print(
+        f"{args.out / 'mat.png'}: {w}x{h} px; print at {1000 * t.res:g} mm per pixel "
+        f"({w * t.res:.2f} x {h * t.res:.2f} m), lay it flat with its near edge {t.near_x} m "
+        "in front of the point under the pelvis, centred, text upright seen from the robot"
+    )
     return 0
 
 

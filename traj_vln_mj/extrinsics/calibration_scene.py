@@ -28,8 +28,9 @@ _MAT = "calib/mat"
 def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
     img = np.ascontiguousarray(target.mat_image())
     h, w = img.shape[:2]
-    tex = spec.add_texture(name=f"{_MAT}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                           width=w, height=h, nchannel=3)
+    tex = spec.add_texture(
+        name=f"{_MAT}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=w, height=h, nchannel=3
+    )
     tex.data = img.tobytes()
     mat = spec.add_material(name=f"{_MAT}_mat", specular=0.0, shininess=0.0, reflectance=0.0)
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
@@ -43,8 +44,16 @@ def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
     mesh.userface = np.array([0, 3, 2, 0, 2, 1], dtype=np.int32)
     mesh.usertexcoord = st.astype(np.float32).ravel()
     mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-    spec.worldbody.add_geom(name=_MAT, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=_MAT,
-                            material=mat.name, contype=0, conaffinity=0, mass=0.0, density=0.0)
+    spec.worldbody.add_geom(
+        name=_MAT,
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname=_MAT,
+        material=mat.name,
+        contype=0,
+        conaffinity=0,
+        mass=0.0,
+        density=0.0,
+    )
 
 
 def calibration_spec(target: CalibrationTarget, *, floor_rgb=(0.45, 0.45, 0.43)) -> mujoco.MjSpec:
@@ -58,11 +67,22 @@ def calibration_spec(target: CalibrationTarget, *, floor_rgb=(0.45, 0.45, 0.43))
     spec.visual.headlight.ambient = [0.5, 0.5, 0.5]
     spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
-    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, 0],
-                            size=[6.0, 6.0, 0.1], rgba=[*floor_rgb, 1.0])
-    spec.worldbody.add_light(name="calib/sun", pos=[1.5, 0, 4.0], dir=[0, 0, -1],
-                             diffuse=[0.4, 0.4, 0.4], specular=[0, 0, 0], castshadow=False,
-                             type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    spec.worldbody.add_geom(
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        pos=[0, 0, 0],
+        size=[6.0, 6.0, 0.1],
+        rgba=[*floor_rgb, 1.0],
+    )
+    spec.worldbody.add_light(
+        name="calib/sun",
+        pos=[1.5, 0, 4.0],
+        dir=[0, 0, -1],
+        diffuse=[0.4, 0.4, 0.4],
+        specular=[0, 0, 0],
+        castshadow=False,
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+    )
     _add_mat(spec, target)
     return spec
 
@@ -127,5 +147,6 @@ def build_rig(
         robot.set_joint_positions(joints)
     robot.set_base_pose2d(0.0, 0.0, 0.0)
     sensors = make_sensors(model, dict(mounts), depth_noise=depth_noise, seed=seed)
-    return CalibrationRig(target=target, mounts=dict(mounts), model=model, data=data,
-                          robot=robot, sensors=sensors)
+    return CalibrationRig(
+        target=target, mounts=dict(mounts), model=model, data=data, robot=robot, sensors=sensors
+    )

@@ -95,11 +95,17 @@ def marker_errors(
         if not np.all(np.isfinite(p)):
             continue
         e = p - known[mid]
-        out.append(MarkerError(
-            id=mid, pixel=(float(uv[0]), float(uv[1])), known=tuple(map(float, known[mid])),
-            measured=tuple(map(float, p)), error=tuple(map(float, e)),
-            error_norm=float(np.linalg.norm(e)), error_xy=float(np.linalg.norm(e[:2])),
-        ))
+        out.append(
+            MarkerError(
+                id=mid,
+                pixel=(float(uv[0]), float(uv[1])),
+                known=tuple(map(float, known[mid])),
+                measured=tuple(map(float, p)),
+                error=tuple(map(float, e)),
+                error_norm=float(np.linalg.norm(e)),
+                error_xy=float(np.linalg.norm(e[:2])),
+            )
+        )
     return out
 
 
@@ -158,8 +164,9 @@ def check_intrinsics(
             reference_cmp = reference.scaled(configured.width, configured.height)
         else:
             reference_cmp = reference
-        focal = 100 * max(abs(configured.fx / reference_cmp.fx - 1),
-                          abs(configured.fy / reference_cmp.fy - 1))
+        focal = 100 * max(
+            abs(configured.fx / reference_cmp.fx - 1), abs(configured.fy / reference_cmp.fy - 1)
+        )
         center = max(abs(configured.cx - reference_cmp.cx), abs(configured.cy - reference_cmp.cy))
         if focal > focal_tol_pct:
             problems.append(
@@ -175,19 +182,27 @@ def check_intrinsics(
             )
     fov_diff = None
     if expected_fov_deg is not None:
-        fov_diff = (configured.fovx_deg - expected_fov_deg[0],
-                    configured.fovy_deg - expected_fov_deg[1])
+        fov_diff = (
+            configured.fovx_deg - expected_fov_deg[0],
+            configured.fovy_deg - expected_fov_deg[1],
+        )
         if max(abs(fov_diff[0]), abs(fov_diff[1])) > fov_tol_deg:
             problems.append(
                 f"configured K gives a {configured.fovx_deg:.1f} x {configured.fovy_deg:.1f} deg "
                 f"field of view, expected {expected_fov_deg[0]:.1f} x {expected_fov_deg[1]:.1f}"
             )
     return IntrinsicsCheck(
-        configured=configured.as_dict(), fovx_deg=configured.fovx_deg,
-        fovy_deg=configured.fovy_deg, reference=reference.as_dict() if reference else None,
-        reference_source=reference_source, max_focal_diff_pct=focal,
-        max_center_diff_px=center, expected_fov_deg=expected_fov_deg, fov_diff_deg=fov_diff,
-        ok=not problems, problems=problems,
+        configured=configured.as_dict(),
+        fovx_deg=configured.fovx_deg,
+        fovy_deg=configured.fovy_deg,
+        reference=reference.as_dict() if reference else None,
+        reference_source=reference_source,
+        max_focal_diff_pct=focal,
+        max_center_diff_px=center,
+        expected_fov_deg=expected_fov_deg,
+        fov_diff_deg=fov_diff,
+        ok=not problems,
+        problems=problems,
     )
 
 
@@ -199,8 +214,14 @@ def rendered_intrinsics(model, cam_id: int) -> Intrinsics:
     fxl, fyl, pxl, pyl = (float(v) for v in model.cam_intrinsic[cam_id])
     if sx <= 0 or sy <= 0:  # fovy-only camera: square pixels, centred
         return Intrinsics.from_fovy(float(model.cam_fovy[cam_id]), w, h)
-    return Intrinsics(fx=fxl / sx * w, fy=fyl / sy * h, cx=(w - 1) / 2.0 - pxl / sx * w,
-                      cy=(h - 1) / 2.0 - pyl / sy * h, width=w, height=h)
+    return Intrinsics(
+        fx=fxl / sx * w,
+        fy=fyl / sy * h,
+        cx=(w - 1) / 2.0 - pxl / sx * w,
+        cy=(h - 1) / 2.0 - pyl / sy * h,
+        width=w,
+        height=h,
+    )
 
 
 # --- base_T_cam agreement ------------------------------------------------------------------------
@@ -224,7 +245,10 @@ def pose_difference(a_T: np.ndarray, b_T: np.ndarray) -> dict[str, float]:
 
 
 def mujoco_vs_pinocchio(
-    mounts: Mapping[str, CameraMount], camera: str, *, robot_xml=None,
+    mounts: Mapping[str, CameraMount],
+    camera: str,
+    *,
+    robot_xml=None,
     joints: Mapping[str, float] | None = None,
 ) -> dict:
     """``base_T_cam`` of ``camera`` from MuJoCo (a calibration rig built with ``mounts``) and from
@@ -241,13 +265,17 @@ def mujoco_vs_pinocchio(
         from traj_vln_mj.geometry import make_transform
 
         world_T_parent = make_transform(rig.data.xmat[bid].reshape(3, 3), rig.data.xpos[bid])
-        formula = (invert_transform(rig.robot.world_T_base()) @ world_T_parent
-                   @ rig.mounts[camera].parent_T_cam)
+        formula = (
+            invert_transform(rig.robot.world_T_base())
+            @ world_T_parent
+            @ rig.mounts[camera].parent_T_cam
+        )
     finally:
         rig.close()
     pin_T = PinocchioCameras(robot_xml, mounts=mounts).base_T_cam(camera, q)
     return {
-        "mujoco": mj.tolist(), "pinocchio": pin_T.tolist(),
+        "mujoco": mj.tolist(),
+        "pinocchio": pin_T.tolist(),
         "mujoco_vs_pinocchio": pose_difference(mj, pin_T),
         "mujoco_vs_mount_formula": pose_difference(mj, formula),
     }
@@ -306,8 +334,10 @@ def check_frame(
         )
     norms = np.array([e.error_norm for e in errors])
     intr = check_intrinsics(
-        mount.intrinsics, reference_intrinsics or frame.intrinsics,
-        reference_source=reference_source, expected_fov_deg=expected_fov_deg,
+        mount.intrinsics,
+        reference_intrinsics or frame.intrinsics,
+        reference_source=reference_source,
+        expected_fov_deg=expected_fov_deg,
     )
     problems = []
     if norms.max() > tolerance_m:
@@ -326,12 +356,19 @@ def check_frame(
                 f"/ {diff['rotation_deg']:.3f} deg"
             )
     return CheckResult(
-        camera=mount.name, markers=errors, mean_error_m=float(norms.mean()),
+        camera=mount.name,
+        markers=errors,
+        mean_error_m=float(norms.mean()),
         max_error_m=float(norms.max()),
         reprojection_rms_px=reprojection_rms(det, target, mount.intrinsics, base_T_cam),
-        n_markers=len(errors), n_board_corners=len(det.board_ids), tolerance_m=tolerance_m,
-        intrinsics=intr, configured_pose=pose_dict(base_T_cam), agreement=agreement,
-        ok=not problems, problems=problems,
+        n_markers=len(errors),
+        n_board_corners=len(det.board_ids),
+        tolerance_m=tolerance_m,
+        intrinsics=intr,
+        configured_pose=pose_dict(base_T_cam),
+        agreement=agreement,
+        ok=not problems,
+        problems=problems,
     )
 
 

@@ -72,9 +72,7 @@ def gather(
     target = target or CalibrationTarget()
     mounts = load_mounts(mounts_path)
     if camera not in mounts:
-        raise CalibrationError(
-            f"{mounts_path}: no camera {camera!r}; cameras: {', '.join(mounts)}"
-        )
+        raise CalibrationError(f"{mounts_path}: no camera {camera!r}; cameras: {', '.join(mounts)}")
     true_T = None
     if frames is not None:
         frame = read_frame(frames)
@@ -86,8 +84,9 @@ def gather(
         true_mounts = load_mounts(render_with) if render_with else load_mounts()
         if camera not in true_mounts:
             raise CalibrationError(f"{render_with}: no camera {camera!r} to render")
-        rig = build_rig(true_mounts, target, robot_xml=robot_xml, depth_noise=depth_noise,
-                        seed=seed)
+        rig = build_rig(
+            true_mounts, target, robot_xml=robot_xml, depth_noise=depth_noise, seed=seed
+        )
         try:
             f = rig.render(camera)
             true_T = rig.base_T_cam(camera)
@@ -95,16 +94,29 @@ def gather(
             ref = rendered_intrinsics(rig.model, rig.robot.camera_id(camera))
         finally:
             rig.close()
-        frame = RgbdFrame(rgb=f.rgb, depth=f.depth, intrinsics=f.intrinsics, joints=joints,
-                          source=f"render of {render_with or 'the default mounts'}")
+        frame = RgbdFrame(
+            rgb=f.rgb,
+            depth=f.depth,
+            intrinsics=f.intrinsics,
+            joints=joints,
+            source=f"render of {render_with or 'the default mounts'}",
+        )
         ref_src = "the rendered MuJoCo camera"
     # the robot's own forward kinematics (pinocchio), as on the real robot; checks the parent body
     pin = PinocchioCameras(robot_xml, mounts=mounts)
     believed = pin.base_T_cam(camera, joints)
     base_T_parent = believed @ invert_transform(mounts[camera].parent_T_cam)
-    return Inputs(camera=camera, frame=frame, mounts=mounts, believed_base_T_cam=believed,
-                  base_T_parent=base_T_parent, true_base_T_cam=true_T,
-                  reference_intrinsics=ref, reference_source=ref_src, joints=joints)
+    return Inputs(
+        camera=camera,
+        frame=frame,
+        mounts=mounts,
+        believed_base_T_cam=believed,
+        base_T_parent=base_T_parent,
+        true_base_T_cam=true_T,
+        reference_intrinsics=ref,
+        reference_source=ref_src,
+        joints=joints,
+    )
 
 
 # --- check ---------------------------------------------------------------------------------------
@@ -122,18 +134,33 @@ def run_check(
 ) -> CheckResult:
     """Check the believed mount against the frame; write ``check.json`` + ``check.md`` +
     ``check_overlay.png`` to ``out`` if given (nothing on error)."""
-    agreement = mujoco_vs_pinocchio(inputs.mounts, inputs.camera, robot_xml=robot_xml,
-                                    joints=inputs.joints)
+    agreement = mujoco_vs_pinocchio(
+        inputs.mounts, inputs.camera, robot_xml=robot_xml, joints=inputs.joints
+    )
     mount = inputs.mounts[inputs.camera]
-    res = check_frame(inputs.frame, mount, inputs.believed_base_T_cam, target,
-                      reference_intrinsics=inputs.reference_intrinsics,
-                      reference_source=inputs.reference_source,
-                      expected_fov_deg=expected_fov_deg, tolerance_m=tolerance_m,
-                      min_markers=min_markers, agreement=agreement)
+    res = check_frame(
+        inputs.frame,
+        mount,
+        inputs.believed_base_T_cam,
+        target,
+        reference_intrinsics=inputs.reference_intrinsics,
+        reference_source=inputs.reference_source,
+        expected_fov_deg=expected_fov_deg,
+        tolerance_m=tolerance_m,
+        min_markers=min_markers,
+        agreement=agreement,
+    )
     if out is not None:
         det = detect_target(inputs.frame, target)
-        overlay = draw_overlay(inputs.frame.rgb, det, target, mount.intrinsics,
-                               inputs.believed_base_T_cam, (255, 60, 60), "configured")
+        overlay = draw_overlay(
+            inputs.frame.rgb,
+            det,
+            target,
+            mount.intrinsics,
+            inputs.believed_base_T_cam,
+            (255, 60, 60),
+            "configured",
+        )
         data = {"check": res.to_json(), "source": inputs.frame.source}
         if inputs.true_base_T_cam is not None:
             data["true_pose"] = pose_dict(inputs.true_base_T_cam)
@@ -169,22 +196,37 @@ def draw_overlay(
             pts = np.rint(uv).astype(np.int32).reshape(-1, 1, 2)
             cv2.polylines(img, [pts], True, color, 2, cv2.LINE_AA)
             c = uv.mean(axis=0)
-            cv2.putText(img, str(mid), (int(c[0]) - 8, int(c[1]) + 5), cv2.FONT_HERSHEY_SIMPLEX,
-                        0.45, color, 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                str(mid),
+                (int(c[0]) - 8, int(c[1]) + 5),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                color,
+                1,
+                cv2.LINE_AA,
+            )
     board = target.board_corners_base()
     if len(board):
         uv, z = project_points(transform_points(cam_T_base, board), intrinsics)
         for p in uv[np.all(np.isfinite(uv), axis=1) & (z > 0)]:
-            cv2.drawMarker(img, (int(round(p[0])), int(round(p[1]))), color, cv2.MARKER_CROSS, 8,
-                           1)
+            cv2.drawMarker(img, (int(round(p[0])), int(round(p[1]))), color, cv2.MARKER_CROSS, 8, 1)
     for corners in det.markers.values():
         for p in corners:
             cv2.circle(img, (int(round(p[0])), int(round(p[1]))), 3, (40, 220, 40), -1)
     for p in det.board_corners:
         cv2.circle(img, (int(round(p[0])), int(round(p[1]))), 2, (40, 220, 40), -1)
     cv2.rectangle(img, (0, 0), (img.shape[1], 22), (255, 255, 255), -1)
-    cv2.putText(img, f"{label}: outlines = known markers projected; dots = detected", (6, 16),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        f"{label}: outlines = known markers projected; dots = detected",
+        (6, 16),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.5,
+        color,
+        1,
+        cv2.LINE_AA,
+    )
     return img
 
 
@@ -203,8 +245,9 @@ def _errors_summary(frame, det, target, k, T) -> dict:
     }
 
 
-def fit_report(inputs: Inputs, res: FitResult, target: CalibrationTarget,
-               new_mount: CameraMount) -> dict:
+def fit_report(
+    inputs: Inputs, res: FitResult, target: CalibrationTarget, new_mount: CameraMount
+) -> dict:
     """Before/after report (JSON-ready): poses, marker errors, evidence, truth if known."""
     k = inputs.frame.intrinsics
     before, after = inputs.believed_base_T_cam, res.fitted_base_T_cam
@@ -213,29 +256,42 @@ def fit_report(inputs: Inputs, res: FitResult, target: CalibrationTarget,
         "camera": inputs.camera,
         "source": inputs.frame.source,
         "mode": res.mode,
-        "before": {"pose": pose_dict(before),
-                   **_errors_summary(inputs.frame, res.detections, target, k, before)},
-        "after": {"pose": pose_dict(after),
-                  **_errors_summary(inputs.frame, res.detections, target, k, after)},
+        "before": {
+            "pose": pose_dict(before),
+            **_errors_summary(inputs.frame, res.detections, target, k, before),
+        },
+        "after": {
+            "pose": pose_dict(after),
+            **_errors_summary(inputs.frame, res.detections, target, k, after),
+        },
         "change": pose_difference(before, after),
         "mount_before": mount_table(old),
         "mount_after": mount_table(new_mount),
-        "floor": {"height_m": res.floor.height_m, "roll_deg": math.degrees(res.floor.roll_rad),
-                  "pitch_deg": math.degrees(res.floor.pitch_rad),
-                  "inliers": res.floor.n_inliers, "points": res.floor.n_points,
-                  "rms_mm": 1000 * res.floor.rms_m},
+        "floor": {
+            "height_m": res.floor.height_m,
+            "roll_deg": math.degrees(res.floor.roll_rad),
+            "pitch_deg": math.degrees(res.floor.pitch_rad),
+            "inliers": res.floor.n_inliers,
+            "points": res.floor.n_points,
+            "rms_mm": 1000 * res.floor.rms_m,
+        },
     }
     if res.target is not None:
-        rep["pnp"] = {"pose": pose_dict(res.target.pnp_base_T_cam), "points": res.target.n_points,
-                      "rms_px": res.target.pnp_rms_px, "fused_rms_px": res.target.fused_rms_px,
-                      "pnp_vs_fitted": pose_difference(res.target.pnp_base_T_cam, after)}
+        rep["pnp"] = {
+            "pose": pose_dict(res.target.pnp_base_T_cam),
+            "points": res.target.n_points,
+            "rms_px": res.target.pnp_rms_px,
+            "fused_rms_px": res.target.fused_rms_px,
+            "pnp_vs_fitted": pose_difference(res.target.pnp_base_T_cam, after),
+        }
     if inputs.true_base_T_cam is not None:
         truth = pose_dict(inputs.true_base_T_cam)
         rep["true_pose"] = truth
         for key, T in (("before", before), ("after", after)):
             p = pose_dict(T)
             rep[key]["error_vs_truth"] = {
-                "x_mm": 1000 * (p["x"] - truth["x"]), "y_mm": 1000 * (p["y"] - truth["y"]),
+                "x_mm": 1000 * (p["x"] - truth["x"]),
+                "y_mm": 1000 * (p["y"] - truth["y"]),
                 "height_mm": 1000 * (p["z"] - truth["z"]),
                 "roll_deg": p["roll_deg"] - truth["roll_deg"],
                 "pitch_deg": p["pitch_deg"] - truth["pitch_deg"],
@@ -260,11 +316,16 @@ def fit_markdown(rep: dict) -> str:
 
     def row(name, d, errs=None):
         p = d.get("pose", d)
-        e = (f"{errs['mean_marker_error_mm']:.1f} / {errs['max_marker_error_mm']:.1f}"
-             if errs and errs.get("mean_marker_error_mm") is not None else "")
+        e = (
+            f"{errs['mean_marker_error_mm']:.1f} / {errs['max_marker_error_mm']:.1f}"
+            if errs and errs.get("mean_marker_error_mm") is not None
+            else ""
+        )
         rms = f"{errs['reprojection_rms_px']:.2f}" if errs else ""
-        return (f"| {name} | {p['x']:.4f} | {p['y']:.4f} | {p['z']:.4f} | {p['roll_deg']:.3f} | "
-                f"{p['pitch_deg']:.3f} | {p['yaw_deg']:.3f} | {e} | {rms} |")
+        return (
+            f"| {name} | {p['x']:.4f} | {p['y']:.4f} | {p['z']:.4f} | {p['roll_deg']:.3f} | "
+            f"{p['pitch_deg']:.3f} | {p['yaw_deg']:.3f} | {e} | {rms} |"
+        )
 
     lines.append(row("before (believed)", b, b))
     lines.append(row("after (fitted)", a, a))
@@ -272,12 +333,18 @@ def fit_markdown(rep: dict) -> str:
         lines.append(row("PnP only", rep["pnp"]["pose"]))
     if "true_pose" in rep:
         lines.append(row("truth (render)", rep["true_pose"]))
-        lines += ["", "| error vs truth | x (mm) | y (mm) | height (mm) | roll (deg) | "
-                  "pitch (deg) | yaw (deg) |", "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "| error vs truth | x (mm) | y (mm) | height (mm) | roll (deg) | "
+            "pitch (deg) | yaw (deg) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
         for key in ("before", "after"):
             e = rep[key]["error_vs_truth"]
-            lines.append(f"| {key} | {e['x_mm']:+.2f} | {e['y_mm']:+.2f} | {e['height_mm']:+.2f} "
-                         f"| {e['roll_deg']:+.4f} | {e['pitch_deg']:+.4f} | {e['yaw_deg']:+.4f} |")
+            lines.append(
+                f"| {key} | {e['x_mm']:+.2f} | {e['y_mm']:+.2f} | {e['height_mm']:+.2f} "
+                f"| {e['roll_deg']:+.4f} | {e['pitch_deg']:+.4f} | {e['yaw_deg']:+.4f} |"
+            )
     mb, ma = rep["mount_before"], rep["mount_after"]
     lines += [
         "",
@@ -305,27 +372,51 @@ def run_fit(
     ``report.md``, ``overlay_before.png`` and ``overlay_after.png`` into ``out``."""
     cam = inputs.camera
     mount = inputs.mounts[cam]
-    res = fit_frame(inputs.frame, inputs.believed_base_T_cam, target, mode=mode,
-                    depth_range=(mount.depth_min, mount.depth_max), min_points=min_points)
+    res = fit_frame(
+        inputs.frame,
+        inputs.believed_base_T_cam,
+        target,
+        mode=mode,
+        depth_range=(mount.depth_min, mount.depth_max),
+        min_points=min_points,
+    )
     new_T = mount_from_base_T_cam(inputs.base_T_parent, res.fitted_base_T_cam)
     new_mount = dataclasses.replace(mount, parent_T_camlink=new_T)
     new_mounts = dict(inputs.mounts)
     new_mounts[cam] = new_mount
     rep = fit_report(inputs, res, target, new_mount)
-    header = (f"Camera mounts written by `python -m traj_vln_mj.extrinsics fit` ({res.mode}) "
-              f"from {inputs.frame.source}.\nCamera {cam!r} refitted; schema as "
-              "assets/g1/mounts.toml.")
+    header = (
+        f"Camera mounts written by `python -m traj_vln_mj.extrinsics fit` ({res.mode}) "
+        f"from {inputs.frame.source}.\nCamera {cam!r} refitted; schema as "
+        "assets/g1/mounts.toml."
+    )
     k = inputs.frame.intrinsics
     files = {
         "mounts.toml": mounts_toml(new_mounts, header).encode(),
         "report.json": (json.dumps(jsonable(rep), indent=2) + "\n").encode(),
         "report.md": fit_markdown(rep).encode(),
-        "overlay_before.png": encode_png(draw_overlay(
-            inputs.frame.rgb, res.detections, target, k, inputs.believed_base_T_cam,
-            (255, 60, 60), "before")),
-        "overlay_after.png": encode_png(draw_overlay(
-            inputs.frame.rgb, res.detections, target, k, res.fitted_base_T_cam,
-            (0, 170, 255), "after")),
+        "overlay_before.png": encode_png(
+            draw_overlay(
+                inputs.frame.rgb,
+                res.detections,
+                target,
+                k,
+                inputs.believed_base_T_cam,
+                (255, 60, 60),
+                "before",
+            )
+        ),
+        "overlay_after.png": encode_png(
+            draw_overlay(
+                inputs.frame.rgb,
+                res.detections,
+                target,
+                k,
+                res.fitted_base_T_cam,
+                (0, 170, 255),
+                "after",
+            )
+        ),
     }
     out = Path(out)
     for name, data in files.items():

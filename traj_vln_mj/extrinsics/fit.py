@@ -144,7 +144,10 @@ def fit_floor(
     prior_normal = prior_base_T_cam[:3, :3].T @ np.array([0.0, 0.0, 1.0])
     h0 = float(prior_base_T_cam[2, 3]) - surface_height_m
     plane = fit_plane_ransac(
-        pts, tol, normal_prior=prior_normal, max_angle=math.radians(max_prior_angle_deg),
+        pts,
+        tol,
+        normal_prior=prior_normal,
+        max_angle=math.radians(max_prior_angle_deg),
         offset_range=(max(h0 - max_height_change_m, 0.0), h0 + max_height_change_m),
         rng=np.random.default_rng(seed),
     )
@@ -157,10 +160,16 @@ def fit_floor(
             f"{len(pts)} depth samples (best: {n_in}); point the camera at open, flat floor"
         )
     roll, pitch = roll_pitch_from_floor_normal(plane.normal)
-    return FloorFit(normal_cam=plane.normal, height_m=float(plane.offset) + surface_height_m,
-                    roll_rad=roll,
-                    pitch_rad=pitch, n_points=len(pts), n_inliers=n_in, rms_m=plane.rms,
-                    plane=plane)
+    return FloorFit(
+        normal_cam=plane.normal,
+        height_m=float(plane.offset) + surface_height_m,
+        roll_rad=roll,
+        pitch_rad=pitch,
+        n_points=len(pts),
+        n_inliers=n_in,
+        rms_m=plane.rms,
+        plane=plane,
+    )
 
 
 def pose_with_floor(prior_base_T_cam: np.ndarray, floor: FloorFit) -> np.ndarray:
@@ -216,8 +225,16 @@ def fit_target(
     tvec0 = cam_T_base0[:3, 3].reshape(3, 1)
     obj = pts.reshape(-1, 1, 3).astype(np.float64)
     img = uv.reshape(-1, 1, 2).astype(np.float64)
-    ok, rvec, tvec = cv2.solvePnP(obj, img, intrinsics.K, None, rvec0.copy(), tvec0.copy(),
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    ok, rvec, tvec = cv2.solvePnP(
+        obj,
+        img,
+        intrinsics.K,
+        None,
+        rvec0.copy(),
+        tvec0.copy(),
+        useExtrinsicGuess=True,
+        flags=cv2.SOLVEPNP_ITERATIVE,
+    )
     if not ok:
         raise CalibrationError(f"{source}: cv2.solvePnP found no pose for {len(uv)} points")
     rvec, tvec = cv2.solvePnPRefineLM(obj, img, intrinsics.K, None, rvec, tvec)
@@ -237,8 +254,13 @@ def fit_target(
         q = sol.x
         fused = base_T_cam_from_params(np.array([q[0], q[1], *fixed, q[2]]))
         fused_rms = float(np.sqrt(np.mean(sol.fun**2) * 2))
-    return TargetFit(pnp_base_T_cam=pnp, fused_base_T_cam=fused, n_points=len(uv),
-                     pnp_rms_px=pnp_rms, fused_rms_px=fused_rms)
+    return TargetFit(
+        pnp_base_T_cam=pnp,
+        fused_base_T_cam=fused,
+        n_points=len(uv),
+        pnp_rms_px=pnp_rms,
+        fused_rms_px=fused_rms,
+    )
 
 
 # --- mounts --------------------------------------------------------------------------------------
@@ -276,16 +298,34 @@ def fit_frame(
     if mode not in MODES:
         raise CalibrationError(f"fit mode {mode!r} is not one of {', '.join(MODES)}")
     validate_frame(frame)
-    floor = fit_floor(frame, believed_base_T_cam, depth_range=depth_range, noise_f_px=noise_f_px,
-                      surface_height_m=target.thickness)
+    floor = fit_floor(
+        frame,
+        believed_base_T_cam,
+        depth_range=depth_range,
+        noise_f_px=noise_f_px,
+        surface_height_m=target.thickness,
+    )
     det = detect_target(frame, target)
     tfit = None
     if mode == "6dof" or (mode == "auto" and det.n_points >= min_points):
-        tfit = fit_target(det, target, frame.intrinsics, believed_base_T_cam, floor,
-                          min_points=min_points, source=frame.source)
+        tfit = fit_target(
+            det,
+            target,
+            frame.intrinsics,
+            believed_base_T_cam,
+            floor,
+            min_points=min_points,
+            source=frame.source,
+        )
     if tfit is not None and tfit.fused_base_T_cam is not None:
         fitted, used = tfit.fused_base_T_cam, "6dof"
     else:
         fitted, used = pose_with_floor(believed_base_T_cam, floor), "plane"
-    return FitResult(mode=used, believed_base_T_cam=believed_base_T_cam,
-                     fitted_base_T_cam=fitted, floor=floor, target=tfit, detections=det)
+    return FitResult(
+        mode=used,
+        believed_base_T_cam=believed_base_T_cam,
+        fitted_base_T_cam=fitted,
+        floor=floor,
+        target=tfit,
+        detections=det,
+    )

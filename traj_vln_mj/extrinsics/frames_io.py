@@ -162,9 +162,14 @@ def parse_intrinsics_json(
         width, height = d["width"], d["height"]
         if not (isinstance(width, int) and isinstance(height, int)):
             raise CalibrationError(f"{where}: width and height must be integers (pixels)")
-        k = Intrinsics(fx=_num(d, "fx", where), fy=_num(d, "fy", where),
-                       cx=_num(d, "ppx", where), cy=_num(d, "ppy", where),
-                       width=width, height=height)
+        k = Intrinsics(
+            fx=_num(d, "fx", where),
+            fy=_num(d, "fy", where),
+            cx=_num(d, "ppx", where),
+            cy=_num(d, "ppy", where),
+            width=width,
+            height=height,
+        )
     except ConfigError as err:
         raise CalibrationError(f"{where}: {err}") from None
     model = str(d.get("model", "none")).lower().replace(" ", "_")
@@ -189,11 +194,21 @@ def parse_intrinsics_json(
     return k, model, coeffs_t, scale
 
 
-def intrinsics_json(k: Intrinsics, *, model: str = "none", coeffs=(0.0,) * 5,
-                    depth_scale: float = 0.001) -> dict[str, Any]:
+def intrinsics_json(
+    k: Intrinsics, *, model: str = "none", coeffs=(0.0,) * 5, depth_scale: float = 0.001
+) -> dict[str, Any]:
     """pyrealsense2-style intrinsics dict (see the module docstring)."""
-    return {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "ppx": k.cx,
-            "ppy": k.cy, "model": model, "coeffs": list(coeffs), "depth_scale": depth_scale}
+    return {
+        "width": k.width,
+        "height": k.height,
+        "fx": k.fx,
+        "fy": k.fy,
+        "ppx": k.cx,
+        "ppy": k.cy,
+        "model": model,
+        "coeffs": list(coeffs),
+        "depth_scale": depth_scale,
+    }
 
 
 # --- read / write --------------------------------------------------------------------------------
@@ -233,8 +248,11 @@ def read_frame(
             raise CalibrationError(f"give a frame folder or the {name} file")
         return base / name
 
-    cpath, dpath, kpath = pick(color, COLOR_FILE), pick(depth, DEPTH_FILE), pick(intrinsics,
-                                                                                 INTRINSICS_FILE)
+    cpath, dpath, kpath = (
+        pick(color, COLOR_FILE),
+        pick(depth, DEPTH_FILE),
+        pick(intrinsics, INTRINSICS_FILE),
+    )
     jpath = Path(joints) if joints is not None else (base / JOINTS_FILE if base else None)
     for p in (cpath, dpath, kpath):
         if not p.is_file():
@@ -270,8 +288,15 @@ def read_frame(
         if not isinstance(jdata, dict):
             raise CalibrationError(f"{jpath}: expected {{joint name: radians}}")
         joint_map = {str(n): float(v) for n, v in jdata.items()}
-    frame = RgbdFrame(rgb=rgb, depth=png16_to_depth(raw, scale), intrinsics=k, model=model,
-                      coeffs=coeffs, joints=joint_map, source=str(base or cpath.parent))
+    frame = RgbdFrame(
+        rgb=rgb,
+        depth=png16_to_depth(raw, scale),
+        intrinsics=k,
+        model=model,
+        coeffs=coeffs,
+        joints=joint_map,
+        source=str(base or cpath.parent),
+    )
     validate_frame(frame)
     return frame
 
@@ -284,8 +309,12 @@ def write_frame(folder: str | Path, frame: RgbdFrame, *, depth_scale: float = 0.
     depth_png = encode_png(depth_to_png16(frame.depth, depth_scale), rgb=False)
     atomic_write_bytes(folder / COLOR_FILE, color_png)
     atomic_write_bytes(folder / DEPTH_FILE, depth_png)
-    atomic_write_json(folder / INTRINSICS_FILE, intrinsics_json(
-        frame.intrinsics, model=frame.model, coeffs=frame.coeffs, depth_scale=depth_scale))
+    atomic_write_json(
+        folder / INTRINSICS_FILE,
+        intrinsics_json(
+            frame.intrinsics, model=frame.model, coeffs=frame.coeffs, depth_scale=depth_scale
+        ),
+    )
     if frame.joints is not None:
         atomic_write_json(folder / JOINTS_FILE, frame.joints)
     return folder
@@ -324,16 +353,24 @@ def capture_realsense(
         raw = np.asanyarray(d.get_data()).copy()
     finally:
         pipe.stop()
-    k = Intrinsics(fx=intr.fx, fy=intr.fy, cx=intr.ppx, cy=intr.ppy, width=intr.width,
-                   height=intr.height)
+    k = Intrinsics(
+        fx=intr.fx, fy=intr.fy, cx=intr.ppx, cy=intr.ppy, width=intr.width, height=intr.height
+    )
     model = str(intr.model).lower().removeprefix("distortion.")
-    frame = RgbdFrame(rgb=rgb, depth=png16_to_depth(raw, scale), intrinsics=k,
-                      model=model if model in DISTORTION_MODELS else "none",
-                      coeffs=tuple(float(v) for v in intr.coeffs), source="realsense")
+    frame = RgbdFrame(
+        rgb=rgb,
+        depth=png16_to_depth(raw, scale),
+        intrinsics=k,
+        model=model if model in DISTORTION_MODELS else "none",
+        coeffs=tuple(float(v) for v in intr.coeffs),
+        source="realsense",
+    )
     validate_frame(frame)
     folder = Path(folder)
     atomic_write_png(folder / COLOR_FILE, rgb)
     atomic_write_png(folder / DEPTH_FILE, raw.astype(np.uint16), rgb=False)
-    atomic_write_json(folder / INTRINSICS_FILE, intrinsics_json(
-        k, model=frame.model, coeffs=frame.coeffs, depth_scale=scale))
+    atomic_write_json(
+        folder / INTRINSICS_FILE,
+        intrinsics_json(k, model=frame.model, coeffs=frame.coeffs, depth_scale=scale),
+    )
     return frame

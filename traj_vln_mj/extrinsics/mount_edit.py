@@ -22,8 +22,16 @@ from traj_vln_mj.robot import CameraMount
 
 #: Parameters a perturbation may change, with their units.
 PARAMETERS = {
-    "x": "m", "y": "m", "z": "m", "roll": "rad", "pitch": "rad", "yaw": "rad",
-    "fx": "px", "fy": "px", "cx": "px", "cy": "px",
+    "x": "m",
+    "y": "m",
+    "z": "m",
+    "roll": "rad",
+    "pitch": "rad",
+    "yaw": "rad",
+    "fx": "px",
+    "fy": "px",
+    "cx": "px",
+    "cy": "px",
 }
 
 
@@ -36,14 +44,21 @@ def perturbed_mount(mount: CameraMount, **deltas: float) -> CameraMount:
         )
     T = np.array(mount.parent_T_camlink)
     xyz = T[:3, 3] + np.array([deltas.get(k, 0.0) for k in ("x", "y", "z")])
-    rpy = matrix_to_rpy(T[:3, :3]) + np.array([deltas.get(k, 0.0) for k in ("roll", "pitch",
-                                                                            "yaw")])
+    rpy = matrix_to_rpy(T[:3, :3]) + np.array(
+        [deltas.get(k, 0.0) for k in ("roll", "pitch", "yaw")]
+    )
     k = mount.intrinsics
-    intr = Intrinsics(fx=k.fx + deltas.get("fx", 0.0), fy=k.fy + deltas.get("fy", 0.0),
-                      cx=k.cx + deltas.get("cx", 0.0), cy=k.cy + deltas.get("cy", 0.0),
-                      width=k.width, height=k.height)
-    return dataclasses.replace(mount, parent_T_camlink=make_transform(rpy_to_matrix(rpy), xyz),
-                               intrinsics=intr)
+    intr = Intrinsics(
+        fx=k.fx + deltas.get("fx", 0.0),
+        fy=k.fy + deltas.get("fy", 0.0),
+        cx=k.cx + deltas.get("cx", 0.0),
+        cy=k.cy + deltas.get("cy", 0.0),
+        width=k.width,
+        height=k.height,
+    )
+    return dataclasses.replace(
+        mount, parent_T_camlink=make_transform(rpy_to_matrix(rpy), xyz), intrinsics=intr
+    )
 
 
 def perturbed_mounts(
@@ -69,8 +84,7 @@ def mount_table(mount: CameraMount) -> dict:
         "height": k.height,
         "depth_min": float(mount.depth_min),
         "depth_max": float(mount.depth_max),
-        "intrinsics": {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx),
-                       "cy": float(k.cy)},
+        "intrinsics": {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx), "cy": float(k.cy)},
     }
 
 
@@ -83,5 +97,6 @@ def mounts_toml(mounts: Mapping[str, CameraMount], header: str = "") -> str:
 
 def degrees_to_radians(deltas: Mapping[str, float]) -> dict[str, float]:
     """Convert the angle entries (roll, pitch, yaw) of a delta dict from degrees to radians."""
-    return {k: math.radians(v) if PARAMETERS.get(k) == "rad" else float(v)
-            for k, v in deltas.items()}
+    return {
+        k: math.radians(v) if PARAMETERS.get(k) == "rad" else float(v) for k, v in deltas.items()
+    }

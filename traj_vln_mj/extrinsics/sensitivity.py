@@ -38,8 +38,16 @@ from traj_vln_mj.robot import CameraMount
 
 #: Default perturbation per parameter: metres, DEGREES for angles, pixels.
 DEFAULT_AMOUNTS = {
-    "x": 0.02, "y": 0.02, "z": 0.02, "roll": 1.0, "pitch": 1.0, "yaw": 1.0,
-    "fx": 10.0, "fy": 10.0, "cx": 10.0, "cy": 10.0,
+    "x": 0.02,
+    "y": 0.02,
+    "z": 0.02,
+    "roll": 1.0,
+    "pitch": 1.0,
+    "yaw": 1.0,
+    "fx": 10.0,
+    "fy": 10.0,
+    "cx": 10.0,
+    "cy": 10.0,
 }
 DEFAULT_RANGES = (1.0, 2.0, 3.0)
 
@@ -85,9 +93,15 @@ def waypoint_errors(
     est = deproject_pixels(uv, z, believed.intrinsics, bel_T)
     err = est - pts
     return [
-        WaypointRow(parameter=parameter, amount=float(amount), unit=_unit(parameter),
-                    range_m=float(r), error_xy_m=float(np.linalg.norm(e[:2])),
-                    error_3d_m=float(np.linalg.norm(e)), in_view=bool(v))
+        WaypointRow(
+            parameter=parameter,
+            amount=float(amount),
+            unit=_unit(parameter),
+            range_m=float(r),
+            error_xy_m=float(np.linalg.norm(e[:2])),
+            error_3d_m=float(np.linalg.norm(e)),
+            in_view=bool(v),
+        )
         for r, e, v in zip(ranges, err, inside, strict=True)
     ]
 
@@ -160,8 +174,9 @@ def episode_effects(
             for ep in eps:
                 planner = make_planner("teacher")
                 try:
-                    res = run_episode(world, planner, cfg, episode=ep, believed_mounts=believed,
-                                      video=False)
+                    res = run_episode(
+                        world, planner, cfg, episode=ep, believed_mounts=believed, video=False
+                    )
                 finally:
                     planner.close()
                 srs.append(res.metrics.sr)
@@ -169,10 +184,17 @@ def episode_effects(
             ne = float(np.mean(nes))
             if base_ne is None:
                 base_ne = ne
-            rows.append(EpisodeRow(parameter=name, amount=float(amount),
-                                   unit=_unit(name) if name != "none" else "",
-                                   episodes=len(eps), sr=float(np.mean(srs)), ne_m=ne,
-                                   ne_delta_m=ne - base_ne))
+            rows.append(
+                EpisodeRow(
+                    parameter=name,
+                    amount=float(amount),
+                    unit=_unit(name) if name != "none" else "",
+                    episodes=len(eps),
+                    sr=float(np.mean(srs)),
+                    ne_m=ne,
+                    ne_delta_m=ne - base_ne,
+                )
+            )
     finally:
         world.close()
     return rows
@@ -187,35 +209,59 @@ def waypoint_csv(rows: Sequence[WaypointRow]) -> str:
     w = csv.writer(buf)
     w.writerow(["parameter", "amount", "unit", "range_m", "error_xy_m", "error_3d_m", "in_view"])
     for r in rows:
-        w.writerow([r.parameter, r.amount, r.unit, r.range_m, f"{r.error_xy_m:.5f}",
-                    f"{r.error_3d_m:.5f}", int(r.in_view)])
+        w.writerow(
+            [
+                r.parameter,
+                r.amount,
+                r.unit,
+                r.range_m,
+                f"{r.error_xy_m:.5f}",
+                f"{r.error_3d_m:.5f}",
+                int(r.in_view),
+            ]
+        )
     return buf.getvalue()
 
 
-def markdown_tables(rows: Sequence[WaypointRow], episodes: Sequence[EpisodeRow] | None,
-                    scene: str = "") -> str:
+def markdown_tables(
+    rows: Sequence[WaypointRow], episodes: Sequence[EpisodeRow] | None, scene: str = ""
+) -> str:
     """Markdown: waypoint error (cm, horizontal) per parameter and range; episode SR / NE."""
     ranges = sorted({r.range_m for r in rows})
     params = list(dict.fromkeys((r.parameter, r.amount, r.unit) for r in rows))
     head = "| parameter | error | " + " | ".join(f"at {g:g} m (cm)" for g in ranges) + " |"
-    lines = ["## Waypoint error, horizontal / 3D (cm; * = outside the image)", "",
-             "A floor point straight ahead is seen by the true camera and deprojected with its "
-             "true depth by the believed one. Horizontal is what the follower walks to.", "", head,
-             "|---|---:|" + "---:|" * len(ranges)]
+    lines = [
+        "## Waypoint error, horizontal / 3D (cm; * = outside the image)",
+        "",
+        "A floor point straight ahead is seen by the true camera and deprojected with its "
+        "true depth by the believed one. Horizontal is what the follower walks to.",
+        "",
+        head,
+        "|---|---:|" + "---:|" * len(ranges),
+    ]
     for p, a, u in params:
         cells = []
         for g in ranges:
             r = next(x for x in rows if (x.parameter, x.amount, x.range_m) == (p, a, g))
-            cells.append(f"{100 * r.error_xy_m:.1f} / {100 * r.error_3d_m:.1f}"
-                         f"{'' if r.in_view else '*'}")
+            cells.append(
+                f"{100 * r.error_xy_m:.1f} / {100 * r.error_3d_m:.1f}{'' if r.in_view else '*'}"
+            )
         lines.append(f"| {p} | {a:+g} {u} | " + " | ".join(cells) + " |")
     if episodes:
-        lines += ["", f"## Teacher episodes ({scene}, {episodes[0].episodes} per row; true "
-                  "mounts rendered, believed mounts deprojected)", "",
-                  "| believed error | SR | NE (m) | NE change (m) |", "|---|---:|---:|---:|"]
+        lines += [
+            "",
+            f"## Teacher episodes ({scene}, {episodes[0].episodes} per row; true "
+            "mounts rendered, believed mounts deprojected)",
+            "",
+            "| believed error | SR | NE (m) | NE change (m) |",
+            "|---|---:|---:|---:|",
+        ]
         for e in episodes:
-            label = "none (baseline)" if e.parameter == "none" else \
-                f"{e.parameter} {e.amount:+g} {e.unit}"
+            label = (
+                "none (baseline)"
+                if e.parameter == "none"
+                else f"{e.parameter} {e.amount:+g} {e.unit}"
+            )
             lines.append(f"| {label} | {e.sr:.2f} | {e.ne_m:.2f} | {e.ne_delta_m:+.2f} |")
     return "\n".join(lines) + "\n"
 
@@ -225,9 +271,18 @@ def plot_png(rows: Sequence[WaypointRow], *, width: int = 900, height: int = 480
     range. Drawn with OpenCV (no matplotlib dependency)."""
     ranges = sorted({r.range_m for r in rows})
     params = list(dict.fromkeys((r.parameter, r.amount, r.unit) for r in rows))
-    vals = np.array([[100 * next(x.error_xy_m for x in rows
-                                 if (x.parameter, x.amount, x.range_m) == (p, a, g))
-                      for g in ranges] for p, a, _ in params])
+    vals = np.array(
+        [
+            [
+                100
+                * next(
+                    x.error_xy_m for x in rows if (x.parameter, x.amount, x.range_m) == (p, a, g)
+                )
+                for g in ranges
+            ]
+            for p, a, _ in params
+        ]
+    )
     img = np.full((height, width, 3), 255, np.uint8)
     left, right, top, bottom = 60, 20, 40, 70
     vmax = max(float(np.nanmax(vals)) * 1.1, 1e-3) if vals.size else 1.0
@@ -246,17 +301,30 @@ def plot_png(rows: Sequence[WaypointRow], *, width: int = 900, height: int = 480
         for j in range(len(ranges)):
             h = ph * vals[i, j] / vmax
             xa = int(x0 + j * bar)
-            cv2.rectangle(img, (xa, int(top + ph - h)), (int(xa + bar - 2), top + ph),
-                          colors[j % len(colors)], -1)
+            cv2.rectangle(
+                img,
+                (xa, int(top + ph - h)),
+                (int(xa + bar - 2), top + ph),
+                colors[j % len(colors)],
+                -1,
+            )
         cv2.putText(img, p, (int(x0), top + ph + 18), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{a:+g}{u}", (int(x0), top + ph + 36), font, 0.35, (80, 80, 80), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            img, f"{a:+g}{u}", (int(x0), top + ph + 36), font, 0.35, (80, 80, 80), 1, cv2.LINE_AA
+        )
     cv2.line(img, (left, top + ph), (width - right, top + ph), (0, 0, 0), 1)
-    cv2.putText(img, "waypoint error (cm, horizontal) per believed-parameter error", (left, 24),
-                font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "waypoint error (cm, horizontal) per believed-parameter error",
+        (left, 24),
+        font,
+        0.55,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     for j, g in enumerate(ranges):
         x = width - right - 90 * (len(ranges) - j)
         cv2.rectangle(img, (x, height - 22), (x + 14, height - 8), colors[j % len(colors)], -1)
-        cv2.putText(img, f"{g:g} m", (x + 18, height - 10), font, 0.45, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, f"{g:g} m", (x + 18, height - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return img

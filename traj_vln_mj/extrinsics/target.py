@@ -254,8 +254,17 @@ def load_target(path: str | Path) -> CalibrationTarget:
         raise ConfigError(f"{path}: cannot read the target file ({err.strerror})") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    valid = {"dictionary", "res", "near_x", "far_x", "half_width", "marker_px", "thickness",
-             "markers", "board"}
+    valid = {
+        "dictionary",
+        "res",
+        "near_x",
+        "far_x",
+        "half_width",
+        "marker_px",
+        "thickness",
+        "markers",
+        "board",
+    }
     unknown = sorted(set(raw) - valid)
     if unknown:
         raise ConfigError(f"{path}: unknown keys {', '.join(unknown)}; valid: {sorted(valid)}")

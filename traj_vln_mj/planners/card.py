@@ -132,8 +132,11 @@ class PolicyCard:
         for key in ("checkpoint", "adapter"):  # paths given as options resolve against the cwd
             if key in overrides:
                 value = overrides[key]
-                overrides[key] = (None if value in (None, "") else
-                                  _resolve_path(str(value), Path.cwd(), key, None))
+                overrides[key] = (
+                    None
+                    if value in (None, "")
+                    else _resolve_path(str(value), Path.cwd(), key, None)
+                )
         if overrides.get("checkpoint", self.checkpoint) is None:
             raise ConfigError("the checkpoint option cannot be empty")
         for key in ("history_size", "current_size", "down_size"):
@@ -158,8 +161,9 @@ class PolicyCard:
                 f"device {self.device!r}{where} is invalid; valid: auto, cpu, cuda, cuda:N, mps"
             )
         if not 0 <= self.history_count <= 64:
-            raise ConfigError(f"images.history_count{where} must be in [0, 64], got "
-                              f"{self.history_count}")
+            raise ConfigError(
+                f"images.history_count{where} must be in [0, 64], got {self.history_count}"
+            )
         for key in ("history_size", "current_size", "down_size"):
             size = getattr(self, key)
             if len(size) != 2 or not all(isinstance(s, int) and 8 <= s <= 8192 for s in size):
@@ -171,8 +175,9 @@ class PolicyCard:
         if not 0 <= self.decimals <= 6:
             raise ConfigError(f"output.decimals{where} must be in [0, 6], got {self.decimals}")
         if self.decimals == 0 and self.coord_scale != int(self.coord_scale):
-            raise ConfigError(f"output.decimals = 0{where} needs an integer coord_scale, got "
-                              f"{self.coord_scale}")
+            raise ConfigError(
+                f"output.decimals = 0{where} needs an integer coord_scale, got {self.coord_scale}"
+            )
         for key, lo, hi in (
             ("max_points", 1, 256),
             ("max_turn_steps", 1, 36),
@@ -201,7 +206,7 @@ def split_prompt(template: str, values: dict[str, str]) -> list[str | tuple[str]
     text = ""
     pos = 0
     for m in _PLACEHOLDER.finditer(template):
-        text += template[pos:m.start()]
+        text += template[pos : m.start()]
         pos = m.end()
         token = m.group(0)
         if token in ("{{", "}}"):
@@ -269,8 +274,9 @@ def load_card(spec: str | Path, *, resolve_paths: bool = True) -> PolicyCard:
     return card_from_dict(data, source=path, resolve_paths=resolve_paths)
 
 
-def card_from_dict(data: dict[str, Any], *, source: Path | None = None,
-                   resolve_paths: bool = True) -> PolicyCard:
+def card_from_dict(
+    data: dict[str, Any], *, source: Path | None = None, resolve_paths: bool = True
+) -> PolicyCard:
     """Build a :class:`PolicyCard` from parsed TOML (keys checked, paths resolved)."""
     where = f" in {source}" if source else ""
     valid_top = (*_TOP_KEYS, *_SECTIONS)
@@ -296,8 +302,11 @@ def card_from_dict(data: dict[str, Any], *, source: Path | None = None,
             if section == "prompts":
                 kw[f"{key}_prompt"] = _typed(value, str, full, where)
             elif key.endswith("_size"):
-                if (not isinstance(value, list) or len(value) != 2
-                        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+                if (
+                    not isinstance(value, list)
+                    or len(value) != 2
+                    or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+                ):
                     raise ConfigError(
                         f"{full}{where} must be [width, height] integers, got {value!r}"
                     )

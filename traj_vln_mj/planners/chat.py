@@ -25,8 +25,9 @@ def _plain_image(kind: str, index: int) -> dict[str, Any]:
     return {"type": "image"}
 
 
-def _content(template: str, values: dict[str, str], n_history: int,
-             image_item: ImageItem) -> list[dict[str, Any]]:
+def _content(
+    template: str, values: dict[str, str], n_history: int, image_item: ImageItem
+) -> list[dict[str, Any]]:
     content: list[dict[str, Any]] = []
     for piece in split_prompt(template, values):
         if isinstance(piece, str):
@@ -38,8 +39,9 @@ def _content(template: str, values: dict[str, str], n_history: int,
     return content
 
 
-def stage1_messages(card: PolicyCard, instruction: str, n_history: int,
-                    image_item: ImageItem = _plain_image) -> list[dict[str, Any]]:
+def stage1_messages(
+    card: PolicyCard, instruction: str, n_history: int, image_item: ImageItem = _plain_image
+) -> list[dict[str, Any]]:
     """The stage-1 conversation (ready for ``add_generation_prompt=True``)."""
     values = {"instruction": instruction, "history_count": str(n_history)}
     messages: list[dict[str, Any]] = []
@@ -52,8 +54,13 @@ def stage1_messages(card: PolicyCard, instruction: str, n_history: int,
     return messages
 
 
-def stage2_messages(card: PolicyCard, instruction: str, n_history: int, stage1_answer: str,
-                    image_item: ImageItem = _plain_image) -> list[dict[str, Any]]:
+def stage2_messages(
+    card: PolicyCard,
+    instruction: str,
+    n_history: int,
+    stage1_answer: str,
+    image_item: ImageItem = _plain_image,
+) -> list[dict[str, Any]]:
     """Stage 1's conversation + its answer + the user turn with the down-looking image."""
     values = {"instruction": instruction, "history_count": str(n_history)}
     messages = stage1_messages(card, instruction, n_history, image_item)

@@ -63,8 +63,9 @@ class Stage1Grammar:
             return float("inf")
         if self.complete(state):
             return 0
-        best = min((len(w) - len(state) for w in self._words if w.startswith(state)),
-                   default=float("inf"))
+        best = min(
+            (len(w) - len(state) for w in self._words if w.startswith(state)), default=float("inf")
+        )
         for arrow in self._arrows:
             rest = len(state) % len(arrow)
             if rest and state.endswith(arrow[:rest]) and self._valid_prefix(state):
@@ -76,8 +77,12 @@ class Stage1Grammar:
             return False
         if state in self._words:
             return True
-        return any(len(state) >= len(a) and len(state) % len(a) == 0
-                   and state == a * (len(state) // len(a)) for a in self._arrows)
+        return any(
+            len(state) >= len(a)
+            and len(state) % len(a) == 0
+            and state == a * (len(state) // len(a))
+            for a in self._arrows
+        )
 
 
 class TrajectoryGrammar:
@@ -178,8 +183,11 @@ class TrajectoryGrammar:
 
 def _bytes_to_unicode() -> dict[int, str]:
     """GPT-2 / Qwen byte-level BPE alphabet: byte -> printable character."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(
-        range(ord("®"), ord("ÿ") + 1))
+    bs = (
+        list(range(ord("!"), ord("~") + 1))
+        + list(range(ord("¡"), ord("¬") + 1))
+        + list(range(ord("®"), ord("ÿ") + 1))
+    )
     cs = bs[:]
     n = 0
     for b in range(256):
@@ -213,8 +221,9 @@ def token_bytes(tokenizer: Any) -> list[bytes | None]:
 class TokenConstraint:
     """Allowed next tokens of a grammar over a tokenizer's vocabulary."""
 
-    def __init__(self, grammar: Any, vocab_bytes: Sequence[bytes | None],
-                 eos_ids: Iterable[int]) -> None:
+    def __init__(
+        self, grammar: Any, vocab_bytes: Sequence[bytes | None], eos_ids: Iterable[int]
+    ) -> None:
         self.grammar = grammar
         self.eos_ids = sorted(set(eos_ids))
         alphabet = grammar.alphabet
@@ -275,8 +284,9 @@ class TokenConstraint:
         constraint = self
 
         class _GrammarLogits(LogitsProcessor):
-            def __call__(self, input_ids: torch.LongTensor,
-                         scores: torch.FloatTensor) -> torch.FloatTensor:
+            def __call__(
+                self, input_ids: torch.LongTensor, scores: torch.FloatTensor
+            ) -> torch.FloatTensor:
                 mask = torch.full_like(scores, float("-inf"))
                 for row in range(input_ids.shape[0]):
                     generated = input_ids[row, prompt_length:].tolist()

@@ -26,8 +26,10 @@ class RemotePlanner:
 
         unknown = sorted(set(options) - set(_OPTIONS))
         if unknown:
-            raise ConfigError(f"unknown remote planner option(s) {', '.join(unknown)}; valid: "
-                              f"{', '.join(_OPTIONS)}")
+            raise ConfigError(
+                f"unknown remote planner option(s) {', '.join(unknown)}; valid: "
+                f"{', '.join(_OPTIONS)}"
+            )
         if not spec.startswith(("http://", "https://")):
             raise ConfigError(f"remote planner spec {spec!r} must start with http:// or https://")
         self.url = spec.rstrip("/")
@@ -51,8 +53,9 @@ class RemotePlanner:
             self.coord_scale = float(health["coord_scale"])
             self.remote_name = str(health["planner"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise PlannerError(f"planner server {self.url} sent an unexpected /health answer "
-                               f"{health!r}: {exc}") from exc
+            raise PlannerError(
+                f"planner server {self.url} sent an unexpected /health answer {health!r}: {exc}"
+            ) from exc
         self.name = f"remote:{self.remote_name}"
         self.last_call: dict[str, Any] = {}
 
@@ -62,8 +65,10 @@ class RemotePlanner:
         try:
             response = self._client.request(method, path, json=body)
         except httpx.TimeoutException as exc:
-            raise PlannerError(f"planner server {self.url}{path} timed out after "
-                               f"{self.timeout_s:g} s ({type(exc).__name__})") from exc
+            raise PlannerError(
+                f"planner server {self.url}{path} timed out after "
+                f"{self.timeout_s:g} s ({type(exc).__name__})"
+            ) from exc
         except httpx.HTTPError as exc:
             raise PlannerError(f"cannot reach planner server {self.url}{path}: {exc}") from exc
         try:
@@ -72,8 +77,9 @@ class RemotePlanner:
             data = {"error": response.text[:300]}
         if response.status_code != 200:
             reason = data.get("error") if isinstance(data, dict) else None
-            raise PlannerError(f"planner server {self.url}{path} answered {response.status_code}: "
-                               f"{reason or data}")
+            raise PlannerError(
+                f"planner server {self.url}{path} answered {response.status_code}: {reason or data}"
+            )
         if not isinstance(data, dict):
             raise PlannerError(f"planner server {self.url}{path} sent {data!r}, not an object")
         return data

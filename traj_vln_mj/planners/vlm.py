@@ -102,7 +102,8 @@ def read_model_config(checkpoint: Path) -> tuple[str, dict[str, Any]]:
     if model_type not in SUPPORTED_MODEL_TYPES:
         name = str(model_type or (cfg.get("architectures") or ["?"])[0])
         raise UnknownNameError(
-            "checkpoint architecture", name,
+            "checkpoint architecture",
+            name,
             [f"{k} ({v[1]})" for k, v in SUPPORTED_MODEL_TYPES.items()],
         )
     return model_type, cfg
@@ -118,12 +119,19 @@ def check_checkpoint_files(checkpoint: Path) -> None:
             raise PlannerError(f"checkpoint file {index} is unreadable: {exc}") from exc
         for shard in shards:
             if not (checkpoint / shard).is_file():
-                raise PlannerError(f"checkpoint file {checkpoint / shard} is missing (listed in "
-                                   f"{index.name})")
+                raise PlannerError(
+                    f"checkpoint file {checkpoint / shard} is missing (listed in {index.name})"
+                )
     elif not (checkpoint / "model.safetensors").is_file():
         bins = sorted(p.name for p in checkpoint.glob("*.bin"))
-        hint = (f"; found {', '.join(bins)}: only safetensors weights are loaded (convert them "
-                "with save_pretrained(safe_serialization=True))") if bins else ""
+        hint = (
+            (
+                f"; found {', '.join(bins)}: only safetensors weights are loaded (convert them "
+                "with save_pretrained(safe_serialization=True))"
+            )
+            if bins
+            else ""
+        )
         raise PlannerError(
             f"checkpoint file {checkpoint / 'model.safetensors'} is missing (nor "
             f"model.safetensors.index.json){hint}"
@@ -131,15 +139,20 @@ def check_checkpoint_files(checkpoint: Path) -> None:
     if not (checkpoint / "preprocessor_config.json").is_file() and not _nested_image_processor(
         checkpoint
     ):
-        raise PlannerError(f"checkpoint file {checkpoint / 'preprocessor_config.json'} is missing "
-                           "(the image processor config)")
+        raise PlannerError(
+            f"checkpoint file {checkpoint / 'preprocessor_config.json'} is missing "
+            "(the image processor config)"
+        )
     if not (checkpoint / "tokenizer.json").is_file() and not (
         (checkpoint / "vocab.json").is_file() and (checkpoint / "merges.txt").is_file()
     ):
-        raise PlannerError(f"checkpoint file {checkpoint / 'tokenizer.json'} is missing (nor "
-                           "vocab.json + merges.txt)")
+        raise PlannerError(
+            f"checkpoint file {checkpoint / 'tokenizer.json'} is missing (nor "
+            "vocab.json + merges.txt)"
+        )
     has_template = (checkpoint / "chat_template.jinja").is_file() or (
-        checkpoint / "chat_template.json").is_file()
+        checkpoint / "chat_template.json"
+    ).is_file()
     if not has_template:
         tok_cfg = checkpoint / "tokenizer_config.json"
         try:
@@ -213,17 +226,20 @@ def load_processor(checkpoint: Path, backbone: str) -> Any:
             video_processor = video_cls.from_pretrained(str(checkpoint), local_files_only=True)
         else:
             video_processor = video_cls(
-                patch_size=image_processor.patch_size, merge_size=image_processor.merge_size,
+                patch_size=image_processor.patch_size,
+                merge_size=image_processor.merge_size,
                 temporal_patch_size=image_processor.temporal_patch_size,
             )
     except ImportError:
         video_processor = _images_only_video_processor(
-            image_processor.patch_size, image_processor.merge_size,
+            image_processor.patch_size,
+            image_processor.merge_size,
             image_processor.temporal_patch_size,
         )
     model_type = next(k for k, v in SUPPORTED_MODEL_TYPES.items() if v[0] == backbone)
-    processor_cls = getattr(importlib.import_module("transformers"),
-                            SUPPORTED_MODEL_TYPES[model_type][2])
+    processor_cls = getattr(
+        importlib.import_module("transformers"), SUPPORTED_MODEL_TYPES[model_type][2]
+    )
     try:
         return processor_cls.from_pretrained(
             str(checkpoint),
@@ -243,8 +259,10 @@ def resolve_device_dtype(device: str, dtype: str) -> tuple[str, Any]:
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise PlannerError(f"device {device!r} was asked for but CUDA is not available; "
-                           "use device = \"cpu\" or \"auto\"")
+        raise PlannerError(
+            f"device {device!r} was asked for but CUDA is not available; "
+            'use device = "cpu" or "auto"'
+        )
     if dtype == "auto":
         dtype = "bfloat16" if device.startswith("cuda") else "float32"
     return device, getattr(torch, dtype)
@@ -396,9 +414,13 @@ class VlmPlanner:
             Stage1Grammar(self.card.max_turn_steps), vocab, self.eos_ids
         )
         self._stage2_constraint = TokenConstraint(
-            TrajectoryGrammar(scale=self.card.coord_scale, decimals=self.card.decimals,
-                              max_points=self.card.max_points),
-            vocab, self.eos_ids,
+            TrajectoryGrammar(
+                scale=self.card.coord_scale,
+                decimals=self.card.decimals,
+                max_points=self.card.max_points,
+            ),
+            vocab,
+            self.eos_ids,
         )
         self.instruction = ""
         self.last_call: dict[str, Any] = {}
@@ -476,14 +498,22 @@ class VlmPlanner:
     def stage1(self, request: Stage1Request) -> str:
         """STOP, ↓ or a run of arrows (constrained greedy decoding; raw text)."""
         messages, images = self.stage1_conversation(request)
-        return self._generate(self.encode(messages, images), self._stage1_constraint,
-                              self.card.max_new_tokens_stage1, 1)
+        return self._generate(
+            self.encode(messages, images),
+            self._stage1_constraint,
+            self.card.max_new_tokens_stage1,
+            1,
+        )
 
     def stage2(self, request: Stage2Request) -> str:
         """A pixel trajectory ``[u,v] ...`` (constrained greedy decoding; raw text)."""
         messages, images = self.stage2_conversation(request)
-        return self._generate(self.encode(messages, images), self._stage2_constraint,
-                              self.card.max_new_tokens_stage2, 2)
+        return self._generate(
+            self.encode(messages, images),
+            self._stage2_constraint,
+            self.card.max_new_tokens_stage2,
+            2,
+        )
 
     def close(self) -> None:
         """Drop the model (and free CUDA memory)."""

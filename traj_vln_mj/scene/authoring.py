@@ -25,9 +25,19 @@ def episodes_from_specs(scene: Scene) -> tuple[Episode, ...]:
         missing = [f for f in ("id", "instruction", "start", "goal") if f not in s]
         if missing:
             raise ConfigError(f"{scene.name} episode_specs[{k}]: missing {missing}")
-        out.append(make_episode(scene.walkable, str(s["id"]), scene.name, str(s["instruction"]),
-                                s["start"], math.radians(float(s.get("yaw_deg", 0.0))),
-                                s["goal"], scene.floor_z, trajectory_id=str(s["id"])))
+        out.append(
+            make_episode(
+                scene.walkable,
+                str(s["id"]),
+                scene.name,
+                str(s["instruction"]),
+                s["start"],
+                math.radians(float(s.get("yaw_deg", 0.0))),
+                s["goal"],
+                scene.floor_z,
+                trajectory_id=str(s["id"]),
+            )
+        )
     return tuple(out)
 
 

@@ -83,5 +83,3 @@ def write_entry(root: Path, namespace: str, key: str, fill: Callable[[Path], Non
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
-
-

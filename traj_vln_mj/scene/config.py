@@ -20,8 +20,17 @@ from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import ApartmentSpec, DoorwaySpec, FurnitureSpec, RoomSpec
 from traj_vln_mj.scene.walkable import WalkableParams
 
-TOP_LEVEL_KEYS = ("name", "description", "mesh", "procedural", "objects", "walkable", "start",
-                  "episodes", "episode_specs")
+TOP_LEVEL_KEYS = (
+    "name",
+    "description",
+    "mesh",
+    "procedural",
+    "objects",
+    "walkable",
+    "start",
+    "episodes",
+    "episode_specs",
+)
 
 
 @dataclass(frozen=True)
@@ -70,31 +79,43 @@ def _procedural(d: dict, where: str) -> ApartmentSpec:
     rooms = []
     for k, r in enumerate(_get(d, "rooms", list, where)):
         w = f"{where} rooms[{k}]"
-        rooms.append(RoomSpec(
-            name=_get(r, "name", str, w), min_xy=_vec(_get(r, "min", list, w), 2, w + ".min"),
-            max_xy=_vec(_get(r, "max", list, w), 2, w + ".max"),
-            floor=_get(r, "floor", str, w, "wood"),
-            floor_color=tuple(int(c) for c in _get(r, "floor_color", list, w, [150, 105, 65])),
-            wall=_get(r, "wall", str, w, "wallpaper"),
-            wall_color=tuple(int(c) for c in _get(r, "wall_color", list, w, [220, 210, 185])),
-        ))
-    doors = [DoorwaySpec(at=_vec(_get(x, "at", list, f"{where} doorways[{k}]"), 2, where),
-                         width=float(_get(x, "width", int | float, where, 1.1)))
-             for k, x in enumerate(_get(d, "doorways", list, where, []))]
+        rooms.append(
+            RoomSpec(
+                name=_get(r, "name", str, w),
+                min_xy=_vec(_get(r, "min", list, w), 2, w + ".min"),
+                max_xy=_vec(_get(r, "max", list, w), 2, w + ".max"),
+                floor=_get(r, "floor", str, w, "wood"),
+                floor_color=tuple(int(c) for c in _get(r, "floor_color", list, w, [150, 105, 65])),
+                wall=_get(r, "wall", str, w, "wallpaper"),
+                wall_color=tuple(int(c) for c in _get(r, "wall_color", list, w, [220, 210, 185])),
+            )
+        )
+    doors = [
+        DoorwaySpec(
+            at=_vec(_get(x, "at", list, f"{where} doorways[{k}]"), 2, where),
+            width=float(_get(x, "width", int | float, where, 1.1)),
+        )
+        for k, x in enumerate(_get(d, "doorways", list, where, []))
+    ]
     furniture = []
     for k, f in enumerate(_get(d, "furniture", list, where, [])):
         w = f"{where} furniture[{k}]"
         size = f.get("size")
         color = f.get("color")
-        furniture.append(FurnitureSpec(
-            kind=_get(f, "kind", str, w), at=_vec(_get(f, "at", list, w), 2, w + ".at"),
-            yaw=math.radians(float(_get(f, "yaw_deg", int | float, w, 0.0))),
-            label=_get(f, "label", str, w, None),
-            size=_vec(size, 3, w + ".size") if size is not None else None,
-            color=tuple(int(c) for c in color) if color is not None else None,
-        ))
+        furniture.append(
+            FurnitureSpec(
+                kind=_get(f, "kind", str, w),
+                at=_vec(_get(f, "at", list, w), 2, w + ".at"),
+                yaw=math.radians(float(_get(f, "yaw_deg", int | float, w, 0.0))),
+                label=_get(f, "label", str, w, None),
+                size=_vec(size, 3, w + ".size") if size is not None else None,
+                color=tuple(int(c) for c in color) if color is not None else None,
+            )
+        )
     return ApartmentSpec(
-        rooms=tuple(rooms), doorways=tuple(doors), furniture=tuple(furniture),
+        rooms=tuple(rooms),
+        doorways=tuple(doors),
+        furniture=tuple(furniture),
         wall_height=float(_get(d, "wall_height", int | float, where, 2.6)),
         wall_thickness=float(_get(d, "wall_thickness", int | float, where, 0.1)),
         seed=int(_get(d, "seed", int, where, 0)),
@@ -109,7 +130,8 @@ def _mesh(d: dict, folder: Path, where: str) -> MeshSource:
     return MeshSource(
         path=path if path.is_absolute() else folder / path,
         options=ImportOptions(
-            up_axis=up, scale=float(_get(d, "scale", int | float, where, 1.0)),
+            up_axis=up,
+            scale=float(_get(d, "scale", int | float, where, 1.0)),
             origin=_vec(_get(d, "origin", list, where, [0, 0, 0]), 3, where + ".origin"),
             floor_to_zero=bool(_get(d, "floor_to_zero", bool, where, True)),
         ),
@@ -129,10 +151,14 @@ def parse_config(data: dict, folder: Path, source: str = "scene.toml") -> SceneC
     objects = []
     for k, o in enumerate(data.get("objects", [])):
         w = f"{source} objects[{k}]"
-        objects.append(SemanticObject(
-            label=_get(o, "label", str, w), position=_vec(_get(o, "position", list, w), 3, w),
-            extent=_vec(_get(o, "extent", list, w, [0.5, 0.5, 0.5]), 3, w),
-            room=_get(o, "room", str, w, None)))
+        objects.append(
+            SemanticObject(
+                label=_get(o, "label", str, w),
+                position=_vec(_get(o, "position", list, w), 3, w),
+                extent=_vec(_get(o, "extent", list, w, [0.5, 0.5, 0.5]), 3, w),
+                room=_get(o, "room", str, w, None),
+            )
+        )
     wd = data.get("walkable", {})
     w = f"{source} [walkable]"
     defaults = WalkableParams()
@@ -140,24 +166,34 @@ def parse_config(data: dict, folder: Path, source: str = "scene.toml") -> SceneC
         resolution=float(_get(wd, "resolution", int | float, w, defaults.resolution)),
         robot_radius=float(_get(wd, "robot_radius", int | float, w, defaults.robot_radius)),
         height_band=_vec(_get(wd, "height_band", list, w, list(defaults.height_band)), 2, w),
-        floor_tolerance=float(_get(wd, "floor_tolerance", int | float, w,
-                                   defaults.floor_tolerance)),
+        floor_tolerance=float(
+            _get(wd, "floor_tolerance", int | float, w, defaults.floor_tolerance)
+        ),
         close_holes=float(_get(wd, "close_holes", int | float, w, defaults.close_holes)),
     )
     start = None
     if "start" in data:
         s = data["start"]
-        start = (float(_get(s, "x", int | float, f"{source} [start]")),
-                 float(_get(s, "y", int | float, f"{source} [start]")),
-                 math.radians(float(_get(s, "yaw_deg", int | float, f"{source} [start]", 0.0))))
+        start = (
+            float(_get(s, "x", int | float, f"{source} [start]")),
+            float(_get(s, "y", int | float, f"{source} [start]")),
+            math.radians(float(_get(s, "yaw_deg", int | float, f"{source} [start]", 0.0))),
+        )
     episodes = None
     if "episodes" in data:
         ep = Path(_get(data["episodes"], "file", str, f"{source} [episodes]"))
         episodes = ep if ep.is_absolute() else folder / ep
     rooms = tuple(Room(r.name, r.min_xy, r.max_xy) for r in proc.rooms) if proc else ()
     return SceneConfig(
-        name=str(data.get("name", folder.name)), folder=folder, mesh=mesh, procedural=proc,
-        objects=tuple(objects), rooms=rooms, walkable=walkable, start=start, episodes=episodes,
+        name=str(data.get("name", folder.name)),
+        folder=folder,
+        mesh=mesh,
+        procedural=proc,
+        objects=tuple(objects),
+        rooms=rooms,
+        walkable=walkable,
+        start=start,
+        episodes=episodes,
         description=str(data.get("description", "")),
         episode_specs=tuple(data.get("episode_specs", [])),
     )

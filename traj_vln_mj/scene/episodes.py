@@ -106,8 +106,9 @@ def quat_to_yaw(q_xyzw: Sequence[float]) -> float:
 
 def _read_json(path: Path) -> Any:
     if not path.is_file():
-        raise EpisodeFileNotFoundError(f"episode file not found: {path}; give an existing "
-                                       "episodes .json or VLN-CE .json.gz")
+        raise EpisodeFileNotFoundError(
+            f"episode file not found: {path}; give an existing episodes .json or VLN-CE .json.gz"
+        )
     try:
         if path.name.endswith(".gz"):
             with gzip.open(path, "rt") as f:
@@ -141,8 +142,10 @@ def parse_episode(d: dict, up_axis: str, where: str) -> Episode:
     goals_raw = _field(d, "goals", where)
     if not isinstance(goals_raw, list) or not goals_raw:
         raise EpisodeFormatError(f"{where}.goals: need at least one {{position, radius}}")
-    goals = tuple(conv(_xyz(_field(g, "position", f"{where}.goals[{k}]"),
-                            f"{where}.goals[{k}].position")) for k, g in enumerate(goals_raw))
+    goals = tuple(
+        conv(_xyz(_field(g, "position", f"{where}.goals[{k}]"), f"{where}.goals[{k}].position"))
+        for k, g in enumerate(goals_raw)
+    )
     radius = float(goals_raw[0].get("radius", 3.0) or 3.0)
     instr = _field(d, "instruction", where)
     text = instr.get("instruction_text") if isinstance(instr, dict) else instr
@@ -153,11 +156,17 @@ def parse_episode(d: dict, up_axis: str, where: str) -> Episode:
     info = dict(d.get("info") or {})
     traj = d.get("trajectory_id")
     return Episode(
-        episode_id=str(_field(d, "episode_id", where)), scene_id=str(_field(d, "scene_id", where)),
-        instruction=text, start=start, start_yaw=yaw, goals=goals, goal_radius=radius,
+        episode_id=str(_field(d, "episode_id", where)),
+        scene_id=str(_field(d, "scene_id", where)),
+        instruction=text,
+        start=start,
+        start_yaw=yaw,
+        goals=goals,
+        goal_radius=radius,
         reference_path=conv(ref_arr) if len(ref_arr) else ref_arr,
         geodesic_distance=float(info.get("geodesic_distance", float("nan"))),
-        trajectory_id=None if traj is None else str(traj), info=info,
+        trajectory_id=None if traj is None else str(traj),
+        info=info,
     )
 
 
@@ -167,8 +176,9 @@ def scene_matches(scene_id: str, scene_name: str) -> bool:
     return scene_id == scene_name or stem == scene_name or Path(scene_id).parent.name == scene_name
 
 
-def load_episodes(path: str | Path, scene: _HasWalkable | None = None,
-                  filter_scene: bool = True) -> tuple[Episode, ...]:
+def load_episodes(
+    path: str | Path, scene: _HasWalkable | None = None, filter_scene: bool = True
+) -> tuple[Episode, ...]:
     """Read our episodes JSON or a VLN-CE ``.json(.gz)``; validate against ``scene`` if given.
 
     With a scene and ``filter_scene``, only episodes whose scene_id names the scene are kept (all
@@ -201,26 +211,41 @@ def validate_episode(ep: Episode, grid: WalkableGrid, where: str = "episode") ->
     """
     for what, p in (("start", ep.start), ("goal", ep.goal)):
         if not grid.is_free(p[:2]):
-            on_floor = grid.floor is not None and grid.in_bounds(grid.world_to_cell(p[:2])) and \
-                grid.floor[tuple(grid.world_to_cell(p[:2]))]
+            on_floor = (
+                grid.floor is not None
+                and grid.in_bounds(grid.world_to_cell(p[:2]))
+                and grid.floor[tuple(grid.world_to_cell(p[:2]))]
+            )
             reason = "too close to walls/furniture" if on_floor else "outside the walkable floor"
             try:
                 hint = f"; the nearest free point is {np.round(grid.snap(p[:2]), 2).tolist()}"
             except ValueError:
                 hint = ""
-            raise StartPoseError(f"{where}: {what} {np.round(p, 3).tolist()} is {reason} "
-                                 f"(robot radius {grid.robot_radius} m){hint}")
+            raise StartPoseError(
+                f"{where}: {what} {np.round(p, 3).tolist()} is {reason} "
+                f"(robot radius {grid.robot_radius} m){hint}"
+            )
     d = grid.geodesic_distance(ep.start[:2], ep.goal[:2])
     if not np.isfinite(d):
-        raise UnreachableGoalError(f"{where}: goal {np.round(ep.goal, 3).tolist()} cannot be "
-                                   f"reached from start {np.round(ep.start, 3).tolist()} on the "
-                                   "walkable floor; move the goal or open a doorway")
+        raise UnreachableGoalError(
+            f"{where}: goal {np.round(ep.goal, 3).tolist()} cannot be "
+            f"reached from start {np.round(ep.start, 3).tolist()} on the "
+            "walkable floor; move the goal or open a doorway"
+        )
 
 
-def make_episode(grid: WalkableGrid, episode_id: str, scene_id: str, instruction: str,
-                 start_xy: Sequence[float], start_yaw: float, goal_xy: Sequence[float],
-                 floor_z: float = 0.0, trajectory_id: str | None = None,
-                 goal_radius: float = 3.0) -> Episode:
+def make_episode(
+    grid: WalkableGrid,
+    episode_id: str,
+    scene_id: str,
+    instruction: str,
+    start_xy: Sequence[float],
+    start_yaw: float,
+    goal_xy: Sequence[float],
+    floor_z: float = 0.0,
+    trajectory_id: str | None = None,
+    goal_radius: float = 3.0,
+) -> Episode:
     """Author an episode: reference path = geodesic shortest path (3D, z = floor_z)."""
     start = np.array([start_xy[0], start_xy[1], floor_z], float)
     goal = np.array([goal_xy[0], goal_xy[1], floor_z], float)
@@ -229,10 +254,19 @@ def make_episode(grid: WalkableGrid, episode_id: str, scene_id: str, instruction
     path2 = grid.shortest_path(start[:2], goal[:2], spacing=0.25)
     ref = np.column_stack([path2, np.full(len(path2), floor_z)])
     d = float(np.sum(np.linalg.norm(np.diff(path2, axis=0), axis=1)))
-    return Episode(episode_id, scene_id, instruction, start, float(start_yaw), (goal,),
-                   goal_radius, ref, d, trajectory_id,
-                   {"geodesic_distance": d, "fmm_distance": grid.geodesic_distance(start[:2],
-                                                                                   goal[:2])})
+    return Episode(
+        episode_id,
+        scene_id,
+        instruction,
+        start,
+        float(start_yaw),
+        (goal,),
+        goal_radius,
+        ref,
+        d,
+        trajectory_id,
+        {"geodesic_distance": d, "fmm_distance": grid.geodesic_distance(start[:2], goal[:2])},
+    )
 
 
 # ----------------------------------------------------------------------------- writing
@@ -250,11 +284,13 @@ def episode_to_dict(ep: Episode, up_axis: str = "z") -> dict:
         "scene_id": ep.scene_id,
         "start_position": np.round(conv(ep.start), 4).tolist(),
         "start_rotation": [round(float(x), 6) for x in rot],
-        "goals": [{"position": np.round(conv(g), 4).tolist(), "radius": ep.goal_radius}
-                  for g in ep.goals],
+        "goals": [
+            {"position": np.round(conv(g), 4).tolist(), "radius": ep.goal_radius} for g in ep.goals
+        ],
         "instruction": {"instruction_text": ep.instruction},
         "reference_path": np.round(conv(ep.reference_path), 4).tolist()
-        if len(ep.reference_path) else [],
+        if len(ep.reference_path)
+        else [],
         "info": info,
     }
 

@@ -104,7 +104,8 @@ def _resolve(source: str | os.PathLike) -> tuple[SceneConfig | None, Path | None
         raise UnsupportedFormatError(
             f"cannot load {p}: unsupported format {p.suffix!r}; give a shipped scene name "
             f"({', '.join(list_scenes())}), a scene folder, a scene.toml or a mesh file "
-            f"({', '.join(SUPPORTED_FORMATS)})")
+            f"({', '.join(SUPPORTED_FORMATS)})"
+        )
     folder = scenes_dir() / s
     if (folder / "scene.toml").is_file():
         return load_config(folder), None
@@ -121,10 +122,16 @@ def _default_start(grid: WalkableGrid) -> tuple[float, float, float]:
     return (float(xy[0]), float(xy[1]), 0.0)
 
 
-def load_scene(source: str | os.PathLike, *, up_axis: str | None = None,
-               scale: float | None = None, episodes: str | os.PathLike | None = None,
-               walkable: WalkableParams | None = None,
-               cache_dir: str | os.PathLike | None = None, with_episodes: bool = True) -> Scene:
+def load_scene(
+    source: str | os.PathLike,
+    *,
+    up_axis: str | None = None,
+    scale: float | None = None,
+    episodes: str | os.PathLike | None = None,
+    walkable: WalkableParams | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    with_episodes: bool = True,
+) -> Scene:
     """Load a scene: a shipped name, a scene folder, a scene.toml, or a mesh file path.
 
     up_axis / scale override a bare mesh's (or a [mesh] config's) placement; ``episodes`` is an
@@ -135,32 +142,53 @@ def load_scene(source: str | os.PathLike, *, up_axis: str | None = None,
     config, mesh_path = _resolve(source)
     if config is None:
         assert mesh_path is not None
-        config = SceneConfig(name=mesh_path.stem, folder=mesh_path.parent,
-                             mesh=MeshSource(mesh_path, ImportOptions(floor_to_zero=True)))
+        config = SceneConfig(
+            name=mesh_path.stem,
+            folder=mesh_path.parent,
+            mesh=MeshSource(mesh_path, ImportOptions(floor_to_zero=True)),
+        )
     objects = list(config.objects)
     if config.procedural is not None:
         glb = generate_glb(config.procedural, cache_dir)
         opts = ImportOptions()  # the GLB is y-up by spec; the importer's default handles it
         mesh = import_mesh(glb, opts, cache_dir=cache_dir)
-        objects += [SemanticObject(o.label, o.position, o.extent, o.room)
-                    for o in placed_objects(config.procedural)]
+        objects += [
+            SemanticObject(o.label, o.position, o.extent, o.room)
+            for o in placed_objects(config.procedural)
+        ]
     else:
         assert config.mesh is not None
         o = config.mesh.options
-        opts = ImportOptions(up_axis=up_axis or o.up_axis, scale=o.scale if scale is None else
-                             scale, origin=o.origin, floor_to_zero=o.floor_to_zero,
-                             chunk_faces=o.chunk_faces, max_texture=o.max_texture)
+        opts = ImportOptions(
+            up_axis=up_axis or o.up_axis,
+            scale=o.scale if scale is None else scale,
+            origin=o.origin,
+            floor_to_zero=o.floor_to_zero,
+            chunk_faces=o.chunk_faces,
+            max_texture=o.max_texture,
+        )
         mesh = import_mesh(config.mesh.path, opts, cache_dir=cache_dir)
     where = str(mesh_path) if mesh_path is not None else str(config.folder / "scene.toml")
     grid = build_walkable(mesh.triangles(), mesh.floor_z, walkable or config.walkable, where)
     start = config.start or _default_start(grid)
     if not grid.is_free(start[:2]):
-        raise StartPoseError(f"{where} [start]: {start[:2]} is not on free floor (inside "
-                             f"furniture/walls or off the floor); nearest free point "
-                             f"{np.round(grid.snap(start[:2]), 2).tolist()}")
-    scene = Scene(name=config.name, mesh=mesh, walkable=grid, objects=tuple(objects),
-                  episodes=(), default_start=start, floor_z=mesh.floor_z, rooms=config.rooms,
-                  config=config, has_floor_mesh=True)
+        raise StartPoseError(
+            f"{where} [start]: {start[:2]} is not on free floor (inside "
+            f"furniture/walls or off the floor); nearest free point "
+            f"{np.round(grid.snap(start[:2]), 2).tolist()}"
+        )
+    scene = Scene(
+        name=config.name,
+        mesh=mesh,
+        walkable=grid,
+        objects=tuple(objects),
+        episodes=(),
+        default_start=start,
+        floor_z=mesh.floor_z,
+        rooms=config.rooms,
+        config=config,
+        has_floor_mesh=True,
+    )
     ep_path = Path(episodes) if episodes is not None else config.episodes
     if with_episodes and ep_path is not None:
         eps = load_episodes(ep_path, scene)

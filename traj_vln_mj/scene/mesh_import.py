@@ -68,8 +68,15 @@ class ImportOptions:
         """Stable text of the options that affect the result (part of the cache key)."""
         up = self.up_axis or DEFAULT_UP_AXIS.get(suffix, "z")
         return json.dumps(
-            [IMPORTER_VERSION, up, float(self.scale), [float(o) for o in self.origin],
-             self.floor_to_zero, self.chunk_faces, self.max_texture]
+            [
+                IMPORTER_VERSION,
+                up,
+                float(self.scale),
+                [float(o) for o in self.origin],
+                self.floor_to_zero,
+                self.chunk_faces,
+                self.max_texture,
+            ]
         )
 
 
@@ -146,8 +153,9 @@ def referenced_files(path: Path) -> list[Path]:
                 if mp.is_file():
                     out.append(mp)
                     mtext = mp.read_text(errors="ignore")
-                    for tex in re.findall(r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtext,
-                                          flags=re.M):
+                    for tex in re.findall(
+                        r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtext, flags=re.M
+                    ):
                         tp = mp.parent / tex
                         if tp.is_file():
                             out.append(tp)
@@ -166,8 +174,10 @@ def check_mesh_path(path: str | os.PathLike) -> Path:
     """Validate that ``path`` exists and has a supported suffix; return it as a Path."""
     p = Path(path)
     if not p.is_file():
-        raise SceneFileNotFoundError(f"mesh file not found: {p}; give an existing path to a "
-                                     f"{'/'.join(SUPPORTED_FORMATS)} file")
+        raise SceneFileNotFoundError(
+            f"mesh file not found: {p}; give an existing path to a "
+            f"{'/'.join(SUPPORTED_FORMATS)} file"
+        )
     if p.suffix.lower() not in SUPPORTED_FORMATS:
         raise UnsupportedFormatError(
             f"unsupported mesh format {p.suffix!r} for {p}; "
@@ -184,8 +194,10 @@ def _to_rgb_array(image: Image.Image, max_side: int) -> np.ndarray:
     img = image.convert("RGB")
     if max(img.size) > max_side:
         s = max_side / max(img.size)
-        img = img.resize((max(1, round(img.size[0] * s)), max(1, round(img.size[1] * s))),
-                         Image.Resampling.LANCZOS)
+        img = img.resize(
+            (max(1, round(img.size[0] * s)), max(1, round(img.size[1] * s))),
+            Image.Resampling.LANCZOS,
+        )
     return np.asarray(img, dtype=np.uint8).copy()
 
 
@@ -218,7 +230,7 @@ def bake_palette(face_rgb: np.ndarray, block: int = 4) -> tuple[np.ndarray, np.n
     face's UV is the centre of its colour's ``block`` x ``block`` texel block (MuJoCo UV: v = 0 at
     row 0). Colours are quantised to 4 bits per channel (<= 4096 palette entries, <= 256x256 px).
     """
-    q = (face_rgb.astype(np.int32) >> 4)
+    q = face_rgb.astype(np.int32) >> 4
     code = (q[:, 0] << 8) | (q[:, 1] << 4) | q[:, 2]
     palette, inverse = np.unique(code, return_inverse=True)
     n = len(palette)
@@ -252,8 +264,9 @@ def _scene_meshes(path: Path) -> list[trimesh.Trimesh]:
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise EmptyMeshError(f"could not read mesh {path}: {exc}; is it a valid "
-                             f"{path.suffix} file?") from exc
+        raise EmptyMeshError(
+            f"could not read mesh {path}: {exc}; is it a valid {path.suffix} file?"
+        ) from exc
     meshes: list[trimesh.Trimesh] = []
     for node in loaded.graph.nodes_geometry:
         transform, geom_name = loaded.graph[node]
@@ -280,8 +293,11 @@ def _visual_key_and_material(mesh: trimesh.Trimesh, max_side: int):
         key = ("tex", id(vis.material))
         return key, rgba, tex, uv, None
     if isinstance(vis, trimesh.visual.ColorVisuals) and vis.kind in ("vertex", "face"):
-        fc = np.asarray(vis.face_colors)[:, :3] if vis.kind == "face" else \
-            np.asarray(vis.vertex_colors)[:, :3][mesh.faces].mean(1)
+        fc = (
+            np.asarray(vis.face_colors)[:, :3]
+            if vis.kind == "face"
+            else np.asarray(vis.vertex_colors)[:, :3][mesh.faces].mean(1)
+        )
         fc = np.asarray(fc).astype(np.uint8)
         if np.all(fc == fc[0]):
             rgba = tuple(float(c) / 255 for c in fc[0]) + (1.0,)
@@ -295,8 +311,10 @@ def _read_parts(path: Path, opts: ImportOptions) -> tuple[list[MeshPart], float]
     """Load, transform, group by material, chunk. Returns (parts, floor_z)."""
     meshes = _scene_meshes(path)
     if not meshes:
-        raise EmptyMeshError(f"mesh file {path} contains no triangles (point cloud or empty "
-                             "scene?); export the scan as a triangle mesh")
+        raise EmptyMeshError(
+            f"mesh file {path} contains no triangles (point cloud or empty "
+            "scene?); export the scan as a triangle mesh"
+        )
     up = opts.up_axis or DEFAULT_UP_AXIS.get(path.suffix.lower(), "z")
     rot = up_rotation(up) * float(opts.scale)
     origin = np.asarray(opts.origin, float)
@@ -305,8 +323,10 @@ def _read_parts(path: Path, opts: ImportOptions) -> tuple[list[MeshPart], float]
         v = np.asarray(m.vertices, np.float64)
         if not np.all(np.isfinite(v)):
             bad = int((~np.isfinite(v)).any(1).sum())
-            raise NonFiniteMeshError(f"mesh {path} has {bad} vertices with NaN/inf coordinates; "
-                                     "repair or re-export the mesh")
+            raise NonFiniteMeshError(
+                f"mesh {path} has {bad} vertices with NaN/inf coordinates; "
+                "repair or re-export the mesh"
+            )
         key, rgba, tex, uv, baked = _visual_key_and_material(m, opts.max_texture)
         f = np.asarray(m.faces, np.int64)
         if baked is not None:  # unweld: 3 vertices per face, UV at the face's palette texel
@@ -325,32 +345,52 @@ def _read_parts(path: Path, opts: ImportOptions) -> tuple[list[MeshPart], float]
         faces = np.concatenate(g.faces)
         has_uv = g.texture is not None and all(u is not None for u in g.uvs)
         uvs = np.concatenate(g.uvs).astype(np.float32) if has_uv else None
-        parts.extend(_chunk(f"part{gi}", verts, faces, uvs, g.rgba, g.texture if has_uv else None,
-                            opts.chunk_faces))
+        parts.extend(
+            _chunk(
+                f"part{gi}",
+                verts,
+                faces,
+                uvs,
+                g.rgba,
+                g.texture if has_uv else None,
+                opts.chunk_faces,
+            )
+        )
     floor_z = estimate_floor_z(np.concatenate([p.vertices[p.faces] for p in parts]))
     if opts.floor_to_zero:
         shift = np.array([0.0, 0.0, -floor_z], np.float32)
-        parts = [MeshPart(p.name, p.vertices + shift, p.faces, p.texcoords, p.rgba, p.texture)
-                 for p in parts]
+        parts = [
+            MeshPart(p.name, p.vertices + shift, p.faces, p.texcoords, p.rgba, p.texture)
+            for p in parts
+        ]
         floor_z = 0.0
     return parts, float(floor_z)
 
 
-def _chunk(name: str, verts: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None,
-           rgba: tuple, tex: np.ndarray | None, chunk_faces: int) -> list[MeshPart]:
+def _chunk(
+    name: str,
+    verts: np.ndarray,
+    faces: np.ndarray,
+    uvs: np.ndarray | None,
+    rgba: tuple,
+    tex: np.ndarray | None,
+    chunk_faces: int,
+) -> list[MeshPart]:
     """Split one material group into parts of at most ``chunk_faces`` faces (reindexed)."""
     out = []
     for ci, start in enumerate(range(0, len(faces), chunk_faces)):
-        f = faces[start:start + chunk_faces]
+        f = faces[start : start + chunk_faces]
         used, inv = np.unique(f.ravel(), return_inverse=True)
-        out.append(MeshPart(
-            name=f"{name}_{ci}",
-            vertices=np.ascontiguousarray(verts[used]),
-            faces=inv.reshape(-1, 3).astype(np.int32),
-            texcoords=None if uvs is None else np.ascontiguousarray(uvs[used]),
-            rgba=tuple(float(c) for c in rgba),  # type: ignore[arg-type]
-            texture=tex,
-        ))
+        out.append(
+            MeshPart(
+                name=f"{name}_{ci}",
+                vertices=np.ascontiguousarray(verts[used]),
+                faces=inv.reshape(-1, 3).astype(np.int32),
+                texcoords=None if uvs is None else np.ascontiguousarray(uvs[used]),
+                rgba=tuple(float(c) for c in rgba),  # type: ignore[arg-type]
+                texture=tex,
+            )
+        )
     return out
 
 
@@ -395,11 +435,18 @@ def _save_parts(dirpath: Path, parts: Sequence[MeshPart], floor_z: float) -> Non
         if p.texture is not None:
             if id(p.texture) not in tex_names:
                 tex_names[id(p.texture)] = f"tex{len(tex_names)}.png"
-                Image.fromarray(p.texture).save(dirpath / tex_names[id(p.texture)],
-                                                compress_level=1)
+                Image.fromarray(p.texture).save(
+                    dirpath / tex_names[id(p.texture)], compress_level=1
+                )
             tex_file = tex_names[id(p.texture)]
-        manifest["parts"].append({"name": p.name, "rgba": list(p.rgba), "texture": tex_file,
-                                  "uv": p.texcoords is not None})
+        manifest["parts"].append(
+            {
+                "name": p.name,
+                "rgba": list(p.rgba),
+                "texture": tex_file,
+                "uv": p.texcoords is not None,
+            }
+        )
     with open(dirpath / "parts.npy.npz", "wb") as f:
         np.savez(f, **arrays)
     (dirpath / "manifest.json").write_text(json.dumps(manifest))
@@ -418,13 +465,26 @@ def _load_parts(dirpath: Path) -> tuple[list[MeshPart], float]:
                 img = Image.open(dirpath / m["texture"]).convert("RGB")
                 textures[m["texture"]] = np.asarray(img)
             tex = textures[m["texture"]]
-        parts.append(MeshPart(m["name"], data[f"v{i}"], data[f"f{i}"],
-                              data[f"t{i}"] if m["uv"] else None, tuple(m["rgba"]), tex))
+        parts.append(
+            MeshPart(
+                m["name"],
+                data[f"v{i}"],
+                data[f"f{i}"],
+                data[f"t{i}"] if m["uv"] else None,
+                tuple(m["rgba"]),
+                tex,
+            )
+        )
     return parts, float(manifest["floor_z"])
 
 
-def import_mesh(path: str | os.PathLike, options: ImportOptions | None = None, *,
-                cache_dir: str | os.PathLike | None = None, use_cache: bool = True) -> ImportedMesh:
+def import_mesh(
+    path: str | os.PathLike,
+    options: ImportOptions | None = None,
+    *,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+) -> ImportedMesh:
     """Import a mesh file into world-frame :class:`MeshPart` s (z up, metres), using the cache.
 
     Raises SceneFileNotFoundError, UnsupportedFormatError, EmptyMeshError, NonFiniteMeshError.

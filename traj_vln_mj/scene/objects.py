@@ -31,5 +31,6 @@ class Room:
 
     def contains(self, xy) -> bool:
         """Whether world xy (m) lies inside the footprint (edges included)."""
-        return bool(self.min_xy[0] <= xy[0] <= self.max_xy[0]
-                    and self.min_xy[1] <= xy[1] <= self.max_xy[1])
+        return bool(
+            self.min_xy[0] <= xy[0] <= self.max_xy[0] and self.min_xy[1] <= xy[1] <= self.max_xy[1]
+        )

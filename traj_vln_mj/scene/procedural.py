@@ -84,8 +84,9 @@ class ApartmentSpec:
 
     def digest(self) -> str:
         """Content hash of the spec (cache key of the generated GLB)."""
-        return cache_mod.hash_bytes([GENERATOR_VERSION.encode(),
-                                     json.dumps(asdict(self), sort_keys=True).encode()])
+        return cache_mod.hash_bytes(
+            [GENERATOR_VERSION.encode(), json.dumps(asdict(self), sort_keys=True).encode()]
+        )
 
 
 @dataclass(frozen=True)
@@ -150,8 +151,9 @@ class _Builder:
         local = np.stack([(c - c[0]) @ d1, (c - c[0]) @ d2], 1) + base
         return local / tile
 
-    def box(self, mat: str, center: Sequence[float], size: Sequence[float],
-            world_T_local: np.ndarray) -> None:
+    def box(
+        self, mat: str, center: Sequence[float], size: Sequence[float], world_T_local: np.ndarray
+    ) -> None:
         """Axis-aligned box in the local frame (centre, full size, m), mapped by world_T_local."""
         cx, cy, cz = center
         sx, sy, sz = (s / 2 for s in size)
@@ -169,19 +171,31 @@ class _Builder:
             world = local @ world_T_local[:3, :3].T + world_T_local[:3, 3]
             self.quad(mat, world, self._planar_uv(mat, local))
 
-    def cylinder(self, mat: str, center: Sequence[float], radius: float, height: float,
-                 world_T_local: np.ndarray, sections: int = 16) -> None:
+    def cylinder(
+        self,
+        mat: str,
+        center: Sequence[float],
+        radius: float,
+        height: float,
+        world_T_local: np.ndarray,
+        sections: int = 16,
+    ) -> None:
         """Vertical cylinder (local centre, m) with side and cap faces."""
         m = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
         v = np.asarray(m.vertices) + np.asarray(center, float)
         ang = np.arctan2(v[:, 1] - center[1], v[:, 0] - center[0])
         uv = np.stack([ang / (2 * np.pi) * 2 * np.pi * radius, v[:, 2]], 1)
         world = v @ world_T_local[:3, :3].T + world_T_local[:3, 3]
-        self.add(mat, world, np.asarray(m.faces), uv / max(TILE_SIZE_M.get(
-            self.materials[mat].pattern, 1.0), 1e-3))
+        self.add(
+            mat,
+            world,
+            np.asarray(m.faces),
+            uv / max(TILE_SIZE_M.get(self.materials[mat].pattern, 1.0), 1e-3),
+        )
 
-    def blob(self, mat: str, center: Sequence[float], radius: float,
-             world_T_local: np.ndarray) -> None:
+    def blob(
+        self, mat: str, center: Sequence[float], radius: float, world_T_local: np.ndarray
+    ) -> None:
         """Icosphere (foliage) with planar UVs."""
         m = trimesh.creation.icosphere(subdivisions=1, radius=radius)
         v = np.asarray(m.vertices) + np.asarray(center, float)
@@ -260,13 +274,18 @@ def _fireplace(b, w, d, h, t, color):
 
 def _counter(b, w, d, h, t, color):
     b.box(_paint(b, color or (235, 235, 228)), (0, 0, (h - 0.04) / 2), (w, d, h - 0.04), t)
-    b.box(b.material("countertop", "stone", (70, 70, 75)), (0, 0.01, h - 0.02),
-          (w + 0.02, d + 0.02, 0.04), t)
+    b.box(
+        b.material("countertop", "stone", (70, 70, 75)),
+        (0, 0.01, h - 0.02),
+        (w + 0.02, d + 0.02, 0.04),
+        t,
+    )
 
 
 def _cabinet(pattern_color: RGB):
     def build(b, w, d, h, t, color):
         b.box(_paint(b, color or pattern_color), (0, 0, h / 2), (w, d, h), t)
+
     return build
 
 
@@ -289,8 +308,14 @@ def _bookshelf(b, w, d, h, t, color):
                 x += bw + 0.005
 
 
-BOOK_COLORS: tuple[RGB, ...] = ((150, 40, 40), (40, 70, 130), (200, 170, 60), (50, 110, 60),
-                                (220, 215, 200), (60, 50, 45))
+BOOK_COLORS: tuple[RGB, ...] = (
+    (150, 40, 40),
+    (40, 70, 130),
+    (200, 170, 60),
+    (50, 110, 60),
+    (220, 215, 200),
+    (60, 50, 45),
+)
 
 
 def _tv(b, w, d, h, t, color):
@@ -308,11 +333,15 @@ def _rug(b, w, d, h, t, color):
 
 
 def _plant(b, w, d, h, t, color):
-    b.cylinder(b.material("terracotta", "noise", (170, 90, 60), 128), (0, 0, 0.18), w * 0.4, 0.36,
-               t)
+    b.cylinder(
+        b.material("terracotta", "noise", (170, 90, 60), 128), (0, 0, 0.18), w * 0.4, 0.36, t
+    )
     leaf = b.material("leaves", "noise", color or (60, 120, 50), 128)
-    for dx, dy, dz, r in ((0, 0, h - 0.25, 0.25), (0.12, 0.05, h - 0.45, 0.2),
-                          (-0.1, -0.08, h - 0.5, 0.2)):
+    for dx, dy, dz, r in (
+        (0, 0, h - 0.25, 0.25),
+        (0.12, 0.05, h - 0.45, 0.2),
+        (-0.1, -0.08, h - 0.5, 0.2),
+    ):
         b.blob(leaf, (dx, dy, dz), r, t)
     b.cylinder(_wood(b, (90, 70, 40)), (0, 0, (0.36 + h - 0.4) / 2), 0.02, h - 0.76, t, 6)
 
@@ -365,8 +394,9 @@ def _edges(room: RoomSpec, half_t: float):
     ]
 
 
-def _openings(doorways: Sequence[DoorwaySpec], axis: str, line: float, lo: float, hi: float,
-              tol: float) -> list[tuple[float, float]]:
+def _openings(
+    doorways: Sequence[DoorwaySpec], axis: str, line: float, lo: float, hi: float, tol: float
+) -> list[tuple[float, float]]:
     """Doorway intervals (along the wall) on the edge ``axis = line`` within [lo, hi]."""
     out = []
     for d in doorways:
@@ -377,8 +407,17 @@ def _openings(doorways: Sequence[DoorwaySpec], axis: str, line: float, lo: float
     return sorted(out)
 
 
-def _wall_quad(b: _Builder, mat: str, axis: str, inner: float, normal: int, a: float, c: float,
-               z0: float, z1: float) -> None:
+def _wall_quad(
+    b: _Builder,
+    mat: str,
+    axis: str,
+    inner: float,
+    normal: int,
+    a: float,
+    c: float,
+    z0: float,
+    z1: float,
+) -> None:
     """Vertical quad on the line axis=inner, along-wall [a, c], z in [z0, z1], facing ``normal``."""
     if c - a <= 1e-6 or z1 - z0 <= 1e-6:
         return
@@ -423,11 +462,19 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
                 # jambs: faces across this room's half of the wall thickness
                 for along in (oa, ob):
                     if axis == "y":
-                        q = [(along, line, 0), (along, inner, 0), (along, inner, DOOR_HEIGHT),
-                             (along, line, DOOR_HEIGHT)]
+                        q = [
+                            (along, line, 0),
+                            (along, inner, 0),
+                            (along, inner, DOOR_HEIGHT),
+                            (along, line, DOOR_HEIGHT),
+                        ]
                     else:
-                        q = [(line, along, 0), (inner, along, 0), (inner, along, DOOR_HEIGHT),
-                             (line, along, DOOR_HEIGHT)]
+                        q = [
+                            (line, along, 0),
+                            (inner, along, 0),
+                            (inner, along, DOOR_HEIGHT),
+                            (line, along, DOOR_HEIGHT),
+                        ]
                     q = np.asarray(q, float)
                     b.quad(trim, q)  # double-sided: both windings
                     b.quad(trim, q[[1, 0, 3, 2]])
@@ -444,12 +491,14 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
         corners = np.array([[sx * w / 2, sy * d / 2] for sx in (-1, 1) for sy in (-1, 1)])
         wc = corners @ t[:2, :2].T + t[:2, 3]
         lo, hi = wc.min(0), wc.max(0)
-        objects.append(PlacedObject(
-            label=f.label or f.kind.replace("_", " "),
-            position=np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, h / 2]),
-            extent=np.array([hi[0] - lo[0], hi[1] - lo[1], h]),
-            room=_room_of(spec.rooms, f.at),
-        ))
+        objects.append(
+            PlacedObject(
+                label=f.label or f.kind.replace("_", " "),
+                position=np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, h / 2]),
+                extent=np.array([hi[0] - lo[0], hi[1] - lo[1], h]),
+                room=_room_of(spec.rooms, f.at),
+            )
+        )
     return b, tuple(objects)
 
 
@@ -461,14 +510,21 @@ def to_trimesh_scene(builder: _Builder, seed: int = 0) -> trimesh.Scene:
             continue
         tex = make_texture(mat.pattern, mat.color, seed=seed + k, size=mat.size)
         material = trimesh.visual.material.PBRMaterial(
-            name=name, baseColorTexture=Image.fromarray(tex), baseColorFactor=[255, 255, 255, 255],
-            metallicFactor=0.0, roughnessFactor=0.9,
+            name=name,
+            baseColorTexture=Image.fromarray(tex),
+            baseColorFactor=[255, 255, 255, 255],
+            metallicFactor=0.0,
+            roughnessFactor=0.9,
         )
         v = np.concatenate(builder.verts[name])
         uv = np.concatenate(builder.uvs[name])
         faces = np.concatenate(builder.faces[name])
-        mesh = trimesh.Trimesh(vertices=v, faces=faces, process=False,
-                               visual=trimesh.visual.TextureVisuals(uv=uv, material=material))
+        mesh = trimesh.Trimesh(
+            vertices=v,
+            faces=faces,
+            process=False,
+            visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+        )
         scene.add_geometry(mesh, geom_name=name, node_name=f"node_{name}", transform=YUP_T_ZUP)
     return scene
 
@@ -481,12 +537,12 @@ def generate_glb(spec: ApartmentSpec, cache_dir: str | Path | None = None) -> Pa
     if entry is None:
         builder, _ = build_apartment(spec)
         data = to_trimesh_scene(builder, spec.seed).export(file_type="glb")
-        entry = cache_mod.write_entry(root, "procedural", key,
-                                      lambda d: (d / "apartment.glb").write_bytes(data))
+        entry = cache_mod.write_entry(
+            root, "procedural", key, lambda d: (d / "apartment.glb").write_bytes(data)
+        )
     return entry / "apartment.glb"
 
 
 def placed_objects(spec: ApartmentSpec) -> tuple[PlacedObject, ...]:
     """Semantic objects of a layout (no geometry export)."""
     return build_apartment(spec)[1]
-

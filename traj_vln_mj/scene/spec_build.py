@@ -22,18 +22,25 @@ SCENE_GEOM_PREFIX = "scene/"
 def _add_texture(spec: mujoco.MjSpec, name: str, image: np.ndarray) -> None:
     """Add a 2D RGB texture from an (H, W, 3) uint8 array (row 0 = first row, MuJoCo v = 0)."""
     img = np.ascontiguousarray(image[..., :3], dtype=np.uint8)
-    tex = spec.add_texture(name=name, type=mujoco.mjtTexture.mjTEXTURE_2D,
-                           width=int(img.shape[1]), height=int(img.shape[0]), nchannel=3)
+    tex = spec.add_texture(
+        name=name,
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        width=int(img.shape[1]),
+        height=int(img.shape[0]),
+        nchannel=3,
+    )
     tex.data = img.tobytes()
 
 
-def add_parts(spec: mujoco.MjSpec, parts: Sequence[MeshPart], prefix: str = SCENE_GEOM_PREFIX,
-              group: int = 0) -> None:
+def add_parts(
+    spec: mujoco.MjSpec, parts: Sequence[MeshPart], prefix: str = SCENE_GEOM_PREFIX, group: int = 0
+) -> None:
     """Add mesh parts as visual-only world geoms with materials/textures to ``spec``."""
     tex_names: dict[int, str] = {}
     for i, p in enumerate(parts):
-        mat = spec.add_material(name=f"{prefix}mat{i}", rgba=list(p.rgba), specular=0.1,
-                                shininess=0.1)
+        mat = spec.add_material(
+            name=f"{prefix}mat{i}", rgba=list(p.rgba), specular=0.1, shininess=0.1
+        )
         if p.texture is not None and p.texcoords is not None:
             if id(p.texture) not in tex_names:
                 tex_names[id(p.texture)] = f"{prefix}tex{len(tex_names)}"
@@ -47,28 +54,51 @@ def add_parts(spec: mujoco.MjSpec, parts: Sequence[MeshPart], prefix: str = SCEN
         mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL  # open surfaces have no volume
         mesh.maxhullvert = 4  # never collided; keep the (unused) hull tiny
         spec.worldbody.add_geom(
-            name=f"{prefix}geom{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name,
-            material=mat.name, contype=0, conaffinity=0, group=group, mass=0.0, density=0.0,
+            name=f"{prefix}geom{i}",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=mesh.name,
+            material=mat.name,
+            contype=0,
+            conaffinity=0,
+            group=group,
+            mass=0.0,
+            density=0.0,
         )
 
 
-def add_floor_plane(spec: mujoco.MjSpec, floor_z: float, center_xy: Sequence[float],
-                    half_size_xy: Sequence[float], visible: bool) -> None:
+def add_floor_plane(
+    spec: mujoco.MjSpec,
+    floor_z: float,
+    center_xy: Sequence[float],
+    half_size_xy: Sequence[float],
+    visible: bool,
+) -> None:
     """Add the collision plane ``floor`` (z = floor_z, m); drawn with a checker if ``visible``."""
     kwargs = {}
     if visible:
-        spec.add_texture(name="floor/checker", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                         builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
-                         rgb1=[0.55, 0.55, 0.52], rgb2=[0.4, 0.4, 0.38],
-                         mark=mujoco.mjtMark.mjMARK_EDGE, markrgb=[0.3, 0.3, 0.3])
+        spec.add_texture(
+            name="floor/checker",
+            type=mujoco.mjtTexture.mjTEXTURE_2D,
+            builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+            width=256,
+            height=256,
+            rgb1=[0.55, 0.55, 0.52],
+            rgb2=[0.4, 0.4, 0.38],
+            mark=mujoco.mjtMark.mjMARK_EDGE,
+            markrgb=[0.3, 0.3, 0.3],
+        )
         mat = spec.add_material(name="floor/mat", texrepeat=[1, 1], texuniform=True)
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor/checker"
         kwargs["material"] = "floor/mat"
     spec.worldbody.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE,
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
         pos=[float(center_xy[0]), float(center_xy[1]), float(floor_z)],
         size=[float(half_size_xy[0]), float(half_size_xy[1]), 0.1],
-        group=0 if visible else 3, contype=1, conaffinity=1, **kwargs,
+        group=0 if visible else 3,
+        contype=1,
+        conaffinity=1,
+        **kwargs,
     )
 
 
@@ -80,15 +110,23 @@ def add_lights(spec: mujoco.MjSpec, bounds: np.ndarray, ceiling_z: float) -> Non
     lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
     for k, (fx, fy) in enumerate(((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75))):
         pos = [lo[0] + fx * (hi[0] - lo[0]), lo[1] + fy * (hi[1] - lo[1]), ceiling_z]
-        spec.worldbody.add_light(name=f"scene/light{k}", pos=pos, dir=[0, 0, -1],
-                                 diffuse=[0.3, 0.3, 0.3], castshadow=False,
-                                 type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL if k == 0
-                                 else mujoco.mjtLightType.mjLIGHT_SPOT,
-                                 cutoff=80.0, attenuation=[1.0, 0.0, 0.0])
+        spec.worldbody.add_light(
+            name=f"scene/light{k}",
+            pos=pos,
+            dir=[0, 0, -1],
+            diffuse=[0.3, 0.3, 0.3],
+            castshadow=False,
+            type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+            if k == 0
+            else mujoco.mjtLightType.mjLIGHT_SPOT,
+            cutoff=80.0,
+            attenuation=[1.0, 0.0, 0.0],
+        )
 
 
-def build_world_spec(parts: Sequence[MeshPart], floor_z: float, has_floor: bool,
-                     model_name: str = "scene") -> mujoco.MjSpec:
+def build_world_spec(
+    parts: Sequence[MeshPart], floor_z: float, has_floor: bool, model_name: str = "scene"
+) -> mujoco.MjSpec:
     """A fresh MjSpec with the scene meshes, floor plane, lights and visual settings."""
     spec = mujoco.MjSpec()
     spec.modelname = model_name

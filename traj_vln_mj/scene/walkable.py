@@ -66,9 +66,13 @@ def _clip_polygon_z(poly: np.ndarray, z: float, keep_above: bool) -> np.ndarray:
     return np.asarray(out).reshape(-1, 3)
 
 
-def rasterize_triangles(tris: np.ndarray, shape: tuple[int, int], origin: np.ndarray,
-                        resolution: float,
-                        z_range: tuple[float, float] | None = None) -> np.ndarray:
+def rasterize_triangles(
+    tris: np.ndarray,
+    shape: tuple[int, int],
+    origin: np.ndarray,
+    resolution: float,
+    z_range: tuple[float, float] | None = None,
+) -> np.ndarray:
     """Bool (H, W) mask of the cells touched by the xy footprint of triangles (F, 3, 3), world m.
 
     With ``z_range`` each triangle is first clipped to z_lo <= z <= z_hi. Triangles smaller than
@@ -84,7 +88,7 @@ def rasterize_triangles(tris: np.ndarray, shape: tuple[int, int], origin: np.nda
         zmin, zmax = tris[..., 2].min(1), tris[..., 2].max(1)
         tris = tris[(zmax >= z_range[0]) & (zmin <= z_range[1])]
     ext = tris[..., :2].max(1) - tris[..., :2].min(1)
-    small = (ext.max(1) <= 2 * resolution)
+    small = ext.max(1) <= 2 * resolution
     sm = tris[small]
     if len(sm):
         pts = np.concatenate([sm, (sm + sm[:, [1, 2, 0]]) / 2, sm.mean(1, keepdims=True)], 1)
@@ -182,8 +186,12 @@ class DistanceField:
             if tuple(cur) == goal_cell or self.values[cur[0], cur[1]] <= g.resolution * 0.5:
                 break
             nb = cur + _NEIGHBOURS
-            ok = (nb[:, 0] >= 0) & (nb[:, 0] < g.shape[0]) & (nb[:, 1] >= 0) & \
-                (nb[:, 1] < g.shape[1])
+            ok = (
+                (nb[:, 0] >= 0)
+                & (nb[:, 0] < g.shape[0])
+                & (nb[:, 1] >= 0)
+                & (nb[:, 1] < g.shape[1])
+            )
             nbc = np.clip(nb, 0, np.array(g.shape) - 1)
             vals = np.where(ok, self.values[nbc[:, 0], nbc[:, 1]], np.inf)
             for k in _DIAGONALS:  # no corner cutting: both orthogonal cells must be reachable
@@ -290,8 +298,12 @@ class WalkableGrid:
     def in_bounds(self, ij: np.ndarray) -> np.ndarray | bool:
         """Whether cell indices lie inside the grid."""
         ij = np.asarray(ij)
-        return (ij[..., 0] >= 0) & (ij[..., 0] < self.shape[0]) & (ij[..., 1] >= 0) & \
-            (ij[..., 1] < self.shape[1])
+        return (
+            (ij[..., 0] >= 0)
+            & (ij[..., 0] < self.shape[0])
+            & (ij[..., 1] >= 0)
+            & (ij[..., 1] < self.shape[1])
+        )
 
     def is_free(self, xy: np.ndarray | Sequence[float]) -> np.ndarray | bool:
         """Free test of world xy: (2,) -> bool, (N, 2) -> bool array. Out of bounds = False."""
@@ -365,8 +377,9 @@ class WalkableGrid:
             phi[gij] = -r0
         if clearance > 0:
             speed = 0.6 + 0.4 * np.clip(self.clearance / clearance, 0.0, 1.0)
-            d = skfmm.travel_time(phi, np.ma.MaskedArray(speed, mask=~comp), dx=self.resolution,
-                                  order=1)
+            d = skfmm.travel_time(
+                phi, np.ma.MaskedArray(speed, mask=~comp), dx=self.resolution, order=1
+            )
         else:
             d = skfmm.distance(phi, dx=self.resolution, order=2)
         vals = np.where(comp, np.ma.filled(d, np.inf) + r0, np.inf)
@@ -378,8 +391,13 @@ class WalkableGrid:
         cache[key] = field_
         return field_
 
-    def safe_path(self, a_xy: Sequence[float], b_xy: Sequence[float], clearance: float = 0.3,
-                  spacing: float = 0.2) -> np.ndarray:
+    def safe_path(
+        self,
+        a_xy: Sequence[float],
+        b_xy: Sequence[float],
+        clearance: float = 0.3,
+        spacing: float = 0.2,
+    ) -> np.ndarray:
         """A free path (N, 2) from a to b that stays up to ``clearance`` m clear of walls.
 
         Not the shortest: it trades a little length for distance to the walls it runs along
@@ -391,8 +409,9 @@ class WalkableGrid:
         """Geodesic distance (m) from a to b over free cells; inf if unreachable."""
         return self.distance_field(b_xy).distance(a_xy)
 
-    def shortest_path(self, a_xy: Sequence[float], b_xy: Sequence[float],
-                      spacing: float = 0.2) -> np.ndarray:
+    def shortest_path(
+        self, a_xy: Sequence[float], b_xy: Sequence[float], spacing: float = 0.2
+    ) -> np.ndarray:
         """Shortest free path (N, 2) world m from a to b (see :meth:`DistanceField.path`)."""
         return self.distance_field(b_xy).path(a_xy, spacing)
 
@@ -420,8 +439,12 @@ class WalkableGrid:
         return np.stack([u, v], -1)
 
 
-def build_walkable(triangles: np.ndarray, floor_z: float, params: WalkableParams | None = None,
-                   source: str = "scene") -> WalkableGrid:
+def build_walkable(
+    triangles: np.ndarray,
+    floor_z: float,
+    params: WalkableParams | None = None,
+    source: str = "scene",
+) -> WalkableGrid:
     """Build the walkable grid from world triangles (F, 3, 3) (z up, m) with floor at floor_z.
 
     Raises NoWalkableFloorError if there is no upward-facing floor or no free cell.
@@ -434,7 +457,8 @@ def build_walkable(triangles: np.ndarray, floor_z: float, params: WalkableParams
         raise NoWalkableFloorError(
             f"{source}: no upward-facing floor triangles within {p.floor_tolerance} m of floor "
             f"z = {floor_z:.3f}; check up_axis (y for glTF, z for most scans), set floor_to_zero "
-            "or add a floor")
+            "or add a floor"
+        )
     lo = ftris[..., :2].reshape(-1, 2).min(0) - 3 * res
     hi = ftris[..., :2].reshape(-1, 2).max(0) + 3 * res
     shape = (int(np.ceil((hi[1] - lo[1]) / res)) + 1, int(np.ceil((hi[0] - lo[0]) / res)) + 1)
@@ -451,6 +475,8 @@ def build_walkable(triangles: np.ndarray, floor_z: float, params: WalkableParams
     if not free.any():
         raise NoWalkableFloorError(
             f"{source}: no floor cell has {p.robot_radius} m clearance from obstacles in the "
-            f"height band {p.height_band} m; lower robot_radius or check the scene scale")
-    return WalkableGrid(resolution=res, origin=origin, free=free, floor=floor,
-                        robot_radius=p.robot_radius)
+            f"height band {p.height_band} m; lower robot_radius or check the scene scale"
+        )
+    return WalkableGrid(
+        resolution=res, origin=origin, free=free, floor=floor, robot_radius=p.robot_radius
+    )
