@@ -9,6 +9,7 @@ import numpy as np
 
 from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.extrinsics.mount_edit import mounts_toml, perturbed_mounts
+from traj_vln_mj.outcomes import Termination
 from traj_vln_mj.planners import make_planner
 from traj_vln_mj.robot import load_mounts
 from traj_vln_mj.run import main as run_main
@@ -66,11 +67,40 @@ def test_run_cli_believed_mounts_end_to_end(tmp_path):
                 *extra,
             ]
         )
-        assert rc == 0
         outs[name] = json.loads((out / "episode.json").read_text())
+        assert rc == Termination(outs[name]["termination"]).exit_code
     w = [
         np.asarray(next(c for c in outs[k]["calls"] if c["waypoints_world"])["waypoints_world"])
         for k in ("right", "wrong")
     ]
     assert np.linalg.norm(w[0][0] - w[1][0]) > 0.02
     assert "believed.toml" in json.dumps(outs["wrong"]["config"])
+
+
+def test_believed_intrinsics_move_the_waypoints():
+    """A believed cx or fy off by 30 px deprojects the same pixels to other floor points."""
+    scene = load_scene("plain_room")
+    true = load_mounts()
+    world = build_world(scene, mounts=true)
+    ep = scene.episodes[0]
+    cfg = EpisodeConfig(max_calls=2)
+    try:
+        runs = {
+            name: run_episode(
+                world,
+                make_planner("teacher"),
+                cfg,
+                episode=ep,
+                video=False,
+                believed_mounts=perturbed_mounts(true, "head", **delta) if delta else None,
+            )
+            for name, delta in (("right", {}), ("cx", {"cx": 30.0}), ("fy", {"fy": 30.0}))
+        }
+    finally:
+        world.close()
+    wp_right, c_right = _first_waypoints(runs["right"])
+    for name in ("cx", "fy"):
+        wp, call = _first_waypoints(runs[name])
+        np.testing.assert_allclose(call.pixels, c_right.pixels)  # same answer, same pixels
+        n = min(len(wp), len(wp_right))
+        assert np.linalg.norm(wp[:n] - wp_right[:n], axis=1).min() > 0.01, name

@@ -234,8 +234,8 @@ def test_cli_episode_with_the_tiny_checkpoint(tmp_path_factory, tmp_path):
             "--no-video",
         ]
     )
-    assert rc == 0
     episode = json.loads((out / "episode.json").read_text())
+    assert rc == {"stop": 0, "max_calls": 3, "stuck": 4, "parse_failure": 5}[episode["termination"]]
     assert episode["planner"] and 1 <= len(episode["calls"]) <= 3
     assert episode["termination"] in ("stop", "max_calls", "parse_failure", "stuck")
     for call in episode["calls"]:

@@ -205,3 +205,38 @@ def test_camera_mount_validates():
             depth_min=5.0,
             depth_max=1.0,
         )
+
+
+def test_believed_intrinsics_are_the_believed_k_of_a_frame_sized_image():
+    from dataclasses import replace
+
+    from traj_vln_mj.robot.mounts import believed_intrinsics
+
+    mounts = load_mounts()
+    frame_k = replace(mounts["head"].intrinsics, cx=300.0)  # the rendered camera's own K
+    assert believed_intrinsics(None, "head", frame_k) == frame_k  # no belief: the true K
+    assert believed_intrinsics(mounts, "head", frame_k) == mounts["head"].intrinsics
+    small = replace(frame_k, width=320, height=240)
+    with pytest.raises(ConfigError, match=r"cameras.head: the believed image is 640x480 px but"):
+        believed_intrinsics(mounts, "head", small)
+    with pytest.raises(ConfigError, match="no camera 'down'"):
+        believed_intrinsics(mounts, "down", frame_k)
+
+
+def test_believed_mounts_are_checked_against_the_robot_like_rendered_ones(tmp_path):
+    from traj_vln_mj.robot.mounts import check_believed_mounts
+
+    true = load_mounts()
+    path = tmp_path / "believed.toml"
+    path.write_text(GOOD.replace('parent = "torso_link"', 'parent = "torso_lnk"', 1))
+    typo = load_mounts(path)  # the file alone is well formed
+    with pytest.raises(ConfigError) as believed_err:
+        check_believed_mounts(typo, true, cameras=("head",))
+    with pytest.raises(ConfigError) as rendered_err:
+        robot_spec(typo)  # what --mounts gets
+    assert str(believed_err.value) == str(rendered_err.value)
+    assert f"{path}: cameras.head.parent: unknown body 'torso_lnk'" in str(believed_err.value)
+    path.write_text(GOOD.replace("[cameras.head", "[cameras.front"))
+    with pytest.raises(ConfigError, match=r"no \[cameras.head\] table"):
+        check_believed_mounts(load_mounts(path), true, cameras=("head",))
+    check_believed_mounts(true, true, cameras=("head", "neck"))  # the shipped file passes

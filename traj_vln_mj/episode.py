@@ -35,6 +35,7 @@ from traj_vln_mj.grounding import ground_instruction, object_goal
 from traj_vln_mj.metrics import EpisodeMetrics, compute_metrics
 from traj_vln_mj.planners.base import Planner, Privileged, Stage1Request, Stage2Request
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.mounts import believed_intrinsics
 from traj_vln_mj.sensors import Frame
 
 EXECUTION_MODES = ("auto", "trajectory", "pixel-goal")
@@ -475,7 +476,8 @@ class _Loop:
         cfg = self.config
         uv = denormalize_pixels(uv_norm, down.intrinsics)
         base_T_cam = self.world.base_T_cam(cfg.down_camera, self.believed)
-        pts_base = deproject_pixels(uv, down.depth, down.intrinsics, base_T_cam)
+        k_believed = believed_intrinsics(self.believed, cfg.down_camera, down.intrinsics)
+        pts_base = deproject_pixels(uv, down.depth, k_believed, base_T_cam)
         ok = np.all(np.isfinite(pts_base), axis=1)
         record.pixels_norm = uv_norm.tolist()
         record.pixels = uv.tolist()

@@ -5,6 +5,10 @@ SCENE is a shipped scene name (``python -m traj_vln_mj.run --help`` lists them),
 metres, z up). The run folder (``episode.json``, ``metrics.json``, ``video.mp4``, ``map.png``) is
 printed last. Options may also come from a TOML file (``--config FILE``, keys as the options with
 underscores); command-line options win. The resolved configuration is saved in ``episode.json``.
+
+Exit codes (:mod:`traj_vln_mj.outcomes`, one table for every entry point): 0 ``stop``, 2 bad input
+(one line, nothing run), 3 ``max_calls``, 4 ``stuck``, 5 ``parse_failure``, 6 ``planner_error``,
+7 ``fell``, 130 ``interrupted`` (Ctrl-C; the partial record is kept).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Annotated, Literal
 import tyro
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT, Termination
 
 DEFAULT_SCENE = "apartment_1"
 
@@ -115,22 +120,40 @@ def parse_args(argv: list[str] | None) -> RunArgs:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the process exit code (0 ok, 2 bad input)."""
+    """Entry point; returns the process exit code (see the module doc and :mod:`outcomes`)."""
     try:
         args = parse_args(argv)
-        out = execute(args)
+        result = execute(args)
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(out)
-    return 0
+        return BAD_INPUT_EXIT
+    except KeyboardInterrupt as exc:
+        out = getattr(exc, "out_dir", None)
+        kept = out is not None and (Path(out) / "episode.json").is_file()
+        where = f"the partial record is in {out}" if kept else "nothing was recorded"
+        print(f"interrupted (Ctrl-C): {where}", file=sys.stderr)
+        return INTERRUPTED_EXIT
+    termination = Termination(result.termination)
+    if result.out_dir is not None:
+        print(result.out_dir)
+    return termination.exit_code
 
 
-def execute(args: RunArgs) -> Path:
-    """Run the episode the arguments describe; returns the run folder."""
+class RunInterruptedError(KeyboardInterrupt):
+    """Ctrl-C during the episode; ``out_dir`` is the run folder (holding the partial record)."""
+
+    def __init__(self, out_dir: Path) -> None:
+        super().__init__(str(out_dir))
+        self.out_dir = out_dir
+
+
+def execute(args: RunArgs):
+    """Run the episode the arguments describe; returns its
+    :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.robot import load_mounts
+    from traj_vln_mj.robot.mounts import check_believed_mounts
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.world import build_world
 
@@ -153,6 +176,13 @@ def execute(args: RunArgs) -> Path:
     )
     mounts = load_mounts(args.mounts) if args.mounts else None
     believed = load_mounts(args.believed_mounts) if args.believed_mounts else None
+    if believed is not None:
+        check_believed_mounts(
+            believed,
+            mounts or load_mounts(),
+            cameras=(config.down_camera,),
+            robot_xml=args.robot_xml,
+        )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
     planner = make_planner(args.planner)
     world = build_world(
@@ -177,6 +207,8 @@ def execute(args: RunArgs) -> Path:
             run_config={"run": dataclasses.asdict(args)},
             video=args.video,
         )
+    except KeyboardInterrupt:
+        raise RunInterruptedError(out) from None
     finally:
         world.close()
         planner.close()
@@ -189,7 +221,9 @@ def execute(args: RunArgs) -> Path:
         )
     else:
         print(f"{result.termination}", file=sys.stderr)
-    return result.out_dir
+    if result.termination == Termination.INTERRUPTED:
+        print(f"interrupted (Ctrl-C): the partial record is in {result.out_dir}", file=sys.stderr)
+    return result
 
 
 if __name__ == "__main__":

@@ -243,3 +243,61 @@ def load_mounts(
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
     return parse_mounts(data, source=str(path), bodies=bodies)
+
+
+# --- believed mounts -------------------------------------------------------------------------
+
+
+def believed_intrinsics(
+    mounts: Mapping[str, CameraMount] | None, camera: str, frame_intrinsics: Intrinsics
+) -> Intrinsics:
+    """The pinhole model (pixels) the ROBOT deprojects ``camera``'s frames with.
+
+    ``mounts``: the believed mounts (None: the robot knows the true camera, ``frame_intrinsics``,
+    the K of the rendered or recorded frame). The believed K must describe an image of the frame's
+    size; otherwise :class:`ConfigError` naming the file and both sizes.
+    """
+    if mounts is None:
+        return frame_intrinsics
+    mount = mounts.get(camera)
+    if mount is None:
+        raise ConfigError(
+            f"the believed mounts have no camera {camera!r}; cameras: {', '.join(mounts) or '-'}"
+        )
+    k = mount.intrinsics
+    if (k.width, k.height) != (frame_intrinsics.width, frame_intrinsics.height):
+        raise ConfigError(
+            f"{mount.source or '<mount>'}: cameras.{camera}: the believed image is "
+            f"{k.width}x{k.height} px but the camera's frames are "
+            f"{frame_intrinsics.width}x{frame_intrinsics.height} px (set width, height to the "
+            "frame's and scale fx, fy, cx, cy with them)"
+        )
+    return k
+
+
+def check_believed_mounts(
+    believed: Mapping[str, CameraMount],
+    rendered: Mapping[str, CameraMount],
+    *,
+    cameras: Iterable[str],
+    robot_xml: str | Path | None = None,
+) -> None:
+    """Validate believed mounts before an episode: one-line :class:`ConfigError` otherwise.
+
+    ``cameras`` (those the robot deprojects with) must be in ``believed``, with the image size of
+    the ``rendered`` mount (the frames' size, see :func:`believed_intrinsics`); every parent body
+    must exist in the robot model ``robot_xml`` (checked by the same code as the rendered mounts,
+    :func:`traj_vln_mj.robot.robot_spec`, so the errors name the same fields).
+    """
+    from traj_vln_mj.robot.model import robot_spec
+
+    source = next((m.source for m in believed.values() if m.source), "<believed mounts>")
+    for camera in cameras:
+        if camera not in believed:
+            raise ConfigError(
+                f"{source}: no [cameras.{camera}] table; the robot deprojects the {camera!r} "
+                f"camera with it (cameras in the file: {', '.join(believed) or '-'})"
+            )
+        if camera in rendered:
+            believed_intrinsics(believed, camera, rendered[camera].intrinsics)
+    robot_spec(believed, robot_xml)
