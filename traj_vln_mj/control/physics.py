@@ -1,0 +1,306 @@
+"""The physics plant: the G1 walking in MuJoCo under its pretrained velocity policy.
+
+:class:`PhysicsPlant` implements :class:`~traj_vln_mj.control.base.SimulatedPlant` on a model built
+with :func:`traj_vln_mj.robot.physics_model.make_physics_ready`. Each control period the commanded
+twist becomes the policy's velocity command; the policy runs at 50 Hz, the simulation at 200 Hz
+with the PD torques recomputed every physics step (:mod:`traj_vln_mj.control.locomotion`). Tracking
+error, sway and falls are whatever the simulated robot does.
+
+- ``reset(pose2d)``: the robot is placed at the policy's default pose with its soles on the floor,
+  heading ``yaw``, then stands under a zero command for ``settle_s`` seconds; time restarts at 0.
+- Odometry: for now the true pelvis pose projected to the floor (drift comes with the response
+  plant). ``body_state()``: joint positions, pelvis roll / pitch relative to its yaw-only frame,
+  pelvis height above the floor (what the IMU and joint encoders give).
+- Collisions: a control period is a collision when a non-foot robot geom touched scene geometry
+  (the floor, the obstacle boxes of :func:`~traj_vln_mj.robot.physics_model.add_obstacle_boxes`)
+  or, second line, when the walkable grid refused part of the command: a commanded move that would
+  leave the free (inflated) grid loses its component toward the nearest obstacle.
+- Falls: pelvis below ``fall_height`` above the floor or torso tilted more than ``fall_tilt_deg``
+  from upright sets ``PlantStep.fell`` (and :attr:`PhysicsPlant.fell` for the rest of the episode).
+
+Frames: world z up, metres, radians; the twist is in the base frame (x forward, y left).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
+from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
+from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.geometry import matrix_to_rpy, rot_z
+from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.physics_model import FOOT_BODIES, PhysicsConfig
+
+
+@dataclass(frozen=True, kw_only=True)
+class PhysicsPlantConfig:
+    """Settings of the physics plant.
+
+    ``settle_s``: seconds of standing after :meth:`PhysicsPlant.reset`; ``fall_height``: m of the
+    pelvis above the floor below which the robot has fallen; ``fall_tilt_deg``: torso tilt from
+    upright beyond which it has fallen; ``grid_guard``: apply the walkable-grid second line.
+    """
+
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    locomotion: LocomotionConfig = field(default_factory=LocomotionConfig)
+    settle_s: float = 1.0
+    fall_height: float = 0.45
+    fall_tilt_deg: float = 45.0
+    grid_guard: bool = True
+    #: Height (m) of the lowest sole point above the floor when the robot is placed.
+    drop_height: float = 0.002
+
+    def __post_init__(self) -> None:
+        dt = self.physics.control_dt
+        if abs(dt - self.locomotion.policy_dt) > 1e-9:
+            raise ConfigError(
+                f"physics timestep x decimation = {dt} s but the policy runs every "
+                f"{self.locomotion.policy_dt} s; make them equal (0.005 x 4 = 0.02)"
+            )
+        if self.settle_s < 0:
+            raise ConfigError(f"settle_s must be >= 0, got {self.settle_s}")
+
+
+def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
+    out = []
+    for b in range(model.nbody):
+        k = b
+        while k > 0 and k != root:
+            k = int(model.body_parentid[k])
+        if k == root:
+            out.append(b)
+    return out
+
+
+class PhysicsPlant:
+    """The G1 on its velocity policy in a physics world (a :class:`SimulatedPlant`).
+
+    ``model`` / ``data``: a compiled world with the physics-ready robot (attached with ``prefix``);
+    ``walkable``: the scene's walkable grid for the second-line check (or None); ``policy``: an
+    :class:`~traj_vln_mj.control.locomotion.OnnxPolicy` (loaded from the config when None).
+    """
+
+    kind = PlantKind.PHYSICS
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        walkable=None,
+        *,
+        floor_z: float = 0.0,
+        config: PhysicsPlantConfig | None = None,
+        policy=None,
+        prefix: str = "",
+    ) -> None:
+        self.config = config or PhysicsPlantConfig()
+        if abs(model.opt.timestep - self.config.physics.timestep) > 1e-12:
+            raise ConfigError(
+                f"model timestep {model.opt.timestep} s differs from the plant's "
+                f"{self.config.physics.timestep} s; build it with make_physics_ready"
+            )
+        self.model = model
+        self.data = data
+        self.walkable = walkable
+        self.floor_z = float(floor_z)
+        self.controller = LocomotionController(
+            model,
+            policy if policy is not None else OnnxPolicy(self.config.locomotion.policy),
+            config=self.config.locomotion,
+            prefix=prefix,
+        )
+        self._pelvis = model.body(prefix + G1.ROOT_BODY).id
+        self._torso = model.body(prefix + G1.TORSO_BODY).id
+        self._free_q = self.controller.free_qpos_address
+        robot = set(_subtree(model, self._pelvis))
+        feet = set()
+        for name in FOOT_BODIES:
+            feet |= set(_subtree(model, model.body(prefix + name).id))
+        bodies = model.geom_bodyid
+        self._robot_geom = np.isin(bodies, list(robot))
+        self._scene_geom = ~self._robot_geom
+        self._nonfoot_geom = self._robot_geom & ~np.isin(bodies, list(feet))
+        self._foot_geoms = np.flatnonzero(
+            np.isin(bodies, list(feet)) & ((model.geom_contype | model.geom_conaffinity) > 0)
+        )
+        self._joint_qadr = {
+            n: int(model.jnt_qposadr[model.joint(prefix + n).id]) for n in G1.JOINT_NAMES
+        }
+        self._normals: np.ndarray | None = None
+        self._debt = 0.0
+        self.collisions = 0
+        self.contact_collisions = 0
+        self.grid_collisions = 0
+        self.fell = False
+
+    # -- Plant ------------------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Simulated seconds since :meth:`reset` (after settling)."""
+        return float(self.data.time)
+
+    @property
+    def pose2d(self) -> np.ndarray:
+        """The odometry pose (x, y, yaw) (alias of :meth:`odometry`)."""
+        return self.odometry()
+
+    def reset(self, pose2d: np.ndarray) -> None:
+        """Stand the robot at ``pose2d`` (x, y, yaw), let it settle; time restarts at 0."""
+        x, y, yaw = (float(v) for v in pose2d)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        q = self._free_q
+        d.qpos[q : q + 3] = (x, y, self.floor_z + 1.0)
+        d.qpos[q + 3 : q + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        self.controller.reset()
+        self.controller.write_default_pose(d)
+        mujoco.mj_kinematics(m, d)
+        d.qpos[q + 2] += self.floor_z + self.config.drop_height - self._lowest_sole_z()
+        mujoco.mj_forward(m, d)
+        self._debt = 0.0
+        self._run(self.config.settle_s, Twist())
+        d.time = 0.0
+        self.collisions = self.contact_collisions = self.grid_collisions = 0
+        self.fell = self._has_fallen()
+        mujoco.mj_forward(m, d)
+
+    def apply(self, twist: Twist, dt: float) -> PlantStep:
+        """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
+        twist, refused = self._grid_guard(twist, dt)
+        touched = self._run(dt, twist)
+        collided = touched or refused
+        self.contact_collisions += int(touched)
+        self.grid_collisions += int(refused)
+        self.collisions += int(collided)
+        self.fell = self.fell or self._has_fallen()
+        return PlantStep(self.odometry(), collided, self.fell)
+
+    def odometry(self) -> np.ndarray:
+        """The true pelvis pose projected to the floor (x, y, yaw): no drift yet."""
+        return self.true_pose2d()
+
+    def true_pose2d(self) -> np.ndarray:
+        """The true base pose (x, y, yaw) under the pelvis."""
+        d = self.data
+        x, y = d.xpos[self._pelvis, :2]
+        r = d.xmat[self._pelvis].reshape(3, 3)
+        return np.array([float(x), float(y), math.atan2(r[1, 0], r[0, 0])])
+
+    def body_state(self) -> BodyState:
+        """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height."""
+        d = self.data
+        world_R_pelvis = d.xmat[self._pelvis].reshape(3, 3)
+        yaw = math.atan2(world_R_pelvis[1, 0], world_R_pelvis[0, 0])
+        roll, pitch, _ = matrix_to_rpy(rot_z(yaw).T @ world_R_pelvis)
+        return BodyState(
+            joint_positions={n: float(d.qpos[a]) for n, a in self._joint_qadr.items()},
+            pelvis_roll=float(roll),
+            pelvis_pitch=float(pitch),
+            pelvis_height=float(d.xpos[self._pelvis, 2] - self.floor_z),
+        )
+
+    # -- measurements -----------------------------------------------------------------------------
+
+    def torso_tilt(self) -> float:
+        """Angle (rad) between the torso's z axis and the world's."""
+        z = self.data.xmat[self._torso].reshape(3, 3)[2, 2]
+        return math.acos(max(-1.0, min(1.0, float(z))))
+
+    def _has_fallen(self) -> bool:
+        height = float(self.data.xpos[self._pelvis, 2]) - self.floor_z
+        tilt = math.degrees(self.torso_tilt())
+        return height < self.config.fall_height or tilt > self.config.fall_tilt_deg
+
+    def _lowest_sole_z(self) -> float:
+        m, d = self.model, self.data
+        lowest = math.inf
+        for g in self._foot_geoms:
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+                signs = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
+                corners = d.geom_xpos[g] + (signs * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3).T
+                lowest = min(lowest, float(corners[:, 2].min()))
+            else:  # spheres, capsules: centre (and segment ends) minus the radius
+                r = d.geom_xmat[g].reshape(3, 3)
+                half = m.geom_size[g, 1] if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0
+                ends = d.geom_xpos[g] + np.outer([-half, half], r[:, 2])
+                lowest = min(lowest, float(ends[:, 2].min() - m.geom_size[g, 0]))
+        return lowest
+
+    def _touching(self) -> bool:
+        n = self.data.ncon
+        if n == 0:
+            return False
+        pairs = self.data.contact.geom[:n]
+        a, b = pairs[:, 0], pairs[:, 1]
+        hit = (self._nonfoot_geom[a] & self._scene_geom[b]) | (
+            self._nonfoot_geom[b] & self._scene_geom[a]
+        )
+        return bool(hit.any())
+
+    # -- simulation -------------------------------------------------------------------------------
+
+    def _run(self, seconds: float, twist: Twist) -> bool:
+        """Simulate ``seconds`` (whole policy steps; the remainder carries over) under ``twist``.
+
+        Returns whether a non-foot robot geom touched scene geometry.
+        """
+        m, d, ctl = self.model, self.data, self.controller
+        step = self.config.physics.control_dt
+        ctl.set_command(twist.vx, twist.vy, twist.wz)
+        self._debt += seconds
+        touched = False
+        while self._debt >= step - 1e-9:
+            self._debt -= step
+            ctl.policy_step(d)
+            for _ in range(self.config.physics.decimation):
+                ctl.apply_torques(d)
+                mujoco.mj_step(m, d)
+                touched = touched or self._touching()
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        return touched
+
+    def _grid_guard(self, twist: Twist, dt: float) -> tuple[Twist, bool]:
+        """The second line: drop the part of a move that would leave the free grid.
+
+        When the base is on a free cell and the commanded displacement over ``dt`` ends on a
+        non-free one, the displacement loses its component toward the nearest obstacle (normal
+        from the free-space clearance gradient). A base already off the free grid is not held.
+        """
+        grid = self.walkable
+        if grid is None or not self.config.grid_guard:
+            return twist, False
+        x, y, yaw = self.true_pose2d()
+        c, s = math.cos(yaw), math.sin(yaw)
+        move = np.array([c * twist.vx - s * twist.vy, s * twist.vx + c * twist.vy]) * dt
+        start = np.array([x, y])
+        if not grid.is_free(start) or grid.segment_free(start, start + move):
+            return twist, False
+        normal = self._normal_at(start)
+        into = float(move @ normal)
+        if into >= 0:
+            return twist, False
+        slide = (move - into * normal) / dt
+        vx = c * slide[0] + s * slide[1]
+        vy = -s * slide[0] + c * slide[1]
+        return Twist(vx, vy, twist.wz), True
+
+    def _normal_at(self, xy: np.ndarray) -> np.ndarray:
+        if self._normals is None:
+            gi, gj = np.gradient(self.walkable.clearance)
+            self._normals = np.stack([gj, gi], axis=-1)
+        grid = self.walkable
+        i, j = np.clip(grid.world_to_cell(xy), 0, np.array(grid.shape) - 1)
+        n = self._normals[i, j]
+        norm = float(np.linalg.norm(n))
+        return n / norm if norm > 1e-9 else np.zeros(2)
+
+
+__all__ = ["PhysicsPlant", "PhysicsPlantConfig"]
