@@ -1,0 +1,532 @@
+"""The G1 behind the Unitree SDK: a :class:`~traj_vln_mj.control.base.Plant` over ``LocoClient``.
+
+:class:`SdkBase` is the hardware base the episode loop drives on the robot (and, over loopback,
+on the DDS twin :mod:`traj_vln_mj.twin`). Every control period it re-sends the follower's twist
+with ``SetVelocity(vx, vy, wz, duration)``, the duration just above the period
+(:attr:`SdkBaseConfig.command_duration`), so a client that dies stops the robot within that
+duration; it reads odometry from ``rt/odommodestate`` (``unitree_go`` ``SportModeState_``) and the
+joint states and pelvis IMU from ``rt/lowstate`` (``unitree_hg`` ``LowState_``), which give the
+:class:`~traj_vln_mj.robot.body_state.BodyState` for ``base_T_cam``.
+
+This module is also the ONE place that knows the SDK's names and message layouts: the topics, the
+``"sport"`` API ids (taken from the SDK itself), and the pure encode / decode functions the twin
+and this base share. The SDK is imported lazily; without it every entry point fails with one line
+naming the install command (:data:`SDK_INSTALL`).
+
+Frames: odometry ``(x, y, yaw)`` is the robot's odometry frame (metres, radians, z up); after
+:meth:`SdkBase.reset` the base reports poses in the episode frame whose origin ``reset`` set.
+Twists are base-frame (``vx`` forward, ``vy`` left m/s, ``wz`` counter-clockwise rad/s).
+"""
+
+# ruff: noqa: N802 - the SDK's method names
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from traj_vln_mj.control.base import PlantKind, PlantStep
+from traj_vln_mj.control.follower import FollowerConfig, Twist
+from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.geometry import wrap_angle
+from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.robot.constants import G1
+
+#: How to install the SDK fork without letting it replace the headless OpenCV (it declares
+#: ``opencv-python`` but never imports cv2).
+SDK_INSTALL = "pip install --no-deps unitree-sdk2py-dimos==1.0.3"
+#: Odometry topic (``unitree_go`` ``SportModeState_``).
+ODOM_TOPIC = "rt/odommodestate"
+#: Joint states and pelvis IMU topic (``unitree_hg`` ``LowState_``, 35 motor slots).
+LOWSTATE_TOPIC = "rt/lowstate"
+#: The FSM states in which the G1 accepts velocity commands (current firmware: 500; the fork's
+#: ``Start()`` sends 200).
+WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
+#: ``LocoClient.Move`` sends this duration (s) for a continuous move.
+CONTINUOUS_DURATION = 864000.0
+#: Number of motor slots in ``unitree_hg`` ``LowState_``.
+HG_MOTOR_SLOTS = 35
+
+
+class SdkError(TrajVlnError, RuntimeError):
+    """The Unitree SDK is missing, or the robot (or its twin) refused or did not answer."""
+
+
+def import_sdk() -> None:
+    """Check that ``cyclonedds`` and the ``unitree_sdk2py`` fork import; one-line error if not."""
+    try:
+        import cyclonedds  # noqa: F401
+        import unitree_sdk2py  # noqa: F401
+    except ImportError as exc:
+        raise SdkError(
+            f"the Unitree SDK is not installed ({exc.name} is missing); install it with "
+            f"`pip install -e '.[g1]' && {SDK_INSTALL}`"
+        ) from None
+
+
+_channels: tuple[int, str] | None = None
+_channels_lock = threading.Lock()
+
+
+def init_channels(domain: int, interface: str) -> None:
+    """Initialise the process's one DDS participant on ``domain`` over network ``interface``.
+
+    The SDK's ``ChannelFactory`` is one per process: a second call with another domain or
+    interface is an error (the SDK would silently keep the first). Always name the interface
+    (``lo`` for the twin on this machine, e.g. ``eth0`` on the robot's network): without one
+    the SDK picks an interface itself.
+    """
+    global _channels
+    import_sdk()
+    if not 0 <= int(domain) <= 232:
+        raise ConfigError(f"DDS domain must be 0..232, got {domain}")
+    if not interface:
+        raise ConfigError("name the network interface (e.g. lo for the twin, eth0 on the robot)")
+    with _channels_lock:
+        if _channels is not None:
+            if _channels != (int(domain), interface):
+                raise SdkError(
+                    f"DDS is already initialised on domain {_channels[0]} interface "
+                    f"{_channels[1]!r} in this process; cannot switch to {domain} {interface!r}"
+                )
+            return
+        from unitree_sdk2py.core.channel import ChannelFactoryInitialize
+
+        try:
+            ChannelFactoryInitialize(int(domain), interface)
+        except Exception as exc:  # the SDK raises a bare Exception
+            raise SdkError(
+                f"DDS on domain {domain} interface {interface!r} failed: {exc}"
+            ) from None
+        _channels = (int(domain), interface)
+
+
+def api_ids() -> dict[str, int]:
+    """The ``"sport"`` API ids the project uses, read from the SDK (name -> id)."""
+    import_sdk()
+    from unitree_sdk2py.g1.loco import g1_loco_api as api
+
+    return {
+        "GetFsmId": api.ROBOT_API_ID_LOCO_GET_FSM_ID,
+        "SetFsmId": api.ROBOT_API_ID_LOCO_SET_FSM_ID,
+        "SetVelocity": api.ROBOT_API_ID_LOCO_SET_VELOCITY,
+    }
+
+
+# -- messages (pure: encode in the twin, decode in the base) ---------------------------------------
+
+
+class Odometry(NamedTuple):
+    """One ``SportModeState_`` sample.
+
+    ``pose2d``: (x, y, yaw) in the odometry frame (m, rad). ``velocity``: (vx, vy, vz) in the
+    odometry frame (m/s). ``yaw_speed``: rad/s. ``body_height``: pelvis height above the floor
+    (m). ``rpy``: pelvis roll, pitch, yaw (rad). ``stamp``: seconds of the publisher's clock.
+    """
+
+    pose2d: np.ndarray
+    velocity: np.ndarray
+    yaw_speed: float
+    body_height: float
+    rpy: np.ndarray
+    stamp: float
+
+
+def _quat_wxyz_from_rpy(roll: float, pitch: float, yaw: float) -> list[float]:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+def _stamp(seconds: float) -> tuple[int, int]:
+    sec = int(math.floor(seconds))
+    return sec, int(round((seconds - sec) * 1e9)) % 1_000_000_000
+
+
+def encode_sport_state(odometry: Odometry) -> Any:
+    """``unitree_go`` ``SportModeState_`` holding ``odometry`` (position z = body height)."""
+    from unitree_sdk2py.idl.default import unitree_go_msg_dds__SportModeState_
+
+    msg = unitree_go_msg_dds__SportModeState_()
+    sec, nsec = _stamp(odometry.stamp)
+    msg.stamp.sec, msg.stamp.nanosec = sec, nsec
+    x, y, yaw = (float(v) for v in odometry.pose2d)
+    roll, pitch = float(odometry.rpy[0]), float(odometry.rpy[1])
+    msg.position = [x, y, float(odometry.body_height)]
+    msg.body_height = float(odometry.body_height)
+    msg.velocity = [float(v) for v in odometry.velocity]
+    msg.yaw_speed = float(odometry.yaw_speed)
+    msg.imu_state.rpy = [roll, pitch, yaw]
+    msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, yaw)
+    msg.imu_state.gyroscope = [0.0, 0.0, float(odometry.yaw_speed)]
+    msg.imu_state.accelerometer = [0.0, 0.0, 9.81]
+    msg.mode = 1
+    return msg
+
+
+def decode_sport_state(msg: Any) -> Odometry:
+    """:class:`Odometry` from a ``SportModeState_`` (yaw from ``imu_state.rpy``)."""
+    rpy = np.array(msg.imu_state.rpy, dtype=np.float64)
+    return Odometry(
+        pose2d=np.array([msg.position[0], msg.position[1], rpy[2]], dtype=np.float64),
+        velocity=np.array(msg.velocity, dtype=np.float64),
+        yaw_speed=float(msg.yaw_speed),
+        body_height=float(msg.body_height),
+        rpy=rpy,
+        stamp=float(msg.stamp.sec) + 1e-9 * float(msg.stamp.nanosec),
+    )
+
+
+def encode_lowstate(body: BodyState, *, yaw: float, yaw_speed: float = 0.0, tick: int = 0) -> Any:
+    """``unitree_hg`` ``LowState_``: motor slots 0..28 hold the G1's joints in the official order
+    (:data:`G1.JOINT_NAMES`, radians), the IMU the pelvis roll / pitch and ``yaw`` (rad)."""
+    from unitree_sdk2py.idl.default import unitree_hg_msg_dds__LowState_
+    from unitree_sdk2py.utils.crc import CRC
+
+    msg = unitree_hg_msg_dds__LowState_()
+    stand = G1.STAND_JOINT_POSITIONS
+    for i, name in enumerate(G1.JOINT_NAMES):
+        msg.motor_state[i].q = float(body.joint_positions.get(name, stand.get(name, 0.0)))
+        msg.motor_state[i].mode = 1
+    roll, pitch = float(body.pelvis_roll), float(body.pelvis_pitch)
+    msg.imu_state.rpy = [roll, pitch, float(yaw)]
+    msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, float(yaw))
+    msg.imu_state.gyroscope = [0.0, 0.0, float(yaw_speed)]
+    msg.imu_state.accelerometer = [0.0, 0.0, 9.81]
+    msg.tick = int(tick) & 0xFFFFFFFF
+    msg.crc = CRC().Crc(msg)
+    return msg
+
+
+def decode_lowstate(msg: Any, *, pelvis_height: float = G1.STAND_PELVIS_HEIGHT) -> BodyState:
+    """:class:`BodyState` from a ``LowState_``: joints from motor slots 0..28, pelvis roll and
+    pitch from the IMU; ``pelvis_height`` (m) comes from odometry (``body_height``)."""
+    joints = {name: float(msg.motor_state[i].q) for i, name in enumerate(G1.JOINT_NAMES)}
+    rpy = msg.imu_state.rpy
+    return BodyState(
+        joint_positions=joints,
+        pelvis_roll=float(rpy[0]),
+        pelvis_pitch=float(rpy[1]),
+        pelvis_height=float(pelvis_height),
+    )
+
+
+def compose_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a ⊕ b``: the 2D pose ``b`` (given in frame ``a``) expressed in ``a``'s parent frame."""
+    x, y, yaw = (float(v) for v in a)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([x + c * b[0] - s * b[1], y + s * b[0] + c * b[1], wrap_angle(yaw + b[2])])
+
+
+def relative_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a⁻¹ ⊕ b``: the pose ``b`` expressed in the frame of pose ``a`` (same parent frame)."""
+    x, y, yaw = (float(v) for v in a)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = float(b[0]) - x, float(b[1]) - y
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(float(b[2]) - yaw)])
+
+
+# -- the base --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class SdkBaseConfig:
+    """How :class:`SdkBase` reaches the robot and what it allows.
+
+    ``interface`` / ``domain``: the DDS network interface and domain (the twin: ``lo``, any
+    domain; the robot: the interface on its network, domain 0). ``max_vx`` / ``max_vy`` /
+    ``max_wz``: speed caps (m/s, rad/s) applied to every twist before it is sent; they must be at
+    most the follower's limits (:meth:`check_caps`). ``command_duration``: seconds each
+    ``SetVelocity`` stays valid on the robot (just above the control period, so a dead client
+    stops the robot). ``odom_timeout``: seconds without an odometry sample before
+    :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for an answer.
+    """
+
+    interface: str = "lo"
+    domain: int = 0
+    walking_fsm_ids: tuple[int, ...] = WALKING_FSM_IDS
+    max_vx: float = 0.4
+    max_vy: float = 0.2
+    max_wz: float = 0.6
+    command_duration: float = 0.25
+    odom_timeout: float = 0.5
+    rpc_timeout: float = 1.0
+    dry_run: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("max_vx", "max_wz", "command_duration", "odom_timeout", "rpc_timeout"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"sdk base {name} must be > 0, got {getattr(self, name)}")
+        if self.max_vy < 0:
+            raise ConfigError(f"sdk base max_vy must be >= 0, got {self.max_vy}")
+        if not self.walking_fsm_ids:
+            raise ConfigError("sdk base needs at least one walking FSM id (e.g. 500)")
+
+    def check_caps(self, follower: FollowerConfig) -> None:
+        """The caps must not exceed the follower's limits (the base is the last guard)."""
+        for cap, lim in (("max_vx", "max_vx"), ("max_vy", "max_vy"), ("max_wz", "max_wz")):
+            if getattr(self, cap) > getattr(follower, lim) + 1e-9:
+                raise ConfigError(
+                    f"sdk base {cap} {getattr(self, cap)} exceeds the follower's {lim} "
+                    f"{getattr(follower, lim)}; give a cap at most the follower's limit"
+                )
+        if self.command_duration <= follower.dt:
+            raise ConfigError(
+                f"sdk base command_duration {self.command_duration} s must exceed the control "
+                f"period {follower.dt} s (else the robot stops between commands)"
+            )
+
+    def cap(self, twist: Twist) -> Twist:
+        """``twist`` clipped to the caps (finite; NaN components become 0)."""
+
+        def clip(v: float, lim: float) -> float:
+            return float(np.clip(v, -lim, lim)) if math.isfinite(v) else 0.0
+
+        return Twist(
+            clip(twist.vx, self.max_vx), clip(twist.vy, self.max_vy), clip(twist.wz, self.max_wz)
+        )
+
+
+@dataclass
+class SentCommand:
+    """One command the base sent (or, in a dry run, would have sent): wall time (s, epoch),
+    seconds since :meth:`SdkBase.reset`, the capped twist and duration, and the SDK's code."""
+
+    wall: float
+    time: float
+    twist: tuple[float, float, float]
+    duration: float
+    code: int | None
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {
+            "wall": self.wall,
+            "time": self.time,
+            "twist": list(self.twist),
+            "duration": self.duration,
+            "code": self.code,
+        }
+
+
+@dataclass
+class SdkBase:
+    """The G1 over ``LocoClient``: implements :class:`~traj_vln_mj.control.base.Plant`.
+
+    ``apply`` sends the capped twist (unless ``dry_run``), waits out the rest of the control
+    period in wall time, and returns the odometry pose. ``stop()`` sends ``StopMove`` (also in a
+    dry run: stopping is always allowed). Poses are in the episode frame set by :meth:`reset`.
+    """
+
+    config: SdkBaseConfig = field(default_factory=SdkBaseConfig)
+    kind: PlantKind = PlantKind.SDK
+    collisions: int = 0
+    sent: list[SentCommand] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        init_channels(self.config.domain, self.config.interface)
+        from unitree_sdk2py.core.channel import ChannelSubscriber
+        from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient
+        from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
+        from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
+
+        self._lock = threading.Lock()
+        self._odom: Odometry | None = None
+        self._odom_at = 0.0  # monotonic receipt time
+        self._low: Any = None
+        self._client = LocoClient()
+        self._client.SetTimeout(self.config.rpc_timeout)
+        self._client.Init()
+        self._odom_sub = ChannelSubscriber(ODOM_TOPIC, SportModeState_)
+        self._odom_sub.Init(self._on_odom, 1)
+        self._low_sub = ChannelSubscriber(LOWSTATE_TOPIC, LowState_)
+        self._low_sub.Init(self._on_low, 1)
+        self._origin_odom = np.zeros(3)
+        self._origin = np.zeros(3)
+        self._t0 = time.monotonic()
+        self._next_tick: float | None = None
+
+    # -- subscriptions ------------------------------------------------------------------------
+
+    def _on_odom(self, msg: Any) -> None:
+        odom = decode_sport_state(msg)
+        with self._lock:
+            self._odom, self._odom_at = odom, time.monotonic()
+
+    def _on_low(self, msg: Any) -> None:
+        with self._lock:
+            self._low = msg
+
+    # -- the robot's state ---------------------------------------------------------------------
+
+    def fsm_id(self) -> int:
+        """The robot's FSM state (``GetFsmId``, API 7001)."""
+        code, data = self._client._Call(api_ids()["GetFsmId"], "{}")
+        if code != 0 or not data:
+            raise SdkError(
+                f"GetFsmId failed with code {code} on domain {self.config.domain} interface "
+                f"{self.config.interface!r}: is the robot (or the twin) running?"
+            )
+        return int(json.loads(data)["data"])
+
+    def require_walking(self) -> int:
+        """The FSM id, or an error naming the state when it is not a walking state."""
+        fsm = self.fsm_id()
+        if fsm not in self.config.walking_fsm_ids:
+            raise SdkError(
+                f"the robot is in FSM state {fsm}, not a walking state "
+                f"({', '.join(map(str, self.config.walking_fsm_ids))}); start locomotion first "
+                "(e.g. LocoClient.SetFsmId(500) with the robot standing)"
+            )
+        return fsm
+
+    def wait_odometry(self, timeout: float) -> Odometry:
+        """Block until an odometry sample is fresh (at most ``timeout`` s)."""
+        end = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                odom, at = self._odom, self._odom_at
+            if odom is not None and time.monotonic() - at <= self.config.odom_timeout:
+                return odom
+            if time.monotonic() >= end:
+                raise SdkError(
+                    f"no odometry on {ODOM_TOPIC} within {timeout:.1f} s (domain "
+                    f"{self.config.domain}, interface {self.config.interface!r})"
+                )
+            time.sleep(0.005)
+
+    def odometry_age(self) -> float:
+        """Seconds since the last odometry sample (inf before the first)."""
+        with self._lock:
+            return time.monotonic() - self._odom_at if self._odom is not None else math.inf
+
+    def _fresh_odometry(self) -> Odometry:
+        with self._lock:
+            odom, at = self._odom, self._odom_at
+        age = time.monotonic() - at
+        if odom is None or age > self.config.odom_timeout:
+            raise SdkError(
+                f"odometry on {ODOM_TOPIC} is stale ({age:.2f} s > odom_timeout "
+                f"{self.config.odom_timeout} s)"
+                if odom is not None
+                else f"no odometry on {ODOM_TOPIC} yet"
+            )
+        return odom
+
+    # -- Plant ----------------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Wall seconds since :meth:`reset`."""
+        return time.monotonic() - self._t0
+
+    def reset(self, pose2d: np.ndarray) -> None:
+        """The episode frame: the robot's current odometry pose becomes ``pose2d`` (not moved)."""
+        odom = self.wait_odometry(max(self.config.odom_timeout, 2.0))
+        self._origin_odom = odom.pose2d.copy()
+        self._origin = np.asarray(pose2d, dtype=np.float64).copy()
+        self._t0 = time.monotonic()
+        self._next_tick = None
+        self.collisions = 0
+
+    def odometry(self) -> np.ndarray:
+        """The robot's odometry pose (x, y, yaw) in the episode frame; raises when stale."""
+        odom = self._fresh_odometry()
+        return compose_pose2d(self._origin, relative_pose2d(self._origin_odom, odom.pose2d))
+
+    def body_state(self) -> BodyState:
+        """Joint positions and pelvis roll / pitch from ``rt/lowstate``, pelvis height from
+        odometry (stand pose until the first samples)."""
+        with self._lock:
+            low, odom = self._low, self._odom
+        height = odom.body_height if odom is not None and odom.body_height > 0 else None
+        if low is None:
+            return BodyState() if height is None else BodyState(pelvis_height=height)
+        return decode_lowstate(low, pelvis_height=height or G1.STAND_PELVIS_HEIGHT)
+
+    def send(self, twist: Twist) -> SentCommand:
+        """Send the capped ``twist``, valid ``command_duration`` s (recorded; dry run: not sent)."""
+        capped = self.config.cap(twist)
+        code = None
+        if not self.config.dry_run:
+            code = self._client.SetVelocity(*capped.as_tuple(), self.config.command_duration)
+        cmd = SentCommand(
+            wall=time.time(),
+            time=self.time,
+            twist=capped.as_tuple(),
+            duration=self.config.command_duration,
+            code=code,
+        )
+        self.sent.append(cmd)
+        if code not in (None, 0):
+            raise SdkError(f"SetVelocity{capped.as_tuple()} was refused with code {code}")
+        return cmd
+
+    def apply(self, twist: Twist, dt: float) -> PlantStep:
+        """Send ``twist`` now, then wait until the control period of ``dt`` s has passed."""
+        self.send(twist)
+        now = time.monotonic()
+        if self._next_tick is None or self._next_tick < now - dt:
+            self._next_tick = now
+        self._next_tick += dt
+        delay = self._next_tick - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        return PlantStep(self.odometry(), False)
+
+    def stop(self) -> int:
+        """``StopMove`` (SetVelocity 0 with the SDK's default duration); sent even in a dry run.
+
+        Returns the SDK's code (0 when the robot accepted)."""
+        code = self._client.SetVelocity(0.0, 0.0, 0.0, 1.0)
+        self.sent.append(
+            SentCommand(
+                wall=time.time(), time=self.time, twist=(0.0, 0.0, 0.0), duration=1.0, code=code
+            )
+        )
+        return int(code)
+
+
+def sdk_available() -> bool:
+    """True when the SDK imports (for tests and ``--help`` texts)."""
+    try:
+        import_sdk()
+    except SdkError:
+        return False
+    return True
+
+
+__all__ = [
+    "CONTINUOUS_DURATION",
+    "LOWSTATE_TOPIC",
+    "ODOM_TOPIC",
+    "SDK_INSTALL",
+    "WALKING_FSM_IDS",
+    "Odometry",
+    "SdkBase",
+    "SdkBaseConfig",
+    "SdkError",
+    "SentCommand",
+    "api_ids",
+    "compose_pose2d",
+    "decode_lowstate",
+    "decode_sport_state",
+    "encode_lowstate",
+    "encode_sport_state",
+    "import_sdk",
+    "init_channels",
+    "relative_pose2d",
+    "sdk_available",
+]

@@ -1,0 +1,218 @@
+"""The twin's camera frames over loopback HTTP: :class:`FrameServer` (twin) and :class:`TwinFrames`.
+
+Transport (documented in docs/deploy.md): plain HTTP/1.1 on ``127.0.0.1`` (never another
+interface), port chosen by the twin (``--frames-port``, 0 = any free one; the twin prints its URL).
+
+- ``GET /cameras`` -> JSON ``{"cameras": [names]}``.
+- ``GET /intrinsics?camera=NAME`` -> JSON ``{"fx", "fy", "cx", "cy", "width", "height"}`` (pixels).
+- ``GET /frame?camera=NAME&depth=1`` -> an ``.npz`` (``application/octet-stream``) with ``rgb``
+  uint8 (H, W, 3), ``depth`` float32 (H, W) z-depth in metres (NaN: none; all NaN when
+  ``depth=0``), ``world_T_cam`` and ``base_T_cam`` float64 (4, 4) (the OpenCV optical frame at the
+  TRUE pose in the world and in the true base frame), ``intrinsics`` float64 [fx, fy, cx, cy, W,
+  H], ``time`` (twin seconds) and ``camera``.
+- An unknown camera or path answers 404 with a one-line text naming the valid ones.
+
+The server renders on one thread of its own (its GL context lives there) from a copy of the
+simulation state taken under the twin's lock, so rendering never stalls the simulation.
+:class:`TwinFrames` is the client side: a frame source with ``frame(camera, depth=...)`` and
+``intrinsics(camera)``, for ``deploy --camera twin``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import threading
+import urllib.error
+import urllib.parse
+import urllib.request
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from typing import Any
+
+import numpy as np
+
+from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.geometry import Intrinsics, invert_transform, world_T_base_from_pose2d
+from traj_vln_mj.sensors import Frame
+
+HOST = "127.0.0.1"
+
+
+class FrameTransportError(TrajVlnError, RuntimeError):
+    """The twin's frame server could not be reached or answered an error."""
+
+
+def encode_frame(frame: Frame, base_T_cam: np.ndarray) -> bytes:
+    """A frame as the ``.npz`` bytes of ``GET /frame`` (see the module docstring)."""
+    k = frame.intrinsics
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        rgb=np.ascontiguousarray(frame.rgb, dtype=np.uint8),
+        depth=np.ascontiguousarray(frame.depth, dtype=np.float32),
+        world_T_cam=np.asarray(frame.world_T_cam, dtype=np.float64),
+        base_T_cam=np.asarray(base_T_cam, dtype=np.float64),
+        intrinsics=np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], dtype=np.float64),
+        time=np.array(float(frame.time)),
+        camera=np.array(frame.camera),
+    )
+    return buf.getvalue()
+
+
+def _intrinsics(v: np.ndarray) -> Intrinsics:
+    return Intrinsics(
+        fx=float(v[0]),
+        fy=float(v[1]),
+        cx=float(v[2]),
+        cy=float(v[3]),
+        width=int(v[4]),
+        height=int(v[5]),
+    )
+
+
+def decode_frame(payload: bytes) -> Frame:
+    """The :class:`Frame` in ``GET /frame`` bytes (``base_T_cam`` set when Frame has it)."""
+    with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+        kwargs: dict[str, Any] = {
+            "camera": str(z["camera"]),
+            "rgb": z["rgb"],
+            "depth": z["depth"],
+            "intrinsics": _intrinsics(z["intrinsics"]),
+            "world_T_cam": z["world_T_cam"],
+            "time": float(z["time"]),
+        }
+        if "base_T_cam" in {f.name for f in dataclasses.fields(Frame)}:
+            kwargs["base_T_cam"] = z["base_T_cam"]
+    return Frame(**kwargs)
+
+
+class FrameServer:
+    """Renders the twin's cameras at the true pose on request (one rendering thread)."""
+
+    def __init__(self, twin, *, port: int = 0) -> None:
+        self.twin = twin
+        self.port = port
+        self._httpd: HTTPServer | None = None
+        self._thread: threading.Thread | None = None
+        self._data = None
+
+    def render(self, camera: str, depth: bool) -> bytes:
+        """Render ``camera`` from a snapshot of the simulation (call on the server thread)."""
+        import mujoco
+
+        world = self.twin.world
+        if self._data is None:
+            self._data = mujoco.MjData(world.model)
+        qpos, pose, t = self.twin.snapshot()
+        d = self._data
+        d.qpos[:] = qpos
+        d.time = t
+        mujoco.mj_kinematics(world.model, d)
+        mujoco.mj_comPos(world.model, d)
+        mujoco.mj_camlight(world.model, d)
+        frame = world.sensors.render(d, camera, depth=depth)
+        world_T_base = world_T_base_from_pose2d(*pose)
+        world_T_base[2, 3] = float(getattr(self.twin.plant, "floor_z", 0.0))
+        return encode_frame(frame, invert_transform(world_T_base) @ frame.world_T_cam)
+
+    def start(self) -> str:
+        """Bind 127.0.0.1 and serve in a thread; returns the base URL."""
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args) -> None:  # quiet
+                pass
+
+            def _send(self, code: int, body: bytes, ctype: str) -> None:
+                self.send_response(code)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def do_GET(self) -> None:  # noqa: N802 - http.server's name
+                url = urllib.parse.urlparse(self.path)
+                q = urllib.parse.parse_qs(url.query)
+                names = list(server.twin.world.sensors.names)
+                camera = q.get("camera", [""])[0]
+                if url.path == "/cameras":
+                    body = json.dumps({"cameras": names}).encode()
+                    return self._send(200, body, "application/json")
+                if url.path not in ("/frame", "/intrinsics"):
+                    msg = f"unknown path {url.path!r}; valid: /cameras /intrinsics /frame"
+                    return self._send(404, msg.encode(), "text/plain")
+                if camera not in names:
+                    msg = f"unknown camera {camera!r}; known cameras: {', '.join(names)}"
+                    return self._send(404, msg.encode(), "text/plain")
+                if url.path == "/intrinsics":
+                    k = server.twin.world.sensors.cameras[camera].intrinsics
+                    return self._send(200, json.dumps(k.as_dict()).encode(), "application/json")
+                depth = q.get("depth", ["1"])[0] not in ("0", "false", "no")
+                try:
+                    body = server.render(camera, depth)
+                except Exception as exc:  # one line back to the client; keep serving
+                    msg = f"rendering {camera} failed: {type(exc).__name__}: {exc}"
+                    return self._send(500, msg.encode(), "text/plain")
+                return self._send(200, body, "application/octet-stream")
+
+        self._httpd = HTTPServer((HOST, self.port), Handler)
+        self.port = int(self._httpd.server_address[1])
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever, name="twin_frames", daemon=True
+        )
+        self._thread.start()
+        return f"http://{HOST}:{self.port}"
+
+    def close(self) -> None:
+        """Stop serving."""
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._httpd = None
+
+
+class TwinFrames:
+    """Frame source over a twin's frame server (``deploy --camera twin``).
+
+    ``url``: the twin's ``frames_url`` (``http://127.0.0.1:PORT``); ``timeout``: seconds per
+    request. Intrinsics are asked once per camera and kept.
+    """
+
+    def __init__(self, url: str, *, timeout: float = 10.0) -> None:
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+        self._k: dict[str, Intrinsics] = {}
+
+    def _get(self, path: str, **query: Any) -> bytes:
+        full = f"{self.url}{path}?{urllib.parse.urlencode(query)}" if query else self.url + path
+        try:
+            with urllib.request.urlopen(full, timeout=self.timeout) as resp:  # noqa: S310
+                return resp.read()
+        except urllib.error.HTTPError as exc:
+            text = exc.read().decode(errors="replace").strip()
+            raise FrameTransportError(f"twin frames {path}: {text or exc}") from None
+        except (urllib.error.URLError, OSError) as exc:
+            raise FrameTransportError(
+                f"twin frame server {self.url} unreachable ({exc}); is the twin running?"
+            ) from None
+
+    def cameras(self) -> tuple[str, ...]:
+        """Cameras the twin renders."""
+        return tuple(json.loads(self._get("/cameras"))["cameras"])
+
+    def intrinsics(self, camera: str) -> Intrinsics:
+        """Intrinsics (pixels) of ``camera``."""
+        if camera not in self._k:
+            self._k[camera] = Intrinsics(**json.loads(self._get("/intrinsics", camera=camera)))
+        return self._k[camera]
+
+    def frame(self, camera: str, *, depth: bool = True) -> Frame:
+        """A frame of ``camera`` rendered now at the twin's true pose."""
+        return decode_frame(self._get("/frame", camera=camera, depth=int(bool(depth))))
+
+    def close(self) -> None:
+        """Nothing to free (HTTP requests are one-shot)."""
+
+
+__all__ = ["FrameServer", "FrameTransportError", "TwinFrames", "decode_frame", "encode_frame"]
