@@ -28,11 +28,12 @@ from traj_vln_mj.errors import EpisodeError, PlanParseError, TrajVlnError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
     deproject_pixels,
+    resample_path,
     transform_points,
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
 from traj_vln_mj.grounding import ground_instruction, object_goal
-from traj_vln_mj.metrics import EpisodeMetrics, compute_metrics
+from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
 from traj_vln_mj.planners.base import Planner, Privileged, Stage1Request, Stage2Request
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import believed_intrinsics
@@ -351,8 +352,14 @@ class _Loop:
             if reference is None:
                 reference = reference_through(walkable, poses[0, 1:3], self.subgoals)
             self.reference = np.asarray(reference, dtype=np.float64)
+            # VLN-CE's measures on the executed base path logged the way a VLN-CE agent logs it:
+            # one position per 0.25 m forward step (arc-length resampling, start and end kept)
+            measure = MetricsConfig()
+            positions = poses[:, 1:3]
+            if measure.path_sampling_m is not None:
+                positions = resample_path(positions, measure.path_sampling_m, include_start=True)
             metrics = compute_metrics(
-                positions=poses[:, 1:3],
+                positions=positions,
                 goal=self.goal,
                 geodesic=walkable.geodesic_distance,
                 reference_path=np.asarray(reference),
@@ -362,6 +369,9 @@ class _Loop:
                 parse_failures=self.parse_failures,
                 wall_time_s=wall,
                 sim_time_s=float(self.world.data.time),
+                dtw=measure.dtw,
+                success_distance=measure.success_distance,
+                path_sampling_m=measure.path_sampling_m,
             )
         return EpisodeResult(
             termination=termination,
@@ -495,8 +505,6 @@ class _Loop:
             goal_xy = self.world.scene.walkable.snap(pts_world[-1, :2])
             # the shortest-path follower of the paper's pixel-goal evaluation (Habitat's)
             path = self.world.scene.walkable.shortest_path(self.world.plant.pose2d[:2], goal_xy)
-            from traj_vln_mj.planners.teacher import resample_path
-
             targets = resample_path(np.asarray(path), cfg.move_step)[: cfg.max_moves_per_call]
             record.executed = f"pixel-goal: {len(targets)} moves"
         else:

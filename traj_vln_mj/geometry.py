@@ -543,3 +543,30 @@ def fit_plane_ransac(
     mask = np.zeros(len(all_pts), dtype=bool)
     mask[np.flatnonzero(finite)[inliers]] = True
     return Plane(normal, offset, mask, float(np.sqrt(np.mean(resid**2))))
+
+
+# --- polylines ------------------------------------------------------------------------------------
+
+
+def resample_path(path_xy: np.ndarray, step: float, *, include_start: bool = False) -> np.ndarray:
+    """Points every ``step`` metres of arc length along an (N, 2) polyline, the final point kept.
+
+    Returns the points at arc lengths ``step, 2 step, ...`` below the total length, then the final
+    point (``include_start``: the first point before them). A polyline of one point, or of zero
+    length, gives its final point (twice with ``include_start``: start and end).
+    """
+    if not step > 0:
+        raise ConfigError(f"resampling step must be > 0 m, got {step}")
+    p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    if len(p) == 0:
+        return p.copy()
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(cum[-1])
+    s = step * np.arange(1, int(total / step) + 1) if total > 1e-9 else np.zeros(0)
+    s = np.append(s[s < total - 1e-9], total)
+    if include_start:
+        s = np.concatenate([[0.0], s])
+    if total <= 1e-9:
+        return np.repeat(p[-1:], len(s), axis=0)
+    return np.stack([np.interp(s, cum, p[:, 0]), np.interp(s, cum, p[:, 1])], axis=1)

@@ -21,7 +21,12 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import PlannerError
-from traj_vln_mj.geometry import normalize_pixels, project_base_path, wrap_angle
+from traj_vln_mj.geometry import (
+    normalize_pixels,
+    project_base_path,
+    resample_path,
+    wrap_angle,
+)
 from traj_vln_mj.grammar import (
     LOOK_DOWN_TEXT,
     STOP_TEXT,
@@ -31,23 +36,6 @@ from traj_vln_mj.grammar import (
     format_trajectory,
 )
 from traj_vln_mj.planners.base import ImageConfig, Privileged, Stage1Request, Stage2Request
-
-
-def resample_path(path_xy: np.ndarray, step: float) -> np.ndarray:
-    """Points every ``step`` metres along an (N, 2) polyline: start excluded, end included."""
-    p = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    if len(p) < 2:
-        return p.copy()
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    total = cum[-1]
-    if total <= 1e-9:
-        return p[-1:].copy()
-    s = np.arange(step, total, step)
-    s = np.append(s, total)
-    x = np.interp(s, cum, p[:, 0])
-    y = np.interp(s, cum, p[:, 1])
-    return np.stack([x, y], axis=1)
 
 
 class TeacherPlanner:
