@@ -98,7 +98,7 @@ def test_cli_writes_the_run_folder(tmp_path, capsys):
 
     reader = imageio.get_reader(out / "video.mp4")
     first = reader.get_data(0)
-    assert first.shape == (480, 1280, 3) and reader.count_frames() > 5
+    assert first.shape == (576, 1280, 3) and reader.count_frames() > 5  # + caption strip
     reader.close()
     assert cv2.imread(str(out / "map.png")) is not None
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no temp folder left"

@@ -559,7 +559,9 @@ class _Loop:
 
     def _video(self, forward_rgb: np.ndarray) -> None:
         if self.recorder is not None and self.recorder.video:
-            self.recorder.add_video_frame(forward_rgb, self._last_down)
+            self.recorder.add_video_frame(
+                forward_rgb, self._last_down, time_s=float(self.world.data.time), calls=self.calls
+            )
 
     def _stuck(self) -> bool:
         n = self.config.stuck_calls

@@ -4,7 +4,9 @@
   waypoints in base and world frames, poses), the base poses over time, the termination reason;
 - ``metrics.json`` (when a goal is known): NE, OS, SR, SPL, nDTW, SDTW, path length, collisions,
   planner calls, wall and simulated time;
-- ``video.mp4``: forward view | down-looking view with the planned trajectory drawn;
+- ``video.mp4``: forward view | down-looking view with the planned trajectory drawn, over a caption
+  strip (call index, simulated time, the planner's raw answer, what was executed); one frame per
+  :data:`VIDEO_PERIOD_S` of simulated time, played at :data:`VIDEO_FPS` (4x real time);
 - ``map.png``: top-down walkable map with the reference path (blue), the executed path (red),
   start (green) and goal (yellow).
 
@@ -19,13 +21,18 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder
 
+#: Simulated seconds per video frame (the loop renders every 4 control periods of 0.1 s).
+VIDEO_PERIOD_S = 0.4
+#: Playback rate of video.mp4: 10 frames/s of 0.4 simulated s each = 4x real time.
 VIDEO_FPS = 10
 
 
@@ -86,19 +93,80 @@ class RunRecorder:
         self.tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
         self.video = video
         self._writer = None
-        self._blank_down: np.ndarray | None = None
+        self._placeholder: np.ndarray | None = None
+        # video frames on the fixed simulated-time grid, waiting for their call to finish (the
+        # caption says what the call executed): (forward, last_down, call index, time)
+        self._pending: list[tuple[np.ndarray, Any, int, float | None]] = []
+        self._next_tick = 0
+        self._latest: tuple[np.ndarray, Any, int, float | None] | None = None
+        self._latest_emitted = False
+        self._held: tuple[np.ndarray, Any, int, float | None] | None = None
+        self._calls: list = []
+        self._frames_written = 0
 
-    def add_video_frame(self, forward_rgb: np.ndarray, last_down) -> None:
-        """Append forward | down (with its trajectory) to the video."""
+    def add_video_frame(
+        self,
+        forward_rgb: np.ndarray,
+        last_down,
+        *,
+        time_s: float | None = None,
+        calls: list | None = None,
+    ) -> None:
+        """Offer the forward view at simulated time ``time_s`` (s) to the video.
+
+        ``last_down`` is (down RGB, pixel trajectory (k, 2)) of the latest look-down or None;
+        ``calls`` is the loop's list of finished ``CallRecord``s (the frame belongs to call
+        ``len(calls)``). Frames are kept on a fixed grid of :data:`VIDEO_PERIOD_S`: the first
+        offer at or after each grid time is used, a skipped grid time repeats the previous frame,
+        later offers within a period are dropped (the last one is shown at the end if it was
+        never shown). Without ``time_s`` every offer is a frame. A frame is written once its call
+        finished, captioned by :func:`traj_vln_mj.viz.caption.caption_for`.
+        """
+        if calls is not None:
+            self._calls = calls
+        entry = (forward_rgb, last_down, len(self._calls), time_s)
+        self._latest, self._latest_emitted = entry, False
+        if time_s is None:
+            self._emit(entry)
+        else:
+            tick = int(np.floor(time_s / VIDEO_PERIOD_S + 1e-6))
+            if tick >= self._next_tick:
+                if self._held is not None:  # hold the last frame over skipped grid times
+                    self._pending.extend([self._held] * (tick - self._next_tick))
+                self._emit(entry)
+                self._next_tick = tick + 1
+        self._flush(len(self._calls))
+
+    def _emit(self, entry) -> None:
+        self._pending.append(entry)
+        self._held = entry
+        self._latest_emitted = entry is self._latest
+
+    def _flush(self, finished: int) -> None:
+        """Write the pending frames whose call (index < ``finished``) is over."""
+        while self._pending and self._pending[0][2] < finished:
+            self._write_frame(*self._pending.pop(0))
+
+    def compose_frame(self, forward_rgb: np.ndarray, last_down, record, time_s) -> np.ndarray:
+        """One video frame: forward | down (its trajectory drawn, or a placeholder) over the
+        caption of ``record`` (uint8 RGB, (h + caption height, 2 w, 3))."""
         h, w = forward_rgb.shape[:2]
         if last_down is None:
-            down = np.zeros_like(forward_rgb)
+            if self._placeholder is None or self._placeholder.shape[:2] != (h, w):
+                self._placeholder = draw_placeholder(h, w)
+            down = self._placeholder
         else:
             rgb, uv = last_down
             down = draw_trajectory(rgb, uv)
             if down.shape[:2] != (h, w):
                 down = cv2.resize(down, (w, h))
-        frame = np.concatenate([forward_rgb, down], axis=1)
+        caption = draw_caption(caption_for(record, time_s), 2 * w)
+        return np.concatenate([np.concatenate([forward_rgb, down], axis=1), caption], axis=0)
+
+    def _write_frame(self, forward_rgb, last_down, index: int, time_s) -> None:
+        record = self._calls[index] if index < len(self._calls) else None
+        frame = self.compose_frame(forward_rgb, last_down, record, time_s)
+        self._frames_written += 1
         if self._writer is None:
             import imageio.v2 as imageio
 
@@ -112,12 +180,22 @@ class RunRecorder:
             )
         self._writer.append_data(frame)
 
+    def finish_video(self, calls: list) -> None:
+        """Write the frames still waiting (captioned from ``calls``, the episode's finished
+        calls), the last offered view if it was never shown, and close ``video.mp4``."""
+        self._calls = calls
+        if self._latest is not None and not self._latest_emitted:
+            self._pending.append(self._latest)  # the last call's view (e.g. its STOP)
+            self._latest_emitted = True
+        self._flush(len(calls) + 1)
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
     def finish(self, result, *, scene, episode, config, run_config: dict, planner) -> Path:
         """Write episode.json, metrics.json, map.png (and close the video); move into place."""
         try:
-            if self._writer is not None:
-                self._writer.close()
-                self._writer = None
+            self.finish_video(result.calls)
             poses = result.poses
             payload = {
                 "config": {"episode": config, **run_config},
