@@ -101,3 +101,22 @@ def test_sweep_plot(tmp_path):
     assert not np.all(img == img[0, 0])
     with pytest.raises(ConfigError, match="no sweep points"):
         plot_sweep([], tmp_path / "empty.png")
+
+
+def test_summary_says_how_the_measures_were_computed():
+    recs = [_rec("val", "a", i, 1, 1.0) for i in range(3)]
+    for r in recs:
+        r["metrics"].update(dtw="fastdtw", path_sampling_m=0.25)
+    rows = summarise(recs)
+    assert rows[0].measures == {"dtw": ["fastdtw"], "path_sampling_m": [0.25]}
+    assert "DTW fastdtw, path sampled every 0.25 m" in format_table(rows)
+    js = summary_json(rows)
+    assert js["groups"][0]["measures"] == {"dtw": ["fastdtw"], "path_sampling_m": [0.25]}
+    assert js["measures"] == "VLN-CE measures, DTW fastdtw, path sampled every 0.25 m"
+    # results from before the fields existed, mixed with dedup-only ones, are not hidden
+    old = [_rec("val", "b", 0, 1, 1.0)]
+    raw = _rec("val", "b", 1, 1, 1.0)
+    raw["metrics"].update(dtw="exact", path_sampling_m=None)
+    note = format_table(summarise(recs + old + [raw]))
+    assert "DTW exact, fastdtw, unrecorded" in note
+    assert "every 0.25 m, every control period, unrecorded" in note

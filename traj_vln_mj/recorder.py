@@ -3,7 +3,8 @@
 - ``episode.json``: the resolved config, every planner call (raw text, parsed plan, pixels, 3D
   waypoints in base and world frames, poses), the base poses over time, the termination reason;
 - ``metrics.json`` (when a goal is known): NE, OS, SR, SPL, nDTW, SDTW, path length, collisions,
-  planner calls, wall and simulated time;
+  planner calls, wall and simulated time, and how the measures were computed (``dtw``: fastdtw or
+  exact; ``path_sampling_m``: the executed path's resampling, see :mod:`traj_vln_mj.metrics`);
 - ``video.mp4``: forward view | down-looking view with the planned trajectory drawn, over a caption
   strip (call index, simulated time, the planner's raw answer, what was executed); one frame per
   :data:`VIDEO_PERIOD_S` of simulated time, played at :data:`VIDEO_FPS` (4x real time);

@@ -73,7 +73,23 @@ def identity(args: EvalArgs) -> dict:
         "max_calls": args.max_calls,
         "max_moves_per_call": args.max_moves_per_call,
         "execution": args.execution,
-        "depth_noise": args.depth_noise,
+        **measurement_identity(args),
+    }
+
+
+def measurement_identity(args: EvalArgs) -> dict:
+    """How results are measured: the plant, the depth-noise model (its parameters, or "none") and
+    the metrics settings (DTW method, executed-path sampling, success distance)."""
+    from dataclasses import asdict
+
+    from traj_vln_mj.metrics import MetricsConfig
+    from traj_vln_mj.sensors import DepthNoise
+
+    plant = getattr(args, "plant", "kinematic")
+    return {
+        "plant": str(getattr(plant, "value", plant)),
+        "depth_noise": asdict(DepthNoise()) if args.depth_noise else "none",
+        **MetricsConfig().as_dict(),
     }
 
 

@@ -7,13 +7,17 @@ reproducible); a group of one episode has no interval (``lo`` = ``hi`` = None).
 
 Episodes that failed (``error``) or whose worker crashed (``crashed``) have no metrics: they are
 counted in ``failed`` and left out of the means (a row with failures is marked on screen).
+
+Each group also says how its measures were computed (``measures``: the distinct ``dtw`` and
+``path_sampling_m`` values its episodes' metrics record, ``"unrecorded"`` for results that predate
+them; ``path_sampling_m`` None = every control period's position); the table's note names them.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +35,9 @@ METRICS: tuple[tuple[str, str, float, int], ...] = (
     ("sdtw", "SDTW", 100.0, 1),
     ("collisions", "Coll", 1.0, 1),
 )
+#: The metrics fields saying how the measures were computed (see traj_vln_mj.metrics).
+MEASURE_SETTINGS = ("dtw", "path_sampling_m")
+UNRECORDED = "unrecorded"
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 ALL = "all"
@@ -55,6 +62,8 @@ class GroupSummary:
     n: int
     failed: int
     metrics: dict[str, Interval]
+    measures: dict[str, list[Any]] = field(default_factory=dict)
+    """Distinct values of each :data:`MEASURE_SETTINGS` field over the group's episodes."""
 
 
 def mean_interval(
@@ -94,6 +103,10 @@ def _summarise(split: str, scene: str, wpc: int, records: list[dict[str, Any]]) 
         n=len(ok),
         failed=len(records) - len(ok),
         metrics=metrics,
+        measures={
+            key: sorted({r["metrics"].get(key, UNRECORDED) for r in ok}, key=str)
+            for key in MEASURE_SETTINGS
+        },
     )
 
 
@@ -158,9 +171,26 @@ def format_table(rows: Sequence[GroupSummary]) -> str:
         "NE m; OS SR SPL nDTW SDTW %; Coll per episode; mean [95% bootstrap interval]; "
         "wpc = waypoints executed per prediction"
     )
+    note += "; " + measures_note(rows)
     if any(r.failed for r in rows):
         note += "; failed! = episodes without metrics, left out of the means"
     return "\n".join([*lines, note])
+
+
+def measures_note(rows: Sequence[GroupSummary]) -> str:
+    """How the rows' measures were computed, e.g. ``DTW fastdtw, path sampled every 0.25 m``."""
+
+    def values(key: str) -> list[Any]:
+        return sorted({v for row in rows for v in row.measures.get(key, [])}, key=str)
+
+    def sampling(v: Any) -> str:
+        if v is None:
+            return "every control period"
+        return UNRECORDED if v == UNRECORDED else f"every {float(v):g} m"
+
+    dtw = ", ".join(str(v) for v in values("dtw")) or "-"
+    samplings = ", ".join(sampling(v) for v in values("path_sampling_m")) or "-"
+    return f"VLN-CE measures, DTW {dtw}, path sampled {samplings}"
 
 
 def summary_json(rows: Sequence[GroupSummary]) -> dict[str, Any]:
@@ -168,6 +198,7 @@ def summary_json(rows: Sequence[GroupSummary]) -> dict[str, Any]:
     return {
         "interval": f"95% percentile bootstrap, {BOOTSTRAP_RESAMPLES} resamples, "
         f"seed {BOOTSTRAP_SEED}",
+        "measures": measures_note(rows),
         "groups": [
             {
                 **{k: v for k, v in asdict(row).items() if k != "metrics"},
