@@ -3,8 +3,12 @@
 EPISODES are episode files (ours ``.json``, VLN-CE ``.json.gz``) or shipped scene names (their
 episodes). Writes ``DIR/results.jsonl`` (one line per finished episode, as it finishes),
 ``DIR/summary.json`` and, with ``--sweep``, ``DIR/sweep.png`` + ``DIR/sweep.json``. Rerunning the
-same command resumes: finished episodes are skipped. Exit codes: 0 done, 1 some episodes failed,
-2 bad input, 130 interrupted (rerun to resume).
+same command resumes: finished episodes are skipped. Exit codes (:class:`outcomes.EvalExit`):
+0 done, 1 some episodes failed or crashed, 2 bad input, 3 a ``--min-sr`` / ``--min-ndtw`` /
+``--min-spl`` / ``--max-ne`` threshold not met (judged on the overall group, failed episodes
+counting as failures: :mod:`traj_vln_mj.eval.thresholds`; it takes precedence over 1), 130
+interrupted (rerun to resume). A folder is locked to its settings (``run.json``) only once it
+holds a result, so a run that failed at start does not refuse the corrected rerun.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from typing import Annotated, Literal
 import tyro
 
 from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
+from traj_vln_mj.outcomes import EvalExit
 
 
 @dataclass(kw_only=True)
@@ -63,6 +69,20 @@ class EvalArgs:
     it the worker is killed and the episode retried once."""
     progress: bool = True
     """Show the progress bar (stderr)."""
+    mounts: Path | None = None
+    """Camera mounts TOML the simulator renders with (default assets/g1/mounts.toml)."""
+    believed_mounts: Path | None = None
+    """Mounts TOML the robot plans and deprojects with (calibration error at scale)."""
+    robot_xml: Path | None = None
+    """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
+    min_sr: float | None = None
+    """CI gate: exit 3 unless the overall SR (fraction, failed episodes count 0) is >= this."""
+    min_ndtw: float | None = None
+    """CI gate: least overall nDTW (fraction)."""
+    min_spl: float | None = None
+    """CI gate: least overall SPL (fraction)."""
+    max_ne: float | None = None
+    """CI gate: most overall NE (m; a failed episode counts its start geodesic, else inf)."""
 
 
 def identity(args: EvalArgs) -> dict:
@@ -74,6 +94,7 @@ def identity(args: EvalArgs) -> dict:
         "max_moves_per_call": args.max_moves_per_call,
         "execution": args.execution,
         **measurement_identity(args),
+        **camera_identity(args),
     }
 
 
@@ -93,6 +114,40 @@ def measurement_identity(args: EvalArgs) -> dict:
     }
 
 
+def camera_identity(args: EvalArgs) -> dict:
+    """The camera files results depend on, by content (sha256; None: the shipped default)."""
+    import hashlib
+
+    def digest(path: Path | None) -> str | None:
+        return None if path is None else hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+    return {
+        "mounts": digest(args.mounts),
+        "believed_mounts": digest(args.believed_mounts),
+        "robot_xml": digest(args.robot_xml),
+    }
+
+
+def load_cameras(args: EvalArgs) -> tuple[dict | None, dict | None]:
+    """(mounts, believed mounts) of the arguments, checked against the robot model up front."""
+    from traj_vln_mj.episode import EpisodeConfig
+    from traj_vln_mj.robot import load_mounts, robot_spec
+    from traj_vln_mj.robot.mounts import check_believed_mounts
+
+    mounts = load_mounts(args.mounts) if args.mounts is not None else None
+    robot_spec(mounts or load_mounts(), args.robot_xml)  # --robot-xml and --mounts parents
+    believed = None
+    if args.believed_mounts is not None:
+        believed = load_mounts(args.believed_mounts)
+        check_believed_mounts(
+            believed,
+            mounts or load_mounts(),
+            cameras=(EpisodeConfig().down_camera,),
+            robot_xml=args.robot_xml,
+        )
+    return mounts, believed
+
+
 def execute(args: EvalArgs) -> int:
     """Run the evaluation the arguments describe; returns the exit code."""
     from traj_vln_mj.episode import EpisodeConfig
@@ -103,6 +158,10 @@ def execute(args: EvalArgs) -> int:
     from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
 
     sweep = parse_sweep(args.sweep)
+    gate = Thresholds(
+        min_sr=args.min_sr, min_ndtw=args.min_ndtw, min_spl=args.min_spl, max_ne=args.max_ne
+    )
+    mounts, believed = load_cameras(args)
     config = EpisodeConfig(
         max_calls=args.max_calls,
         max_moves_per_call=args.max_moves_per_call,
@@ -122,6 +181,9 @@ def execute(args: EvalArgs) -> int:
         depth_noise=args.depth_noise,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
+        mounts=mounts,
+        believed_mounts=believed,
+        robot_xml=str(args.robot_xml) if args.robot_xml is not None else None,
     )
     n_scenes = len({j.scene for j in jobs})
     print(
@@ -148,7 +210,7 @@ def execute(args: EvalArgs) -> int:
             "same command to resume",
             file=sys.stderr,
         )
-        return 130
+        return EvalExit.INTERRUPTED
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
     rows = summarise(outcome.records)
     write_summary(rows, args.out / "summary.json")
@@ -168,7 +230,17 @@ def execute(args: EvalArgs) -> int:
     missing = len(jobs) - len(outcome.records)
     if missing:
         print(f"{missing} episode runs not run yet (--limit); rerun to continue", file=sys.stderr)
-    return 1 if failed else 0
+    if gate.bounds():
+        misses = check_thresholds(outcome.records, gate)
+        for miss in misses:
+            print(f"threshold missed: {miss.describe()}", file=sys.stderr)
+        if misses:
+            return EvalExit.THRESHOLD_MISSED
+        print(
+            "thresholds met: " + ", ".join(f"--{k}-{m} {v:g}" for m, k, v in gate.bounds()),
+            file=sys.stderr,
+        )
+    return EvalExit.EPISODES_FAILED if failed else EvalExit.OK
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +254,10 @@ def main(argv: list[str] | None = None) -> int:
         return execute(args)
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EvalExit.BAD_INPUT
+    except KeyboardInterrupt:  # before or after the episodes (during them: execute's message)
+        print("interrupted (Ctrl-C)", file=sys.stderr)
+        return EvalExit.INTERRUPTED
 
 
 __all__ = ["EvalArgs", "execute", "identity", "main"]

@@ -396,10 +396,15 @@ def folder_lock(out: Path) -> Iterator[None]:
         os.close(fd)
 
 
-def check_manifest(out: Path, identity: dict[str, Any]) -> None:
-    """Store the settings results depend on; refuse to mix results of different settings."""
+def check_manifest(out: Path, identity: dict[str, Any], *, has_results: bool = True) -> bool:
+    """Refuse to mix results of different settings; True when ``out`` holds a matching manifest.
+
+    Only a run that produced results locks its folder: a manifest beside no results (a run that
+    failed at start, e.g. a typo'd ``--planner``) is ignored and replaced by
+    :func:`write_manifest` when the first result arrives.
+    """
     path = out / MANIFEST_NAME
-    if path.is_file():
+    if path.is_file() and has_results:
         try:
             stored = json.loads(path.read_text()).get("identity", {})
         except (OSError, json.JSONDecodeError) as exc:
@@ -411,8 +416,15 @@ def check_manifest(out: Path, identity: dict[str, Any]) -> None:
                 f"{out} holds results of other settings ({lines}); resume with the same settings "
                 "or give another --out"
             )
-        return
-    atomic_write_json(path, {"identity": identity, "created": time.time()}, sort_keys=True)
+        return True
+    return False
+
+
+def write_manifest(out: Path, identity: dict[str, Any]) -> Path:
+    """Store the settings results depend on (``run.json``), before the first result line."""
+    return atomic_write_json(
+        out / MANIFEST_NAME, {"identity": identity, "created": time.time()}, sort_keys=True
+    )
 
 
 def evaluate(
@@ -446,10 +458,11 @@ def evaluate(
         raise ConfigError(f"--limit must be >= 0, got {limit}")
     out = Path(out)
     with folder_lock(out):
-        check_manifest(out, identity or {"planner": settings.planner})
+        identity = identity or {"planner": settings.planner}
         results = ResultsFile(out / RESULTS_NAME)
         results.repair()
         latest = results.latest()
+        manifest = check_manifest(out, identity, has_results=bool(latest))
 
         def finished(job: Job) -> bool:
             rec = latest.get(job.job_id)
@@ -465,7 +478,10 @@ def evaluate(
         ran = 0
 
         def sink(record: dict[str, Any]) -> None:
-            nonlocal ran
+            nonlocal ran, manifest
+            if not manifest:  # the first result locks the folder to these settings
+                write_manifest(out, identity)
+                manifest = True
             results.append(record)
             latest[record["key"]] = record
             ran += 1

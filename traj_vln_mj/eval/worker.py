@@ -9,6 +9,7 @@ it or what that worker ran before.
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import sys
@@ -57,6 +58,12 @@ class WorkerSettings:
     depth_noise: bool = False
     runs_dir: str | None = None
     video: bool = False
+    mounts: dict[str, Any] | None = None
+    """Camera mounts the world renders with (``CameraMount`` by name; None: the shipped ones)."""
+    believed_mounts: dict[str, Any] | None = None
+    """Mounts the robot plans and deprojects with (calibration-error study; None: the true)."""
+    robot_xml: str | None = None
+    """Another G1 MJCF (None: the bundled one)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -111,7 +118,11 @@ class EvalWorker:
 
                 self._scene = load_scene(job.scene_source)
                 self._world = build_world(
-                    self._scene, depth_noise=self.settings.depth_noise, seed=job.seed
+                    self._scene,
+                    mounts=self.settings.mounts,
+                    robot_xml=self.settings.robot_xml,
+                    depth_noise=self.settings.depth_noise,
+                    seed=job.seed,
                 )
             except Exception as exc:  # one bad scene fails its episodes, not the run
                 self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
@@ -163,6 +174,7 @@ class EvalWorker:
                 episode=job.episode,
                 out_dir=out_dir,
                 video=self.settings.video,
+                believed_mounts=self.settings.believed_mounts,
             )
         except _SceneUnavailableError as exc:
             record.update(status="error", error=str(exc))
@@ -179,8 +191,22 @@ class EvalWorker:
             )
             if result.metrics is None:
                 record.update(status="error", error="the episode has no goal, so no metrics")
+        if record["status"] != "ok" and record.get("start_geodesic_m") is None:
+            record["start_geodesic_m"] = self._start_geodesic(job)
         record["wall_s"] = round(time.perf_counter() - t0, 4)
         return record
+
+    def _start_geodesic(self, job: Job) -> float | None:
+        """Start-to-goal geodesic (m) of a failed job's episode, if its scene is loaded."""
+        if self._scene is None or self._scene_source != job.scene_source:
+            return None
+        try:
+            d = float(
+                self._scene.walkable.geodesic_distance(job.episode.start[:2], job.episode.goal[:2])
+            )
+        except Exception:  # a failure record must be written whatever this raises
+            return None
+        return d if math.isfinite(d) else None
 
     def close(self) -> None:
         """Free the world's renderers and the planner."""
@@ -218,7 +244,17 @@ def base_record(job: Job, attempt: int) -> dict[str, Any]:
         "termination": None,
         "metrics": None,
         "error": None,
+        # what a failed episode's NE counts as in the --max-ne gate (eval.thresholds)
+        "start_geodesic_m": _finite_or_none(getattr(job.episode, "geodesic_distance", None)),
     }
+
+
+def _finite_or_none(value: Any) -> float | None:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
 
 
 def crashed_record(job: Job, attempt: int, reason: str) -> dict[str, Any]:
