@@ -42,6 +42,7 @@ class MisbehavingPlanner:
         self._teacher = TeacherPlanner()
         self.images = self._teacher.images
         self.coord_scale = self._teacher.coord_scale
+        self.execution = self._teacher.execution
         self.marker_dir = Path(marker_dir)
         self.crash_once, self.crash, self.fail = crash_once, crash, fail
         self.hang_once = hang_once

@@ -12,6 +12,7 @@ import pytest
 from traj_vln_mj.episode import EpisodeConfig, run_episode, uniform_history
 from traj_vln_mj.errors import EpisodeError, PlannerError, UnknownNameError
 from traj_vln_mj.planners import ImageConfig, make_planner
+from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.run import main
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.world import build_world
@@ -31,6 +32,7 @@ class Scripted:
 
     name = "scripted"
     coord_scale = 1.0
+    execution = ExecutionMode.TRAJECTORY
 
     def __init__(self, stage1, stage2=("[0.5,0.9]",), raise_on=None):
         self.images = ImageConfig(history_count=8)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.geometry import invert_transform, rot_z, world_T_base_from_pose2d
 from traj_vln_mj.robot import (
     DEFAULT_ROBOT_XML,
     G1,
@@ -15,6 +16,7 @@ from traj_vln_mj.robot import (
     load_mounts,
     robot_spec,
 )
+from traj_vln_mj.robot.body_state import BodyState, roll_pitch_in_yaw_frame
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_mujoco_and_pinocchio_agree_over_random_configurations(both):
         robot.set_base_pose2d(*pose, floor_z=floor_z)
         for name in robot.camera_names:
             expected = robot.base_T_cam(name)
-            got = pin_cams.base_T_cam(name, q, pose, floor_z=floor_z)
+            got = pin_cams.base_T_cam(name, q)  # the base frame does not depend on the pose
             np.testing.assert_allclose(got, expected, atol=1e-9, rtol=0)
             np.testing.assert_allclose(
                 pin_cams.world_T_cam(name, q, pose, floor_z=floor_z),
@@ -46,6 +48,39 @@ def test_mujoco_and_pinocchio_agree_over_random_configurations(both):
                 atol=1e-9,
                 rtol=0,
             )
+    robot.set_joint_positions(dict(G1.STAND_JOINT_POSITIONS) | dict.fromkeys(G1.WAIST_JOINTS, 0.0))
+
+
+def test_tilted_pelvis_matches_mujoco(both):
+    """A rolled and pitched pelvis (a walking robot's IMU reading) moves base_T_cam exactly as
+    MuJoCo's kinematics of the same configuration do."""
+    robot, pin_cams = both
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q = {name: rng.uniform(*G1.JOINT_LIMITS[name]) for name in G1.WAIST_JOINTS}
+        body = BodyState(
+            joint_positions=q,
+            pelvis_roll=rng.uniform(-0.2, 0.2),
+            pelvis_pitch=rng.uniform(-0.2, 0.2),
+            pelvis_height=rng.uniform(0.70, 0.80),
+        )
+        yaw = rng.uniform(-np.pi, np.pi)
+        robot.set_joint_positions(q)
+        robot.set_base_pose2d(1.0, -2.0, yaw, pelvis_height=body.pelvis_height)
+        world_R_pelvis = rot_z(yaw) @ body.base_R_pelvis()
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, world_R_pelvis.reshape(-1))
+        adr = robot.model.jnt_qposadr[0]
+        robot.data.qpos[adr + 3 : adr + 7] = quat
+        mujoco.mj_kinematics(robot.model, robot.data)
+        mujoco.mj_camlight(robot.model, robot.data)
+        world_T_base = world_T_base_from_pose2d(1.0, -2.0, yaw)
+        for name in robot.camera_names:
+            truth = invert_transform(world_T_base) @ robot.world_T_cam(name)
+            np.testing.assert_allclose(pin_cams.base_T_cam(name, body), truth, atol=1e-9)
+        assert roll_pitch_in_yaw_frame(rot_z(-yaw) @ world_R_pelvis) == pytest.approx(
+            (body.pelvis_roll, body.pelvis_pitch), abs=1e-12
+        )
     robot.set_joint_positions(dict(G1.STAND_JOINT_POSITIONS) | dict.fromkeys(G1.WAIST_JOINTS, 0.0))
 
 

@@ -1,4 +1,4 @@
-"""robot_spec, attach_robot, RobotState, base_T_cam_mujoco and the alternative robot_xml path."""
+"""robot_spec, attach_robot, RobotState (and its body state) and the alternative robot_xml path."""
 
 # ruff: noqa: N802 - transforms are named a_T_b (docs/architecture.md)
 
@@ -23,7 +23,6 @@ from traj_vln_mj.robot import (
     G1,
     RobotState,
     attach_robot,
-    base_T_cam_mujoco,
     load_mounts,
     robot_spec,
 )
@@ -120,17 +119,20 @@ def test_unknown_camera_lists_cameras(robot):
         robot.world_T_cam("wrist")
     assert "head" in str(info.value) and "neck" in str(info.value)
     with pytest.raises(UnknownNameError):
-        base_T_cam_mujoco(robot.model, robot.data, "wrist")
+        robot.base_T_cam("wrist")
 
 
-def test_base_T_cam_mujoco_matches_robot_state(robot):
-    robot.set_base_pose2d(0.7, 0.1, -0.6, floor_z=0.1)
-    for name in robot.camera_names:
-        np.testing.assert_allclose(
-            base_T_cam_mujoco(robot.model, robot.data, name, floor_z=0.1),
-            robot.base_T_cam(name),
-            atol=1e-14,
-        )
+def test_body_state_reads_the_held_pose(robot):
+    """The body state a plant reports: joint positions, an upright pelvis at its height above
+    the floor (floor_z 0.1 m)."""
+    robot.set_joint_positions({"waist_pitch_joint": 0.2})
+    robot.set_base_pose2d(0.7, 0.1, -0.6, floor_z=0.1, pelvis_height=0.77)
+    body = robot.body_state()
+    assert body.joint_positions["waist_pitch_joint"] == pytest.approx(0.2)
+    assert set(body.joint_positions) == set(G1.JOINT_NAMES)
+    assert body.pelvis_height == pytest.approx(0.77, abs=1e-12)
+    assert (body.pelvis_roll, body.pelvis_pitch) == pytest.approx((0.0, 0.0), abs=1e-12)
+    robot.set_joint_positions({"waist_pitch_joint": 0.0})
 
 
 def test_attach_robot_into_a_scene(mounts):

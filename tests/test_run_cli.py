@@ -10,6 +10,7 @@ import pytest
 
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, RUN_EXIT_CODES, Termination
 from traj_vln_mj.planners import ImageConfig
+from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.planners.registry import register_planner
 from traj_vln_mj.run import main
 
@@ -18,6 +19,7 @@ class _Fake:
     """Stage 1 answers ``answer``; raises ``raises`` (an exception instance) on the second call."""
 
     coord_scale = 1.0
+    execution = ExecutionMode.TRAJECTORY
 
     def __init__(self, name: str, answer: str = "←", raises: BaseException | None = None) -> None:
         self.name = name

@@ -12,7 +12,7 @@ from tiny_support import rgb, stage1_request, stage2_request, tiny_card
 
 from traj_vln_mj.errors import PlannerError, PlanParseError
 from traj_vln_mj.grammar import parse_stage1, parse_trajectory
-from traj_vln_mj.planners.base import ImageConfig
+from traj_vln_mj.planners.base import ExecutionMode, ImageConfig
 from traj_vln_mj.serve import decode_image, encode_image, serve_in_thread
 
 
@@ -71,6 +71,7 @@ class _Slow:
     name = "slow"
     images = ImageConfig()
     coord_scale = 1.0
+    execution = ExecutionMode.TRAJECTORY
 
     def reset(self, instruction):
         pass

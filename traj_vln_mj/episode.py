@@ -1,15 +1,24 @@
 """The episode loop: the paper's two-stage conversation driving the G1 through a scene.
 
-Per planner call: render the forward (``neck``) view, give the planner the instruction, up to
+Per planner call: take the forward (``neck``) frame, give the planner the instruction, up to
 ``history_count`` earlier forward views sampled uniformly over the past and the current view;
 parse its stage-1 answer. ``STOP`` ends the episode, arrows turn in place by 15 degrees each, ``↓``
-renders the down-looking (``head``) RGB-D view and asks stage 2 for a pixel trajectory, which is
-parsed, deprojected with the head depth and the robot's BELIEVED ``base_T_cam`` into base-frame
-waypoints and executed by the real-robot follower through the simulated plant.
+takes the down-looking (``head``) RGB-D frame and asks stage 2 for a pixel trajectory, which is
+parsed, deprojected with the head depth, the robot's BELIEVED intrinsics and its ``base_T_cam``
+(joint states + pelvis attitude + believed mount) into base-frame waypoints and executed by the
+real-robot follower through the plant.
 
-Execution modes: ``trajectory`` follows the first ``waypoints_per_call`` waypoints (the paper's best
-is 1); ``pixel-goal`` takes the final point as a goal and walks the grid's shortest path to it, at
-most ``max_moves_per_call`` 0.25 m moves (the paper's pixel-goal evaluation).
+The loop talks only to an :class:`EpisodeIO`: a :class:`~traj_vln_mj.control.base.Plant` (it
+sends twists and reads the robot's odometry and body state), a
+:class:`~traj_vln_mj.sensors.FrameSource` and the robot's camera model; the scene (walkable grid,
+goal, metrics) exists in simulation only. Metrics read the plant's TRUE pose where the plant
+knows it (:class:`~traj_vln_mj.control.base.SimulatedPlant`).
+
+Execution modes (:class:`~traj_vln_mj.planners.base.ExecutionMode`): ``trajectory`` follows the
+first ``waypoints_per_call`` waypoints (the paper's best is 1); ``pixel-goal`` takes the final
+point as a goal and walks the grid's shortest path to it, at most ``max_moves_per_call`` 0.25 m
+moves (the paper's pixel-goal evaluation). How an episode ends is a
+:class:`~traj_vln_mj.outcomes.Termination`.
 """
 
 from __future__ import annotations
@@ -23,23 +32,33 @@ from typing import Any
 
 import numpy as np
 
+from traj_vln_mj.control.base import Plant, SimulatedPlant
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
-from traj_vln_mj.errors import EpisodeError, PlanParseError, TrajVlnError
+from traj_vln_mj.errors import EpisodeError, PlanParseError, UnreachableGoalError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
     deproject_pixels,
     resample_path,
     transform_points,
+    world_T_base_from_pose2d,
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
 from traj_vln_mj.grounding import ground_instruction, object_goal
 from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
-from traj_vln_mj.planners.base import Planner, Privileged, Stage1Request, Stage2Request
+from traj_vln_mj.outcomes import Termination
+from traj_vln_mj.planners.base import (
+    ExecutionMode,
+    Planner,
+    Privileged,
+    Stage1Request,
+    Stage2Request,
+)
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import believed_intrinsics
-from traj_vln_mj.sensors import Frame
+from traj_vln_mj.sensors import Frame, FrameSource
 
-EXECUTION_MODES = ("auto", "trajectory", "pixel-goal")
+#: Accepted ``execution`` values (kept for callers that list them).
+EXECUTION_MODES = tuple(m.value for m in ExecutionMode)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,7 +69,7 @@ class EpisodeConfig:
     waypoints_per_call: int = 1
     max_moves_per_call: int = 8
     move_step: float = 0.25
-    execution: str = "auto"
+    execution: ExecutionMode = ExecutionMode.AUTO
     max_parse_retries: int = 2
     stuck_calls: int = 12
     stuck_distance: float = 0.25
@@ -62,18 +81,42 @@ class EpisodeConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.execution not in EXECUTION_MODES:
+        try:
+            object.__setattr__(self, "execution", ExecutionMode(self.execution))
+        except ValueError:
             raise EpisodeError(
                 f"execution {self.execution!r} is not one of {', '.join(EXECUTION_MODES)}"
-            )
+            ) from None
         for name in ("max_calls", "waypoints_per_call", "max_moves_per_call"):
             if getattr(self, name) < 1:
                 raise EpisodeError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
+@dataclass(frozen=True, kw_only=True)
+class EpisodeIO:
+    """What the loop drives and reads.
+
+    ``plant``: realises twists, reports odometry and body state. ``frames``: RGB-D frames.
+    ``cameras``: the robot's camera model (``base_T_cam(camera, body_state)``), built from
+    ``mounts``, the mounts the robot BELIEVES (``believed``: they differ from the rendered truth).
+    ``scene``: the simulated scene (walkable grid, objects) or None on a real robot.
+    """
+
+    plant: Plant
+    frames: FrameSource
+    cameras: Any
+    mounts: dict
+    believed: bool = False
+    scene: Any = None
+
+
 @dataclass
 class CallRecord:
-    """Everything about one planner call, as recorded in ``episode.json``."""
+    """Everything about one planner call, as recorded in ``episode.json``.
+
+    Poses are the robot's odometry (x, y, yaw); ``true_pose_*`` the simulator's truth where it
+    differs from odometry (None otherwise).
+    """
 
     index: int
     pose_before: list[float]
@@ -89,28 +132,37 @@ class CallRecord:
     pose_after: list[float] | None = None
     collisions: int = 0
     error: str | None = None
+    error_type: str | None = None
     attempts: int = 1
+    base_T_cam: list[list[float]] | None = None
     wall_s: dict[str, float] = field(default_factory=dict)
     # not serialised: the requests the planner was given (for datasets and the video)
     stage1_request: Stage1Request | None = field(default=None, repr=False)
     stage2_request: Stage2Request | None = field(default=None, repr=False)
     down_frame: Frame | None = field(default=None, repr=False)
 
+    _TRANSIENT = ("stage1_request", "stage2_request", "down_frame")
+
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (requests and frames left out)."""
-        out = asdict(replace(self, stage1_request=None, stage2_request=None, down_frame=None))
-        for key in ("stage1_request", "stage2_request", "down_frame"):
+        out = asdict(replace(self, **dict.fromkeys(self._TRANSIENT)))
+        for key in self._TRANSIENT:
             out.pop(key)
         return out
 
 
 @dataclass
 class EpisodeResult:
-    """The outcome of :func:`run_episode`."""
+    """The outcome of :func:`run_episode`.
 
-    termination: str
+    ``poses``: (N, 4) sim time, x, y, yaw of the TRUE base pose per control period (odometry on a
+    plant that knows no truth); ``odometry``: the same for the robot's estimate; ``twists``:
+    (M, 4) time, vx, vy, wz of every twist sent.
+    """
+
+    termination: Termination
     calls: list[CallRecord]
-    poses: np.ndarray  # (N, 4): sim time, x, y, yaw
+    poses: np.ndarray
     metrics: EpisodeMetrics | None
     goal: np.ndarray | None
     subgoals: list[list[float]]
@@ -118,6 +170,10 @@ class EpisodeResult:
     out_dir: Path | None = None
     timing: dict[str, float] = field(default_factory=dict)
     reference_path: np.ndarray | None = None
+    odometry: np.ndarray | None = None
+    twists: np.ndarray | None = None
+    falls: int = 0
+    grounded: list[dict[str, Any]] = field(default_factory=list)
 
 
 class _Clock:
@@ -126,6 +182,14 @@ class _Clock:
 
     def add(self, key: str, seconds: float) -> None:
         self.totals[key] = self.totals.get(key, 0.0) + seconds
+
+
+class _PlannerRaisedError(Exception):
+    """Internal: the planner raised ``original`` (ends the episode as ``planner_error``)."""
+
+    def __init__(self, original: BaseException) -> None:
+        super().__init__(str(original))
+        self.original = original
 
 
 def uniform_history(frames: list[np.ndarray], count: int) -> list[np.ndarray]:
@@ -161,10 +225,26 @@ def reference_through(walkable, start_xy: np.ndarray, waypoints: list[np.ndarray
     return np.concatenate(pieces) if pieces else start[None]
 
 
+def check_reachable(walkable, start_xy, goal_xy, what: str = "goal") -> None:
+    """Raise :class:`UnreachableGoalError` when ``goal_xy`` cannot be walked to from the start."""
+    s = np.asarray(start_xy, dtype=np.float64)[:2]
+    g = np.asarray(goal_xy, dtype=np.float64)[:2]
+    if not walkable.reachable(s, g):
+        raise UnreachableGoalError(
+            f"{what} ({g[0]:.2f}, {g[1]:.2f}) is unreachable from the start ({s[0]:.2f}, "
+            f"{s[1]:.2f}): it lies in another free region (inside a closed box, or a part of the "
+            "floor no door leads to); pick a goal the start can walk to"
+        )
+
+
 def resolve_goal(
-    scene, *, episode=None, instruction: str | None = None, goal_xy=None
+    scene, *, episode=None, instruction: str | None = None, goal_xy=None, start_xy=None
 ) -> tuple[np.ndarray | None, list[np.ndarray], str]:
-    """(goal, subgoals, instruction) from an episode, an explicit goal or grounding."""
+    """(goal, subgoals, instruction) from an episode, an explicit goal or grounding.
+
+    With ``start_xy`` the goal (and every subgoal) must be reachable from it
+    (:class:`UnreachableGoalError` otherwise).
+    """
     text = instruction if instruction is not None else (episode.instruction if episode else "")
     if not text or not text.strip():
         raise EpisodeError("the instruction is empty; give one, e.g. 'walk to the sofa'")
@@ -178,17 +258,24 @@ def resolve_goal(
                 f"is ({snapped[0]:.2f}, {snapped[1]:.2f})"
             )
         goal = np.array([g[0], g[1], 0.0])
-        return goal, [goal], text
-    if episode is not None and instruction is None:
+        subgoals = [goal]
+    elif episode is not None and instruction is None:
         goal = np.asarray(episode.goals[0], dtype=np.float64)
-        return goal, [goal], text
-    objects = ground_instruction(text, scene.objects)
-    subgoals = [object_goal(o, walkable) for o in objects]
-    return subgoals[-1], subgoals, text
+        subgoals = [goal]
+    else:
+        objects = ground_instruction(text, scene.objects)
+        subgoals = [object_goal(o, walkable) for o in objects]
+        goal = subgoals[-1]
+    if start_xy is not None:
+        for i, sub in enumerate(subgoals):
+            check_reachable(
+                walkable, start_xy, sub, "goal" if i == len(subgoals) - 1 else "subgoal"
+            )
+    return goal, subgoals, text
 
 
 def run_episode(
-    scene_or_world,
+    target,
     planner: Planner,
     config: EpisodeConfig | None = None,
     *,
@@ -203,35 +290,40 @@ def run_episode(
     run_config: dict[str, Any] | None = None,
     video: bool = True,
 ) -> EpisodeResult:
-    """Run one episode; write the run folder when ``out_dir`` is given (see :mod:`recorder`)."""
+    """Run one episode; write the run folder when ``out_dir`` is given (see :mod:`recorder`).
+
+    ``target``: a scene (a world is built for it), a :class:`~traj_vln_mj.world.World`, or an
+    :class:`EpisodeIO` (a plant and frame source without a scene: the real robot, the twin).
+    Ctrl-C ends the episode as ``interrupted`` with its partial record kept.
+    """
     from traj_vln_mj.world import World, build_world
 
     config = config or EpisodeConfig()
-    own_world = not isinstance(scene_or_world, World)
-    world = build_world(scene_or_world, seed=config.seed) if own_world else scene_or_world
-    scene = world.scene
+    own_world = not isinstance(target, World | EpisodeIO)
+    world = build_world(target, seed=config.seed) if own_world else target
     try:
-        goal_pt, subgoals, text = resolve_goal(
-            scene, episode=episode, instruction=instruction, goal_xy=goal
-        )
-        start_pose = _resolve_start(scene, episode, start)
+        if isinstance(world, EpisodeIO):
+            io = world
+        else:
+            io = world.episode_io(believed_mounts)
+            world.sensors.reseed(config.seed)  # a reused world gives the same episode
+        scene = io.scene
+        if scene is not None:
+            start_pose = _resolve_start(scene, episode, start)
+            goal_pt, subgoals, text = resolve_goal(
+                scene, episode=episode, instruction=instruction, goal_xy=goal, start_xy=start_pose
+            )
+        else:
+            text = (instruction or "").strip()
+            if not text:
+                raise EpisodeError("the instruction is empty; give one, e.g. 'walk to the sofa'")
+            start_pose, goal_pt, subgoals = np.zeros(3), None, []
         recorder = None
         if out_dir is not None:
             from traj_vln_mj.recorder import RunRecorder
 
             recorder = RunRecorder(Path(out_dir), video=video)
-        loop = _Loop(
-            world,
-            planner,
-            config,
-            text,
-            goal_pt,
-            subgoals,
-            believed_mounts,
-            recorder,
-            on_call,
-            progress,
-        )
+        loop = _Loop(io, planner, config, text, goal_pt, subgoals, recorder, on_call, progress)
         try:
             result = loop.run(start_pose, episode)
         except BaseException:
@@ -276,36 +368,46 @@ class _Loop:
 
     def __init__(
         self,
-        world,
-        planner,
-        config,
-        instruction,
+        io: EpisodeIO,
+        planner: Planner,
+        config: EpisodeConfig,
+        instruction: str,
         goal,
         subgoals,
-        believed_mounts,
         recorder,
         on_call,
         progress,
     ) -> None:
-        self.world = world
+        self.io = io
+        self.plant = io.plant
+        self.frames = io.frames
+        self.scene = io.scene
         self.planner = planner
         self.config = config
         self.instruction = instruction
         self.goal = goal
         self.subgoals = subgoals
-        self.believed = believed_mounts
         self.recorder = recorder
         self.on_call = on_call
         self.progress = progress
         self.follower = WaypointFollower(config.follower)
         self.poses: list[tuple[float, float, float, float]] = []
+        self.odometry: list[tuple[float, float, float, float]] = []
+        self.twists: list[tuple[float, float, float, float]] = []
         self.history: list[np.ndarray] = []
         self.calls: list[CallRecord] = []
         self.parse_failures = 0
+        self.falls = 0
+        self.fell = False
         self.clock = _Clock()
         mode = config.execution
-        if mode == "auto":
-            mode = "pixel-goal" if getattr(planner, "name", "") == "pixel-goal" else "trajectory"
+        if mode is ExecutionMode.AUTO:
+            mode = ExecutionMode(planner.execution)
+        if mode is ExecutionMode.PIXEL_GOAL and self.scene is None:
+            raise EpisodeError(
+                "pixel-goal execution walks the simulated scene's shortest path; it needs a "
+                "scene (use execution 'trajectory' on a robot)"
+            )
         self.mode = mode
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
@@ -316,38 +418,76 @@ class _Loop:
 
     def run(self, start_pose: np.ndarray, episode) -> EpisodeResult:
         wall0 = time.perf_counter()
-        plant = self.world.plant
+        plant = self.plant
         plant.reset(start_pose)
-        self.world.sensors.reseed(self.config.seed)
         if episode is not None and self.goal is not None and self._episode_goal(episode):
             self.episode_reference = np.asarray(episode.reference_path, dtype=np.float64)
         self._log_pose()
-        self.planner.reset(self.instruction)
-        termination = "max_calls"
-        for index in range(self.config.max_calls):
-            record = CallRecord(index=index, pose_before=plant.pose2d.tolist())
+        termination = Termination.MAX_CALLS
+        record: CallRecord | None = None
+        try:
             try:
-                outcome = self._call(record)
-            except TrajVlnError as exc:
-                record.error = f"{type(exc).__name__}: {exc}"
-                outcome = "planner_error"
-            record.pose_after = plant.pose2d.tolist()
-            self.calls.append(record)
-            if self.on_call is not None:
-                self.on_call(record)
-            self._report(record)
-            if outcome in ("stop", "parse_failure", "planner_error"):
-                termination = outcome
-                break
-            if self._stuck():
-                termination = "stuck"
-                break
+                self.planner.reset(self.instruction)
+            except Exception as exc:  # the planner boundary: nothing it raises crashes the loop
+                raise _PlannerRaisedError(exc) from exc
+            for index in range(self.config.max_calls):
+                record = CallRecord(index=index, pose_before=plant.odometry().tolist())
+                outcome = self._call_guarded(record)
+                self._close_record(record)
+                record = None
+                if outcome is not None:
+                    termination = outcome
+                    break
+                if self._stuck():
+                    termination = Termination.STUCK
+                    break
+        except _PlannerRaisedError as exc:  # raised by reset()
+            termination = Termination.PLANNER_ERROR
+            record = CallRecord(index=len(self.calls), pose_before=plant.odometry().tolist())
+            self._record_error(record, exc.original)
+            self._close_record(record)
+        except KeyboardInterrupt:
+            termination = Termination.INTERRUPTED
+            if record is not None:
+                record.error = "interrupted (Ctrl-C)"
+                record.error_type = "KeyboardInterrupt"
+                self._close_record(record)
         wall = time.perf_counter() - wall0
         self.clock.add("total", wall)
+        return self._result(termination, episode, wall)
+
+    def _call_guarded(self, record: CallRecord) -> Termination | None:
+        """One call; the termination it causes, or None to go on."""
+        try:
+            outcome = self._call(record)
+        except _PlannerRaisedError as exc:
+            self._record_error(record, exc.original)
+            return Termination.PLANNER_ERROR
+        if self.fell:
+            return Termination.FELL
+        if outcome == "stop":
+            return Termination.STOP
+        if outcome == "parse_failure":
+            return Termination.PARSE_FAILURE
+        return None
+
+    @staticmethod
+    def _record_error(record: CallRecord, exc: BaseException) -> None:
+        record.error_type = type(exc).__name__
+        record.error = f"{type(exc).__name__}: {exc}"
+
+    def _close_record(self, record: CallRecord) -> None:
+        record.pose_after = self.plant.odometry().tolist()
+        self.calls.append(record)
+        if self.on_call is not None:
+            self.on_call(record)
+        self._report(record)
+
+    def _result(self, termination: Termination, episode, wall: float) -> EpisodeResult:
         poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4)
         metrics = None
-        if self.goal is not None:
-            walkable = self.world.scene.walkable
+        if self.goal is not None and self.scene is not None:
+            walkable = self.scene.walkable
             reference = episode.reference_path if episode is not None else None
             if reference is None:
                 reference = reference_through(walkable, poses[0, 1:3], self.subgoals)
@@ -364,11 +504,11 @@ class _Loop:
                 geodesic=walkable.geodesic_distance,
                 reference_path=np.asarray(reference),
                 called_stop=termination == "stop",
-                collisions=plant.collisions,
+                collisions=self.plant.collisions,
                 planner_calls=len(self.calls),
                 parse_failures=self.parse_failures,
                 wall_time_s=wall,
-                sim_time_s=float(self.world.data.time),
+                sim_time_s=float(self.plant.time),
                 dtw=measure.dtw,
                 success_distance=measure.success_distance,
                 path_sampling_m=measure.path_sampling_m,
@@ -383,6 +523,9 @@ class _Loop:
             instruction=self.instruction,
             timing=dict(self.clock.totals),
             reference_path=self.reference,
+            odometry=np.asarray(self.odometry, dtype=np.float64).reshape(-1, 4),
+            twists=np.asarray(self.twists, dtype=np.float64).reshape(-1, 4),
+            falls=self.falls,
         )
 
     def _episode_goal(self, episode) -> bool:
@@ -391,44 +534,62 @@ class _Loop:
 
     # -- one planner call -------------------------------------------------------------------------
 
-    def _privileged(self, down: Frame | None = None) -> Privileged:
-        base_T_cam = None
-        if down is not None:
-            base_T_cam = self.world.base_T_cam(self.config.down_camera, self.believed)
+    def _privileged(self, down: Frame | None = None, base_T_cam=None) -> Privileged:
         return Privileged(
-            base_pose2d=self.world.plant.pose2d,
+            base_pose2d=self._true_pose(),
             goal=self.goal,
             down_frame=down,
             base_T_cam=base_T_cam,
-            scene=self.world.scene,
-            extra={"subgoals": self.subgoals, "reference_path": self.episode_reference},
+            scene=self.scene,
+            subgoals=tuple(np.asarray(g, dtype=np.float64) for g in self.subgoals),
+            reference_path=self.episode_reference,
         )
 
     def _ask(
-        self, record: CallRecord, ask: Callable[[], str], parse: Callable[[str], Any], stage: str
+        self,
+        record: CallRecord,
+        ask: Callable[[], str],
+        parse: Callable[[str], Any],
+        store: Callable[[str], None],
+        stage: str,
     ):
-        """Ask the planner, parse; retry malformed answers up to ``max_parse_retries`` times."""
+        """Ask the planner, parse; retry malformed answers up to ``max_parse_retries`` times.
+
+        Anything the planner raises becomes :class:`_PlannerRaisedError` (the episode then ends as
+        ``planner_error``, with the exception's type and message recorded).
+        """
         last_error = ""
         for attempt in range(1, self.config.max_parse_retries + 2):
             t0 = time.perf_counter()
-            text = ask()
-            self.clock.add("planning", time.perf_counter() - t0)
-            record.wall_s[stage] = record.wall_s.get(stage, 0.0) + time.perf_counter() - t0
+            try:
+                text = ask()
+            except Exception as exc:  # the planner boundary
+                raise _PlannerRaisedError(exc) from exc
+            finally:
+                elapsed = time.perf_counter() - t0
+                self.clock.add("planning", elapsed)
+                record.wall_s[stage] = record.wall_s.get(stage, 0.0) + elapsed
             record.attempts = attempt
-            setattr(record, f"{stage}_text", text)
+            if not isinstance(text, str):
+                self.parse_failures += 1
+                last_error = f"the planner answered {type(text).__name__}, not text"
+                store(repr(text))
+                continue
+            store(text)
             try:
                 return parse(text)
             except PlanParseError as exc:
                 self.parse_failures += 1
                 last_error = str(exc)
         record.error = f"PlanParseError: {last_error}"
+        record.error_type = "PlanParseError"
         return None
 
     def _call(self, record: CallRecord) -> str:
         cfg = self.config
         images = self.planner.images
         t0 = time.perf_counter()
-        forward = self.world.sensors.render(self.world.data, cfg.forward_camera, depth=False)
+        forward = self.frames.frame(cfg.forward_camera, depth=False)
         self.clock.add("rendering", time.perf_counter() - t0)
         current = resize_rgb(forward.rgb, images.rounded(images.current_size))
         hist = [
@@ -444,7 +605,13 @@ class _Loop:
             privileged=self._privileged(),
         )
         record.stage1_request = req1
-        action = self._ask(record, lambda: self.planner.stage1(req1), parse_stage1, "stage1")
+
+        def store1(text: str) -> None:
+            record.stage1_text = text
+
+        action = self._ask(
+            record, lambda: self.planner.stage1(req1), parse_stage1, store1, "stage1"
+        )
         self._video(forward.rgb)
         if action is None:
             return "parse_failure"
@@ -455,45 +622,56 @@ class _Loop:
             record.executed = "stop"
             return "stop"
         if isinstance(action, Turn):
-            self._turn(action.angle_rad, record)
+            self._turn(action.angle_rad)
             record.executed = f"turn {math.degrees(action.angle_rad):+.0f} deg"
             return "turn"
         if not isinstance(action, LookDown):  # pragma: no cover - grammar returns only these
             raise EpisodeError(f"unexpected stage-1 action {action!r}")
         t0 = time.perf_counter()
-        down = self.world.sensors.render(self.world.data, cfg.down_camera, depth=True)
+        down = self.frames.frame(cfg.down_camera, depth=True)
         self.clock.add("rendering", time.perf_counter() - t0)
         record.down_frame = down
+        # the robot's own extrinsic (believed mount, joint states, pelvis attitude), once a call
+        base_T_cam = self.io.cameras.base_T_cam(cfg.down_camera, self.plant.body_state())
+        record.base_T_cam = base_T_cam.tolist()
         req2 = Stage2Request(
             stage1=req1,
             stage1_answer=record.stage1_text or "",
             down=resize_rgb(down.rgb, images.rounded(images.down_size)),
-            privileged=self._privileged(down),
+            privileged=self._privileged(down, base_T_cam),
         )
         record.stage2_request = req2
-        scale = float(getattr(self.planner, "coord_scale", 1.0))
+        scale = float(self.planner.coord_scale)
+
+        def store2(text: str) -> None:
+            record.stage2_text = text
+
         uv_norm = self._ask(
             record,
             lambda: self.planner.stage2(req2),
             lambda t: parse_trajectory(t, scale=scale),
+            store2,
             "stage2",
         )
         if uv_norm is None:
             return "parse_failure"
-        return self._execute_trajectory(record, uv_norm, down)
+        return self._execute_trajectory(record, uv_norm, down, base_T_cam)
 
-    def _execute_trajectory(self, record: CallRecord, uv_norm: np.ndarray, down: Frame) -> str:
+    def _execute_trajectory(
+        self, record: CallRecord, uv_norm: np.ndarray, down: Frame, base_T_cam: np.ndarray
+    ) -> str:
         cfg = self.config
         uv = denormalize_pixels(uv_norm, down.intrinsics)
-        base_T_cam = self.world.base_T_cam(cfg.down_camera, self.believed)
-        k_believed = believed_intrinsics(self.believed, cfg.down_camera, down.intrinsics)
+        believed = self.io.mounts if self.io.believed else None
+        k_believed = believed_intrinsics(believed, cfg.down_camera, down.intrinsics)
         pts_base = deproject_pixels(uv, down.depth, k_believed, base_T_cam)
         ok = np.all(np.isfinite(pts_base), axis=1)
         record.pixels_norm = uv_norm.tolist()
         record.pixels = uv.tolist()
         record.skipped_pixels = int((~ok).sum())
         pts_base = pts_base[ok]
-        world_T_base = self.world.world_T_base()
+        # waypoints go into the robot's odometry frame (what it believes the world is)
+        world_T_base = world_T_base_from_pose2d(*self.plant.odometry())
         pts_world = transform_points(world_T_base, pts_base) if len(pts_base) else pts_base
         record.waypoints_base = pts_base.tolist()
         record.waypoints_world = pts_world.tolist()
@@ -501,66 +679,97 @@ class _Loop:
         if len(pts_world) == 0:
             record.executed = "nothing (no valid depth under the trajectory)"
             return "empty"
-        if self.mode == "pixel-goal":
-            goal_xy = self.world.scene.walkable.snap(pts_world[-1, :2])
-            # the shortest-path follower of the paper's pixel-goal evaluation (Habitat's)
-            path = self.world.scene.walkable.shortest_path(self.world.plant.pose2d[:2], goal_xy)
-            targets = resample_path(np.asarray(path), cfg.move_step)[: cfg.max_moves_per_call]
+        if self.mode is ExecutionMode.PIXEL_GOAL:
+            targets = self._pixel_goal_moves(pts_world[-1, :2])
+            if targets is None:
+                record.executed = "nothing executed: unreachable"
+                return "empty"
             record.executed = f"pixel-goal: {len(targets)} moves"
         else:
             targets = pts_world[: cfg.waypoints_per_call, :2]
+            if self.scene is not None and not all(
+                self.scene.walkable.reachable(self.plant.odometry()[:2], t) for t in targets
+            ):
+                record.executed = "nothing executed: unreachable"
+                return "empty"
             record.executed = f"trajectory: {len(targets)} of {len(pts_world)} waypoints"
-        before = self.world.plant.collisions
+        before = self.plant.collisions
         self._follow(targets)
-        record.collisions = self.world.plant.collisions - before
+        record.collisions = self.plant.collisions - before
         return "moved"
+
+    def _pixel_goal_moves(self, goal_xy: np.ndarray) -> np.ndarray | None:
+        """The shortest-path follower of the paper's pixel-goal evaluation (Habitat's): at most
+        ``max_moves_per_call`` moves of ``move_step`` m; None when the goal is unreachable."""
+        walkable = self.scene.walkable
+        here = self.plant.odometry()[:2]
+        goal = walkable.snap(goal_xy)
+        if not walkable.reachable(here, goal):
+            return None
+        path = walkable.shortest_path(here, goal)
+        cfg = self.config
+        return resample_path(np.asarray(path), cfg.move_step)[: cfg.max_moves_per_call]
 
     # -- execution through the real-robot controller ----------------------------------------------
 
     def _follow(self, targets: np.ndarray) -> None:
         self.follower.set_waypoints(targets)
         for _ in range(self.config.max_steps_per_call):
-            twist = self.follower.step(self.world.plant.pose2d)
+            twist = self.follower.step(self.plant.odometry())
             if twist is None:
                 return
             if not self._apply(twist):
                 return
 
-    def _turn(self, angle: float, record: CallRecord) -> None:
-        target = self.world.plant.pose2d[2] + angle
+    def _turn(self, angle: float) -> None:
+        target = self.plant.odometry()[2] + angle
         for _ in range(self.config.max_steps_per_call):
-            twist = turn_twist(self.world.plant.pose2d[2], target, self.config.follower)
+            twist = turn_twist(self.plant.odometry()[2], target, self.config.follower)
             if twist is None:
                 return
-            self._apply(twist)
+            if not self._apply(twist):
+                return
 
     def _apply(self, twist: Twist) -> bool:
-        """One control period; False when the plant refused the whole move (blocked)."""
+        """One control period; False when the plant refused the whole move (blocked) or the
+        robot fell."""
         t0 = time.perf_counter()
-        before = self.world.plant.pose2d
-        step = self.world.plant.apply(twist, self.config.follower.dt)
+        before = self.plant.odometry()
+        self.twists.append((self.plant.time, twist.vx, twist.vy, twist.wz))
+        step = self.plant.apply(twist, self.config.follower.dt)
         self.clock.add("control", time.perf_counter() - t0)
         self._log_pose()
         self._step_count += 1
+        if step.fell:
+            self.falls += 1
+            self.fell = True
+            return False
         if self._step_count % max(1, self.config.video_every) == 0:
             t0 = time.perf_counter()
             if self.recorder is not None and self.recorder.video:
-                fwd = self.world.sensors.render(
-                    self.world.data, self.config.forward_camera, depth=False
-                )
+                fwd = self.frames.frame(self.config.forward_camera, depth=False)
                 self._video(fwd.rgb)
             self.clock.add("rendering", time.perf_counter() - t0)
         moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0
         return not (step.collided and not moved)
 
+    def _true_pose(self) -> np.ndarray:
+        """The true pose where the plant knows it (simulation), else its odometry."""
+        if isinstance(self.plant, SimulatedPlant):
+            return self.plant.true_pose2d()
+        return self.plant.odometry()
+
     def _log_pose(self) -> None:
-        x, y, yaw = self.world.plant.pose2d
-        self.poses.append((float(self.world.data.time), float(x), float(y), float(yaw)))
+        t = float(self.plant.time)
+        x, y, yaw = self._true_pose()
+        self.poses.append((t, float(x), float(y), float(yaw)))
+        ox, oy, oyaw = self.plant.odometry()
+        self.odometry.append((t, float(ox), float(oy), float(oyaw)))
 
     def _video(self, forward_rgb: np.ndarray) -> None:
         if self.recorder is not None and self.recorder.video:
             self.recorder.add_video_frame(
-                forward_rgb, self._last_down, time_s=float(self.world.data.time), calls=self.calls
+                forward_rgb, self._last_down, time_s=float(self.plant.time), calls=self.calls
             )
 
     def _stuck(self) -> bool:
@@ -576,8 +785,8 @@ class _Loop:
             return
         x, y, yaw = record.pose_after or record.pose_before
         dist = ""
-        if self.goal is not None:
-            d = self.world.scene.walkable.geodesic_distance(np.array([x, y]), self.goal[:2])
+        if self.goal is not None and self.scene is not None:
+            d = self.scene.walkable.geodesic_distance(np.array([x, y]), self.goal[:2])
             dist = f" d_goal={d:.2f}m"
         text = (record.stage1_text or "").strip()
         if record.stage2_text:

@@ -150,9 +150,10 @@ def wrap_angle(angle: float) -> float:
 # --- robot base frame -----------------------------------------------------------------------------
 
 
-def world_T_base_from_pose2d(x: float, y: float, yaw: float) -> np.ndarray:
-    """Base frame from a planar pose: on the floor (z = 0) at (x, y), heading ``yaw`` (radians)."""
-    return make_transform(rot_z(yaw), (x, y, 0.0))
+def world_T_base_from_pose2d(x: float, y: float, yaw: float, floor_z: float = 0.0) -> np.ndarray:
+    """Base frame from a planar pose: on the floor (height ``floor_z``, m) at (x, y), heading
+    ``yaw`` (radians)."""
+    return make_transform(rot_z(yaw), (x, y, floor_z))
 
 
 def base_pose2d_from_world_T_body(world_T_body: np.ndarray, floor_z: float = 0.0) -> np.ndarray:

@@ -10,6 +10,7 @@ outside the sensor's range are NaN. Optional D435-like axial noise follows the s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
@@ -21,13 +22,21 @@ from traj_vln_mj.robot.model import world_T_cam_mujoco
 
 @dataclass(frozen=True, kw_only=True)
 class Frame:
-    """One RGB-D image. ``world_T_cam`` is the OpenCV optical frame in the world (z up, metres)."""
+    """One RGB-D image of a named camera, with its intrinsics and (where known) its pose.
+
+    ``rgb``: uint8 (H, W, 3); ``depth``: float32 (H, W) z-depth metres, NaN where invalid.
+    ``world_T_cam``: the OpenCV optical frame in the world (z up, metres) where the source knows
+    it (simulation: the true pose); ``base_T_cam``: the optical frame in the base frame where the
+    source knows it (a robot computes it from its joint states). ``time``: seconds on the
+    source's clock (simulated time, or the capture time).
+    """
 
     camera: str
     rgb: np.ndarray
     depth: np.ndarray
     intrinsics: Intrinsics
-    world_T_cam: np.ndarray
+    world_T_cam: np.ndarray | None = None
+    base_T_cam: np.ndarray | None = None
     time: float = 0.0
 
     def __post_init__(self) -> None:
@@ -40,6 +49,21 @@ class Frame:
                 f"frame {self.camera}: rgb {self.rgb.shape[:2]}, depth {(h, w)} and intrinsics "
                 f"{self.intrinsics.width}x{self.intrinsics.height} disagree"
             )
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """Where the episode loop gets RGB-D :class:`Frame`s: MuJoCo, a RealSense, the DDS twin."""
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Names of the cameras this source gives frames of."""
+
+    def intrinsics(self, camera: str) -> Intrinsics:
+        """Intrinsics of ``camera``'s frames."""
+
+    def frame(self, camera: str, *, depth: bool = True) -> Frame:
+        """The current frame of ``camera`` (``depth=False``: depth may be all NaN)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,3 +177,29 @@ class RgbdSensors:
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
+
+
+class MujocoFrames:
+    """:class:`FrameSource` over :class:`RgbdSensors` and the ``MjData`` a plant poses.
+
+    Frames are rendered at the data's current state and carry the true ``world_T_cam``.
+    """
+
+    def __init__(self, sensors: RgbdSensors, data: mujoco.MjData) -> None:
+        self.sensors = sensors
+        self.data = data
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Names of the rendered cameras."""
+        return self.sensors.names
+
+    def intrinsics(self, camera: str) -> Intrinsics:
+        """Intrinsics of ``camera`` (:class:`UnknownNameError` lists the cameras)."""
+        if camera not in self.sensors.cameras:
+            raise UnknownNameError("camera", camera, self.sensors.cameras)
+        return self.sensors.cameras[camera].intrinsics
+
+    def frame(self, camera: str, *, depth: bool = True) -> Frame:
+        """Render ``camera`` now."""
+        return self.sensors.render(self.data, camera, depth=depth)

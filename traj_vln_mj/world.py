@@ -6,27 +6,24 @@ compiles once, and owns the ``MjData``, the RGB-D sensors and the kinematic plan
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
-from traj_vln_mj.geometry import (
-    CAMLINK_T_CAM,
-    invert_transform,
-    world_T_base_from_pose2d,
-)
+from traj_vln_mj.geometry import world_T_base_from_pose2d
 from traj_vln_mj.robot import (
     DEFAULT_MOUNTS_PATH,
     CameraMount,
+    PinocchioCameras,
     attach_robot,
     load_mounts,
     stand_qpos,
 )
 from traj_vln_mj.robot.model import world_T_body_mujoco
-from traj_vln_mj.sensors import CameraSpec, DepthNoise, RgbdSensors
+from traj_vln_mj.sensors import CameraSpec, DepthNoise, MujocoFrames, RgbdSensors
 
 #: Absolute near clipping distance (m) of every camera: nearer geometry is not rendered.
 NEAR_CLIP_M = 0.02
@@ -34,7 +31,12 @@ NEAR_CLIP_M = 0.02
 
 @dataclass
 class World:
-    """Scene + robot + sensors + plant, compiled once."""
+    """Scene + robot + sensors + plant, compiled once.
+
+    The episode loop does not reach into it: :meth:`episode_io` hands the loop the plant (a
+    :class:`~traj_vln_mj.control.base.Plant`), the frame source (a
+    :class:`~traj_vln_mj.sensors.FrameSource`) and the robot's camera model.
+    """
 
     scene: object
     mounts: dict[str, CameraMount]
@@ -42,26 +44,50 @@ class World:
     data: mujoco.MjData
     sensors: RgbdSensors
     plant: KinematicPlant
+    robot_xml: str | Path | None = None
+    _cameras: dict[int, PinocchioCameras] = field(default_factory=dict, repr=False)
+
+    @property
+    def frames(self) -> MujocoFrames:
+        """The frame source: RGB-D frames rendered at the plant's current state."""
+        return MujocoFrames(self.sensors, self.data)
 
     def world_T_body(self, body: str) -> np.ndarray:
-        """Pose of a body in the world (after the plant posed the robot)."""
+        """TRUE pose of a body in the world (after the plant posed the robot)."""
         return world_T_body_mujoco(self.data, self.model.body(body).id)
 
     def world_T_base(self) -> np.ndarray:
-        """The base frame: on the floor under the pelvis, yaw only (the plant's base pose)."""
-        out = world_T_base_from_pose2d(*self.plant.pose2d)
-        out[2, 3] = self.plant.floor_z
-        return out
+        """The TRUE base frame: on the floor under the pelvis, yaw only."""
+        return world_T_base_from_pose2d(*self.plant.true_pose2d(), self.plant.floor_z)
+
+    def cameras(self, mounts: dict[str, CameraMount] | None = None) -> PinocchioCameras:
+        """The robot's camera model for ``mounts`` (default: the true mounts), built once."""
+        mounts = mounts or self.mounts
+        key = id(mounts)
+        if key not in self._cameras:
+            self._cameras[key] = PinocchioCameras(self.robot_xml, mounts=mounts)
+        return self._cameras[key]
 
     def base_T_cam(self, camera: str, mounts: dict[str, CameraMount] | None = None) -> np.ndarray:
-        """Optical frame of ``camera`` in the base frame, from the joint state and a mount config.
-
-        With ``mounts`` = the robot's BELIEVED mounts this is what the real robot computes (forward
-        kinematics to the parent body, then the configured mount); by default the true mounts.
+        """Optical frame of ``camera`` in the base frame as the robot computes it (the one
+        ``base_T_cam``: joint states and pelvis attitude of the plant, and ``mounts``; with the
+        robot's BELIEVED mounts this is what the real robot computes; by default the true ones).
         """
-        mount = (mounts or self.mounts)[camera]
-        world_T_cam = self.world_T_body(mount.parent) @ mount.parent_T_camlink @ CAMLINK_T_CAM
-        return invert_transform(self.world_T_base()) @ world_T_cam
+        return self.cameras(mounts).base_T_cam(camera, self.plant.body_state())
+
+    def episode_io(self, believed_mounts: dict[str, CameraMount] | None = None):
+        """What the episode loop drives: plant, frames, and the robot's (believed) cameras."""
+        from traj_vln_mj.episode import EpisodeIO
+
+        mounts = believed_mounts or self.mounts
+        return EpisodeIO(
+            plant=self.plant,
+            frames=self.frames,
+            cameras=self.cameras(mounts),
+            mounts=mounts,
+            believed=believed_mounts is not None,
+            scene=self.scene,
+        )
 
     def close(self) -> None:
         """Free renderers."""
@@ -131,4 +157,12 @@ def build_world(
         floor_z=float(getattr(scene, "floor_z", 0.0)),
         config=plant,
     )
-    return World(scene=scene, mounts=mounts, model=model, data=data, sensors=sensors, plant=kin)
+    return World(
+        scene=scene,
+        mounts=mounts,
+        model=model,
+        data=data,
+        sensors=sensors,
+        plant=kin,
+        robot_xml=robot_xml,
+    )

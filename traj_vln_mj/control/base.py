@@ -13,14 +13,13 @@ under the pelvis, yaw only).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.robot.body_state import BodyState
 
 
 class PlantKind(StrEnum):
@@ -43,21 +42,6 @@ class PlantStep(NamedTuple):
     pose2d: np.ndarray
     collided: bool
     fell: bool = False
-
-
-@dataclass(frozen=True, kw_only=True)
-class BodyState:
-    """What the robot knows of its own body, for ``base_T_cam`` (see :mod:`traj_vln_mj.robot`).
-
-    ``joint_positions``: radians by official joint name (missing joints: the stand pose).
-    ``pelvis_roll`` / ``pelvis_pitch``: radians, the pelvis attitude relative to the yaw-only base
-    frame (what the IMU gives). ``pelvis_height``: metres of the pelvis origin above the floor.
-    """
-
-    joint_positions: Mapping[str, float] = field(default_factory=dict)
-    pelvis_roll: float = 0.0
-    pelvis_pitch: float = 0.0
-    pelvis_height: float = 0.0
 
 
 @runtime_checkable

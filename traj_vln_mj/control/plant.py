@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import mink
 import mujoco
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.geometry import (
     invert_transform,
@@ -28,16 +28,11 @@ from traj_vln_mj.geometry import (
     transform_points,
     world_T_base_from_pose2d,
 )
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.model import body_state_mujoco, write_free_joint
 
 _SLIDE_ANGLES = tuple(math.radians(a) for a in (15, 30, 45, 60, 75, 85))
-
-
-class PlantStep(NamedTuple):
-    """Outcome of one control period: the new base pose (x, y, yaw) and whether it collided."""
-
-    pose2d: np.ndarray
-    collided: bool
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,7 +51,13 @@ class PlantConfig:
 
 
 class KinematicPlant:
-    """Moves the G1's floating base through the world; refuses motion into obstacles."""
+    """Moves the G1's floating base through the world; refuses motion into obstacles.
+
+    Implements :class:`~traj_vln_mj.control.base.SimulatedPlant`: every twist is realised at
+    once and exactly, so its odometry is the truth.
+    """
+
+    kind = PlantKind.KINEMATIC
 
     def __init__(
         self,
@@ -79,6 +80,9 @@ class KinematicPlant:
         self._stand = np.asarray(stand_qpos, dtype=np.float64).copy()
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, free_joint)
         self._qadr = int(model.jnt_qposadr[jid])
+        self._joint_qadr = {
+            name: int(model.jnt_qposadr[model.joint(name).id]) for name in G1.JOINT_NAMES
+        }
         self._pose = np.zeros(3)
         self._distance = 0.0
         self.collisions = 0
@@ -93,6 +97,23 @@ class KinematicPlant:
     def pose2d(self) -> np.ndarray:
         """Current base pose (x, y, yaw), world metres / radians."""
         return self._pose.copy()
+
+    @property
+    def time(self) -> float:
+        """Simulated seconds since :meth:`reset`."""
+        return float(self.data.time)
+
+    def odometry(self) -> np.ndarray:
+        """The robot's pose estimate (x, y, yaw): exact for this plant."""
+        return self._pose.copy()
+
+    def true_pose2d(self) -> np.ndarray:
+        """The true base pose (x, y, yaw)."""
+        return self._pose.copy()
+
+    def body_state(self) -> BodyState:
+        """Joint positions (the IK's) and pelvis attitude / height of the posed body."""
+        return body_state_mujoco(self.data, self._qadr, self._joint_qadr, self.floor_z)
 
     def reset(self, pose2d: np.ndarray) -> None:
         """Place the robot standing at ``pose2d`` (x, y, yaw); simulated time restarts at 0."""
@@ -198,11 +219,10 @@ class KinematicPlant:
         norm = float(np.linalg.norm(n))
         return n / norm if norm > 1e-9 else np.zeros(2)
 
-    def _write_pelvis(self, pose2d: np.ndarray) -> None:
+    def _write_pelvis(self, pose2d: np.ndarray, qpos: np.ndarray | None = None) -> None:
         x, y, yaw = pose2d
-        q = self.data.qpos
-        q[self._qadr : self._qadr + 3] = (x, y, self.floor_z + self.pelvis_height)
-        q[self._qadr + 3 : self._qadr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        q = self.data.qpos if qpos is None else qpos
+        write_free_joint(q, self._qadr, (x, y, self.floor_z + self.pelvis_height), yaw)
 
     def _forward(self) -> None:
         mujoco.mj_kinematics(self.model, self.data)
@@ -243,9 +263,7 @@ class KinematicPlant:
             task.set_target(mink.SE3.from_matrix(make_transform(rot_z(self._pose[2]), p)))
         # start from the exact pelvis pose; IK then places the legs
         q = self._configuration.q.copy()
-        q[self._qadr : self._qadr + 3] = world_T_pelvis[:3, 3]
-        yaw = self._pose[2]
-        q[self._qadr + 3 : self._qadr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        self._write_pelvis(self._pose, q)
         self._configuration.update(q)
         for _ in range(cfg.ik_iterations):
             vel = mink.solve_ik(

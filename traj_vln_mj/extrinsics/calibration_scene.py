@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.extrinsics.target import CalibrationTarget
-from traj_vln_mj.robot import CameraMount, RobotState, base_T_cam_mujoco
+from traj_vln_mj.robot import CameraMount, RobotState
 from traj_vln_mj.sensors import Frame, RgbdSensors
 from traj_vln_mj.world import compile_with_robot, make_sensors
 
@@ -107,8 +107,8 @@ class CalibrationRig:
         return self.sensors.render(self.data, camera, depth=True)
 
     def base_T_cam(self, camera: str) -> np.ndarray:
-        """4x4 optical frame of ``camera`` in the base frame, from MuJoCo's kinematics."""
-        return base_T_cam_mujoco(self.model, self.data, camera)
+        """4x4 TRUE optical frame of the rendered ``camera`` in the base frame (MuJoCo's)."""
+        return self.robot.base_T_cam(camera)
 
     def joint_positions(self) -> dict[str, float]:
         """The robot's joint pose (radians by joint name) the frames were rendered in."""

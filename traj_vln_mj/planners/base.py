@@ -16,12 +16,27 @@ simulator's truth for planners that are allowed it (the teacher); a VLM must ign
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from traj_vln_mj.geometry import round_to_multiple
+
+
+class ExecutionMode(StrEnum):
+    """How the loop executes a stage-2 trajectory.
+
+    ``trajectory``: follow the first ``waypoints_per_call`` deprojected waypoints (the paper's
+    best is 1). ``pixel-goal``: take the final point as a goal and walk the grid's shortest path
+    to it, at most ``max_moves_per_call`` 0.25 m moves (the paper's pixel-goal evaluation).
+    ``auto``: the planner's own :attr:`Planner.execution`.
+    """
+
+    AUTO = "auto"
+    TRAJECTORY = "trajectory"
+    PIXEL_GOAL = "pixel-goal"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -30,7 +45,9 @@ class ImageConfig:
 
     Defaults are the paper's: 8 history frames at 392x392, current and down-looking views at
     640x480; sides are rounded to the backbone's merged patch multiple (32 for Qwen3-VL, 28 for
-    Qwen2.5-VL).
+    Qwen2.5-VL). ``min_pixels`` / ``max_pixels`` are the VLM processor's pixel-count limits (None:
+    none): the processor resizes an image outside them (Qwen3-VL upscales anything under 256x256
+    pixels), so :meth:`model_size` rather than :meth:`rounded` is what the model receives.
     """
 
     history_count: int = 8
@@ -38,6 +55,8 @@ class ImageConfig:
     current_size: tuple[int, int] = (640, 480)
     down_size: tuple[int, int] = (640, 480)
     patch_multiple: int = 32
+    min_pixels: int | None = None
+    max_pixels: int | None = None
 
     def rounded(self, size: tuple[int, int]) -> tuple[int, int]:
         """``size`` with both sides rounded to the nearest multiple of ``patch_multiple``."""
@@ -45,6 +64,35 @@ class ImageConfig:
             round_to_multiple(size[0], self.patch_multiple),
             round_to_multiple(size[1], self.patch_multiple),
         )
+
+    def model_size(self, size: tuple[int, int]) -> tuple[int, int]:
+        """(width, height) the model receives for an image sent at ``rounded(size)``.
+
+        With pixel limits, the Qwen-VL image processor's own ``smart_resize`` rule (sides multiple
+        of ``patch_multiple``, pixel count within ``[min_pixels, max_pixels]``, aspect kept) applied
+        to the rounded size; transformers is imported only then.
+        """
+        width, height = self.rounded(size)
+        if self.min_pixels is None and self.max_pixels is None:
+            return width, height
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import smart_resize
+
+        height, width = smart_resize(
+            height,
+            width,
+            factor=self.patch_multiple,
+            min_pixels=self.min_pixels or 0,
+            max_pixels=self.max_pixels or height * width,
+        )
+        return width, height
+
+    def model_sizes(self) -> dict[str, tuple[int, int]]:
+        """:meth:`model_size` of the history, current and down-looking images."""
+        return {
+            "history": self.model_size(self.history_size),
+            "current": self.model_size(self.current_size),
+            "down": self.model_size(self.down_size),
+        }
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,7 +102,9 @@ class Privileged:
     ``base_pose2d``: (x, y, yaw) of the robot base. ``goal``: (3,) goal position or None.
     ``down_frame``: the full-resolution down-looking :class:`~traj_vln_mj.sensors.Frame` (stage 2
     only). ``base_T_cam``: the down-looking camera in the base frame as the ROBOT believes it.
-    ``scene``: the :class:`~traj_vln_mj.scene.Scene` (walkable grid, objects).
+    ``scene``: the :class:`~traj_vln_mj.scene.Scene` (walkable grid, objects). ``subgoals``:
+    the grounded objects' goal points (world, (3,) each) in order. ``reference_path``: the
+    episode's reference path (N, 2|3) world metres when the goal is the episode's own, else None.
     """
 
     base_pose2d: np.ndarray
@@ -62,7 +112,8 @@ class Privileged:
     down_frame: Any = None
     base_T_cam: np.ndarray | None = None
     scene: Any = None
-    extra: dict[str, Any] = field(default_factory=dict)
+    subgoals: tuple[np.ndarray, ...] = ()
+    reference_path: np.ndarray | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,6 +145,8 @@ class Planner(Protocol):
     images: ImageConfig
     #: The number that stands for 1.0 in this planner's trajectory text (1.0 or e.g. 1000).
     coord_scale: float
+    #: How the loop executes this planner's trajectories with ``execution = auto``.
+    execution: ExecutionMode
 
     def reset(self, instruction: str) -> None:
         """Start a new episode."""

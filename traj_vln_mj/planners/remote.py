@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, PlannerError
-from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
+from traj_vln_mj.planners.base import ExecutionMode, ImageConfig, Stage1Request, Stage2Request
 
 _OPTIONS = ("timeout_s", "connect_timeout_s", "image_format", "jpeg_quality")
 
@@ -51,6 +51,7 @@ class RemotePlanner:
                 patch_multiple=int(img["patch_multiple"]),
             )
             self.coord_scale = float(health["coord_scale"])
+            self.execution = ExecutionMode.TRAJECTORY
             self.remote_name = str(health["planner"])
         except (KeyError, TypeError, ValueError) as exc:
             raise PlannerError(

@@ -35,13 +35,20 @@ from traj_vln_mj.grammar import (
     format_stage1,
     format_trajectory,
 )
-from traj_vln_mj.planners.base import ImageConfig, Privileged, Stage1Request, Stage2Request
+from traj_vln_mj.planners.base import (
+    ExecutionMode,
+    ImageConfig,
+    Privileged,
+    Stage1Request,
+    Stage2Request,
+)
 
 
 class TeacherPlanner:
     """Privileged planner writing the paper's supervision. See the module doc."""
 
     name = "teacher"
+    execution = ExecutionMode.TRAJECTORY
 
     def __init__(
         self,
@@ -161,7 +168,7 @@ class TeacherPlanner:
 
     @staticmethod
     def _goals(priv: Privileged) -> list[np.ndarray]:
-        subgoals = priv.extra.get("subgoals")
+        subgoals = priv.subgoals
         if subgoals is not None and len(subgoals):
             return [np.asarray(g, dtype=np.float64) for g in subgoals]
         if priv.goal is None:
@@ -174,12 +181,12 @@ class TeacherPlanner:
     def _future_path(self, priv: Privileged) -> np.ndarray:
         """The path ahead, resampled every ``step`` m and capped at ``max_distance``.
 
-        With an episode's reference path (``priv.extra["reference_path"]``) that is the rest of
+        With an episode's reference path (``priv.reference_path``) that is the rest of
         the reference (the paper's future poses) from ``rejoin_ahead`` metres on, reached by a
         clearance-keeping geodesic; otherwise the geodesic through the remaining subgoals.
         """
         pose = np.asarray(priv.base_pose2d, dtype=np.float64)
-        reference = priv.extra.get("reference_path")
+        reference = priv.reference_path
         if reference is not None and len(reference) >= 2:
             path = self._reference_ahead(priv, pose, np.asarray(reference, dtype=np.float64))
         else:
@@ -243,6 +250,7 @@ class PixelGoalPlanner(TeacherPlanner):
     """Teacher answering only the final visible point: the pixel-goal baseline (Table II)."""
 
     name = "pixel-goal"
+    execution = ExecutionMode.PIXEL_GOAL
 
     def _select(self, pixels: np.ndarray) -> np.ndarray:
         return pixels[-1:]

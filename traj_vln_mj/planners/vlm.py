@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError, PlannerError, UnknownNameError
-from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
+from traj_vln_mj.planners.base import ExecutionMode, ImageConfig, Stage1Request, Stage2Request
 from traj_vln_mj.planners.card import (
     BACKBONES,
     PolicyCard,
@@ -399,6 +399,7 @@ class VlmPlanner:
         ip = self.processor.image_processor
         self.name = self.card.name
         self.coord_scale = float(self.card.coord_scale)
+        self.execution = ExecutionMode.TRAJECTORY
         self.images = ImageConfig(
             history_count=self.card.history_count,
             history_size=self.card.history_size,

@@ -4,13 +4,14 @@ Frames follow :mod:`traj_vln_mj.geometry`: ``base`` on the floor under the pelvi
 ``cam`` the OpenCV optical frame, ``camlink`` the ROS camera body frame of a mount.
 """
 
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1, camera_site_name
 from traj_vln_mj.robot.extrinsics import PinocchioCameras
 from traj_vln_mj.robot.model import (
     DEFAULT_ROBOT_XML,
     RobotState,
     attach_robot,
-    base_T_cam_mujoco,
+    body_state_mujoco,
     check_robot_spec,
     robot_spec,
     stand_qpos,
@@ -23,6 +24,7 @@ from traj_vln_mj.robot.mounts import (
 )
 
 __all__ = [
+    "BodyState",
     "DEFAULT_MOUNTS_PATH",
     "DEFAULT_ROBOT_XML",
     "G1",
@@ -30,7 +32,7 @@ __all__ = [
     "PinocchioCameras",
     "RobotState",
     "attach_robot",
-    "base_T_cam_mujoco",
+    "body_state_mujoco",
     "camera_site_name",
     "check_robot_spec",
     "load_mounts",

@@ -21,11 +21,10 @@ import pinocchio as pin
 
 from traj_vln_mj.errors import ConfigError, RobotModelError, UnknownNameError
 from traj_vln_mj.geometry import (
-    invert_transform,
     make_transform,
     rot_z,
-    world_T_base_from_pose2d,
 )
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1, camera_site_name
 from traj_vln_mj.robot.model import robot_spec
 from traj_vln_mj.robot.mounts import DEFAULT_MOUNTS_PATH, CameraMount, load_mounts
@@ -90,23 +89,25 @@ class PinocchioCameras:
 
     def q(
         self,
-        q_joints: Mapping[str, float] | None = None,
+        body: BodyState | Mapping[str, float] | None = None,
         base_pose2d: tuple[float, float, float] = (0.0, 0.0, 0.0),
         *,
-        pelvis_height: float = G1.STAND_PELVIS_HEIGHT,
         floor_z: float = 0.0,
     ) -> np.ndarray:
-        """Pinocchio configuration: pelvis upright at ``floor_z + pelvis_height`` over the 2D base
-        pose ``(x, y, yaw)``; joints from ``q_joints`` (radians), the others at the stand pose."""
+        """Pinocchio configuration of the robot in ``body`` (joints, pelvis attitude and height;
+        a plain mapping is joint positions with the pelvis upright at the standing height) over
+        the 2D base pose ``(x, y, yaw)`` on a floor at ``floor_z``."""
+        body = as_body_state(body)
         values = {name: float(G1.STAND_JOINT_POSITIONS.get(name, 0.0)) for name in G1.JOINT_NAMES}
-        for name, value in (q_joints or {}).items():
+        for name, value in body.joint_positions.items():
             if name not in self._idx_q:
                 raise UnknownNameError("joint", name, G1.JOINT_NAMES)
             if not math.isfinite(float(value)):
                 raise ConfigError(f"joint {name}: position {value} is not finite")
             values[name] = float(value)
         x, y, yaw = (float(v) for v in base_pose2d)
-        world_T_pelvis = pin.SE3(rot_z(yaw), np.array([x, y, floor_z + pelvis_height]))
+        world_R_pelvis = rot_z(yaw) @ body.base_R_pelvis()
+        world_T_pelvis = pin.SE3(world_R_pelvis, np.array([x, y, floor_z + body.pelvis_height]))
         free = self._placement_inv * world_T_pelvis * self._pelvis_in_joint_inv
         q = pin.neutral(self.model)
         iq = self.model.joints[self._root_joint].idx_q
@@ -118,33 +119,36 @@ class PinocchioCameras:
     def world_T_cam(
         self,
         name: str,
-        q_joints: Mapping[str, float] | None = None,
+        body: BodyState | Mapping[str, float] | None = None,
         base_pose2d: tuple[float, float, float] = (0.0, 0.0, 0.0),
         *,
-        pelvis_height: float = G1.STAND_PELVIS_HEIGHT,
         floor_z: float = 0.0,
     ) -> np.ndarray:
         """4x4 world pose of camera ``name``'s optical frame (see :meth:`q` for the arguments)."""
         if name not in self._frames:
             raise UnknownNameError("camera", name, self._frames)
-        q = self.q(q_joints, base_pose2d, pelvis_height=pelvis_height, floor_z=floor_z)
+        q = self.q(body, base_pose2d, floor_z=floor_z)
         pin.framesForwardKinematics(self.model, self.data, q)
         return _se3_to_matrix(self.data.oMf[self._frames[name]])
 
     def base_T_cam(
-        self,
-        name: str,
-        q_joints: Mapping[str, float] | None = None,
-        base_pose2d: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        *,
-        pelvis_height: float = G1.STAND_PELVIS_HEIGHT,
-        floor_z: float = 0.0,
+        self, name: str, body: BodyState | Mapping[str, float] | None = None
     ) -> np.ndarray:
         """4x4 pose of camera ``name``'s optical frame in the base frame (on the floor under the
-        pelvis, yaw only), from joint positions (radians by name; others at the stand pose)."""
-        world_T_cam = self.world_T_cam(
-            name, q_joints, base_pose2d, pelvis_height=pelvis_height, floor_z=floor_z
-        )
-        world_T_base = world_T_base_from_pose2d(*base_pose2d)
-        world_T_base[2, 3] = floor_z
-        return invert_transform(world_T_base) @ world_T_cam
+        pelvis, yaw only): THE robot's ``base_T_cam``, used in simulation, calibration and on the
+        real robot alike.
+
+        ``base_T_cam = base_T_pelvis(roll, pitch, height) @ pelvis_T_parent(joints) @ mount``, by
+        forward kinematics of ``body`` (:class:`~traj_vln_mj.robot.body_state.BodyState`: joint
+        positions, the pelvis roll and pitch an IMU gives, pelvis height; a plain mapping is joint
+        positions with the pelvis upright at the standing height; None is the stand pose).
+        """
+        return self.world_T_cam(name, body)
+
+
+def as_body_state(body: BodyState | Mapping[str, float] | None) -> BodyState:
+    """``body`` as a :class:`BodyState` (a mapping is joint positions, pelvis upright at the
+    standing height; None is the stand pose)."""
+    if isinstance(body, BodyState):
+        return body
+    return BodyState(joint_positions=dict(body or {}))

@@ -43,6 +43,7 @@ from traj_vln_mj.geometry import (
     matrix_to_quat_wxyz,
     world_T_base_from_body,
 )
+from traj_vln_mj.robot.body_state import BodyState, roll_pitch_in_yaw_frame
 from traj_vln_mj.robot.constants import G1, camera_site_name
 from traj_vln_mj.robot.mounts import CameraMount
 
@@ -264,41 +265,35 @@ def world_T_body_mujoco(data: mujoco.MjData, body_id: int) -> np.ndarray:
     return make_transform(data.xmat[body_id].reshape(3, 3), data.xpos[body_id])
 
 
+def write_free_joint(qpos: np.ndarray, adr: int, position, yaw: float) -> None:
+    """Write a free joint upright: ``position`` (x, y, z, world m) and heading ``yaw`` (rad).
+
+    The one place the G1's floating base is written (the plants and :class:`RobotState`)."""
+    qpos[adr : adr + 3] = position
+    qpos[adr + 3 : adr + 7] = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+
+
+def body_state_mujoco(
+    data: mujoco.MjData, free_qadr: int, joint_qadr: Mapping[str, int], floor_z: float = 0.0
+) -> BodyState:
+    """The :class:`~traj_vln_mj.robot.body_state.BodyState` of a simulated G1 from ``qpos``:
+    joint positions by name, the pelvis roll / pitch relative to its yaw frame and its height
+    above the floor at ``floor_z`` (m)."""
+    q = data.qpos
+    world_R_pelvis = np.zeros(9)
+    mujoco.mju_quat2Mat(world_R_pelvis, q[free_qadr + 3 : free_qadr + 7])
+    roll, pitch = roll_pitch_in_yaw_frame(world_R_pelvis.reshape(3, 3))
+    return BodyState(
+        joint_positions={name: float(q[a]) for name, a in joint_qadr.items()},
+        pelvis_roll=roll,
+        pelvis_pitch=pitch,
+        pelvis_height=float(q[free_qadr + 2]) - floor_z,
+    )
+
+
 def world_T_cam_mujoco(data: mujoco.MjData, cam_id: int) -> np.ndarray:
     """4x4 world pose of a camera's OpenCV optical frame, from ``data.cam_xpos`` / ``cam_xmat``."""
     return make_transform(data.cam_xmat[cam_id].reshape(3, 3), data.cam_xpos[cam_id]) @ MJCAM_T_CAM
-
-
-def base_T_cam_mujoco(
-    model: mujoco.MjModel,
-    data: mujoco.MjData,
-    name: str,
-    *,
-    floor_z: float = 0.0,
-    prefix: str = "",
-) -> np.ndarray:
-    """``base_T_cam`` (4x4, metres) of camera ``name`` from MuJoCo's kinematics.
-
-    ``data`` must be up to date (``mj_forward``, or ``mj_kinematics`` + ``mj_camlight``). The base
-    frame is on the floor (height ``floor_z``) under the pelvis, yaw only; ``cam`` is the optical
-    frame. ``prefix``: the prefix the robot was attached with.
-    """
-    cam_id = _id(
-        model,
-        mujoco.mjtObj.mjOBJ_CAMERA,
-        prefix + name,
-        "camera",
-        _names(model, mujoco.mjtObj.mjOBJ_CAMERA, model.ncam),
-    )
-    pelvis = _id(
-        model,
-        mujoco.mjtObj.mjOBJ_BODY,
-        prefix + G1.ROOT_BODY,
-        "body",
-        _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody),
-    )
-    world_T_base = world_T_base_from_body(world_T_body_mujoco(data, pelvis), floor_z)
-    return invert_transform(world_T_base) @ world_T_cam_mujoco(data, cam_id)
 
 
 class RobotState:
@@ -378,10 +373,8 @@ class RobotState:
     ) -> None:
         """Place the robot upright: pelvis at ``(x, y, floor_z + pelvis_height)`` (m), heading
         ``yaw`` (rad), the held joint pose (stand unless set); then update the kinematics."""
-        adr = self._free_qadr
         self.floor_z = float(floor_z)
-        self.data.qpos[adr : adr + 3] = (x, y, floor_z + pelvis_height)
-        self.data.qpos[adr + 3 : adr + 7] = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+        write_free_joint(self.data.qpos, self._free_qadr, (x, y, floor_z + pelvis_height), yaw)
         self._write_joints()
         self._update()
 
@@ -405,6 +398,11 @@ class RobotState:
         """The held joint pose, radians by joint name."""
         return dict(self._q)
 
+    def body_state(self) -> BodyState:
+        """Joint positions and pelvis attitude / height of the held pose (see
+        :func:`body_state_mujoco`)."""
+        return body_state_mujoco(self.data, self._free_qadr, self._qadr, self.floor_z)
+
     # --- poses ---
     def world_T_pelvis(self) -> np.ndarray:
         """4x4 world pose of the pelvis body."""
@@ -424,7 +422,9 @@ class RobotState:
         return world_T_cam_mujoco(self.data, self.camera_id(name))
 
     def base_T_cam(self, name: str) -> np.ndarray:
-        """4x4 pose of camera ``name``'s optical frame in the base frame."""
+        """4x4 TRUE pose of the rendered camera ``name``'s optical frame in the base frame, read
+        off MuJoCo's camera (for checks against the truth; the robot's own computation from
+        joint states is :meth:`~traj_vln_mj.robot.PinocchioCameras.base_T_cam`)."""
         return invert_transform(self.world_T_base()) @ self.world_T_cam(name)
 
 
@@ -441,7 +441,7 @@ __all__ = [
     "DEFAULT_ROBOT_XML",
     "RobotState",
     "attach_robot",
-    "base_T_cam_mujoco",
+    "body_state_mujoco",
     "body_names",
     "check_robot_spec",
     "robot_spec",

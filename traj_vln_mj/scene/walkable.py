@@ -405,6 +405,13 @@ class WalkableGrid:
         """
         return self.distance_field(b_xy, clearance).path(a_xy, spacing)
 
+    def reachable(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> bool:
+        """True if ``b`` can be walked to from ``a``: both snapped to their nearest free cell lie
+        in one connected free component (8-connected, as the paths are)."""
+        ia = tuple(self.world_to_cell(self.snap(a_xy)))
+        ib = tuple(self.world_to_cell(self.snap(b_xy)))
+        return bool(self._labels[ia] == self._labels[ib])
+
     def geodesic_distance(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> float:
         """Geodesic distance (m) from a to b over free cells; inf if unreachable."""
         return self.distance_field(b_xy).distance(a_xy)
