@@ -53,6 +53,8 @@ class PhysicsPlantConfig:
     fall_height: float = 0.45
     fall_tilt_deg: float = 45.0
     grid_guard: bool = True
+    #: Seconds of commanded motion the grid guard looks ahead (the walking body's stopping time).
+    guard_lookahead_s: float = 0.5
     #: Height (m) of the lowest sole point above the floor when the robot is placed.
     drop_height: float = 0.002
 
@@ -133,6 +135,7 @@ class PhysicsPlant:
             n: int(model.jnt_qposadr[model.joint(prefix + n).id]) for n in G1.JOINT_NAMES
         }
         self._normals: np.ndarray | None = None
+        self._clearance: np.ndarray | None = None
         self._debt = 0.0
         self.collisions = 0
         self.contact_collisions = 0
@@ -270,35 +273,57 @@ class PhysicsPlant:
     def _grid_guard(self, twist: Twist, dt: float) -> tuple[Twist, bool]:
         """The second line: drop the part of a move that would leave the free grid.
 
-        When the base is on a free cell and the commanded displacement over ``dt`` ends on a
-        non-free one, the displacement loses its component toward the nearest obstacle (normal
-        from the free-space clearance gradient). A base already off the free grid is not held.
+        The commanded displacement over ``max(dt, guard_lookahead_s)`` (the walking body needs
+        about half a second to stop) is checked against the walkable grid; when it ends on a
+        non-free cell and lowers the signed clearance (distance to the nearest non-free cell
+        inside the free grid, minus the distance to the free grid outside it), its component
+        along the clearance gradient's opposite is removed. Moves back toward the free grid
+        are never held.
         """
         grid = self.walkable
         if grid is None or not self.config.grid_guard:
             return twist, False
         x, y, yaw = self.true_pose2d()
         c, s = math.cos(yaw), math.sin(yaw)
-        move = np.array([c * twist.vx - s * twist.vy, s * twist.vx + c * twist.vy]) * dt
+        world_v = np.array([c * twist.vx - s * twist.vy, s * twist.vx + c * twist.vy])
+        horizon = max(dt, self.config.guard_lookahead_s)
         start = np.array([x, y])
-        if not grid.is_free(start) or grid.segment_free(start, start + move):
+        end = start + world_v * horizon
+        if grid.segment_free(start, end) or self._clearance_at(end) >= self._clearance_at(start):
             return twist, False
         normal = self._normal_at(start)
-        into = float(move @ normal)
+        into = float(world_v @ normal)
         if into >= 0:
             return twist, False
-        slide = (move - into * normal) / dt
+        slide = world_v - into * normal
         vx = c * slide[0] + s * slide[1]
         vy = -s * slide[0] + c * slide[1]
         return Twist(vx, vy, twist.wz), True
 
-    def _normal_at(self, xy: np.ndarray) -> np.ndarray:
-        if self._normals is None:
-            gi, gj = np.gradient(self.walkable.clearance)
+    def _signed_clearance(self) -> np.ndarray:
+        if self._clearance is None:
+            from scipy import ndimage
+
+            grid = self.walkable
+            outside = ndimage.distance_transform_edt(~grid.free) * grid.resolution
+            self._clearance = grid.clearance - outside
+            gi, gj = np.gradient(self._clearance)  # along rows (y) and columns (x)
             self._normals = np.stack([gj, gi], axis=-1)
+        return self._clearance
+
+    def _cell(self, xy: np.ndarray) -> tuple[int, int]:
         grid = self.walkable
         i, j = np.clip(grid.world_to_cell(xy), 0, np.array(grid.shape) - 1)
-        n = self._normals[i, j]
+        return int(i), int(j)
+
+    def _clearance_at(self, xy: np.ndarray) -> float:
+        """Signed clearance (m) of the cell under world ``xy`` (clamped to the grid)."""
+        return float(self._signed_clearance()[self._cell(xy)])
+
+    def _normal_at(self, xy: np.ndarray) -> np.ndarray:
+        """Unit vector (world xy) of increasing signed clearance, away from obstacles."""
+        self._signed_clearance()
+        n = self._normals[self._cell(xy)]
         norm = float(np.linalg.norm(n))
         return n / norm if norm > 1e-9 else np.zeros(2)
 
