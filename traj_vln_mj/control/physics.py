@@ -33,8 +33,8 @@ from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.geometry import matrix_to_rpy, rot_z
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.model import body_state_mujoco, write_free_joint
 from traj_vln_mj.robot.physics_model import FOOT_BODIES, PhysicsConfig
 
 
@@ -160,8 +160,7 @@ class PhysicsPlant:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         q = self._free_q
-        d.qpos[q : q + 3] = (x, y, self.floor_z + 1.0)
-        d.qpos[q + 3 : q + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        write_free_joint(d.qpos, q, (x, y, self.floor_z + 1.0), yaw)
         self.controller.reset()
         self.controller.write_default_pose(d)
         mujoco.mj_kinematics(m, d)
@@ -198,16 +197,7 @@ class PhysicsPlant:
 
     def body_state(self) -> BodyState:
         """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height."""
-        d = self.data
-        world_R_pelvis = d.xmat[self._pelvis].reshape(3, 3)
-        yaw = math.atan2(world_R_pelvis[1, 0], world_R_pelvis[0, 0])
-        roll, pitch, _ = matrix_to_rpy(rot_z(yaw).T @ world_R_pelvis)
-        return BodyState(
-            joint_positions={n: float(d.qpos[a]) for n, a in self._joint_qadr.items()},
-            pelvis_roll=float(roll),
-            pelvis_pitch=float(pitch),
-            pelvis_height=float(d.xpos[self._pelvis, 2] - self.floor_z),
-        )
+        return body_state_mujoco(self.data, self._free_q, self._joint_qadr, self.floor_z)
 
     # -- measurements -----------------------------------------------------------------------------
 
