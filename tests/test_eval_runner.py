@@ -76,6 +76,20 @@ def test_teacher_two_workers_jsonl_and_summary(two_worker_run, shipped_jobs):
     # the teacher succeeds on its own shipped episodes
     assert group["metrics"]["sr"]["mean"] >= 0.8
     assert json.loads((out / "run.json").read_text())["identity"]["planner"] == "teacher"
+    # measured as VLN-CE would: fastdtw on the path resampled every 0.25 m (every 0.1 s control
+    # period gave the teacher's near-perfect walks 0.78-0.92), and every record says so
+    assert group["metrics"]["ndtw"]["mean"] >= 0.9
+    assert {(r["metrics"]["dtw"], r["metrics"]["path_sampling_m"]) for r in lines} == {
+        ("fastdtw", 0.25)
+    }
+    assert group["measures"] == {"dtw": ["fastdtw"], "path_sampling_m": [0.25]}
+    ident = json.loads((out / "run.json").read_text())["identity"]
+    assert (ident["plant"], ident["depth_noise"], ident["dtw"], ident["path_sampling_m"]) == (
+        "kinematic",
+        "none",
+        "fastdtw",
+        0.25,
+    )
 
 
 def test_rerun_of_a_finished_run_runs_nothing(two_worker_run, capsys):
