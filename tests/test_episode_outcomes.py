@@ -1,0 +1,181 @@
+"""Every outcome is recorded, never a crash: planner exceptions of any type, unreachable goals and
+points, Ctrl-C, answers that are not text; terminations are the one enumeration."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from traj_vln_mj.episode import EpisodeConfig, run_episode
+from traj_vln_mj.errors import UnreachableGoalError
+from traj_vln_mj.outcomes import RUN_EXIT_CODES, Termination
+from traj_vln_mj.planners import ImageConfig
+from traj_vln_mj.planners.base import ExecutionMode
+from traj_vln_mj.scene import load_scene
+from traj_vln_mj.world import build_world
+
+pytestmark = pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = build_world(load_scene("apartment_1"))
+    yield w
+    w.close()
+
+
+class Scripted:
+    """Answers from fixed lists; ``raise_at`` = (stage, call number, exception) raises once."""
+
+    name = "scripted"
+    coord_scale = 1.0
+    execution = ExecutionMode.TRAJECTORY
+
+    def __init__(self, stage1, stage2=("[0.5,0.9]",), raise_at=None):
+        self.images = ImageConfig(history_count=2, history_size=(64, 64))
+        self._s1, self._s2 = list(stage1), list(stage2)
+        self.calls1 = self.calls2 = 0
+        self.raise_at = raise_at
+
+    def reset(self, instruction):
+        self.calls1 = self.calls2 = 0
+
+    def _maybe_raise(self, stage, count):
+        if self.raise_at and self.raise_at[0] == stage and self.raise_at[1] == count:
+            raise self.raise_at[2]
+
+    def stage1(self, request):
+        self.calls1 += 1
+        self._maybe_raise("stage1", self.calls1)
+        return self._s1[min(self.calls1 - 1, len(self._s1) - 1)]
+
+    def stage2(self, request):
+        self.calls2 += 1
+        self._maybe_raise("stage2", self.calls2)
+        return self._s2[min(self.calls2 - 1, len(self._s2) - 1)]
+
+    def close(self):
+        pass
+
+
+def _other_component_point(walkable, start_xy) -> np.ndarray:
+    """A free point of the walkable grid that cannot be reached from ``start_xy``."""
+    cells = np.argwhere(walkable.free)
+    for ij in cells[:: max(1, len(cells) // 4000)]:
+        p = walkable.cell_to_world(ij)
+        if walkable.is_free(p) and not walkable.reachable(start_xy, p):
+            return p
+    raise AssertionError("the scene has a single free component")
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [
+        RuntimeError("CUDA error: device-side assert"),
+        MemoryError("CUDA out of memory"),
+        KeyError(3),
+    ],
+)
+def test_any_planner_exception_ends_as_planner_error(world, exc):
+    planner = Scripted(["↓"], raise_at=("stage2", 2, exc))
+    result = run_episode(world, planner, EpisodeConfig(), instruction="walk to the sofa")
+    assert result.termination is Termination.PLANNER_ERROR
+    assert len(result.calls) == 2
+    last = result.calls[-1]
+    assert last.error_type == type(exc).__name__
+    assert last.error.startswith(type(exc).__name__ + ":")
+
+
+def test_a_planner_failing_in_reset_is_recorded(world):
+    class Failing(Scripted):
+        def reset(self, instruction):
+            raise RuntimeError("weights missing")
+
+    result = run_episode(world, Failing(["STOP"]), EpisodeConfig(), instruction="the sofa")
+    assert result.termination is Termination.PLANNER_ERROR
+    assert result.calls[-1].error == "RuntimeError: weights missing"
+
+
+def test_an_answer_that_is_not_text_is_a_parse_failure(world):
+    result = run_episode(
+        world, Scripted([None]), EpisodeConfig(max_parse_retries=1), instruction="the sofa"
+    )
+    assert result.termination is Termination.PARSE_FAILURE
+    assert "not text" in result.calls[-1].error
+
+
+def test_a_goal_in_another_free_component_is_one_line_unreachable(world):
+    start = np.asarray(world.scene.default_start, dtype=np.float64)
+    goal = _other_component_point(world.scene.walkable, start[:2])
+    with pytest.raises(UnreachableGoalError, match="unreachable from the start") as info:
+        run_episode(world, Scripted(["STOP"]), instruction="go there", goal=tuple(goal[:2]))
+    assert "\n" not in str(info.value)
+
+
+def test_the_run_cli_refuses_an_unreachable_goal_with_exit_2(world, tmp_path, capsys):
+    from traj_vln_mj.run import main
+
+    start = np.asarray(world.scene.default_start, dtype=np.float64)
+    goal = _other_component_point(world.scene.walkable, start[:2])
+    out = tmp_path / "run"
+    rc = main(["apartment_1", "go there", "--goal", f"{goal[0]}", f"{goal[1]}", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert err[-1].startswith("error: goal") and "unreachable" in err[-1]
+    assert not out.exists()
+
+
+def test_an_unreachable_pixel_goal_executes_nothing_and_goes_on(world, monkeypatch):
+    walkable = world.scene.walkable
+    start = np.asarray(world.scene.default_start, dtype=np.float64)
+    # every point the planner draws lies in another free component (the goal check passes)
+    monkeypatch.setattr("traj_vln_mj.episode.check_reachable", lambda *a, **k: None)
+    monkeypatch.setattr(type(walkable), "reachable", lambda self, a, b: False)
+    planner = Scripted(["↓", "↓", "STOP"])
+    planner.execution = ExecutionMode.PIXEL_GOAL
+    result = run_episode(
+        world, planner, EpisodeConfig(), instruction="walk to the sofa", start=tuple(start)
+    )
+    assert result.termination is Termination.STOP
+    executed = [c.executed for c in result.calls[:2]]
+    assert executed == ["nothing executed: unreachable"] * 2
+    np.testing.assert_allclose(result.poses[-1, 1:3], start[:2])
+
+
+def test_ctrl_c_keeps_the_partial_record_as_interrupted(world, tmp_path):
+    planner = Scripted(["←", "→"], raise_at=("stage1", 3, KeyboardInterrupt()))
+    out = tmp_path / "run"
+    result = run_episode(
+        world, planner, EpisodeConfig(), instruction="the sofa", out_dir=out, video=False
+    )
+    assert result.termination is Termination.INTERRUPTED
+    assert RUN_EXIT_CODES[result.termination] == 130
+    episode = json.loads((out / "episode.json").read_text())
+    assert episode["termination"] == "interrupted"
+    assert len(episode["calls"]) == 3
+    assert episode["calls"][-1]["error_type"] == "KeyboardInterrupt"
+    assert (out / "metrics.json").exists()
+
+
+def test_terminations_are_one_enumeration_with_one_exit_code_each():
+    assert {t.value for t in Termination} == {
+        "stop",
+        "max_calls",
+        "stuck",
+        "parse_failure",
+        "planner_error",
+        "fell",
+        "interrupted",
+    }
+    codes = {t: t.exit_code for t in Termination}
+    assert codes == {
+        Termination.STOP: 0,
+        Termination.MAX_CALLS: 3,
+        Termination.STUCK: 4,
+        Termination.PARSE_FAILURE: 5,
+        Termination.PLANNER_ERROR: 6,
+        Termination.FELL: 7,
+        Termination.INTERRUPTED: 130,
+    }
