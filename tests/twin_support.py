@@ -73,6 +73,8 @@ def start_twin(out_dir: Path, *args: str, timeout: float = 90.0) -> TwinProcess:
         str(DOMAIN),
         "--out",
         str(out_dir),
+        "--frames-port",
+        "0",
     ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)

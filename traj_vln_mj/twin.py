@@ -67,6 +67,8 @@ CODE_BAD_PARAMETER = 3204
 #: FSM id the twin starts in by default (damping, as a robot on its stand).
 DEFAULT_START_FSM = 1
 API_VERSION = "1.0.0.0"
+#: TCP port of the frame server on 127.0.0.1 by default (``deploy --frames-url`` default).
+DEFAULT_FRAMES_PORT = 8766
 SERVICE_NAME = "sport"
 
 
@@ -169,7 +171,7 @@ class TwinConfig:
     walking_fsm_ids: tuple[int, ...] = WALKING_FSM_IDS
     start_fsm: int = DEFAULT_START_FSM
     frames: bool = True
-    frames_port: int = 0
+    frames_port: int = DEFAULT_FRAMES_PORT
     start: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -498,8 +500,8 @@ class TwinArgs:
     """Start pose X Y YAW (world m, rad); default the scene's."""
     mounts: Path | None = None
     """Camera mounts TOML the twin renders with (the TRUE mounts; default assets/g1/mounts.toml)."""
-    frames_port: int = 0
-    """TCP port of the frame server on 127.0.0.1 (0: any free one, printed)."""
+    frames_port: int = DEFAULT_FRAMES_PORT
+    """TCP port of the frame server on 127.0.0.1 (0: any free one; the URL is printed)."""
     no_frames: bool = False
     """Do not serve camera frames."""
 

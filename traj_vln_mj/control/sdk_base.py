@@ -325,9 +325,10 @@ class SentCommand:
 class SdkBase:
     """The G1 over ``LocoClient``: implements :class:`~traj_vln_mj.control.base.Plant`.
 
-    ``apply`` sends the capped twist (unless ``dry_run``), waits out the rest of the control
-    period in wall time, and returns the odometry pose. ``stop()`` sends ``StopMove`` (also in a
-    dry run: stopping is always allowed). Poses are in the episode frame set by :meth:`reset`.
+    ``apply`` sends the capped twist, waits out the rest of the control period in wall time, and
+    returns the odometry pose; ``stop()`` sends ``StopMove``. In a dry run (``config.dry_run``)
+    both record what they would send and send nothing. Poses are in the episode frame set by
+    :meth:`reset`.
     """
 
     config: SdkBaseConfig = field(default_factory=SdkBaseConfig)
@@ -486,17 +487,16 @@ class SdkBase:
             time.sleep(delay)
         return PlantStep(self.odometry(), False)
 
-    def stop(self) -> int:
-        """``StopMove`` (SetVelocity 0 with the SDK's default duration); sent even in a dry run.
-
-        Returns the SDK's code (0 when the robot accepted)."""
-        code = self._client.SetVelocity(0.0, 0.0, 0.0, 1.0)
+    def stop(self) -> int | None:
+        """``StopMove`` (SetVelocity 0 with the SDK's default duration of 1 s); in a dry run it is
+        recorded, not sent. Returns the SDK's code (0: accepted; None: dry run)."""
+        code = None if self.config.dry_run else int(self._client.SetVelocity(0.0, 0.0, 0.0, 1.0))
         self.sent.append(
             SentCommand(
                 wall=time.time(), time=self.time, twist=(0.0, 0.0, 0.0), duration=1.0, code=code
             )
         )
-        return int(code)
+        return code
 
 
 def sdk_available() -> bool:
