@@ -6,8 +6,9 @@ import importlib
 from pathlib import Path
 
 from traj_vln_mj.planners.registry import register_planner
+from traj_vln_mj.resources import shipped_dir
 
-POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
+POLICIES_DIR = shipped_dir("policies")
 
 
 def _lazy(module: str, attr: str):

@@ -47,9 +47,10 @@ from pathlib import Path
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, UnknownNameError
+from traj_vln_mj.resources import shipped_dir
 
 #: Folder of the shipped cards (``--planner NAME`` looks here).
-POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
+POLICIES_DIR = shipped_dir("policies")
 
 BACKBONES: dict[str, str] = {
     "qwen3vl": "Qwen3-VL (Qwen3VLForConditionalGeneration)",

@@ -43,12 +43,13 @@ from traj_vln_mj.geometry import (
     matrix_to_quat_wxyz,
     world_T_base_from_body,
 )
+from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.robot.body_state import BodyState, roll_pitch_in_yaw_frame
 from traj_vln_mj.robot.constants import G1, camera_site_name
 from traj_vln_mj.robot.mounts import CameraMount
 
 #: The G1 MJCF this project writes (simple geoms, official kinematics).
-DEFAULT_ROBOT_XML = Path(__file__).resolve().parents[2] / "assets" / "g1" / "g1_29dof.xml"
+DEFAULT_ROBOT_XML = shipped_dir("assets") / "g1" / "g1_29dof.xml"
 
 #: Nominal pixel pitch (m) of the MuJoCo camera sensor; only ratios matter to the render.
 SENSOR_PIXEL_PITCH_M = 1e-6

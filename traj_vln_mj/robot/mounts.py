@@ -30,9 +30,10 @@ from traj_vln_mj.geometry import (
     quat_wxyz_to_matrix,
     rpy_to_matrix,
 )
+from traj_vln_mj.resources import shipped_dir
 
 #: The mounts file shipped with the project.
-DEFAULT_MOUNTS_PATH = Path(__file__).resolve().parents[2] / "assets" / "g1" / "mounts.toml"
+DEFAULT_MOUNTS_PATH = shipped_dir("assets") / "g1" / "mounts.toml"
 
 #: Default valid depth range (metres) when a mount gives none.
 DEFAULT_DEPTH_MIN = 0.1

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.scene.config import MeshSource, SceneConfig, load_config
 from traj_vln_mj.scene.episodes import Episode, load_episodes
 from traj_vln_mj.scene.errors import (
@@ -38,7 +39,7 @@ SCENES_ENV = "TRAJ_VLN_MJ_SCENES"
 def scenes_dir() -> Path:
     """Folder of shipped scenes: ``$TRAJ_VLN_MJ_SCENES`` or ``<repo>/scenes``."""
     env = os.environ.get(SCENES_ENV)
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "scenes"
+    return Path(env) if env else shipped_dir("scenes")
 
 
 def list_scenes() -> list[str]:
