@@ -2,9 +2,10 @@
 
 SCENE is a shipped scene name (``python -m traj_vln_mj.run --help`` lists them), a scene folder or
 ``scene.toml``, or a path to a mesh file (then give ``--start X Y YAW`` and ``--goal X Y``, world
-metres, z up). The run folder (``episode.json``, ``metrics.json``, ``video.mp4``, ``map.png``) is
-printed last. Options may also come from a TOML file (``--config FILE``, keys as the options with
-underscores); command-line options win. The resolved configuration is saved in ``episode.json``.
+metres, z up). The run folder (``episode.json``, ``metrics.json``, ``video.mp4``, ``map.png``;
+``episode.rrd`` with ``--rerun``, see :mod:`traj_vln_mj.viz.rerun_log`) is printed last. Options
+may also come from a TOML file (``--config FILE``, keys as the options with underscores);
+command-line options win. The resolved configuration is saved in ``episode.json``.
 
 Exit codes (:mod:`traj_vln_mj.outcomes`, one table for every entry point): 0 ``stop``, 2 bad input
 (one line, nothing run), 3 ``max_calls``, 4 ``stuck``, 5 ``parse_failure``, 6 ``planner_error``,
@@ -66,6 +67,8 @@ class RunArgs:
     depth_noise: bool = False
     """Add D435-like stereo depth noise."""
     video: bool = True
+    rerun: bool = False
+    """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
     config: Path | None = None
     """TOML file with any of these options."""
     up_axis: Literal["z", "y"] | None = None
@@ -184,6 +187,10 @@ def execute(args: RunArgs):
             robot_xml=args.robot_xml,
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
+    if args.rerun:
+        from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
+
+        require_rerun()  # a missing viz extra is bad input, before anything runs
     planner = make_planner(args.planner)
     world = build_world(
         scene, mounts=mounts, robot_xml=args.robot_xml, depth_noise=args.depth_noise, seed=args.seed
@@ -192,6 +199,11 @@ def execute(args: RunArgs):
         print(
             f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
             file=sys.stderr,
+        )
+        recording = (
+            EpisodeRecording(out / "episode.rrd", world, believed_mounts=believed)
+            if args.rerun
+            else None
         )
         result = run_episode(
             world,
@@ -202,11 +214,14 @@ def execute(args: RunArgs):
             start=args.start,
             goal=args.goal,
             out_dir=out,
+            on_call=recording.on_call if recording is not None else None,
             believed_mounts=believed,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
             run_config={"run": dataclasses.asdict(args)},
             video=args.video,
         )
+        if recording is not None and result.out_dir is not None:
+            recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
     except KeyboardInterrupt:
         raise RunInterruptedError(out) from None
     finally:

@@ -1,0 +1,204 @@
+"""``--rerun``: episode.rrd read back through Rerun's reader holds the documented entities, one
+set of per-call entries per planner call, both head cameras with believed mounts, and stays small.
+Rerun's usage analytics are switched off for these tests (a private, disabled config)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import uuid
+from collections import defaultdict
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun")
+
+from traj_vln_mj.errors import ConfigError  # noqa: E402
+from traj_vln_mj.extrinsics.mount_edit import mounts_toml, perturbed_mounts  # noqa: E402
+from traj_vln_mj.geometry import CAMLINK_T_CAM, invert_transform  # noqa: E402
+from traj_vln_mj.robot import load_mounts  # noqa: E402
+from traj_vln_mj.run import main as run_main  # noqa: E402
+from traj_vln_mj.viz.rerun_log import (  # noqa: E402
+    INSTALL_HINT,
+    achieved_velocity,
+    depth_png_mm,
+    require_rerun,
+)
+
+MAX_RRD_BYTES = 20 * 1024 * 1024
+
+
+@pytest.fixture(scope="module", autouse=True)
+def no_rerun_analytics(tmp_path_factory):
+    """Point Rerun's config at a private folder whose analytics config says disabled."""
+    root = tmp_path_factory.mktemp("rerun-config")
+    (root / "rerun").mkdir()
+    (root / "rerun" / "analytics.json").write_text(
+        json.dumps({"analytics_enabled": False, "analytics_id": uuid.uuid4().hex, "metadata": {}})
+    )
+    mp = pytest.MonkeyPatch()
+    mp.setenv("XDG_CONFIG_HOME", str(root))
+    mp.setenv("XDG_DATA_HOME", str(root / "data"))
+    yield
+    mp.undo()
+
+
+def read_rrd(path) -> dict[str, list]:
+    """entity path -> list of its chunks' record batches (Rerun's reading API)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list] = defaultdict(list)
+    for chunk in RrdReader(path).stream().collect().stream():
+        out[chunk.entity_path].append(chunk.to_record_batch())
+    return out
+
+
+def column(batches, name) -> list:
+    """All values of one component column over an entity's chunks, in sim_time order."""
+    rows = []
+    for rb in batches:
+        if name not in rb.schema.names:
+            continue
+        times = (
+            rb.column("sim_time").to_pylist()
+            if "sim_time" in rb.schema.names
+            else [0] * rb.num_rows
+        )
+        rows += list(zip(times, rb.column(name).to_pylist(), strict=True))
+    rows.sort(key=lambda r: (r[0] is None, r[0]))
+    return [v for _, v in rows]
+
+
+def n_rows(batches, name) -> int:
+    return sum(1 for v in column(batches, name) if v is not None)
+
+
+@pytest.fixture(scope="module")
+def plain_0(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rrd") / "run"
+    rc = run_main(
+        ["plain_room", "--episode", "plain_0", "--out", str(out), "--rerun", "--no-video"]
+    )
+    assert rc == 0
+    episode = json.loads((out / "episode.json").read_text())
+    return out, episode, read_rrd(out / "episode.rrd")
+
+
+def test_recording_holds_images_pixels_waypoints_and_paths(plain_0):
+    out, episode, rrd = plain_0
+    calls = episode["calls"]
+    down = [c for c in calls if c["stage2_text"]]
+    assert len(calls) > 3 and down
+    for static in (
+        "/world/paths/reference",
+        "/world/paths/executed",
+        "/world/start",
+        "/world/goal",
+        "/world/goal/success_circle",
+        "/world/objects",
+    ):
+        assert static in rrd, static
+    assert any(p.startswith("/world/scene/") for p in rrd)
+    # one set of per-call entries per planner call
+    assert n_rows(rrd["/planner/stage1"], "TextDocument:text") == len(calls)
+    assert n_rows(rrd["/planner/calls"], "TextLog:text") == len(calls)
+    assert n_rows(rrd["/world/robot/neck_camera/image"], "EncodedImage:blob") == len(calls)
+    # and one per look-down
+    assert n_rows(rrd["/planner/stage2"], "TextDocument:text") == len(down)
+    assert n_rows(rrd["/world/head_camera/rgb"], "EncodedImage:blob") == len(down)
+    assert n_rows(rrd["/world/head_camera/depth"], "EncodedDepthImage:blob") == len(down)
+    assert n_rows(rrd["/world/head_camera/pixels"], "LineStrips2D:strips") == len(down)
+    assert n_rows(rrd["/world/waypoints/robot"], "Points3D:positions") == len(down)
+    # the logged pixel trajectory and 3D waypoints are the recorded ones
+    strips = column(rrd["/world/head_camera/pixels"], "LineStrips2D:strips")
+    first_strip = np.asarray(strips[0][0])
+    assert np.allclose(first_strip[1:], down[0]["pixels"], atol=1e-3)
+    assert np.allclose(first_strip[0], [320.0, 479.0])  # drawn from the bottom centre
+    points = column(rrd["/world/waypoints/robot"], "Points3D:positions")
+    assert np.allclose(np.asarray(points[0]), down[0]["waypoints_world"], atol=1e-4)
+    texts = column(rrd["/planner/stage1"], "TextDocument:text")
+    assert [t[0] for t in texts] == [c["stage1_text"] for c in calls]
+    # the robot base pose every control period, the twist commanded and achieved
+    poses = episode["poses"]["values"]
+    assert n_rows(rrd["/world/robot"], "Transform3D:translation") == len(poses)
+    assert n_rows(rrd["/control/commanded/vx"], "Scalars:scalars") > 10
+    assert n_rows(rrd["/control/achieved/vx"], "Scalars:scalars") > 10
+    # without believed mounts there is no believed camera
+    assert "/world/head_camera_believed" not in rrd
+
+
+def test_plain_0_recording_is_small(plain_0):
+    out, _, _ = plain_0
+    assert (out / "episode.rrd").stat().st_size <= MAX_RRD_BYTES
+
+
+def test_believed_mounts_log_both_head_cameras_apart_by_the_error(tmp_path):
+    true = load_mounts()
+    dz, dpitch = 0.05, math.radians(3.0)
+    believed = perturbed_mounts(true, "head", z=dz, pitch=dpitch)
+    path = tmp_path / "believed.toml"
+    path.write_text(mounts_toml(believed))
+    out = tmp_path / "run"
+    argv = ["plain_room", "--episode", "plain_0", "--max-calls", "2", "--no-video"]
+    rc = run_main([*argv, "--out", str(out), "--rerun", "--believed-mounts", str(path)])
+    assert rc not in (1, 2) and (out / "episode.rrd").is_file()  # ends at max_calls (exit 3)
+    rrd = read_rrd(out / "episode.rrd")
+    t_true = column(rrd["/world/head_camera"], "Transform3D:translation")
+    t_bel = column(rrd["/world/head_camera_believed"], "Transform3D:translation")
+    r_true = column(rrd["/world/head_camera"], "Transform3D:mat3x3")
+    r_bel = column(rrd["/world/head_camera_believed"], "Transform3D:mat3x3")
+    assert len(t_true) == len(t_bel) >= 1
+    # the configured error, as the optical frames see it
+    cam_T_cam = (
+        invert_transform(CAMLINK_T_CAM)
+        @ invert_transform(true["head"].parent_T_camlink)
+        @ believed["head"].parent_T_camlink
+        @ CAMLINK_T_CAM
+    )
+    want_angle = math.degrees(math.acos(np.clip((np.trace(cam_T_cam[:3, :3]) - 1) / 2, -1, 1)))
+    for tt, tb, rt, rb in zip(t_true, t_bel, r_true, r_bel, strict=True):
+        tt, tb = np.asarray(tt[0]), np.asarray(tb[0])
+        # Rerun stores mat3x3 column-major
+        rt = np.asarray(rt[0]).reshape(3, 3).T
+        rb = np.asarray(rb[0]).reshape(3, 3).T
+        assert np.linalg.norm(tb - tt) == pytest.approx(np.linalg.norm(cam_T_cam[:3, 3]), abs=1e-3)
+        assert np.linalg.norm(tb - tt) == pytest.approx(dz, abs=1e-3)
+        angle = math.degrees(math.acos(np.clip((np.trace(rt.T @ rb) - 1) / 2, -1, 1)))
+        assert angle == pytest.approx(want_angle, abs=0.05)
+        assert angle == pytest.approx(3.0, abs=0.05)
+    # the same pixels deprojected with the true camera land elsewhere
+    assert "/world/waypoints/true" in rrd
+
+
+def test_a_missing_rerun_sdk_is_one_line_naming_the_extra(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun -> ImportError
+    with pytest.raises(ConfigError, match="viz"):
+        require_rerun()
+    out = tmp_path / "run"
+    rc = run_main(["plain_room", "--episode", "plain_0", "--out", str(out), "--rerun"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and INSTALL_HINT in err[0]
+    assert not out.exists()
+
+
+def test_achieved_velocity_is_in_the_base_frame():
+    """Moving north at 0.5 m/s while turning at 0.2 rad/s: the displacement rotated into the base
+    frame at each step's start (vx = 0.5 cos(0.2 t), vy = -0.5 sin(0.2 t)), wz 0.2."""
+    t = np.arange(0, 1.0, 0.1)
+    poses = np.c_[t, np.full_like(t, 1.0), 2.0 + 0.5 * t, math.pi / 2 + 0.2 * t]
+    vel = achieved_velocity(poses)
+    assert vel.shape == (len(t) - 1, 4)
+    assert np.allclose(vel[:, 0], t[1:])
+    assert np.allclose(vel[:, 1], 0.5 * np.cos(0.2 * t[:-1]), atol=1e-9)  # base-frame forward
+    assert np.allclose(vel[:, 2], -0.5 * np.sin(0.2 * t[:-1]), atol=1e-9)
+    assert np.allclose(vel[:, 3], 0.2)
+
+
+def test_depth_is_16_bit_millimetres():
+    depth = np.array([[0.5, 1.2345], [np.nan, 70.0]])
+    mm = cv2.imdecode(np.frombuffer(depth_png_mm(depth), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert mm.dtype == np.uint16
+    assert mm.tolist() == [[500, 1234], [0, 65535]]
