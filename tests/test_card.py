@@ -81,3 +81,22 @@ def test_overrides_and_prompt_split(tmp_path):
         card.with_overrides(devise="cpu")
     pieces = split_prompt("A {instruction} {{x}} {history} B {current}", {"instruction": "go"})
     assert pieces == ["A go {x} ", ("history",), " B ", ("current",)]
+
+
+def test_token_budgets_auto_or_integer(tmp_path, monkeypatch):
+    """ "auto" (the default, None) is derived at load; integers stay; anything else is refused."""
+    monkeypatch.setenv("TRAJVLN_QWEN3VL_8B", str(tmp_path / "q3"))
+    shipped = load_card("qwen3vl_8b_trajvln")
+    assert shipped.max_new_tokens_stage1 is None and shipped.max_new_tokens_stage2 is None
+    assert PolicyCard(name="x", checkpoint=tmp_path).max_new_tokens_stage2 is None
+    card = card_from_dict({"checkpoint": "x", "output": {"max_new_tokens_stage2": "auto"}})
+    assert card.max_new_tokens_stage2 is None
+    card = card_from_dict({"checkpoint": "x", "output": {"max_new_tokens_stage2": 300}})
+    assert card.max_new_tokens_stage2 == 300
+    assert card.with_overrides(max_new_tokens_stage2="auto").max_new_tokens_stage2 is None
+    with pytest.raises(ConfigError, match=r'max_new_tokens_stage2 .*integer or "auto"'):
+        card_from_dict({"checkpoint": "x", "output": {"max_new_tokens_stage2": "many"}})
+    with pytest.raises(ConfigError, match=r"max_new_tokens_stage1 .*\[1, 256\]"):
+        card.with_overrides(max_new_tokens_stage1=0)
+    with pytest.raises(ConfigError, match=r'max_new_tokens_stage1 .*integer or "auto"'):
+        card.with_overrides(max_new_tokens_stage1="lots")

@@ -80,6 +80,21 @@ def draw_map(
     return img
 
 
+def planner_config(planner) -> dict[str, Any]:
+    """What ``episode.json`` records about the planner under ``config.planner``: its name, the
+    (width, height) each image reaches the MODEL at (``images.model_sizes()``: after the VLM
+    processor's own resize, not only the loop's rounding) and the planner's ``run_config()`` if it
+    has one (VLM: checkpoint, token budgets, greedy decoding)."""
+    out: dict[str, Any] = {"name": getattr(planner, "name", type(planner).__name__)}
+    images = getattr(planner, "images", None)
+    if hasattr(images, "model_sizes"):
+        out["image_sizes"] = images.model_sizes()
+    describe = getattr(planner, "run_config", None)
+    if callable(describe):
+        out.update(describe())
+    return out
+
+
 class RunRecorder:
     """Collects video frames during an episode and writes the run folder at the end."""
 
@@ -199,7 +214,7 @@ class RunRecorder:
             self.finish_video(result.calls)
             poses = result.poses
             payload = {
-                "config": {"episode": config, **run_config},
+                "config": {"episode": config, **run_config, "planner": planner_config(planner)},
                 "scene": getattr(scene, "name", str(scene)),
                 "episode_id": getattr(episode, "episode_id", None),
                 "instruction": result.instruction,

@@ -11,8 +11,14 @@ one (:class:`traj_vln_mj.planners.vlm.VlmPlanner`):
   ``Qwen2Tokenizer`` with the real special tokens (``<|im_start|>``, ``<|im_end|>``,
   ``<|vision_start|>``, ``<|image_pad|>``, ...);
 - ``preprocessor_config.json`` / ``video_preprocessor_config.json`` / ``chat_template.jinja``: the
-  processor (PIL image backend; the patch size and merge size of the real backbone, so the image
-  side multiple is 32 for Qwen3-VL and 28 for Qwen2.5-VL) and a Qwen-style chat template.
+  processor (PIL image backend; the patch size, merge size, pixel limits and normalization of the
+  real backbone, so the image side multiple is 32 for Qwen3-VL and 28 for Qwen2.5-VL and Qwen3-VL
+  upscales images under 256 x 256 pixels) and a Qwen-style chat template;
+- ``generation_config.json``: the real checkpoints' sampling settings (``do_sample`` true,
+  temperature 0.7, top_p 0.8, top_k 20), which the planner must override with greedy decoding.
+
+The tokenizer splits text with Qwen's own pre-tokenizer regex, so, as under the real tokenizer,
+every digit is one token and a point ``[0.123,0.456]`` costs 13 tokens.
 
 Everything here is heavy (torch, transformers) and imported inside the functions.
 """
@@ -61,6 +67,25 @@ CHAT_TEMPLATE = (
     "{%- endfor %}"
     "{%- if add_generation_prompt %}{{- '<|im_start|>assistant\\n' }}{%- endif %}"
 )
+
+#: Image processor settings of the real checkpoints' ``preprocessor_config.json``: pixel-count
+#: limits (``size`` shortest/longest edge) and normalization. Qwen3-VL-8B-Instruct: 256x256 to
+#: 4096x4096 pixels, mean/std 0.5; Qwen2.5-VL-7B-Instruct: 56x56 to 3584x3584, the CLIP values.
+IMAGE_PROCESSOR_SETTINGS: dict[str, dict[str, Any]] = {
+    "qwen3vl": {
+        "size": {"shortest_edge": 65536, "longest_edge": 16777216},
+        "image_mean": [0.5, 0.5, 0.5],
+        "image_std": [0.5, 0.5, 0.5],
+    },
+    "qwen25vl": {
+        "size": {"shortest_edge": 3136, "longest_edge": 12845056},
+        "image_mean": [0.48145466, 0.4578275, 0.40821073],
+        "image_std": [0.26862954, 0.26130258, 0.27577711],
+    },
+}
+
+#: Sampling settings of the real checkpoints' ``generation_config.json`` (both backbones).
+SAMPLING_GENERATION = {"do_sample": True, "temperature": 0.7, "top_p": 0.8, "top_k": 20}
 
 ARCHES: dict[str, str] = {
     "qwen3vl": "Qwen3-VL (patch 16, merge 2: sides multiple of 32)",
@@ -209,10 +234,7 @@ def _processor(arch: str, tokenizer: Any) -> Any:
     _ensure_video_mixin_exported()
     patch = 16 if arch == "qwen3vl" else 14
     image_processor = Qwen2VLImageProcessorPil(
-        patch_size=patch,
-        merge_size=2,
-        temporal_patch_size=2,
-        size={"shortest_edge": 16 * 16, "longest_edge": 2048 * 2048},
+        patch_size=patch, merge_size=2, temporal_patch_size=2, **IMAGE_PROCESSOR_SETTINGS[arch]
     )
     module, name = _VIDEO_PROCESSORS[arch]
     try:
@@ -267,7 +289,7 @@ def write_tiny_checkpoint(path: str | Path, arch: str = "qwen3vl", *, seed: int 
         from transformers import Qwen2_5_VLForConditionalGeneration as Model
     model = Model(cfg).eval()
     model.generation_config = GenerationConfig(
-        eos_token_id=[eos, pad], pad_token_id=pad, do_sample=False
+        eos_token_id=[eos, pad], pad_token_id=pad, bos_token_id=pad, **SAMPLING_GENERATION
     )
     model.save_pretrained(out, safe_serialization=True)
     _save_processor(_processor(arch, tokenizer), out, arch)
@@ -284,9 +306,12 @@ def write_tiny_card(
     history_size: tuple[int, int] = (64, 64),
     current_size: tuple[int, int] = (96, 64),
     down_size: tuple[int, int] = (96, 64),
-    max_new_tokens_stage2: int = 24,
+    max_points: int = 2,
+    max_new_tokens_stage2: int | None = None,
 ) -> Path:
-    """Write a policy card for a tiny checkpoint (small images so CPU tests stay fast)."""
+    """Write a policy card for a tiny checkpoint (small images and 2 points so CPU tests stay fast;
+    the processor upscales the images to its minimum pixel count). Token budgets are ``"auto"``
+    unless ``max_new_tokens_stage2`` is given."""
     card = Path(card_path)
     card.parent.mkdir(parents=True, exist_ok=True)
     backbone = "qwen3vl" if arch == "qwen3vl" else "qwen25vl"
@@ -310,9 +335,10 @@ def write_tiny_card(
         "[output]",
         "coord_scale = 1.0",
         "decimals = 3",
-        "max_new_tokens_stage1 = 8",
-        f"max_new_tokens_stage2 = {max_new_tokens_stage2}",
-        "max_points = 8",
+        'max_new_tokens_stage1 = "auto"',
+        "max_new_tokens_stage2 = "
+        + ('"auto"' if max_new_tokens_stage2 is None else str(max_new_tokens_stage2)),
+        f"max_points = {max_points}",
         "",
     ]
     card.write_text("\n".join(lines), encoding="utf-8")

@@ -18,23 +18,29 @@ two conversation turns, the image sizes, and the output format. Example (every k
 
     [images]
     history_count = 8
-    history_size = [392, 392]                  # (width, height), rounded to the patch multiple
-    current_size = [640, 480]
-    down_size = [640, 480]
+    history_size = [392, 392]                  # (width, height) the loop sends, rounded to the
+    current_size = [640, 480]                  # patch multiple; the processor may still resize
+    down_size = [640, 480]                     # (its min/max pixels): the run records both
 
     [output]
     coord_scale = 1.0                          # the number standing for 1.0 (1.0 or e.g. 1000)
     decimals = 3                               # decimals of each coordinate (0 for an int grid)
     max_points = 16
     max_turn_steps = 12
-    max_new_tokens_stage1 = 16
-    max_new_tokens_stage2 = 192
+    max_new_tokens_stage1 = "auto"             # "auto" (default): the longest answer's tokens + 1
+    max_new_tokens_stage2 = "auto"             # an explicit number below that is refused at load
     constrained = true                         # grammar-constrained greedy decoding
 
 Prompt placeholders: ``{instruction}`` and ``{history_count}`` are text; ``{history}`` (all history
 images), ``{current}`` (the current image) and, in stage 2, ``{down}`` (the down-looking image)
 mark where the images go. ``{{`` and ``}}`` write literal braces. Every error names the card file,
 the key, and what is valid.
+
+Token budgets: ``max_new_tokens_stage*`` ``"auto"`` (None in Python) is resolved when the planner
+loads, from the checkpoint's tokenizer: the tokens of the longest answer the grammar allows (stage
+2: ``max_points`` points at the widest coordinate format, single-space separated; stage 1: STOP,
+``↓`` or ``max_turn_steps`` arrows) plus one end token. See
+:func:`traj_vln_mj.planners.constrained.answer_token_budget`.
 """
 
 from __future__ import annotations
@@ -72,6 +78,10 @@ DEFAULT_STAGE2_PROMPT = (
     "Draw the trajectory to follow as normalized pixel coordinates [u1,v1] [u2,v2] ... from the "
     "bottom centre of the image, near to far."
 )
+
+#: The card value of a token budget derived from the tokenizer when the planner loads.
+AUTO_BUDGET = "auto"
+_BUDGET_KEYS = ("max_new_tokens_stage1", "max_new_tokens_stage2")
 
 #: Placeholders allowed in each prompt: text ones and image markers.
 TEXT_PLACEHOLDERS = ("instruction", "history_count")
@@ -117,8 +127,9 @@ class PolicyCard:
     decimals: int = 3
     max_points: int = 16
     max_turn_steps: int = 12
-    max_new_tokens_stage1: int = 16
-    max_new_tokens_stage2: int = 192
+    #: None = "auto": derived from the tokenizer at load (the longest answer + the end token)
+    max_new_tokens_stage1: int | None = None
+    max_new_tokens_stage2: int | None = None
     constrained: bool = True
 
     def with_overrides(self, **overrides: Any) -> PolicyCard:
@@ -143,6 +154,9 @@ class PolicyCard:
         for key in ("history_size", "current_size", "down_size"):
             if key in overrides:
                 overrides[key] = tuple(overrides[key])
+        for key in _BUDGET_KEYS:
+            if overrides.get(key) == AUTO_BUDGET:
+                overrides[key] = None
         card = replace(self, **overrides)
         card.validate()
         return card
@@ -186,6 +200,14 @@ class PolicyCard:
             ("max_new_tokens_stage2", 4, 4096),
         ):
             value = getattr(self, key)
+            if value is None and key in _BUDGET_KEYS:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(
+                    f"output.{key}{where} must be an integer"
+                    + (f' or "{AUTO_BUDGET}"' if key in _BUDGET_KEYS else "")
+                    + f", got {value!r}"
+                )
             if not lo <= value <= hi:
                 raise ConfigError(f"output.{key}{where} must be in [{lo}, {hi}], got {value}")
         check_prompt(self.stage1_prompt, STAGE1_IMAGE_PLACEHOLDERS, "prompts.stage1", where)
@@ -318,9 +340,12 @@ def card_from_dict(
                 kw[key] = float(value)
             elif key == "constrained":
                 kw[key] = _typed(value, bool, full, where)
+            elif key in _BUDGET_KEYS and value == AUTO_BUDGET:
+                kw[key] = None
             else:
                 if isinstance(value, bool) or not isinstance(value, int):
-                    raise ConfigError(f"{full}{where} must be an integer, got {value!r}")
+                    auto = f' or "{AUTO_BUDGET}"' if key in _BUDGET_KEYS else ""
+                    raise ConfigError(f"{full}{where} must be an integer{auto}, got {value!r}")
                 kw[key] = value
     if not kw.get("checkpoint"):
         raise ConfigError(f"policy card{where} needs `checkpoint` (the checkpoint directory)")

@@ -12,6 +12,9 @@ split over several byte-level tokens is fine):
 the answer a valid prefix are allowed, plus the end-of-sequence tokens once the answer is complete
 (and, as an escape, when nothing else is allowed). ``logits_processor()`` wraps it for
 ``model.generate`` (torch imported there). The decoded text still goes through the grammar parser.
+
+:func:`answer_token_budget` is the token budget an answer needs under a tokenizer: the tokens of the
+longest answer the grammar allows (each grammar lists its ``longest_answers()``) plus one end token.
 """
 
 from __future__ import annotations
@@ -19,7 +22,20 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-from traj_vln_mj.grammar import LEFT_TEXT, LOOK_DOWN_TEXT, MAX_TURN_STEPS, RIGHT_TEXT, STOP_TEXT
+import numpy as np
+
+from traj_vln_mj.grammar import (
+    LEFT_TEXT,
+    LOOK_DOWN_TEXT,
+    MAX_TURN_STEPS,
+    RIGHT_TEXT,
+    STOP_TEXT,
+    format_trajectory,
+)
+
+#: Normalized coordinates whose formatting is the widest (1.0 writes the scale itself) or varies
+#: the digits (a tokenizer may merge some digit runs): the candidates of the longest answer.
+_WIDE_COORDINATES = (1.0, 0.987654321, 0.123456789, 0.5)
 
 
 class Stage1Grammar:
@@ -56,6 +72,14 @@ class Stage1Grammar:
     def max_min_bytes(self) -> int:
         """An upper bound of :meth:`min_bytes_to_complete` over live states."""
         return max(len(w) for w in (*self._words, *self._arrows))
+
+    def longest_answers(self) -> list[str]:
+        """Every answer that may be the longest in tokens: the words and the longest arrow runs."""
+        return [
+            STOP_TEXT,
+            LOOK_DOWN_TEXT,
+            *(a * self.max_turn_steps for a in (LEFT_TEXT, RIGHT_TEXT)),
+        ]
 
     def min_bytes_to_complete(self, state: bytes | None) -> float:
         """Fewest bytes that complete the answer from ``state`` (inf if dead)."""
@@ -166,6 +190,21 @@ class TrajectoryGrammar:
         """An upper bound of :meth:`min_bytes_to_complete` over live states."""
         return 3 + 2 * self._rest_of_number("")
 
+    def longest_answers(self) -> list[str]:
+        """``max_points`` points at the format's widest coordinates, as the planner writes them.
+
+        One candidate per coordinate of ``_WIDE_COORDINATES`` (all of them the widest this
+        ``scale``/``decimals`` allows or as wide with other digits), written by
+        :func:`traj_vln_mj.grammar.format_trajectory`, so each is an answer the grammar accepts.
+        """
+        answers = []
+        for value in _WIDE_COORDINATES:
+            uv = np.full((self.max_points, 2), value)
+            text = format_trajectory(uv, scale=self.scale, decimals=self.decimals)
+            if self.complete(self.step(self.start(), text.encode())):
+                answers.append(text)
+        return answers
+
     def min_bytes_to_complete(self, state: Any) -> float:
         """Fewest bytes that complete the answer from ``state`` (inf if dead)."""
         if state is None:
@@ -179,6 +218,22 @@ class TrajectoryGrammar:
         if phase == "u":
             return self._rest_of_number(num) + 2 + self._rest_of_number("")
         return self._rest_of_number(num) + 1
+
+
+def answer_token_budget(grammar: Any, tokenizer: Any) -> tuple[int, str]:
+    """``(tokens, answer)``: the most tokens any of ``grammar.longest_answers()`` takes under
+    ``tokenizer`` plus one end token, and that answer.
+
+    Under the Qwen tokenizers every digit is one token, so a point ``[0.123,0.456]`` costs 13 tokens
+    (the separating space merges with the next ``[``): 16 points take 208 tokens, 209 with the end.
+    The constraint may pick finer tokens than the canonical tokenization; it then closes the answer
+    early (fewer points) rather than overrun the budget.
+    """
+    best = max(
+        grammar.longest_answers(),
+        key=lambda text: len(tokenizer.encode(text, add_special_tokens=False)),
+    )
+    return len(tokenizer.encode(best, add_special_tokens=False)) + 1, best
 
 
 def _bytes_to_unicode() -> dict[int, str]:

@@ -23,6 +23,21 @@ Each call renders the paper's conversation (:mod:`traj_vln_mj.planners.chat`) wi
 (:mod:`traj_vln_mj.planners.constrained`). Stage 2 re-renders stage 1's conversation with its answer
 and the down-looking image (stateless, so a server can answer any client). torch and transformers
 are imported inside functions: importing this module is cheap.
+
+Three things are settled when a planner loads (:meth:`VlmPlanner.run_config` reports them and the
+recorder saves them in ``episode.json`` under ``config.planner``):
+
+- token budgets: ``max_new_tokens_stage*`` ``"auto"`` becomes the tokens of the longest answer
+  under the checkpoint's tokenizer plus the end token (:func:`resolve_token_budget`; the paper's
+  16 points at 3 decimals: 208 + 1 under the Qwen tokenizers); an explicit budget below that is a
+  :class:`~traj_vln_mj.errors.ConfigError` saying what it needs;
+- decoding: one explicit greedy :class:`transformers.GenerationConfig` per stage
+  (:func:`greedy_generation_config`), which also replaces the model's own, so the checkpoint's
+  ``generation_config.json`` (Qwen's ship sampling on: temperature, top_p, top_k) neither merges
+  in nor makes transformers warn;
+- image sizes: :attr:`VlmPlanner.images` carries the processor's ``min_pixels`` / ``max_pixels``
+  (:func:`processor_pixel_limits`), so ``images.model_size`` is the size the model receives after
+  the processor's resize (Qwen3-VL upscales anything under 256 x 256 pixels).
 """
 
 from __future__ import annotations
@@ -348,6 +363,63 @@ def to_pil(image: np.ndarray, what: str) -> Any:
     return Image.fromarray(np.ascontiguousarray(arr), mode="RGB")
 
 
+def processor_pixel_limits(image_processor: Any) -> dict[str, int | None]:
+    """``{"min_pixels", "max_pixels"}`` of a Qwen-VL image processor (None where it has none).
+
+    transformers 5 keeps them in ``size`` as ``shortest_edge`` / ``longest_edge`` (pixel COUNTS,
+    despite the names; a checkpoint's ``min_pixels`` / ``max_pixels`` keys are read into them).
+    """
+    size = getattr(image_processor, "size", None)
+    out: dict[str, int | None] = {}
+    for key, edge in (("min_pixels", "shortest_edge"), ("max_pixels", "longest_edge")):
+        value = size.get(edge) if isinstance(size, dict) else getattr(size, edge, None)
+        if value is None:
+            value = getattr(image_processor, key, None)
+        out[key] = int(value) if value else None
+    return out
+
+
+def resolve_token_budget(
+    card: PolicyCard, key: str, grammar: Any, tokenizer: Any, what: str
+) -> tuple[int, int]:
+    """``(budget, needed)`` for the card field ``key`` (``max_new_tokens_stage1|2``).
+
+    ``needed`` is :func:`~traj_vln_mj.planners.constrained.answer_token_budget` (the longest
+    answer's tokens + 1 end token); the budget is that when the card says ``"auto"`` (None), else
+    the card's value, refused with a :class:`ConfigError` if smaller. ``what`` names the longest
+    answer in the message.
+    """
+    from traj_vln_mj.planners.constrained import answer_token_budget
+
+    needed, _ = answer_token_budget(grammar, tokenizer)
+    value = getattr(card, key)
+    if value is None:
+        return needed, needed
+    if value < needed:
+        where = f" in {card.source}" if card.source else ""
+        raise ConfigError(
+            f"output.{key} = {value}{where} is too small: the longest answer ({what}) takes "
+            f"{needed - 1} tokens + 1 end token under the tokenizer of {card.checkpoint}; "
+            f'set it to at least {needed} or "auto"'
+        )
+    return int(value), needed
+
+
+def greedy_generation_config(
+    eos_ids: list[int], pad_id: int, max_new_tokens: int | None = None
+) -> Any:
+    """Greedy decoding stated in full: no sampling and no sampling parameters (one beam)."""
+    from transformers import GenerationConfig
+
+    return GenerationConfig(
+        do_sample=False,
+        num_beams=1,
+        max_new_tokens=max_new_tokens,
+        eos_token_id=list(eos_ids),
+        pad_token_id=int(pad_id),
+    )
+
+
 def eos_token_ids(tokenizer: Any, model: Any = None) -> list[int]:
     """End tokens of a Qwen chat answer: ``<|im_end|>``, ``<|endoftext|>`` and the model's EOS."""
     ids: set[int] = set()
@@ -369,7 +441,8 @@ class VlmPlanner:
     """A Traj-VLN checkpoint as a :class:`~traj_vln_mj.planners.base.Planner`. See the module doc.
 
     ``last_call`` holds the figures of the latest stage call: ``stage``, ``prompt_tokens``,
-    ``new_tokens``, ``seconds`` (generate only) and ``text``.
+    ``new_tokens``, ``seconds`` (generate only) and ``text``. ``max_new_tokens`` maps each stage
+    (1, 2) to the token budget in force; ``generation`` to its greedy ``GenerationConfig``.
     """
 
     def __init__(self, spec: str, **options: Any) -> None:
@@ -406,26 +479,77 @@ class VlmPlanner:
             current_size=self.card.current_size,
             down_size=self.card.down_size,
             patch_multiple=int(ip.patch_size) * int(ip.merge_size),
+            **processor_pixel_limits(ip),
         )
         self.eos_ids = eos_token_ids(self.tokenizer, self.model)
         pad = self.tokenizer.pad_token_id
         self.pad_id = int(pad) if pad is not None else self.eos_ids[0]
+        stage1_grammar = Stage1Grammar(self.card.max_turn_steps)
+        stage2_grammar = TrajectoryGrammar(
+            scale=self.card.coord_scale,
+            decimals=self.card.decimals,
+            max_points=self.card.max_points,
+        )
+        budget1, need1 = resolve_token_budget(
+            card,
+            "max_new_tokens_stage1",
+            stage1_grammar,
+            self.tokenizer,
+            f"{card.max_turn_steps} arrows",
+        )
+        budget2, need2 = resolve_token_budget(
+            card,
+            "max_new_tokens_stage2",
+            stage2_grammar,
+            self.tokenizer,
+            f"{card.max_points} points at {card.decimals} decimals",
+        )
+        self.max_new_tokens = {1: budget1, 2: budget2}
+        self.generation = {
+            stage: greedy_generation_config(self.eos_ids, self.pad_id, budget)
+            for stage, budget in self.max_new_tokens.items()
+        }
+        # the checkpoint's generation_config.json (sampling on for Qwen's) would fill every field
+        # the planner's config leaves unset: replace it with the same greedy settings
+        base = self.model.get_base_model() if hasattr(self.model, "get_base_model") else self.model
+        base.generation_config = greedy_generation_config(self.eos_ids, self.pad_id)
         vocab = token_bytes(self.tokenizer)
-        self._stage1_constraint = TokenConstraint(
-            Stage1Grammar(self.card.max_turn_steps), vocab, self.eos_ids
-        )
-        self._stage2_constraint = TokenConstraint(
-            TrajectoryGrammar(
-                scale=self.card.coord_scale,
-                decimals=self.card.decimals,
-                max_points=self.card.max_points,
-            ),
-            vocab,
-            self.eos_ids,
-        )
+        self._stage1_constraint = TokenConstraint(stage1_grammar, vocab, self.eos_ids)
+        self._stage2_constraint = TokenConstraint(stage2_grammar, vocab, self.eos_ids)
+        self._run_config = {
+            "name": self.name,
+            "card": None if card.source is None else str(card.source),
+            "checkpoint": str(card.checkpoint),
+            "adapter": None if card.adapter is None else str(card.adapter),
+            "model_type": loaded.model_type,
+            "device": str(loaded.device),
+            "dtype": str(loaded.dtype).removeprefix("torch."),
+            "decoding": {"do_sample": False, "num_beams": 1, "constrained": card.constrained},
+            "max_new_tokens": {"stage1": budget1, "stage2": budget2},
+            "answer_tokens_needed": {"stage1": need1, "stage2": need2},
+            "images": {
+                "sent": {
+                    "history": self.images.rounded(self.images.history_size),
+                    "current": self.images.rounded(self.images.current_size),
+                    "down": self.images.rounded(self.images.down_size),
+                },
+                "received": self.images.model_sizes(),
+                "min_pixels": self.images.min_pixels,
+                "max_pixels": self.images.max_pixels,
+            },
+        }
         self.instruction = ""
         self.last_call: dict[str, Any] = {}
         self._lock = threading.Lock()
+
+    def run_config(self) -> dict[str, Any]:
+        """What a run records about this planner (settled at load; see the module doc).
+
+        Image sizes are (width, height): ``sent`` is what the loop resizes to
+        (``images.rounded``), ``received`` what the model gets after the processor
+        (``images.model_size``).
+        """
+        return dict(self._run_config)
 
     # -- the conversation ------------------------------------------------------------------
     def stage1_conversation(self, request: Stage1Request) -> tuple[list[dict[str, Any]], list[Any]]:
@@ -455,9 +579,9 @@ class VlmPlanner:
         return self.processor(text=[text], images=images or None, return_tensors="pt")
 
     # -- decoding --------------------------------------------------------------------------
-    def _generate(self, inputs: Any, constraint: Any, max_new_tokens: int, stage: int) -> str:
+    def _generate(self, inputs: Any, constraint: Any, stage: int) -> str:
         import torch
-        from transformers import GenerationConfig, LogitsProcessorList
+        from transformers import LogitsProcessorList
 
         inputs = inputs.to(self.loaded.device)
         if "pixel_values" in inputs:
@@ -465,13 +589,8 @@ class VlmPlanner:
         prompt_len = int(inputs["input_ids"].shape[1])
         processors = LogitsProcessorList()
         if self.card.constrained:
-            processors.append(constraint.logits_processor(prompt_len, max_new_tokens))
-        gen_cfg = GenerationConfig(
-            max_new_tokens=max_new_tokens,
-            do_sample=False,
-            eos_token_id=self.eos_ids,
-            pad_token_id=self.pad_id,
-        )
+            processors.append(constraint.logits_processor(prompt_len, self.max_new_tokens[stage]))
+        gen_cfg = self.generation[stage]
         with self._lock, torch.inference_mode():
             t0 = time.perf_counter()
             out = self.model.generate(
@@ -499,22 +618,12 @@ class VlmPlanner:
     def stage1(self, request: Stage1Request) -> str:
         """STOP, ↓ or a run of arrows (constrained greedy decoding; raw text)."""
         messages, images = self.stage1_conversation(request)
-        return self._generate(
-            self.encode(messages, images),
-            self._stage1_constraint,
-            self.card.max_new_tokens_stage1,
-            1,
-        )
+        return self._generate(self.encode(messages, images), self._stage1_constraint, 1)
 
     def stage2(self, request: Stage2Request) -> str:
         """A pixel trajectory ``[u,v] ...`` (constrained greedy decoding; raw text)."""
         messages, images = self.stage2_conversation(request)
-        return self._generate(
-            self.encode(messages, images),
-            self._stage2_constraint,
-            self.card.max_new_tokens_stage2,
-            2,
-        )
+        return self._generate(self.encode(messages, images), self._stage2_constraint, 2)
 
     def close(self) -> None:
         """Drop the model (and free CUDA memory)."""

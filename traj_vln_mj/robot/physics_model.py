@@ -271,7 +271,65 @@ def add_obstacle_boxes(
     return len(rects)
 
 
+def scene_obstacle_cells(scene) -> tuple[np.ndarray, tuple[float, float]]:
+    """The cells of ``scene``'s walkable grid blocked by geometry, before inflation, and the band.
+
+    Recomputed from the scene's triangles exactly as :func:`~traj_vln_mj.scene.walkable.
+    build_walkable` rasterises them (the grid keeps only the inflated free mask), with the
+    scene config's height band. Returns ``(blocked (H, W) bool, (z_low, z_high) world m)``.
+    """
+    from traj_vln_mj.scene.walkable import WalkableParams, rasterize_triangles
+
+    grid = scene.walkable
+    config = getattr(scene, "config", None)
+    params = config.walkable if config is not None else WalkableParams()
+    floor_z = float(scene.floor_z)
+    band = (floor_z + params.height_band[0], floor_z + params.height_band[1])
+    blocked = rasterize_triangles(
+        scene.mesh.triangles(), grid.shape, grid.origin, grid.resolution, z_range=band
+    )
+    return blocked, band
+
+
+def add_scene_obstacles(spec: mujoco.MjSpec, scene) -> int:
+    """Give ``spec`` (the scene's world spec) collision boxes where ``scene``'s geometry blocks the
+    robot's height band (:func:`scene_obstacle_cells`, :func:`add_obstacle_boxes`); the scene
+    meshes themselves stay visual-only. Returns the number of boxes."""
+    blocked, band = scene_obstacle_cells(scene)
+    grid = scene.walkable
+    return add_obstacle_boxes(
+        spec, blocked, origin_xy=grid.origin, resolution=grid.resolution, z_range=band
+    )
+
+
+def compile_physics_ready(
+    spec: mujoco.MjSpec,
+    kinematic_model: mujoco.MjModel | None = None,
+    config: PhysicsConfig | None = None,
+    *,
+    prefix: str = "",
+    source: str = "<spec>",
+) -> mujoco.MjModel:
+    """:func:`make_physics_ready` on a world spec holding the robot, then compile it.
+
+    ``kinematic_model``: the model compiled from the same spec before (e.g. by
+    :func:`traj_vln_mj.world.compile_with_robot`); its visual settings (near clip) carry over.
+    """
+    make_physics_ready(spec, config, prefix=prefix, source=source)
+    try:
+        model = spec.compile()
+    except Exception as err:  # mujoco raises ValueError with the compiler's message
+        raise RobotModelError(f"robot MJCF {source} does not compile for physics: {err}") from None
+    if kinematic_model is not None:
+        model.vis.map.znear = kinematic_model.vis.map.znear
+        model.vis.map.zfar = kinematic_model.vis.map.zfar
+    return model
+
+
 __all__ = [
+    "add_scene_obstacles",
+    "compile_physics_ready",
+    "scene_obstacle_cells",
     "ARMATURE_KGM2",
     "EFFORT_LIMITS_NM",
     "FOOT_BODIES",
