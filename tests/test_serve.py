@@ -142,3 +142,109 @@ def test_episode_through_the_server(served):
         assert record.stage1_request is not None
         if record.stage1_parsed == "LookDown":
             assert record.stage2_text is not None
+
+
+class _Decoder:
+    """A cancellable fake VLM: ``stage1`` 'decodes' up to 3000 steps of 10 ms, checking
+    ``cancel`` at every step like the VLM's stopping criterion; ``reset`` can raise."""
+
+    name = "decoder"
+    images = ImageConfig(
+        history_count=1, history_size=(32, 32), current_size=(32, 32), down_size=(32, 32)
+    )
+    coord_scale = 1.0
+
+    def __init__(self) -> None:
+        self.cancel = None
+        self.steps: list[int] = []
+        self.fail_reset = False
+
+    def reset(self, instruction):
+        if self.fail_reset:
+            raise RuntimeError("reset exploded")
+
+    def stage1(self, request):
+        if request.instruction == "quick":
+            return "STOP"
+        for step in range(3000):
+            if self.cancel is not None and self.cancel.is_set():
+                self.steps.append(step)
+                return "←"
+            time.sleep(0.01)
+        self.steps.append(3000)
+        return "STOP"
+
+    def stage2(self, request):
+        return "[0.5,0.5]"
+
+    def close(self):
+        pass
+
+
+def test_timed_out_call_is_cancelled_and_the_next_request_is_served():
+    from traj_vln_mj.planners.remote import RemotePlanner
+
+    planner = _Decoder()
+    handle = serve_in_thread(planner, timeout_s=0.3)
+    try:
+        remote = RemotePlanner(handle.url, timeout_s=20)
+        req = stage1_request(planner.images)
+        with pytest.raises(PlannerError, match="504.*did not answer"):
+            remote.stage1(req)
+        # served at once: the slow call stopped at its next step and released the planner
+        quick = stage1_request(planner.images, instruction="quick")
+        assert remote.stage1(quick) == "STOP"
+        assert len(planner.steps) == 1 and planner.steps[0] < 3000  # cancelled part-way
+        assert planner.cancel is None  # the event is the call's own, removed after it
+        remote.close()
+    finally:
+        handle.stop()
+
+
+def test_every_error_path_answers_json():
+    planner = _Decoder()
+    handle = serve_in_thread(planner)
+    try:
+        planner.fail_reset = True
+        r = httpx.post(handle.url + "/reset", json={"instruction": "x"})
+        assert r.status_code == 500 and "RuntimeError: reset exploded" in r.json()["error"]
+        r = httpx.post(handle.url + "/reset", json={"instruction": 3})
+        assert r.status_code == 422 and "instruction" in r.json()["error"]
+        r = httpx.get(handle.url + "/nowhere")
+        assert r.status_code == 404 and r.json() == {"error": "Not Found"}
+        r = httpx.get(handle.url + "/stage1")
+        assert r.status_code == 405 and r.json()["error"]
+        planner.fail_reset = False
+        assert httpx.post(handle.url + "/reset", json={}).json() == {"status": "ok"}
+    finally:
+        handle.stop()
+
+
+def test_privileged_planners_are_refused_at_start(capsys):
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.serve import create_app, main
+
+    for spec in ("teacher", "pixel-goal"):
+        with pytest.raises(ConfigError, match="privileged"):
+            create_app(make_planner(spec))
+    assert main(["--planner", "teacher", "--port", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'teacher' is privileged" in err[0]
+
+
+def test_the_vlm_stops_decoding_when_cancelled(served):
+    """The VLM's cancellation hook: a set event ends generate at its first step."""
+    import threading
+
+    planner, _ = served
+    req = stage2_request(planner.images, stage1_request(planner.images))
+    planner.stage2(req)
+    free = planner.last_call["new_tokens"]
+    planner.cancel = threading.Event()
+    planner.cancel.set()
+    try:
+        planner.stage2(req)
+    finally:
+        planner.cancel = None
+    assert planner.last_call["new_tokens"] == 1 < free

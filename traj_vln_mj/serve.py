@@ -1,12 +1,14 @@
 """A planner behind HTTP: ``python -m traj_vln_mj.serve --planner SPEC``.
 
-Serves any planner spec the registry knows (a checkpoint directory, a policy card, ``teacher``...)
+Serves any non-privileged planner spec the registry knows (a checkpoint directory, a policy card)
 with FastAPI + uvicorn, so the simulator or the robot sends images and gets the planner's text;
 ``--planner http://HOST:PORT`` (:class:`traj_vln_mj.planners.remote.RemotePlanner`) is the client.
+The request and answer bodies are the pydantic models of :mod:`traj_vln_mj.planners.wire`, shared
+with the client.
 
 Options: ``--host`` (default ``127.0.0.1``: loopback only unless told), ``--port`` (8765),
 ``--max-request-mb`` (32: larger bodies get 413), ``--timeout-s`` (120: a call running longer gets
-504), ``--option KEY=VALUE`` (planner options, e.g. ``device=cpu``).
+504 and is cancelled), ``--option KEY=VALUE`` (planner options, e.g. ``device=cpu``).
 
 Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
 
@@ -18,100 +20,65 @@ Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
 - ``POST /stage2`` ``{"stage1": <stage1 body>, "stage1_answer", "down": img}`` ->
   ``{"text", "seconds"}``
 
-Errors are JSON ``{"error": reason}``: 400 undecodable images / invalid values, 413 too large,
-422 malformed JSON or missing fields, 500 the planner failed, 504 timed out. ``privileged`` is
-never sent over HTTP (a planner that needs it, like the teacher, answers 500 with its reason).
+Every error is JSON ``{"error": reason}``: 400 undecodable images / invalid values, 404 / 405 no
+such endpoint, 413 too large, 422 malformed JSON or missing fields, 500 the planner failed, 504
+timed out. ``privileged`` is never sent over HTTP, so a privileged planner (the teacher) is refused
+at start. Calls are served one at a time. A call past ``--timeout-s`` is answered 504 and
+CANCELLED: a :class:`~traj_vln_mj.planners.cancel.Cancellable` planner (the VLM: a stopping
+criterion checked at every decoding step) stops at its next step, the call returns and releases
+the planner for the next request; a queued call whose client already got 504 is skipped.
 """
 
-# No `from __future__ import annotations`: FastAPI must resolve the request models, which are
-# defined inside create_app (so that fastapi/pydantic are imported only when serving).
+# No `from __future__ import annotations`: FastAPI must resolve the request models' annotations.
 import argparse
 import asyncio
-import base64
-import binascii
-import io
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.planners.wire import BadImageError, decode_image, encode_image  # noqa: F401
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 
 
-class BadImageError(ValueError):
-    """An image field could not be decoded."""
+def check_servable(planner: Any) -> None:
+    """Refuse a planner that needs the simulator's privileged truth (never sent over HTTP)."""
+    from traj_vln_mj.planners.teacher import TeacherPlanner
+
+    if isinstance(planner, TeacherPlanner):
+        raise ConfigError(
+            f"planner {planner.name!r} is privileged (it reads the simulator's pose, goal and "
+            "depth, which are never sent over HTTP) and cannot be served; serve a checkpoint "
+            "directory or a policy card, and run the teacher in-process (--planner teacher)"
+        )
 
 
-def encode_image(image: np.ndarray, fmt: str = "png", quality: int = 95) -> str:
-    """An RGB uint8 array as base64 PNG or JPEG text."""
-    from PIL import Image
-
-    arr = np.asarray(image)
-    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"image must be an RGB uint8 (H, W, 3) array, got {arr.dtype} {arr.shape}")
-    buf = io.BytesIO()
-    if fmt == "png":
-        Image.fromarray(arr, mode="RGB").save(buf, format="PNG", compress_level=1)
-    elif fmt == "jpeg":
-        Image.fromarray(arr, mode="RGB").save(buf, format="JPEG", quality=quality)
-    else:
-        raise ValueError(f"image format {fmt!r} is not supported; valid: png, jpeg")
-    return base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def decode_image(text: str, field: str) -> np.ndarray:
-    """Base64 PNG/JPEG text -> RGB uint8 (H, W, 3); :class:`BadImageError` naming the field."""
-    from PIL import Image, UnidentifiedImageError
-
-    if not isinstance(text, str) or not text:
-        raise BadImageError(f"{field}: expected base64 PNG or JPEG text")
-    try:
-        raw = base64.b64decode(text, validate=True)
-    except (binascii.Error, ValueError) as exc:
-        raise BadImageError(f"{field}: not valid base64 ({exc})") from exc
-    try:
-        with Image.open(io.BytesIO(raw)) as img:
-            if img.format not in ("PNG", "JPEG"):
-                raise BadImageError(f"{field}: image format {img.format} is not PNG or JPEG")
-            return np.asarray(img.convert("RGB"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise BadImageError(f"{field}: not a PNG or JPEG image ({exc})") from exc
+class _TimedOutError(Exception):
+    pass
 
 
 def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: float = 120.0) -> Any:
-    """The FastAPI app serving ``planner`` (see the module doc)."""
+    """The FastAPI app serving ``planner`` (see the module doc); refuses a privileged planner."""
     from fastapi import FastAPI, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import JSONResponse
-    from pydantic import BaseModel, Field
+    from starlette.exceptions import HTTPException
 
-    from traj_vln_mj.planners.base import Stage1Request, Stage2Request
+    from traj_vln_mj.planners import wire
+    from traj_vln_mj.planners.cancel import Cancellable
 
-    class ResetBody(BaseModel):
-        instruction: str = ""
-
-    class Stage1Body(BaseModel):
-        instruction: str
-        history: list[str] = Field(default_factory=list, max_length=256)
-        current: str
-        call_index: int = 0
-
-    class Stage2Body(BaseModel):
-        stage1: Stage1Body
-        stage1_answer: str
-        down: str
-
+    check_servable(planner)
     app = FastAPI(title="traj_vln_mj planner server", version="1")
     lock = threading.Lock()
+    cancellable = isinstance(planner, Cancellable)
 
     def error(status: int, reason: str) -> JSONResponse:
-        return JSONResponse(status_code=status, content={"error": reason})
+        return JSONResponse(status_code=status, content=wire.ErrorBody(error=reason).model_dump())
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -121,74 +88,80 @@ def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: fl
             parts.append(f"{loc}: {e.get('msg', 'invalid')}")
         return error(422, "malformed request: " + "; ".join(parts))
 
-    def to_stage1(body: Stage1Body) -> Stage1Request:
-        return Stage1Request(
-            instruction=body.instruction,
-            history=tuple(decode_image(h, f"history[{i}]") for i, h in enumerate(body.history)),
-            current=decode_image(body.current, "current"),
-            call_index=body.call_index,
-        )
+    @app.exception_handler(HTTPException)
+    async def _http(_: Request, exc: HTTPException) -> JSONResponse:
+        return error(exc.status_code, str(exc.detail))
+
+    @app.exception_handler(Exception)
+    async def _any(_: Request, exc: Exception) -> JSONResponse:  # the server must answer JSON
+        return error(500, f"server error: {type(exc).__name__}: {exc}")
+
+    async def call(fn: Any, *args: Any) -> tuple[Any, float]:
+        """``fn(*args)`` on a thread, one call at a time; cancelled past ``timeout_s``."""
+        cancel = threading.Event()
+
+        def run() -> tuple[Any, float]:
+            with lock:
+                if cancel.is_set():  # its client already got 504 while it waited
+                    raise _TimedOutError()
+                if cancellable:
+                    planner.cancel = cancel
+                try:
+                    t0 = time.perf_counter()
+                    value = fn(*args)
+                    return value, time.perf_counter() - t0
+                finally:
+                    if cancellable:
+                        planner.cancel = None
+
+        try:
+            return await asyncio.wait_for(asyncio.to_thread(run), timeout_s)
+        except TimeoutError:
+            cancel.set()  # the planner stops at its next step; the lock is released then
+            raise _TimedOutError() from None
 
     async def answer(fn: Any, build: Any) -> JSONResponse:
         try:
             request = build()
         except BadImageError as exc:
             return error(400, str(exc))
-
-        def call() -> tuple[str, float]:
-            with lock:
-                t0 = time.perf_counter()
-                text = fn(request)
-                return text, time.perf_counter() - t0
-
         try:
-            text, seconds = await asyncio.wait_for(asyncio.to_thread(call), timeout_s)
-        except TimeoutError:
+            text, seconds = await call(fn, request)
+        except _TimedOutError:
             return error(504, f"the planner did not answer within {timeout_s:g} s")
-        except TrajVlnError as exc:
-            return error(500, f"planner failed: {type(exc).__name__}: {exc}")
         except Exception as exc:  # the server must answer, whatever the planner raised
             return error(500, f"planner failed: {type(exc).__name__}: {exc}")
         if not isinstance(text, str):
             return error(500, f"planner answered {type(text).__name__}, not text")
-        return JSONResponse({"text": text, "seconds": seconds})
+        return JSONResponse(wire.Answer(text=text, seconds=seconds).model_dump())
 
     @app.get("/health")
-    def health() -> dict[str, Any]:
-        images = asdict(planner.images)
-        return {
-            "status": "ok",
-            "planner": planner.name,
-            "images": images,
-            "coord_scale": float(planner.coord_scale),
-        }
-
-    @app.post("/reset")
-    async def reset(body: ResetBody) -> dict[str, str]:
-        await asyncio.to_thread(_locked, lock, planner.reset, body.instruction)
-        return {"status": "ok"}
-
-    @app.post("/stage1")
-    async def stage1(body: Stage1Body) -> JSONResponse:
-        return await answer(planner.stage1, lambda: to_stage1(body))
-
-    @app.post("/stage2")
-    async def stage2(body: Stage2Body) -> JSONResponse:
-        return await answer(
-            planner.stage2,
-            lambda: Stage2Request(
-                stage1=to_stage1(body.stage1),
-                stage1_answer=body.stage1_answer,
-                down=decode_image(body.down, "down"),
-            ),
+    def health() -> wire.Health:
+        return wire.Health(
+            planner=planner.name,
+            images=planner.images,
+            coord_scale=float(planner.coord_scale),
         )
 
+    @app.post("/reset")
+    async def reset(body: wire.ResetBody) -> JSONResponse:
+        try:
+            await call(planner.reset, body.instruction)
+        except _TimedOutError:
+            return error(504, f"the planner did not reset within {timeout_s:g} s")
+        except Exception as exc:
+            return error(500, f"planner reset failed: {type(exc).__name__}: {exc}")
+        return JSONResponse(wire.ResetAnswer().model_dump())
+
+    @app.post("/stage1")
+    async def stage1(body: wire.Stage1Body) -> JSONResponse:
+        return await answer(planner.stage1, lambda: wire.stage1_request(body))
+
+    @app.post("/stage2")
+    async def stage2(body: wire.Stage2Body) -> JSONResponse:
+        return await answer(planner.stage2, lambda: wire.stage2_request(body))
+
     return _BodyLimit(app, max_request_bytes)
-
-
-def _locked(lock: threading.Lock, fn: Any, *args: Any) -> Any:
-    with lock:
-        return fn(*args)
 
 
 class _BodyLimit:
@@ -338,10 +311,20 @@ def main(argv: list[str] | None = None) -> int:
 
     from traj_vln_mj.planners import make_planner
 
-    planner = make_planner(args.planner, **_parse_options(args.option))
-    app = create_app(
-        planner, max_request_bytes=int(args.max_request_mb * 2**20), timeout_s=args.timeout_s
-    )
+    try:
+        planner = make_planner(args.planner, **_parse_options(args.option))
+        try:
+            app = create_app(
+                planner,
+                max_request_bytes=int(args.max_request_mb * 2**20),
+                timeout_s=args.timeout_s,
+            )
+        except BaseException:
+            planner.close()
+            raise
+    except TrajVlnError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return BAD_INPUT_EXIT
     print(f"serving planner {planner.name!r} on http://{args.host}:{args.port}", flush=True)
     try:
         uvicorn.run(app, host=args.host, port=args.port, log_level="info")

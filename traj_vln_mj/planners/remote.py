@@ -2,7 +2,8 @@
 
 ``RemotePlanner(spec, **options)`` asks ``GET /health`` for the served planner's name, image
 config and coordinate scale, then sends each stage as JSON with base64 images (``privileged`` is
-never sent). Options: ``timeout_s`` (per request, default 120), ``connect_timeout_s`` (10),
+never sent), built and read with the models of :mod:`traj_vln_mj.planners.wire`, the server's
+own. Options: ``timeout_s`` (per request, default 120), ``connect_timeout_s`` (10),
 ``image_format`` (``png`` lossless, or ``jpeg``), ``jpeg_quality`` (95). Any failure (unreachable
 server, timeout, an error status) raises :class:`~traj_vln_mj.errors.PlannerError` with the
 server's reason.
@@ -13,7 +14,8 @@ from __future__ import annotations
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, PlannerError
-from traj_vln_mj.planners.base import ExecutionMode, ImageConfig, Stage1Request, Stage2Request
+from traj_vln_mj.planners import wire
+from traj_vln_mj.planners.base import ExecutionMode, Stage1Request, Stage2Request
 
 _OPTIONS = ("timeout_s", "connect_timeout_s", "image_format", "jpeg_quality")
 
@@ -40,31 +42,27 @@ class RemotePlanner:
         self.jpeg_quality = int(options.get("jpeg_quality", 95))
         timeout = httpx.Timeout(self.timeout_s, connect=float(options.get("connect_timeout_s", 10)))
         self._client = httpx.Client(base_url=self.url, timeout=timeout)
-        health = self._call("GET", "/health")
+        health_data = self._call("GET", "/health")
         try:
-            img = health["images"]
-            self.images = ImageConfig(
-                history_count=int(img["history_count"]),
-                history_size=tuple(img["history_size"]),
-                current_size=tuple(img["current_size"]),
-                down_size=tuple(img["down_size"]),
-                patch_multiple=int(img["patch_multiple"]),
-            )
-            self.coord_scale = float(health["coord_scale"])
+            health = wire.Health.model_validate(health_data)
+            self.images = health.images
+            self.coord_scale = float(health.coord_scale)
             self.execution = ExecutionMode.TRAJECTORY
-            self.remote_name = str(health["planner"])
-        except (KeyError, TypeError, ValueError) as exc:
+            self.remote_name = health.planner
+        except (TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
             raise PlannerError(
-                f"planner server {self.url} sent an unexpected /health answer {health!r}: {exc}"
+                f"planner server {self.url} sent an unexpected /health answer "
+                f"{health_data!r}: {exc}"
             ) from exc
         self.name = f"remote:{self.remote_name}"
         self.last_call: dict[str, Any] = {}
 
-    def _call(self, method: str, path: str, body: dict[str, Any] | None = None) -> dict[str, Any]:
+    def _call(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
         import httpx
 
+        payload = body.model_dump() if body is not None else None
         try:
-            response = self._client.request(method, path, json=body)
+            response = self._client.request(method, path, json=payload)
         except httpx.TimeoutException as exc:
             raise PlannerError(
                 f"planner server {self.url}{path} timed out after "
@@ -85,44 +83,32 @@ class RemotePlanner:
             raise PlannerError(f"planner server {self.url}{path} sent {data!r}, not an object")
         return data
 
-    def _img(self, image: Any) -> str:
-        from traj_vln_mj.serve import encode_image
-
+    def _body(self, build: Any, request: Any) -> Any:
         try:
-            return encode_image(image, self.image_format, self.jpeg_quality)
-        except ValueError as exc:
+            return build(request, self.image_format, self.jpeg_quality)
+        except ValueError as exc:  # an image that is not RGB uint8
             raise PlannerError(str(exc)) from exc
 
-    def _stage1_body(self, request: Stage1Request) -> dict[str, Any]:
-        return {
-            "instruction": request.instruction,
-            "history": [self._img(h) for h in request.history],
-            "current": self._img(request.current),
-            "call_index": int(request.call_index),
-        }
-
     def _text(self, data: dict[str, Any], path: str) -> str:
-        text = data.get("text")
-        if not isinstance(text, str):
-            raise PlannerError(f"planner server {self.url}{path} sent no text: {data!r}")
-        self.last_call = {"seconds": data.get("seconds"), "text": text}
-        return text
+        try:
+            answer = wire.Answer.model_validate(data)
+        except ValueError:
+            raise PlannerError(f"planner server {self.url}{path} sent no text: {data!r}") from None
+        self.last_call = {"seconds": answer.seconds, "text": answer.text}
+        return answer.text
 
     def reset(self, instruction: str) -> None:
         """Start an episode on the server."""
-        self._call("POST", "/reset", {"instruction": instruction})
+        self._call("POST", "/reset", wire.ResetBody(instruction=instruction))
 
     def stage1(self, request: Stage1Request) -> str:
         """The served planner's stage-1 text."""
-        return self._text(self._call("POST", "/stage1", self._stage1_body(request)), "/stage1")
+        body = self._body(wire.stage1_body, request)
+        return self._text(self._call("POST", "/stage1", body), "/stage1")
 
     def stage2(self, request: Stage2Request) -> str:
         """The served planner's stage-2 text."""
-        body = {
-            "stage1": self._stage1_body(request.stage1),
-            "stage1_answer": request.stage1_answer,
-            "down": self._img(request.down),
-        }
+        body = self._body(wire.stage2_body, request)
         return self._text(self._call("POST", "/stage2", body), "/stage2")
 
     def close(self) -> None:

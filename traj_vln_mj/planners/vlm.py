@@ -53,6 +53,7 @@ import numpy as np
 
 from traj_vln_mj.errors import ConfigError, PlannerError, UnknownNameError
 from traj_vln_mj.planners.base import ExecutionMode, ImageConfig, Stage1Request, Stage2Request
+from traj_vln_mj.planners.cancel import stopping_criteria
 from traj_vln_mj.planners.card import (
     BACKBONES,
     PolicyCard,
@@ -445,6 +446,10 @@ class VlmPlanner:
     (1, 2) to the token budget in force; ``generation`` to its greedy ``GenerationConfig``.
     """
 
+    #: Once set, the running ``generate`` ends at its next decoding step (the planner server sets
+    #: it on ``--timeout-s``; :mod:`traj_vln_mj.planners.cancel`).
+    cancel: threading.Event | None = None
+
     def __init__(self, spec: str, **options: Any) -> None:
         card = resolve_card(spec, **options)
         self._setup(card, load_vlm(card))
@@ -594,7 +599,10 @@ class VlmPlanner:
         with self._lock, torch.inference_mode():
             t0 = time.perf_counter()
             out = self.model.generate(
-                **inputs, generation_config=gen_cfg, logits_processor=processors
+                **inputs,
+                generation_config=gen_cfg,
+                logits_processor=processors,
+                stopping_criteria=stopping_criteria(self.cancel),  # set: stop at the next token
             )
             if str(self.loaded.device).startswith("cuda"):
                 torch.cuda.synchronize()
