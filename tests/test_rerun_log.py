@@ -202,3 +202,35 @@ def test_depth_is_16_bit_millimetres():
     mm = cv2.imdecode(np.frombuffer(depth_png_mm(depth), np.uint8), cv2.IMREAD_UNCHANGED)
     assert mm.dtype == np.uint16
     assert mm.tolist() == [[500, 1234], [0, 65535]]
+
+
+def test_eval_save_runs_writes_a_recording_per_run_folder(tmp_path):
+    from traj_vln_mj.episode import EpisodeConfig
+    from traj_vln_mj.eval.jobs import build_jobs
+    from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, episode_settings
+
+    (job,) = [j for j in build_jobs(["plain_room"]) if j.episode_id == "plain_1"]
+    settings = WorkerSettings(
+        planner="teacher",
+        episode=episode_settings(EpisodeConfig(max_calls=3)),
+        runs_dir=str(tmp_path / "runs"),
+        rerun=True,
+    )
+    worker = EvalWorker(settings)
+    try:
+        rec = worker.run(job)
+    finally:
+        worker.close()
+    assert rec["status"] == "ok", rec.get("error")
+    run_dir = tmp_path / "runs" / "plain_room" / "plain_1" / "w1"
+    calls = json.loads((run_dir / "episode.json").read_text())["calls"]
+    rrd = read_rrd(run_dir / "episode.rrd")
+    assert n_rows(rrd["/planner/stage1"], "TextDocument:text") == len(calls)
+
+
+def test_eval_rerun_needs_save_runs(tmp_path, capsys):
+    from traj_vln_mj.eval.__main__ import main as eval_main
+
+    rc = eval_main(["plain_room", "--out", str(tmp_path / "ev"), "--rerun", "--no-progress"])
+    assert rc == 2 and "--save-runs" in capsys.readouterr().err
+    assert not (tmp_path / "ev").exists()

@@ -20,7 +20,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
 from traj_vln_mj.outcomes import EvalExit
 
@@ -64,6 +64,8 @@ class EvalArgs:
     """Write a run folder per episode under OUT/runs (episode.json, map.png)."""
     video: bool = False
     """With --save-runs: also write each episode's video (slow)."""
+    rerun: bool = False
+    """With --save-runs: also write each episode's episode.rrd (needs the viz extra)."""
     episode_timeout: float | None = None
     """Seconds an episode may take (the first of a scene in a worker also loads the scene); over
     it the worker is killed and the episode retried once."""
@@ -162,6 +164,12 @@ def execute(args: EvalArgs) -> int:
         min_sr=args.min_sr, min_ndtw=args.min_ndtw, min_spl=args.min_spl, max_ne=args.max_ne
     )
     mounts, believed = load_cameras(args)
+    if args.rerun:
+        if not args.save_runs:
+            raise ConfigError("--rerun writes into the run folders: add --save-runs")
+        from traj_vln_mj.viz.rerun_log import require_rerun
+
+        require_rerun()
     config = EpisodeConfig(
         max_calls=args.max_calls,
         max_moves_per_call=args.max_moves_per_call,
@@ -181,6 +189,7 @@ def execute(args: EvalArgs) -> int:
         depth_noise=args.depth_noise,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
+        rerun=args.rerun,
         mounts=mounts,
         believed_mounts=believed,
         robot_xml=str(args.robot_xml) if args.robot_xml is not None else None,

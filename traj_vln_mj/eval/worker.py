@@ -58,6 +58,8 @@ class WorkerSettings:
     depth_noise: bool = False
     runs_dir: str | None = None
     video: bool = False
+    rerun: bool = False
+    """With ``runs_dir``: also write each run folder's ``episode.rrd`` (needs the viz extra)."""
     mounts: dict[str, Any] | None = None
     """Camera mounts the world renders with (``CameraMount`` by name; None: the shipped ones)."""
     believed_mounts: dict[str, Any] | None = None
@@ -167,6 +169,13 @@ class EvalWorker:
                     / job.episode_id
                     / (f"w{job.waypoints_per_call}")
                 )
+            recording = None
+            if out_dir is not None and self.settings.rerun:
+                from traj_vln_mj.viz.rerun_log import EpisodeRecording
+
+                recording = EpisodeRecording(
+                    out_dir / "episode.rrd", world, believed_mounts=self.settings.believed_mounts
+                )
             result = run_episode(
                 world,
                 self.planner,
@@ -175,7 +184,10 @@ class EvalWorker:
                 out_dir=out_dir,
                 video=self.settings.video,
                 believed_mounts=self.settings.believed_mounts,
+                on_call=recording.on_call if recording is not None else None,
             )
+            if recording is not None and result.out_dir is not None:
+                recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
         except _SceneUnavailableError as exc:
             record.update(status="error", error=str(exc))
         except Exception as exc:
