@@ -234,3 +234,32 @@ def test_eval_rerun_needs_save_runs(tmp_path, capsys):
     rc = eval_main(["plain_room", "--out", str(tmp_path / "ev"), "--rerun", "--no-progress"])
     assert rc == 2 and "--save-runs" in capsys.readouterr().err
     assert not (tmp_path / "ev").exists()
+
+
+def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
+    """Over MESH_FACE_LIMIT triangles the mesh is left out; the walkable map lies on the floor."""
+    from types import SimpleNamespace
+
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.viz import rerun_log
+    from traj_vln_mj.world import build_world
+
+    monkeypatch.setattr(rerun_log, "MESH_FACE_LIMIT", 10)
+    world = build_world(load_scene("plain_room"))
+    try:
+        result = SimpleNamespace(
+            poses=np.array([[0.0, 1.0, 1.0, 0.0], [0.1, 1.05, 1.0, 0.0]]),
+            calls=[],
+            goal=None,
+            reference_path=None,
+            twists=None,
+            termination="stop",
+        )
+        path = rerun_log.EpisodeRecording(tmp_path / "episode.rrd", world).finish(result)
+    finally:
+        world.close()
+    rrd = read_rrd(path)
+    assert "/world/scene/walkable_map" in rrd
+    assert not [p for p in rrd if p.startswith("/world/scene/part")]
+    (texture,) = column(rrd["/world/scene/walkable_map"], "Mesh3D:albedo_texture_buffer")
+    assert len(texture[0]) == world.scene.walkable.free.size * 3  # the map, one RGB texel a cell
