@@ -71,8 +71,7 @@ def test_is_a_simulated_plant_and_reset_restarts_time(plant):
     assert isinstance(plant, SimulatedPlant)
     plant.reset(np.array([1.0, -2.0, 0.5]))
     assert plant.time == 0.0 and plant.collisions == 0 and not plant.fell
-    x, y, yaw = plant.odometry()
-    assert math.hypot(x - 1.0, y + 2.0) < 0.05 and abs(wrap_angle(yaw - 0.5)) < 0.05
+    np.testing.assert_allclose(plant.odometry(), (1.0, -2.0, 0.5), atol=1e-9)  # placed exactly
     np.testing.assert_array_equal(plant.odometry(), plant.true_pose2d())
 
 

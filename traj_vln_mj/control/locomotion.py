@@ -326,6 +326,12 @@ class LocomotionController:
         """Index in ``qpos`` of the pelvis free joint (position xyz, then quaternion wxyz)."""
         return self._free_q
 
+    @property
+    def free_qvel_address(self) -> int:
+        """Index in ``qvel`` of the pelvis free joint (linear world velocity, then angular body
+        velocity)."""
+        return self._free_v
+
     def reset(self) -> None:
         """Zero command, zero last action, targets at the default pose, phase restarted."""
         self.command = np.zeros(3)

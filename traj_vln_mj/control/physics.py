@@ -33,6 +33,7 @@ from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.geometry import rot_z, wrap_angle
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.model import body_state_mujoco, write_free_joint
 from traj_vln_mj.robot.physics_model import FOOT_BODIES, PhysicsConfig
@@ -155,7 +156,10 @@ class PhysicsPlant:
         return self.odometry()
 
     def reset(self, pose2d: np.ndarray) -> None:
-        """Stand the robot at ``pose2d`` (x, y, yaw), let it settle; time restarts at 0."""
+        """Stand the robot at ``pose2d`` (x, y, yaw), let it settle; time restarts at 0.
+
+        After settling the standing robot is moved (x, y, yaw only) so that its true base pose
+        is ``pose2d`` exactly."""
         x, y, yaw = (float(v) for v in pose2d)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
@@ -168,6 +172,7 @@ class PhysicsPlant:
         mujoco.mj_forward(m, d)
         self._debt = 0.0
         self._run(self.config.settle_s, Twist())
+        self._place(np.array([x, y, yaw]))
         d.time = 0.0
         self.collisions = self.contact_collisions = self.grid_collisions = 0
         self.fell = self._has_fallen()
@@ -198,6 +203,24 @@ class PhysicsPlant:
     def body_state(self) -> BodyState:
         """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height."""
         return body_state_mujoco(self.data, self._free_q, self._joint_qadr, self.floor_z)
+
+    def _place(self, pose2d: np.ndarray) -> None:
+        """Move the whole (standing) robot so its true base pose is ``pose2d`` exactly.
+
+        Settling moves the base by a centimetre or two; this shifts the free joint in x, y and
+        turns it about the world z axis (linear velocity turned with it), nothing else.
+        """
+        d, q = self.data, self._free_q
+        v = self.controller.free_qvel_address
+        x, y, yaw = self.true_pose2d()
+        turn = wrap_angle(float(pose2d[2]) - yaw)
+        dq = np.array([math.cos(turn / 2), 0.0, 0.0, math.sin(turn / 2)])
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(quat, dq, d.qpos[q + 3 : q + 7].copy())
+        d.qpos[q + 3 : q + 7] = quat
+        d.qpos[q : q + 2] = pose2d[:2]
+        d.qvel[v : v + 3] = rot_z(turn) @ d.qvel[v : v + 3]
+        mujoco.mj_forward(self.model, d)
 
     # -- measurements -----------------------------------------------------------------------------
 
