@@ -41,3 +41,24 @@ def test_jsonable_converts_numpy_dataclasses_paths_and_non_finite(tmp_path):
     assert out == {"d": {"a": [1.0, None], "b": None}, "p": "/x", "n": 2.5, "t": [3, None]}
     path = atomic.atomic_write_json(tmp_path / "x.json", value)
     assert json.loads(path.read_text()) == out
+
+
+@pytest.fixture
+def umask_027():
+    import os
+
+    old = os.umask(0o027)
+    yield 0o027
+    os.umask(old)
+
+
+def test_written_files_and_folders_follow_the_umask(tmp_path, umask_027):
+    assert atomic.current_umask() == umask_027
+    path = atomic.atomic_write_text(tmp_path / "a.txt", "x")
+    assert path.stat().st_mode & 0o777 == 0o640  # not mkstemp's private 0600
+    folder = atomic.temp_dir(tmp_path / "sub", prefix=".run.tmp-")
+    assert folder.is_dir() and folder.stat().st_mode & 0o777 == 0o750  # not mkdtemp's 0700
+    import os
+
+    os.umask(0o022)
+    assert atomic.atomic_write_json(tmp_path / "b.json", {}).stat().st_mode & 0o777 == 0o644

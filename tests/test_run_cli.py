@@ -54,12 +54,19 @@ for _name, _kwargs in _FAKES.items():
     )
 
 
-def _run(tmp_path, planner: str, *extra: str) -> tuple[int, dict | None]:
+def _run(tmp_path, planner: str, *extra: str, scene="plain_room") -> tuple[int, dict | None]:
     out = tmp_path / planner
-    argv = ["plain_room", "walk to the box", "--planner", planner, "--no-video", "--out", str(out)]
+    argv = [scene, "walk to the box", "--planner", planner, "--no-video", "--out", str(out)]
     rc = main([*argv, *extra])
     path = out / "episode.json"
     return rc, json.loads(path.read_text()) if path.is_file() else None
+
+
+def _error_lines(capsys) -> list[str]:
+    """The stderr lines of a bad-input run's error (one expected; no traceback)."""
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return [line for line in err.splitlines() if line.startswith("error:")]
 
 
 def test_exit_code_table_is_the_documented_one():
@@ -130,14 +137,14 @@ def _believed(tmp_path, **change):
 def test_bad_believed_mounts_are_bad_input_before_the_episode(tmp_path, capsys, change, message):
     path = _believed(tmp_path, **change)
     rc, episode = _run(tmp_path, "teacher", "--believed-mounts", str(path))
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _error_lines(capsys)
     assert rc == BAD_INPUT_EXIT and episode is None
     assert len(err) == 1 and message in err[0] and str(path) in err[0], err
 
 
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys):
     rc, episode = _run(tmp_path, "teacher", "--episode", "no_such_episode")
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _error_lines(capsys)
     assert rc == BAD_INPUT_EXIT and episode is None
     assert len(err) == 1 and "unknown episode 'no_such_episode'" in err[0]
 
@@ -153,8 +160,23 @@ def test_unreachable_goal_is_bad_input(tmp_path, capsys):
     goal = walkable.cell_to_world(unreachable[len(unreachable) // 2])
     assert walkable.is_free(goal) and not math.isfinite(field.distance(goal))
     rc, episode = _run(
-        tmp_path, "teacher", "--goal", str(goal[0]), str(goal[1]), "--max-calls", "1"
+        tmp_path, "teacher", "--goal", str(goal[0]), str(goal[1]), scene="apartment_1"
     )
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _error_lines(capsys)
     assert rc == BAD_INPUT_EXIT and episode is None
     assert len(err) == 1 and "reach" in err[0], err
+
+
+def test_the_run_folder_follows_the_umask(tmp_path):
+    import os
+
+    old = os.umask(0o027)
+    try:
+        rc, _ = _run(tmp_path, "fake-turner", "--max-calls", "1")
+    finally:
+        os.umask(old)
+    out = tmp_path / "fake-turner"
+    assert rc == 3 and out.stat().st_mode & 0o777 == 0o750
+    modes = {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()}
+    assert modes and {"episode.json", "metrics.json", "map.png"} <= set(modes)
+    assert set(modes.values()) == {0o640}, modes

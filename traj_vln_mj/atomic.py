@@ -3,6 +3,11 @@
 A file is written to a temporary sibling (``.<name>.<random>.tmp``) and renamed into place with
 ``os.replace``, so a reader sees the old file or the whole new one, never half of it, and a write
 that fails leaves nothing behind.
+
+Modes follow the user's umask like any other tool's output (``0o666 & ~umask`` for files,
+``0o777 & ~umask`` for folders: 0644 / 0755 under the usual 022), not the private 0600 / 0700 of
+``tempfile.mkstemp`` / ``mkdtemp``: a run folder built in a :func:`temp_dir` and renamed into place
+is as readable as any other folder the user makes.
 """
 
 from __future__ import annotations
@@ -19,12 +24,47 @@ from typing import Any
 import numpy as np
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows (Linux ``/proc``)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: set and restore (not thread-safe, but only a fallback)
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """Permission bits of a new file: ``0o666 & ~umask``."""
+    return 0o666 & ~current_umask()
+
+
+def dir_mode() -> int:
+    """Permission bits of a new folder: ``0o777 & ~umask``."""
+    return 0o777 & ~current_umask()
+
+
+def temp_dir(parent: str | Path, prefix: str) -> Path:
+    """A new empty folder ``parent/<prefix><random>`` (created with ``parent``) to fill and then
+    rename into place, with the umask's folder mode (see the module doc)."""
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    path = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
+    os.chmod(path, dir_mode())
+    return path
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parent folders are created)."""
+    """Write ``data`` to ``path`` atomically (parent folders are created), mode per the umask."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)

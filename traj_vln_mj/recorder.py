@@ -20,14 +20,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.atomic import atomic_write_json, temp_dir
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder
 
@@ -106,7 +105,7 @@ class RunRecorder:
             )
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         self.out_dir = out_dir
-        self.tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+        self.tmp = temp_dir(out_dir.parent, prefix=f".{out_dir.name}.tmp-")  # umask's mode
         self.video = video
         self._writer = None
         self._placeholder: np.ndarray | None = None
