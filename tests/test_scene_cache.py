@@ -41,8 +41,8 @@ def test_crash_mid_write_leaves_no_entry(tmp_path, monkeypatch):
     root = tmp_path / "c"
     real_save = mesh_import._save_parts
 
-    def crashing_save(dirpath, parts, floor_z):
-        real_save(dirpath, parts, floor_z)  # files written ...
+    def crashing_save(dirpath, *args):
+        real_save(dirpath, *args)  # files written ...
         raise KeyboardInterrupt("simulated crash before the entry is committed")
 
     monkeypatch.setattr(mesh_import, "_save_parts", crashing_save)

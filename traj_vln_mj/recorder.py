@@ -215,6 +215,7 @@ class RunRecorder:
             payload = {
                 "config": {"episode": config, **run_config, "planner": planner_config(planner)},
                 "scene": getattr(scene, "name", str(scene)),
+                "scene_placement": scene.info() if hasattr(scene, "info") else None,
                 "episode_id": getattr(episode, "episode_id", None),
                 "instruction": result.instruction,
                 "planner": getattr(planner, "name", type(planner).__name__),

@@ -71,8 +71,8 @@ class RunArgs:
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
     config: Path | None = None
     """TOML file with any of these options."""
-    up_axis: Literal["z", "y"] | None = None
-    """Up axis of a bare mesh file (glTF defaults to y)."""
+    up_axis: Literal["auto", "x", "-x", "y", "-y", "z", "-z"] | None = None
+    """Up axis of a mesh file (default auto: detected from the geometry; write --up-axis=-z)."""
     scale: float | None = None
     """Scale of a bare mesh file."""
 
@@ -168,6 +168,8 @@ def execute(args: RunArgs):
         if args.episode not in by_id:
             raise UnknownNameError("episode", args.episode, by_id)
         episode = by_id[args.episode]
+    scene = scene.for_start(episode=episode, pose=args.start)  # the storey it starts on
+    print(scene.describe(), file=sys.stderr)
     if args.instruction is None and episode is None:
         raise ConfigError("give an INSTRUCTION, or --episode ID to take the episode's")
     config = EpisodeConfig(

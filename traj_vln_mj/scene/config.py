@@ -15,9 +15,10 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.scene.errors import SceneFileNotFoundError
-from traj_vln_mj.scene.mesh_import import UP_AXES, ImportOptions
+from traj_vln_mj.scene.mesh_import import ImportOptions
 from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import ApartmentSpec, DoorwaySpec, FurnitureSpec, RoomSpec
+from traj_vln_mj.scene.up_axis import UP_AXES, UP_AXIS_CHOICES
 from traj_vln_mj.scene.walkable import WalkableParams
 
 TOP_LEVEL_KEYS = (
@@ -123,9 +124,10 @@ def _procedural(d: dict, where: str) -> ApartmentSpec:
 
 
 def _mesh(d: dict, folder: Path, where: str) -> MeshSource:
-    up = _get(d, "up_axis", str, where, None)
-    if up is not None and up not in UP_AXES:
-        raise ConfigError(f"{where}: up_axis {up!r} invalid; valid: {', '.join(UP_AXES)}")
+    up = _get(d, "up_axis", str, where, "auto")
+    if up not in UP_AXIS_CHOICES:
+        valid = ", ".join((*UP_AXES, "auto"))
+        raise ConfigError(f"{where}: up_axis {up!r} invalid; valid: {valid}")
     path = Path(_get(d, "path", str, where))
     return MeshSource(
         path=path if path.is_absolute() else folder / path,

@@ -6,7 +6,9 @@ external scan (:func:`traj_vln_mj.scene.mesh_import.import_mesh`).
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +18,7 @@ import numpy as np
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.scene.config import MeshSource, SceneConfig, load_config
-from traj_vln_mj.scene.episodes import Episode, load_episodes
+from traj_vln_mj.scene.episodes import Episode, load_episodes, scene_matches, validate_episode
 from traj_vln_mj.scene.errors import (
     SceneFileNotFoundError,
     StartPoseError,
@@ -31,6 +33,7 @@ from traj_vln_mj.scene.mesh_import import (
 from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import generate_glb, placed_objects
 from traj_vln_mj.scene.spec_build import build_world_spec
+from traj_vln_mj.scene.up_axis import Placement
 from traj_vln_mj.scene.walkable import WalkableGrid, WalkableParams, build_walkable
 
 SCENES_ENV = "TRAJ_VLN_MJ_SCENES"
@@ -52,11 +55,14 @@ def list_scenes() -> list[str]:
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """A loaded scene (world z up, metres).
+    """A loaded scene (world z up, metres), on one storey.
 
     ``make_spec()`` returns a FRESH ``mujoco.MjSpec`` (visual-only scene meshes, a collision floor
     plane named ``floor``, lights); ``spec`` is an alias. The walkable grid is the motion
-    constraint (see :mod:`traj_vln_mj.scene.walkable`).
+    constraint (see :mod:`traj_vln_mj.scene.walkable`) of storey ``storey`` (floor height
+    ``floor_z`` = ``storeys[storey]``); :meth:`on_storey` / :meth:`for_start` give the same scene
+    on another storey (grids are built once per storey and shared). ``placement`` says how the
+    mesh was placed (up axis, confidence, floor size, warnings).
     """
 
     name: str
@@ -69,6 +75,72 @@ class Scene:
     rooms: tuple[Room, ...] = ()
     config: SceneConfig | None = field(default=None, repr=False)
     has_floor_mesh: bool = True
+    placement: Placement | None = field(default=None, repr=False)
+    storeys: tuple[float, ...] = ()
+    storey: int = 0
+    walkable_params: WalkableParams = field(default=WalkableParams(), repr=False)
+    source: str = ""
+    _grids: dict = field(default_factory=dict, repr=False)
+
+    def on_storey(self, index: int) -> Scene:
+        """This scene on storey ``index`` (0 = lowest): its grid, floor height and start."""
+        levels = self.storeys or (self.floor_z,)
+        if not 0 <= index < len(levels):
+            raise StartPoseError(
+                f"{self.name}: storey {index} does not exist; valid: 0..{len(levels) - 1}"
+            )
+        if index == self.storey:
+            return self
+        grid = _storey_grid(self, index)
+        start = _default_start(grid)
+        return dataclasses.replace(
+            self, walkable=grid, floor_z=levels[index], storey=index, default_start=start
+        )
+
+    def storey_at(self, xyz: Sequence[float]) -> int:
+        """Storey of a 3D world point: the highest storey floor at or below z + 0.5 m."""
+        levels = self.storeys or (self.floor_z,)
+        below = [k for k, z in enumerate(levels) if z <= float(xyz[2]) + 0.5]
+        return below[-1] if below else 0
+
+    def storey_where_free(self, xy: Sequence[float]) -> int:
+        """This storey if world xy is free on it, else the lowest storey where it is (or this)."""
+        levels = self.storeys or (self.floor_z,)
+        if len(levels) == 1 or self.walkable.is_free(np.asarray(xy, float)[:2]):
+            return self.storey
+        for k in range(len(levels)):
+            if _storey_grid(self, k).is_free(np.asarray(xy, float)[:2]):
+                return k
+        return self.storey
+
+    def for_start(self, *, episode: Episode | None = None, pose=None) -> Scene:
+        """This scene on the storey an episode starts on.
+
+        ``pose`` (x, y, yaw: a ``--start`` without a height) picks :meth:`storey_where_free`;
+        else the ``episode``'s 3D start picks :meth:`storey_at`; else self.
+        """
+        if pose is not None:
+            return self.on_storey(self.storey_where_free(pose[:2]))
+        if episode is not None:
+            return self.on_storey(self.storey_at(episode.start))
+        return self
+
+    def describe(self) -> str:
+        """One line for the run's output: up axis and confidence, storey, floor size."""
+        levels = self.storeys or (self.floor_z,)
+        storey = f"storey {self.storey} of 0..{len(levels) - 1} (floor z {self.floor_z:.2f} m)"
+        head = self.placement.describe() if self.placement is not None else "procedural layout"
+        return f"scene {self.name}: {head}; {storey}"
+
+    def info(self) -> dict:
+        """JSON-ready placement/storey facts (recorded in episode.json)."""
+        levels = self.storeys or (self.floor_z,)
+        return {
+            "placement": None if self.placement is None else self.placement.as_dict(),
+            "storey": self.storey,
+            "storeys_floor_z": [round(float(z), 4) for z in levels],
+            "floor_z": float(self.floor_z),
+        }
 
     def make_spec(self) -> mujoco.MjSpec:
         """A new MjSpec of the scene world (each call builds a fresh, independent spec)."""
@@ -114,10 +186,10 @@ def _resolve(source: str | os.PathLike) -> tuple[SceneConfig | None, Path | None
 
 
 def _default_start(grid: WalkableGrid) -> tuple[float, float, float]:
-    """A free point far from obstacles (max clearance), yaw 0."""
+    """A free point of the largest connected free area, far from obstacles (max clearance)."""
     from scipy import ndimage
 
-    clearance = ndimage.distance_transform_edt(grid.free)
+    clearance = ndimage.distance_transform_edt(grid.largest_component)
     ij = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
     xy = grid.cell_to_world(ij)
     return (float(xy[0]), float(xy[1]), 0.0)
@@ -132,13 +204,16 @@ def load_scene(
     walkable: WalkableParams | None = None,
     cache_dir: str | os.PathLike | None = None,
     with_episodes: bool = True,
+    storey: int = 0,
 ) -> Scene:
     """Load a scene: a shipped name, a scene folder, a scene.toml, or a mesh file path.
 
-    up_axis / scale override a bare mesh's (or a [mesh] config's) placement; ``episodes`` is an
-    episodes file (ours or VLN-CE .json.gz) that replaces the config's; ``walkable`` overrides the
-    grid parameters; ``with_episodes=False`` skips episodes. Episodes are validated against the
-    walkable grid (EpisodeError subclasses).
+    up_axis ("auto" detects it, see :mod:`traj_vln_mj.scene.up_axis`) / scale override a bare
+    mesh's (or a [mesh] config's) placement; ``episodes`` is an episodes file (ours or VLN-CE
+    .json.gz) that replaces the config's; ``walkable`` overrides the grid parameters;
+    ``with_episodes=False`` skips episodes; ``storey`` is the storey whose grid is built (0 =
+    lowest). Each episode is validated against the grid of the storey it starts on
+    (EpisodeError subclasses). Placement warnings are :class:`SceneWarning` s.
     """
     config, mesh_path = _resolve(source)
     if config is None:
@@ -151,7 +226,7 @@ def load_scene(
     objects = list(config.objects)
     if config.procedural is not None:
         glb = generate_glb(config.procedural, cache_dir)
-        opts = ImportOptions()  # the GLB is y-up by spec; the importer's default handles it
+        opts = ImportOptions(up_axis="y")  # our own GLB: y-up by spec, pinned
         mesh = import_mesh(glb, opts, cache_dir=cache_dir)
         objects += [
             SemanticObject(o.label, o.position, o.extent, o.room)
@@ -170,28 +245,62 @@ def load_scene(
         )
         mesh = import_mesh(config.mesh.path, opts, cache_dir=cache_dir)
     where = str(mesh_path) if mesh_path is not None else str(config.folder / "scene.toml")
-    grid = build_walkable(mesh.triangles(), mesh.floor_z, walkable or config.walkable, where)
-    start = config.start or _default_start(grid)
+    params = walkable or config.walkable
+    levels = mesh.storeys or (mesh.floor_z,)
+    grids: dict[int, WalkableGrid] = {}
+    base = Scene(
+        name=config.name,
+        mesh=mesh,
+        walkable=None,  # type: ignore[arg-type]  # filled below
+        objects=tuple(objects),
+        episodes=(),
+        default_start=(0.0, 0.0, 0.0),
+        floor_z=levels[0],
+        rooms=config.rooms,
+        config=config,
+        has_floor_mesh=True,
+        placement=None if config.procedural is not None else mesh.placement,
+        storeys=tuple(levels),
+        storey=-1,
+        walkable_params=params,
+        source=where,
+        _grids=grids,
+    )
+    if not 0 <= storey < len(levels):
+        raise StartPoseError(
+            f"{where}: storey {storey} does not exist; valid: 0..{len(levels) - 1}"
+        )
+    grid = _storey_grid(base, storey)
+    start = (config.start if storey == 0 else None) or _default_start(grid)
     if not grid.is_free(start[:2]):
         raise StartPoseError(
             f"{where} [start]: {start[:2]} is not on free floor (inside "
             f"furniture/walls or off the floor); nearest free point "
             f"{np.round(grid.snap(start[:2]), 2).tolist()}"
         )
-    scene = Scene(
-        name=config.name,
-        mesh=mesh,
-        walkable=grid,
-        objects=tuple(objects),
-        episodes=(),
-        default_start=start,
-        floor_z=mesh.floor_z,
-        rooms=config.rooms,
-        config=config,
-        has_floor_mesh=True,
+    scene = dataclasses.replace(
+        base, walkable=grid, default_start=start, floor_z=levels[storey], storey=storey
     )
     ep_path = Path(episodes) if episodes is not None else config.episodes
     if with_episodes and ep_path is not None:
-        eps = load_episodes(ep_path, scene)
-        scene = Scene(**{**scene.__dict__, "episodes": eps})
+        if len(levels) == 1:
+            eps = load_episodes(ep_path, scene)
+        else:  # each episode on the grid of its own storey
+            eps = load_episodes(ep_path)
+            eps = tuple(e for e in eps if scene_matches(e.scene_id, scene.name)) or eps
+            for e in eps:
+                grid_e = scene.for_start(episode=e).walkable
+                validate_episode(e, grid_e, f"{ep_path} episode {e.episode_id!r}")
+        scene = dataclasses.replace(scene, episodes=eps)
     return scene
+
+
+def _storey_grid(scene: Scene, index: int) -> WalkableGrid:
+    """The walkable grid of storey ``index`` of ``scene``, built once and shared."""
+    grids = scene._grids
+    if index not in grids:
+        levels = scene.storeys or (scene.floor_z,)
+        grids[index] = build_walkable(
+            scene.mesh.triangles(), levels[index], scene.walkable_params, scene.source
+        )
+    return grids[index]

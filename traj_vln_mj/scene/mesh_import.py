@@ -2,7 +2,11 @@
 
 Output frame: world, z up, metres. ``world = R_up @ (scale * p_file) + origin`` where ``R_up`` maps
 the file's up axis to +z (glTF is y-up by specification: ``(x, y, z)_file -> (x, -z, y)_world``).
-Node transforms of glTF/GLB scene graphs are applied before the up-axis rotation.
+Node transforms of glTF/GLB scene graphs are applied before the up-axis rotation. With
+``up_axis="auto"`` (the default) the axis is detected from the geometry
+(:mod:`traj_vln_mj.scene.up_axis`; glTF keeps +y unless the geometry confidently says otherwise);
+the choice, its confidence, the floor size and any warnings are in :attr:`ImportedMesh.placement`.
+A texture a material names but that is missing or unreadable gives a warning naming the file.
 
 Geometry is split by material into :class:`MeshPart` s, each with at most ``chunk_faces`` triangles
 (MuJoCo meshes are kept moderate so compilation and per-mesh buffers stay small). Textures are
@@ -24,6 +28,7 @@ import json
 import os
 import re
 import shutil
+import warnings
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,30 +39,41 @@ import trimesh
 from PIL import Image
 
 from traj_vln_mj.scene import cache as cache_mod
+from traj_vln_mj.scene import up_axis as up_axis_mod
 from traj_vln_mj.scene.errors import (
     EmptyMeshError,
     NonFiniteMeshError,
     SceneFileNotFoundError,
     UnsupportedFormatError,
 )
+from traj_vln_mj.scene.up_axis import (
+    UP_AXES,
+    Placement,
+    UpAxisChoice,
+)
+from traj_vln_mj.scene.walkable import floor_triangles
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".glb", ".gltf", ".obj", ".ply", ".stl")
-DEFAULT_UP_AXIS: dict[str, str] = {".glb": "y", ".gltf": "y"}  # others: z
-IMPORTER_VERSION = "4"
-UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
+FORMAT_UP_AXIS: dict[str, str] = {".glb": "y", ".gltf": "y"}  # glTF: y-up by specification
+IMPORTER_VERSION = "5"
+MIN_STOREY_HEIGHT_M = 1.8
+
+
+class SceneWarning(UserWarning):
+    """A scene loads but something is probably wrong (up axis unclear, scale, missing texture)."""
 
 
 @dataclass(frozen=True)
 class ImportOptions:
     """How to place a mesh file in the world.
 
-    up_axis: the file's up axis ("y" for glTF by spec, "z" for most scans); None = format default.
+    up_axis: the file's up axis, or "auto" (also None): detected from the geometry.
     scale: metres per file unit. origin: world position (m) of the file origin (after rotation).
     floor_to_zero: shift z so the detected floor lies at z = 0.
     chunk_faces: most triangles per MuJoCo mesh. max_texture: largest texture side (px).
     """
 
-    up_axis: str | None = None
+    up_axis: UpAxisChoice | None = "auto"
     scale: float = 1.0
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     floor_to_zero: bool = False
@@ -66,11 +82,11 @@ class ImportOptions:
 
     def key(self, suffix: str) -> str:
         """Stable text of the options that affect the result (part of the cache key)."""
-        up = self.up_axis or DEFAULT_UP_AXIS.get(suffix, "z")
         return json.dumps(
             [
                 IMPORTER_VERSION,
-                up,
+                self.up_axis or "auto",
+                suffix,
                 float(self.scale),
                 [float(o) for o in self.origin],
                 self.floor_to_zero,
@@ -102,6 +118,9 @@ class ImportedMesh:
 
     floor_z: detected floor height (world m) after any shift (0 when floor_to_zero).
     key: cache key; from_cache: whether this result was read from the cache.
+    placement: the up axis used and why, the floor size, warnings (see
+    :class:`traj_vln_mj.scene.up_axis.Placement`). storeys: world z (m) of each storey's floor,
+    lowest first (``storeys[0] == floor_z``), see :func:`storey_levels`.
     """
 
     source: Path
@@ -109,6 +128,8 @@ class ImportedMesh:
     floor_z: float
     key: str
     from_cache: bool
+    placement: Placement = Placement("z", "given")
+    storeys: tuple[float, ...] = ()
 
     @property
     def n_faces(self) -> int:
@@ -168,6 +189,106 @@ def referenced_files(path: Path) -> list[Path]:
     except (OSError, ValueError):
         pass
     return sorted(set(out))
+
+
+def _image_problem(data_or_path: bytes | Path) -> str | None:
+    """Why an image cannot be decoded (missing / unreadable), or None if it can."""
+    try:
+        if isinstance(data_or_path, Path):
+            if not data_or_path.is_file():
+                return "not found"
+            with Image.open(data_or_path) as img:
+                img.load()
+        else:
+            with Image.open(io.BytesIO(data_or_path)) as img:
+                img.load()
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
+        return f"unreadable ({type(exc).__name__})"
+    return None
+
+
+def _gltf_document(path: Path) -> tuple[dict, bytes]:
+    """(JSON document, binary chunk or b"") of a .gltf / .glb file."""
+    raw = path.read_bytes()
+    if path.suffix.lower() == ".gltf":
+        return json.loads(raw.decode("utf-8")), b""
+    if raw[:4] != b"glTF":
+        raise ValueError("not a GLB")
+    doc, binary, off = None, b"", 12
+    while off + 8 <= len(raw):
+        length = int.from_bytes(raw[off : off + 4], "little")
+        kind = raw[off + 4 : off + 8]
+        chunk = raw[off + 8 : off + 8 + length]
+        if kind == b"JSON":
+            doc = json.loads(chunk.decode("utf-8"))
+        elif kind == b"BIN\0":
+            binary = chunk
+        off += 8 + length
+    if doc is None:
+        raise ValueError("GLB without a JSON chunk")
+    return doc, binary
+
+
+def texture_problems(path: Path) -> list[str]:
+    """One line per texture a material names that is missing or cannot be decoded.
+
+    OBJ: ``mtllib`` files and every ``map_*`` of their materials; glTF/GLB: every image a
+    material's texture uses (external files, data URIs and images embedded in the GLB).
+    """
+    out: list[str] = []
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".obj":
+            text = path.read_text(errors="ignore")
+            for mtl in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
+                mp = path.parent / mtl
+                if not mp.is_file():
+                    out.append(f"{path}: material library {mtl} not found ({mp}); untextured")
+                    continue
+                mtext = mp.read_text(errors="ignore")
+                for tex in re.findall(
+                    r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtext, flags=re.M
+                ):
+                    why = _image_problem(mp.parent / tex)
+                    if why:
+                        out.append(
+                            f"{path}: texture {tex} named by {mp.name} is {why} "
+                            f"({mp.parent / tex}); those surfaces are untextured"
+                        )
+        elif suffix in (".gltf", ".glb"):
+            import base64
+
+            doc, binary = _gltf_document(path)
+            used = {
+                t.get("source")
+                for t in doc.get("textures", [])
+                if isinstance(t, dict) and t.get("source") is not None
+            }
+            views = doc.get("bufferViews", [])
+            for i, img in enumerate(doc.get("images", [])):
+                if i not in used:
+                    continue
+                label = img.get("name") or img.get("uri", "")[:40] or f"image #{i}"
+                uri = img.get("uri")
+                if uri and uri.startswith("data:"):
+                    try:
+                        why = _image_problem(base64.b64decode(uri.split(",", 1)[1]))
+                    except (ValueError, IndexError):
+                        why = "unreadable (bad data URI)"
+                elif uri:
+                    why = _image_problem(path.parent / uri)
+                else:
+                    bv = img.get("bufferView")
+                    v = views[bv] if bv is not None else {}
+                    start = int(v.get("byteOffset", 0))
+                    data = binary[start : start + int(v.get("byteLength", 0))]
+                    why = _image_problem(data) if data else "missing from the file"
+                    label = f"embedded {label}"
+                if why:
+                    out.append(f"{path}: texture {label} is {why}; those surfaces are untextured")
+    except (OSError, ValueError, KeyError, IndexError, TypeError, UnicodeDecodeError) as exc:
+        out.append(f"{path}: could not check its textures ({type(exc).__name__}: {exc})")
+    return out
 
 
 def check_mesh_path(path: str | os.PathLike) -> Path:
@@ -307,26 +428,34 @@ def _visual_key_and_material(mesh: trimesh.Trimesh, max_side: int):
     return ("default",), color, None, None, None
 
 
-def _read_parts(path: Path, opts: ImportOptions) -> tuple[list[MeshPart], float]:
-    """Load, transform, group by material, chunk. Returns (parts, floor_z)."""
+def _read_parts(
+    path: Path, opts: ImportOptions
+) -> tuple[list[MeshPart], float, Placement, tuple[float, ...]]:
+    """Load, place, group by material, chunk. Returns (parts, floor_z, placement, storeys)."""
     meshes = _scene_meshes(path)
     if not meshes:
         raise EmptyMeshError(
             f"mesh file {path} contains no triangles (point cloud or empty "
             "scene?); export the scan as a triangle mesh"
         )
-    up = opts.up_axis or DEFAULT_UP_AXIS.get(path.suffix.lower(), "z")
+    for m in meshes:
+        if not np.all(np.isfinite(m.vertices)):
+            bad = int((~np.isfinite(np.asarray(m.vertices))).any(1).sum())
+            raise NonFiniteMeshError(
+                f"mesh {path} has {bad} vertices with NaN/inf coordinates; "
+                "repair or re-export the mesh"
+            )
+    file_tris = None
+    if opts.up_axis in (None, "auto"):
+        file_tris = np.concatenate([np.asarray(m.vertices, np.float64)[m.faces] for m in meshes])
+    up, why, detection, notes = up_axis_mod.place(
+        file_tris, opts.up_axis, FORMAT_UP_AXIS.get(path.suffix.lower()), str(path)
+    )
     rot = up_rotation(up) * float(opts.scale)
     origin = np.asarray(opts.origin, float)
     groups: dict[tuple, _Group] = {}
     for m in meshes:
         v = np.asarray(m.vertices, np.float64)
-        if not np.all(np.isfinite(v)):
-            bad = int((~np.isfinite(v)).any(1).sum())
-            raise NonFiniteMeshError(
-                f"mesh {path} has {bad} vertices with NaN/inf coordinates; "
-                "repair or re-export the mesh"
-            )
         key, rgba, tex, uv, baked = _visual_key_and_material(m, opts.max_texture)
         f = np.asarray(m.faces, np.int64)
         if baked is not None:  # unweld: 3 vertices per face, UV at the face's palette texel
@@ -356,15 +485,38 @@ def _read_parts(path: Path, opts: ImportOptions) -> tuple[list[MeshPart], float]
                 opts.chunk_faces,
             )
         )
-    floor_z = estimate_floor_z(np.concatenate([p.vertices[p.faces] for p in parts]))
+    world_tris = np.concatenate([p.vertices[p.faces] for p in parts])
+    floor_z = estimate_floor_z(world_tris)
+    levels = storey_levels(world_tris, floor_z)
+    extent_z = float(np.ptp(world_tris[..., 2]))
+    ftris = floor_triangles(world_tris, floor_z, max(0.04, 0.005 * extent_z))
+    scale_check = up_axis_mod.check_scale(ftris[..., :2] if len(ftris) else world_tris[..., :2])
+    if not scale_check.plausible:
+        new = float(opts.scale) * float(scale_check.suggested_scale)
+        notes.append(
+            f"{path}: the floor is {scale_check.floor_across_m:.3g} m across at scale "
+            f"{opts.scale:g}, implausible for a room; if the file is in other units use scale "
+            f"{new:g} (--scale {new:g}, or scale = {new:g} in scene.toml [mesh])"
+        )
+    notes += texture_problems(path)
+    placement = Placement(
+        up_axis=up,
+        source=why,
+        scale=float(opts.scale),
+        detection=detection,
+        floor_across_m=scale_check.floor_across_m,
+        suggested_scale=scale_check.suggested_scale,
+        warnings=tuple(notes),
+    )
     if opts.floor_to_zero:
         shift = np.array([0.0, 0.0, -floor_z], np.float32)
         parts = [
             MeshPart(p.name, p.vertices + shift, p.faces, p.texcoords, p.rgba, p.texture)
             for p in parts
         ]
+        levels = tuple(z - floor_z for z in levels)
         floor_z = 0.0
-    return parts, float(floor_z)
+    return parts, float(floor_z), placement, tuple(float(z) for z in levels)
 
 
 def _chunk(
@@ -418,13 +570,60 @@ def estimate_floor_z(triangles: np.ndarray, bin_m: float = 0.02) -> float:
     return float(zs[order][np.searchsorted(cum, 0.5 * cum[-1])])  # area-weighted median
 
 
+def storey_levels(
+    triangles: np.ndarray, floor_z: float, bin_m: float = 0.02, min_height: float = 1.0
+) -> tuple[float, ...]:
+    """World z (m) of each storey's floor, lowest (``floor_z``) first.
+
+    A storey floor above ``floor_z`` is an up-facing level (a 2 cm bin holding >= 25 % of the
+    largest bin's up-facing area, as for :func:`estimate_floor_z`) at least
+    :data:`MIN_STOREY_HEIGHT_M` above the previous storey, with something standing on it: at
+    least ``min_height`` m^2 of vertical faces between 0.3 and 1.5 m above it (so a roof or a
+    ceiling is not a storey). triangles: (F, 3, 3) world, z up.
+    """
+    tri = np.asarray(triangles, np.float64)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(n, axis=1)
+    up = (n[:, 2] > 0.9 * area2) & (area2 > 0)
+    vertical = (np.abs(n[:, 2]) < 0.3 * area2) & (area2 > 0)
+    levels = [float(floor_z)]
+    if not np.any(up):
+        return tuple(levels)
+    z = tri[up, :, 2].mean(1)
+    w = area2[up]
+    lo = z.min()
+    idx = np.floor((z - lo) / bin_m).astype(np.int64)
+    hist = np.bincount(idx, weights=w)
+    vz, va = tri[vertical, :, 2].mean(1), 0.5 * area2[vertical]
+    for b in np.nonzero(hist >= 0.25 * hist.max())[0]:
+        sel = idx == b
+        level = float(np.median(z[sel]))
+        if level < levels[-1] + MIN_STOREY_HEIGHT_M:
+            continue
+        standing = va[(vz > level + 0.3) & (vz < level + 1.5)].sum()
+        if standing >= min_height:
+            levels.append(level)
+    return tuple(levels)
+
+
 # ----------------------------------------------------------------------------- cache I/O
 
 
-def _save_parts(dirpath: Path, parts: Sequence[MeshPart], floor_z: float) -> None:
+def _save_parts(
+    dirpath: Path,
+    parts: Sequence[MeshPart],
+    floor_z: float,
+    placement: Placement,
+    storeys: tuple[float, ...],
+) -> None:
     """Write parts into an (uncommitted, temporary) cache entry directory."""
     arrays: dict[str, np.ndarray] = {}
-    manifest = {"floor_z": floor_z, "parts": []}
+    manifest = {
+        "floor_z": floor_z,
+        "placement": placement.as_dict(),
+        "storeys": list(storeys),
+        "parts": [],
+    }
     tex_names: dict[int, str] = {}
     for i, p in enumerate(parts):
         arrays[f"v{i}"] = p.vertices
@@ -452,7 +651,7 @@ def _save_parts(dirpath: Path, parts: Sequence[MeshPart], floor_z: float) -> Non
     (dirpath / "manifest.json").write_text(json.dumps(manifest))
 
 
-def _load_parts(dirpath: Path) -> tuple[list[MeshPart], float]:
+def _load_parts(dirpath: Path) -> tuple[list[MeshPart], float, Placement, tuple[float, ...]]:
     """Read parts from a complete cache entry directory."""
     manifest = json.loads((dirpath / "manifest.json").read_text())
     data = np.load(dirpath / "parts.npy.npz")
@@ -475,7 +674,8 @@ def _load_parts(dirpath: Path) -> tuple[list[MeshPart], float]:
                 tex,
             )
         )
-    return parts, float(manifest["floor_z"])
+    placement = Placement.from_dict(manifest["placement"])
+    return parts, float(manifest["floor_z"]), placement, tuple(manifest["storeys"])
 
 
 def import_mesh(
@@ -488,6 +688,7 @@ def import_mesh(
     """Import a mesh file into world-frame :class:`MeshPart` s (z up, metres), using the cache.
 
     Raises SceneFileNotFoundError, UnsupportedFormatError, EmptyMeshError, NonFiniteMeshError.
+    Each call (cached or not) warns (:class:`SceneWarning`) with the placement's warnings.
     """
     p = check_mesh_path(path)
     opts = options or ImportOptions()
@@ -497,14 +698,26 @@ def import_mesh(
         entry = cache_mod.lookup(root, "mesh", key)
         if entry is not None:
             try:
-                parts, floor_z = _load_parts(entry)
-                return ImportedMesh(p, tuple(parts), floor_z, key, True)
-            except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # unreadable
-                shutil.rmtree(entry, ignore_errors=True)  # entry: drop it and rebuild below
-    parts, floor_z = _read_parts(p, opts)
+                loaded = _load_parts(entry)
+            except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile):
+                shutil.rmtree(entry, ignore_errors=True)  # unreadable entry: drop it, rebuild
+            else:
+                parts, floor_z, placement, storeys = loaded
+                return _warned(
+                    ImportedMesh(p, tuple(parts), floor_z, key, True, placement, storeys)
+                )
+    parts, floor_z, placement, storeys = _read_parts(p, opts)
     if use_cache:
-        cache_mod.write_entry(root, "mesh", key, lambda d: _save_parts(d, parts, floor_z))
-    return ImportedMesh(p, tuple(parts), floor_z, key, False)
+        cache_mod.write_entry(
+            root, "mesh", key, lambda d: _save_parts(d, parts, floor_z, placement, storeys)
+        )
+    return _warned(ImportedMesh(p, tuple(parts), floor_z, key, False, placement, storeys))
+
+
+def _warned(mesh: ImportedMesh) -> ImportedMesh:
+    for line in mesh.placement.warnings:
+        warnings.warn(line, SceneWarning, stacklevel=3)
+    return mesh
 
 
 def texture_png_bytes(texture: np.ndarray) -> bytes:

@@ -148,6 +148,9 @@ class DistanceField:
         """
         p = np.asarray(xy, float)[:2]
         g = self.grid
+        own = g.world_to_cell(p)
+        if g.in_bounds(own) and g.free[own[0], own[1]] and not np.isfinite(self.values[tuple(own)]):
+            return float("inf")  # a free cell of another component: no diagonal leaks
         f = (p[[1, 0]] - g.origin[[1, 0]]) / g.resolution
         i0, j0 = np.floor(f).astype(int)
         best = np.inf
@@ -338,8 +341,59 @@ class WalkableGrid:
 
     @cached_property
     def _labels(self) -> np.ndarray:
-        labels, _ = ndimage.label(self.free, structure=np.ones((3, 3)))
+        """Connected components of the free cells (4-connected, as the fast marching moves)."""
+        labels, _ = ndimage.label(self.free)
         return labels
+
+    def component_at(self, xy: Sequence[float]) -> int:
+        """Label (>= 1) of the connected free component holding world xy; 0 if xy is not free."""
+        if not self.is_free(xy):
+            return 0
+        i, j = self.world_to_cell(np.asarray(xy, float)[:2])
+        return int(self._labels[i, j])
+
+    def reachable_from(self, start_xy: Sequence[float]) -> np.ndarray:
+        """Bool (H, W) mask of the free cells the robot can reach from world ``start_xy``.
+
+        All False when the start is not on a free cell. Free cells outside the mask (inside a
+        closed box, a pocket behind furniture, another storey's stair well) are never goals.
+        """
+        label = self.component_at(start_xy)
+        if label == 0:
+            return np.zeros(self.shape, bool)
+        return self._labels == label
+
+    def is_reachable(self, start_xy: Sequence[float], goal_xy: Sequence[float]) -> bool:
+        """Whether world ``goal_xy`` is a free cell connected to the free cell of ``start_xy``."""
+        label = self.component_at(start_xy)
+        return label != 0 and self.component_at(goal_xy) == label
+
+    def snap_reachable(
+        self, start_xy: Sequence[float], xy: Sequence[float], max_distance: float = np.inf
+    ) -> np.ndarray | None:
+        """Centre (2,) of the cell reachable from ``start_xy`` nearest to world xy (xy itself
+        when it is reachable); None if none is within ``max_distance`` m or the start is not free.
+        """
+        p = np.asarray(xy, float)[:2]
+        if self.is_reachable(start_xy, p):
+            return p.copy()
+        mask = self.reachable_from(start_xy)
+        if not mask.any():
+            return None
+        cells = np.argwhere(mask)
+        d = np.hypot(*(self.cell_to_world(cells) - p).T)
+        k = int(np.argmin(d))
+        return self.cell_to_world(cells[k]) if d[k] <= max_distance else None
+
+    @cached_property
+    def largest_component(self) -> np.ndarray:
+        """Bool (H, W) mask of the largest connected free component (all False if none)."""
+        labels = self._labels
+        if labels.max() == 0:
+            return np.zeros(self.shape, bool)
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        return labels == int(np.argmax(sizes))
 
     @cached_property
     def _field_cache(self) -> dict:
@@ -413,7 +467,11 @@ class WalkableGrid:
         return bool(self._labels[ia] == self._labels[ib])
 
     def geodesic_distance(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> float:
-        """Geodesic distance (m) from a to b over free cells; inf if unreachable."""
+        """Geodesic distance (m) from a to b over free cells; inf if unreachable.
+
+        Both points are snapped to their nearest free cell; inf when those cells lie in
+        different connected components (:meth:`reachable_from`).
+        """
         return self.distance_field(b_xy).distance(a_xy)
 
     def shortest_path(
