@@ -40,6 +40,9 @@ class _Common:
     depth_noise: bool = False
     """Rendered frames: add D435-like stereo depth noise."""
     seed: int = 0
+    plant: Literal["kinematic", "physics"] = "kinematic"
+    """Rendered frames: the robot posed in the stand pose, or standing on its locomotion policy
+    (pelvis lower and tilted; base_T_cam then uses the body state it was rendered in)."""
 
 
 @dataclass(kw_only=True)
@@ -138,6 +141,7 @@ def _inputs(args: _Common, target):
         robot_xml=args.robot_xml,
         depth_noise=args.depth_noise,
         seed=args.seed,
+        plant=args.plant,
     )
 
 

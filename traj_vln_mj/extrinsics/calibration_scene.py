@@ -17,8 +17,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.robot import CameraMount, RobotState
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.sensors import Frame, RgbdSensors
 from traj_vln_mj.world import compile_with_robot, make_sensors
 
@@ -101,6 +104,8 @@ class CalibrationRig:
     data: mujoco.MjData
     robot: RobotState
     sensors: RgbdSensors
+    #: The physics plant the robot stands on (None: posed kinematically in the stand pose).
+    plant: object | None = None
 
     def render(self, camera: str) -> Frame:
         """RGB-D frame of ``camera`` (depth metres, NaN where invalid)."""
@@ -112,7 +117,16 @@ class CalibrationRig:
 
     def joint_positions(self) -> dict[str, float]:
         """The robot's joint pose (radians by joint name) the frames were rendered in."""
+        if self.plant is not None:
+            return dict(self.plant.body_state().joint_positions)
         return self.robot.joint_positions()
+
+    def body_state(self) -> BodyState:
+        """Joint positions and pelvis attitude / height the frames were rendered in (what the
+        robot's ``base_T_cam`` needs; kinematic: the pelvis upright at the stand height)."""
+        if self.plant is not None:
+            return self.plant.body_state()
+        return BodyState(joint_positions=self.robot.joint_positions())
 
     def close(self) -> None:
         """Free the GL contexts."""
@@ -133,20 +147,52 @@ def build_rig(
     depth_noise: bool = False,
     seed: int = 0,
     joints: Mapping[str, float] | None = None,
+    plant: PlantKind | str = PlantKind.KINEMATIC,
 ) -> CalibrationRig:
     """Compile the calibration scene with the G1 carrying ``mounts`` (the truth it renders).
 
     A mount whose parent body the robot lacks raises :class:`~traj_vln_mj.errors.ConfigError`
     (listing the bodies). ``joints``: joint positions (radians) other than the stand pose.
+    ``plant="physics"``: the G1 stands on its locomotion policy instead (settled, then placed at
+    the origin; its pelvis sways and sits lower: see :meth:`CalibrationRig.body_state`).
     """
     target = target or CalibrationTarget()
-    model = compile_with_robot(calibration_spec(target), dict(mounts), robot_xml=robot_xml)
+    try:
+        kind = PlantKind(plant)
+    except ValueError:
+        raise ConfigError(f"unknown plant {plant!r}; use kinematic or physics") from None
+    spec = calibration_spec(target)
+    model = compile_with_robot(spec, dict(mounts), robot_xml=robot_xml)
+    physics = None
+    if kind is PlantKind.PHYSICS:
+        from traj_vln_mj.control.physics import PhysicsPlant
+        from traj_vln_mj.robot.physics_model import compile_physics_ready
+
+        if joints:
+            raise ConfigError(
+                "joints cannot be set under the physics plant (the policy holds them)"
+            )
+        model = compile_physics_ready(spec, model, source=str(robot_xml or "the bundled G1"))
+    elif kind is not PlantKind.KINEMATIC:
+        raise ConfigError(
+            f"the calibration rig has no {kind.value!r} plant; use kinematic or physics"
+        )
     data = mujoco.MjData(model)
     robot = RobotState(model, data)
-    if joints:
-        robot.set_joint_positions(joints)
-    robot.set_base_pose2d(0.0, 0.0, 0.0)
+    if kind is PlantKind.PHYSICS:
+        physics = PhysicsPlant(model, data)
+        physics.reset(np.zeros(3))
+    else:
+        if joints:
+            robot.set_joint_positions(joints)
+        robot.set_base_pose2d(0.0, 0.0, 0.0)
     sensors = make_sensors(model, dict(mounts), depth_noise=depth_noise, seed=seed)
     return CalibrationRig(
-        target=target, mounts=dict(mounts), model=model, data=data, robot=robot, sensors=sensors
+        target=target,
+        mounts=dict(mounts),
+        model=model,
+        data=data,
+        robot=robot,
+        sensors=sensors,
+        plant=physics,
     )

@@ -67,13 +67,19 @@ def gather(
     robot_xml=None,
     depth_noise: bool = False,
     seed: int = 0,
+    plant: str = "kinematic",
 ) -> Inputs:
-    """Load the believed mounts and one frame (recorded, or rendered with ``render_with``)."""
+    """Load the believed mounts and one frame (recorded, or rendered with ``render_with``).
+
+    ``plant="physics"``: the rendered robot stands on its locomotion policy; the believed
+    ``base_T_cam`` then uses the body state it was rendered in (joints, pelvis roll / pitch and
+    height), as the real robot does with its IMU."""
     target = target or CalibrationTarget()
     mounts = load_mounts(mounts_path)
     if camera not in mounts:
         raise CalibrationError(f"{mounts_path}: no camera {camera!r}; cameras: {', '.join(mounts)}")
     true_T = None
+    body = None
     if frames is not None:
         frame = read_frame(frames)
         joints = frame.joints
@@ -85,12 +91,18 @@ def gather(
         if camera not in true_mounts:
             raise CalibrationError(f"{render_with}: no camera {camera!r} to render")
         rig = build_rig(
-            true_mounts, target, robot_xml=robot_xml, depth_noise=depth_noise, seed=seed
+            true_mounts,
+            target,
+            robot_xml=robot_xml,
+            depth_noise=depth_noise,
+            seed=seed,
+            plant=plant,
         )
         try:
             f = rig.render(camera)
             true_T = rig.base_T_cam(camera)
             joints = rig.joint_positions()
+            body = rig.body_state()
             ref = rendered_intrinsics(rig.model, rig.robot.camera_id(camera))
         finally:
             rig.close()
@@ -104,7 +116,7 @@ def gather(
         ref_src = "the rendered MuJoCo camera"
     # the robot's own forward kinematics (pinocchio), as on the real robot; checks the parent body
     pin = PinocchioCameras(robot_xml, mounts=mounts)
-    believed = pin.base_T_cam(camera, joints)
+    believed = pin.base_T_cam(camera, body if body is not None else joints)
     base_T_parent = believed @ invert_transform(mounts[camera].parent_T_cam)
     return Inputs(
         camera=camera,
