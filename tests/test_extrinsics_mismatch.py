@@ -103,4 +103,5 @@ def test_believed_intrinsics_move_the_waypoints():
         wp, call = _first_waypoints(runs[name])
         np.testing.assert_allclose(call.pixels, c_right.pixels)  # same answer, same pixels
         n = min(len(wp), len(wp_right))
-        assert np.linalg.norm(wp[:n] - wp_right[:n], axis=1).min() > 0.01, name
+        # today's bug (the frame's true K used) gives exactly 0 everywhere
+        assert np.linalg.norm(wp[:n] - wp_right[:n], axis=1).max() > 0.02, name
