@@ -8,8 +8,9 @@
 - ``video.mp4``: forward view | down-looking view with the planned trajectory drawn, over a caption
   strip (call index, simulated time, the planner's raw answer, what was executed); one frame per
   :data:`VIDEO_PERIOD_S` of simulated time, played at :data:`VIDEO_FPS` (4x real time);
-- ``map.png``: top-down walkable map with the reference path (blue), the executed path (red),
-  start (green) and goal (yellow).
+- ``map.png``: top-down walkable map with the labelled objects, the reference path (blue), the
+  executed path (red), start (green), goal and its success circle (yellow), a scale bar and a
+  legend (:func:`traj_vln_mj.viz.topdown.draw_topdown`).
 
 Everything is written into a hidden sibling folder and renamed into place at the end, so an
 interrupted run leaves no half-written run folder.
@@ -29,6 +30,7 @@ import numpy as np
 from traj_vln_mj.atomic import atomic_write_json, temp_dir
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder
+from traj_vln_mj.viz.topdown import draw_topdown
 
 #: Simulated seconds per video frame (the loop renders every 4 control periods of 0.1 s).
 VIDEO_PERIOD_S = 0.4
@@ -45,37 +47,6 @@ def draw_trajectory(rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
         cv2.line(img, a, b, (255, 40, 40), 2, cv2.LINE_AA)
     for p in pts[1:]:
         cv2.circle(img, p, 5, (255, 220, 0), -1, cv2.LINE_AA)
-    return img
-
-
-def draw_map(
-    walkable, *, executed_xy, reference_xy=None, start=None, goal=None, scale: int = 4
-) -> np.ndarray:
-    """Top-down RGB map (world x right, y up) with paths; ``scale`` pixels per grid cell."""
-    base = walkable.to_image()
-    img = cv2.resize(
-        base, (base.shape[1] * scale, base.shape[0] * scale), interpolation=cv2.INTER_NEAREST
-    )
-
-    def px(xy) -> np.ndarray:
-        return (
-            np.asarray(walkable.world_to_pixel(np.asarray(xy)[..., :2])) * scale + scale / 2
-        ).astype(np.int32)
-
-    if reference_xy is not None and len(reference_xy) > 1:
-        cv2.polylines(
-            img, [px(reference_xy).reshape(-1, 1, 2)], False, (40, 90, 255), 2, cv2.LINE_AA
-        )
-    if executed_xy is not None and len(executed_xy) > 1:
-        cv2.polylines(
-            img, [px(executed_xy).reshape(-1, 1, 2)], False, (230, 30, 30), 2, cv2.LINE_AA
-        )
-    if start is not None:
-        cv2.circle(img, tuple(int(v) for v in px(start)), 6, (30, 200, 30), -1)
-    if goal is not None:
-        cv2.circle(img, tuple(int(v) for v in px(goal)), 7, (250, 210, 0), -1)
-        radius = int(3.0 / walkable.resolution * scale)
-        cv2.circle(img, tuple(int(v) for v in px(goal)), radius, (250, 210, 0), 1)
     return img
 
 
@@ -232,8 +203,9 @@ class RunRecorder:
             if result.metrics is not None:
                 atomic_write_json(self.tmp / "metrics.json", result.metrics.as_dict())
             reference = result.reference_path
-            img = draw_map(
+            img = draw_topdown(
                 scene.walkable,
+                objects=getattr(scene, "objects", ()),
                 executed_xy=poses[:, 1:3] if len(poses) else None,
                 reference_xy=None if reference is None else np.asarray(reference)[:, :2],
                 start=poses[0, 1:3] if len(poses) else None,
