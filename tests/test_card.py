@@ -51,6 +51,7 @@ def test_unknown_keys_list_valid_ones(tmp_path):
         ({"checkpoint": "x", "dtype": "fp8"}, "bfloat16"),
         ({"checkpoint": "x", "device": "tpu"}, "cuda:N"),
         ({"checkpoint": "x", "images": {"history_size": [392]}}, "width, height"),
+        ({"checkpoint": "x", "images": {"down_size": [8, 4096]}}, "aspect ratio of at most 200"),
         ({"checkpoint": "x", "output": {"decimals": 9}}, "decimals"),
         ({"checkpoint": "x", "output": {"coord_scale": "1"}}, "number"),
         ({"checkpoint": "x", "prompts": {"stage1": "{instruction} {current}"}}, "{history}"),

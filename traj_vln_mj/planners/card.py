@@ -185,6 +185,10 @@ class PolicyCard:
                 raise ConfigError(
                     f"images.{key}{where} must be [width, height] integers in [8, 8192], got {size}"
                 )
+            if max(size) > 200 * min(size):  # the Qwen-VL processors refuse such images
+                raise ConfigError(
+                    f"images.{key}{where} must have an aspect ratio of at most 200, got {size}"
+                )
         if not self.coord_scale > 0:
             raise ConfigError(f"output.coord_scale{where} must be > 0, got {self.coord_scale}")
         if not 0 <= self.decimals <= 6:
