@@ -89,12 +89,16 @@ class Sensitivity:
     """Restrict to these parameters."""
     ranges: list[float] = field(default_factory=lambda: [1.0, 2.0, 3.0])
     """Floor ranges ahead of the robot (m)."""
-    scene: str = "plain_room"
-    episodes: int = 2
-    """Teacher episodes per perturbation (0 = skip)."""
+    scene: list[str] = field(default_factory=lambda: ["plain_room", "apartment_1"])
+    """Scenes whose teacher episodes are run (names or paths)."""
+    episodes: int | None = None
+    """Teacher episodes per scene and perturbation (default: all of each scene; 0 = skip)."""
     episode_scale: float = 3.0
     """Episodes use the amounts times this (small errors rarely change an episode)."""
     max_calls: int = 40
+    update_doc: Path | None = None
+    """Also write the tables into this Markdown file, between its
+    <!-- sensitivity:begin --> and <!-- sensitivity:end --> lines (docs/extrinsics.md)."""
 
 
 @dataclass(kw_only=True)
@@ -206,13 +210,16 @@ def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
 
 
 def _sensitivity(args: Sensitivity) -> int:
+    from traj_vln_mj.errors import ConfigError
     from traj_vln_mj.extrinsics.commands import default_mounts_path
     from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable
     from traj_vln_mj.extrinsics.sensitivity import (
         episode_effects,
         markdown_tables,
         plot_png,
+        read_doc_with_markers,
         sensitivity_table,
+        splice_markdown,
         waypoint_csv,
     )
     from traj_vln_mj.geometry import invert_transform
@@ -228,7 +235,12 @@ def _sensitivity(args: Sensitivity) -> int:
     base_T_parent = base_T_cam @ invert_transform(mounts[args.camera].parent_T_cam)
     rows = sensitivity_table(mounts[args.camera], base_T_parent, amounts, args.ranges)
     eps = None
-    if args.episodes > 0:
+    if args.episodes is not None and args.episodes < 0:
+        raise ConfigError(f"--episodes must be >= 0, got {args.episodes}")
+    doc = None
+    if args.update_doc is not None:  # checked before the episodes run
+        doc = read_doc_with_markers(args.update_doc)
+    if args.episodes != 0:
         scaled = {k: v * args.episode_scale for k, v in amounts.items()}
         eps = episode_effects(
             args.scene,
@@ -238,12 +250,8 @@ def _sensitivity(args: Sensitivity) -> int:
             episodes=args.episodes,
             max_calls=args.max_calls,
         )
-    md = (
-        "# Extrinsics sensitivity: camera `"
-        + args.camera
-        + "`\n\n"
-        + markdown_tables(rows, eps, args.scene)
-    )
+    tables = markdown_tables(rows, eps, " + ".join(args.scene))
+    md = "# Extrinsics sensitivity: camera `" + args.camera + "`\n\n" + tables
     import json
     from dataclasses import asdict
 
@@ -266,9 +274,30 @@ def _sensitivity(args: Sensitivity) -> int:
     }
     for name, data in files.items():
         atomic_write_bytes(args.out / name, data)
+    if doc is not None:
+        command = "python -m traj_vln_mj.extrinsics sensitivity " + " ".join(argv_of(args))
+        atomic_write_bytes(args.update_doc, splice_markdown(doc, tables, command).encode())
     print(md)
     print(args.out)
     return 0
+
+
+def argv_of(args: Sensitivity) -> list[str]:
+    """The options of ``args`` that differ from the defaults, as command-line words."""
+    from dataclasses import fields
+
+    default = Sensitivity()
+    words: list[str] = []
+    for f in fields(Sensitivity):
+        value = getattr(args, f.name)
+        if f.name in ("out", "update_doc") or value == getattr(default, f.name):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, list):
+            words += [flag, *map(str, value)]
+        else:
+            words += [flag, str(value)]
+    return words
 
 
 def _target_cmd(args: Target) -> int:

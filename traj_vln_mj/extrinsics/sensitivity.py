@@ -7,9 +7,10 @@ the error is the distance between the believed and true points: horizontal (what
 walks to) and 3D. A point outside the true image is still computed (the ray geometry holds) and
 flagged ``in_view = False``.
 
-Episode effect: teacher episodes on a shipped scene with the sim rendering the true mounts and the
-robot deprojecting with the believed ones (``run_episode(..., believed_mounts=...)``): SR and NE
-per perturbation against the unperturbed baseline.
+Episode effect: teacher episodes on shipped scenes with the sim rendering the true mounts and the
+robot deprojecting with the believed ones, pose AND intrinsics (``run_episode(...,
+believed_mounts=...)``): SR and NE per perturbation, and the PAIRED change of NE against the same
+episodes unperturbed, with 95% bootstrap intervals (episodes are the resampled unit).
 """
 
 # ruff: noqa: N802, N806, N815 - transforms are named a_T_b (docs/architecture.md)
@@ -21,6 +22,7 @@ import io
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -126,77 +128,97 @@ def sensitivity_table(
 
 @dataclass(frozen=True)
 class EpisodeRow:
-    """Teacher episodes with one believed perturbation: mean SR, NE (m) over the episodes."""
+    """Teacher episodes with one believed perturbation, against the same episodes unperturbed.
+
+    ``sr`` / ``ne_m``: means over the episodes (SR a fraction, NE metres); ``ne_delta_m``: mean
+    PAIRED change of NE (this row's NE minus the baseline's, episode by episode) with its 95%
+    percentile-bootstrap interval ``[ne_delta_lo_m, ne_delta_hi_m]``; ``sr_lo`` / ``sr_hi``: the
+    interval of SR. Intervals are None for fewer than 2 episodes (see
+    :func:`traj_vln_mj.eval.summary.mean_interval`).
+    """
 
     parameter: str
     amount: float
     unit: str
     episodes: int
     sr: float
+    sr_lo: float | None
+    sr_hi: float | None
     ne_m: float
     ne_delta_m: float
+    ne_delta_lo_m: float | None
+    ne_delta_hi_m: float | None
 
 
 def episode_effects(
-    scene_name: str,
+    scene_names: str | Sequence[str],
     camera: str,
     mounts: Mapping[str, CameraMount],
     amounts: Mapping[str, float],
     *,
-    episodes: int = 2,
+    episodes: int | None = None,
     max_calls: int = 40,
     seed: int = 0,
 ) -> list[EpisodeRow]:
-    """Run ``episodes`` teacher episodes of ``scene_name`` per perturbation (and a baseline
-    ``none`` row): the world renders ``mounts``; the robot deprojects with the perturbed ones."""
+    """Teacher episodes of ``scene_names`` (the first ``episodes`` of each; None: all) per
+    perturbation and a baseline ``none`` row: the world renders ``mounts``; the robot deprojects
+    with the perturbed ones (its ``base_T_cam`` and its intrinsics)."""
     from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.eval.summary import mean_interval
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.world import build_world
 
-    scene = load_scene(scene_name)
-    eps = list(scene.episodes)[:episodes]
-    if not eps:
-        raise ConfigError(f"scene {scene_name!r} has no episodes")
-    world = build_world(scene, mounts=dict(mounts), seed=seed)
+    names = [scene_names] if isinstance(scene_names, str) else list(scene_names)
+    cases = [("none", 0.0)] + list(amounts.items())
     cfg = EpisodeConfig(max_calls=max_calls, seed=seed)
+    srs: dict[str, list[float]] = {name: [] for name, _ in cases}
+    nes: dict[str, list[float]] = {name: [] for name, _ in cases}
+    for scene_name in names:
+        scene = load_scene(scene_name)
+        eps = list(scene.episodes)[:episodes]
+        if not eps:
+            raise ConfigError(f"scene {scene_name!r} has no episodes")
+        world = build_world(scene, mounts=dict(mounts), seed=seed)
+        try:
+            for name, amount in cases:
+                believed = None
+                if name != "none":
+                    delta = math.radians(amount) if PARAMETERS[name] == "rad" else float(amount)
+                    believed = dict(mounts)
+                    believed[camera] = perturbed_mount(mounts[camera], **{name: delta})
+                for ep in eps:
+                    planner = make_planner("teacher")
+                    try:
+                        res = run_episode(
+                            world, planner, cfg, episode=ep, believed_mounts=believed, video=False
+                        )
+                    finally:
+                        planner.close()
+                    srs[name].append(res.metrics.sr)
+                    nes[name].append(res.metrics.ne)
+        finally:
+            world.close()
+    base = np.asarray(nes["none"])
     rows: list[EpisodeRow] = []
-    try:
-        cases = [("none", 0.0)] + list(amounts.items())
-        base_ne = None
-        for name, amount in cases:
-            believed = None
-            if name != "none":
-                delta = math.radians(amount) if PARAMETERS[name] == "rad" else float(amount)
-                believed = dict(mounts)
-                believed[camera] = perturbed_mount(mounts[camera], **{name: delta})
-            srs, nes = [], []
-            for ep in eps:
-                planner = make_planner("teacher")
-                try:
-                    res = run_episode(
-                        world, planner, cfg, episode=ep, believed_mounts=believed, video=False
-                    )
-                finally:
-                    planner.close()
-                srs.append(res.metrics.sr)
-                nes.append(res.metrics.ne)
-            ne = float(np.mean(nes))
-            if base_ne is None:
-                base_ne = ne
-            rows.append(
-                EpisodeRow(
-                    parameter=name,
-                    amount=float(amount),
-                    unit=_unit(name) if name != "none" else "",
-                    episodes=len(eps),
-                    sr=float(np.mean(srs)),
-                    ne_m=ne,
-                    ne_delta_m=ne - base_ne,
-                )
+    for name, amount in cases:
+        sr = mean_interval(srs[name])
+        delta = mean_interval(list(np.asarray(nes[name]) - base))
+        rows.append(
+            EpisodeRow(
+                parameter=name,
+                amount=float(amount),
+                unit=_unit(name) if name != "none" else "",
+                episodes=len(nes[name]),
+                sr=float(sr.mean),
+                sr_lo=sr.lo,
+                sr_hi=sr.hi,
+                ne_m=float(np.mean(nes[name])),
+                ne_delta_m=float(delta.mean),
+                ne_delta_lo_m=delta.lo,
+                ne_delta_hi_m=delta.hi,
             )
-    finally:
-        world.close()
+        )
     return rows
 
 
@@ -248,22 +270,38 @@ def markdown_tables(
             )
         lines.append(f"| {p} | {a:+g} {u} | " + " | ".join(cells) + " |")
     if episodes:
-        lines += [
-            "",
-            f"## Teacher episodes ({scene}, {episodes[0].episodes} per row; true "
-            "mounts rendered, believed mounts deprojected)",
-            "",
-            "| believed error | SR | NE (m) | NE change (m) |",
-            "|---|---:|---:|---:|",
-        ]
-        for e in episodes:
-            label = (
-                "none (baseline)"
-                if e.parameter == "none"
-                else f"{e.parameter} {e.amount:+g} {e.unit}"
-            )
-            lines.append(f"| {label} | {e.sr:.2f} | {e.ne_m:.2f} | {e.ne_delta_m:+.2f} |")
+        lines += ["", *episode_markdown(episodes, scene)]
     return "\n".join(lines) + "\n"
+
+
+def _interval(lo: float | None, hi: float | None, fmt: str) -> str:
+    return "" if lo is None or hi is None else f" [{lo:{fmt}}, {hi:{fmt}}]"
+
+
+def episode_markdown(episodes: Sequence[EpisodeRow], scene: str = "") -> list[str]:
+    """Markdown lines of the episode table: SR and the paired NE change with 95% intervals."""
+    lines = [
+        f"## Teacher episodes ({scene}, {episodes[0].episodes} per row; true mounts rendered, "
+        "believed mounts deprojected)",
+        "",
+        "NE change: this row's NE minus the baseline's, episode by episode (paired); "
+        "[95% bootstrap interval]. An interval that holds 0 is no measurable effect.",
+        "",
+        "| believed error | SR | NE (m) | NE change (m) |",
+        "|---|---:|---:|---:|",
+    ]
+    for e in episodes:
+        label = f"{e.parameter} {e.amount:+g} {e.unit}"
+        if e.parameter == "none":
+            label = "none (baseline)"
+        sr = f"{e.sr:.2f}{_interval(e.sr_lo, e.sr_hi, '.2f')}"
+        change = (
+            "-"
+            if e.parameter == "none"
+            else f"{e.ne_delta_m:+.2f}{_interval(e.ne_delta_lo_m, e.ne_delta_hi_m, '+.2f')}"
+        )
+        lines.append(f"| {label} | {sr} | {e.ne_m:.2f} | {change} |")
+    return lines
 
 
 def plot_png(rows: Sequence[WaypointRow], *, width: int = 900, height: int = 480) -> np.ndarray:
@@ -328,3 +366,37 @@ def plot_png(rows: Sequence[WaypointRow], *, width: int = 900, height: int = 480
         cv2.rectangle(img, (x, height - 22), (x + 14, height - 8), colors[j % len(colors)], -1)
         cv2.putText(img, f"{g:g} m", (x + 18, height - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return img
+
+
+# --- the docs' table -------------------------------------------------------------------------
+
+DOC_BEGIN = "<!-- sensitivity:begin -->"
+DOC_END = "<!-- sensitivity:end -->"
+
+
+def read_doc_with_markers(path: str | Path) -> str:
+    """A Markdown file that holds one :data:`DOC_BEGIN` ... :data:`DOC_END` block (ConfigError
+    naming the file otherwise)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"--update-doc {path}: cannot read it ({exc.strerror})") from None
+    begin, end = text.count(DOC_BEGIN), text.count(DOC_END)
+    if begin != 1 or end != 1 or text.index(DOC_BEGIN) > text.index(DOC_END):
+        raise ConfigError(
+            f"--update-doc {path}: needs one line {DOC_BEGIN} followed by one line {DOC_END} "
+            f"(found {begin} and {end})"
+        )
+    return text
+
+
+def splice_markdown(doc: str, tables: str, command: str) -> str:
+    """``doc`` with the text between its markers replaced by ``tables`` (the tool's own output,
+    headings demoted one level) and the ``command`` that produced them."""
+    lines = tables.splitlines()
+    demoted = "\n".join("#" + line if line.startswith("#") else line for line in lines)
+    head, rest = doc.split(DOC_BEGIN, 1)
+    _, tail = rest.split(DOC_END, 1)
+    body = f"\n<!-- generated by: {command} (do not edit by hand) -->\n\n{demoted.strip()}\n\n"
+    return head + DOC_BEGIN + body + DOC_END + tail
