@@ -2,7 +2,8 @@
 
 EPISODES are episode files (ours ``.json``, VLN-CE ``.json.gz``) or shipped scene names (their
 episodes). Writes ``DIR/results.jsonl`` (one line per finished episode, as it finishes),
-``DIR/summary.json`` and, with ``--sweep``, ``DIR/sweep.png`` + ``DIR/sweep.json``. Rerunning the
+``DIR/summary.json``, ``DIR/summary.png`` (SR, NE, nDTW, collisions per scene and setting) and,
+with ``--sweep``, ``DIR/sweep.png`` + ``DIR/sweep.json``. Rerunning the
 same command resumes: finished episodes are skipped. Exit codes (:class:`outcomes.EvalExit`):
 0 done, 1 some episodes failed or crashed, 2 bad input, 3 a ``--min-sr`` / ``--min-ndtw`` /
 ``--min-spl`` / ``--max-ne`` threshold not met (judged on the overall group, failed episodes
@@ -156,7 +157,12 @@ def execute(args: EvalArgs) -> int:
     from traj_vln_mj.eval.jobs import build_jobs, parse_sweep
     from traj_vln_mj.eval.runner import evaluate
     from traj_vln_mj.eval.summary import format_table, summarise, write_summary
-    from traj_vln_mj.eval.sweep import plot_sweep, sweep_points, write_sweep_json
+    from traj_vln_mj.eval.sweep import (
+        plot_summary,
+        plot_sweep,
+        sweep_points,
+        write_sweep_json,
+    )
     from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
 
     sweep = parse_sweep(args.sweep)
@@ -223,6 +229,8 @@ def execute(args: EvalArgs) -> int:
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
     rows = summarise(outcome.records)
     write_summary(rows, args.out / "summary.json")
+    if rows:
+        plot_summary(rows, args.out / "summary.png")
     print(format_table(rows))
     if sweep is not None:
         points = sweep_points(rows)
