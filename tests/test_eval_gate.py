@@ -146,3 +146,13 @@ def test_the_docs_ci_example_runs(tmp_path, monkeypatch):
     assert len(tests) == 1
     tests[0](tmp_path)
     assert len((tmp_path / "eval" / "results.jsonl").read_text().splitlines()) == 1
+
+
+def test_only_a_folder_with_results_refuses_other_settings(tmp_path):
+    from traj_vln_mj.eval.runner import check_manifest, write_manifest
+
+    write_manifest(tmp_path, {"planner": "teachr"})  # left by a run that failed at start
+    assert check_manifest(tmp_path, {"planner": "teacher"}, has_results=False) is False
+    with pytest.raises(ConfigError, match="planner: stored 'teachr', now 'teacher'"):
+        check_manifest(tmp_path, {"planner": "teacher"}, has_results=True)
+    assert check_manifest(tmp_path, {"planner": "teachr"}, has_results=True) is True
