@@ -197,12 +197,19 @@ class RunRecorder:
                 "termination": result.termination,
                 "calls": [c.to_json() for c in result.calls],
                 "poses": {"columns": ["t", "x", "y", "yaw"], "values": poses},
+                # the robot's own estimate (what its controller read) and every twist it sent
+                "odometry": {"columns": ["t", "x", "y", "yaw"], "values": result.odometry},
+                "twists": {"columns": ["t", "vx", "vy", "wz"], "values": result.twists},
+                "falls": result.falls,
+                "grounded": result.grounded,
                 "timing_s": result.timing,
             }
             atomic_write_json(self.tmp / "episode.json", payload)
             if result.metrics is not None:
                 atomic_write_json(self.tmp / "metrics.json", result.metrics.as_dict())
             reference = result.reference_path
+            if scene is None:  # a robot without a simulated scene: nothing to map
+                return self._move_into_place()
             img = draw_topdown(
                 scene.walkable,
                 objects=getattr(scene, "objects", ()),
@@ -212,13 +219,16 @@ class RunRecorder:
                 goal=None if result.goal is None else result.goal[:2],
             )
             cv2.imwrite(str(self.tmp / "map.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            if self.out_dir.exists():
-                self.out_dir.rmdir()
-            os.replace(self.tmp, self.out_dir)
-            return self.out_dir
+            return self._move_into_place()
         except BaseException:
             self.abort()
             raise
+
+    def _move_into_place(self) -> Path:
+        if self.out_dir.exists():
+            self.out_dir.rmdir()
+        os.replace(self.tmp, self.out_dir)
+        return self.out_dir
 
     def abort(self) -> None:
         """Drop the partial run folder."""
