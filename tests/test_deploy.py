@@ -1,0 +1,259 @@
+"""deploy: the episode loop over the SDK base against the DDS twin (real DDS on loopback), with a
+tiny VLM behind the planner server; its safety behaviour (dry run, refusal outside walking, the
+planner watchdog, Ctrl-C) checked on what the TWIN received."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.tiny_support import tiny_card
+from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin, wait_until
+from traj_vln_mj.deploy import Watchdog, WatchedPlanner
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT, RUN_EXIT_CODES, Termination
+
+MOUNTS = Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml"
+
+# -- the watchdog (no DDS) -------------------------------------------------------------------------
+
+
+class _FakeBase:
+    def __init__(self) -> None:
+        self.stops: list[float] = []
+        self.age = 0.0
+
+    def stop(self) -> int:
+        self.stops.append(time.monotonic())
+        return 0
+
+    def odometry_age(self) -> float:
+        return self.age
+
+
+class _SlowPlanner:
+    name = "slow"
+
+    def stage1(self, request) -> str:
+        time.sleep(0.4)
+        return "STOP"
+
+
+def test_watchdog_stops_once_when_the_planner_is_silent_past_its_timeout():
+    base = _FakeBase()
+    planner = WatchedPlanner(_SlowPlanner())
+    dog = Watchdog(base, planner, planner_timeout=0.15, odom_timeout=10.0, period=0.01).start()
+    try:
+        t0 = time.monotonic()
+        assert planner.stage1(None) == "STOP"
+        time.sleep(0.1)
+    finally:
+        dog.close()
+    assert len(base.stops) == 1  # once per silent call
+    assert 0.15 <= base.stops[0] - t0 < 0.4
+    assert planner.name == "slow"  # everything else passes through
+
+
+def test_watchdog_stops_when_odometry_goes_stale_and_rearms_when_fresh():
+    base = _FakeBase()
+    dog = Watchdog(
+        base, WatchedPlanner(_SlowPlanner()), planner_timeout=10.0, odom_timeout=0.5, period=0.01
+    ).start()
+    try:
+        base.age = 0.7
+        assert wait_until(lambda: len(base.stops) == 1, 1.0)
+        time.sleep(0.05)
+        assert len(base.stops) == 1
+        base.age = 0.0
+        time.sleep(0.05)
+        base.age = 0.9
+        assert wait_until(lambda: len(base.stops) == 2, 1.0)
+        assert [e["kind"] for e in dog.events] == ["odom_timeout", "odom_timeout"]
+    finally:
+        dog.close()
+
+
+# -- against the twin ------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_server(card: Path) -> tuple[subprocess.Popen, str]:
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "traj_vln_mj.serve", "--planner", str(card), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+
+    def healthy() -> bool:
+        try:
+            with urllib.request.urlopen(url + "/health", timeout=1) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    if not wait_until(healthy, 120.0, 0.2):
+        proc.kill()
+        raise RuntimeError("planner server did not start")
+    return proc, url
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    require_sdk()
+    card = tiny_card(tmp_path_factory, "qwen3vl")
+    twin = start_twin(
+        tmp_path_factory.mktemp("deploy_twin"),
+        "plain_room",
+        "--start",
+        "2",
+        "2",
+        "0",
+        "--fsm",
+        "500",
+    )
+    server, url = _start_server(card)
+    try:
+        yield twin, url, card
+    finally:
+        server.kill()
+        server.wait()
+        twin.stop()
+
+
+def _deploy(twin, planner: str, out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [
+        sys.executable, "-m", "traj_vln_mj.deploy", "walk to the door",
+        "--planner", planner, "--mounts", str(MOUNTS), "--iface", IFACE,
+        "--domain", str(DOMAIN), "--frames-url", twin.frames_url, "--out", str(out), *extra,
+    ]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _velocities_since(twin, n0: int) -> list[dict]:
+    return twin.commands("SetVelocity")[n0:]
+
+
+def _is_stop_move(c: dict) -> bool:
+    return c["params"]["velocity"] == [0.0, 0.0, 0.0] and c["params"]["duration"] == 1.0
+
+
+@pytest.mark.slow
+def test_deploy_with_the_twin_sends_every_twist_of_its_episode_in_order(rig, tmp_path):
+    twin, url, _ = rig
+    n0 = len(twin.commands("SetVelocity"))
+    proc = _deploy(twin, url, tmp_path / "run", "--max-calls", "3")
+    out, err = proc.communicate(timeout=240)
+    episode = json.loads((tmp_path / "run" / "episode.json").read_text())
+    termination = Termination(episode["termination"])
+    assert proc.returncode == RUN_EXIT_CODES[termination], err
+    assert termination in (Termination.MAX_CALLS, Termination.STOP), err
+    twists = [v[1:] for v in episode["twists"]["values"]]
+    assert twists, f"the tiny planner moved nothing: {err}"
+    got = _velocities_since(twin, n0)
+    assert _is_stop_move(got[-1])  # StopMove on the way out
+    received = [c["params"]["velocity"] for c in got[:-1]]
+    assert len(received) == len(twists)  # every twist, in order, nothing else
+    np.testing.assert_allclose(received, twists, atol=1e-9)
+    assert all(c["params"]["duration"] == 0.25 and c["code"] == 0 for c in got[:-1])
+    assert len(episode["odometry"]["values"]) == len(twists) + 1
+
+
+@pytest.mark.slow
+def test_deploy_dry_run_sends_nothing_to_the_twin(rig, tmp_path):
+    twin, url, _ = rig
+    n0 = len(twin.commands("SetVelocity"))
+    proc = _deploy(
+        twin, url, tmp_path / "run", "--dry-run", "--max-calls", "2", "--max-steps-per-call", "3"
+    )
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode in RUN_EXIT_CODES.values(), err
+    log = json.loads((tmp_path / "run" / "deploy.json").read_text())
+    assert log["dry_run"] and log["sent"] and all(c["code"] is None for c in log["sent"])
+    assert _velocities_since(twin, n0) == []
+
+
+@pytest.mark.slow
+def test_deploy_refuses_outside_a_walking_state_naming_it(rig, tmp_path):
+    twin, url, _ = rig
+    from unitree_sdk2py.core.channel import ChannelFactoryInitialize
+    from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient
+
+    ChannelFactoryInitialize(DOMAIN, IFACE)
+    client = LocoClient()
+    client.SetTimeout(3.0)
+    client.Init()
+    assert client.SetFsmId(3) == 0
+    try:
+        n0 = len(twin.commands("SetVelocity"))
+        proc = _deploy(twin, url, tmp_path / "run")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == BAD_INPUT_EXIT
+        assert "FSM state 3, not a walking state" in err
+        assert len(err.strip().splitlines()) == 1
+        assert _velocities_since(twin, n0) == []
+    finally:
+        assert client.SetFsmId(500) == 0
+
+
+def _wait_first_motion(twin, n0: int, proc, timeout: float = 180.0) -> None:
+    ok = wait_until(
+        lambda: (
+            any(not _is_stop_move(c) for c in _velocities_since(twin, n0))
+            or proc.poll() is not None
+        ),
+        timeout,
+        0.05,
+    )
+    assert ok and proc.poll() is None, "deploy ended before it moved"
+
+
+@pytest.mark.slow
+def test_killing_the_planner_server_mid_episode_stops_the_robot(rig, tmp_path):
+    twin, _, card = rig
+    server, url = _start_server(card)
+    try:
+        n0 = len(twin.commands("SetVelocity"))
+        proc = _deploy(twin, url, tmp_path / "run", "--planner-timeout", "3", "--max-calls", "40")
+        _wait_first_motion(twin, n0, proc)
+        killed = time.time()
+        server.kill()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        server.kill()
+        server.wait()
+    stops = [c for c in _velocities_since(twin, n0) if _is_stop_move(c) and c["wall"] >= killed]
+    assert stops, err
+    assert stops[0]["wall"] - killed <= 3 + 1
+    assert proc.returncode == RUN_EXIT_CODES[Termination.PLANNER_ERROR], err
+
+
+@pytest.mark.slow
+def test_ctrl_c_sends_stop_move_before_exit(rig, tmp_path):
+    twin, url, _ = rig
+    n0 = len(twin.commands("SetVelocity"))
+    proc = _deploy(twin, url, tmp_path / "run", "--max-calls", "40")
+    _wait_first_motion(twin, n0, proc)
+    sent = time.time()
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == INTERRUPTED_EXIT, err
+    stops = [c for c in _velocities_since(twin, n0) if _is_stop_move(c) and c["wall"] >= sent]
+    assert stops and stops[0]["wall"] - sent < 1.0, err
+    later = [c for c in _velocities_since(twin, n0) if c["wall"] > stops[-1]["wall"]]
+    assert later == []  # nothing after the StopMove

@@ -1,0 +1,439 @@
+"""``python -m traj_vln_mj.deploy "INSTRUCTION" --planner URL --mounts MOUNTS --iface IFACE``.
+
+The episode loop on the robot: the same conversation, parser, deprojection (with the robot's
+calibrated mounts), follower and run folder as ``run``, over a
+:class:`~traj_vln_mj.control.sdk_base.SdkBase` (the G1 through ``LocoClient``) and a frame source
+(``--camera twin``: the DDS twin's frames; ``realsense`` where a RealSense source is installed).
+The run folder's ``episode.json`` holds every call, every twist sent and every odometry pose with
+timestamps; ``deploy.json`` every command the base actually sent (or, dry run, would have sent)
+and every watchdog event.
+
+Safety (docs/deploy.md):
+
+- ``--dry-run``: the whole loop runs and logs its twists; nothing is sent to the robot (not even
+  ``StopMove``).
+- Speed caps (``--max-vx``, ``--max-vy``, ``--max-wz``), at most the follower's limits; the
+  follower runs with the caps as its limits and the base clips every twist again.
+- Every twist is a ``SetVelocity`` valid for ``--command-duration`` s (0.25, just above the
+  0.1 s control period): a dead deploy stops the robot within that time.
+- A watchdog thread sends ``StopMove`` when the planner has not answered within
+  ``--planner-timeout`` s (20; the remote planner's own timeout too, so the episode then ends as
+  ``planner_error``) or no odometry arrived within ``--odom-timeout`` s (0.5) while the loop
+  runs; stale odometry also ends the episode (exit 1).
+- Ctrl-C, SIGTERM and any exception send ``StopMove`` before exit.
+- The robot must be in a walking FSM state (``--walking-fsm``, default 200 500 501 801) before
+  anything is sent: otherwise a one-line error names the state (exit 2).
+
+Exit codes: per termination (:data:`traj_vln_mj.outcomes.RUN_EXIT_CODES`: 0 stop, 3 max_calls, 4
+stuck, 5 parse_failure, 6 planner_error, 7 fell, 130 interrupted), 2 bad input or a robot not
+ready (nothing sent), 1 a failure during the episode (the robot was stopped; the message says
+what).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.control.sdk_base import WALKING_FSM_IDS, SdkBaseConfig
+from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
+
+#: Exit code of a failure during the episode (the robot was stopped first).
+FAILURE_EXIT = 1
+#: The twin's frame server by default (``python -m traj_vln_mj.twin --frames-port 8766``).
+DEFAULT_FRAMES_URL = "http://127.0.0.1:8766"
+
+
+class CameraSource(StrEnum):
+    """Where deploy gets its RGB-D frames (``--camera``)."""
+
+    TWIN = "twin"
+    REALSENSE = "realsense"
+
+
+def _twin_frames(args: DeployArgs):
+    from traj_vln_mj.twin_frames import TwinFrames
+
+    return TwinFrames(args.frames_url)
+
+
+def _realsense_frames(args: DeployArgs):
+    try:
+        from traj_vln_mj.realsense import RealsenseFrames  # type: ignore[import-not-found]
+    except ImportError:
+        raise ConfigError(
+            "--camera realsense needs the RealSense frame source (traj_vln_mj.realsense, "
+            "pyrealsense2), which this installation does not have; valid here: twin"
+        ) from None
+    return RealsenseFrames()
+
+
+#: Frame sources by ``--camera`` value.
+FRAME_SOURCES: dict[CameraSource, Callable[[Any], Any]] = {
+    CameraSource.TWIN: _twin_frames,
+    CameraSource.REALSENSE: _realsense_frames,
+}
+
+
+@dataclass(kw_only=True)
+class DeployArgs:
+    """Run the Traj-VLN episode loop on a G1 (or its DDS twin) through the Unitree SDK."""
+
+    instruction: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="INSTRUCTION")]
+    """The navigation instruction."""
+    planner: str
+    """Planner: http://GPU_HOST:PORT (python -m traj_vln_mj.serve), or a card / checkpoint."""
+    mounts: Path
+    """The robot's calibrated camera mounts (e.g. fitted/mounts.toml from the extrinsics fit)."""
+    iface: str
+    """DDS network interface: the one on the robot's network (e.g. eth0); lo for a local twin."""
+    domain: int = 0
+    """DDS domain id (the robot: 0)."""
+    camera: CameraSource = CameraSource.TWIN
+    """Frame source: twin (the twin's frame server) or realsense."""
+    frames_url: str = DEFAULT_FRAMES_URL
+    """The twin's frame server (--camera twin); the twin prints it."""
+    dry_run: bool = False
+    """Run the loop and log the twists, send nothing to the robot."""
+    planner_timeout: float = 20.0
+    """Seconds without a planner answer before StopMove (and the call fails)."""
+    odom_timeout: float = 0.5
+    """Seconds without odometry before StopMove (the episode then ends)."""
+    max_vx: float = 0.4
+    """Forward speed cap (m/s), at most the follower's 0.5."""
+    max_vy: float = 0.2
+    """Lateral speed cap (m/s), at most the follower's 0.3."""
+    max_wz: float = 0.6
+    """Yaw rate cap (rad/s), at most the follower's 0.8."""
+    command_duration: float = 0.25
+    """Seconds each SetVelocity stays valid (just above the control period)."""
+    walking_fsm: tuple[int, ...] = WALKING_FSM_IDS
+    """FSM ids in which the robot walks; deploy refuses to start in any other."""
+    max_calls: int = 80
+    """Most planner calls in the episode."""
+    max_steps_per_call: int = 200
+    """Most control periods per planner call."""
+    waypoints_per_call: int = 1
+    """Waypoints executed per trajectory prediction (the paper's best: 1)."""
+    out: Path | None = None
+    """Run folder (default runs/<time>-deploy)."""
+
+
+class WatchedPlanner:
+    """A planner whose calls the watchdog can see (everything else passes through)."""
+
+    def __init__(self, planner: Any) -> None:
+        self._planner = planner
+        self._lock = threading.Lock()
+        self.busy_since: float | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._planner, name)
+
+    def _watched(self, fn: Callable, *args: Any) -> Any:
+        with self._lock:
+            self.busy_since = time.monotonic()
+        try:
+            return fn(*args)
+        finally:
+            with self._lock:
+                self.busy_since = None
+
+    def busy_for(self) -> float:
+        """Seconds the current call has been running (0 when idle)."""
+        with self._lock:
+            return 0.0 if self.busy_since is None else time.monotonic() - self.busy_since
+
+    def reset(self, instruction: str) -> None:
+        self._watched(self._planner.reset, instruction)
+
+    def stage1(self, request) -> str:
+        return self._watched(self._planner.stage1, request)
+
+    def stage2(self, request) -> str:
+        return self._watched(self._planner.stage2, request)
+
+    def close(self) -> None:
+        self._planner.close()
+
+
+class Watchdog:
+    """Sends ``StopMove`` when the planner is silent too long or odometry goes stale.
+
+    Checks every ``period`` s; each condition stops the robot once per occurrence (again only
+    after it cleared). Events are kept in :attr:`events` (wall time, kind, detail).
+    """
+
+    def __init__(
+        self,
+        base,
+        planner: WatchedPlanner,
+        *,
+        planner_timeout: float,
+        odom_timeout: float,
+        period: float = 0.05,
+        report: Callable[[str], None] | None = None,
+    ) -> None:
+        self.base = base
+        self.planner = planner
+        self.planner_timeout = planner_timeout
+        self.odom_timeout = odom_timeout
+        self.period = period
+        self.report = report
+        self.events: list[dict[str, Any]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="deploy_watchdog", daemon=True)
+
+    def start(self) -> Watchdog:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+    def _fire(self, kind: str, detail: str) -> None:
+        code = self.base.stop()
+        event = {"wall": time.time(), "kind": kind, "detail": detail, "stop_code": code}
+        self.events.append(event)
+        if self.report is not None:
+            self.report(f"watchdog: {detail}: StopMove sent (code {code})")
+
+    def _run(self) -> None:
+        planner_fired = odom_fired = False
+        while not self._stop.wait(self.period):
+            busy = self.planner.busy_for()
+            if busy > self.planner_timeout and not planner_fired:
+                planner_fired = True
+                self._fire("planner_timeout", f"no planner answer for {busy:.1f} s")
+            elif busy == 0.0:
+                planner_fired = False
+            age = self.base.odometry_age()
+            if age > self.odom_timeout and not odom_fired:
+                odom_fired = True
+                self._fire("odom_timeout", f"no odometry for {age:.2f} s")
+            elif age <= self.odom_timeout:
+                odom_fired = False
+
+
+def _make_planner(args: DeployArgs):
+    from traj_vln_mj.planners import make_planner
+
+    if args.planner.startswith(("http://", "https://")):
+        return make_planner(args.planner, timeout_s=args.planner_timeout)
+    return make_planner(args.planner)
+
+
+def _interrupt(signum, frame) -> None:  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
+def parse_args(argv: list[str] | None) -> DeployArgs:
+    """Command line -> :class:`DeployArgs`."""
+    return tyro.cli(
+        DeployArgs,
+        args=list(sys.argv[1:] if argv is None else argv),
+        prog="python -m traj_vln_mj.deploy",
+    )
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code (see the module docstring)."""
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        args = parse_args(argv)
+        prepared = prepare(args)
+    except TrajVlnError as exc:
+        _say(f"error: {exc}")
+        return BAD_INPUT_EXIT
+    except KeyboardInterrupt:
+        return INTERRUPTED_EXIT
+    return execute(args, *prepared)
+
+
+def prepare(args: DeployArgs):
+    """Everything checked before the robot is commanded: mounts, caps, the robot's FSM state and
+    odometry, the frame source, the planner. Raises a one-line error; sends nothing."""
+    from traj_vln_mj.control.follower import FollowerConfig
+    from traj_vln_mj.control.sdk_base import SdkBase, import_sdk
+    from traj_vln_mj.robot import load_mounts
+    from traj_vln_mj.robot.constants import G1
+
+    import_sdk()
+    out = args.out = run_dir(args)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
+    for name in ("planner_timeout", "odom_timeout"):
+        if not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    mounts = load_mounts(args.mounts)
+    for cam in (G1.HEAD_CAMERA, G1.NECK_CAMERA):
+        if cam not in mounts:
+            raise UnknownNameError("camera in the mounts", cam, mounts)
+    defaults = FollowerConfig()
+    base_config = SdkBaseConfig(
+        interface=args.iface,
+        domain=args.domain,
+        walking_fsm_ids=tuple(args.walking_fsm),
+        max_vx=args.max_vx,
+        max_vy=args.max_vy,
+        max_wz=args.max_wz,
+        command_duration=args.command_duration,
+        odom_timeout=args.odom_timeout,
+        dry_run=args.dry_run,
+    )
+    base_config.check_caps(defaults)
+    follower = dataclasses.replace(
+        defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
+    )
+    base = SdkBase(base_config)
+    fsm = base.require_walking()
+    base.wait_odometry(max(2.0, args.odom_timeout))
+    frames = FRAME_SOURCES[args.camera](args)
+    for cam in (G1.HEAD_CAMERA, G1.NECK_CAMERA):
+        frames.intrinsics(cam)  # reachable, and it has the camera
+    planner = _make_planner(args)
+    _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
+    return base, follower, mounts, frames, planner
+
+
+def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
+    """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
+    from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
+    from traj_vln_mj.planners.base import ExecutionMode
+    from traj_vln_mj.robot import PinocchioCameras
+
+    watched = WatchedPlanner(planner)
+    watchdog = Watchdog(
+        base,
+        watched,
+        planner_timeout=args.planner_timeout,
+        odom_timeout=args.odom_timeout,
+        report=_say,
+    )
+    code = FAILURE_EXIT
+    result = None
+    error = None
+    try:
+        io = EpisodeIO(
+            plant=base,
+            frames=frames,
+            cameras=PinocchioCameras(mounts=mounts),
+            mounts=mounts,
+            believed=True,
+            scene=None,
+        )
+        config = EpisodeConfig(
+            max_calls=args.max_calls,
+            max_steps_per_call=args.max_steps_per_call,
+            waypoints_per_call=args.waypoints_per_call,
+            execution=ExecutionMode.TRAJECTORY,
+            follower=follower,
+        )
+        watchdog.start()
+        result = run_episode(io, watched, config, instruction=args.instruction, progress=_say)
+        code = result.termination.exit_code
+        _say(f"{result.termination}")
+    except KeyboardInterrupt:
+        code = INTERRUPTED_EXIT
+        error = "interrupted (Ctrl-C / SIGTERM)"
+        _say("interrupted: StopMove sent")
+    except Exception as exc:  # any failure: stop the robot, one line, exit 1
+        error = f"{type(exc).__name__}: {exc}"
+        _say(f"error: {error}; StopMove sent")
+    finally:
+        watchdog.close()
+        stop_code = _stop_safely(base)
+        planner.close()
+    out = write_run(
+        run_dir(args),
+        args=args,
+        result=result,
+        base=base,
+        watchdog=watchdog,
+        planner=planner,
+        error=error,
+        stop_code=stop_code,
+    )
+    print(out)
+    return code
+
+
+def run_dir(args: DeployArgs) -> Path:
+    """The run folder: ``--out`` or ``runs/<time>-deploy``."""
+    return args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-deploy"
+
+
+def _stop_safely(base) -> int | None:
+    """StopMove, retried once; never raises (the exit path must not fail)."""
+    for _ in range(2):
+        try:
+            return base.stop()
+        except Exception:  # noqa: BLE001 - try again, then give up quietly
+            time.sleep(0.05)
+    return None
+
+
+def write_run(
+    out: Path, *, args: DeployArgs, result, base, watchdog: Watchdog, planner, error, stop_code
+) -> Path:
+    """``episode.json`` (every call, every twist the loop sent and every odometry pose, with
+    times in seconds since the episode started) and ``deploy.json`` (every command the base sent
+    or, dry run, would have sent, with wall times; watchdog events; the final StopMove's code),
+    assembled in a hidden sibling and renamed into place."""
+    import os
+    import shutil
+
+    from traj_vln_mj.recorder import planner_config
+
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    if result is not None:
+        atomic_write_json(
+            tmp / "episode.json",
+            {
+                "config": {"deploy": dataclasses.asdict(args), "planner": planner_config(planner)},
+                "instruction": result.instruction,
+                "planner": getattr(planner, "name", type(planner).__name__),
+                "termination": result.termination,
+                "calls": [c.to_json() for c in result.calls],
+                "twists": {"columns": ["t", "vx", "vy", "wz"], "values": result.twists},
+                "odometry": {"columns": ["t", "x", "y", "yaw"], "values": result.odometry},
+                "timing_s": result.timing,
+            },
+        )
+    atomic_write_json(
+        tmp / "deploy.json",
+        {
+            "dry_run": base.config.dry_run,
+            "error": error,
+            "sent": [c.to_json() for c in base.sent],
+            "watchdog": watchdog.events,
+            "final_stop_code": stop_code,
+        },
+    )
+    if out.exists():
+        out.rmdir()  # empty (checked before the episode)
+    os.replace(tmp, out)
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
