@@ -10,13 +10,21 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 pytest.importorskip("onnxruntime")
 
 from traj_vln_mj.control.locomotion import LocomotionPolicyError, policy_resource  # noqa: E402
+from traj_vln_mj.errors import CalibrationError  # noqa: E402
 from traj_vln_mj.extrinsics.calibration_scene import build_rig  # noqa: E402
 from traj_vln_mj.extrinsics.commands import gather, run_fit  # noqa: E402
+from traj_vln_mj.extrinsics.frames_io import (  # noqa: E402
+    PELVIS_FILE,
+    RgbdFrame,
+    read_frame,
+    write_frame,
+)
 from traj_vln_mj.extrinsics.mount_edit import mounts_toml, perturbed_mounts  # noqa: E402
 from traj_vln_mj.extrinsics.target import CalibrationTarget  # noqa: E402
 from traj_vln_mj.geometry import matrix_to_rpy  # noqa: E402
@@ -68,3 +76,30 @@ def test_fit_recovers_pitch_and_height_under_physics(wrong_path, tmp_path):
     assert abs(fitted[2, 3] - true[2, 3]) < 0.005
     pitch = matrix_to_rpy(fitted[:3, :3])[1] - matrix_to_rpy(true[:3, :3])[1]
     assert abs(pitch) < 0.2 * DEG
+
+
+def test_recorded_physics_frames_keep_the_pelvis_attitude(wrong_path, tmp_path):
+    """A physics frame written to disk carries pelvis.json; re-read, the believed base_T_cam is
+    the same as from the render (without it the fit would assume the kinematic stand pose)."""
+    inputs = gather("head", wrong_path, target=TARGET, plant="physics")
+    write_frame(tmp_path / "frame", inputs.frame)
+    assert (tmp_path / "frame" / PELVIS_FILE).is_file()
+    assert read_frame(tmp_path / "frame").pelvis == pytest.approx(inputs.frame.pelvis)
+    again = gather("head", wrong_path, target=TARGET, frames=tmp_path / "frame")
+    np.testing.assert_allclose(again.believed_base_T_cam, inputs.believed_base_T_cam, atol=1e-9)
+    (tmp_path / "frame" / PELVIS_FILE).unlink()
+    upright = gather("head", wrong_path, target=TARGET, frames=tmp_path / "frame")
+    assert abs(upright.believed_base_T_cam[2, 3] - inputs.believed_base_T_cam[2, 3]) > 0.01
+
+
+def test_bad_pelvis_file_is_refused(tmp_path):
+
+    with build_rig(load_mounts(), TARGET) as rig:
+        f = rig.render("head")
+    write_frame(tmp_path, RgbdFrame(rgb=f.rgb, depth=f.depth, intrinsics=f.intrinsics))
+    (tmp_path / PELVIS_FILE).write_text('{"roll": 0.0, "pitch": 0.0}')
+    with pytest.raises(CalibrationError, match="pelvis.json: expected"):
+        read_frame(tmp_path)
+    (tmp_path / PELVIS_FILE).write_text('{"roll": 0.0, "pitch": 0.0, "height": -1}')
+    with pytest.raises(CalibrationError, match="height > 0"):
+        read_frame(tmp_path)

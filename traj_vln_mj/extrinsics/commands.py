@@ -39,6 +39,7 @@ from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsona
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import Intrinsics, invert_transform, project_points, transform_points
 from traj_vln_mj.robot import CameraMount, PinocchioCameras, load_mounts
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
 
 
@@ -83,6 +84,13 @@ def gather(
     if frames is not None:
         frame = read_frame(frames)
         joints = frame.joints
+        if frame.pelvis is not None:
+            body = BodyState(
+                joint_positions=dict(joints or {}),
+                pelvis_roll=frame.pelvis["roll"],
+                pelvis_pitch=frame.pelvis["pitch"],
+                pelvis_height=frame.pelvis["height"],
+            )
         ref, ref_src = frame.intrinsics, f"{frames}/intrinsics.json"
     else:
         from traj_vln_mj.extrinsics.calibration_scene import build_rig
@@ -112,6 +120,11 @@ def gather(
             intrinsics=f.intrinsics,
             joints=joints,
             source=f"render of {render_with or 'the default mounts'}",
+            pelvis={
+                "roll": body.pelvis_roll,
+                "pitch": body.pelvis_pitch,
+                "height": body.pelvis_height,
+            },
         )
         ref_src = "the rendered MuJoCo camera"
     # the robot's own forward kinematics (pinocchio), as on the real robot; checks the parent body

@@ -12,7 +12,11 @@ A frame folder holds:
   ``"depth_scale"``: metres per depth unit (RealSense, e.g. 0.001) or, if > 1, depth units per
   metre (Open3D, e.g. 1000);
 - ``joints.json`` (optional): ``{"joint_name": radians, ...}`` of the robot when it took the frame
-  (default: the stand pose).
+  (default: the stand pose);
+- ``pelvis.json`` (optional): ``{"roll": rad, "pitch": rad, "height": m}``, the pelvis attitude
+  relative to its yaw-only base frame (the IMU's roll and pitch) and its height above the floor
+  when the frame was taken (default: upright at the stand height); a walking or standing robot
+  on its locomotion controller is not in the kinematic stand pose.
 
 Depth in memory is float32 metres, NaN where invalid (``docs/architecture.md``).
 """
@@ -41,6 +45,8 @@ COLOR_FILE = "color.png"
 DEPTH_FILE = "depth.png"
 INTRINSICS_FILE = "intrinsics.json"
 JOINTS_FILE = "joints.json"
+PELVIS_FILE = "pelvis.json"
+_PELVIS_KEYS = ("roll", "pitch", "height")
 
 #: Distortion models whose coefficients are handled (OpenCV / librealsense names).
 DISTORTION_MODELS = ("none", "brown_conrady", "opencv", "inverse_brown_conrady")
@@ -60,6 +66,8 @@ class RgbdFrame:
     coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     joints: dict[str, float] | None = None
     source: str = "<frame>"
+    #: Pelvis ``{"roll", "pitch", "height"}`` (rad, rad, m) when the frame was taken, or None.
+    pelvis: dict[str, float] | None = None
 
     @property
     def has_distortion(self) -> bool:
@@ -288,6 +296,8 @@ def read_frame(
         if not isinstance(jdata, dict):
             raise CalibrationError(f"{jpath}: expected {{joint name: radians}}")
         joint_map = {str(n): float(v) for n, v in jdata.items()}
+    ppath = base / PELVIS_FILE if base is not None else None
+    pelvis = _read_pelvis(ppath) if ppath is not None and ppath.is_file() else None
     frame = RgbdFrame(
         rgb=rgb,
         depth=png16_to_depth(raw, scale),
@@ -296,6 +306,7 @@ def read_frame(
         coeffs=coeffs,
         joints=joint_map,
         source=str(base or cpath.parent),
+        pelvis=pelvis,
     )
     validate_frame(frame)
     return frame
@@ -317,7 +328,25 @@ def write_frame(folder: str | Path, frame: RgbdFrame, *, depth_scale: float = 0.
     )
     if frame.joints is not None:
         atomic_write_json(folder / JOINTS_FILE, frame.joints)
+    if frame.pelvis is not None:
+        atomic_write_json(folder / PELVIS_FILE, frame.pelvis)
     return folder
+
+
+def _read_pelvis(path: Path) -> dict[str, float]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise CalibrationError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(data, dict) or set(data) != set(_PELVIS_KEYS):
+        raise CalibrationError(f"{path}: expected {{roll: rad, pitch: rad, height: m}}")
+    try:
+        out = {k: float(data[k]) for k in _PELVIS_KEYS}
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: roll, pitch and height must be numbers") from None
+    if not all(math.isfinite(v) for v in out.values()) or out["height"] <= 0:
+        raise CalibrationError(f"{path}: roll, pitch must be finite and height > 0 m, got {out}")
+    return out
 
 
 def capture_realsense(
