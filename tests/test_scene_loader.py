@@ -105,3 +105,115 @@ def test_bad_sources(tmp_path):
     weird.write_text("x")
     with pytest.raises(UnsupportedFormatError, match="glb"):
         load_scene(weird)
+
+
+# ----------------------------------------------------------------------------- real-scan use
+
+
+def _house_folder(tmp_path):
+    """A two-storey house PLY written y-down (a reconstruction), scene.toml without up_axis,
+    and one episode on each storey (z = 0 and z = 3)."""
+    import json
+
+    from _scene_scans import in_file_frame, two_storey, write_mesh
+
+    folder = tmp_path / "house"
+    folder.mkdir()
+    write_mesh(folder / "house.ply", in_file_frame(two_storey(), "-y"))
+    (folder / "scene.toml").write_text(
+        'name = "house"\n[mesh]\npath = "house.ply"\n[episodes]\nfile = "episodes.json"\n'
+    )
+    eps = []
+    for k, z in enumerate((0.0, 3.0)):
+        eps.append(
+            {
+                "episode_id": f"storey{k}",
+                "scene_id": "house",
+                "start_position": [3.2, 3.0, z],
+                "start_rotation": [0.0, 0.0, 0.0, 1.0],
+                "goals": [{"position": [5.4, 0.6, z], "radius": 0.5}],
+                "instruction": {"instruction_text": "walk to the far corner"},
+            }
+        )
+    (folder / "episodes.json").write_text(json.dumps({"up_axis": "z", "episodes": eps}))
+    return folder
+
+
+def test_two_storeys_each_episode_on_its_own_grid(tmp_path):
+    scene = load_scene(_house_folder(tmp_path), cache_dir=tmp_path / "c")
+    assert scene.placement.up_axis == "-y" and scene.placement.source == "detected"
+    assert scene.storeys == pytest.approx((0.0, 3.0), abs=0.03)
+    assert scene.storey == 0 and scene.floor_z == 0.0
+    upper = scene.for_start(episode=scene.episodes[1])
+    assert upper.storey == 1 and upper.floor_z == pytest.approx(3.0, abs=0.03)
+    assert scene.for_start(episode=scene.episodes[0]) is scene
+    # the two storeys' furniture differs (shifted 0.2 m in x): different grids
+    assert not np.array_equal(upper.walkable.free, scene.walkable.free)
+    assert upper.on_storey(1) is upper and upper.on_storey(0).walkable is scene.walkable
+    assert "storey 1 of 0..1 (floor z 3.00 m)" in upper.describe()
+    assert upper.info()["storey"] == 1 and upper.info()["placement"]["up_axis"] == "-y"
+    with pytest.raises(Exception, match="storey 2 does not exist"):
+        scene.on_storey(2)
+
+
+def test_two_storeys_run_an_episode_on_each(tmp_path):
+    """The teacher reaches the goal on the ground floor and on the first floor."""
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.planners import make_planner
+
+    scene = load_scene(_house_folder(tmp_path), cache_dir=tmp_path / "c")
+    for ep in scene.episodes:
+        on = scene.for_start(episode=ep)
+        result = run_episode(on, make_planner("teacher"), EpisodeConfig(max_calls=40), episode=ep)
+        assert result.metrics is not None and result.metrics.sr == 1.0, (ep.episode_id, result)
+
+
+def _table_room_glb(tmp_path):
+    from _scene_scans import slab_with_table_and_box, write_mesh
+
+    return write_mesh(tmp_path / "room.glb", slab_with_table_and_box())  # z-up, no y-up node
+
+
+def test_bare_z_up_glb_runs_from_the_cli_without_an_up_axis(tmp_path, capsys):
+    import json
+
+    from traj_vln_mj.run import main
+
+    glb = _table_room_glb(tmp_path)
+    out = tmp_path / "run"
+    argv = [str(glb), "go to the table", "--start", "1", "1", "1.57", "--no-video"]
+    rc = main([*argv, "--goal", "1.5", "3.6", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "up axis z (detected, confidence" in err and "storey 0 of 0..0" in err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sr"] == 1.0
+    record = json.loads((out / "episode.json").read_text())
+    assert record["scene_placement"]["placement"]["up_axis"] == "z"
+    assert record["scene_placement"]["placement"]["source"] == "detected"
+    # a goal inside the tall closed box: free floor, but another component -> one-line error
+    rc = main([*argv, "--goal", "4.0", "3.0", "--out", str(tmp_path / "run2")])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert rc == 2 and len(errors) == 1 and "unreachable from the start" in errors[0], err
+    assert "Traceback" not in err and not (tmp_path / "run2").exists()
+
+
+def test_grounding_skips_objects_reachable_only_from_another_component(tmp_path):
+    from traj_vln_mj.errors import UnreachableGoalError
+    from traj_vln_mj.grounding import ground_instruction, object_goal
+
+    scene = load_scene(_table_room_glb(tmp_path), cache_dir=tmp_path / "c")
+    grid, start = scene.walkable, (1.0, 1.0)
+    table = SemanticObject("table", (1.5, 4.5, 0.4), (1.2, 0.8, 0.75))
+    boxed = SemanticObject("table", (4.0, 3.0, 0.4), (0.5, 0.5, 0.75))  # inside the closed box
+    assert grid.snap((4.0, 3.0)) is not None  # plain snapping would happily go inside
+    chosen = ground_instruction("go to the table", [boxed, table], walkable=grid, start_xy=start)
+    assert chosen == [table]
+    goal = object_goal(table, grid, start_xy=start)
+    assert grid.reachable(start, goal[:2]) and np.hypot(*(goal[:2] - (1.5, 4.5))) < 1.0
+    with pytest.raises(UnreachableGoalError, match="cannot be reached from the start"):
+        object_goal(boxed, grid, start_xy=start)
+    with pytest.raises(UnreachableGoalError, match="table the instruction names"):
+        ground_instruction("go to the table", [boxed], walkable=grid, start_xy=start)
+    assert ground_instruction("go to the table", [boxed]) == [boxed]  # no start: as before

@@ -169,3 +169,40 @@ def test_safe_path_goes_through_a_narrow_door_in_the_middle():
     path = g.safe_path((1.0, 1.0), (5.0, 5.0), clearance=0.3)
     at_door = path[np.argmin(np.abs(path[:, 0] - 3.0))]
     assert abs(at_door[1] - 3.0) < 0.1
+
+
+def test_closed_box_inside_is_free_but_not_reachable():
+    """The floor inside a tall closed box is free (clearance > radius) yet another component:
+    reachable_from excludes it, reachable() and geodesic_distance agree, snap_reachable picks
+    the nearest reachable cell (outside the box wall)."""
+    from _scene_scans import slab_with_table_and_box
+
+    g = build_walkable(tris(slab_with_table_and_box()), 0.0)
+    start, inside = (1.0, 1.0), (4.0, 3.0)
+    assert g.is_free(inside) and g.is_free(start)
+    mask = g.reachable_from(start)
+    assert mask.any() and not mask[tuple(g.world_to_cell(inside))]
+    assert g.component_at(inside) not in (0, g.component_at(start))
+    assert not g.reachable(start, inside) and g.reachable(start, (5.5, 5.5))
+    assert math.isinf(g.geodesic_distance(start, inside))
+    assert math.isfinite(g.geodesic_distance(start, (5.5, 5.5)))
+    snapped = g.snap_reachable(start, inside)
+    assert snapped is not None and mask[tuple(g.world_to_cell(snapped))]
+    # outside the box: 0.8 m half-side + 0.25 m radius from its centre, along x or y
+    assert np.max(np.abs(snapped - inside)) == pytest.approx(0.8 + 0.25, abs=0.1)
+    assert g.snap_reachable(start, inside, max_distance=0.5) is None
+    assert not g.reachable_from((4.0, 3.8)).any()  # a start on the box wall reaches nothing
+    assert g.largest_component[tuple(g.world_to_cell(start))]
+
+
+def test_components_are_4_connected_like_the_paths():
+    """Two free cells touching only at a corner are not connected: the paths never cut it."""
+    from traj_vln_mj.scene.walkable import WalkableGrid
+
+    free = np.zeros((40, 40), bool)
+    free[:20, :20] = True
+    free[20:, 20:] = True
+    g = WalkableGrid(resolution=0.1, origin=np.zeros(2), free=free)
+    assert not g.reachable((0.5, 0.5), (3.5, 3.5)) and g.reachable((0.5, 0.5), (1.9, 1.9))
+    assert math.isinf(g.geodesic_distance((1.9, 1.9), (2.0, 2.0)))  # diagonal neighbours
+    assert g.geodesic_distance((0.5, 0.5), (1.5, 0.5)) == pytest.approx(1.0, abs=0.05)

@@ -363,11 +363,6 @@ class WalkableGrid:
             return np.zeros(self.shape, bool)
         return self._labels == label
 
-    def is_reachable(self, start_xy: Sequence[float], goal_xy: Sequence[float]) -> bool:
-        """Whether world ``goal_xy`` is a free cell connected to the free cell of ``start_xy``."""
-        label = self.component_at(start_xy)
-        return label != 0 and self.component_at(goal_xy) == label
-
     def snap_reachable(
         self, start_xy: Sequence[float], xy: Sequence[float], max_distance: float = np.inf
     ) -> np.ndarray | None:
@@ -375,7 +370,8 @@ class WalkableGrid:
         when it is reachable); None if none is within ``max_distance`` m or the start is not free.
         """
         p = np.asarray(xy, float)[:2]
-        if self.is_reachable(start_xy, p):
+        label = self.component_at(start_xy)
+        if label != 0 and self.component_at(p) == label:
             return p.copy()
         mask = self.reachable_from(start_xy)
         if not mask.any():
@@ -461,7 +457,8 @@ class WalkableGrid:
 
     def reachable(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> bool:
         """True if ``b`` can be walked to from ``a``: both snapped to their nearest free cell lie
-        in one connected free component (8-connected, as the paths are)."""
+        in one connected free component (4-connected, as the fast marching and the paths, which
+        never cut a corner, move; see :meth:`reachable_from`)."""
         ia = tuple(self.world_to_cell(self.snap(a_xy)))
         ib = tuple(self.world_to_cell(self.snap(b_xy)))
         return bool(self._labels[ia] == self._labels[ib])
