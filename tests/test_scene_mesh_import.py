@@ -164,3 +164,36 @@ def test_errors_missing_unsupported_empty_nonfinite(tmp_path, cache):
         import_mesh(obj, cache_dir=cache)
     assert issubclass(NonFiniteMeshError, SceneError)
     assert not list((cache / "mesh").glob("*")) if (cache / "mesh").exists() else True
+
+
+def test_obj_texture_pointing_nowhere_warns_naming_the_file(tmp_path, cache):
+    from traj_vln_mj.scene.mesh_import import SceneWarning
+
+    obj = write_obj(tmp_path / "obj", textured(room_mesh(), quadrant_texture()))
+    mtl = tmp_path / "obj" / "room.mtl"
+    png = next((tmp_path / "obj").glob("*.png"))
+    mtl.write_text(mtl.read_text().replace(png.name, "textures/missing_wood.png"))
+    with pytest.warns(SceneWarning, match=r"texture textures/missing_wood\.png .* not found"):
+        imp = import_mesh(obj, ImportOptions(up_axis="z"), cache_dir=cache)
+    assert any("missing_wood.png" in w for w in imp.placement.warnings)
+    # a texture file that exists but is not an image: unreadable, named
+    mtl.write_text(mtl.read_text().replace("textures/missing_wood.png", "broken.png"))
+    (tmp_path / "obj" / "broken.png").write_bytes(b"not a png at all")
+    with pytest.warns(SceneWarning, match=r"texture broken\.png .* unreadable"):
+        import_mesh(obj, ImportOptions(up_axis="z"), cache_dir=cache)
+
+
+def test_glb_embedded_image_unreadable_warns(tmp_path, cache):
+    from traj_vln_mj.scene.mesh_import import SceneWarning, texture_problems
+
+    glb = write_glb(tmp_path / "r.glb", textured(room_mesh(), quadrant_texture()))
+    assert texture_problems(glb) == []
+    raw = bytearray(glb.read_bytes())
+    start = raw.find(b"\x89PNG")
+    assert start > 0
+    raw[start : start + 64] = b"\0" * 64  # corrupt the embedded PNG's header in place
+    glb.write_bytes(bytes(raw))
+    problems = texture_problems(glb)
+    assert len(problems) == 1 and "embedded" in problems[0] and "unreadable" in problems[0]
+    with pytest.warns(SceneWarning, match="embedded"):
+        import_mesh(glb, cache_dir=cache)
