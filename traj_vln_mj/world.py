@@ -8,11 +8,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
+from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import world_T_base_from_pose2d
 from traj_vln_mj.robot import (
     DEFAULT_MOUNTS_PATH,
@@ -24,6 +27,9 @@ from traj_vln_mj.robot import (
 )
 from traj_vln_mj.robot.model import world_T_body_mujoco
 from traj_vln_mj.sensors import CameraSpec, DepthNoise, MujocoFrames, RgbdSensors
+
+if TYPE_CHECKING:
+    from traj_vln_mj.control.physics import PhysicsPlantConfig
 
 #: Absolute near clipping distance (m) of every camera: nearer geometry is not rendered.
 NEAR_CLIP_M = 0.02
@@ -134,6 +140,40 @@ def make_sensors(
     return RgbdSensors(model, cams, seed=seed)
 
 
+def _kinematic_world(scene, mounts, robot_xml, config):
+    model = compile_with_robot(scene.make_spec(), mounts, robot_xml=robot_xml)
+    data = mujoco.MjData(model)
+    kin = KinematicPlant(
+        model,
+        data,
+        scene.walkable,
+        stand_qpos=stand_qpos(model),
+        floor_z=float(getattr(scene, "floor_z", 0.0)),
+        config=config,
+    )
+    return model, data, kin
+
+
+def _physics_world(scene, mounts, robot_xml, config):
+    """The scene with obstacle collision boxes and the physics-ready G1 on its policy."""
+    from traj_vln_mj.control.physics import PhysicsPlant
+    from traj_vln_mj.robot.physics_model import add_scene_obstacles, compile_physics_ready
+
+    spec = scene.make_spec()
+    add_scene_obstacles(spec, scene)
+    model = compile_with_robot(spec, mounts, robot_xml=robot_xml)
+    physics = config.physics if config is not None else None
+    source = str(robot_xml or "the bundled G1")
+    model = compile_physics_ready(spec, model, physics, source=source)
+    data = mujoco.MjData(model)
+    floor_z = float(getattr(scene, "floor_z", 0.0))
+    return model, data, PhysicsPlant(model, data, scene.walkable, floor_z=floor_z, config=config)
+
+
+#: How :func:`build_world` builds the model, data and plant of each plant kind it simulates.
+_WORLD_BUILDERS = {PlantKind.KINEMATIC: _kinematic_world, PlantKind.PHYSICS: _physics_world}
+
+
 def build_world(
     scene,
     *,
@@ -142,27 +182,31 @@ def build_world(
     robot_xml: str | Path | None = None,
     depth_noise: bool = False,
     seed: int = 0,
-    plant: PlantConfig | None = None,
+    plant: PlantKind | str = PlantKind.KINEMATIC,
+    plant_config: PlantConfig | PhysicsPlantConfig | None = None,
 ) -> World:
-    """Compile ``scene`` with the G1 and the camera mounts (default ``assets/g1/mounts.toml``)."""
+    """Compile ``scene`` with the G1 and the camera mounts (default ``assets/g1/mounts.toml``).
+
+    ``plant``: ``kinematic`` (mink poses the body, the walkable grid refuses motion; tuned by a
+    :class:`~traj_vln_mj.control.plant.PlantConfig`) or ``physics`` (the G1 walks in MuJoCo on
+    its locomotion policy; the scene gets collision boxes; tuned by a
+    :class:`~traj_vln_mj.control.physics.PhysicsPlantConfig`) as ``plant_config``.
+    """
+    try:
+        kind = PlantKind(plant)
+        builder = _WORLD_BUILDERS[kind]
+    except (ValueError, KeyError):
+        known = ", ".join(k.value for k in _WORLD_BUILDERS)
+        raise ConfigError(f"plant {plant!r} cannot be simulated here; use one of {known}") from None
     mounts = mounts or load_mounts(mounts_path or DEFAULT_MOUNTS_PATH)
-    model = compile_with_robot(scene.make_spec(), mounts, robot_xml=robot_xml)
-    data = mujoco.MjData(model)
+    model, data, the_plant = builder(scene, mounts, robot_xml, plant_config)
     sensors = make_sensors(model, mounts, depth_noise=depth_noise, seed=seed)
-    kin = KinematicPlant(
-        model,
-        data,
-        scene.walkable,
-        stand_qpos=stand_qpos(model),
-        floor_z=float(getattr(scene, "floor_z", 0.0)),
-        config=plant,
-    )
     return World(
         scene=scene,
         mounts=mounts,
         model=model,
         data=data,
         sensors=sensors,
-        plant=kin,
+        plant=the_plant,
         robot_xml=robot_xml,
     )
