@@ -5,7 +5,9 @@ lines. (a) RGB-D frames/s through ``RgbdSensors.render`` (RGB + depth + NaN post
 pose) against a bare ``mujoco.Renderer`` doing the same two passes on the same model, camera and
 size, interleaved in one run, and their ratio. (b) The real-time factor of teacher episodes
 (simulated seconds / wall seconds) and the split of wall time between rendering, planning and
-control.
+control. (c) ``rerun_overhead_ratio``: episode wall time with ``--rerun`` (the on-call notes and
+writing ``episode.rrd``) over without, video off, the two interleaved per episode (target <= 1.3),
+and the recording's size.
 """
 
 from __future__ import annotations
@@ -92,6 +94,38 @@ def bench_episodes(world, episodes) -> dict[str, float]:
     return out
 
 
+def bench_rerun_overhead(world, episodes) -> dict[str, float]:
+    """Teacher episodes with and without the Rerun recording (video off), interleaved: the order
+    alternates per episode and the SDK is imported before any timing."""
+    import tempfile
+
+    from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
+
+    require_rerun()
+    wall = {False: 0.0, True: 0.0}
+    size = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, ep in enumerate(episodes):
+            for rerun in (False, True) if k % 2 == 0 else (True, False):
+                t0 = time.perf_counter()
+                recording = EpisodeRecording(Path(tmp) / f"{k}.rrd", world) if rerun else None
+                result = run_episode(
+                    world,
+                    make_planner("teacher"),
+                    EpisodeConfig(),
+                    episode=ep,
+                    video=False,
+                    on_call=recording.on_call if recording is not None else None,
+                )
+                if recording is not None:
+                    size += recording.finish(result, scene=world.scene).stat().st_size
+                wall[rerun] += time.perf_counter() - t0
+    return {
+        "rerun_overhead_ratio": wall[True] / wall[False],
+        "rerun_mb_per_episode": size / len(episodes) / 1e6,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="apartment_1")
@@ -105,6 +139,8 @@ def main() -> None:
     for name, value in {**bench_sensors(world, args.frames), **bench_views(world, 20)}.items():
         print(f"{name}: {value:.3f}")
     for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
+        print(f"{name}: {value:.3f}")
+    for name, value in bench_rerun_overhead(world, scene.episodes[: args.episodes]).items():
         print(f"{name}: {value:.3f}")
     world.close()
 

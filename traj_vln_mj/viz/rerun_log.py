@@ -205,7 +205,8 @@ class EpisodeRecording:
                     kwargs["albedo_texture"] = part.texture
                     kwargs["vertex_texcoords"] = part.texcoords
                 elif part.texture is not None:
-                    rgba = rgba * np.r_[part.texture.reshape(-1, 3).mean(0) / 255.0, 1.0]
+                    mean = part.texture[::8, ::8].reshape(-1, 3).mean(0)  # its mean colour
+                    rgba = rgba * np.r_[mean / 255.0, 1.0]
                 rec.log(
                     f"world/scene/part{k}",
                     rr.Mesh3D(
