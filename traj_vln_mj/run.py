@@ -66,6 +66,9 @@ class RunArgs:
     """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
     depth_noise: bool = False
     """Add D435-like stereo depth noise."""
+    plant: Literal["kinematic", "physics"] = "kinematic"
+    """What realises the twists: kinematic (mink, exact) or physics (the G1 walking in MuJoCo on
+    its pretrained locomotion policy; needs the physics extra, see README)."""
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
@@ -195,7 +198,12 @@ def execute(args: RunArgs):
         require_rerun()  # a missing viz extra is bad input, before anything runs
     planner = make_planner(args.planner)
     world = build_world(
-        scene, mounts=mounts, robot_xml=args.robot_xml, depth_noise=args.depth_noise, seed=args.seed
+        scene,
+        mounts=mounts,
+        robot_xml=args.robot_xml,
+        depth_noise=args.depth_noise,
+        seed=args.seed,
+        plant=args.plant,
     )
     try:
         print(
@@ -233,7 +241,8 @@ def execute(args: RunArgs):
         m = result.metrics
         print(
             f"{result.termination}: NE={m.ne:.2f} SR={m.sr:.0f} OS={m.os:.0f} SPL={m.spl:.2f} "
-            f"nDTW={m.ndtw:.2f} collisions={m.collisions} calls={m.planner_calls}",
+            f"nDTW={m.ndtw:.2f} collisions={m.collisions} calls={m.planner_calls} "
+            f"falls={result.falls}",
             file=sys.stderr,
         )
     else:
