@@ -77,6 +77,8 @@ class EpisodeConfig:
     forward_camera: str = G1.NECK_CAMERA
     down_camera: str = G1.HEAD_CAMERA
     follower: FollowerConfig = field(default_factory=FollowerConfig)
+    #: How the measures are computed (VLN-CE's: fastdtw, 0.25 m path sampling, 3 m success).
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
     video_every: int = 4
     seed: int = 0
 
@@ -494,7 +496,7 @@ class _Loop:
             self.reference = np.asarray(reference, dtype=np.float64)
             # VLN-CE's measures on the executed base path logged the way a VLN-CE agent logs it:
             # one position per 0.25 m forward step (arc-length resampling, start and end kept)
-            measure = MetricsConfig()
+            measure = self.config.metrics
             positions = poses[:, 1:3]
             if measure.path_sampling_m is not None:
                 positions = resample_path(positions, measure.path_sampling_m, include_start=True)
