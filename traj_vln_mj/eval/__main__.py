@@ -53,6 +53,9 @@ class EvalArgs:
     execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
     depth_noise: bool = False
     """Add D435-like stereo depth noise (seeded per episode)."""
+    plant: Literal["kinematic", "physics"] = "kinematic"
+    """What realises the twists: kinematic (mink, exact) or physics (the G1 walking in MuJoCo on
+    its locomotion policy; needs the physics extra)."""
     scene: str | None = None
     """Run every episode of the files in this scene (name or path), ignoring their scene_id."""
     scene_root: Path | None = None
@@ -193,6 +196,7 @@ def execute(args: EvalArgs) -> int:
         planner=args.planner,
         episode=episode_settings(config),
         depth_noise=args.depth_noise,
+        plant=args.plant,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
         rerun=args.rerun,

@@ -56,6 +56,8 @@ class WorkerSettings:
     planner_factory: PlannerFactory | None = None
     episode: tuple[tuple[str, Any], ...] = ()
     depth_noise: bool = False
+    plant: str = "kinematic"
+    """Which plant realises the twists (``kinematic`` or ``physics``; see ``build_world``)."""
     runs_dir: str | None = None
     video: bool = False
     rerun: bool = False
@@ -125,6 +127,7 @@ class EvalWorker:
                     robot_xml=self.settings.robot_xml,
                     depth_noise=self.settings.depth_noise,
                     seed=job.seed,
+                    plant=self.settings.plant,
                 )
             except Exception as exc:  # one bad scene fails its episodes, not the run
                 self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
@@ -198,11 +201,16 @@ class EvalWorker:
             record.update(
                 status="ok",
                 termination=result.termination,
+                falls=result.falls,
                 metrics=result.metrics.as_dict() if result.metrics is not None else None,
                 run_dir=str(result.out_dir) if result.out_dir is not None else None,
             )
             if result.metrics is None:
                 record.update(status="error", error="the episode has no goal, so no metrics")
+            elif result.termination is Termination.PLANNER_ERROR:
+                # the planner raised: the episode is recorded, and it counts as failed
+                last = result.calls[-1]
+                record.update(status="error", error=last.error, traceback=last.error_traceback)
         if record["status"] != "ok" and record.get("start_geodesic_m") is None:
             record["start_geodesic_m"] = self._start_geodesic(job)
         record["wall_s"] = round(time.perf_counter() - t0, 4)
