@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return BAD_INPUT_EXIT
     except KeyboardInterrupt as exc:
-        out = getattr(exc, "out_dir", None)
+        out = exc.out_dir if isinstance(exc, RunInterruptedError) else None
         kept = out is not None and (Path(out) / "episode.json").is_file()
         where = f"the partial record is in {out}" if kept else "nothing was recorded"
         print(f"interrupted (Ctrl-C): {where}", file=sys.stderr)
