@@ -207,10 +207,13 @@ def export_samples(
     config: Any = None,
     max_episodes: int | None = None,
     append: bool = False,
+    plant: str = "kinematic",
 ) -> dict[str, Any]:
     """Run the teacher on ``episodes`` of ``scene`` (default: all its episodes) and export samples.
 
-    Returns the dataset info (also written to ``dataset_info.json``).
+    ``plant``: ``kinematic`` or ``physics`` (the G1 walking on its locomotion policy: the images
+    are rendered from the swaying torso). Returns the dataset info (also written to
+    ``dataset_info.json``).
     """
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
@@ -241,17 +244,22 @@ def export_samples(
     counts: dict[str, int] = {"trajectory": 0, "turn": 0, "stop": 0}
     terminations: list[str] = []
     jsonl = out / "samples.jsonl"
+    from traj_vln_mj.world import build_world
+
+    world = build_world(scene, plant=plant) if plant != "kinematic" else scene
     with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
         for ep in eps:
             sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
             result = run_episode(
-                scene, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
+                world, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
             )
             terminations.append(result.termination)
             for s in sampler.samples:
                 counts[s["kind"]] += 1
                 fh.write(json.dumps(s, ensure_ascii=False) + "\n")
     teacher.close()
+    if world is not scene:
+        world.close()
     info = {
         "format": "jsonl+images; messages in the Hugging Face multimodal chat format "
         "(see traj_vln_mj.dataset)",
@@ -260,6 +268,7 @@ def export_samples(
         "episodes": len(eps),
         "terminations": terminations,
         "every_actions": every_actions,
+        "plant": plant,
         "images": {
             "history_count": images.history_count,
             "history_size": list(images.rounded(images.history_size)),
@@ -310,6 +319,12 @@ def main(argv: list[str] | None = None) -> int:
         help="image side multiple: 32 (Qwen3-VL) or 28 (Qwen2.5-VL)",
     )
     parser.add_argument("--max-episodes", type=int, default=None)
+    parser.add_argument(
+        "--plant",
+        choices=("kinematic", "physics"),
+        default="kinematic",
+        help="what realises the twists: kinematic (exact) or physics (the G1 on its policy)",
+    )
     args = parser.parse_args(argv)
 
     from traj_vln_mj.scene import load_scene
@@ -329,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         every_actions=args.every_actions,
         patch_multiple=args.patch_multiple,
         max_episodes=args.max_episodes,
+        plant=args.plant,
     )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")
