@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -135,6 +136,8 @@ class CallRecord:
     collisions: int = 0
     error: str | None = None
     error_type: str | None = None
+    #: The planner's traceback when it raised (the loop keeps going on; this says where it broke).
+    error_traceback: str | None = None
     attempts: int = 1
     base_T_cam: list[list[float]] | None = None
     wall_s: dict[str, float] = field(default_factory=dict)
@@ -477,6 +480,7 @@ class _Loop:
     def _record_error(record: CallRecord, exc: BaseException) -> None:
         record.error_type = type(exc).__name__
         record.error = f"{type(exc).__name__}: {exc}"
+        record.error_traceback = "".join(traceback.format_exception(exc, limit=20))
 
     def _close_record(self, record: CallRecord) -> None:
         record.pose_after = self.plant.odometry().tolist()

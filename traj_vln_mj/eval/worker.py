@@ -23,6 +23,7 @@ from typing import Any
 
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import SCHEMA
+from traj_vln_mj.outcomes import Termination
 
 PlannerFactory = Callable[[], Any]
 
