@@ -9,6 +9,7 @@ import pytest
 
 from traj_vln_mj.episode import CallRecord, EpisodeConfig, run_episode
 from traj_vln_mj.planners import ImageConfig
+from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.recorder import RunRecorder
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.viz.caption import (
@@ -98,6 +99,7 @@ class Scripted:
 
     name = "scripted"
     coord_scale = 1.0
+    execution = ExecutionMode.TRAJECTORY
 
     def __init__(self):
         self.images = ImageConfig(history_count=2)

@@ -163,6 +163,10 @@ def execute(args: RunArgs):
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.world import build_world
 
+    if args.rerun:
+        from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
+
+        require_rerun()  # a missing viz extra is bad input, before anything runs
     overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
     scene = load_scene(args.scene, **overrides)
     episode = None
@@ -192,10 +196,6 @@ def execute(args: RunArgs):
             robot_xml=args.robot_xml,
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
-    if args.rerun:
-        from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
-
-        require_rerun()  # a missing viz extra is bad input, before anything runs
     planner = make_planner(args.planner)
     world = build_world(
         scene,
