@@ -79,3 +79,43 @@ def test_turn_twist_reaches_target_without_overshoot():
 def test_bad_config_is_rejected():
     with pytest.raises(ConfigError, match="max_vx"):
         FollowerConfig(max_vx=0)
+
+
+def _distance_to_polyline(p, poly):
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+def test_walks_the_waypoint_polyline_without_cutting_its_corners():
+    """Around an L-shaped plan (a door jamb at the corner) every pose stays on the polyline
+    from the start through the waypoints: turning happens at the corner, not 0.15 m before it."""
+    f = WaypointFollower()
+    wps = np.array([[0.5, 0.0], [1.0, 0.0], [1.0, 0.5], [1.0, 1.0]])
+    f.set_waypoints(wps)
+    poly = np.vstack([[0.0, 0.0], wps])
+    pose = np.zeros(3)
+    worst, nearest_corner = 0.0, np.inf
+    for _ in range(500):
+        t = f.step(pose)
+        if t is None:
+            break
+        pose = integrate(pose, t, f.config.dt)
+        worst = max(worst, _distance_to_polyline(pose[:2], poly))
+        nearest_corner = min(nearest_corner, float(np.linalg.norm(pose[:2] - wps[1])))
+    assert f.done and np.linalg.norm(pose[:2] - wps[-1]) <= f.config.reach_tolerance
+    assert worst <= 1e-6
+    assert nearest_corner <= f.config.pass_tolerance
+
+
+def test_straight_motion_keeps_its_direction_under_the_lateral_limit():
+    """A waypoint 30 degrees to the side: vx and vy are scaled together to max_vy, so the base
+    moves straight at it instead of arcing."""
+    cfg = FollowerConfig(max_vx=0.5, max_vy=0.2)
+    f = WaypointFollower(cfg)
+    target = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
+    f.set_waypoints([target * 2.0])
+    t = f.step(np.zeros(3))
+    assert abs(t.vy) == pytest.approx(0.2)
+    assert math.atan2(t.vy, t.vx) == pytest.approx(math.radians(30))

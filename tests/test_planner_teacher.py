@@ -10,7 +10,7 @@ import pytest
 from traj_vln_mj.geometry import denormalize_pixels, deproject_pixels, invert_transform
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
 from traj_vln_mj.planners import Privileged, Stage1Request, Stage2Request, make_planner
-from traj_vln_mj.planners.teacher import resample_path
+from traj_vln_mj.planners.teacher import resample_path, straight_clearance
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.world import build_world
 
@@ -88,7 +88,7 @@ def test_stage2_supervision_deprojects_back_onto_the_path(world):
     assert np.all((gaps > 0.2) & (gaps < 0.55))
 
 
-def test_pixel_goal_answers_only_the_final_point(world):
+def test_pixel_goal_answers_the_final_point_of_a_straight_clear_path(world):
     pose, goal = np.array(START), GOAL
     world.plant.reset(pose)
     down = world.sensors.render(world.data, "head")
@@ -107,3 +107,33 @@ def test_teacher_needs_privileged_input():
     req = Stage1Request(instruction="go", history=(), current=np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(PlannerError, match="privileged"):
         make_planner("teacher").stage1(req)
+
+
+def test_straight_clearance_of_segments_in_the_plain_room(world):
+    grid = world.scene.walkable
+    # along the free corridor y = 3.25 between the boxes: the nearest obstacle is the large box
+    # (y 4.2 .. 4.8, inflated by the 0.25 m robot radius to 3.95), 0.7 m away, up to a cell
+    clear = straight_clearance(grid, np.array([1.0, 3.25]), np.array([5.0, 3.25]))
+    assert 0.65 <= clear <= 0.75
+    # a segment through the small box at (1.5, 1.5) has none
+    assert straight_clearance(grid, np.array([0.7, 0.7]), np.array([2.3, 2.3])) == 0.0
+    # the start itself may hug a wall: its first 0.1 m are not counted
+    near_wall = np.array([0.35, 3.25])
+    assert grid.clearance[tuple(grid.world_to_cell(near_wall))] < 0.1
+    assert straight_clearance(grid, near_wall, np.array([2.0, 3.25])) >= 0.1
+
+
+@pytest.mark.parametrize("planner", ["teacher", "pixel-goal"])
+def test_teacher_and_pixel_goal_do_not_scrape_furniture_on_a_hard_episode(planner):
+    """a2_0 leaves the hallway through a 1.1 m door and turns past a sofa and armchair: the
+    teacher scraped furniture in 20 control periods there and pixel-goal in 5 before its paths
+    kept clear of corners and the follower stopped cutting them."""
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+
+    scene = load_scene("apartment_2")
+    (episode,) = [e for e in scene.episodes if e.episode_id == "a2_0"]
+    result = run_episode(
+        scene, make_planner(planner), EpisodeConfig(), episode=episode, video=False
+    )
+    assert result.metrics.sr == 1.0
+    assert result.metrics.collisions <= 1

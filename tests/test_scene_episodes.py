@@ -12,8 +12,11 @@ from _scene_fixtures import quadrant_texture, room_mesh, textured, write_glb
 
 from traj_vln_mj.errors import EpisodeError
 from traj_vln_mj.scene import load_episodes, load_scene, save_episodes
+from traj_vln_mj.scene.authoring import episodes_from_specs
 from traj_vln_mj.scene.episodes import (
+    MIN_SHIPPED_GEODESIC,
     Episode,
+    ShortEpisodeError,
     habitat_quat_to_yaw,
     habitat_to_world,
     make_episode,
@@ -161,3 +164,50 @@ def test_malformed_files(tmp_path):
         load_episodes(p)
     with pytest.raises(EpisodeError, match="not found"):
         load_episodes(tmp_path / "missing.json.gz")
+
+
+SHIPPED_SCENES = ("plain_room", "apartment_1", "apartment_2", "apartment_3")
+
+
+@pytest.mark.parametrize("name", SHIPPED_SCENES)
+def test_every_shipped_episode_is_at_least_5m_geodesic_and_authored(name):
+    """Each shipped episode: start-goal geodesic (fast marching on the walkable grid) >= 5 m,
+    so its start lies well outside the 3 m success radius; the file is what the authoring
+    tool writes from the scene's specs (``python -m traj_vln_mj.scene.authoring NAME``)."""
+    scene = load_scene(name)
+    assert scene.episodes
+    authored = {e.episode_id: e for e in episodes_from_specs(scene)}
+    assert sorted(authored) == sorted(e.episode_id for e in scene.episodes)
+    for ep in scene.episodes:
+        geodesic = scene.walkable.geodesic_distance(ep.start[:2], ep.goal[:2])
+        assert geodesic >= MIN_SHIPPED_GEODESIC, (ep.episode_id, geodesic)
+        assert ep.geodesic_distance == pytest.approx(geodesic, abs=1e-3)
+        assert geodesic > ep.goal_radius + 1.0
+        again = authored[ep.episode_id]
+        np.testing.assert_allclose(ep.reference_path, again.reference_path, atol=1e-3)
+
+
+def test_make_episode_refuses_a_short_episode(room_scene):
+    _, scene = room_scene
+    with pytest.raises(ShortEpisodeError, match=r"1\.\d\d m is below the required 5\.00 m"):
+        make_episode(scene.walkable, "near", scene.name, "go", (1, 1), 0, (2.5, 1), min_geodesic=5)
+    ep = make_episode(scene.walkable, "far", scene.name, "go", (1, 1), 0, (5, 5), min_geodesic=5)
+    assert ep.geodesic_distance >= 5.0
+
+
+def test_reference_path_keeps_clear_of_the_box_it_passes(room_scene):
+    """The authored reference keeps 0.3 m from the central box where the shortest path grazes it."""
+    _, scene = room_scene
+    g = scene.walkable
+    a, b = (1.0, 3.0), (5.0, 3.4)  # the straight line runs through the box in the middle
+    ep = make_episode(g, "e", scene.name, "go around the box", a, 0.0, b)
+
+    def min_clearance(path):
+        ij = g.world_to_cell(np.asarray(path)[:, :2])
+        return float(g.clearance[ij[:, 0], ij[:, 1]].min())
+
+    assert min_clearance(g.shortest_path(a, b)) <= 0.1
+    assert min_clearance(ep.reference_path) >= 0.3
+    spacing = np.linalg.norm(np.diff(ep.reference_path, axis=0), axis=1)
+    assert spacing.max() <= 0.25 + 1e-9
+    assert ep.info["reference_length"] <= 1.15 * ep.geodesic_distance

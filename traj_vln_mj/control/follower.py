@@ -6,7 +6,11 @@ frame (``vx`` forward, ``vy`` left, ``wz`` counter-clockwise), clipped to the G1
 fixed control rate. That twist is what the G1's high-level locomotion API takes
 (``LocoClient.Move(vx, vy, vyaw)`` / ``SetVelocity``), so the simulated plant and a hardware backend
 are interchangeable behind it. The follower targets the first unreached waypoint (near to far, as
-the paper executes them) and marks it reached within ``reach_tolerance``.
+the paper executes them). With lateral velocity (the G1 side-steps) it moves the base along the
+straight segment to that waypoint, never beyond it, and passes an intermediate waypoint only
+within ``pass_tolerance``: the executed path is the waypoints' polyline, with no corner cut at
+a waypoint (a cut corner next to furniture is a collision). The last waypoint counts as reached
+within ``reach_tolerance``.
 """
 
 from __future__ import annotations
@@ -43,6 +47,9 @@ class FollowerConfig:
     max_vy: float = 0.3
     max_wz: float = 0.8
     reach_tolerance: float = 0.15
+    #: An intermediate waypoint counts as passed within this distance (m); small, so the robot
+    #: turns at the waypoint instead of cutting the corner toward the next one.
+    pass_tolerance: float = 0.01
     heading_gain: float = 2.0
     lateral_gain: float = 1.0
     #: Turn in place (vx = 0) while the target is more than this far off the heading (radians).
@@ -52,7 +59,7 @@ class FollowerConfig:
     turn_tolerance: float = math.radians(1.0)
 
     def __post_init__(self) -> None:
-        for name in ("rate_hz", "max_vx", "max_wz", "reach_tolerance"):
+        for name in ("rate_hz", "max_vx", "max_wz", "reach_tolerance", "pass_tolerance"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"follower {name} must be > 0, got {getattr(self, name)}")
         if self.max_vy < 0 or self.min_vx < 0 or self.min_vx > self.max_vx:
@@ -117,7 +124,8 @@ class WaypointFollower:
         cfg = self.config
         while not self.done:
             dx, dy = self._waypoints[self._next] - (x, y)
-            if math.hypot(dx, dy) > cfg.reach_tolerance:
+            last = self._next == len(self._waypoints) - 1
+            if math.hypot(dx, dy) > (cfg.reach_tolerance if last else cfg.pass_tolerance):
                 break
             self._next += 1
         if self.done:
@@ -131,6 +139,13 @@ class WaypointFollower:
         wz = cfg.heading_gain * bearing
         if abs(bearing) > cfg.turn_in_place:
             return cfg.clip(0.0, 0.0, wz)
+        if cfg.use_lateral and cfg.max_vy > 0:
+            # straight at the waypoint: base velocity along the segment, both components scaled
+            # together to the limits (the direction is kept), one period never overshoots it
+            speed = min(cfg.max_vx, dist / cfg.dt)
+            vx, vy = speed * fx / dist, speed * fy / dist
+            scale = min(1.0, cfg.max_vx / max(abs(vx), 1e-12), cfg.max_vy / max(abs(vy), 1e-12))
+            return cfg.clip(vx * scale, vy * scale, wz)
         # slow down near the target so one period never overshoots it
         vx = min(cfg.max_vx, dist / cfg.dt) * max(0.0, math.cos(bearing))
         vx = max(vx, cfg.min_vx)

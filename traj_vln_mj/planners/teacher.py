@@ -117,13 +117,13 @@ class TeacherPlanner:
         frame = priv.down_frame
         if frame is None:
             raise PlannerError("the teacher needs the down-looking frame in privileged.down_frame")
-        pixels = self.project(priv)
+        pixels, points = self._visible(priv)
         if len(pixels) == 0:
             # nothing of the path is visible (e.g. it turns right at the robot's feet): step to the
             # bottom centre, the trajectory's start, so the next call sees the path again
             uv_norm = np.array([[0.5, 1.0]])
         else:
-            uv_norm = normalize_pixels(self._select(pixels), frame.intrinsics)
+            uv_norm = normalize_pixels(self._select(pixels, points, priv), frame.intrinsics)
         return format_trajectory(uv_norm, scale=self.coord_scale, decimals=self.decimals)
 
     def close(self) -> None:
@@ -131,15 +131,20 @@ class TeacherPlanner:
 
     # -- helpers ----------------------------------------------------------------------------------
 
-    def _select(self, pixels: np.ndarray) -> np.ndarray:
+    def _select(self, pixels: np.ndarray, points: np.ndarray, priv: Privileged) -> np.ndarray:
+        """The pixels to answer, of the visible path ``pixels`` (k, 2) at world ``points``."""
         return pixels
 
     def project(self, priv: Privileged) -> np.ndarray:
         """(k, 2) pixel coordinates of the visible future path in ``priv.down_frame``."""
+        return self._visible(priv)[0]
+
+    def _visible(self, priv: Privileged) -> tuple[np.ndarray, np.ndarray]:
+        """The visible future path: (k, 2) pixels in ``priv.down_frame`` and (k, 2) world xy m."""
         frame = priv.down_frame
         path = self._future_path(priv)
         if len(path) == 0:
-            return np.zeros((0, 2))
+            return np.zeros((0, 2)), np.zeros((0, 2))
         floor_z = float(getattr(priv.scene, "floor_z", 0.0) or 0.0)
         pts = np.concatenate([path, np.full((len(path), 1), floor_z)], axis=1)
         res = project_base_path(
@@ -152,10 +157,14 @@ class TeacherPlanner:
         )
         # keep the visible prefix: a point seen again behind an occluder is not part of a
         # trajectory the robot can draw from the bottom centre
+        points = path[res.kept]
         if len(res.kept) == 0:
-            return res.pixels
+            return res.pixels, points
         hidden = [i for i, r in enumerate(res.reasons) if r == "occluded" and i > res.kept[0]]
-        return res.pixels[res.kept < hidden[0]] if hidden else res.pixels
+        if not hidden:
+            return res.pixels, points
+        prefix = res.kept < hidden[0]
+        return res.pixels[prefix], points[prefix]
 
     @staticmethod
     def _privileged(priv: Privileged | None) -> Privileged:
@@ -247,13 +256,45 @@ class TeacherPlanner:
 
 
 class PixelGoalPlanner(TeacherPlanner):
-    """Teacher answering only the final visible point: the pixel-goal baseline (Table II)."""
+    """Teacher answering one point: the pixel-goal baseline (Table II).
+
+    The point is the farthest visible point of the path ahead that the robot reaches in a straight
+    line keeping ``straight_clearance`` m from obstacles (the first visible point if none does).
+    Its execution walks the grid's shortest path to the point in 0.25 m moves; a goal beyond a
+    bend would make that path hug the inside corner, and the chords between the moves cut it.
+    """
 
     name = "pixel-goal"
     execution = ExecutionMode.PIXEL_GOAL
 
-    def _select(self, pixels: np.ndarray) -> np.ndarray:
-        return pixels[-1:]
+    def __init__(self, spec: str = "pixel-goal", *, straight_clearance: float = 0.1, **kw: Any):
+        super().__init__(spec, **kw)
+        self.straight_clearance = straight_clearance
+
+    def _select(self, pixels: np.ndarray, points: np.ndarray, priv: Privileged) -> np.ndarray:
+        grid = priv.scene.walkable
+        start = np.asarray(priv.base_pose2d, dtype=np.float64)[:2]
+        for k in range(len(points) - 1, 0, -1):
+            if straight_clearance(grid, start, points[k]) >= self.straight_clearance:
+                return pixels[k : k + 1]
+        return pixels[:1]
+
+
+def straight_clearance(grid, a_xy: np.ndarray, b_xy: np.ndarray, skip: float = 0.1) -> float:
+    """Least clearance (m, :attr:`WalkableGrid.clearance`) along the segment a -> b, world xy m.
+
+    Points within ``skip`` m of ``a`` (the robot's own position, possibly next to a wall) are
+    left out; 0 where the segment leaves the grid or crosses a non-free cell.
+    """
+    a, b = np.asarray(a_xy, dtype=np.float64), np.asarray(b_xy, dtype=np.float64)
+    length = float(np.linalg.norm(b - a))
+    n = max(2, int(np.ceil(length / (0.25 * grid.resolution))) + 1)
+    pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+    pts = pts[np.linalg.norm(pts - a, axis=1) >= min(skip, length)]
+    ij = grid.world_to_cell(pts)
+    if not np.all(grid.in_bounds(ij)):
+        return 0.0
+    return float(grid.clearance[ij[:, 0], ij[:, 1]].min())
 
 
 def _length(path: np.ndarray) -> float:

@@ -2,8 +2,10 @@
 
 ``python -m traj_vln_mj.scene.authoring apartment_1 [more names]`` loads the scene, turns every
 spec ``{id, instruction, start = [x, y], yaw_deg, goal = [x, y]}`` (world m, deg) into an
-:class:`~traj_vln_mj.scene.episodes.Episode` whose reference path is the geodesic shortest path
-(z = floor), validates it, and writes the file named by ``[episodes] file`` atomically.
+:class:`~traj_vln_mj.scene.episodes.Episode` whose reference path is the clearance-keeping
+geodesic (z = floor), validates it (free start and goal, reachable, geodesic start-goal distance
+at least ``MIN_SHIPPED_GEODESIC`` = 5 m), and writes the file named by ``[episodes] file``
+atomically; nothing is written when any spec fails.
 """
 
 from __future__ import annotations
@@ -13,7 +15,12 @@ import math
 from pathlib import Path
 
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.scene.episodes import Episode, make_episode, save_episodes
+from traj_vln_mj.scene.episodes import (
+    MIN_SHIPPED_GEODESIC,
+    Episode,
+    make_episode,
+    save_episodes,
+)
 from traj_vln_mj.scene.loader import Scene, load_scene
 
 
@@ -36,6 +43,7 @@ def episodes_from_specs(scene: Scene) -> tuple[Episode, ...]:
                 s["goal"],
                 scene.floor_z,
                 trajectory_id=str(s["id"]),
+                min_geodesic=MIN_SHIPPED_GEODESIC,
             )
         )
     return tuple(out)

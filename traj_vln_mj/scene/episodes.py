@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from traj_vln_mj.atomic import atomic_write_bytes
+from traj_vln_mj.errors import EpisodeError
 from traj_vln_mj.scene.errors import (
     EpisodeFileNotFoundError,
     EpisodeFormatError,
@@ -34,7 +35,18 @@ from traj_vln_mj.scene.errors import (
 from traj_vln_mj.scene.walkable import WalkableGrid
 
 UP_AXES = ("z", "y")
+#: Shortest geodesic start-goal distance (m) of a shipped episode (R2R averages about 10 m; the
+#: 3 m success radius must not contain the start).
+MIN_SHIPPED_GEODESIC = 5.0
+#: Clearance (m) the authored reference path keeps from walls and furniture where there is room
+#: (a narrow doorway is passed in its middle): the path a careful walker takes, not one grazing
+#: every corner.
+REFERENCE_CLEARANCE = 0.45
 WORLD_R_HABITAT = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # (x,y,z)_h -> (x,-z,y)
+
+
+class ShortEpisodeError(EpisodeError):
+    """An authored episode's geodesic start-goal distance is below the required minimum."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,15 +257,32 @@ def make_episode(
     floor_z: float = 0.0,
     trajectory_id: str | None = None,
     goal_radius: float = 3.0,
+    *,
+    min_geodesic: float = 0.0,
+    reference_clearance: float = REFERENCE_CLEARANCE,
 ) -> Episode:
-    """Author an episode: reference path = geodesic shortest path (3D, z = floor_z)."""
+    """Author an episode on the walkable grid (world xy m, yaw rad, z = ``floor_z``).
+
+    ``geodesic_distance`` is the fast-marching geodesic start-goal distance (VLN-CE's
+    ``geodesic_distance``); the reference path is the geodesic that keeps
+    ``reference_clearance`` m from obstacles where there is room
+    (:meth:`~traj_vln_mj.scene.walkable.WalkableGrid.safe_path`, 0 = the shortest path),
+    points <= 0.25 m apart. Raises :class:`ShortEpisodeError` when the geodesic is below
+    ``min_geodesic`` m, besides :func:`validate_episode`'s errors.
+    """
     start = np.array([start_xy[0], start_xy[1], floor_z], float)
     goal = np.array([goal_xy[0], goal_xy[1], floor_z], float)
     ep = Episode(episode_id, scene_id, instruction, start, float(start_yaw), (goal,), goal_radius)
     validate_episode(ep, grid, f"episode {episode_id!r}")
-    path2 = grid.shortest_path(start[:2], goal[:2], spacing=0.25)
+    geodesic = float(grid.geodesic_distance(start[:2], goal[:2]))
+    if geodesic < min_geodesic:
+        raise ShortEpisodeError(
+            f"episode {episode_id!r}: geodesic start-goal distance {geodesic:.2f} m is below "
+            f"the required {min_geodesic:.2f} m; move the start or the goal farther apart"
+        )
+    path2 = grid.safe_path(start[:2], goal[:2], clearance=reference_clearance, spacing=0.25)
     ref = np.column_stack([path2, np.full(len(path2), floor_z)])
-    d = float(np.sum(np.linalg.norm(np.diff(path2, axis=0), axis=1)))
+    length = float(np.sum(np.linalg.norm(np.diff(path2, axis=0), axis=1)))
     return Episode(
         episode_id,
         scene_id,
@@ -263,9 +292,9 @@ def make_episode(
         (goal,),
         goal_radius,
         ref,
-        d,
+        geodesic,
         trajectory_id,
-        {"geodesic_distance": d, "fmm_distance": grid.geodesic_distance(start[:2], goal[:2])},
+        {"geodesic_distance": geodesic, "reference_length": length},
     )
 
 

@@ -403,11 +403,11 @@ class WalkableGrid:
     def distance_field(self, goal_xy: Sequence[float], clearance: float = 0.0) -> DistanceField:
         """Geodesic distance field to ``goal_xy`` (snapped to the nearest free cell if needed).
 
-        With ``clearance`` > 0 the field is a travel time (s at 1 m/s) whose speed falls from 1 to
-        0.6 as a cell's :attr:`clearance` drops below ``clearance`` metres, so paths descending
-        it run clear of the walls they follow where there is room (at most a few per cent
-        longer) and pass narrow doors in the middle; they are smoothed rather than shortcut,
-        so they stay where the field put them. Convex corners are still passed closely.
+        With ``clearance`` > 0 the field is a travel time (s at 1 m/s) whose speed falls
+        quadratically from 1 to 0.1 as a cell's :attr:`clearance` drops below ``clearance``
+        metres, so paths descending it run clear of the walls they follow and of the convex
+        corners they turn around where there is room, and pass narrow doors in the middle; they
+        are smoothed rather than shortcut, so they stay where the field put them.
         """
         goal = self.snap(goal_xy)
         gij = tuple(self.world_to_cell(goal))
@@ -426,7 +426,7 @@ class WalkableGrid:
         if np.all(phi[comp] > 0):  # make sure the zero level set exists
             phi[gij] = -r0
         if clearance > 0:
-            speed = 0.6 + 0.4 * np.clip(self.clearance / clearance, 0.0, 1.0)
+            speed = 0.1 + 0.9 * np.clip(self.clearance / clearance, 0.0, 1.0) ** 2
             d = skfmm.travel_time(
                 phi, np.ma.MaskedArray(speed, mask=~comp), dx=self.resolution, order=1
             )
