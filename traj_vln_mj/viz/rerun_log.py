@@ -174,7 +174,7 @@ class EpisodeRecording:
         os.close(fd)
         try:
             rec = rr.RecordingStream("traj_vln_mj", recording_id=self.path.parent.name)
-            rec.save(tmp)
+            rec.save(tmp, default_blueprint=self.blueprint())
             rr.set_log_time_enabled(False, recording=rec)
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             scene = scene if scene is not None else getattr(self.world, "scene", None)
@@ -191,6 +191,38 @@ class EpisodeRecording:
             Path(tmp).unlink(missing_ok=True)
             raise
         return self.path
+
+    def blueprint(self):
+        """The viewer layout: the 3D world, the planner's two views, the twists, the text."""
+        import rerun.blueprint as rrb
+
+        down = rrb.Spatial2DView(
+            name="down view: RGB, parsed pixels, skipped pixels",
+            origin="/world/head_camera",
+            contents=["$origin/rgb", "$origin/pixels", "$origin/skipped"],
+        )
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(name="world", origin="/world"),
+                rrb.Vertical(
+                    rrb.Horizontal(
+                        rrb.Spatial2DView(
+                            name="forward view (the planner's)", origin="/world/robot/neck_camera"
+                        ),
+                        down,
+                    ),
+                    rrb.TimeSeriesView(name="twist: commanded vs achieved", origin="/control"),
+                    rrb.Tabs(
+                        rrb.TextLogView(name="calls and events", origin="/"),
+                        rrb.TextDocumentView(name="stage 1", origin="/planner/stage1"),
+                        rrb.TextDocumentView(name="stage 2", origin="/planner/stage2"),
+                        rrb.Spatial2DView(name="down depth", origin="/world/head_camera/depth"),
+                    ),
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=False,
+        )
 
     def _log_scene(self, rec, scene) -> None:
         rr = self.rr
@@ -349,7 +381,8 @@ class EpisodeRecording:
             if req1 is not None and note is not None:
                 img = np.asarray(req1.current)
                 k = mounts[FORWARD_CAMERA].intrinsics.scaled(img.shape[1], img.shape[0])
-                base_T_cam = note["neck_base_T_cam"]
+                # the joint state when the view was rendered: the previous call's end
+                base_T_cam = (self._calls[i - 1] if i > 0 else note)["neck_base_T_cam"]
                 rec.log(
                     "world/robot/neck_camera",
                     rr.Transform3D(translation=base_T_cam[:3, 3], mat3x3=base_T_cam[:3, :3]),
