@@ -7,7 +7,10 @@ size, interleaved in one run, and their ratio. (b) The real-time factor of teach
 (simulated seconds / wall seconds) and the split of wall time between rendering, planning and
 control. (c) ``rerun_overhead_ratio``: episode wall time with ``--rerun`` (the on-call notes and
 writing ``episode.rrd``) over without, video off, the two interleaved per episode (target <= 1.3),
-and the recording's size.
+and the recording's size. (d) With the physics extra installed, the same teacher episodes under
+``--plant physics`` (the G1 walking on its locomotion policy, video off):
+``physics_real_time_factor`` (target >= 8), next to (b)'s kinematic ``real_time_factor`` of the
+same run; ``--no-physics`` skips it.
 """
 
 from __future__ import annotations
@@ -131,6 +134,7 @@ def main() -> None:
     parser.add_argument("--scene", default="apartment_1")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--no-physics", action="store_true", help="skip the physics plant")
     args = parser.parse_args()
     scene = load_scene(args.scene)
     world = build_world(scene)
@@ -143,6 +147,11 @@ def main() -> None:
     for name, value in bench_rerun_overhead(world, scene.episodes[: args.episodes]).items():
         print(f"{name}: {value:.3f}")
     world.close()
+    if not args.no_physics:
+        world = build_world(scene, plant="physics")
+        for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
+            print(f"physics_{name}: {value:.3f}")
+        world.close()
 
 
 if __name__ == "__main__":
