@@ -24,6 +24,9 @@ from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.geometry import (
     invert_transform,
     make_transform,
+    matrix_to_quat_wxyz,
+    rot_x,
+    rot_y,
     rot_z,
     transform_points,
     world_T_base_from_pose2d,
@@ -90,6 +93,9 @@ class KinematicPlant:
         self._configuration = mink.Configuration(model) if self.config.use_ik else None
         self._tasks = self._make_tasks() if self.config.use_ik else []
         self._foot_offsets: dict[str, np.ndarray] = {}
+        #: Pelvis (roll, pitch) in radians relative to the yaw-only base frame that the body is
+        #: posed with (0, 0: upright); the response plant sets it to sway the torso.
+        self.pelvis_roll_pitch: tuple[float, float] = (0.0, 0.0)
 
     # -- public -----------------------------------------------------------------------------------
 
@@ -223,6 +229,12 @@ class KinematicPlant:
         x, y, yaw = pose2d
         q = self.data.qpos if qpos is None else qpos
         write_free_joint(q, self._qadr, (x, y, self.floor_z + self.pelvis_height), yaw)
+        if any(self.pelvis_roll_pitch):
+            q[self._qadr + 3 : self._qadr + 7] = matrix_to_quat_wxyz(self._world_R_pelvis(yaw))
+
+    def _world_R_pelvis(self, yaw: float) -> np.ndarray:
+        roll, pitch = self.pelvis_roll_pitch
+        return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
     def _forward(self) -> None:
         mujoco.mj_kinematics(self.model, self.data)
@@ -255,6 +267,7 @@ class KinematicPlant:
         world_T_base = world_T_base_from_pose2d(*self._pose)
         world_T_pelvis = world_T_base.copy()
         world_T_pelvis[2, 3] = self.floor_z + self.pelvis_height
+        world_T_pelvis[:3, :3] = self._world_R_pelvis(self._pose[2])
         self._pelvis_task.set_target(mink.SE3.from_matrix(world_T_pelvis))
         phase = 2 * math.pi * self._distance / (2 * cfg.step_length)
         for k, (site, task) in enumerate(zip(G1.FOOT_SITES, self._foot_tasks, strict=True)):
