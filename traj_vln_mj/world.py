@@ -170,8 +170,21 @@ def _physics_world(scene, mounts, robot_xml, config):
     return model, data, PhysicsPlant(model, data, scene.walkable, floor_z=floor_z, config=config)
 
 
+def _response_world(scene, mounts, robot_xml, config):
+    """The kinematic world behind the locomotion controller's response (``config``: a
+    :class:`~traj_vln_mj.control.response.ResponseProfile`, default the shipped one)."""
+    from traj_vln_mj.control.response import ResponsePlant
+
+    model, data, kin = _kinematic_world(scene, mounts, robot_xml, None)
+    return model, data, ResponsePlant(kin, config)
+
+
 #: How :func:`build_world` builds the model, data and plant of each plant kind it simulates.
-_WORLD_BUILDERS = {PlantKind.KINEMATIC: _kinematic_world, PlantKind.PHYSICS: _physics_world}
+_WORLD_BUILDERS = {
+    PlantKind.KINEMATIC: _kinematic_world,
+    PlantKind.PHYSICS: _physics_world,
+    PlantKind.RESPONSE: _response_world,
+}
 
 
 def build_world(
