@@ -1,32 +1,66 @@
-"""Benchmark: import a generated 1M-triangle textured GLB cold and cached, and render RGB-D.
+"""Benchmark: a generated 1M-triangle textured GLB from its path to the first head RGB-D frame.
 
 Prints ``name: value`` lines. Run: ``MUJOCO_GL=egl python bench/bench_scene_import.py``.
-Uses a fresh temporary cache directory, so "cold" really is cold.
+
+Every ``*_ready_s`` is measured in a FRESH Python process, from ``load_scene(path)`` to the first
+head-camera RGB-D frame of the G1 standing at the scene's start (``build_world``, plant reset,
+render), package imports excluded (they are ``import_s``):
+
+- ``cold_ready_s``: an empty cache (mesh import with up-axis detection, walkable grid, compile);
+- ``uncached_grid_ready_s``: the mesh import cached but the walkable grid and the compiled model
+  not (what a start cost before they were cached);
+- ``cached_ready_s``: everything cached (mesh parts, walkable grid, compiled model);
+- ``cached_ready_over_uncached_grid``: their ratio, in the same run.
+
+The scenes use fresh temporary cache folders, so "cold" really is cold. Targets on the 2-core CI
+machine: cached <= 1.0 s, cold <= 8 s.
 """
 
 from __future__ import annotations
 
+import json
 import os
-import resource
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
-import tracemalloc
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 from PIL import Image  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from traj_vln_mj.scene import load_scene  # noqa: E402
-from traj_vln_mj.scene.mesh_import import import_mesh  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 from traj_vln_mj.scene.textures import make_texture  # noqa: E402
 
 YUP_T_ZUP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
+
+_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np
+import traj_vln_mj.scene, traj_vln_mj.world
+from traj_vln_mj.scene import load_scene
+from traj_vln_mj.world import build_world
+t_import = time.perf_counter() - t0
+t0 = time.perf_counter()
+scene = load_scene(sys.argv[1], cache_dir=sys.argv[2], with_episodes=False)
+t_scene = time.perf_counter() - t0
+world = build_world(scene)
+t_world = time.perf_counter() - t0
+world.plant.reset(np.asarray(scene.default_start, float))
+frame = world.sensors.render(world.data, "head", depth=True)
+t_ready = time.perf_counter() - t0
+print(json.dumps({
+    "import_s": t_import, "scene_s": t_scene, "world_s": t_world, "ready_s": t_ready,
+    "rgb_std": float(frame.rgb.std()), "depth_valid": float(np.isfinite(frame.depth).mean()),
+    "up_axis": scene.placement.up_axis, "confidence": scene.placement.confidence,
+}))
+"""
 
 
 def make_glb(path: Path, n_side: int = 708) -> int:
@@ -66,63 +100,58 @@ def make_glb(path: Path, n_side: int = 708) -> int:
     return len(f) + len(wall.faces)
 
 
+def ready(glb: Path, cache: Path) -> dict:
+    """Run the scene-to-first-frame child in a fresh process; its measurements."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(glb), str(cache)],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"child failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_scene_"))
-    cache = tmp / "cache"
     glb = tmp / "big.glb"
     t0 = time.perf_counter()
     n_tri = make_glb(glb)
     print(f"triangles: {n_tri}")
     print(f"glb_mb: {glb.stat().st_size / 1e6:.1f}")
     print(f"generate_s: {time.perf_counter() - t0:.2f}")
+    print(f"load_avg_1min: {os.getloadavg()[0]:.2f}")
 
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    cold = import_mesh(glb, cache_dir=cache)
-    t_cold = time.perf_counter() - t0
-    _, peak_cold = tracemalloc.get_traced_memory()
-    tracemalloc.reset_peak()
-    t0 = time.perf_counter()
-    warm = import_mesh(glb, cache_dir=cache)
-    t_warm = time.perf_counter() - t0
-    _, peak_warm = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    assert not cold.from_cache and warm.from_cache
-    print(f"import_cold_s: {t_cold:.3f}")
-    print(f"import_cached_s: {t_warm:.3f}")
-    print(f"cached_over_cold: {t_warm / t_cold:.3f}")
-    print(f"peak_python_mem_cold_mb: {peak_cold / 1e6:.0f}")
-    print(f"peak_python_mem_cached_mb: {peak_warm / 1e6:.0f}")
-    print(f"mesh_parts: {len(cold.parts)}")
-
-    t0 = time.perf_counter()
-    scene = load_scene(glb, cache_dir=cache)
-    print(f"load_scene_cached_s (import + walkable grid): {time.perf_counter() - t0:.3f}")
-    t0 = time.perf_counter()
-    spec = scene.make_spec()
-    x, y, _ = scene.default_start
-    spec.worldbody.add_camera(name="eye", pos=[x, y, 1.25], xyaxes=[0, -1, 0, 0.3, 0, 1], fovy=55)
-    model = spec.compile()
-    print(f"spec_build_compile_s: {time.perf_counter() - t0:.3f}")
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    with mujoco.Renderer(model, 480, 640) as r:
-        r.update_scene(data, "eye")
-        r.render()  # first frame uploads the meshes/textures
-        times = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            r.disable_depth_rendering()
-            r.update_scene(data, "eye")
-            rgb = r.render()
-            r.enable_depth_rendering()
-            r.update_scene(data, "eye")
-            depth = r.render()
-            times.append(time.perf_counter() - t0)
-    print(f"render_rgbd_640x480_s: {np.median(times):.3f}")
-    print(f"rgb_std: {rgb.std():.1f}")
-    print(f"depth_valid_frac: {np.isfinite(depth).mean():.3f}")
-    print(f"max_rss_mb: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")
+    cold_cache = tmp / "cold"
+    cold = ready(glb, cold_cache)
+    mesh_only = tmp / "mesh_only"
+    shutil.copytree(cold_cache / "mesh", mesh_only / "mesh")
+    uncached_grid = ready(glb, mesh_only)
+    cached = ready(glb, cold_cache)
+    print(f"import_s: {cached['import_s']:.3f}")
+    print(f"cold_ready_s: {cold['ready_s']:.3f}")
+    print(f"cold_load_scene_s: {cold['scene_s']:.3f}")
+    print(f"uncached_grid_ready_s: {uncached_grid['ready_s']:.3f}")
+    print(f"uncached_grid_load_scene_s: {uncached_grid['scene_s']:.3f}")
+    print(f"cached_ready_s: {cached['ready_s']:.3f}")
+    print(f"cached_load_scene_s: {cached['scene_s']:.3f}")
+    print(f"cached_build_world_s: {cached['world_s'] - cached['scene_s']:.3f}")
+    print(f"cached_ready_over_uncached_grid: {cached['ready_s'] / uncached_grid['ready_s']:.3f}")
+    print(f"up_axis: {cached['up_axis']} (confidence {cached['confidence']:.2f})")
+    print(f"rgb_std: {cached['rgb_std']:.1f}")
+    print(f"depth_valid_frac: {cached['depth_valid']:.3f}")
+    sizes = {
+        ns: sum(f.stat().st_size for f in (cold_cache / ns).rglob("*") if f.is_file())
+        for ns in ("mesh", "walkable", "model")
+        if (cold_cache / ns).is_dir()
+    }
+    for ns, size in sizes.items():
+        print(f"cache_{ns}_mb: {size / 1e6:.1f}")
+    print(f"load_avg_1min_after: {os.getloadavg()[0]:.2f}")
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

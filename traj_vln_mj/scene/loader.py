@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +19,7 @@ import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.resources import shipped_dir
+from traj_vln_mj.scene import cache as cache_mod
 from traj_vln_mj.scene.config import MeshSource, SceneConfig, load_config
 from traj_vln_mj.scene.episodes import Episode, load_episodes, scene_matches, validate_episode
 from traj_vln_mj.scene.errors import (
@@ -80,7 +83,19 @@ class Scene:
     storey: int = 0
     walkable_params: WalkableParams = field(default=WalkableParams(), repr=False)
     source: str = ""
+    cache_dir: str | None = field(default=None, repr=False)
     _grids: dict = field(default_factory=dict, repr=False)
+
+    def model_key(self) -> str | None:
+        """Content key of what :meth:`make_spec` builds (None without an imported mesh)."""
+        if self.mesh is None or not getattr(self.mesh, "key", ""):
+            return None
+        return cache_mod.hash_bytes(
+            [
+                self.mesh.key.encode(),
+                repr((self.name, float(self.floor_z), self.has_floor_mesh)).encode(),
+            ]
+        )
 
     def on_storey(self, index: int) -> Scene:
         """This scene on storey ``index`` (0 = lowest): its grid, floor height and start."""
@@ -264,6 +279,7 @@ def load_scene(
         storey=-1,
         walkable_params=params,
         source=where,
+        cache_dir=None if cache_dir is None else str(cache_dir),
         _grids=grids,
     )
     if not 0 <= storey < len(levels):
@@ -296,11 +312,35 @@ def load_scene(
 
 
 def _storey_grid(scene: Scene, index: int) -> WalkableGrid:
-    """The walkable grid of storey ``index`` of ``scene``, built once and shared."""
+    """The walkable grid of storey ``index`` of ``scene``: built once per process and shared,
+    and cached on disk (namespace ``walkable``) keyed by the mesh's content key, the storey
+    height, the grid parameters and the grid code (:func:`grid_cache_key`); an unreadable entry
+    is rebuilt."""
     grids = scene._grids
-    if index not in grids:
-        levels = scene.storeys or (scene.floor_z,)
-        grids[index] = build_walkable(
-            scene.mesh.triangles(), levels[index], scene.walkable_params, scene.source
-        )
-    return grids[index]
+    if index in grids:
+        return grids[index]
+    levels = scene.storeys or (scene.floor_z,)
+    level = float(levels[index])
+    root = cache_mod.cache_root(scene.cache_dir)
+    key = grid_cache_key(scene.mesh.key, level, scene.walkable_params)
+    entry = cache_mod.lookup(root, "walkable", key)
+    grid = None
+    if entry is not None:
+        try:
+            grid = WalkableGrid.load(entry / "grid.npz")
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            shutil.rmtree(entry, ignore_errors=True)  # corrupt: rebuild below
+    if grid is None:
+        grid = build_walkable(scene.mesh.triangles(), level, scene.walkable_params, scene.source)
+        cache_mod.write_entry(root, "walkable", key, lambda d: grid.save(d / "grid.npz"))
+    grids[index] = grid
+    return grid
+
+
+def grid_cache_key(mesh_key: str, floor_z: float, params: WalkableParams) -> str:
+    """Cache key of a walkable grid: mesh content key, floor height, parameters, grid code."""
+    from traj_vln_mj.scene import walkable as walkable_mod
+
+    code = Path(walkable_mod.__file__).read_bytes()
+    text = repr((mesh_key, round(floor_z, 6), dataclasses.astuple(params)))
+    return cache_mod.hash_bytes([text.encode(), code])

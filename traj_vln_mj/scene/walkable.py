@@ -485,6 +485,35 @@ class WalkableGrid:
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(np.all(self.is_free(a + t * (b - a))))
 
+    def save(self, path) -> None:
+        """Write the grid (arrays and parameters) as an ``.npz`` file (see :meth:`load`)."""
+        floor = self.floor if self.floor is not None else np.zeros((0, 0), bool)
+        with open(path, "wb") as f:
+            np.savez_compressed(
+                f,
+                free=self.free,
+                floor=floor,
+                origin=self.origin,
+                resolution=self.resolution,
+                robot_radius=self.robot_radius,
+            )
+
+    @classmethod
+    def load(cls, path) -> WalkableGrid:
+        """Read a grid written by :meth:`save` (raises OSError / ValueError / KeyError if bad)."""
+        with np.load(path) as d:
+            free = np.asarray(d["free"], bool)
+            floor = np.asarray(d["floor"], bool)
+            if free.ndim != 2 or (floor.size and floor.shape != free.shape):
+                raise ValueError(f"{path}: inconsistent walkable grid arrays")
+            return cls(
+                resolution=float(d["resolution"]),
+                origin=np.asarray(d["origin"], float).reshape(2),
+                free=free,
+                floor=floor if floor.size else None,
+                robot_radius=float(d["robot_radius"]),
+            )
+
     def to_image(self) -> np.ndarray:
         """Top-down uint8 (H, W, 3) map, north (+y) up: free light, floor grey, blocked dark."""
         img = np.full(self.shape + (3,), 40, np.uint8)
