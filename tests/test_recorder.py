@@ -18,6 +18,7 @@ from traj_vln_mj.viz.caption import (
     caption_for,
     draw_caption,
     draw_placeholder,
+    label_panel,
 )
 from traj_vln_mj.world import build_world
 
@@ -161,5 +162,13 @@ def test_down_panel_says_no_view_yet_until_the_first_look_down(episode_video):
     w = frames[0].shape[1] // 2
     placeholder = draw_placeholder(h, w)
     assert _diff(frames[0][:h, w:], placeholder) < 6
-    # after the look-down the panel shows the down view instead
+    # after the look-down the panel shows the down view instead, labelled with its call (1)
     assert _diff(frames[-1][:h, w:], placeholder) > 20
+    own = label_panel(np.zeros((h, w, 3), np.uint8), "down view of call 1")
+    rows, cols = np.nonzero(own.max(-1))  # the label's box (drawn over black here)
+    box = (slice(0, rows.max() + 1), slice(0, cols.max() + 1))
+    own = own[box]
+    other = label_panel(np.zeros((h, w, 3), np.uint8), "down view of call 0")[box]
+    decoded = frames[-1][:h, w:][box]
+    d_own, d_other = _text_diff(decoded, own), _text_diff(decoded, other)
+    assert d_own < TEXT_TOLERANCE and d_own < 0.6 * d_other, (d_own, d_other)

@@ -29,7 +29,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json, temp_dir
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder
+from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder, label_panel
 from traj_vln_mj.viz.topdown import draw_topdown
 
 #: Simulated seconds per video frame (the loop renders every 4 control periods of 0.1 s).
@@ -133,9 +133,12 @@ class RunRecorder:
         while self._pending and self._pending[0][2] < finished:
             self._write_frame(*self._pending.pop(0))
 
-    def compose_frame(self, forward_rgb: np.ndarray, last_down, record, time_s) -> np.ndarray:
-        """One video frame: forward | down (its trajectory drawn, or a placeholder) over the
-        caption of ``record`` (uint8 RGB, (h + caption height, 2 w, 3))."""
+    def compose_frame(
+        self, forward_rgb: np.ndarray, last_down, record, time_s, down_call: int | None = None
+    ) -> np.ndarray:
+        """One video frame: forward | down (its trajectory drawn, labelled with the call that
+        looked down, ``down_call``; or a placeholder) over the caption of ``record`` (uint8 RGB,
+        (h + caption height, 2 w, 3))."""
         h, w = forward_rgb.shape[:2]
         if last_down is None:
             if self._placeholder is None or self._placeholder.shape[:2] != (h, w):
@@ -146,12 +149,24 @@ class RunRecorder:
             down = draw_trajectory(rgb, uv)
             if down.shape[:2] != (h, w):
                 down = cv2.resize(down, (w, h))
+            if down_call is not None:
+                label_panel(down, f"down view of call {down_call}")
         caption = draw_caption(caption_for(record, time_s), 2 * w)
         return np.concatenate([np.concatenate([forward_rgb, down], axis=1), caption], axis=0)
 
     def _write_frame(self, forward_rgb, last_down, index: int, time_s) -> None:
         record = self._calls[index] if index < len(self._calls) else None
-        frame = self.compose_frame(forward_rgb, last_down, record, time_s)
+        down_call = None
+        if last_down is not None:  # the call whose look-down this is (its frame's own array)
+            down_call = next(
+                (
+                    c.index
+                    for c in reversed(self._calls[: index + 1])
+                    if c.down_frame is not None and c.down_frame.rgb is last_down[0]
+                ),
+                None,
+            )
+        frame = self.compose_frame(forward_rgb, last_down, record, time_s, down_call)
         self._frames_written += 1
         if self._writer is None:
             import imageio.v2 as imageio

@@ -119,3 +119,14 @@ def draw_placeholder(height: int, width: int, text: str = PLACEHOLDER_TEXT) -> n
         cv2.LINE_AA,
     )
     return img
+
+
+def label_panel(img: np.ndarray, text: str) -> np.ndarray:
+    """``img`` (modified in place and returned) with ``text`` on a dark box at its top left."""
+    import cv2
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (tw, th), base = cv2.getTextSize(text, font, _FONT_SCALE, 1)
+    cv2.rectangle(img, (0, 0), (tw + 2 * _MARGIN, th + base + 12), (24, 24, 24), -1)
+    cv2.putText(img, text, (_MARGIN, th + 6), font, _FONT_SCALE, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
