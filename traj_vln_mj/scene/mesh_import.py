@@ -447,7 +447,7 @@ def _read_parts(
             )
     file_tris = None
     if opts.up_axis in (None, "auto"):
-        file_tris = np.concatenate([np.asarray(m.vertices, np.float64)[m.faces] for m in meshes])
+        file_tris = np.concatenate([np.asarray(m.vertices, np.float32)[m.faces] for m in meshes])
     up, why, detection, notes = up_axis_mod.place(
         file_tris, opts.up_axis, FORMAT_UP_AXIS.get(path.suffix.lower()), str(path)
     )
@@ -489,7 +489,8 @@ def _read_parts(
     floor_z = estimate_floor_z(world_tris)
     levels = storey_levels(world_tris, floor_z)
     extent_z = float(np.ptp(world_tris[..., 2]))
-    ftris = floor_triangles(world_tris, floor_z, max(0.04, 0.005 * extent_z))
+    sample = world_tris[up_axis_mod.sample_faces(len(world_tris))]
+    ftris = floor_triangles(sample, floor_z, max(0.04, 0.005 * extent_z))
     scale_check = up_axis_mod.check_scale(ftris[..., :2] if len(ftris) else world_tris[..., :2])
     if not scale_check.plausible:
         new = float(opts.scale) * float(scale_check.suggested_scale)
@@ -546,14 +547,21 @@ def _chunk(
     return out
 
 
+def _normals(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(triangles, unnormalised normals, their norms = 2 x area); float32 input stays float32."""
+    tri = np.asarray(triangles)
+    if tri.dtype not in (np.float32, np.float64):
+        tri = tri.astype(np.float64)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return tri, n, np.linalg.norm(n, axis=1)
+
+
 def estimate_floor_z(triangles: np.ndarray, bin_m: float = 0.02) -> float:
     """Floor height (m): area-weighted median z of the lowest up-facing bin with >= 25 % of the max.
 
     triangles: (F, 3, 3) world (z up). Falls back to the minimum z if nothing faces up.
     """
-    tri = np.asarray(triangles, np.float64)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area2 = np.linalg.norm(n, axis=1)
+    tri, n, area2 = _normals(triangles)
     up = (n[:, 2] > 0.9 * area2) & (area2 > 0)
     if not np.any(up):
         return float(tri[..., 2].min())
@@ -581,9 +589,7 @@ def storey_levels(
     least ``min_height`` m^2 of vertical faces between 0.3 and 1.5 m above it (so a roof or a
     ceiling is not a storey). triangles: (F, 3, 3) world, z up.
     """
-    tri = np.asarray(triangles, np.float64)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area2 = np.linalg.norm(n, axis=1)
+    tri, n, area2 = _normals(triangles)
     up = (n[:, 2] > 0.9 * area2) & (area2 > 0)
     vertical = (np.abs(n[:, 2]) < 0.3 * area2) & (area2 > 0)
     levels = [float(floor_z)]

@@ -50,6 +50,7 @@ BIG_PLANE_FRACTION = 0.25
 STRUCTURE_BINS = 4
 SIGN_WEIGHT_FLOOR = 0.25
 PLANE_CANDIDATES = 3
+MAX_FACES = 200_000
 AMBIGUOUS_BELOW = 0.3
 GLTF_OVERRIDE_CONFIDENCE = 0.5
 PLAUSIBLE_FLOOR_M = (1.0, 150.0)
@@ -164,9 +165,22 @@ def _axis_cues(
     return (float(np.mean(cues)) if cues else 0.0), plane
 
 
+def sample_faces(n_faces: int, most: int | None = None) -> np.ndarray:
+    """Indices of at most ``most`` (default :data:`MAX_FACES`) of ``n_faces`` faces: all of them,
+    or a fixed-seed uniform sample (area statistics converge long before a million faces)."""
+    most = MAX_FACES if most is None else most
+    if n_faces <= most:
+        return np.arange(n_faces)
+    return np.sort(np.random.default_rng(0).choice(n_faces, size=most, replace=False))
+
+
 def detect_up_axis(triangles: np.ndarray) -> UpAxisDetection:
-    """Detect the file's up axis among +-x, +-y, +-z from triangles (F, 3, 3) in the file frame."""
-    tris = np.asarray(triangles, np.float64)
+    """Detect the file's up axis among +-x, +-y, +-z from triangles (F, 3, 3) in the file frame.
+
+    Meshes above :data:`MAX_FACES` faces are judged on a fixed-seed sample of that many faces.
+    """
+    tris = np.asarray(triangles)
+    tris = np.asarray(tris[sample_faces(len(tris))], np.float64)
     unit, area, cen = _face_geometry(tris)
     scores: dict[str, float] = {}
     unsigned: list[tuple[float, str, float]] = []

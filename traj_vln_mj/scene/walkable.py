@@ -76,29 +76,37 @@ def rasterize_triangles(
     """Bool (H, W) mask of the cells touched by the xy footprint of triangles (F, 3, 3), world m.
 
     With ``z_range`` each triangle is first clipped to z_lo <= z <= z_hi. Triangles smaller than
-    two cells mark the cells of their vertices, edge midpoints and centroid (vectorised); larger
-    ones are filled polygon-wise and their edges drawn as lines (vertical faces have a line
-    footprint).
+    two cells mark the cells of their vertices, edge midpoints and centroid (vectorised; those
+    within half a cell, dense scans, only their vertices and centroid); larger ones are filled
+    polygon-wise and their edges drawn as lines (vertical faces have a line footprint).
+    float32 input is kept float32 (fast for million-triangle scans).
     """
     mask = np.zeros(shape, bool)
     if len(tris) == 0:
         return mask
-    tris = np.asarray(tris, np.float64)
+    tris = np.asarray(tris)
+    if tris.dtype not in (np.float32, np.float64):
+        tris = tris.astype(np.float64)
     if z_range is not None:
         zmin, zmax = tris[..., 2].min(1), tris[..., 2].max(1)
         tris = tris[(zmax >= z_range[0]) & (zmin <= z_range[1])]
-    ext = tris[..., :2].max(1) - tris[..., :2].min(1)
-    small = ext.max(1) <= 2 * resolution
-    sm = tris[small]
-    if len(sm):
-        pts = np.concatenate([sm, (sm + sm[:, [1, 2, 0]]) / 2, sm.mean(1, keepdims=True)], 1)
-        pts = pts.reshape(-1, 3)
+    ext = (tris[..., :2].max(1) - tris[..., :2].min(1)).max(1)
+    tiny = ext <= 0.5 * resolution
+    small = (ext <= 2 * resolution) & ~tiny
+    for sel, with_midpoints in ((tiny, False), (small, True)):
+        sm = tris[sel]
+        if not len(sm):
+            continue
+        parts = [sm, sm.mean(1, keepdims=True)]
+        if with_midpoints:
+            parts.append((sm + sm[:, [1, 2, 0]]) / 2)
+        pts = np.concatenate(parts, 1).reshape(-1, 3)
         if z_range is not None:
             pts = pts[(pts[:, 2] >= z_range[0] - resolution) & (pts[:, 2] <= z_range[1])]
         ij = np.rint((pts[:, [1, 0]] - origin[[1, 0]]) / resolution).astype(np.int64)
         ok = (ij[:, 0] >= 0) & (ij[:, 0] < shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < shape[1])
         mask[ij[ok, 0], ij[ok, 1]] = True
-    for tri in tris[~small]:
+    for tri in np.asarray(tris[~(tiny | small)], np.float64):
         poly = tri
         if z_range is not None:
             poly = _clip_polygon_z(_clip_polygon_z(tri, z_range[0], True), z_range[1], False)
@@ -119,7 +127,9 @@ def rasterize_triangles(
 
 def floor_triangles(tris: np.ndarray, floor_z: float, tolerance: float) -> np.ndarray:
     """Upward-facing triangles (normal z > 0.9) with every vertex within tolerance of floor_z."""
-    t = np.asarray(tris, np.float64)
+    t = np.asarray(tris)
+    if t.dtype not in (np.float32, np.float64):
+        t = t.astype(np.float64)
     n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     norm = np.linalg.norm(n, axis=1)
     up = (n[:, 2] > 0.9 * norm) & (norm > 0)
@@ -541,17 +551,19 @@ def build_walkable(
     Raises NoWalkableFloorError if there is no upward-facing floor or no free cell.
     """
     p = params or WalkableParams()
-    tris = np.asarray(triangles, np.float64)
+    tris = np.asarray(triangles)
+    if tris.dtype not in (np.float32, np.float64):
+        tris = tris.astype(np.float64)
     res = p.resolution
     ftris = floor_triangles(tris, floor_z, p.floor_tolerance)
     if len(ftris) == 0:
         raise NoWalkableFloorError(
             f"{source}: no upward-facing floor triangles within {p.floor_tolerance} m of floor "
-            f"z = {floor_z:.3f}; check up_axis (y for glTF, z for most scans), set floor_to_zero "
-            "or add a floor"
+            f"z = {floor_z:.3f}; check the up axis (override the detected one with "
+            "--up-axis=AXIS or up_axis in scene.toml [mesh]), set floor_to_zero or add a floor"
         )
-    lo = ftris[..., :2].reshape(-1, 2).min(0) - 3 * res
-    hi = ftris[..., :2].reshape(-1, 2).max(0) + 3 * res
+    lo = ftris[..., :2].reshape(-1, 2).min(0).astype(np.float64) - 3 * res
+    hi = ftris[..., :2].reshape(-1, 2).max(0).astype(np.float64) + 3 * res
     shape = (int(np.ceil((hi[1] - lo[1]) / res)) + 1, int(np.ceil((hi[0] - lo[0]) / res)) + 1)
     origin = lo
     floor = rasterize_triangles(ftris, shape, origin, res)
