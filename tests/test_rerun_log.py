@@ -263,3 +263,34 @@ def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
     assert not [p for p in rrd if p.startswith("/world/scene/part")]
     (texture,) = column(rrd["/world/scene/walkable_map"], "Mesh3D:albedo_texture_buffer")
     assert len(texture[0]) == world.scene.walkable.free.size * 3  # the map, one RGB texel a cell
+
+
+def test_an_episode_io_is_recorded_from_the_robots_own_camera_model(tmp_path):
+    """What deploy hands the loop (an EpisodeIO: plant, frames, the robot's cameras) records too."""
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.viz.rerun_log import EpisodeRecording
+    from traj_vln_mj.world import build_world
+
+    world = build_world(load_scene("plain_room"))
+    try:
+        io = world.episode_io()
+        recording = EpisodeRecording(tmp_path / "episode.rrd", io)
+        episode = world.scene.episodes[1]
+        result = run_episode(
+            io,
+            make_planner("teacher"),
+            EpisodeConfig(max_calls=3),
+            episode=episode,
+            video=False,
+            on_call=recording.on_call,
+        )
+        path = recording.finish(result)
+        neck = world.base_T_cam("neck")
+    finally:
+        world.close()
+    rrd = read_rrd(path)
+    assert n_rows(rrd["/planner/stage1"], "TextDocument:text") == len(result.calls) == 3
+    (t_neck, *_) = column(rrd["/world/robot/neck_camera"], "Transform3D:translation")
+    assert np.allclose(t_neck[0], neck[:3, 3], atol=1e-3)  # float32, joint state of another time

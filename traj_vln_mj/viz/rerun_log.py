@@ -49,8 +49,9 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -130,33 +131,70 @@ def achieved_velocity(poses: np.ndarray) -> np.ndarray:
     return np.stack([t1, vx, vy, wz], -1)
 
 
+class RobotView(NamedTuple):
+    """What the recording reads from the robot at each call.
+
+    ``time()``: seconds on the episode's clock (simulated time). ``base_T_cam(camera, mounts)``:
+    the optical frame in the base frame from the current joint state, with ``mounts`` (None: the
+    true ones). ``mounts``: the true camera mounts (intrinsics). ``floor_z``: height (m) of the
+    base frame. ``scene``: the simulated scene, or None on a robot.
+    """
+
+    time: Callable[[], float]
+    base_T_cam: Callable[[str, dict | None], np.ndarray]
+    mounts: dict
+    floor_z: float
+    scene: Any
+
+
+def robot_view(target) -> RobotView:
+    """:class:`RobotView` of a simulated ``World`` or of an ``EpisodeIO`` (a robot: its own camera
+    model, mounts and odometry are all the truth it has; floor at z = 0)."""
+    from traj_vln_mj.world import World
+
+    if isinstance(target, World):
+        return RobotView(
+            time=lambda: float(target.data.time),
+            base_T_cam=lambda camera, mounts=None: target.base_T_cam(camera, mounts),
+            mounts=target.mounts,
+            floor_z=float(target.world_T_base()[2, 3]),
+            scene=target.scene,
+        )
+    io = target
+    return RobotView(
+        time=lambda: float(io.plant.time),
+        base_T_cam=lambda camera, mounts=None: io.cameras.base_T_cam(camera, io.plant.body_state()),
+        mounts=io.mounts,
+        floor_z=0.0,
+        scene=io.scene,
+    )
+
+
 class EpisodeRecording:
     """Collects what the loop does not keep (the cameras per call) and writes ``episode.rrd``.
 
-    ``world``: the simulated :class:`~traj_vln_mj.world.World` the episode runs in (true mounts,
-    ``base_T_cam``, simulated time). ``believed_mounts``: the mounts the robot plans with, or None.
+    ``target``: what the episode runs on, a simulated :class:`~traj_vln_mj.world.World` (true
+    mounts, ``base_T_cam``, simulated time) or an ``EpisodeIO`` (see :func:`robot_view`).
+    ``believed_mounts``: the mounts the robot plans with when they differ from the truth, or None.
     """
 
-    def __init__(self, path: str | Path, world, *, believed_mounts: dict | None = None) -> None:
+    def __init__(self, path: str | Path, target, *, believed_mounts: dict | None = None) -> None:
         self.rr = require_rerun()
         self.path = Path(path)
-        self.world = world
+        self.robot = robot_view(target)
         self.believed = believed_mounts
-        self.floor_z = float(world.world_T_base()[2, 3])
+        self.floor_z = self.robot.floor_z
         self._calls: list[dict[str, Any]] = []
-
-    def _time(self) -> float:
-        return float(self.world.data.time)
 
     def on_call(self, record) -> None:
         """Note the call's end time and the true (and believed) camera extrinsics now."""
         note = {
-            "t_end": self._time(),
-            "neck_base_T_cam": self.world.base_T_cam(FORWARD_CAMERA),
+            "t_end": self.robot.time(),
+            "neck_base_T_cam": self.robot.base_T_cam(FORWARD_CAMERA, None),
             "head_believed": None,
         }
         if self.believed is not None and DOWN_CAMERA in self.believed:
-            note["head_believed"] = self.world.base_T_cam(DOWN_CAMERA, self.believed)
+            note["head_believed"] = self.robot.base_T_cam(DOWN_CAMERA, self.believed)
         self._calls.append(note)
 
     # -- writing ---------------------------------------------------------------------------------
@@ -177,7 +215,7 @@ class EpisodeRecording:
             rec.save(tmp, default_blueprint=self.blueprint())
             rr.set_log_time_enabled(False, recording=rec)
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            scene = scene if scene is not None else getattr(self.world, "scene", None)
+            scene = scene if scene is not None else self.robot.scene
             if scene is not None:
                 self._log_scene(rec, scene)
             self._log_paths(rec, result)
@@ -361,7 +399,7 @@ class EpisodeRecording:
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
         t_start = float(poses[0, 0]) if len(poses) else 0.0
-        mounts = self.world.mounts
+        mounts = self.robot.mounts
         for i, record in enumerate(result.calls):
             note = self._calls[i] if i < len(self._calls) else None
             rec.set_time("call", sequence=record.index)
