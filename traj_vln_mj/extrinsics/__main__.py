@@ -96,6 +96,9 @@ class Sensitivity:
     episode_scale: float = 3.0
     """Episodes use the amounts times this (small errors rarely change an episode)."""
     max_calls: int = 40
+    plant: Literal["kinematic", "physics"] = "kinematic"
+    """What realises the teacher episodes' twists: kinematic (exact) or physics (the G1 on its
+    locomotion policy: sway and tracking error on top of the mount error)."""
     update_doc: Path | None = None
     """Also write the tables into this Markdown file, between its
     <!-- sensitivity:begin --> and <!-- sensitivity:end --> lines (docs/extrinsics.md)."""
@@ -249,6 +252,7 @@ def _sensitivity(args: Sensitivity) -> int:
             scaled,
             episodes=args.episodes,
             max_calls=args.max_calls,
+            plant=args.plant,
         )
     tables = markdown_tables(rows, eps, " + ".join(args.scene))
     md = "# Extrinsics sensitivity: camera `" + args.camera + "`\n\n" + tables

@@ -159,10 +159,12 @@ def episode_effects(
     episodes: int | None = None,
     max_calls: int = 40,
     seed: int = 0,
+    plant: str = "kinematic",
 ) -> list[EpisodeRow]:
     """Teacher episodes of ``scene_names`` (the first ``episodes`` of each; None: all) per
     perturbation and a baseline ``none`` row: the world renders ``mounts``; the robot deprojects
-    with the perturbed ones (its ``base_T_cam`` and its intrinsics)."""
+    with the perturbed ones (its ``base_T_cam`` and its intrinsics). ``plant``: what realises the
+    twists (``kinematic`` or ``physics``, see ``build_world``)."""
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.eval.summary import mean_interval
     from traj_vln_mj.planners import make_planner
@@ -179,7 +181,7 @@ def episode_effects(
         eps = list(scene.episodes)[:episodes]
         if not eps:
             raise ConfigError(f"scene {scene_name!r} has no episodes")
-        world = build_world(scene, mounts=dict(mounts), seed=seed)
+        world = build_world(scene, mounts=dict(mounts), seed=seed, plant=plant)
         try:
             for name, amount in cases:
                 believed = None
