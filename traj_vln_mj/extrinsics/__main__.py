@@ -279,7 +279,7 @@ def _sensitivity(args: Sensitivity) -> int:
     for name, data in files.items():
         atomic_write_bytes(args.out / name, data)
     if doc is not None:
-        command = "python -m traj_vln_mj.extrinsics sensitivity " + " ".join(argv_of(args))
+        command = " ".join(["python -m traj_vln_mj.extrinsics sensitivity", *argv_of(args)])
         atomic_write_bytes(args.update_doc, splice_markdown(doc, tables, command).encode())
     print(md)
     print(args.out)
