@@ -194,3 +194,27 @@ def test_packaged_policies_load_and_answer():
         assert policy.metadata.dof_names == G1.JOINT_NAMES
         action = policy(np.zeros(100))
         assert action.shape == (29,) and np.all(np.isfinite(action))
+
+
+def test_require_policy_reports_a_missing_onnxruntime(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda n, *a: None if n == "onnxruntime" else real(n, *a)
+    )
+    with pytest.raises(LocomotionPolicyError, match=r'pip install -e "\.\[physics\]"'):
+        locomotion.require_policy()
+
+
+def test_eval_refuses_physics_without_the_policy_package(monkeypatch, tmp_path, capsys):
+    """Bad input before any episode runs: exit 2, the install command, nothing written."""
+    from traj_vln_mj.eval.__main__ import main
+    from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+
+    monkeypatch.setattr(locomotion, "_POLICY_PACKAGE", "holosoma_inference_not_installed")
+    out = tmp_path / "eval"
+    code = main(["plain_room", "--plant", "physics", "--out", str(out), "--no-progress"])
+    assert code == BAD_INPUT_EXIT
+    assert "pip install --no-deps holosoma-inference==0.1.3" in capsys.readouterr().err
+    assert not out.exists()

@@ -39,6 +39,7 @@ from traj_vln_mj.robot.constants import G1
 POLICY_INSTALL: Final = "pip install --no-deps holosoma-inference==0.1.3"
 _POLICY_PACKAGE = "holosoma_inference"
 _POLICY_FOLDER = ("models", "loco", "g1_29dof")
+_ONNXRUNTIME_MISSING = 'the physics plant needs onnxruntime: pip install -e ".[physics]"'
 
 
 class LocomotionPolicyError(TrajVlnError, RuntimeError):
@@ -146,6 +147,16 @@ def policy_resource(name: PolicyName | str = PolicyName.FASTSAC):
     return resource
 
 
+def require_policy(name: PolicyName | str = PolicyName.FASTSAC) -> None:
+    """Raise :class:`LocomotionPolicyError` (one line, with the install command) unless
+    onnxruntime and the policy file of ``name`` are installed; loads nothing."""
+    import importlib.util
+
+    if importlib.util.find_spec("onnxruntime") is None:
+        raise LocomotionPolicyError(_ONNXRUNTIME_MISSING)
+    policy_resource(name)
+
+
 def parse_metadata(meta: Mapping[str, str], source: str = "policy") -> PolicyMetadata:
     """Parse the ONNX custom metadata (JSON strings) into :class:`PolicyMetadata`."""
     try:
@@ -172,9 +183,7 @@ class OnnxPolicy:
         try:
             import onnxruntime as ort
         except ModuleNotFoundError:
-            raise LocomotionPolicyError(
-                'the physics plant needs onnxruntime: pip install -e ".[physics]"'
-            ) from None
+            raise LocomotionPolicyError(_ONNXRUNTIME_MISSING) from None
         self.name = PolicyName(name)
         resource = policy_resource(self.name)
         options = ort.SessionOptions()
@@ -413,4 +422,5 @@ __all__ = [
     "build_observation",
     "parse_metadata",
     "policy_resource",
+    "require_policy",
 ]

@@ -173,6 +173,10 @@ def execute(args: EvalArgs) -> int:
         min_sr=args.min_sr, min_ndtw=args.min_ndtw, min_spl=args.min_spl, max_ne=args.max_ne
     )
     mounts, believed = load_cameras(args)
+    if args.plant == "physics":  # a missing policy package is bad input, before any job runs
+        from traj_vln_mj.control.locomotion import require_policy
+
+        require_policy()
     if args.rerun:
         if not args.save_runs:
             raise ConfigError("--rerun writes into the run folders: add --save-runs")
