@@ -1,0 +1,457 @@
+"""One recording format for deploy, calibration and replay: RealSense recordings + ``state.jsonl``.
+
+A recording is a folder:
+
+- ``<camera>.db3``: that camera's frames as a RealSense recording (colour rgb8, depth z16 in mm
+  aligned to colour, the camera's intrinsics; :class:`~traj_vln_mj.realsense.RealsenseWriter`),
+  stamped with the wall clock (epoch seconds x 1000). Frames of a live RealSense, of the DDS twin
+  and of any simulated sensor are written the same way.
+- ``state.jsonl``: one JSON object per line, in time order: ``wall`` (epoch s), ``time`` (the
+  plant's seconds since reset), ``event`` (``reset``: the episode started; ``apply``: after a
+  control period; ``frame``: a frame of ``camera`` was taken), ``odometry`` [x, y, yaw] (m, rad,
+  the robot's odometry frame), ``joints`` {official joint name: rad}, ``imu`` {``roll``,
+  ``pitch``: the pelvis attitude relative to its yaw-only frame, ``yaw``: odometry yaw} (rad),
+  ``pelvis_height`` (m), ``command`` [vx, vy, wz] the loop commanded in that period (base frame,
+  m/s, rad/s; null outside ``apply``) and, from the SDK base, ``sent`` {``twist``, ``duration``,
+  ``code``}: what the base actually sent (capped).
+- ``mounts.toml`` (optional): the camera mounts the robot believed while recording.
+- ``recording.json``: the manifest, written LAST (a folder without it is an unfinished
+  recording): ``format``, ``version``, ``cameras`` {name: file}, ``frames`` {name: count},
+  ``states``, ``instruction`` (or null), ``source`` (who wrote it), ``created`` (epoch s).
+
+:class:`Recording` reads one and pairs every frame with the state nearest in wall time
+(:meth:`Recording.frames`). :func:`record_io` wraps an episode's plant and frame source so the
+loop writes one while it runs (``deploy --record DIR``).
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import json
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.errors import TrajVlnError, UnknownNameError
+from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.sensors import Frame
+
+FORMAT = "traj_vln_mj-recording"
+VERSION = 1
+MANIFEST_FILE = "recording.json"
+STATE_FILE = "state.jsonl"
+MOUNTS_FILE = "mounts.toml"
+#: The state events (``event`` field of ``state.jsonl``).
+EVENTS = ("reset", "apply", "frame")
+
+
+class RecordingError(TrajVlnError, ValueError):
+    """A recording folder is missing, unfinished or malformed."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StateSample:
+    """One line of ``state.jsonl`` (see the module docstring for units and frames)."""
+
+    wall: float
+    time: float
+    event: str
+    odometry: tuple[float, float, float]
+    body: BodyState
+    command: tuple[float, float, float] | None = None
+    sent: dict[str, Any] | None = None
+    camera: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON line."""
+        out: dict[str, Any] = {
+            "wall": self.wall,
+            "time": self.time,
+            "event": self.event,
+            "odometry": list(self.odometry),
+            "joints": dict(self.body.joint_positions),
+            "imu": {
+                "roll": self.body.pelvis_roll,
+                "pitch": self.body.pelvis_pitch,
+                "yaw": self.odometry[2],
+            },
+            "pelvis_height": self.body.pelvis_height,
+            "command": list(self.command) if self.command is not None else None,
+        }
+        if self.sent is not None:
+            out["sent"] = self.sent
+        if self.camera is not None:
+            out["camera"] = self.camera
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], where: str = STATE_FILE) -> StateSample:
+        """Parse a line (:class:`RecordingError` naming ``where`` when malformed)."""
+        try:
+            imu = d["imu"]
+            return cls(
+                wall=float(d["wall"]),
+                time=float(d.get("time", 0.0)),
+                event=str(d.get("event", "apply")),
+                odometry=tuple(float(v) for v in d["odometry"]),  # type: ignore[arg-type]
+                body=BodyState(
+                    joint_positions={str(k): float(v) for k, v in d.get("joints", {}).items()},
+                    pelvis_roll=float(imu["roll"]),
+                    pelvis_pitch=float(imu["pitch"]),
+                    pelvis_height=float(d["pelvis_height"]),
+                ),
+                command=tuple(float(v) for v in d["command"]) if d.get("command") else None,  # type: ignore[arg-type]
+                sent=d.get("sent"),
+                camera=d.get("camera"),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RecordingError(
+                f"{where}: malformed state line ({type(exc).__name__}: {exc}); each line needs "
+                "wall, odometry, imu {roll, pitch}, pelvis_height"
+            ) from None
+
+
+def sample_plant(
+    plant: Any,
+    event: str,
+    *,
+    wall: float | None = None,
+    command: tuple[float, float, float] | None = None,
+    camera: str | None = None,
+) -> StateSample:
+    """The plant's state now as a :class:`StateSample` (``sent``: the SDK base's last command)."""
+    sent = None
+    if event == "apply" and getattr(plant, "sent", None):
+        last = plant.sent[-1]
+        sent = last.to_json() if hasattr(last, "to_json") else dict(last)
+    return StateSample(
+        wall=time.time() if wall is None else float(wall),
+        time=float(plant.time),
+        event=event,
+        odometry=tuple(float(v) for v in plant.odometry()),  # type: ignore[arg-type]
+        body=plant.body_state(),
+        command=command,
+        sent=sent,
+        camera=camera,
+    )
+
+
+# -- writing --------------------------------------------------------------------------------------
+
+
+class RecordingWriter:
+    """Writes a recording folder (see the module docstring); :meth:`close` writes the manifest.
+
+    ``folder`` must be new or empty. ``instruction``: the episode's, for replay. ``source``: who
+    records (``deploy``, ``twin``, ``calibration``, ...). ``mounts``: a mounts TOML to keep beside
+    the frames (the robot's believed mounts).
+    """
+
+    def __init__(
+        self,
+        folder: str | Path,
+        *,
+        instruction: str | None = None,
+        source: str = "unknown",
+        mounts: str | Path | None = None,
+    ) -> None:
+        from traj_vln_mj.realsense import import_realsense
+
+        import_realsense()  # fail before anything is made
+        self.folder = Path(folder)
+        if self.folder.exists() and (not self.folder.is_dir() or any(self.folder.iterdir())):
+            raise RecordingError(f"recording folder {self.folder} exists and is not empty")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.instruction, self.source = instruction, source
+        self.mounts = Path(mounts) if mounts is not None else None
+        self._writers: dict[str, Any] = {}
+        self._states = (self.folder / STATE_FILE).open("w", encoding="utf-8")
+        self.n_states = 0
+        self.closed = False
+
+    def frame(self, frame: Frame, *, wall: float | None = None) -> None:
+        """Append ``frame`` to its camera's file, stamped ``wall`` (epoch s, default now)."""
+        from traj_vln_mj.realsense import RECORDING_SUFFIX, RealsenseWriter
+
+        if frame.camera not in self._writers:
+            name = f"{frame.camera}{RECORDING_SUFFIX}"
+            if Path(name).name != name or name.startswith("."):
+                raise RecordingError(f"camera name {frame.camera!r} cannot name a file")
+            self._writers[frame.camera] = RealsenseWriter(self.folder / name)
+        self._writers[frame.camera].write(frame, wall=wall)
+
+    def state(self, sample: StateSample) -> None:
+        """Append a line to ``state.jsonl`` (flushed: a crash keeps what was recorded)."""
+        self._states.write(json.dumps(sample.to_json()) + "\n")
+        self._states.flush()
+        self.n_states += 1
+
+    def close(self) -> Path:
+        """Finish every camera file, copy the mounts, write ``recording.json``; the folder."""
+        if self.closed:
+            return self.folder
+        self.closed = True
+        self._states.close()
+        files = {}
+        for camera, w in self._writers.items():
+            path = w.close()
+            if path is not None:
+                files[camera] = path.name
+        mounts = None
+        if self.mounts is not None:
+            shutil.copyfile(self.mounts, self.folder / MOUNTS_FILE)
+            mounts = MOUNTS_FILE
+        atomic_write_json(
+            self.folder / MANIFEST_FILE,
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "cameras": files,
+                "frames": {c: w.count for c, w in self._writers.items() if c in files},
+                "states": self.n_states,
+                "instruction": self.instruction,
+                "source": self.source,
+                "mounts": mounts,
+                "created": time.time(),
+            },
+        )
+        return self.folder
+
+    def abort(self) -> None:
+        """Drop everything written (the folder is removed)."""
+        self.closed = True
+        self._states.close()
+        for w in self._writers.values():
+            w.abort()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, exc_type, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+class RecordingPlant:
+    """A :class:`~traj_vln_mj.control.base.Plant` that writes a state line after ``reset`` and
+    every ``apply``; everything else passes through to ``plant``."""
+
+    def __init__(self, plant: Any, writer: RecordingWriter) -> None:
+        self._plant = plant
+        self._writer = writer
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
+
+    @property
+    def time(self) -> float:
+        return self._plant.time
+
+    @property
+    def collisions(self) -> int:
+        return self._plant.collisions
+
+    def reset(self, pose2d: np.ndarray) -> None:
+        self._plant.reset(pose2d)
+        self._writer.state(sample_plant(self._plant, "reset"))
+
+    def apply(self, twist, dt: float):
+        step = self._plant.apply(twist, dt)
+        command = tuple(float(v) for v in twist.as_tuple())
+        self._writer.state(sample_plant(self._plant, "apply", command=command))  # type: ignore[arg-type]
+        return step
+
+    def odometry(self) -> np.ndarray:
+        return self._plant.odometry()
+
+    def body_state(self) -> BodyState:
+        return self._plant.body_state()
+
+
+class RecordingFrames:
+    """A :class:`~traj_vln_mj.sensors.FrameSource` that writes every frame it gives, with a
+    ``frame`` state line of ``plant`` at the same wall time."""
+
+    def __init__(self, frames: Any, writer: RecordingWriter, plant: Any) -> None:
+        self._frames = frames
+        self._writer = writer
+        self._plant = plant
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._frames, name)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        cams = self._frames.cameras
+        return tuple(cams() if callable(cams) else cams)
+
+    def intrinsics(self, camera: str):
+        return self._frames.intrinsics(camera)
+
+    def frame(self, camera: str, *, depth: bool = True) -> Frame:
+        frame = self._frames.frame(camera, depth=depth)
+        wall = time.time()
+        self._writer.frame(frame, wall=wall)
+        self._writer.state(sample_plant(self._plant, "frame", wall=wall, camera=camera))
+        return frame
+
+
+def record_io(io: Any, writer: RecordingWriter) -> Any:
+    """``io`` (an :class:`~traj_vln_mj.episode.EpisodeIO`) whose plant and frames also write
+    ``writer``'s recording."""
+    plant = RecordingPlant(io.plant, writer)
+    return replace(io, plant=plant, frames=RecordingFrames(io.frames, writer, io.plant))
+
+
+# -- reading --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecordedFrame:
+    """A recorded frame (``frame.time``: wall epoch s) and the state nearest to it in time
+    (None: the recording has no state), ``state_gap``: seconds between the two."""
+
+    frame: Frame
+    state: StateSample | None
+    state_gap: float
+
+
+@dataclass
+class Recording:
+    """A recording folder opened for reading (:meth:`open`)."""
+
+    folder: Path
+    manifest: dict[str, Any]
+    states: list[StateSample] = field(default_factory=list)
+
+    @classmethod
+    def open(cls, folder: str | Path) -> Recording:
+        """Read the manifest and ``state.jsonl`` (:class:`RecordingError` if unusable)."""
+        folder = Path(folder)
+        path = folder / MANIFEST_FILE
+        if not folder.is_dir():
+            raise RecordingError(f"recording {folder} is not a folder")
+        if not path.is_file():
+            raise RecordingError(
+                f"{folder} is not a finished recording: {MANIFEST_FILE} is missing (written when "
+                "the recorder closes)"
+            )
+        try:
+            manifest = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{path}: not valid JSON: {exc}") from None
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            raise RecordingError(f"{path}: not a {FORMAT} manifest")
+        if manifest.get("version") != VERSION:
+            raise RecordingError(
+                f"{path}: recording version {manifest.get('version')!r}; this reader reads "
+                f"{VERSION}"
+            )
+        for camera, name in manifest.get("cameras", {}).items():
+            if not (folder / name).is_file():
+                raise RecordingError(f"{folder}: camera {camera!r} file {name} is missing")
+        states: list[StateSample] = []
+        spath = folder / STATE_FILE
+        if spath.is_file():
+            for n, line in enumerate(spath.read_text(encoding="utf-8").splitlines(), 1):
+                if line.strip():
+                    try:
+                        d = json.loads(line)
+                    except json.JSONDecodeError as exc:
+                        raise RecordingError(f"{spath}:{n}: not valid JSON: {exc}") from None
+                    states.append(StateSample.from_json(d, f"{spath}:{n}"))
+        states.sort(key=lambda s: s.wall)
+        return cls(folder=folder, manifest=manifest, states=states)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Camera names recorded."""
+        return tuple(self.manifest.get("cameras", {}))
+
+    @property
+    def instruction(self) -> str | None:
+        """The instruction the recording was made with (None if not recorded)."""
+        return self.manifest.get("instruction")
+
+    @property
+    def mounts_path(self) -> Path | None:
+        """The mounts TOML kept with the recording, if any."""
+        name = self.manifest.get("mounts")
+        return self.folder / name if name else None
+
+    def frame_source(self, cameras: tuple[str, ...] | None = None):
+        """A :class:`~traj_vln_mj.realsense.RealsenseFrames` playing back ``cameras`` (all)."""
+        from traj_vln_mj.realsense import RealsenseFrames
+
+        files = self.manifest["cameras"]
+        for c in cameras or ():
+            if c not in files:
+                raise UnknownNameError("recorded camera", c, files)
+        chosen = cameras or tuple(files)
+        return RealsenseFrames.from_recordings({c: self.folder / files[c] for c in chosen})
+
+    def state_at(self, wall: float) -> tuple[StateSample | None, float]:
+        """The state nearest to ``wall`` (epoch s) and the gap (s); (None, inf) without states."""
+        if not self.states:
+            return None, float("inf")
+        walls = [s.wall for s in self.states]
+        i = bisect.bisect_left(walls, wall)
+        best = min(
+            (j for j in (i - 1, i) if 0 <= j < len(walls)), key=lambda j: abs(walls[j] - wall)
+        )
+        return self.states[best], abs(walls[best] - wall)
+
+    def frames(self, cameras: tuple[str, ...] | None = None) -> Iterator[RecordedFrame]:
+        """Every frame of ``cameras`` (default all), merged in time order, each with its state."""
+        from traj_vln_mj.realsense import RecordingEndedError
+
+        source = self.frame_source(cameras)
+        try:
+            heads: dict[str, Frame] = {}
+            for c in source.cameras:
+                with contextlib.suppress(RecordingEndedError):  # a camera without frames
+                    heads[c] = source.frame(c)
+            while heads:
+                camera = min(heads, key=lambda c: heads[c].time)
+                frame = heads[camera]
+                try:
+                    heads[camera] = source.frame(camera)
+                except RecordingEndedError:
+                    del heads[camera]
+                state, gap = self.state_at(frame.time)
+                yield RecordedFrame(frame=frame, state=state, state_gap=gap)
+        finally:
+            source.close()
+
+
+def is_recording(folder: str | Path) -> bool:
+    """True when ``folder`` holds a recording manifest."""
+    return (Path(folder) / MANIFEST_FILE).is_file()
+
+
+__all__ = [
+    "EVENTS",
+    "FORMAT",
+    "MANIFEST_FILE",
+    "STATE_FILE",
+    "RecordedFrame",
+    "Recording",
+    "RecordingError",
+    "RecordingFrames",
+    "RecordingPlant",
+    "RecordingWriter",
+    "StateSample",
+    "is_recording",
+    "record_io",
+    "sample_plant",
+]
