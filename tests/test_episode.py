@@ -109,7 +109,7 @@ def test_cli_writes_the_run_folder(tmp_path, capsys):
 def test_malformed_answers_are_retried_then_end_the_episode(world):
     planner = Scripted(["go forward please"])
     result = run_episode(
-        world, planner, EpisodeConfig(max_parse_retries=2), instruction="walk to the box"
+        world, planner, EpisodeConfig(max_parse_retries=2), instruction="walk to the small box"
     )
     assert result.termination == "parse_failure"
     assert planner.calls1 == 3 and result.calls[-1].attempts == 3
@@ -119,14 +119,17 @@ def test_malformed_answers_are_retried_then_end_the_episode(world):
 
 def test_malformed_trajectory_then_recovery(world):
     planner = Scripted(["↓", "STOP"], ["[0.5,0.9", "[0.5,0.85]"])
-    result = run_episode(world, planner, EpisodeConfig(), instruction="walk to the box")
+    result = run_episode(world, planner, EpisodeConfig(), instruction="walk to the small box")
     assert result.termination == "stop"
     assert result.calls[0].attempts == 2 and result.calls[0].waypoints_world
 
 
 def test_planner_errors_end_the_episode_with_a_reason(world):
     result = run_episode(
-        world, Scripted(["↓"], raise_on="stage1"), EpisodeConfig(), instruction="walk to the box"
+        world,
+        Scripted(["↓"], raise_on="stage1"),
+        EpisodeConfig(),
+        instruction="walk to the small box",
     )
     assert result.termination == "planner_error"
     assert "model crashed" in result.calls[0].error
@@ -136,7 +139,7 @@ def test_pixels_without_depth_are_skipped(world):
     # v = 0.0 is the top row of the down-looking view: far beyond the depth range -> NaN
     planner = Scripted(["↓", "STOP"], ["[0.5,0.0] [0.5,0.8]"])
     result = run_episode(
-        world, planner, EpisodeConfig(), instruction="walk to the box", start=(3.0, 3.0, 0.0)
+        world, planner, EpisodeConfig(), instruction="walk to the small box", start=(3.0, 3.0, 0.0)
     )
     first = result.calls[0]
     assert first.skipped_pixels in (0, 1)
@@ -145,14 +148,14 @@ def test_pixels_without_depth_are_skipped(world):
 
 def test_no_progress_ends_as_stuck(world):
     planner = Scripted(["←", "→"])
-    result = run_episode(world, planner, EpisodeConfig(stuck_calls=4), instruction="the box")
+    result = run_episode(world, planner, EpisodeConfig(stuck_calls=4), instruction="the small box")
     assert result.termination == "stuck" and len(result.calls) == 4
 
 
 def test_turns_are_executed_by_the_controller(world):
     planner = Scripted(["←←←", "STOP"])
     result = run_episode(
-        world, planner, EpisodeConfig(), instruction="walk to the box", start=(3.0, 3.0, 0.0)
+        world, planner, EpisodeConfig(), instruction="walk to the small box", start=(3.0, 3.0, 0.0)
     )
     assert math.isclose(result.calls[0].pose_after[2], math.radians(45), abs_tol=math.radians(1))
     np.testing.assert_allclose(result.calls[0].pose_after[:2], [3.0, 3.0], atol=1e-9)
@@ -160,7 +163,7 @@ def test_turns_are_executed_by_the_controller(world):
 
 def test_history_is_uniform_with_a_fixed_count(world):
     planner = Scripted(["←"] * 11 + ["STOP"])
-    run_episode(world, planner, EpisodeConfig(stuck_calls=50), instruction="walk to the box")
+    run_episode(world, planner, EpisodeConfig(stuck_calls=50), instruction="walk to the small box")
     counts = [len(r.history) for r in planner.requests]
     assert counts[:9] == list(range(9)) and set(counts[9:]) == {8}
     h = planner.requests[-1].history[0]
@@ -183,7 +186,7 @@ def test_bad_input_gets_specific_errors(world, tmp_path):
         run_episode(
             world,
             Scripted(["STOP"]),
-            instruction="walk to the box",
+            instruction="walk to the small box",
             start=(box.position[0], box.position[1], 0.0),
         )
     with pytest.raises(UnknownNameError, match="teacher"):

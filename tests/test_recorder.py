@@ -130,7 +130,7 @@ def episode_video(tmp_path_factory):
             world,
             Scripted(),
             EpisodeConfig(max_calls=3),
-            instruction="walk to the box",
+            instruction="walk to the small box",
             start=(3.0, 1.0, 1.5708),
             out_dir=out,
         )

@@ -56,7 +56,7 @@ for _name, _kwargs in _FAKES.items():
 
 def _run(tmp_path, planner: str, *extra: str, scene="plain_room") -> tuple[int, dict | None]:
     out = tmp_path / planner
-    argv = [scene, "walk to the box", "--planner", planner, "--no-video", "--out", str(out)]
+    argv = [scene, "walk to the small box", "--planner", planner, "--no-video", "--out", str(out)]
     rc = main([*argv, *extra])
     path = out / "episode.json"
     return rc, json.loads(path.read_text()) if path.is_file() else None

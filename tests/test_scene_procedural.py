@@ -44,6 +44,16 @@ def test_every_furniture_kind_builds_inside_its_footprint():
         assert o.room == "room" and np.all(o.extent > 0)
 
 
+def test_placed_objects_carry_their_main_material_colour():
+    """The spec's colour override, else the kind's default, is the colour the builder painted."""
+    room = RoomSpec("room", (0, 0), (6, 4))
+    furn = (FurnitureSpec("box", (1.0, 1.0), color=(120, 140, 170)), FurnitureSpec("box", (3, 1)))
+    builder, (blue, plain) = build_apartment(ApartmentSpec((room,), furniture=furn))
+    assert blue.color == (120, 140, 170) and plain.color == FURNITURE["box"][2]
+    painted = {m.color for m in builder.materials.values()}
+    assert {blue.color, plain.color} <= painted
+
+
 def test_glb_is_yup_with_node_transforms(tmp_path):
     spec = ApartmentSpec(
         rooms=(RoomSpec("a", (0, 0), (4, 4)), RoomSpec("b", (4, 0), (8, 4), floor="tiles")),

@@ -268,7 +268,7 @@ def resolve_goal(
         goal = np.asarray(episode.goals[0], dtype=np.float64)
         subgoals = [goal]
     else:
-        objects = ground_instruction(text, scene.objects)
+        objects = ground_instruction(text, scene.objects, getattr(scene, "rooms", ()))
         subgoals = [object_goal(o, walkable) for o in objects]
         goal = subgoals[-1]
     if start_xy is not None:

@@ -244,7 +244,7 @@ def load_scene(
         opts = ImportOptions(up_axis="y")  # our own GLB: y-up by spec, pinned
         mesh = import_mesh(glb, opts, cache_dir=cache_dir)
         objects += [
-            SemanticObject(o.label, o.position, o.extent, o.room)
+            SemanticObject(o.label, o.position, o.extent, o.room, o.color)
             for o in placed_objects(config.procedural)
         ]
     else:

@@ -9,12 +9,14 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class SemanticObject:
-    """A labelled object: world AABB centre ``position`` (3,) m, full ``extent`` (3,) m, room."""
+    """A labelled object: world AABB centre ``position`` (3,) m, full ``extent`` (3,) m, room,
+    and ``color``: sRGB 0-255 of its main material, or None when unknown."""
 
     label: str
     position: np.ndarray
     extent: np.ndarray
     room: str | None = None
+    color: tuple[int, int, int] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", np.asarray(self.position, float).reshape(3))

@@ -91,12 +91,15 @@ class ApartmentSpec:
 
 @dataclass(frozen=True)
 class PlacedObject:
-    """Semantic object of a generated layout: world AABB centre and full extent (m)."""
+    """Semantic object of a generated layout: world AABB centre and full extent (m), the room it
+    stands in, and ``color``: sRGB 0-255 of its main material (the spec's override or the kind's
+    default, see :data:`FURNITURE`)."""
 
     label: str
     position: np.ndarray
     extent: np.ndarray
     room: str | None
+    color: RGB | None = None
 
 
 # ----------------------------------------------------------------------------- geometry builder
@@ -215,9 +218,8 @@ def _pose(at: XY, yaw: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- furniture
 
 
-def _fabric(b: _Builder, color: RGB | None, default: RGB) -> str:
-    c = color or default
-    return b.material(f"fabric_{c[0]}_{c[1]}_{c[2]}", "fabric", c)
+def _fabric(b: _Builder, color: RGB) -> str:
+    return b.material(f"fabric_{color[0]}_{color[1]}_{color[2]}", "fabric", color)
 
 
 def _wood(b: _Builder, color: RGB | None = None) -> str:
@@ -236,7 +238,7 @@ def _legs(b: _Builder, mat: str, w: float, d: float, h: float, t: np.ndarray, s:
 
 
 def _sofa(b, w, d, h, t, color):
-    m = _fabric(b, color, (80, 95, 130))
+    m = _fabric(b, color)
     b.box(m, (0, 0.05, 0.21), (w - 0.3, d - 0.1, 0.42), t)
     b.box(m, (0, -d / 2 + 0.1, h / 2), (w, 0.2, h), t)
     for sx in (-1, 1):
@@ -250,7 +252,7 @@ def _table(b, w, d, h, t, color):
 
 
 def _chair(b, w, d, h, t, color):
-    m = _wood(b, color or (100, 65, 40))
+    m = _wood(b, color)
     b.box(m, (0, 0, 0.45), (w, d, 0.05), t)
     b.box(m, (0, -d / 2 + 0.03, (0.45 + h) / 2), (w, 0.05, h - 0.45), t)
     _legs(b, m, w, d, 0.43, t, 0.04)
@@ -258,13 +260,13 @@ def _chair(b, w, d, h, t, color):
 
 def _bed(b, w, d, h, t, color):
     b.box(_wood(b), (0, 0, 0.2), (w, d, 0.4), t)
-    b.box(_fabric(b, color, (230, 225, 215)), (0, 0.05, 0.5), (w - 0.1, d - 0.2, 0.2), t)
-    b.box(_fabric(b, None, (240, 240, 245)), (0, -d / 2 + 0.35, 0.65), (w - 0.5, 0.35, 0.12), t)
+    b.box(_fabric(b, color), (0, 0.05, 0.5), (w - 0.1, d - 0.2, 0.2), t)
+    b.box(_fabric(b, (240, 240, 245)), (0, -d / 2 + 0.35, 0.65), (w - 0.5, 0.35, 0.12), t)
     b.box(_wood(b), (0, -d / 2 + 0.04, h / 2), (w, 0.08, h), t)
 
 
 def _fireplace(b, w, d, h, t, color):
-    s = b.material("stone", "stone", color or (140, 120, 110))
+    s = b.material("stone", "stone", color)
     b.box(s, (-w / 2 + 0.2, 0, h / 2), (0.4, d, h), t)
     b.box(s, (w / 2 - 0.2, 0, h / 2), (0.4, d, h), t)
     b.box(s, (0, 0, h - 0.2), (w - 0.8, d, 0.4), t)
@@ -273,7 +275,7 @@ def _fireplace(b, w, d, h, t, color):
 
 
 def _counter(b, w, d, h, t, color):
-    b.box(_paint(b, color or (235, 235, 228)), (0, 0, (h - 0.04) / 2), (w, d, h - 0.04), t)
+    b.box(_paint(b, color), (0, 0, (h - 0.04) / 2), (w, d, h - 0.04), t)
     b.box(
         b.material("countertop", "stone", (70, 70, 75)),
         (0, 0.01, h - 0.02),
@@ -282,15 +284,12 @@ def _counter(b, w, d, h, t, color):
     )
 
 
-def _cabinet(pattern_color: RGB):
-    def build(b, w, d, h, t, color):
-        b.box(_paint(b, color or pattern_color), (0, 0, h / 2), (w, d, h), t)
-
-    return build
+def _cabinet(b, w, d, h, t, color):
+    b.box(_paint(b, color), (0, 0, h / 2), (w, d, h), t)
 
 
 def _bookshelf(b, w, d, h, t, color):
-    m = _wood(b, color or (110, 75, 45))
+    m = _wood(b, color)
     for sx in (-1, 1):
         b.box(m, (sx * (w / 2 - 0.02), 0, h / 2), (0.04, d, h), t)
     b.box(m, (0, d / 2 - 0.01, h / 2), (w, 0.02, h), t)
@@ -319,24 +318,24 @@ BOOK_COLORS: tuple[RGB, ...] = (
 
 
 def _tv(b, w, d, h, t, color):
-    _cabinet((60, 55, 50))(b, w, d, 0.5, t, color)
+    _cabinet(b, w, d, 0.5, t, color)
     b.box(_paint(b, (15, 15, 18)), (0, 0, 0.5 + 0.35), (w * 0.8, 0.05, 0.6), t)
 
 
 def _door(b, w, d, h, t, color):
-    b.box(_wood(b, color or (160, 120, 80)), (0, 0, h / 2), (w, d, h), t)
+    b.box(_wood(b, color), (0, 0, h / 2), (w, d, h), t)
     b.box(_paint(b, (200, 190, 120)), (w / 2 - 0.08, -d / 2 - 0.03, 1.0), (0.1, 0.04, 0.03), t)
 
 
 def _rug(b, w, d, h, t, color):
-    b.box(b.material(f"rug_{color}", "rug", color or (150, 40, 45)), (0, 0, h / 2), (w, d, h), t)
+    b.box(b.material(f"rug_{color}", "rug", color), (0, 0, h / 2), (w, d, h), t)
 
 
 def _plant(b, w, d, h, t, color):
     b.cylinder(
         b.material("terracotta", "noise", (170, 90, 60), 128), (0, 0, 0.18), w * 0.4, 0.36, t
     )
-    leaf = b.material("leaves", "noise", color or (60, 120, 50), 128)
+    leaf = b.material("leaves", "noise", color, 128)
     for dx, dy, dz, r in (
         (0, 0, h - 0.25, 0.25),
         (0.12, 0.05, h - 0.45, 0.2),
@@ -347,29 +346,29 @@ def _plant(b, w, d, h, t, color):
 
 
 def _box(b, w, d, h, t, color):
-    b.box(_paint(b, color or (170, 150, 120)), (0, 0, h / 2), (w, d, h), t)
+    b.box(_paint(b, color), (0, 0, h / 2), (w, d, h), t)
 
 
-# kind -> (builder, default size (w, d, h) in metres)
+# kind -> (builder, default size (w, d, h) in metres, default colour of the main material: sRGB)
 FURNITURE: dict[str, tuple] = {
-    "sofa": (_sofa, (2.0, 0.9, 0.85)),
-    "armchair": (_sofa, (0.95, 0.9, 0.85)),
-    "coffee_table": (_table, (1.1, 0.6, 0.42)),
-    "dining_table": (_table, (1.6, 0.9, 0.76)),
-    "chair": (_chair, (0.45, 0.45, 0.92)),
-    "bed": (_bed, (1.6, 2.1, 1.0)),
-    "nightstand": (_cabinet((200, 180, 150)), (0.45, 0.4, 0.55)),
-    "wardrobe": (_cabinet((225, 220, 210)), (1.2, 0.6, 2.0)),
-    "fireplace": (_fireplace, (1.6, 0.45, 1.1)),
-    "kitchen_counter": (_counter, (2.4, 0.62, 0.9)),
-    "fridge": (_cabinet((235, 238, 240)), (0.7, 0.7, 1.8)),
-    "bookshelf": (_bookshelf, (1.0, 0.35, 1.8)),
-    "tv": (_tv, (1.4, 0.45, 1.2)),
-    "door": (_door, (0.9, 0.05, 2.05)),
-    "rug": (_rug, (2.0, 1.4, 0.01)),
-    "plant": (_plant, (0.45, 0.45, 1.1)),
-    "box": (_box, (0.6, 0.6, 0.6)),
-    "desk": (_table, (1.2, 0.6, 0.75)),
+    "sofa": (_sofa, (2.0, 0.9, 0.85), (80, 95, 130)),
+    "armchair": (_sofa, (0.95, 0.9, 0.85), (80, 95, 130)),
+    "coffee_table": (_table, (1.1, 0.6, 0.42), (120, 80, 50)),
+    "dining_table": (_table, (1.6, 0.9, 0.76), (120, 80, 50)),
+    "chair": (_chair, (0.45, 0.45, 0.92), (100, 65, 40)),
+    "bed": (_bed, (1.6, 2.1, 1.0), (230, 225, 215)),
+    "nightstand": (_cabinet, (0.45, 0.4, 0.55), (200, 180, 150)),
+    "wardrobe": (_cabinet, (1.2, 0.6, 2.0), (225, 220, 210)),
+    "fireplace": (_fireplace, (1.6, 0.45, 1.1), (140, 120, 110)),
+    "kitchen_counter": (_counter, (2.4, 0.62, 0.9), (235, 235, 228)),
+    "fridge": (_cabinet, (0.7, 0.7, 1.8), (235, 238, 240)),
+    "bookshelf": (_bookshelf, (1.0, 0.35, 1.8), (110, 75, 45)),
+    "tv": (_tv, (1.4, 0.45, 1.2), (60, 55, 50)),
+    "door": (_door, (0.9, 0.05, 2.05), (160, 120, 80)),
+    "rug": (_rug, (2.0, 1.4, 0.01), (150, 40, 45)),
+    "plant": (_plant, (0.45, 0.45, 1.1), (60, 120, 50)),
+    "box": (_box, (0.6, 0.6, 0.6), (170, 150, 120)),
+    "desk": (_table, (1.2, 0.6, 0.75), (120, 80, 50)),
 }
 
 
@@ -484,10 +483,11 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
     for f in spec.furniture:
         if f.kind not in FURNITURE:
             raise UnknownNameError("furniture kind", f.kind, FURNITURE)
-        fn, default = FURNITURE[f.kind]
+        fn, default, default_color = FURNITURE[f.kind]
         w, d, h = f.size or default
         t = _pose(f.at, f.yaw)
-        fn(b, w, d, h, t, tuple(f.color) if f.color else None)
+        color = tuple(int(c) for c in (f.color or default_color))
+        fn(b, w, d, h, t, color)
         corners = np.array([[sx * w / 2, sy * d / 2] for sx in (-1, 1) for sy in (-1, 1)])
         wc = corners @ t[:2, :2].T + t[:2, 3]
         lo, hi = wc.min(0), wc.max(0)
@@ -497,6 +497,7 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
                 position=np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, h / 2]),
                 extent=np.array([hi[0] - lo[0], hi[1] - lo[1], h]),
                 room=_room_of(spec.rooms, f.at),
+                color=color,
             )
         )
     return b, tuple(objects)
