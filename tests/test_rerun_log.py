@@ -126,6 +126,8 @@ def test_recording_holds_images_pixels_waypoints_and_paths(plain_0):
     assert n_rows(rrd["/world/robot"], "Transform3D:translation") == len(poses)
     assert n_rows(rrd["/control/commanded/vx"], "Scalars:scalars") > 10
     assert n_rows(rrd["/control/achieved/vx"], "Scalars:scalars") > 10
+    (summary,) = column(rrd["/episode"], "TextDocument:text")
+    assert episode["instruction"] in summary[0] and "termination**: stop" in summary[0]
     # without believed mounts there is no believed camera
     assert "/world/head_camera_believed" not in rrd
 
@@ -254,6 +256,8 @@ def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
             reference_path=None,
             twists=None,
             termination="stop",
+            instruction="stand still",
+            metrics=None,
         )
         path = rerun_log.EpisodeRecording(tmp_path / "episode.rrd", world).finish(result)
     finally:

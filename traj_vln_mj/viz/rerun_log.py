@@ -33,6 +33,7 @@ frame z up, metres; camera entities use the OpenCV optical frame, x right, y dow
                                     they differ by more than 5 mm)
 ``planner/stage1``, ``planner/stage2``  the raw answers per call (text documents)
 ``planner/calls``                   one log line per call: answer -> what was executed
+``episode``                         the instruction, the termination and the measures, static
 ``control/commanded/{vx,vy,wz}``    the twist sent each control period (m/s, rad/s, base frame)
 ``control/achieved/{vx,vy,wz}``     the base velocity achieved (finite differences of the true
                                     poses, base frame)
@@ -222,6 +223,7 @@ class EpisodeRecording:
             self._log_robot(rec, result)
             self._log_calls(rec, result)
             self._log_control(rec, result)
+            self._log_summary(rec, result)
             rec.flush()
             rec.disconnect()
             os.replace(tmp, self.path)
@@ -540,6 +542,22 @@ class EpisodeRecording:
                 rr.Points3D(true_ok, colors=[(40, 220, 255)], radii=0.04),
                 rr.LineStrips3D([true_ok], colors=[(40, 180, 255)], radii=0.01),
             )
+
+    def _log_summary(self, rec, result) -> None:
+        """The instruction and the outcome (termination, measures) as static text."""
+        rr = self.rr
+        lines = [f"**instruction**: {result.instruction}", f"**termination**: {result.termination}"]
+        metrics = getattr(result, "metrics", None)
+        if metrics is not None:
+            lines += [
+                f"- {k}: {v:.3f}" if isinstance(v, float) else f"- {k}: {v}"
+                for k, v in metrics.as_dict().items()
+            ]
+        rec.log(
+            "episode",
+            rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
+            static=True,
+        )
 
     def _log_control(self, rec, result) -> None:
         rr = self.rr
