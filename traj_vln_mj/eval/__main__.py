@@ -235,6 +235,10 @@ def execute(args: EvalArgs) -> int:
         )
         return EvalExit.INTERRUPTED
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
+    if args.plant != "kinematic":
+        falls = sum(int(r.get("falls") or 0) for r in outcome.records)
+        n = len(outcome.records)
+        print(f"plant {args.plant}: {falls} falls in {n} episodes", file=sys.stderr)
     rows = summarise(outcome.records)
     write_summary(rows, args.out / "summary.json")
     if rows:
