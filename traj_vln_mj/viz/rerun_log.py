@@ -254,6 +254,7 @@ class EpisodeRecording:
                     rrb.TimeSeriesView(name="twist: commanded vs achieved", origin="/control"),
                     rrb.Tabs(
                         rrb.TextLogView(name="calls and events", origin="/"),
+                        rrb.TextDocumentView(name="episode", origin="/episode"),
                         rrb.TextDocumentView(name="stage 1", origin="/planner/stage1"),
                         rrb.TextDocumentView(name="stage 2", origin="/planner/stage2"),
                         rrb.Spatial2DView(name="down depth", origin="/world/head_camera/depth"),
