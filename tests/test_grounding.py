@@ -133,3 +133,16 @@ def test_full_labels_win_over_head_nouns_after_attributes():
     assert ground_instruction("stand on the rug", objects) == [rug]
     assert ground_instruction("walk along the hallway rug", objects) == [runner]
     assert ground_instruction("walk over the boxes to the counter", objects) == [counter]
+
+
+def test_scene_toml_objects_take_a_colour(tmp_path):
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.scene.config import parse_config
+
+    base = {"name": "t", "procedural": {"rooms": [{"name": "r", "min": [0, 0], "max": [4, 4]}]}}
+    obj = {"label": "vase", "position": [1.0, 1.0, 0.3], "color": [0, 0, 200]}
+    (vase,) = parse_config({**base, "objects": [obj]}, tmp_path).objects
+    assert vase.color == (0, 0, 200) and object_attributes([vase])[0].colour is ColourTerm.BLUE
+    for bad in ([0, 0, 300], [0.5, 0, 0], [1, 2]):
+        with pytest.raises(ConfigError, match="color"):
+            parse_config({**base, "objects": [{**obj, "color": bad}]}, tmp_path)

@@ -76,6 +76,14 @@ def _vec(v: Any, n: int, where: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+def _rgb(v: Any, where: str) -> tuple[int, int, int]:
+    """An sRGB colour [r, g, b], integers 0-255."""
+    rgb = _vec(v, 3, where)
+    if not all(0 <= c <= 255 and c == int(c) for c in rgb):
+        raise ConfigError(f"{where}: expected sRGB [r, g, b] integers 0-255, got {v!r}")
+    return tuple(int(c) for c in rgb)
+
+
 def _procedural(d: dict, where: str) -> ApartmentSpec:
     rooms = []
     for k, r in enumerate(_get(d, "rooms", list, where)):
@@ -159,6 +167,7 @@ def parse_config(data: dict, folder: Path, source: str = "scene.toml") -> SceneC
                 position=_vec(_get(o, "position", list, w), 3, w),
                 extent=_vec(_get(o, "extent", list, w, [0.5, 0.5, 0.5]), 3, w),
                 room=_get(o, "room", str, w, None),
+                color=_rgb(o["color"], w + ".color") if "color" in o else None,
             )
         )
     wd = data.get("walkable", {})
