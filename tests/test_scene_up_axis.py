@@ -122,3 +122,20 @@ def test_run_cli_accepts_every_up_axis():
     for value in ("auto", "x", "-x", "y", "-y", "z", "-z"):
         assert parse_args(["room.glb", "go", f"--up-axis={value}"]).up_axis == value
     assert parse_args(["room.glb", "go"]).up_axis is None
+
+
+@pytest.mark.parametrize("axis", UP_AXES)
+def test_scan_noise_and_flipped_faces_do_not_change_the_answer(axis):
+    """1 cm vertex noise on a subdivided furnished room and 30 % of faces wound the other way
+    (scans' normals are not consistent): the same axis, still confident."""
+    import trimesh
+
+    rng = np.random.default_rng(1)
+    m = scan_room(furnished=True).subdivide().subdivide()
+    v = np.asarray(m.vertices) + rng.normal(0.0, 0.01, (len(m.vertices), 3))
+    f = np.asarray(m.faces).copy()
+    flip = rng.random(len(f)) < 0.3
+    f[flip] = f[flip][:, ::-1]
+    noisy = trimesh.Trimesh(v, f, process=False)
+    det = detect_up_axis(np.asarray(in_file_frame(noisy, axis).triangles))
+    assert det.axis == axis and det.confidence >= 0.5
