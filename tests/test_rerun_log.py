@@ -135,6 +135,11 @@ def test_recording_holds_images_pixels_waypoints_and_paths(plain_0):
 def test_plain_0_recording_is_small(plain_0):
     out, _, _ = plain_0
     assert (out / "episode.rrd").stat().st_size <= MAX_RRD_BYTES
+    # the same permission bits as the run folder's other files (the umask's)
+    assert (out / "episode.rrd").stat().st_mode & 0o777 == (
+        out / "episode.json"
+    ).stat().st_mode & 0o777
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
 def test_believed_mounts_log_both_head_cameras_apart_by_the_error(tmp_path):

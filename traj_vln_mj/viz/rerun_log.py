@@ -56,6 +56,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from traj_vln_mj.atomic import file_mode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d
 
@@ -226,6 +227,7 @@ class EpisodeRecording:
             self._log_summary(rec, result)
             rec.flush()
             rec.disconnect()
+            os.chmod(tmp, file_mode())  # the umask's mode, like the run folder's other files
             os.replace(tmp, self.path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
