@@ -417,6 +417,8 @@ class EpisodeRecording:
                 rec.log("planner/stage2", rr.TextDocument(record.stage2_text))
             level = rr.TextLogLevel.WARN if record.error else rr.TextLogLevel.INFO
             line = f"call {record.index}: {answer!r} -> {record.executed}"
+            if record.skipped_pixels:
+                line += f" ({record.skipped_pixels} pixels skipped: no valid depth under them)"
             if record.error:
                 line += f" (error: {record.error})"
             rec.log("planner/calls", rr.TextLog(line, level=level))
