@@ -303,3 +303,64 @@ def test_an_episode_io_is_recorded_from_the_robots_own_camera_model(tmp_path):
     assert n_rows(rrd["/planner/stage1"], "TextDocument:text") == len(result.calls) == 3
     (t_neck, *_) = column(rrd["/world/robot/neck_camera"], "Transform3D:translation")
     assert np.allclose(t_neck[0], neck[:3, 3], atol=1e-3)  # float32, joint state of another time
+
+
+def test_pixels_without_depth_are_logged_as_skipped_with_the_reason(tmp_path):
+    from types import SimpleNamespace
+
+    from traj_vln_mj.episode import CallRecord
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.sensors import Frame
+    from traj_vln_mj.viz.rerun_log import EpisodeRecording
+    from traj_vln_mj.world import build_world
+
+    world = build_world(load_scene("plain_room"))
+    try:
+        k = world.mounts["head"].intrinsics
+        depth = np.full((k.height, k.width), 2.0)
+        depth[:100] = np.nan  # no depth in the top rows
+        frame = Frame(
+            camera="head",
+            rgb=np.zeros((k.height, k.width, 3), np.uint8),
+            depth=depth,
+            intrinsics=k,
+            world_T_cam=np.eye(4),
+            time=0.0,
+        )
+        record = CallRecord(
+            index=0,
+            pose_before=[1.0, 1.0, 0.0],
+            stage1_text="↓",
+            stage2_text="[0.5,0.1] [0.5,0.8]",
+            pixels=[[320.0, 50.0], [320.0, 400.0]],
+            waypoints_world=[[9.0, 9.0, 0.0]],
+            skipped_pixels=1,
+            executed="trajectory: 1 of 1 waypoints",
+            down_frame=frame,
+        )
+        recording = EpisodeRecording(tmp_path / "episode.rrd", world)
+        recording.on_call(record)
+        result = SimpleNamespace(
+            poses=np.array([[0.0, 1.0, 1.0, 0.0]]),
+            calls=[record],
+            goal=None,
+            reference_path=None,
+            twists=None,
+            termination="stop",
+            instruction="look down",
+            metrics=None,
+        )
+        rrd = read_rrd(recording.finish(result))
+    finally:
+        world.close()
+    (skipped,) = column(rrd["/world/head_camera/skipped"], "Points2D:positions")
+    (labels,) = column(rrd["/world/head_camera/skipped"], "Points2D:labels")
+    assert np.allclose(skipped, [[320.0, 50.0]]) and labels == ["no valid depth"]
+    (strip,) = column(rrd["/world/head_camera/pixels"], "LineStrips2D:strips")
+    assert np.allclose(strip[0], [[320.0, k.height - 1.0], [320.0, 400.0]])
+    # the valid pixel deprojected with the true camera (identity pose, 2 m depth) differs from
+    # what the robot recorded, so both are there
+    (true_pts,) = column(rrd["/world/waypoints/true"], "Points3D:positions")
+    assert np.allclose(np.asarray(true_pts)[0, 2], 2.0, atol=1e-6)
+    (line,) = column(rrd["/planner/calls"], "TextLog:text")
+    assert "1 pixels skipped: no valid depth" in line[0]
