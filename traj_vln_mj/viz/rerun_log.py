@@ -50,6 +50,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -213,8 +214,11 @@ class EpisodeRecording:
         )
         os.close(fd)
         try:
-            rec = rr.RecordingStream("traj_vln_mj", recording_id=self.path.parent.name)
+            # a fresh id per file: the viewer merges recordings that share one
+            rec = rr.RecordingStream("traj_vln_mj", recording_id=uuid.uuid4())
             rec.save(tmp, default_blueprint=self.blueprint())
+            name = "/".join(self.path.resolve().parent.parts[-3:])
+            rr.send_recording_name(f"{name}: {result.instruction}"[:200], recording=rec)
             rr.set_log_time_enabled(False, recording=rec)
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             scene = scene if scene is not None else self.robot.scene
