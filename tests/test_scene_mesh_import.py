@@ -132,6 +132,7 @@ def test_floor_to_zero_shifts_scan(tmp_path, cache):
     assert raw.floor_z == pytest.approx(-1.3, abs=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:.*(ambiguous|implausible)")  # a sphere is no room
 def test_chunking_respects_limit(tmp_path, cache):
     sphere = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
     stl = tmp_path / "s.stl"
