@@ -77,7 +77,9 @@ def _realsense_frames(args: DeployArgs):
             "--camera realsense needs the RealSense frame source (traj_vln_mj.realsense, "
             "pyrealsense2), which this installation does not have; valid here: twin"
         ) from None
-    return RealsenseFrames()
+    from traj_vln_mj.robot.constants import G1
+
+    return RealsenseFrames.from_serials(args.realsense, (G1.HEAD_CAMERA, G1.NECK_CAMERA))
 
 
 #: Frame sources by ``--camera`` value.
@@ -129,6 +131,11 @@ class DeployArgs:
     """Waypoints executed per trajectory prediction (the paper's best: 1)."""
     out: Path | None = None
     """Run folder (default runs/<time>-deploy)."""
+    realsense: tuple[str, ...] = ()
+    """--camera realsense: CAMERA=SERIAL for head and neck (rs-enumerate-devices -s lists them)."""
+    record: Path | None = None
+    """Also record every frame and the robot's state into this new folder (python -m
+    traj_vln_mj.replay and extrinsics fit read it; docs/deploy.md)."""
 
 
 class WatchedPlanner:
@@ -279,6 +286,10 @@ def prepare(args: DeployArgs):
     out = args.out = run_dir(args)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
+    if args.record is not None:
+        from traj_vln_mj.recording import check_recording_target
+
+        check_recording_target(args.record)
     for name in ("planner_timeout", "odom_timeout"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -330,6 +341,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
     code = FAILURE_EXIT
     result = None
     error = None
+    recording = None
     try:
         io = EpisodeIO(
             plant=base,
@@ -339,6 +351,14 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             believed=True,
             scene=None,
         )
+        if args.record is not None:
+            from traj_vln_mj.recording import RecordingPlanner, RecordingWriter, record_io
+
+            recording = RecordingWriter(
+                args.record, instruction=args.instruction, source="deploy", mounts=args.mounts
+            )
+            io = record_io(io, recording)
+            watched = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
         config = EpisodeConfig(
             max_calls=args.max_calls,
             max_steps_per_call=args.max_steps_per_call,
@@ -361,6 +381,8 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         watchdog.close()
         stop_code = _stop_safely(base)
         planner.close()
+        if recording is not None:
+            recording.close()
     out = write_run(
         run_dir(args),
         args=args,

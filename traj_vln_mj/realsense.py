@@ -463,6 +463,27 @@ class RealsenseFrames:
             raise
         return cls(devices)
 
+    @classmethod
+    def from_serials(
+        cls, pairs: tuple[str, ...] | list[str], cameras: tuple[str, ...], **stream: Any
+    ) -> RealsenseFrames:
+        """Live cameras from ``CAMERA=SERIAL`` words, one for each of ``cameras``
+        (:class:`RealsenseError` naming the connected serials when a camera is missing)."""
+        import_realsense()
+        serials: dict[str, str] = {}
+        for word in pairs:
+            name, sep, serial = word.partition("=")
+            if not sep or not name or not serial:
+                raise RealsenseError(f"{word!r}: expected CAMERA=SERIAL, e.g. head=123456789012")
+            serials[name] = serial
+        missing = [c for c in cameras if c not in serials]
+        if missing:
+            raise RealsenseError(
+                f"name the RealSense of camera(s) {', '.join(missing)} as CAMERA=SERIAL; "
+                f"connected: {', '.join(connected_serials()) or 'none'}"
+            )
+        return cls.live({c: LiveStream(serial=serials[c], **stream) for c in cameras})
+
     def _device(self, camera: str) -> _Device:
         if camera not in self._devices:
             raise UnknownNameError("camera", camera, self._devices)

@@ -14,6 +14,8 @@ A recording is a folder:
   ``pelvis_height`` (m), ``command`` [vx, vy, wz] the loop commanded in that period (base frame,
   m/s, rad/s; null outside ``apply``) and, from the SDK base, ``sent`` {``twist``, ``duration``,
   ``code``}: what the base actually sent (capped).
+- ``calls.jsonl`` (optional, deploy): every planner request with its wall time and answer
+  (:class:`RecordingPlanner`), so replay knows which frames each call was asked on.
 - ``mounts.toml`` (optional): the camera mounts the robot believed while recording.
 - ``recording.json``: the manifest, written LAST (a folder without it is an unfinished
   recording): ``format``, ``version``, ``cameras`` {name: file}, ``frames`` {name: count},
@@ -48,6 +50,7 @@ VERSION = 1
 MANIFEST_FILE = "recording.json"
 STATE_FILE = "state.jsonl"
 MOUNTS_FILE = "mounts.toml"
+CALLS_FILE = "calls.jsonl"
 #: The state events (``event`` field of ``state.jsonl``).
 EVENTS = ("reset", "apply", "frame")
 
@@ -146,6 +149,17 @@ def sample_plant(
 # -- writing --------------------------------------------------------------------------------------
 
 
+def check_recording_target(folder: str | Path) -> None:
+    """Raise :class:`RecordingError` (or the RealSense install error) unless a recording can be
+    written into ``folder`` (new or empty); creates nothing."""
+    from traj_vln_mj.realsense import import_realsense
+
+    import_realsense()
+    folder = Path(folder)
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        raise RecordingError(f"recording folder {folder} exists and is not empty; give a new one")
+
+
 class RecordingWriter:
     """Writes a recording folder (see the module docstring); :meth:`close` writes the manifest.
 
@@ -162,17 +176,14 @@ class RecordingWriter:
         source: str = "unknown",
         mounts: str | Path | None = None,
     ) -> None:
-        from traj_vln_mj.realsense import import_realsense
-
-        import_realsense()  # fail before anything is made
+        check_recording_target(folder)  # fail before anything is made
         self.folder = Path(folder)
-        if self.folder.exists() and (not self.folder.is_dir() or any(self.folder.iterdir())):
-            raise RecordingError(f"recording folder {self.folder} exists and is not empty")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.instruction, self.source = instruction, source
         self.mounts = Path(mounts) if mounts is not None else None
         self._writers: dict[str, Any] = {}
         self._states = (self.folder / STATE_FILE).open("w", encoding="utf-8")
+        self._calls = None
         self.n_states = 0
         self.closed = False
 
@@ -193,12 +204,24 @@ class RecordingWriter:
         self._states.flush()
         self.n_states += 1
 
+    def call(
+        self, wall: float, stage: int, call: int, answer: str | None, error: str | None = None
+    ) -> None:
+        """Append a planner request to ``calls.jsonl`` (see :class:`RecordingPlanner`)."""
+        if self._calls is None:
+            self._calls = (self.folder / CALLS_FILE).open("w", encoding="utf-8")
+        line = {"wall": wall, "stage": stage, "call": call, "answer": answer, "error": error}
+        self._calls.write(json.dumps(line) + "\n")
+        self._calls.flush()
+
     def close(self) -> Path:
         """Finish every camera file, copy the mounts, write ``recording.json``; the folder."""
         if self.closed:
             return self.folder
         self.closed = True
         self._states.close()
+        if self._calls is not None:
+            self._calls.close()
         files = {}
         for camera, w in self._writers.items():
             path = w.close()
@@ -228,6 +251,8 @@ class RecordingWriter:
         """Drop everything written (the folder is removed)."""
         self.closed = True
         self._states.close()
+        if self._calls is not None:
+            self._calls.close()
         for w in self._writers.values():
             w.abort()
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -306,6 +331,42 @@ class RecordingFrames:
         return frame
 
 
+class RecordingPlanner:
+    """A planner whose every stage-1 / stage-2 request writes a line of ``calls.jsonl``: ``wall``
+    (epoch s when asked), ``stage`` (1 or 2), ``call`` (the call index), ``answer`` (the text, or
+    null) and ``error`` (what it raised, or null). Replay takes each call's frames from these
+    times (the newest frame of the camera before the request). Everything else passes through."""
+
+    def __init__(self, planner: Any, writer: RecordingWriter) -> None:
+        self._planner = planner
+        self._writer = writer
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._planner, name)
+
+    def _ask(self, stage: int, call: int, fn, request) -> Any:
+        wall = time.time()
+        try:
+            answer = fn(request)
+        except BaseException as exc:
+            self._writer.call(wall, stage, call, None, f"{type(exc).__name__}: {exc}")
+            raise
+        self._writer.call(wall, stage, call, answer if isinstance(answer, str) else repr(answer))
+        return answer
+
+    def reset(self, instruction: str) -> None:
+        self._planner.reset(instruction)
+
+    def stage1(self, request) -> str:
+        return self._ask(1, int(request.call_index), self._planner.stage1, request)
+
+    def stage2(self, request) -> str:
+        return self._ask(2, int(request.stage1.call_index), self._planner.stage2, request)
+
+    def close(self) -> None:
+        self._planner.close()
+
+
 def record_io(io: Any, writer: RecordingWriter) -> Any:
     """``io`` (an :class:`~traj_vln_mj.episode.EpisodeIO`) whose plant and frames also write
     ``writer``'s recording."""
@@ -333,6 +394,8 @@ class Recording:
     folder: Path
     manifest: dict[str, Any]
     states: list[StateSample] = field(default_factory=list)
+    #: The planner requests of ``calls.jsonl`` in file order (empty when not recorded).
+    calls: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
     def open(cls, folder: str | Path) -> Recording:
@@ -371,7 +434,17 @@ class Recording:
                         raise RecordingError(f"{spath}:{n}: not valid JSON: {exc}") from None
                     states.append(StateSample.from_json(d, f"{spath}:{n}"))
         states.sort(key=lambda s: s.wall)
-        return cls(folder=folder, manifest=manifest, states=states)
+        calls: list[dict[str, Any]] = []
+        cpath = folder / CALLS_FILE
+        if cpath.is_file():
+            for n, line in enumerate(cpath.read_text(encoding="utf-8").splitlines(), 1):
+                if line.strip():
+                    try:
+                        d = json.loads(line)
+                        calls.append({**d, "wall": float(d["wall"]), "stage": int(d["stage"])})
+                    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                        raise RecordingError(f"{cpath}:{n}: malformed call line: {exc}") from None
+        return cls(folder=folder, manifest=manifest, states=states, calls=calls)
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -448,9 +521,11 @@ __all__ = [
     "Recording",
     "RecordingError",
     "RecordingFrames",
+    "RecordingPlanner",
     "RecordingPlant",
     "RecordingWriter",
     "StateSample",
+    "check_recording_target",
     "is_recording",
     "record_io",
     "sample_plant",
