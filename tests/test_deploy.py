@@ -36,6 +36,10 @@ class _FakeBase:
         self.stops.append(time.monotonic())
         return 0
 
+    def halt(self, reason: str) -> int:
+        self.halted = reason
+        return self.stop()
+
     def odometry_age(self) -> float:
         return self.age
 
@@ -78,6 +82,30 @@ def test_watchdog_stops_when_odometry_goes_stale_and_rearms_when_fresh():
         base.age = 0.9
         assert wait_until(lambda: len(base.stops) == 2, 1.0)
         assert [e["kind"] for e in dog.events] == ["odom_timeout", "odom_timeout"]
+    finally:
+        dog.close()
+
+
+def test_watchdog_halts_the_base_once_when_the_planner_server_is_gone():
+    base = _FakeBase()
+    alive = [True]
+    dog = Watchdog(
+        base,
+        WatchedPlanner(_SlowPlanner()),
+        planner_timeout=10.0,
+        odom_timeout=10.0,
+        health=lambda: alive[0],
+        period=0.01,
+        health_period=0.05,
+    ).start()
+    try:
+        time.sleep(0.2)
+        assert base.stops == []
+        alive[0] = False
+        assert wait_until(lambda: len(base.stops) == 1, 1.0)
+        time.sleep(0.2)
+        assert len(base.stops) == 1 and "does not answer" in base.halted
+        assert [e["kind"] for e in dog.events] == ["planner_lost"]
     finally:
         dog.close()
 
@@ -140,8 +168,10 @@ def _deploy(twin, planner: str, out: Path, *extra: str) -> subprocess.Popen:
     cmd = [
         sys.executable, "-m", "traj_vln_mj.deploy", "walk to the door",
         "--planner", planner, "--mounts", str(MOUNTS), "--iface", IFACE,
-        "--domain", str(DOMAIN), "--frames-url", twin.frames_url, "--out", str(out), *extra,
+        "--domain", str(DOMAIN), "--frames-url", twin.frames_url, "--out", str(out),
+        "--odom-timeout", "2.0", *extra,
     ]  # fmt: skip
+    # (a lenient odometry timeout: the test machine's load must not end the episode)
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -166,11 +196,17 @@ def test_deploy_with_the_twin_sends_every_twist_of_its_episode_in_order(rig, tmp
     twists = [v[1:] for v in episode["twists"]["values"]]
     assert twists, f"the tiny planner moved nothing: {err}"
     got = _velocities_since(twin, n0)
+    sent = json.loads((tmp_path / "run" / "deploy.json").read_text())["sent"]
+    # the twin received exactly what the base sent, in order (watchdog StopMoves included) ...
+    assert [c["params"]["velocity"] for c in got] == [s["twist"] for s in sent]
+    assert [c["params"]["duration"] for c in got] == [s["duration"] for s in sent]
+    assert all(c["code"] == 0 for c in got)
     assert _is_stop_move(got[-1])  # StopMove on the way out
-    received = [c["params"]["velocity"] for c in got[:-1]]
-    assert len(received) == len(twists)  # every twist, in order, nothing else
+    # ... and the base sent every twist of the episode (valid 0.25 s each), in order, unchanged
+    # (the follower's limits are the caps)
+    received = [c["params"]["velocity"] for c in got if c["params"]["duration"] == 0.25]
+    assert len(received) == len(twists)
     np.testing.assert_allclose(received, twists, atol=1e-9)
-    assert all(c["params"]["duration"] == 0.25 and c["code"] == 0 for c in got[:-1])
     assert len(episode["odometry"]["values"]) == len(twists) + 1
 
 

@@ -198,3 +198,18 @@ def test_sdk_base_refuses_outside_walking_naming_the_state(base_and_twin):
             base.send(Twist(0.1, 0.0, 0.0))
     finally:
         assert base._client.SetFsmId(500) == 0
+
+
+def test_sdk_base_halt_stops_and_sends_no_more_twists(base_and_twin):
+    base, twin = base_and_twin
+    base.reset(np.zeros(3))
+    n0 = len(twin.commands("SetVelocity"))
+    assert base.halt("test") == 0
+    step = base.apply(Twist(0.3, 0.0, 0.0), 0.1)
+    assert step.collided and base.halted == "test"
+    got = twin.commands("SetVelocity")[n0:]
+    assert [(c["params"]["velocity"], c["params"]["duration"]) for c in got] == [
+        ([0.0, 0.0, 0.0], 1.0)
+    ]
+    base.reset(np.zeros(3))  # a new episode clears the halt
+    assert base.halted is None

@@ -195,3 +195,53 @@ def test_lowstate_carries_the_joints_and_pelvis_imu_in_the_official_order(twin):
     yaw = float(odom.msg.imu_state.rpy[2])
     assert math.isclose(float(msg.imu_state.rpy[2]), yaw, abs_tol=0.05)
     assert odom.msg.body_height == pytest.approx(G1.STAND_PELVIS_HEIGHT, abs=0.01)
+
+
+def test_frames_round_trip_through_the_npz_transport():
+    from traj_vln_mj.geometry import Intrinsics
+    from traj_vln_mj.sensors import Frame
+    from traj_vln_mj.twin_frames import decode_frame, encode_frame
+
+    k = Intrinsics(fx=50.0, fy=51.0, cx=15.5, cy=11.5, width=32, height=24)
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.3, 3.0, (24, 32)).astype(np.float32)
+    depth[0, 0] = np.nan
+    world_T_cam = np.eye(4)
+    world_T_cam[:3, 3] = (1.0, 2.0, 1.2)
+    frame = Frame(
+        camera="head",
+        rgb=rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+        depth=depth,
+        intrinsics=k,
+        world_T_cam=world_T_cam,
+        time=3.5,
+    )
+    base_T_cam = np.eye(4)
+    base_T_cam[2, 3] = 1.25
+    back = decode_frame(encode_frame(frame, base_T_cam))
+    np.testing.assert_array_equal(back.rgb, frame.rgb)
+    np.testing.assert_array_equal(back.depth, frame.depth)  # NaN where NaN
+    np.testing.assert_array_equal(back.world_T_cam, world_T_cam)
+    np.testing.assert_array_equal(back.base_T_cam, base_T_cam)
+    assert back.intrinsics == k and back.time == 3.5 and back.camera == "head"
+
+
+def test_frame_server_serves_both_cameras_and_names_them_for_an_unknown_one(twin):
+    proc, _, odom, _ = twin
+    from traj_vln_mj.geometry import invert_transform, world_T_base_from_pose2d
+    from traj_vln_mj.twin_frames import FrameTransportError, TwinFrames
+
+    frames = TwinFrames(proc.frames_url)
+    assert set(frames.cameras()) == {"head", "neck"}
+    neck = frames.frame("neck", depth=False)
+    assert neck.rgb.shape == (neck.intrinsics.height, neck.intrinsics.width, 3)
+    assert np.isnan(neck.depth).all()
+    # the frame's true pose is the odometry pose (the kinematic plant's odometry is exact)
+    x, y = odom.position()
+    yaw = float(odom.msg.imu_state.rpy[2])
+    world_T_base = world_T_base_from_pose2d(x, y, yaw)
+    np.testing.assert_allclose(
+        invert_transform(world_T_base) @ neck.world_T_cam, neck.base_T_cam, atol=1e-3
+    )
+    with pytest.raises(FrameTransportError, match="unknown camera 'left'; known cameras: head"):
+        frames.frame("left")

@@ -4,9 +4,10 @@ The episode loop on the robot: the same conversation, parser, deprojection (with
 calibrated mounts), follower and run folder as ``run``, over a
 :class:`~traj_vln_mj.control.sdk_base.SdkBase` (the G1 through ``LocoClient``) and a frame source
 (``--camera twin``: the DDS twin's frames; ``realsense`` where a RealSense source is installed).
-The run folder's ``episode.json`` holds every call, every twist sent and every odometry pose with
-timestamps; ``deploy.json`` every command the base actually sent (or, dry run, would have sent)
-and every watchdog event.
+The run folder (the recorder's, as ``run`` writes it) holds ``episode.json`` with every call,
+every twist sent and every odometry pose with timestamps, and ``video.mp4``; deploy adds
+``deploy.json``: every command the base actually sent (dry run: would have sent) with wall times
+and the robot's codes, every watchdog event, and the error that ended the run if one did.
 
 Safety (docs/deploy.md):
 
@@ -19,8 +20,12 @@ Safety (docs/deploy.md):
 - A watchdog thread sends ``StopMove`` when the planner has not answered within
   ``--planner-timeout`` s (20; the remote planner's own timeout too, so the episode then ends as
   ``planner_error``) or no odometry arrived within ``--odom-timeout`` s (0.5) while the loop
-  runs; stale odometry also ends the episode (exit 1).
-- Ctrl-C, SIGTERM and any exception send ``StopMove`` before exit.
+  runs (stale odometry also ends the episode, exit 1); while the robot executes it asks the
+  planner server's ``/health`` every second, and a server that does not answer halts the base
+  (``StopMove``, no more twists; the next planner call then fails: ``planner_error``).
+- Ctrl-C and SIGTERM send ``StopMove`` at once (and halt the base: no twist after it), then
+  the loop ends as ``interrupted`` with its record kept; any exception sends ``StopMove``
+  before exit.
 - The robot must be in a walking FSM state (``--walking-fsm``, default 200 500 501 801) before
   anything is sent: otherwise a one-line error names the state (exit 2).
 
@@ -125,6 +130,8 @@ class DeployArgs:
     """FSM ids in which the robot walks; deploy refuses to start in any other."""
     max_calls: int = 80
     """Most planner calls in the episode."""
+    video: bool = True
+    """Record the forward view and the down view with its trajectory (video.mp4)."""
     max_steps_per_call: int = 200
     """Most control periods per planner call."""
     waypoints_per_call: int = 1
@@ -177,10 +184,15 @@ class WatchedPlanner:
 
 
 class Watchdog:
-    """Sends ``StopMove`` when the planner is silent too long or odometry goes stale.
+    """Stops the robot when the planner is silent or gone, or odometry goes stale.
 
-    Checks every ``period`` s; each condition stops the robot once per occurrence (again only
-    after it cleared). Events are kept in :attr:`events` (wall time, kind, detail).
+    Every ``period`` s: a planner call running longer than ``planner_timeout`` -> ``StopMove``;
+    odometry older than ``odom_timeout`` -> ``StopMove``; each once per occurrence (again only
+    after it cleared). Every ``health_period`` s while the planner is idle (the robot executing),
+    ``health()`` (e.g. the planner server's ``/health``) false -> the base is halted
+    (``StopMove``, no more twists: the call ends and the next planner call fails as
+    ``planner_error``). Events are kept in :attr:`events` (wall time, kind, detail, StopMove's
+    code).
     """
 
     def __init__(
@@ -190,14 +202,18 @@ class Watchdog:
         *,
         planner_timeout: float,
         odom_timeout: float,
+        health: Callable[[], bool] | None = None,
         period: float = 0.05,
+        health_period: float = 1.0,
         report: Callable[[str], None] | None = None,
     ) -> None:
         self.base = base
         self.planner = planner
         self.planner_timeout = planner_timeout
         self.odom_timeout = odom_timeout
+        self.health = health
         self.period = period
+        self.health_period = health_period
         self.report = report
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
@@ -209,17 +225,18 @@ class Watchdog:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        self._thread.join(timeout=5.0)
 
-    def _fire(self, kind: str, detail: str) -> None:
-        code = self.base.stop()
+    def _fire(self, kind: str, detail: str, *, halt: bool = False) -> None:
+        code = self.base.halt(detail) if halt else self.base.stop()
         event = {"wall": time.time(), "kind": kind, "detail": detail, "stop_code": code}
         self.events.append(event)
         if self.report is not None:
             self.report(f"watchdog: {detail}: StopMove sent (code {code})")
 
     def _run(self) -> None:
-        planner_fired = odom_fired = False
+        planner_fired = odom_fired = health_fired = False
+        next_health = time.monotonic() + self.health_period
         while not self._stop.wait(self.period):
             busy = self.planner.busy_for()
             if busy > self.planner_timeout and not planner_fired:
@@ -233,12 +250,36 @@ class Watchdog:
                 self._fire("odom_timeout", f"no odometry for {age:.2f} s")
             elif age <= self.odom_timeout:
                 odom_fired = False
+            now = time.monotonic()
+            if self.health is not None and busy == 0.0 and not health_fired and now >= next_health:
+                next_health = now + self.health_period
+                if not self.health():
+                    health_fired = True
+                    self._fire("planner_lost", "the planner server does not answer", halt=True)
+
+
+def http_health(url: str, timeout: float = 1.0) -> Callable[[], bool]:
+    """A check that ``GET url/health`` answers 200 within ``timeout`` s."""
+    import urllib.request
+
+    def check() -> bool:
+        try:
+            with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    return check
+
+
+def _is_http(spec: str) -> bool:
+    return spec.startswith(("http://", "https://"))
 
 
 def _make_planner(args: DeployArgs):
     from traj_vln_mj.planners import make_planner
 
-    if args.planner.startswith(("http://", "https://")):
+    if _is_http(args.planner):
         return make_planner(args.planner, timeout_s=args.planner_timeout)
     return make_planner(args.planner)
 
@@ -336,12 +377,21 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         watched,
         planner_timeout=args.planner_timeout,
         odom_timeout=args.odom_timeout,
+        health=http_health(args.planner) if _is_http(args.planner) else None,
         report=_say,
     )
     code = FAILURE_EXIT
     result = None
     error = None
     recording = None
+
+    def stop_then_interrupt(signum, frame) -> None:  # noqa: ARG001
+        # StopMove first (and no twist after it), then unwind: the loop keeps its record
+        base.halt(f"signal {signal.Signals(signum).name}")
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop_then_interrupt)
+    signal.signal(signal.SIGTERM, stop_then_interrupt)
     try:
         io = EpisodeIO(
             plant=base,
@@ -367,7 +417,16 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             follower=follower,
         )
         watchdog.start()
-        result = run_episode(io, watched, config, instruction=args.instruction, progress=_say)
+        result = run_episode(
+            io,
+            watched,
+            config,
+            instruction=args.instruction,
+            out_dir=args.out,
+            progress=_say,
+            run_config={"deploy": dataclasses.asdict(args)},
+            video=args.video,
+        )
         code = result.termination.exit_code
         _say(f"{result.termination}")
     except KeyboardInterrupt:
@@ -383,17 +442,9 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         planner.close()
         if recording is not None:
             recording.close()
-    out = write_run(
-        run_dir(args),
-        args=args,
-        result=result,
-        base=base,
-        watchdog=watchdog,
-        planner=planner,
-        error=error,
-        stop_code=stop_code,
-    )
-    print(out)
+    folder = result.out_dir if result is not None and result.out_dir else args.out
+    write_deploy_log(Path(folder), base=base, watchdog=watchdog, error=error, stop_code=stop_code)
+    print(folder)
     return code
 
 
@@ -403,46 +454,28 @@ def run_dir(args: DeployArgs) -> Path:
 
 
 def _stop_safely(base) -> int | None:
-    """StopMove, retried once; never raises (the exit path must not fail)."""
-    for _ in range(2):
+    """StopMove until the robot accepts it (3 tries); never raises (the exit path must not
+    fail). Returns the last code (None: dry run, or the call itself failed)."""
+    code = None
+    for _ in range(3):
         try:
-            return base.stop()
+            code = base.stop()
         except Exception:  # noqa: BLE001 - try again, then give up quietly
-            time.sleep(0.05)
-    return None
+            code = None
+        else:
+            if code == 0 or base.config.dry_run:
+                return code
+        time.sleep(0.05)
+    return code
 
 
-def write_run(
-    out: Path, *, args: DeployArgs, result, base, watchdog: Watchdog, planner, error, stop_code
-) -> Path:
-    """``episode.json`` (every call, every twist the loop sent and every odometry pose, with
-    times in seconds since the episode started) and ``deploy.json`` (every command the base sent
-    or, dry run, would have sent, with wall times; watchdog events; the final StopMove's code),
-    assembled in a hidden sibling and renamed into place."""
-    import os
-    import shutil
-
-    from traj_vln_mj.recorder import planner_config
-
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    if result is not None:
-        atomic_write_json(
-            tmp / "episode.json",
-            {
-                "config": {"deploy": dataclasses.asdict(args), "planner": planner_config(planner)},
-                "instruction": result.instruction,
-                "planner": getattr(planner, "name", type(planner).__name__),
-                "termination": result.termination,
-                "calls": [c.to_json() for c in result.calls],
-                "twists": {"columns": ["t", "vx", "vy", "wz"], "values": result.twists},
-                "odometry": {"columns": ["t", "x", "y", "yaw"], "values": result.odometry},
-                "timing_s": result.timing,
-            },
-        )
-    atomic_write_json(
-        tmp / "deploy.json",
+def write_deploy_log(folder: Path, *, base, watchdog: Watchdog, error, stop_code) -> Path:
+    """``deploy.json`` in the run folder (made if the episode failed before writing one): every
+    command the base sent (dry run: would have sent) with wall times and the robot's codes, the
+    watchdog's events, the error that ended the run (or None) and the final StopMove's code."""
+    folder.mkdir(parents=True, exist_ok=True)
+    return atomic_write_json(
+        folder / "deploy.json",
         {
             "dry_run": base.config.dry_run,
             "error": error,
@@ -451,10 +484,6 @@ def write_run(
             "final_stop_code": stop_code,
         },
     )
-    if out.exists():
-        out.rmdir()  # empty (checked before the episode)
-    os.replace(tmp, out)
-    return out
 
 
 if __name__ == "__main__":

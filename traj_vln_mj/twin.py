@@ -189,8 +189,19 @@ def _kinematic(world) -> Any:
     return world.plant
 
 
-#: Plants the twin can run (``--plant``): PlantKind -> factory from the built world.
-PLANTS: dict[PlantKind, Callable[[Any], Any]] = {PlantKind.KINEMATIC: _kinematic}
+def _response(world) -> Any:
+    from traj_vln_mj.control.response import ResponsePlant
+
+    return ResponsePlant(world.plant)
+
+
+#: Plants the twin can run (``--plant``): PlantKind -> factory from the built world. The response
+#: plant adds the G1 controller's latency, dead band, gait start, tracking and sway (its command
+#: lapse is shorter than the twin's segments, so the twin's duration semantics still rule).
+PLANTS: dict[PlantKind, Callable[[Any], Any]] = {
+    PlantKind.KINEMATIC: _kinematic,
+    PlantKind.RESPONSE: _response,
+}
 
 
 # -- plant adapters (the Plant protocol; KinematicPlant before it implements it) ------------------
@@ -483,7 +494,7 @@ class TwinArgs:
     scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")]
     """Shipped scene name or scene folder / scene.toml."""
     plant: PlantKind = PlantKind.KINEMATIC
-    """The plant realising the commands (kinematic; others as they exist)."""
+    """The plant realising the commands: kinematic or response (physics: not yet in the twin)."""
     iface: str = "lo"
     """DDS network interface (lo: this machine only)."""
     domain: int = 0

@@ -156,13 +156,31 @@ class FrameServer:
                     return self._send(500, msg.encode(), "text/plain")
                 return self._send(200, body, "application/octet-stream")
 
-        self._httpd = HTTPServer((HOST, self.port), Handler)
+        try:
+            self._httpd = HTTPServer((HOST, self.port), Handler)
+        except OSError as exc:
+            raise FrameTransportError(
+                f"cannot serve frames on {HOST}:{self.port} ({exc.strerror or exc}); give another "
+                "--frames-port (0: any free port)"
+            ) from None
         self.port = int(self._httpd.server_address[1])
+        warm = threading.Event()
         self._thread = threading.Thread(
-            target=self._httpd.serve_forever, name="twin_frames", daemon=True
+            target=self._serve, args=(warm,), name="twin_frames", daemon=True
         )
         self._thread.start()
+        warm.wait(120.0)
         return f"http://{HOST}:{self.port}"
+
+    def _serve(self, warm: threading.Event) -> None:
+        # the first render makes the GL context (hundreds of ms): do it before serving, on the
+        # thread that keeps the context, so no request (and no odometry) waits for it
+        try:
+            for camera in self.twin.world.sensors.names:
+                self.render(camera, True)
+        finally:
+            warm.set()
+        self._httpd.serve_forever()
 
     def close(self) -> None:
         """Stop serving."""

@@ -50,6 +50,10 @@ LOWSTATE_TOPIC = "rt/lowstate"
 WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
 #: ``LocoClient.Move`` sends this duration (s) for a continuous move.
 CONTINUOUS_DURATION = 864000.0
+#: The SDK's ``RPC_ERR_CLIENT_API_TIMEOUT``: the call got no answer within the client's timeout.
+RPC_CLIENT_TIMEOUT = 3104
+#: Unanswered SetVelocity calls in a row that :class:`SdkBase` tolerates before failing.
+MAX_UNANSWERED = 3
 #: Number of motor slots in ``unitree_hg`` ``LowState_``.
 HG_MOTOR_SLOTS = 35
 
@@ -358,6 +362,8 @@ class SdkBase:
         self._origin = np.zeros(3)
         self._t0 = time.monotonic()
         self._next_tick: float | None = None
+        self._halted: str | None = None
+        self._unanswered = 0
 
     # -- subscriptions ------------------------------------------------------------------------
 
@@ -440,6 +446,7 @@ class SdkBase:
         self._origin = np.asarray(pose2d, dtype=np.float64).copy()
         self._t0 = time.monotonic()
         self._next_tick = None
+        self._halted = None
         self.collisions = 0
 
     def odometry(self) -> np.ndarray:
@@ -457,12 +464,28 @@ class SdkBase:
             return BodyState() if height is None else BodyState(pelvis_height=height)
         return decode_lowstate(low, pelvis_height=height or G1.STAND_PELVIS_HEIGHT)
 
+    @property
+    def halted(self) -> str | None:
+        """Why the base was halted (:meth:`halt`), or None."""
+        return self._halted
+
+    def halt(self, reason: str) -> int | None:
+        """Stop the robot (``StopMove``) and send no more twists this episode: every later
+        :meth:`apply` waits out its period and reports the move blocked, so the loop ends the
+        call. Returns StopMove's code."""
+        self._halted = reason
+        return self.stop()
+
     def send(self, twist: Twist) -> SentCommand:
-        """Send the capped ``twist``, valid ``command_duration`` s (recorded; dry run: not sent)."""
+        """Send the capped ``twist``, valid ``command_duration`` s (recorded; dry run: not sent).
+
+        A refusal raises :class:`SdkError`; an unanswered call (the SDK's client timeout, 3104)
+        is recorded and tolerated up to :data:`MAX_UNANSWERED` times in a row (the robot stops
+        by itself after ``command_duration`` without a command)."""
         capped = self.config.cap(twist)
         code = None
         if not self.config.dry_run:
-            code = self._client.SetVelocity(*capped.as_tuple(), self.config.command_duration)
+            code = int(self._client.SetVelocity(*capped.as_tuple(), self.config.command_duration))
         cmd = SentCommand(
             wall=time.time(),
             time=self.time,
@@ -471,13 +494,25 @@ class SdkBase:
             code=code,
         )
         self.sent.append(cmd)
+        if code == RPC_CLIENT_TIMEOUT:
+            self._unanswered += 1
+            if self._unanswered < MAX_UNANSWERED:
+                return cmd
+            raise SdkError(
+                f"the robot did not answer {self._unanswered} SetVelocity calls in a row "
+                f"(code {code}, rpc_timeout {self.config.rpc_timeout} s)"
+            )
+        self._unanswered = 0
         if code not in (None, 0):
             raise SdkError(f"SetVelocity{capped.as_tuple()} was refused with code {code}")
         return cmd
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
-        """Send ``twist`` now, then wait until the control period of ``dt`` s has passed."""
-        self.send(twist)
+        """Send ``twist`` now, then wait until the control period of ``dt`` s has passed.
+
+        Halted (:meth:`halt`): nothing is sent and the step reports a blocked move."""
+        if self._halted is None:
+            self.send(twist)
         now = time.monotonic()
         if self._next_tick is None or self._next_tick < now - dt:
             self._next_tick = now
@@ -485,7 +520,7 @@ class SdkBase:
         delay = self._next_tick - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        return PlantStep(self.odometry(), False)
+        return PlantStep(self.odometry(), self._halted is not None)
 
     def stop(self) -> int | None:
         """``StopMove`` (SetVelocity 0 with the SDK's default duration of 1 s); in a dry run it is
