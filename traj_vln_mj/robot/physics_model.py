@@ -276,13 +276,13 @@ def scene_obstacle_cells(scene) -> tuple[np.ndarray, tuple[float, float]]:
 
     Recomputed from the scene's triangles exactly as :func:`~traj_vln_mj.scene.walkable.
     build_walkable` rasterises them (the grid keeps only the inflated free mask), with the
-    scene config's height band. Returns ``(blocked (H, W) bool, (z_low, z_high) world m)``.
+    parameters the scene's grid was built with (``scene.walkable_params``) and its storey's
+    floor height. Returns ``(blocked (H, W) bool, (z_low, z_high) world m)``.
     """
     from traj_vln_mj.scene.walkable import WalkableParams, rasterize_triangles
 
     grid = scene.walkable
-    config = getattr(scene, "config", None)
-    params = config.walkable if config is not None else WalkableParams()
+    params = getattr(scene, "walkable_params", None) or WalkableParams()
     floor_z = float(scene.floor_z)
     band = (floor_z + params.height_band[0], floor_z + params.height_band[1])
     blocked = rasterize_triangles(
