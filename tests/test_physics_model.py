@@ -191,3 +191,30 @@ def test_obstacle_boxes_sit_on_their_cells():
     assert model.geom_contype[g.id] and model.geom_conaffinity[g.id]
     with pytest.raises(ConfigError, match="z range"):
         add_obstacle_boxes(spec, blocked, origin_xy=np.zeros(2), resolution=0.1, z_range=(1, 1))
+
+
+def test_effort_limits_match_holosomas_action_scales():
+    """holosoma's G1 config lists per-joint action scales 0.25 x effort / kp: with the ONNX kp
+    they give back the effort limits here (read from the installed package's source text)."""
+    import ast
+    import importlib.resources
+
+    locomotion = pytest.importorskip("traj_vln_mj.control.locomotion")
+    pytest.importorskip("onnxruntime")
+    try:
+        meta = locomotion.OnnxPolicy().metadata
+        source = importlib.resources.files("holosoma_inference").joinpath(
+            "config", "config_values", "robot.py"
+        )
+        tree = ast.parse(source.read_text())
+    except (locomotion.LocomotionPolicyError, ModuleNotFoundError, FileNotFoundError) as err:
+        pytest.skip(str(err))
+    scales = next(
+        ast.literal_eval(node.value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Assign)
+        and any(getattr(t, "id", "") == "G1_29DOF_PER_JOINT_ACTION_SCALE" for t in node.targets)
+    )
+    effort = np.asarray(scales) * meta.kp / 0.25
+    expected = [EFFORT_LIMITS_NM[n] for n in meta.dof_names]
+    np.testing.assert_allclose(effort, expected, rtol=1e-6)
