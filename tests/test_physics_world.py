@@ -98,3 +98,24 @@ def test_run_physics_cli(tmp_path):
     data = json.loads((out / "episode.json").read_text())
     assert data["config"]["run"]["plant"] == "physics"
     assert data["falls"] == 0
+
+
+def test_a_fall_ends_the_episode_as_fell():
+    """A plant whose fall threshold is above the standing pelvis 'falls' in its first control
+    period: the episode ends as ``fell`` with one fall recorded (exit code 7 for ``run``)."""
+    from traj_vln_mj.control.physics import PhysicsPlantConfig
+
+    try:
+        policy_resource()
+    except LocomotionPolicyError as err:
+        pytest.skip(str(err))
+    scene = load_scene("plain_room")
+    w = build_world(scene, plant="physics", plant_config=PhysicsPlantConfig(fall_height=0.9))
+    try:
+        episode = next(e for e in scene.episodes if e.episode_id == "plain_0")
+        result = run_episode(w, make_planner("teacher"), EpisodeConfig(), episode=episode)
+    finally:
+        w.close()
+    assert result.termination == Termination.FELL
+    assert result.falls == 1
+    assert Termination.FELL.exit_code == 7
