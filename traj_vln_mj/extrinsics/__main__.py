@@ -30,7 +30,10 @@ class _Common:
     camera: str = "head"
     """Camera name in the mounts."""
     frames: Path | None = None
-    """Recorded frame folder (color.png, depth.png, intrinsics.json[, joints.json])."""
+    """Recorded frame folder (color.png, depth.png, intrinsics.json[, joints.json]) or a
+    recording (deploy --record: RealSense .db3 + state.jsonl; its joint states are used)."""
+    recording_frame: int = -1
+    """With --frames RECORDING: which frame of the camera (0 first, -1 the last)."""
     render_with: Path | None = None
     """Without --frames: render the calibration scene with these TRUE mounts (default shipped)."""
     target: Path | None = None
@@ -149,6 +152,7 @@ def _inputs(args: _Common, target):
         depth_noise=args.depth_noise,
         seed=args.seed,
         plant=args.plant,
+        recording_frame=args.recording_frame,
     )
 
 

@@ -33,7 +33,12 @@ from traj_vln_mj.extrinsics.check import (
 )
 from traj_vln_mj.extrinsics.detect import detect_target
 from traj_vln_mj.extrinsics.fit import FitResult, fit_frame, mount_from_base_T_cam
-from traj_vln_mj.extrinsics.frames_io import RgbdFrame, read_frame, write_frame
+from traj_vln_mj.extrinsics.frames_io import (
+    RgbdFrame,
+    read_frame,
+    read_recorded_frame,
+    write_frame,
+)
 from traj_vln_mj.extrinsics.mount_edit import mount_table, mounts_toml
 from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable
 from traj_vln_mj.extrinsics.target import CalibrationTarget
@@ -69,6 +74,7 @@ def gather(
     depth_noise: bool = False,
     seed: int = 0,
     plant: str = "kinematic",
+    recording_frame: int = -1,
 ) -> Inputs:
     """Load the believed mounts and one frame (recorded, or rendered with ``render_with``).
 
@@ -82,7 +88,13 @@ def gather(
     true_T = None
     body = None
     if frames is not None:
-        frame = read_frame(frames)
+        from traj_vln_mj.recording import is_recording
+
+        recorded = is_recording(frames)  # a recording, or a frame folder
+        if recorded:
+            frame = read_recorded_frame(frames, camera, recording_frame)
+        else:
+            frame = read_frame(frames)
         joints = frame.joints
         if frame.pelvis is not None:
             body = BodyState(
@@ -91,7 +103,8 @@ def gather(
                 pelvis_pitch=frame.pelvis["pitch"],
                 pelvis_height=frame.pelvis["height"],
             )
-        ref, ref_src = frame.intrinsics, f"{frames}/intrinsics.json"
+        ref = frame.intrinsics
+        ref_src = f"{frame.source}'s stream" if recorded else f"{frames}/intrinsics.json"
     else:
         from traj_vln_mj.extrinsics.calibration_scene import build_rig
 

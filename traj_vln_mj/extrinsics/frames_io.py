@@ -19,10 +19,15 @@ A frame folder holds:
   on its locomotion controller is not in the kinematic stand pose.
 
 Depth in memory is float32 metres, NaN where invalid (``docs/architecture.md``).
+
+A recording (:mod:`traj_vln_mj.recording`: RealSense ``.db3`` per camera + ``state.jsonl``) gives
+a frame the same way, with the joint states and pelvis of the state nearest to it in time
+(:func:`read_recorded_frame`).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 from dataclasses import dataclass
@@ -402,4 +407,57 @@ def capture_realsense(
         folder / INTRINSICS_FILE,
         intrinsics_json(k, model=frame.model, coeffs=frame.coeffs, depth_scale=scale),
     )
+    return frame
+
+
+def read_recorded_frame(folder: str | Path, camera: str, index: int = -1) -> RgbdFrame:
+    """Frame ``index`` (-1: the last) of ``camera`` in a recording (:mod:`traj_vln_mj.recording`:
+    RealSense ``.db3`` + ``state.jsonl``), with the joint states and pelvis attitude / height of
+    the state nearest to it in time, as :func:`read_frame` gives a frame folder's."""
+    from traj_vln_mj.realsense import RealsenseError
+    from traj_vln_mj.recording import Recording, RecordingError
+
+    try:
+        rec = Recording.open(folder)
+        if camera not in rec.cameras:
+            raise CalibrationError(
+                f"recording {folder} has no camera {camera!r}; cameras: {', '.join(rec.cameras)}"
+            )
+        with rec.frame_source((camera,)) as source:
+            model, coeffs = source.distortion(camera)
+        # keep only the frame asked for (the last -index when counting from the end)
+        kept: collections.deque = collections.deque(maxlen=-index if index < 0 else 1)
+        count = 0
+        for r in rec.frames((camera,)):
+            if index < 0 or count == index:
+                kept.append(r)
+            count += 1
+    except (RecordingError, RealsenseError) as err:
+        raise CalibrationError(str(err)) from None
+    if not -count <= index < count:
+        raise CalibrationError(
+            f"recording {folder} has {count} {camera} frame(s); frame {index} is not one"
+        )
+    chosen = kept[0]
+    state = chosen.state
+    i = index % count
+    frame = RgbdFrame(
+        rgb=chosen.frame.rgb,
+        depth=chosen.frame.depth,
+        intrinsics=chosen.frame.intrinsics,
+        model=model if model in DISTORTION_MODELS else "none",
+        coeffs=coeffs,
+        joints=dict(state.body.joint_positions) if state is not None else None,
+        source=f"{folder} ({camera} frame {i + 1} of {count})",
+        pelvis=(
+            {
+                "roll": state.body.pelvis_roll,
+                "pitch": state.body.pelvis_pitch,
+                "height": state.body.pelvis_height,
+            }
+            if state is not None
+            else None
+        ),
+    )
+    validate_frame(frame)
     return frame
