@@ -132,7 +132,7 @@ def gather(
             depth=f.depth,
             intrinsics=f.intrinsics,
             joints=joints,
-            source=f"render of {render_with or 'the default mounts'}",
+            source=f"render of {render_with or 'the default mounts'} ({plant} plant)",
             pelvis={
                 "roll": body.pelvis_roll,
                 "pitch": body.pelvis_pitch,
