@@ -168,7 +168,8 @@ def _deploy(twin, planner: str, out: Path, *extra: str) -> subprocess.Popen:
     cmd = [
         sys.executable, "-m", "traj_vln_mj.deploy", "walk to the door",
         "--planner", planner, "--mounts", str(MOUNTS), "--iface", IFACE,
-        "--domain", str(DOMAIN), "--frames-url", twin.frames_url, "--out", str(out),
+        "--domain", str(DOMAIN), "--camera", "twin", "--frames-url", twin.frames_url,
+        "--out", str(out),
         "--odom-timeout", "2.0", *extra,
     ]  # fmt: skip
     # (a lenient odometry timeout: the test machine's load must not end the episode)

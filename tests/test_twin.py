@@ -245,3 +245,18 @@ def test_frame_server_serves_both_cameras_and_names_them_for_an_unknown_one(twin
     )
     with pytest.raises(FrameTransportError, match="unknown camera 'left'; known cameras: head"):
         frames.frame("left")
+
+
+def test_twin_cli_refuses_a_plant_it_does_not_run_in_one_line():
+    import subprocess
+    import sys
+
+    res = subprocess.run(
+        [sys.executable, "-m", "traj_vln_mj.twin", "plain_room", "--plant", "sdk", "--domain",
+         str(DOMAIN), "--out", "unused"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert res.stderr.strip() == (
+        "error: unknown twin plant 'sdk'; known twin plants: kinematic, response"
+    )

@@ -108,7 +108,7 @@ class DeployArgs:
     """DDS network interface: the one on the robot's network (e.g. eth0); lo for a local twin."""
     domain: int = 0
     """DDS domain id (the robot: 0)."""
-    camera: CameraSource = CameraSource.TWIN
+    camera: Annotated[CameraSource, tyro.conf.EnumChoicesFromValues] = CameraSource.TWIN
     """Frame source: twin (the twin's frame server) or realsense."""
     frames_url: str = DEFAULT_FRAMES_URL
     """The twin's frame server (--camera twin); the twin prints it."""

@@ -493,7 +493,7 @@ class TwinArgs:
 
     scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")]
     """Shipped scene name or scene folder / scene.toml."""
-    plant: PlantKind = PlantKind.KINEMATIC
+    plant: Annotated[PlantKind, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """The plant realising the commands: kinematic or response (physics: not yet in the twin)."""
     iface: str = "lo"
     """DDS network interface (lo: this machine only)."""
