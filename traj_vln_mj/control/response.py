@@ -262,37 +262,41 @@ class ResponseModel:
     def reset(self) -> None:
         """Standing still, no command, time 0."""
         self.time = 0.0
-        self.velocity = np.zeros(3)
+        self._v = [0.0, 0.0, 0.0]
         self.walking = False
         self._hold = 0.0
         self._gait_t = 0.0
         self._envelope = 0.0
-        # (arrival time, command (3,), duration)
-        self._queue: deque[tuple[float, np.ndarray, float]] = deque()
-        self._active: tuple[float, np.ndarray, float] | None = None
+        # (arrival time, (vx, vy, wz), duration)
+        self._queue: deque[tuple[float, tuple[float, float, float], float]] = deque()
+        self._active: tuple[float, tuple[float, float, float], float] | None = None
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Base-frame velocity (vx, vy, wz) now (m/s, rad/s)."""
+        return np.array(self._v)
 
     def command(self, twist: Twist | tuple[float, float, float], duration: float) -> None:
         """Send a command now, valid for ``duration`` seconds (replaces the previous one)."""
-        v = np.asarray(twist.as_tuple() if isinstance(twist, Twist) else twist, dtype=np.float64)
-        self._queue.append((self.time, v, float(duration)))
+        v = twist.as_tuple() if isinstance(twist, Twist) else tuple(twist)
+        self._queue.append((self.time, tuple(float(c) for c in v), float(duration)))
 
-    def target(self, t: float) -> np.ndarray:
+    def target(self, t: float) -> tuple[float, float, float]:
         """The command in effect at the controller at time ``t`` (latency, lapse, dead band)."""
         cfg = self.profile.command
         seen = t - cfg.latency_s
         while self._queue and self._queue[0][0] <= seen + 1e-12:
             self._active = self._queue.popleft()
         if self._active is None:
-            return np.zeros(3)
-        arrived, v, duration = self._active
+            return (0.0, 0.0, 0.0)
+        arrived, (vx, vy, wz), duration = self._active
         if seen >= arrived + duration - 1e-12:
-            return np.zeros(3)
-        out = v.copy()
-        if math.hypot(out[0], out[1]) < cfg.dead_band_linear:
-            out[:2] = 0.0
-        if abs(out[2]) < cfg.dead_band_yaw:
-            out[2] = 0.0
-        return out
+            return (0.0, 0.0, 0.0)
+        if math.hypot(vx, vy) < cfg.dead_band_linear:
+            vx = vy = 0.0
+        if abs(wz) < cfg.dead_band_yaw:
+            wz = 0.0
+        return (vx, vy, wz)
 
     def advance(self, seconds: float) -> np.ndarray:
         """Integrate ``seconds`` in whole substeps; (n, 4) rows of (h, vx, vy, wz), the mean
@@ -301,31 +305,41 @@ class ResponseModel:
         h = seconds / n
         out = np.empty((n, 4))
         for k in range(n):
-            before = self.velocity.copy()
+            before = self._v
             self._substep(h)
-            out[k, 0] = h
-            out[k, 1:] = 0.5 * (before + self.velocity)
+            after = self._v
+            out[k] = (
+                h,
+                0.5 * (before[0] + after[0]),
+                0.5 * (before[1] + after[1]),
+                0.5 * (before[2] + after[2]),
+            )
         return out
 
     def _substep(self, h: float) -> None:
         p = self.profile
         cmd, trk = p.command, p.tracking
         target = self.target(self.time + h)
-        moving = bool(np.any(target != 0.0))
+        moving = target != (0.0, 0.0, 0.0)
         if not self.walking:
             self._hold = self._hold + h if moving else 0.0
             if moving and self._hold >= cmd.start_hold_s - 1e-9:
                 self.walking = True
-        desired = trk.gains() * target if self.walking else np.zeros(3)
-        v = self.velocity
-        speeding_up = (np.abs(desired) > np.abs(v)) & (desired * v >= 0)
-        tau = np.where(speeding_up, trk.tau_rise_s, trk.tau_stop_s)
-        dv = (desired - v) * (1.0 - np.exp(-h / tau))
-        limit = np.array([trk.accel_linear, trk.accel_linear, trk.accel_yaw]) * h
-        self.velocity = v + np.clip(dv, -limit, limit)
-        if self.walking and not moving and np.all(np.abs(self.velocity) < 2e-3):
+        rise = 1.0 - math.exp(-h / trk.tau_rise_s)
+        stop = 1.0 - math.exp(-h / trk.tau_stop_s)
+        gains = (trk.gain_vx, trk.gain_vy, trk.gain_wz)
+        limits = (trk.accel_linear * h, trk.accel_linear * h, trk.accel_yaw * h)
+        v = []
+        for i in range(3):
+            desired = gains[i] * target[i] if self.walking else 0.0
+            vi = self._v[i]
+            speeding_up = abs(desired) > abs(vi) and desired * vi >= 0
+            dv = (desired - vi) * (rise if speeding_up else stop)
+            v.append(vi + max(-limits[i], min(limits[i], dv)))
+        self._v = v
+        if self.walking and not moving and max(abs(c) for c in v) < 2e-3:
             self.walking = False
-            self.velocity = np.zeros(3)
+            self._v = [0.0, 0.0, 0.0]
             self._hold = 0.0
         sway = p.sway
         goal = 1.0 if self.walking else 0.0
