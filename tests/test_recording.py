@@ -111,3 +111,38 @@ def test_an_aborted_recording_leaves_nothing(world, tmp_path):
         writer.frame(world.frames.frame(G1.HEAD_CAMERA))
         raise RuntimeError("boom")
     assert not (tmp_path / "rec").exists()
+
+
+@pytest.mark.slow
+def test_capture_records_the_twins_frames_with_its_joint_states_over_dds(tmp_path):
+    """The twin writes the format too: `recording capture --camera twin --iface lo` stores its
+    rendered head and neck frames, each with the state the robot publishes on rt/lowstate."""
+    import subprocess
+    import sys
+
+    from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin
+    from traj_vln_mj.recording import Recording
+
+    require_sdk()
+    twin = start_twin(tmp_path / "twin", "plain_room", "--start", "2", "2", "0.5", "--fsm", "500")
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "traj_vln_mj.recording", "capture", str(tmp_path / "rec"),
+             "--camera", "twin", "--frames-url", twin.frames_url, "--iface", IFACE,
+             "--domain", str(DOMAIN), "--count", "2", "--period", "0"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        twin.stop()
+    assert out.returncode == 0, out.stderr
+    rec = Recording.open(tmp_path / "rec")
+    assert rec.manifest["frames"] == {G1.NECK_CAMERA: 2, G1.HEAD_CAMERA: 2}
+    got = list(rec.frames())
+    assert [r.frame.camera for r in got] == [G1.NECK_CAMERA, G1.HEAD_CAMERA] * 2
+    for r in got:
+        assert r.state is not None and r.state.camera == r.frame.camera and r.state_gap < 1e-3
+        knee = r.state.body.joint_positions["left_knee_joint"]
+        assert knee == pytest.approx(G1.STAND_JOINT_POSITIONS["left_knee_joint"], abs=1e-3)
+        assert r.state.odometry[2] == pytest.approx(0.5, abs=1e-3)  # the twin's odometry yaw
+    head = got[1].frame
+    assert np.isfinite(head.depth).mean() > 0.5 and head.rgb.std() > 1.0

@@ -107,6 +107,39 @@ def test_replay_of_a_recorded_episode_gives_its_answers_and_its_waypoints(script
         np.testing.assert_allclose(c["waypoints_odom"], lc.waypoints_world, atol=2e-3)
 
 
+def test_a_recording_without_planner_requests_replays_every_nth_forward_frame(scripted, tmp_path):
+    from traj_vln_mj.control.follower import Twist
+    from traj_vln_mj.recording import Recording, RecordingWriter, record_io
+    from traj_vln_mj.replay import main
+    from traj_vln_mj.robot.constants import G1
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.world import build_world
+
+    world = build_world(load_scene("plain_room"))
+    try:
+        with RecordingWriter(tmp_path / "rec") as writer:  # a camera carried around: no calls
+            io = record_io(world.episode_io(), writer)
+            io.plant.reset(np.array([2.0, 2.0, 0.0]))
+            for _ in range(4):
+                io.frames.frame(G1.NECK_CAMERA)
+                io.frames.frame(G1.HEAD_CAMERA)
+                io.plant.apply(Twist(0.0, 0.0, 0.5), 0.1)
+    finally:
+        world.close()
+    argv = [str(tmp_path / "rec"), "--planner", scripted, "--out", str(tmp_path / "r")]
+    assert main([*argv, "--every", "2", "--instruction", "walk ahead"]) == 0
+    rep = json.loads((tmp_path / "r" / "replay.json").read_text())
+    calls = rep["calls"]
+    assert len(calls) == 2 and rep["matches_live"] is None  # frames 0 and 2; nothing to compare
+    assert [c["stage1_text"] for c in calls] == ["↓", "←"]
+    assert all(c["matches_live"] is None for c in calls)
+    assert calls[0]["waypoints_base"] and calls[0]["state_gap_s"] < 1e-3
+    necks = [r.frame.time for r in Recording.open(tmp_path / "rec").frames((G1.NECK_CAMERA,))]
+    assert [c["forward_time"] for c in calls] == pytest.approx([necks[0], necks[2]], abs=1e-6)
+    # the down frame nearest in time: the one taken right after the forward frame
+    assert necks[0] < calls[0]["down_time"] < necks[1]
+
+
 def test_replay_refuses_bad_input_and_writes_nothing(scripted, tmp_path, capsys):
     from traj_vln_mj.replay import main
 

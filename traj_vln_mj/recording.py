@@ -36,9 +36,10 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
@@ -507,6 +508,100 @@ class Recording:
             source.close()
 
 
+# -- capture (python -m traj_vln_mj.recording capture) ---------------------------------------------
+
+
+@dataclass(kw_only=True)
+class CaptureArgs:
+    """Record the robot's head and neck cameras, and its state over DDS, into a new recording
+    (for extrinsics fit and replay; deploy --record records a whole episode)."""
+
+    out: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="OUT")]
+    """The recording folder to write (new or empty)."""
+    camera: str = "realsense"
+    """Frame source, as deploy's --camera: realsense or twin."""
+    realsense: tuple[str, ...] = ()
+    """--camera realsense: CAMERA=SERIAL for head and neck."""
+    frames_url: str = "http://127.0.0.1:8766"
+    """--camera twin: the twin's frame server."""
+    count: int = 5
+    """Frames per camera."""
+    period: float = 0.2
+    """Seconds between two frame pairs."""
+    iface: str | None = None
+    """Also record the robot's joint states, IMU and odometry from DDS on this interface (eth0
+    on the robot's network, lo for the twin); without it frames carry no state (stand pose)."""
+    domain: int = 0
+    """DDS domain id."""
+    mounts: Path | None = None
+    """Mounts TOML to keep with the recording (the robot's believed mounts)."""
+
+
+def capture(args: CaptureArgs) -> Path:
+    """Write the recording of :class:`CaptureArgs`; returns its folder. Sends nothing to the
+    robot (the SDK base runs as a dry run: it only listens)."""
+    from traj_vln_mj.deploy import FRAME_SOURCES, CameraSource
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.robot.constants import G1
+
+    try:
+        source_kind = CameraSource(args.camera)
+    except ValueError:
+        raise ConfigError(
+            f"--camera {args.camera!r}: valid {', '.join(c.value for c in CameraSource)}"
+        ) from None
+    if args.count < 1 or not args.period >= 0:
+        raise ConfigError(
+            f"--count must be >= 1 and --period >= 0, got {args.count}, {args.period}"
+        )
+    check_recording_target(args.out)
+    plant = None
+    if args.iface is not None:
+        from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
+
+        plant = SdkBase(SdkBaseConfig(interface=args.iface, domain=args.domain, dry_run=True))
+        plant.wait_odometry(2.0)
+    frames = FRAME_SOURCES[source_kind](args)
+    try:
+        with RecordingWriter(
+            args.out, source=f"capture ({source_kind.value})", mounts=args.mounts
+        ) as writer:
+            for i in range(args.count):
+                if i:
+                    time.sleep(args.period)
+                for camera in (G1.NECK_CAMERA, G1.HEAD_CAMERA):
+                    frame = frames.frame(camera, depth=True)
+                    wall = time.time()
+                    writer.frame(frame, wall=wall)
+                    if plant is not None:
+                        writer.state(sample_plant(plant, "frame", wall=wall, camera=camera))
+    finally:
+        close = getattr(frames, "close", None)
+        if callable(close):
+            close()
+    return Path(args.out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m traj_vln_mj.recording capture OUT ...``: 0 written, 2 bad input."""
+    import sys
+
+    from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "capture":
+        print("usage: python -m traj_vln_mj.recording capture OUT [--help]", file=sys.stderr)
+        return BAD_INPUT_EXIT
+    args = tyro.cli(CaptureArgs, args=argv[1:], prog="python -m traj_vln_mj.recording capture")
+    try:
+        out = capture(args)
+    except TrajVlnError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return BAD_INPUT_EXIT
+    print(out)
+    return 0
+
+
 def is_recording(folder: str | Path) -> bool:
     """True when ``folder`` holds a recording manifest."""
     return (Path(folder) / MANIFEST_FILE).is_file()
@@ -514,6 +609,7 @@ def is_recording(folder: str | Path) -> bool:
 
 __all__ = [
     "EVENTS",
+    "CaptureArgs",
     "FORMAT",
     "MANIFEST_FILE",
     "STATE_FILE",
@@ -525,8 +621,13 @@ __all__ = [
     "RecordingPlant",
     "RecordingWriter",
     "StateSample",
+    "capture",
     "check_recording_target",
     "is_recording",
     "record_io",
     "sample_plant",
 ]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
