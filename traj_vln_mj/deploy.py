@@ -441,7 +441,10 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         stop_code = _stop_safely(base)
         planner.close()
         if recording is not None:
-            recording.close()
+            try:
+                recording.close()
+            except Exception as exc:  # noqa: BLE001 - the run folder is still written
+                _say(f"error: the recording {args.record} could not be finished: {exc}")
     folder = result.out_dir if result is not None and result.out_dir else args.out
     write_deploy_log(Path(folder), base=base, watchdog=watchdog, error=error, stop_code=stop_code)
     print(folder)
