@@ -260,8 +260,7 @@ class _Live(_Device):
             fs = self.pipe.wait_for_frames(5000)
         except RuntimeError as exc:
             raise RealsenseError(f"camera {self.camera!r}: no frame within 5 s: {exc}") from None
-        aligned = self._align.process(fs)
-        return self._to_frame(aligned.get_color_frame(), aligned.get_depth_frame(), aligned)
+        return self._to_frame(fs.get_color_frame(), fs.get_depth_frame(), fs)  # aligns once
 
     def close(self) -> None:
         self.pipe.stop()
