@@ -243,16 +243,25 @@ class GaitPhase:
 
     def step(self, lin_vel: tuple[float, float], ang_vel: float) -> np.ndarray:
         """Advance one policy step under the command ``lin_vel`` (m/s), ``ang_vel`` (rad/s)."""
-        phase = np.fmod(self.phase + self.dphase + math.pi, 2.0 * math.pi) - math.pi
+        two_pi = 2.0 * math.pi
+        left, right = (math.fmod(p + self.dphase + math.pi, two_pi) - math.pi for p in self.phase)
         still = self.config.standing_threshold
         if math.hypot(*lin_vel) < still and abs(ang_vel) < still:
-            phase = np.array([math.pi, math.pi])
+            left = right = math.pi
             self.standing = True
         elif self.standing:
-            phase = np.array([0.0, math.pi])
+            left, right = 0.0, math.pi
             self.standing = False
-        self.phase = phase
-        return phase.copy()
+        self.phase = np.array([left, right])
+        return self.phase.copy()
+
+
+def _index(addresses: list[int]) -> slice | np.ndarray:
+    """A slice when the addresses are consecutive (the usual case: cheaper indexing), else an
+    index array."""
+    if addresses == list(range(addresses[0], addresses[0] + len(addresses))):
+        return slice(addresses[0], addresses[0] + len(addresses))
+    return np.array(addresses)
 
 
 def _joint_indices(model: mujoco.MjModel, names: tuple[str, ...], prefix: str) -> list[int]:
@@ -292,8 +301,8 @@ class LocomotionController:
             )
         jids = _joint_indices(model, names, prefix)
         self.joint_names = names
-        self._qadr = np.array([model.jnt_qposadr[j] for j in jids])
-        self._dadr = np.array([model.jnt_dofadr[j] for j in jids])
+        self._qadr = _index([int(model.jnt_qposadr[j]) for j in jids])
+        self._dadr = _index([int(model.jnt_dofadr[j]) for j in jids])
         acts = []
         for n, j in zip(names, jids, strict=True):
             found = [
@@ -308,7 +317,7 @@ class LocomotionController:
                     "traj_vln_mj.robot.physics_model.make_physics_ready"
                 )
             acts.append(found[0])
-        self._act = np.array(acts)
+        self._act = _index(acts)
         self._tau_lo = model.actuator_ctrlrange[self._act, 0].copy()
         self._tau_hi = model.actuator_ctrlrange[self._act, 1].copy()
         pelvis = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + G1.ROOT_BODY)
@@ -394,7 +403,7 @@ class LocomotionController:
         q = data.qpos[self._qadr]
         qd = data.qvel[self._dadr]
         tau = self.kp * (self.target - q) - self.kd * qd
-        return np.clip(tau, self._tau_lo, self._tau_hi)
+        return np.minimum(np.maximum(tau, self._tau_lo), self._tau_hi)
 
     def apply_torques(self, data: mujoco.MjData) -> None:
         """Write :meth:`torques` into ``data.ctrl`` (call before every physics step)."""
