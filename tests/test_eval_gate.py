@@ -83,6 +83,9 @@ def test_typo_at_start_does_not_lock_the_folder_then_the_gate(tmp_path, capsys):
     assert main([*args, "2", "--planner", "teachr"]) == EvalExit.BAD_INPUT
     assert "unknown planner 'teachr'" in capsys.readouterr().err
     assert not (out / "run.json").exists()
+    assert main([*args, "2", "--planner", "http://127.0.0.1:9"]) == EvalExit.BAD_INPUT  # no server
+    assert "cannot reach planner server" in capsys.readouterr().err
+    assert not (out / "run.json").exists()
     # the corrected rerun (other settings too) into the same folder is accepted
     assert main([*args, "2", "--seed", "5"]) == EvalExit.OK
     assert json.loads((out / "run.json").read_text())["identity"]["seed"] == 5
