@@ -169,8 +169,7 @@ def _deploy(twin, planner: str, out: Path, *extra: str) -> subprocess.Popen:
         sys.executable, "-m", "traj_vln_mj.deploy", "walk to the door",
         "--planner", planner, "--mounts", str(MOUNTS), "--iface", IFACE,
         "--domain", str(DOMAIN), "--camera", "twin", "--frames-url", twin.frames_url,
-        "--out", str(out),
-        "--odom-timeout", "2.0", *extra,
+        "--out", str(out), "--odom-timeout", "2.0", "--max-wz", "0.8", *extra,
     ]  # fmt: skip
     # (a lenient odometry timeout: the test machine's load must not end the episode)
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -294,3 +293,27 @@ def test_ctrl_c_sends_stop_move_before_exit(rig, tmp_path):
     assert stops and stops[0]["wall"] - sent < 1.0, err
     later = [c for c in _velocities_since(twin, n0) if c["wall"] > stops[-1]["wall"]]
     assert later == []  # nothing after the StopMove
+
+
+@pytest.mark.slow
+def test_lost_odometry_stops_the_robot_and_ends_the_episode(rig, tmp_path):
+    twin, url, _ = rig
+    n0 = len(twin.commands("SetVelocity"))
+    proc = _deploy(twin, url, tmp_path / "run", "--max-calls", "40", "--odom-timeout", "0.5")
+    _wait_first_motion(twin, n0, proc)
+    paused = time.time()
+    twin.proc.send_signal(signal.SIGSTOP)  # the robot goes silent: no odometry, no answers
+    try:
+        time.sleep(2.0)
+    finally:
+        twin.proc.send_signal(signal.SIGCONT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    log = json.loads((tmp_path / "run" / "deploy.json").read_text())
+    assert "odom_timeout" in [e["kind"] for e in log["watchdog"]], err
+    assert "odometry" in log["error"]
+    # the StopMoves sent while it was silent reach the twin once it listens again
+    assert wait_until(
+        lambda: any(_is_stop_move(c) and c["wall"] >= paused for c in _velocities_since(twin, n0)),
+        10.0,
+    )
