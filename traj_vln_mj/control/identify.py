@@ -71,6 +71,18 @@ SWAY = ("sway",)
 ALL_GROUPS = ("command", "tracking", "sway")
 
 
+_STAND = (Twist(), 2.0)
+
+#: The standard step-response experiment (one log per entry: (twist, seconds) steps from a
+#: standing start, each step followed by standing); what the shipped tracking and sway were
+#: fitted from on the physics plant (:func:`record_step_log`).
+STEP_SCHEDULE = (
+    (_STAND, (Twist(0.3), 5.0), _STAND, (Twist(0.5), 5.0), (Twist(0.25), 3.0), _STAND),
+    (_STAND, (Twist(0.0, 0.25), 4.0), _STAND, (Twist(0.0, 0.0, 0.5), 4.0), _STAND),
+    (_STAND, (Twist(0.4, 0.0, 0.3), 5.0), _STAND, (Twist(0.2), 4.0), _STAND),
+)
+
+
 class ResponseLog(NamedTuple):
     """One log: (N, 4) twists (t, vx, vy, wz), (M, 4) odometry (t, x, y, yaw), optional (K, 3)
     body (t, pelvis_roll, pelvis_pitch); ``source`` names the file."""
@@ -160,18 +172,26 @@ def record_step_log(
     *,
     dt: float = 0.1,
     start: np.ndarray | None = None,
+    attitude: Callable[[], tuple[float, float]] | None = None,
 ) -> dict:
     """Drive ``plant`` (any :class:`~traj_vln_mj.control.base.Plant`) through ``schedule``
     ((twist, seconds) steps, the twist re-sent every ``dt``) from a standing start; returns an
-    ``episode.json``-shaped dict with ``twists``, ``odometry`` and ``body`` (pelvis attitude)."""
+    ``episode.json``-shaped dict with ``twists``, ``odometry`` and ``body``: the attitude (roll,
+    pitch) that ``attitude()`` gives, default the body state's pelvis (a physics plant passes
+    its torso's: the cameras ride on the torso, and the response plant sways its torso through
+    the pelvis, the waist fixed)."""
     plant.reset(np.zeros(3) if start is None else np.asarray(start, dtype=np.float64))
     twists, odom, body = [], [], []
 
     def sample() -> None:
         t = float(plant.time)
         odom.append([t, *map(float, plant.odometry())])
-        b = plant.body_state()
-        body.append([t, float(b.pelvis_roll), float(b.pelvis_pitch)])
+        if attitude is None:
+            b = plant.body_state()
+            roll, pitch = b.pelvis_roll, b.pelvis_pitch
+        else:
+            roll, pitch = attitude()
+        body.append([t, float(roll), float(pitch)])
 
     sample()
     for twist, seconds in schedule:
@@ -350,20 +370,22 @@ def _fit_dead_band(profile, logs, key) -> tuple[ResponseProfile, str | None]:
 
 
 def _sinusoid(t: np.ndarray, y: np.ndarray, freqs: np.ndarray):
-    """Least squares ``a sin(wt) + b cos(wt) + c`` per frequency: (explained var, amp, phase)."""
+    """Least squares ``a sin(wt) + b cos(wt) + c + d t`` per frequency: (explained variance of
+    the sinusoid, amplitude, phase)."""
     out = []
     for f in freqs:
         w = 2 * math.pi * f
-        a_mat = np.stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)], axis=1)
+        ramp = t - t.mean()  # a slow lean change is not sway
+        a_mat = np.stack([np.sin(w * t), np.cos(w * t), np.ones_like(t), ramp], axis=1)
         coef, *_ = np.linalg.lstsq(a_mat, y, rcond=None)
-        fit = a_mat @ coef
+        fit = a_mat[:, :2] @ coef[:2]
         out.append((float(np.var(fit)), math.hypot(coef[0], coef[1]), math.atan2(coef[1], coef[0])))
     return out
 
 
 def fit_sway(profile: ResponseProfile, logs: Sequence[ResponseLog]) -> tuple[ResponseProfile, str]:
     """Roll and pitch sinusoids over the stepping segments (model walking with its envelope at
-    90 %, at least 2 s long); frequencies on a 0.02 Hz grid from 0.3 to 4 Hz."""
+    90 %, at least 2 s long); frequencies on a 0.02 Hz grid from 0.5 to 4 Hz."""
     segments = []  # (gait time, roll, pitch) arrays per stepping segment
     for log in logs:
         if log.body is None:
@@ -385,7 +407,7 @@ def fit_sway(profile: ResponseProfile, logs: Sequence[ResponseLog]) -> tuple[Res
                 segments.append((gait[a:b], roll[a:b], pitch[a:b]))
     if not segments:
         return profile, "no body series with stepping of 2 s or more: sway kept"
-    freqs = np.arange(0.3, 4.0 + 1e-9, 0.02)
+    freqs = np.arange(0.5, 4.0 + 1e-9, 0.02)
     fitted = {}
     for name, col in (("roll", 1), ("pitch", 2)):
         power = np.zeros(len(freqs))
