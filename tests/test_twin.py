@@ -229,10 +229,12 @@ def test_frames_round_trip_through_the_npz_transport():
 def test_frame_server_serves_both_cameras_and_names_them_for_an_unknown_one(twin):
     proc, _, odom, _ = twin
     from traj_vln_mj.geometry import invert_transform, world_T_base_from_pose2d
+    from traj_vln_mj.sensors import FrameSource
     from traj_vln_mj.twin_frames import FrameTransportError, TwinFrames
 
     frames = TwinFrames(proc.frames_url)
-    assert set(frames.cameras()) == {"head", "neck"}
+    assert isinstance(frames, FrameSource)
+    assert set(frames.cameras) == {"head", "neck"}
     neck = frames.frame("neck", depth=False)
     assert neck.rgb.shape == (neck.intrinsics.height, neck.intrinsics.width, 3)
     assert np.isnan(neck.depth).all()

@@ -201,6 +201,7 @@ class TwinFrames:
         self.url = url.rstrip("/")
         self.timeout = timeout
         self._k: dict[str, Intrinsics] = {}
+        self._cameras: tuple[str, ...] | None = None
 
     def _get(self, path: str, **query: Any) -> bytes:
         full = f"{self.url}{path}?{urllib.parse.urlencode(query)}" if query else self.url + path
@@ -215,9 +216,12 @@ class TwinFrames:
                 f"twin frame server {self.url} unreachable ({exc}); is the twin running?"
             ) from None
 
+    @property
     def cameras(self) -> tuple[str, ...]:
-        """Cameras the twin renders."""
-        return tuple(json.loads(self._get("/cameras"))["cameras"])
+        """Cameras the twin renders (asked once)."""
+        if self._cameras is None:
+            self._cameras = tuple(json.loads(self._get("/cameras"))["cameras"])
+        return self._cameras
 
     def intrinsics(self, camera: str) -> Intrinsics:
         """Intrinsics (pixels) of ``camera``."""
