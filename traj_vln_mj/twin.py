@@ -1,6 +1,7 @@
 """``python -m traj_vln_mj.twin SCENE``: the simulated G1 behind the robot's own DDS interface.
 
-The twin is what a G1 looks like to a Unitree SDK program, with a simulated plant inside: it
+The twin is what a G1 looks like to a Unitree SDK program, with a simulated plant inside
+(``--plant kinematic``, or ``response``: the G1 controller's measured response on top): it
 serves the ``"sport"`` RPC API (``GetFsmId`` 7001, ``SetFsmId`` 7101, ``SetVelocity`` 7105, the API
 version ``"1.0.0.0"``), publishes ``rt/odommodestate`` (``unitree_go`` ``SportModeState_``) and
 ``rt/lowstate`` (``unitree_hg`` ``LowState_``) from the plant, and serves head and neck RGB-D
@@ -254,7 +255,6 @@ class Twin:
         self._timeline = CommandTimeline(0.0)
         self._log = _CommandLog(self.out_dir / "commands.jsonl")
         self._ids = api_ids()
-        self._tick = 0
         self._last_odom = _odometry(self.plant)
         self._frames = None
 
@@ -373,7 +373,6 @@ class Twin:
             rpy=np.array([body.pelvis_roll, body.pelvis_pitch, pose[2]]),
             stamp=t,
         )
-        self._tick += 1
         self._odom_pub.Write(encode_sport_state(odom))
         self._low_pub.Write(
             encode_lowstate(body, yaw=float(pose[2]), yaw_speed=yaw_rate, tick=int(t * 1000))
