@@ -213,3 +213,29 @@ def test_sdk_base_halt_stops_and_sends_no_more_twists(base_and_twin):
     ]
     base.reset(np.zeros(3))  # a new episode clears the halt
     assert base.halted is None
+
+
+@pytest.mark.parametrize(
+    "module, argv",
+    [
+        ("traj_vln_mj.twin", ["plain_room", "--domain", "1", "--out", "unused_twin"]),
+        (
+            "traj_vln_mj.deploy",
+            ["go", "--planner", "teacher", "--mounts", "m.toml", "--iface", "lo", "--out", "x"],
+        ),
+    ],
+)
+def test_twin_and_deploy_without_the_sdk_say_how_to_install_it(module, argv, tmp_path):
+    import subprocess
+
+    code = (
+        "import sys; sys.modules['unitree_sdk2py'] = None; import importlib; "
+        f"sys.exit(importlib.import_module({module!r}).main({argv!r}))"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and SDK_INSTALL in lines[0]
+    assert list(tmp_path.iterdir()) == []  # nothing written

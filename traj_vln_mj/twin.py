@@ -55,6 +55,7 @@ from traj_vln_mj.control.sdk_base import (
     api_ids,
     encode_lowstate,
     encode_sport_state,
+    import_sdk,
     init_channels,
 )
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
@@ -528,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = _parse(argv)
+        import_sdk()
         config = TwinConfig(
             interface=args.iface,
             domain=args.domain,
