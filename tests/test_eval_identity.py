@@ -24,7 +24,9 @@ def test_identity_names_plant_depth_noise_and_metrics():
         MetricsConfig().success_distance,
     )
     noisy = identity(_args(depth_noise=True))
-    assert noisy["depth_noise"] == {"baseline_m": DepthNoise().baseline_m, "subpixel": 0.08}
+    assert noisy["depth_noise"]["baseline_m"] == DepthNoise().baseline_m
+    assert noisy["depth_noise"]["subpixel"] == 0.08
+    assert noisy["depth_noise"]["focal_px"] == 382.6  # the D435 depth imager's
 
 
 def test_identity_survives_a_json_round_trip_and_tells_settings_apart():

@@ -130,7 +130,8 @@ def test_depth_noise_follows_the_stereo_model():
     z0 = clean.render(data, "head").depth
     z1 = noisy.render(data, "head").depth
     ok = np.isfinite(z0) & np.isfinite(z1)
-    ratio = (z1[ok] - z0[ok]) / noise.std(z0[ok], k.fx)
+    # the depth imager's focal length (not the colour camera's k.fx) at this width
+    ratio = (z1[ok] - z0[ok]) / noise.std(z0[ok], noise.focal_for_width(k.width))
     assert abs(ratio.mean()) < 0.05 and abs(ratio.std() - 1.0) < 0.05
     clean.close()
     noisy.close()

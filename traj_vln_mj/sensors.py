@@ -3,8 +3,9 @@
 One ``mujoco.Renderer`` is made per image size and reused by every camera of that size (no GL
 context per frame); RGB and depth come from the same scene update. Depth is z-depth in metres
 along the optical axis (float32); missing depth (nothing hit, beyond the far plane) and depth
-outside the sensor's range are NaN. Optional D435-like axial noise follows the stereo model
-``std(z) = z^2 * subpixel / (f_px * baseline)``.
+outside the sensor's range are NaN. Optional D435-like depth (:class:`DepthNoise`): the stereo
+model ``std(z) = z^2 * subpixel / (f_px * baseline)`` with the depth imager's focal length,
+spatially correlated, and NaN where stereo fails (occlusion band, depth discontinuities).
 """
 
 from __future__ import annotations
@@ -68,14 +69,80 @@ class FrameSource(Protocol):
 
 @dataclass(frozen=True, kw_only=True)
 class DepthNoise:
-    """Stereo depth noise model (Intel RealSense D435: baseline 0.05 m, subpixel ~0.08)."""
+    """Stereo depth like the Intel RealSense D435's (depth imager geometry, not the colour's).
+
+    - Axial noise ``std(z) = z^2 * subpixel / (f * baseline)`` with the DEPTH imager's focal
+      length ``focal_px`` at ``reference_width`` (382.6 px at 640x480), scaled with the image
+      width (about 17 mm at 2 m for 640 px).
+    - Spatially correlated: white noise smoothed by a Gaussian of ``correlation_px`` pixels
+      (at ``reference_width``, scaled with the width) and renormalised to unit variance.
+    - Invalid pixels (NaN) where stereo fails: the left-imager occlusion band (depth is
+      referenced to the left imager; background pixels left of a foreground edge are hidden
+      from the right imager, ``baseline`` to the right: a band of ``f_render * baseline *
+      (1/z_near - 1/z_far)`` pixels, in the rendered image's own pixels), and pixels whose
+      3x3 neighbourhood depth range exceeds ``edge_relative`` of their depth.
+    """
 
     baseline_m: float = 0.05
     subpixel: float = 0.08
+    focal_px: float = 382.6
+    reference_width: int = 640
+    correlation_px: float = 1.5
+    occlusion: bool = True
+    edge_relative: float = 0.05
 
     def std(self, z: np.ndarray, f_px: float) -> np.ndarray:
         """Axial standard deviation (metres) at depth ``z`` for focal length ``f_px`` pixels."""
         return z * z * self.subpixel / (f_px * self.baseline_m)
+
+    def focal_for_width(self, width: int) -> float:
+        """The depth imager's focal length (pixels) at an image ``width`` pixels wide."""
+        return self.focal_px * width / self.reference_width
+
+    def apply(self, z: np.ndarray, rng: np.random.Generator, render_fx: float) -> np.ndarray:
+        """Noisy copy of z-depth ``z`` (H, W metres, NaN invalid) rendered with focal length
+        ``render_fx`` (pixels): invalid pixels first (from the clean geometry), then noise."""
+        from scipy import ndimage
+
+        h, w = z.shape
+        out = z.astype(np.float32, copy=True)
+        invalid = np.zeros(z.shape, dtype=bool)
+        if self.occlusion:
+            invalid |= occlusion_band(z, render_fx * self.baseline_m)
+        if self.edge_relative > 0:
+            filled = np.where(np.isfinite(z), z, 0.0)
+            hi = ndimage.maximum_filter(filled, size=3, mode="nearest")
+            lo = ndimage.minimum_filter(np.where(np.isfinite(z), z, np.inf), size=3, mode="nearest")
+            with np.errstate(invalid="ignore"):
+                invalid |= (hi - lo) > self.edge_relative * z
+        field = rng.standard_normal(z.shape).astype(np.float32)
+        sigma = self.correlation_px * w / self.reference_width
+        if sigma > 0:
+            field = ndimage.gaussian_filter(field, sigma, mode="reflect")
+            field /= max(float(field.std()), 1e-12)
+        std = self.std(out, self.focal_for_width(w))
+        out = out + field * np.nan_to_num(std).astype(np.float32)
+        out[invalid] = np.nan
+        return out
+
+
+def occlusion_band(z: np.ndarray, f_times_baseline: float) -> np.ndarray:
+    """Pixels of a left-imager z-depth image (H, W) that the right imager cannot see.
+
+    The right imager sits ``baseline`` to the right (+x of the optical frame): left pixel
+    ``u`` appears at ``u - f*B/z`` in the right image; it is occluded when a pixel to its
+    right lands at or left of that column (a nearer surface covers it). NaN depth occludes
+    nothing. Returns a bool mask (True: occluded).
+    """
+    h, w = z.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disparity = np.where(np.isfinite(z) & (z > 0), f_times_baseline / z, 0.0)
+    cols = np.arange(w, dtype=np.float64)[None, :]
+    right_col = np.where(disparity > 0, cols - disparity, np.inf)
+    # smallest right-image column of any pixel strictly to the right of u
+    suffix_min = np.minimum.accumulate(right_col[:, ::-1], axis=1)[:, ::-1]
+    beyond = np.concatenate([suffix_min[:, 1:], np.full((h, 1), np.inf)], axis=1)
+    return (disparity > 0) & (beyond <= right_col + 1e-9)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,9 +232,7 @@ class RgbdSensors:
         z = z.copy()
         z[(z >= 0.999 * far) | ~np.isfinite(z) | (z <= 0)] = np.nan
         if spec.noise is not None:
-            std = spec.noise.std(z, spec.intrinsics.fx)
-            noise = self._rng.standard_normal(z.shape).astype(np.float32) * np.nan_to_num(std)
-            z = z + noise
+            z = spec.noise.apply(z, self._rng, spec.intrinsics.fx)
         with np.errstate(invalid="ignore"):
             z[(z < spec.depth_min) | (z > spec.depth_max)] = np.nan
         return z
