@@ -260,5 +260,5 @@ def test_twin_cli_refuses_a_plant_it_does_not_run_in_one_line():
     )  # fmt: skip
     assert res.returncode == 2
     assert res.stderr.strip() == (
-        "error: unknown twin plant 'sdk'; known twin plants: kinematic, response"
+        "error: the twin simulates the robot: --plant kinematic, physics or response"
     )

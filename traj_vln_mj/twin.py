@@ -1,7 +1,8 @@
 """``python -m traj_vln_mj.twin SCENE``: the simulated G1 behind the robot's own DDS interface.
 
 The twin is what a G1 looks like to a Unitree SDK program, with a simulated plant inside
-(``--plant kinematic``, or ``response``: the G1 controller's measured response on top): it
+(``--plant kinematic``; ``response``: the G1 controller's measured response on top; ``physics``:
+the G1 walking on its locomotion policy in MuJoCo): it
 serves the ``"sport"`` RPC API (``GetFsmId`` 7001, ``SetFsmId`` 7101, ``SetVelocity`` 7105, the API
 version ``"1.0.0.0"``), publishes ``rt/odommodestate`` (``unitree_go`` ``SportModeState_``) and
 ``rt/lowstate`` (``unitree_hg`` ``LowState_``) from the plant, and serves head and neck RGB-D
@@ -36,7 +37,6 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple
@@ -58,7 +58,7 @@ from traj_vln_mj.control.sdk_base import (
     import_sdk,
     init_channels,
 )
-from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 
 #: ``SetVelocity`` refused because the robot is not in a walking FSM state (the twin's code; the
@@ -185,25 +185,6 @@ class TwinConfig:
             raise ConfigError("twin needs at least one walking FSM id (e.g. 500)")
         if not 0 <= self.frames_port <= 65535:
             raise ConfigError(f"frames port must be 0..65535 (0: any free), got {self.frames_port}")
-
-
-def _kinematic(world) -> Any:
-    return world.plant
-
-
-def _response(world) -> Any:
-    from traj_vln_mj.control.response import ResponsePlant
-
-    return ResponsePlant(world.plant)
-
-
-#: Plants the twin can run (``--plant``): PlantKind -> factory from the built world. The response
-#: plant adds the G1 controller's latency, dead band, gait start, tracking and sway (its command
-#: lapse is shorter than the twin's segments, so the twin's duration semantics still rule).
-PLANTS: dict[PlantKind, Callable[[Any], Any]] = {
-    PlantKind.KINEMATIC: _kinematic,
-    PlantKind.RESPONSE: _response,
-}
 
 
 # -- plant adapters (the Plant protocol; KinematicPlant before it implements it) ------------------
@@ -471,11 +452,11 @@ def build_twin(
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.world import build_world
 
-    if plant not in PLANTS:
-        raise UnknownNameError("twin plant", str(plant), [str(k) for k in PLANTS])
+    if PlantKind(plant) is PlantKind.SDK:
+        raise ConfigError("the twin simulates the robot: --plant kinematic, physics or response")
     scene = load_scene(scene_name)
-    world = build_world(scene, mounts=load_mounts(mounts) if mounts else None)
-    the_plant = PLANTS[plant](world)
+    world = build_world(scene, mounts=load_mounts(mounts) if mounts else None, plant=plant)
+    the_plant = world.plant
     start = np.asarray(config.start if config.start is not None else scene.default_start, float)
     if not bool(scene.walkable.is_free(start[:2])):
         raise ConfigError(f"twin start ({start[0]:.2f}, {start[1]:.2f}) is not on free floor")
@@ -494,7 +475,7 @@ class TwinArgs:
     scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")]
     """Shipped scene name or scene folder / scene.toml."""
     plant: Annotated[PlantKind, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
-    """The plant realising the commands: kinematic or response (physics: not yet in the twin)."""
+    """The plant realising the commands: kinematic, response or physics (world.build_world's)."""
     iface: str = "lo"
     """DDS network interface (lo: this machine only)."""
     domain: int = 0
