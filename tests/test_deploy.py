@@ -110,6 +110,22 @@ def test_watchdog_halts_the_base_once_when_the_planner_server_is_gone():
         dog.close()
 
 
+def test_deploy_refuses_speed_caps_above_the_followers_limits_before_sending(tmp_path):
+    require_sdk()
+    res = subprocess.run(
+        [sys.executable, "-m", "traj_vln_mj.deploy", "go", "--planner", "http://127.0.0.1:9",
+         "--mounts", str(MOUNTS), "--iface", IFACE, "--domain", str(DOMAIN), "--max-vx", "0.9",
+         "--out", str(tmp_path / "run")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == BAD_INPUT_EXIT
+    assert res.stderr.strip() == (
+        "error: sdk base max_vx 0.9 exceeds the follower's max_vx 0.5; give a cap at most the "
+        "follower's limit"
+    )
+    assert not (tmp_path / "run").exists()
+
+
 # -- against the twin ------------------------------------------------------------------------------
 
 
