@@ -167,3 +167,27 @@ def test_without_pyrealsense2_the_error_names_the_install_command():
     line = out.stdout.strip()
     assert line.startswith("RealsenseError") and "pip install pyrealsense2" in line
     assert "libusb-1.0-0" in line and len(line.splitlines()) == 1
+
+
+def test_a_slow_reader_gets_every_frame_and_can_stop_early(tmp_path):
+    """Playback waits for its reader (not in real time): a reader that takes its time still gets
+    every frame in order; closing before the end does not wait for the rest."""
+    import time
+
+    from traj_vln_mj.realsense import RealsenseFrames, RealsenseWriter
+
+    k = Intrinsics(fx=60.0, fy=61.0, cx=31.7, cy=24.2, width=W, height=H)
+    writer = RealsenseWriter(tmp_path / "head.db3")
+    for i in range(30):
+        rgb = np.full((H, W, 3), i, np.uint8)
+        writer.write(Frame(camera="head", rgb=rgb, depth=np.ones((H, W)), intrinsics=k), wall=i)
+    writer.close()
+    with RealsenseFrames.from_recordings({"head": tmp_path / "head.db3"}) as source:
+        seen = []
+        for _ in range(30):
+            seen.append(int(source.frame("head").rgb[0, 0, 0]))
+            time.sleep(0.01)
+    assert seen == list(range(30))
+    source = RealsenseFrames.from_recordings({"head": tmp_path / "head.db3"})
+    assert int(source.frame("head").rgb[0, 0, 0]) == 0
+    source.close()  # 29 frames unread

@@ -29,9 +29,9 @@ every entry point fails with one line naming :data:`INSTALL_HINT`.
 
 from __future__ import annotations
 
+import collections
 import math
 import os
-import queue
 import threading
 import time
 from collections.abc import Mapping
@@ -58,6 +58,8 @@ RECORDING_SUFFIX = ".db3"
 PLAYBACK_SUFFIXES = (".db3", ".bag")
 #: Seconds without a frame after playback stopped before a recording counts as ended.
 _END_QUIET_S = 0.5
+#: Frames a playback buffers before its reading thread waits for the consumer.
+_BUFFERED = 2
 
 
 class RealsenseError(TrajVlnError, RuntimeError):
@@ -299,22 +301,33 @@ class _Playback(_Device):
         if depth is not None:
             scale = self._dev.first_depth_sensor().get_depth_scale()
         self._setup_profiles(colour, depth, scale)
-        self._queue: queue.Queue = queue.Queue(maxsize=2)
-        self._closing = threading.Event()
+        self._cond = threading.Condition()
+        self._buffer: collections.deque = collections.deque()
+        self._flowing = False  # back-pressure only once resume() returned (it waits on frames)
+        self._closing = False
         self._started = False
         self._colours: list[Any] = []
         self._depths: list[Any] = []
         self._delivered = 0
         self._ended = False
 
-    def _on_frame(self, frame: Any) -> None:  # playback thread: block until taken (no drops)
+    def _on_frame(self, frame: Any) -> None:  # playback thread: wait until taken (no drops)
         frame.keep()
-        while not self._closing.is_set():
-            try:
-                self._queue.put(frame, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+        with self._cond:
+            self._buffer.append(frame)
+            self._cond.notify_all()
+            while self._flowing and not self._closing and len(self._buffer) > _BUFFERED:
+                self._cond.wait(0.1)
+
+    def _take(self, timeout: float) -> Any | None:
+        with self._cond:
+            if not self._buffer:
+                self._cond.wait(timeout)
+            if not self._buffer:
+                return None
+            frame = self._buffer.popleft()
+            self._cond.notify_all()
+            return frame
 
     def _start(self) -> None:
         self._pb.pause()
@@ -323,15 +336,16 @@ class _Playback(_Device):
             sensor.start(self._on_frame)
         self._started = True
         self._pb.resume()
+        with self._cond:
+            self._flowing = True
 
     def _pull(self) -> bool:
         """Take one frame from the playback into the buffers; False once the recording ended."""
         rs = self.rs
         quiet_since = None
         while True:
-            try:
-                f = self._queue.get(timeout=0.05)
-            except queue.Empty:
+            f = self._take(0.05)
+            if f is None:
                 if self._pb.current_status() != rs.playback_status.stopped:
                     quiet_since = None
                     continue
@@ -384,12 +398,13 @@ class _Playback(_Device):
                 final = True
 
     def close(self) -> None:
-        self._closing.set()
+        with self._cond:
+            self._closing = True
+            self._buffer.clear()
+            self._cond.notify_all()
         self._colours.clear()
         self._depths.clear()
         if self._started:
-            while not self._queue.empty():
-                self._queue.get_nowait()
             for sensor, _ in self._sensors:
                 try:
                     sensor.stop()
