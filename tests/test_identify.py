@@ -20,9 +20,9 @@ from traj_vln_mj.control.identify import (
     record_step_log,
     velocity_residuals,
 )
-from traj_vln_mj.control.odometry import compose_pose2d
 from traj_vln_mj.control.response import (
     CommandResponse,
+    FreeFloorBase,
     ResponsePlant,
     ResponseProfile,
     Sway,
@@ -30,7 +30,6 @@ from traj_vln_mj.control.response import (
     load_response_profile,
 )
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.robot.body_state import BodyState
 
 TRUE = ResponseProfile(
     command=CommandResponse(
@@ -81,34 +80,9 @@ SCHEDULE = [
 ]
 
 
-class FreeBase:
-    """A base on an unbounded free floor that realises every twist exactly and reports the
-    pelvis attitude it is posed with (the kinematic plant's interface, without a scene)."""
-
-    collisions, floor_z = 0, 0.0
-
-    def __init__(self) -> None:
-        self.pelvis_roll_pitch = (0.0, 0.0)
-
-    def reset(self, pose):
-        self.pose, self.time = np.asarray(pose, dtype=float), 0.0
-
-    def true_pose2d(self):
-        return self.pose.copy()
-
-    def apply(self, twist, dt):
-        self.pose = compose_pose2d(self.pose, np.array(twist.as_tuple()) * dt)
-        self.time += dt
-        return type("Step", (), {"collided": False})()
-
-    def body_state(self):
-        roll, pitch = self.pelvis_roll_pitch
-        return BodyState(pelvis_roll=roll, pelvis_pitch=pitch)
-
-
 @pytest.fixture(scope="module")
 def log():
-    payload = record_step_log(ResponsePlant(FreeBase(), TRUE), SCHEDULE)
+    payload = record_step_log(ResponsePlant(FreeFloorBase(), TRUE), SCHEDULE)
     return log_from_dict(payload, "synthetic")
 
 
@@ -156,7 +130,7 @@ def test_parse_fit_groups_and_names():
 def test_cli_writes_a_profile_the_plant_loads(tmp_path, log, capsys):
     run = tmp_path / "runs" / "a"
     run.mkdir(parents=True)
-    payload = record_step_log(ResponsePlant(FreeBase(), TRUE), SCHEDULE[:8])
+    payload = record_step_log(ResponsePlant(FreeFloorBase(), TRUE), SCHEDULE[:8])
     (run / "episode.json").write_text(json.dumps(payload))
     out = tmp_path / "fitted.toml"
     assert main([str(tmp_path / "runs"), "--out", str(out), "--fit", "tracking.gain_vx"]) == 0

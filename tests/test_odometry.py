@@ -93,24 +93,10 @@ def test_negative_rates_are_refused_naming_the_field(field):
 def test_response_plant_odometry_drifts_and_metrics_keep_the_truth():
     """The response plant's odometry is the drifting estimate; its true pose is the body's."""
     from traj_vln_mj.control.follower import Twist
-    from traj_vln_mj.control.response import ResponsePlant, ResponseProfile
-
-    class _Base:  # the kinematic plant's interface, integrating exactly
-        collisions, floor_z, pelvis_roll_pitch = 0, 0.0, (0.0, 0.0)
-
-        def reset(self, pose):
-            self.pose, self.time = np.asarray(pose, float), 0.0
-
-        def true_pose2d(self):
-            return self.pose.copy()
-
-        def apply(self, tw, dt):
-            self.pose = compose_pose2d(self.pose, np.array([tw.vx, tw.vy, tw.wz]) * dt)
-            self.time += dt
-            return type("S", (), {"collided": False})()
+    from traj_vln_mj.control.response import FreeFloorBase, ResponsePlant, ResponseProfile
 
     plant = ResponsePlant(
-        _Base(), ResponseProfile(odometry=OdometryDriftConfig(position_rw=0.05, seed=1))
+        FreeFloorBase(), ResponseProfile(odometry=OdometryDriftConfig(position_rw=0.05, seed=1))
     )
     plant.reset(np.zeros(3))
     for _ in range(100):
@@ -118,7 +104,7 @@ def test_response_plant_odometry_drifts_and_metrics_keep_the_truth():
     truth, odom = plant.true_pose2d(), plant.odometry()
     assert truth[0] > 2.0
     assert 1e-3 < np.linalg.norm(truth[:2] - odom[:2]) < 0.5
-    plant_exact = ResponsePlant(_Base(), ResponseProfile())
+    plant_exact = ResponsePlant(FreeFloorBase(), ResponseProfile())
     plant_exact.reset(np.zeros(3))
     for _ in range(30):
         plant_exact.apply(Twist(0.4), 0.1)

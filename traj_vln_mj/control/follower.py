@@ -10,7 +10,9 @@ the paper executes them). With lateral velocity (the G1 side-steps) it moves the
 straight segment to that waypoint, never beyond it, and passes an intermediate waypoint only
 within ``pass_tolerance``: the executed path is the waypoints' polyline, with no corner cut at
 a waypoint (a cut corner next to furniture is a collision). The last waypoint counts as reached
-within ``reach_tolerance``.
+within ``reach_tolerance``. While it moves, the linear speed is at least ``min_speed``: the real
+G1's locomotion controller ignores slower commands (its dead band, see the response plant), so a
+follower that slows to any small speed near a waypoint stops short of it for good.
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ class FollowerConfig:
     min_vx: float = 0.0
     max_vy: float = 0.3
     max_wz: float = 0.8
+    #: Slowest linear speed (m/s) commanded while moving: above the G1's dead band (0.08 and
+    #: 0.12 m/s do not move it, 0.20 does); a final period may overshoot by min_speed * dt / 2.
+    min_speed: float = 0.2
     reach_tolerance: float = 0.15
     #: An intermediate waypoint counts as passed within this distance (m); small, so the robot
     #: turns at the waypoint instead of cutting the corner toward the next one.
@@ -64,6 +69,10 @@ class FollowerConfig:
                 raise ConfigError(f"follower {name} must be > 0, got {getattr(self, name)}")
         if self.max_vy < 0 or self.min_vx < 0 or self.min_vx > self.max_vx:
             raise ConfigError("follower needs 0 <= min_vx <= max_vx and max_vy >= 0")
+        if not 0 <= self.min_speed <= self.max_vx:
+            raise ConfigError(
+                f"follower min_speed must be in [0, max_vx={self.max_vx}], got {self.min_speed}"
+            )
 
     @property
     def dt(self) -> float:
@@ -142,13 +151,13 @@ class WaypointFollower:
         if cfg.use_lateral and cfg.max_vy > 0:
             # straight at the waypoint: base velocity along the segment, both components scaled
             # together to the limits (the direction is kept), one period never overshoots it
-            speed = min(cfg.max_vx, dist / cfg.dt)
+            speed = min(cfg.max_vx, max(cfg.min_speed, dist / cfg.dt))
             vx, vy = speed * fx / dist, speed * fy / dist
             scale = min(1.0, cfg.max_vx / max(abs(vx), 1e-12), cfg.max_vy / max(abs(vy), 1e-12))
             return cfg.clip(vx * scale, vy * scale, wz)
         # slow down near the target so one period never overshoots it
         vx = min(cfg.max_vx, dist / cfg.dt) * max(0.0, math.cos(bearing))
-        vx = max(vx, cfg.min_vx)
+        vx = max(vx, cfg.min_vx, cfg.min_speed if vx > 0 else 0.0)
         vy = cfg.lateral_gain * fy if cfg.use_lateral else 0.0
         vy = float(np.clip(vy, -dist / cfg.dt, dist / cfg.dt))
         return cfg.clip(vx, vy, wz)

@@ -378,6 +378,42 @@ def integrate_pose2d(start: np.ndarray, velocities: np.ndarray) -> np.ndarray:
 # -- the plant -----------------------------------------------------------------------------------
 
 
+class FreeFloorBase:
+    """A base on an unbounded free floor that realises every twist exactly and reports the
+    pelvis attitude it is posed with: the kinematic plant's interface without a scene or a
+    body, for identification experiments and tests (``ResponsePlant(FreeFloorBase())``)."""
+
+    collisions = 0
+    floor_z = 0.0
+
+    def __init__(self) -> None:
+        self.pelvis_roll_pitch: tuple[float, float] = (0.0, 0.0)
+        self._pose = np.zeros(3)
+        self.time = 0.0
+
+    def reset(self, pose2d: np.ndarray) -> None:
+        """Stand at ``pose2d`` (x, y, yaw); time 0."""
+        self._pose = np.asarray(pose2d, dtype=np.float64).copy()
+        self.time = 0.0
+
+    def true_pose2d(self) -> np.ndarray:
+        """The pose (x, y, yaw)."""
+        return self._pose.copy()
+
+    def apply(self, twist: Twist, dt: float) -> PlantStep:
+        """Move by ``twist`` (base frame) for ``dt`` seconds, exactly."""
+        from traj_vln_mj.control.odometry import compose_pose2d
+
+        self._pose = compose_pose2d(self._pose, np.array(twist.as_tuple()) * dt)
+        self.time += dt
+        return PlantStep(self._pose.copy(), False)
+
+    def body_state(self) -> BodyState:
+        """The posed pelvis attitude, the stand pose's joints."""
+        roll, pitch = self.pelvis_roll_pitch
+        return BodyState(pelvis_roll=roll, pelvis_pitch=pitch)
+
+
 class ResponsePlant:
     """The kinematic plant behind the locomotion controller's response (a SimulatedPlant).
 
@@ -475,6 +511,7 @@ class ResponsePlant:
 __all__ = [
     "DEFAULT_PROFILE_PATH",
     "CommandResponse",
+    "FreeFloorBase",
     "ResponseModel",
     "ResponsePlant",
     "ResponseProfile",
