@@ -5,6 +5,7 @@ in time; unfinished or malformed folders are one-line errors."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,3 +147,20 @@ def test_capture_records_the_twins_frames_with_its_joint_states_over_dds(tmp_pat
         assert r.state.odometry[2] == pytest.approx(0.5, abs=1e-3)  # the twin's odometry yaw
     head = got[1].frame
     assert np.isfinite(head.depth).mean() > 0.5 and head.rgb.std() > 1.0
+
+
+def test_deploy_refuses_a_record_folder_that_is_not_empty_before_anything_is_sent(tmp_path, capsys):
+    from tests.twin_support import require_sdk
+    from traj_vln_mj.deploy import main
+    from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+
+    require_sdk()
+    (tmp_path / "rec").mkdir()
+    (tmp_path / "rec" / "old.txt").write_text("x")
+    mounts = str(Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml")
+    out = str(tmp_path / "r")
+    argv = ["go", "--planner", "x", "--mounts", mounts, "--iface", "lo", "--out", out]
+    assert main([*argv, "--record", str(tmp_path / "rec")]) == BAD_INPUT_EXIT
+    err = capsys.readouterr().err.strip()
+    assert "recording folder" in err and "not empty" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r").exists()
