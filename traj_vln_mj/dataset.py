@@ -321,9 +321,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-episodes", type=int, default=None)
     parser.add_argument(
         "--plant",
-        choices=("kinematic", "physics"),
+        choices=("kinematic", "physics", "response"),
         default="kinematic",
-        help="what realises the twists: kinematic (exact) or physics (the G1 on its policy)",
+        help="what realises the twists: kinematic (exact), physics (the G1 on its policy) or "
+        "response (the G1 controller's measured response)",
     )
     args = parser.parse_args(argv)
 

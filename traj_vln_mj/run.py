@@ -66,9 +66,10 @@ class RunArgs:
     """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
     depth_noise: bool = False
     """Add D435-like stereo depth noise."""
-    plant: Literal["kinematic", "physics"] = "kinematic"
-    """What realises the twists: kinematic (mink, exact) or physics (the G1 walking in MuJoCo on
-    its pretrained locomotion policy; needs the physics extra, see README)."""
+    plant: Literal["kinematic", "physics", "response"] = "kinematic"
+    """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
+    its pretrained locomotion policy; needs the physics extra, see README) or response (the
+    kinematic base behind the G1 controller's measured response, assets/g1/response.toml)."""
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""

@@ -53,9 +53,10 @@ class EvalArgs:
     execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
     depth_noise: bool = False
     """Add D435-like stereo depth noise (seeded per episode)."""
-    plant: Literal["kinematic", "physics"] = "kinematic"
-    """What realises the twists: kinematic (mink, exact) or physics (the G1 walking in MuJoCo on
-    its locomotion policy; needs the physics extra)."""
+    plant: Literal["kinematic", "physics", "response"] = "kinematic"
+    """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
+    its locomotion policy; needs the physics extra) or response (the kinematic base behind the
+    G1 controller's measured response, assets/g1/response.toml)."""
     scene: str | None = None
     """Run every episode of the files in this scene (name or path), ignoring their scene_id."""
     scene_root: Path | None = None

@@ -58,7 +58,8 @@ class WorkerSettings:
     episode: tuple[tuple[str, Any], ...] = ()
     depth_noise: bool = False
     plant: str = "kinematic"
-    """Which plant realises the twists (``kinematic`` or ``physics``; see ``build_world``)."""
+    """Which plant realises the twists (``kinematic``, ``physics``, ``response``; see
+    ``build_world``)."""
     runs_dir: str | None = None
     video: bool = False
     rerun: bool = False
