@@ -10,7 +10,9 @@ writing ``episode.rrd``) over without, video off, the two interleaved per episod
 and the recording's size. (d) With the physics extra installed, the same teacher episodes under
 ``--plant physics`` (the G1 walking on its locomotion policy, video off):
 ``physics_real_time_factor`` (target >= 8), next to (b)'s kinematic ``real_time_factor`` of the
-same run; ``--no-physics`` skips it.
+same run; ``--no-physics`` skips it. (e) The same under ``--plant response`` (the kinematic base
+behind the G1 controller's measured response): ``response_real_time_factor`` (target >= 10);
+``--no-response`` skips it.
 """
 
 from __future__ import annotations
@@ -135,6 +137,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--no-physics", action="store_true", help="skip the physics plant")
+    parser.add_argument("--no-response", action="store_true", help="skip the response plant")
     args = parser.parse_args()
     scene = load_scene(args.scene)
     world = build_world(scene)
@@ -151,6 +154,11 @@ def main() -> None:
         world = build_world(scene, plant="physics")
         for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
             print(f"physics_{name}: {value:.3f}")
+        world.close()
+    if not args.no_response:
+        world = build_world(scene, plant="response")
+        for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
+            print(f"response_{name}: {value:.3f}")
         world.close()
 
 
