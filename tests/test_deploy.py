@@ -126,6 +126,23 @@ def test_deploy_refuses_speed_caps_above_the_followers_limits_before_sending(tmp
     assert not (tmp_path / "run").exists()
 
 
+def test_watched_planner_interrupts_before_a_call_and_after_an_answer():
+    planner = WatchedPlanner(_SlowPlanner())
+    planner.interrupt_requested = True
+    with pytest.raises(KeyboardInterrupt):
+        planner.stage1(None)
+    assert planner.busy_for() == 0.0  # the planner was not asked
+
+    class _Flagging(_SlowPlanner):
+        def stage1(self, request) -> str:
+            watched.interrupt_requested = True  # Ctrl-C while the planner thinks
+            return "STOP"
+
+    watched = WatchedPlanner(_Flagging())
+    with pytest.raises(KeyboardInterrupt):
+        watched.stage1(None)
+
+
 # -- against the twin ------------------------------------------------------------------------------
 
 

@@ -23,9 +23,9 @@ Safety (docs/deploy.md):
   runs (stale odometry also ends the episode, exit 1); while the robot executes it asks the
   planner server's ``/health`` every second, and a server that does not answer halts the base
   (``StopMove``, no more twists; the next planner call then fails: ``planner_error``).
-- Ctrl-C and SIGTERM send ``StopMove`` at once (and halt the base: no twist after it), then
-  the loop ends as ``interrupted`` with its record kept; any exception sends ``StopMove``
-  before exit.
+- Ctrl-C and SIGTERM send ``StopMove`` at once (and halt the base: no twist after it); the
+  loop then ends as ``interrupted`` at its next control step or planner answer, with its record
+  kept (a second Ctrl-C interrupts at once); any exception sends ``StopMove`` before exit.
 - The robot must be in a walking FSM state (``--walking-fsm``, default 200 500 501 801) before
   anything is sent: otherwise a one-line error names the state (exit 2).
 
@@ -152,18 +152,25 @@ class WatchedPlanner:
         self._planner = planner
         self._lock = threading.Lock()
         self.busy_since: float | None = None
+        #: Set by deploy's signal handler: the next call (or the answer) raises KeyboardInterrupt.
+        self.interrupt_requested = False
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._planner, name)
 
     def _watched(self, fn: Callable, *args: Any) -> Any:
+        if self.interrupt_requested:
+            raise KeyboardInterrupt
         with self._lock:
             self.busy_since = time.monotonic()
         try:
-            return fn(*args)
+            answer = fn(*args)
         finally:
             with self._lock:
                 self.busy_since = None
+        if self.interrupt_requested:
+            raise KeyboardInterrupt
+        return answer
 
     def busy_for(self) -> float:
         """Seconds the current call has been running (0 when idle)."""
@@ -217,6 +224,8 @@ class Watchdog:
         self.report = report
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
+        self._halt_reason: str | None = None
+        self._halt = threading.Event()
         self._thread = threading.Thread(target=self._run, name="deploy_watchdog", daemon=True)
 
     def start(self) -> Watchdog:
@@ -234,10 +243,20 @@ class Watchdog:
         if self.report is not None:
             self.report(f"watchdog: {detail}: StopMove sent (code {code})")
 
+    def halt_soon(self, reason: str) -> None:
+        """Ask the watchdog thread to halt the base now (safe from a signal handler)."""
+        self._halt_reason = reason
+        self._halt.set()
+
     def _run(self) -> None:
         planner_fired = odom_fired = health_fired = False
         next_health = time.monotonic() + self.health_period
-        while not self._stop.wait(self.period):
+        while not self._stop.is_set():
+            self._halt.wait(self.period)
+            if self._halt.is_set():
+                self._halt.clear()
+                self._fire("halt", self._halt_reason or "halt requested", halt=True)
+                continue
             busy = self.planner.busy_for()
             if busy > self.planner_timeout and not planner_fired:
                 planner_fired = True
@@ -385,10 +404,19 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
     error = None
     recording = None
 
+    signals: list[int] = []
+
     def stop_then_interrupt(signum, frame) -> None:  # noqa: ARG001
-        # StopMove first (and no twist after it), then unwind: the loop keeps its record
-        base.halt(f"signal {signal.Signals(signum).name}")
-        raise KeyboardInterrupt
+        # The watchdog thread sends StopMove at once and halts the base (no twist after it); no
+        # RPC here: the main thread may be inside the SDK holding its locks. The loop is then
+        # interrupted at its next control step or planner answer (not inside a video write);
+        # a second signal interrupts at once.
+        signals.append(signum)
+        watchdog.halt_soon(f"signal {signal.Signals(signum).name}")
+        if len(signals) > 1:
+            raise KeyboardInterrupt
+        base.interrupt_requested = True
+        watchdog.planner.interrupt_requested = True  # the WatchedPlanner (wrappers may add)
 
     signal.signal(signal.SIGINT, stop_then_interrupt)
     signal.signal(signal.SIGTERM, stop_then_interrupt)

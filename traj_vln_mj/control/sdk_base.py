@@ -364,6 +364,8 @@ class SdkBase:
         self._next_tick: float | None = None
         self._halted: str | None = None
         self._unanswered = 0
+        #: Set from a signal handler: the next :meth:`apply` raises KeyboardInterrupt.
+        self.interrupt_requested = False
 
     # -- subscriptions ------------------------------------------------------------------------
 
@@ -510,7 +512,11 @@ class SdkBase:
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Send ``twist`` now, then wait until the control period of ``dt`` s has passed.
 
-        Halted (:meth:`halt`): nothing is sent and the step reports a blocked move."""
+        Halted (:meth:`halt`): nothing is sent and the step reports a blocked move. With
+        :attr:`interrupt_requested` set (a signal handler's request) it raises
+        ``KeyboardInterrupt`` instead: the loop is interrupted between control steps."""
+        if self.interrupt_requested:
+            raise KeyboardInterrupt
         if self._halted is None:
             self.send(twist)
         now = time.monotonic()
