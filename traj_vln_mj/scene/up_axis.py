@@ -5,17 +5,21 @@ or double-sided faces), using horizontal faces only: faces whose unit normal n h
 ``|n . a| >= cos 25 deg`` for a candidate axis a, weighted by area, binned by their height
 ``h = centroid . a`` into bins of 1 % of the extent along a.
 
-- **Axis** (x, y or z, unsigned). A floor is the largest flat surface of an indoor scene, and it
-  lies at one end of the scene with free space (an open top, or a smaller ceiling) at the other.
-  ``plane_a`` = the largest horizontal area within 3 adjacent bins; ``score_a = plane_a *
-  (1 + |sign_a|)`` (the sign score below, so an axis whose two ends look alike, like a wall pair,
-  counts less). The axis is the best score; ``axis_confidence = 1 - second / best``.
+- **Axis** (x, y or z, unsigned). A floor is the largest flat surface of an indoor scene, and
+  things stand on it. ``plane_a`` = the largest footprint (area of the projection along a,
+  sampled on a 48 x 48 grid, so both faces of a slab or a thick wall count once) of the
+  horizontal faces within 3 adjacent bins (the 3 heaviest windows tried); ``score_a = plane_a *
+  (0.25 + |sign_a|)`` with the sign score below, so an axis whose two ends look alike and on
+  whose planes nothing rests (a pair of walls) counts less. The axis is the best score;
+  ``axis_confidence = 1 - second / best``.
 - **Sign** (``sign_a`` in [-1, 1], flips exactly with the axis): the mean of the available cues
   (i) *ends*: ``(low - high) / (low + high)`` of the horizontal area in the lowest and highest
-  10 % of the extent; (ii) *support*: things rest on floors, so the small horizontal faces (table
-  tops, seats, beds: those outside the big planes, bins with >= 25 % of the largest bin) lie
-  nearer the big plane below them than the one above (+1 each, -1 the other way, area-weighted;
-  none above counts as nearer below). ``sign_confidence = |sign_a|``.
+  10 % of the extent (a floor at the bottom, an open top or a smaller ceiling); (ii) *support*:
+  things rest on floors, so the small horizontal faces (table tops, seats, beds: those more than
+  4 bins from every big plane, a bin with >= 25 % of the largest bin's area; nearer ones are
+  structure such as slab edges and wall tops) lie nearer the big plane below them than the one
+  above (+1 each, -1 the other way, area-weighted; none above counts as nearer below).
+  ``sign_confidence = |sign_a|``.
 - ``confidence = min(axis_confidence, sign_confidence)``; below :data:`AMBIGUOUS_BELOW` the result
   is reported as ambiguous (the caller warns and names how to override).
 
