@@ -117,5 +117,5 @@ def test_a_fall_ends_the_episode_as_fell():
     finally:
         w.close()
     assert result.termination == Termination.FELL
-    assert result.falls == 1
+    assert result.falls == 1 and result.metrics.falls == 1  # metrics.json counts falls
     assert Termination.FELL.exit_code == 7

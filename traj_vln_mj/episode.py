@@ -511,6 +511,7 @@ class _Loop:
                 reference_path=np.asarray(reference),
                 called_stop=termination == "stop",
                 collisions=self.plant.collisions,
+                falls=self.falls,
                 planner_calls=len(self.calls),
                 parse_failures=self.parse_failures,
                 wall_time_s=wall,

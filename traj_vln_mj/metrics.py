@@ -115,6 +115,8 @@ class EpisodeMetrics:
     path_length: float
     geodesic_start_goal: float
     collisions: int
+    #: Falls of the robot (a plant that can fall; the episode then ends as ``fell``).
+    falls: int
     planner_calls: int
     parse_failures: int
     wall_time_s: float
@@ -216,6 +218,7 @@ def compute_metrics(
     reference_path: np.ndarray | None,
     called_stop: bool,
     collisions: int = 0,
+    falls: int = 0,
     planner_calls: int = 0,
     parse_failures: int = 0,
     wall_time_s: float = 0.0,
@@ -258,6 +261,7 @@ def compute_metrics(
         path_length=pl,
         geodesic_start_goal=d0,
         collisions=collisions,
+        falls=falls,
         planner_calls=planner_calls,
         parse_failures=parse_failures,
         wall_time_s=wall_time_s,
