@@ -214,3 +214,25 @@ def test_missing_or_broken_profile_file(tmp_path):
     bad.write_text("[tracking\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_response_profile(bad)
+
+
+def test_run_cli_episode_succeeds_and_records_truth_and_odometry(tmp_path):
+    """``run --plant response``: SR 1; episode.json keeps the true poses (metrics) and the
+    drifting odometry (what the controller read) apart, and the plant in its config."""
+    import json
+
+    from traj_vln_mj.run import main
+
+    out = tmp_path / "run"
+    argv = ["plain_room", "--episode", "plain_0", "--plant", "response", "--no-video"]
+    assert main([*argv, "--out", str(out)]) == 0
+    episode = json.loads((out / "episode.json").read_text())
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sr"] == 1.0
+    assert episode["config"]["run"]["plant"] == "response"
+    poses = np.array(episode["poses"]["values"])
+    odom = np.array(episode["odometry"]["values"])
+    np.testing.assert_array_equal(poses[:, 0], odom[:, 0])
+    gap = np.linalg.norm(poses[:, 1:3] - odom[:, 1:3], axis=1)
+    assert gap[0] == 0.0 and 1e-3 < gap[-1] < 0.5
+    assert len(episode["twists"]["values"]) == len(poses) - 1
