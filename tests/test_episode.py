@@ -307,3 +307,15 @@ def test_the_shipped_example_config_parses():
         "teacher",
         3,
     )
+
+
+def test_the_run_prints_and_records_what_the_instruction_was_grounded_to(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["plain_room", "walk to the blue box", "--out", str(out), "--no-video"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    line = next(ln for ln in err.splitlines() if ln.startswith("grounded: "))
+    assert "blue box" in line
+    grounded = json.loads((out / "episode.json").read_text())["grounded"]
+    assert [g["label"] for g in grounded] == ["box"] and grounded[0]["colour"] == "blue"
+    assert grounded[0]["position"][:2] == pytest.approx([4.5, 2.0], abs=0.3)

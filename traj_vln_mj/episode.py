@@ -29,7 +29,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -44,7 +44,7 @@ from traj_vln_mj.geometry import (
     world_T_base_from_pose2d,
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
-from traj_vln_mj.grounding import ground_instruction, object_goal
+from traj_vln_mj.grounding import ground_instruction, grounding_record, object_goal
 from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
 from traj_vln_mj.outcomes import Termination
 from traj_vln_mj.planners.base import (
@@ -242,13 +242,24 @@ def check_reachable(walkable, start_xy, goal_xy, what: str = "goal") -> None:
         )
 
 
+class GoalSpec(NamedTuple):
+    """Where an episode goes: ``goal`` (3,) world m, the ``subgoals`` in order (the goal last),
+    the ``instruction`` and, when the instruction was grounded in the scene's objects, the
+    ``grounded`` objects (JSON-ready records: label, position, colour, size, room)."""
+
+    goal: np.ndarray
+    subgoals: list[np.ndarray]
+    instruction: str
+    grounded: list[dict[str, Any]]
+
+
 def resolve_goal(
     scene, *, episode=None, instruction: str | None = None, goal_xy=None, start_xy=None
-) -> tuple[np.ndarray | None, list[np.ndarray], str]:
-    """(goal, subgoals, instruction) from an episode, an explicit goal or grounding.
+) -> GoalSpec:
+    """The goal from an episode, an explicit goal or grounding the instruction.
 
     With ``start_xy`` the goal (and every subgoal) must be reachable from it
-    (:class:`UnreachableGoalError` otherwise).
+    (:class:`UnreachableGoalError` otherwise), and grounding picks only objects reachable from it.
     """
     text = instruction if instruction is not None else (episode.instruction if episode else "")
     if not text or not text.strip():
@@ -263,20 +274,24 @@ def resolve_goal(
                 f"is ({snapped[0]:.2f}, {snapped[1]:.2f})"
             )
         goal = np.array([g[0], g[1], 0.0])
-        subgoals = [goal]
+        subgoals, grounded = [goal], []
     elif episode is not None and instruction is None:
         goal = np.asarray(episode.goals[0], dtype=np.float64)
-        subgoals = [goal]
+        subgoals, grounded = [goal], []
     else:
-        objects = ground_instruction(text, scene.objects, getattr(scene, "rooms", ()))
-        subgoals = [object_goal(o, walkable) for o in objects]
+        rooms = getattr(scene, "rooms", ())
+        objects = ground_instruction(
+            text, scene.objects, rooms, walkable=walkable, start_xy=start_xy
+        )
+        subgoals = [object_goal(o, walkable, start_xy) for o in objects]
         goal = subgoals[-1]
+        grounded = grounding_record(objects, scene.objects, rooms)
     if start_xy is not None:
         for i, sub in enumerate(subgoals):
             check_reachable(
                 walkable, start_xy, sub, "goal" if i == len(subgoals) - 1 else "subgoal"
             )
-    return goal, subgoals, text
+    return GoalSpec(goal, subgoals, text, grounded)
 
 
 def run_episode(
@@ -315,22 +330,35 @@ def run_episode(
         scene = io.scene
         if scene is not None:
             start_pose = _resolve_start(scene, episode, start)
-            goal_pt, subgoals, text = resolve_goal(
+            spec = resolve_goal(
                 scene, episode=episode, instruction=instruction, goal_xy=goal, start_xy=start_pose
             )
+            if spec.grounded and progress is not None:
+                progress("grounded: " + "; ".join(g["description"] for g in spec.grounded))
         else:
             text = (instruction or "").strip()
             if not text:
                 raise EpisodeError("the instruction is empty; give one, e.g. 'walk to the sofa'")
-            start_pose, goal_pt, subgoals = np.zeros(3), None, []
+            start_pose, spec = np.zeros(3), GoalSpec(None, [], text, [])
         recorder = None
         if out_dir is not None:
             from traj_vln_mj.recorder import RunRecorder
 
             recorder = RunRecorder(Path(out_dir), video=video)
-        loop = _Loop(io, planner, config, text, goal_pt, subgoals, recorder, on_call, progress)
+        loop = _Loop(
+            io,
+            planner,
+            config,
+            spec.instruction,
+            spec.goal,
+            spec.subgoals,
+            recorder,
+            on_call,
+            progress,
+        )
         try:
             result = loop.run(start_pose, episode)
+            result.grounded = spec.grounded
         except BaseException:
             if recorder is not None:
                 recorder.abort()
