@@ -505,9 +505,15 @@ def fit_profile(
                 profile = best
             notes["command.latency_s"] = "identify: grid fit"
         profile = _fit_continuous(profile, logs, continuous)
-    for section, key, *_ in CONTINUOUS:
+    for section, key, lo, hi in CONTINUOUS:
         if f"{section}.{key}" in names:
-            notes[f"{section}.{key}"] = "identify: least squares"
+            value = _get(profile, section, key)
+            at_bound = min(abs(value - lo), abs(value - hi)) <= 1e-6 * max(1.0, hi)
+            notes[f"{section}.{key}"] = (
+                f"identify: at the fit's bound [{lo}, {hi}]: not identified by these logs"
+                if at_bound
+                else "identify: least squares"
+            )
     for section, key in DEAD_BANDS:
         if f"{section}.{key}" in names and f"{section}.{key}" not in notes:
             notes[f"{section}.{key}"] = "identify: the logs cannot tell (kept)"
