@@ -345,6 +345,8 @@ def test_lost_odometry_stops_the_robot_and_ends_the_episode(rig, tmp_path):
     log = json.loads((tmp_path / "run" / "deploy.json").read_text())
     assert "odom_timeout" in [e["kind"] for e in log["watchdog"]], err
     assert "odometry" in log["error"]
+    episode = json.loads((tmp_path / "run" / "episode.json").read_text())
+    assert episode["termination"] == "robot_error"  # the record is kept
     # the StopMoves sent while it was silent reach the twin once it listens again
     assert wait_until(
         lambda: any(_is_stop_move(c) and c["wall"] >= paused for c in _velocities_since(twin, n0)),

@@ -3,11 +3,14 @@ source written here drive a whole episode without MuJoCo, a scene or a world."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from traj_vln_mj.control.base import BodyState, Plant, PlantKind, PlantStep, SimulatedPlant
 from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
+from traj_vln_mj.errors import PlantError
 from traj_vln_mj.geometry import Intrinsics, transform_points
 from traj_vln_mj.outcomes import Termination
 from traj_vln_mj.planners import ImageConfig
@@ -154,3 +157,32 @@ def test_an_episode_runs_on_a_fake_plant_and_frame_source(offset):
     np.testing.assert_allclose(waypoint[:2], floor_point[:2] + np.asarray(offset), atol=5e-3)
     # the twists the loop sent are the ones the plant received, in order, with their times
     np.testing.assert_allclose(result.twists, np.asarray(plant.commands))
+
+
+def test_a_robot_link_failure_ends_as_robot_error_with_the_record_kept(tmp_path):
+    """Odometry going stale mid-walk (a PlantError from the plant) stops the episode as
+    robot_error (exit code 1); the calls so far and the run folder are kept."""
+
+    class Failing(FakePlant):
+        def apply(self, twist, dt):
+            if len(self.commands) == 3:
+                raise PlantError("odometry on rt/odommodestate is stale (0.80 s > 0.5 s)")
+            return super().apply(twist, dt)
+
+    cameras = PinocchioCameras()
+    plant = Failing()
+    io = EpisodeIO(
+        plant=plant,
+        frames=FlatFloorFrames(cameras.base_T_cam("head", BodyState())),
+        cameras=cameras,
+        mounts=cameras.mounts,
+    )
+    planner = Scripted(["↓", "STOP"], ["[0.5,0.8]"])
+    config = EpisodeConfig(execution=ExecutionMode.TRAJECTORY)
+    out = tmp_path / "run"
+    result = run_episode(io, planner, config, instruction="walk ahead", out_dir=out, video=False)
+    assert result.termination is Termination.ROBOT_ERROR
+    assert result.termination.exit_code == 1
+    assert result.calls[-1].error_type == "PlantError" and "stale" in result.calls[-1].error
+    assert len(result.twists) == 4 and len(plant.commands) == 3
+    assert json.loads((out / "episode.json").read_text())["termination"] == "robot_error"

@@ -157,25 +157,3 @@ def test_ctrl_c_keeps_the_partial_record_as_interrupted(world, tmp_path):
     assert len(episode["calls"]) == 3
     assert episode["calls"][-1]["error_type"] == "KeyboardInterrupt"
     assert (out / "metrics.json").exists()
-
-
-def test_terminations_are_one_enumeration_with_one_exit_code_each():
-    assert {t.value for t in Termination} == {
-        "stop",
-        "max_calls",
-        "stuck",
-        "parse_failure",
-        "planner_error",
-        "fell",
-        "interrupted",
-    }
-    codes = {t: t.exit_code for t in Termination}
-    assert codes == {
-        Termination.STOP: 0,
-        Termination.MAX_CALLS: 3,
-        Termination.STUCK: 4,
-        Termination.PARSE_FAILURE: 5,
-        Termination.PLANNER_ERROR: 6,
-        Termination.FELL: 7,
-        Termination.INTERRUPTED: 130,
-    }

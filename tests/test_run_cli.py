@@ -77,6 +77,7 @@ def test_exit_code_table_is_the_documented_one():
         "parse_failure": 5,
         "planner_error": 6,
         "fell": 7,
+        "robot_error": 1,
         "interrupted": 130,
     }
     assert set(RUN_EXIT_CODES) == set(Termination) and BAD_INPUT_EXIT == 2

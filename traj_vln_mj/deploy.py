@@ -20,8 +20,9 @@ Safety (docs/deploy.md):
 - A watchdog thread sends ``StopMove`` when the planner has not answered within
   ``--planner-timeout`` s (20; the remote planner's own timeout too, so the episode then ends as
   ``planner_error``) or no odometry arrived within ``--odom-timeout`` s (0.5) while the loop
-  runs (stale odometry also ends the episode, exit 1); while the robot executes it asks the
-  planner server's ``/health`` every second, and a server that does not answer halts the base
+  runs (stale odometry also ends the episode as ``robot_error``, exit 1, record kept); while the
+  robot executes it asks the planner server's ``/health`` every second, and a server that does
+  not answer halts the base
   (``StopMove``, no more twists; the next planner call then fails: ``planner_error``).
 - Ctrl-C and SIGTERM send ``StopMove`` at once (and halt the base: no twist after it); the
   loop then ends as ``interrupted`` at its next control step or planner answer, with its record
@@ -30,9 +31,9 @@ Safety (docs/deploy.md):
   anything is sent: otherwise a one-line error names the state (exit 2).
 
 Exit codes: per termination (:data:`traj_vln_mj.outcomes.RUN_EXIT_CODES`: 0 stop, 3 max_calls, 4
-stuck, 5 parse_failure, 6 planner_error, 7 fell, 130 interrupted), 2 bad input or a robot not
-ready (nothing sent), 1 a failure during the episode (the robot was stopped; the message says
-what).
+stuck, 5 parse_failure, 6 planner_error, 7 fell, 1 robot_error, 130 interrupted), 2 bad input
+or a robot not ready (nothing sent), 1 also for any other failure during the episode (the robot
+was stopped; the message says what).
 """
 
 from __future__ import annotations
@@ -456,7 +457,9 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             video=args.video,
         )
         code = result.termination.exit_code
-        _say(f"{result.termination}")
+        if result.calls and result.calls[-1].error and code != 0:
+            error = result.calls[-1].error  # e.g. robot_error: the robot link failed
+        _say(f"{result.termination}" + (f": {error}" if error else ""))
     except KeyboardInterrupt:
         code = INTERRUPTED_EXIT
         error = "interrupted (Ctrl-C / SIGTERM)"

@@ -35,7 +35,7 @@ import numpy as np
 
 from traj_vln_mj.control.base import Plant, SimulatedPlant
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
-from traj_vln_mj.errors import EpisodeError, PlanParseError, UnreachableGoalError
+from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
     deproject_pixels,
@@ -496,6 +496,9 @@ class _Loop:
         except _PlannerRaisedError as exc:
             self._record_error(record, exc.original)
             return Termination.PLANNER_ERROR
+        except PlantError as exc:  # the robot link failed: stop here, keep the record
+            self._record_error(record, exc)
+            return Termination.ROBOT_ERROR
         if self.fell:
             return Termination.FELL
         if outcome == "stop":
@@ -511,7 +514,7 @@ class _Loop:
         record.error_traceback = "".join(traceback.format_exception(exc, limit=20))
 
     def _close_record(self, record: CallRecord) -> None:
-        record.pose_after = self.plant.odometry().tolist()
+        record.pose_after = self._last_odometry().tolist()
         self.calls.append(record)
         if self.on_call is not None:
             self.on_call(record)
@@ -793,6 +796,13 @@ class _Loop:
         if isinstance(self.plant, SimulatedPlant):
             return self.plant.true_pose2d()
         return self.plant.odometry()
+
+    def _last_odometry(self) -> np.ndarray:
+        """The odometry now, or the last logged one when the robot link has failed."""
+        try:
+            return self.plant.odometry()
+        except PlantError:
+            return np.asarray(self.odometry[-1][1:], dtype=np.float64)
 
     def _log_pose(self) -> None:
         t = float(self.plant.time)

@@ -60,5 +60,10 @@ class CalibrationError(TrajVlnError, ValueError):
     """Camera calibration input is unusable (no floor, too few markers, bad depth, ...)."""
 
 
+class PlantError(TrajVlnError, RuntimeError):
+    """The plant failed during an episode: the link to a robot (stale odometry, commands
+    refused or unanswered). The episode ends as ``robot_error`` with its record kept."""
+
+
 class UnreachableGoalError(EpisodeError):
     """A goal (or a point to walk to) is free floor but cannot be reached from the start."""

@@ -15,6 +15,9 @@ stuck        the robot moved less than ``stuck_distance`` over        4
 parse_failure  an answer stayed malformed after the retries           5
 planner_error  the planner raised (recorded with its type and text)   6
 fell         the robot fell (a plant that can fall)                   7
+robot_error  the link to the robot failed mid-episode (stale          1
+             odometry, commands refused or unanswered); the robot is
+             stopped and the record kept
 interrupted  Ctrl-C (SIGINT); the partial record is kept              130
 ===========  =======================================================  =========
 
@@ -41,6 +44,7 @@ class Termination(StrEnum):
     PARSE_FAILURE = "parse_failure"
     PLANNER_ERROR = "planner_error"
     FELL = "fell"
+    ROBOT_ERROR = "robot_error"
     INTERRUPTED = "interrupted"
 
     @property
@@ -57,6 +61,7 @@ RUN_EXIT_CODES: dict[Termination, int] = {
     Termination.PARSE_FAILURE: 5,
     Termination.PLANNER_ERROR: 6,
     Termination.FELL: 7,
+    Termination.ROBOT_ERROR: 1,
     Termination.INTERRUPTED: INTERRUPTED_EXIT,
 }
 

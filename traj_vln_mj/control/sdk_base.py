@@ -33,7 +33,7 @@ import numpy as np
 
 from traj_vln_mj.control.base import PlantKind, PlantStep
 from traj_vln_mj.control.follower import FollowerConfig, Twist
-from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.errors import ConfigError, PlantError, TrajVlnError
 from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
@@ -60,6 +60,11 @@ HG_MOTOR_SLOTS = 35
 
 class SdkError(TrajVlnError, RuntimeError):
     """The Unitree SDK is missing, or the robot (or its twin) refused or did not answer."""
+
+
+class SdkLinkError(SdkError, PlantError):
+    """The link to the robot failed mid-episode (stale odometry, a refused or unanswered
+    command): the episode ends as ``robot_error`` with its record kept."""
 
 
 def import_sdk() -> None:
@@ -426,7 +431,7 @@ class SdkBase:
             odom, at = self._odom, self._odom_at
         age = time.monotonic() - at
         if odom is None or age > self.config.odom_timeout:
-            raise SdkError(
+            raise SdkLinkError(
                 f"odometry on {ODOM_TOPIC} is stale ({age:.2f} s > odom_timeout "
                 f"{self.config.odom_timeout} s)"
                 if odom is not None
@@ -500,13 +505,13 @@ class SdkBase:
             self._unanswered += 1
             if self._unanswered < MAX_UNANSWERED:
                 return cmd
-            raise SdkError(
+            raise SdkLinkError(
                 f"the robot did not answer {self._unanswered} SetVelocity calls in a row "
                 f"(code {code}, rpc_timeout {self.config.rpc_timeout} s)"
             )
         self._unanswered = 0
         if code not in (None, 0):
-            raise SdkError(f"SetVelocity{capped.as_tuple()} was refused with code {code}")
+            raise SdkLinkError(f"SetVelocity{capped.as_tuple()} was refused with code {code}")
         return cmd
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
