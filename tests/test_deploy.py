@@ -247,14 +247,14 @@ def test_deploy_with_the_twin_sends_every_twist_of_its_episode_in_order(rig, tmp
 def test_deploy_dry_run_sends_nothing_to_the_twin(rig, tmp_path):
     twin, url, _ = rig
     n0 = len(twin.commands("SetVelocity"))
-    proc = _deploy(
-        twin, url, tmp_path / "run", "--dry-run", "--max-calls", "2", "--max-steps-per-call", "3"
-    )
+    args = ["--dry-run", "--max-calls", "2", "--max-steps-per-call", "3", "--rerun"]
+    proc = _deploy(twin, url, tmp_path / "run", *args)
     _, err = proc.communicate(timeout=240)
     assert proc.returncode in RUN_EXIT_CODES.values(), err
     log = json.loads((tmp_path / "run" / "deploy.json").read_text())
     assert log["dry_run"] and log["sent"] and all(c["code"] is None for c in log["sent"])
     assert _velocities_since(twin, n0) == []
+    assert (tmp_path / "run" / "episode.rrd").stat().st_size > 0  # deploy --rerun
 
 
 @pytest.mark.slow

@@ -133,6 +133,8 @@ class DeployArgs:
     """Most planner calls in the episode."""
     video: bool = True
     """Record the forward view and the down view with its trajectory (video.mp4)."""
+    rerun: bool = False
+    """Also write episode.rrd (a Rerun recording: cameras, pixels, waypoints, twists)."""
     max_steps_per_call: int = 200
     """Most control periods per planner call."""
     waypoints_per_call: int = 1
@@ -344,6 +346,10 @@ def prepare(args: DeployArgs):
     from traj_vln_mj.robot.constants import G1
 
     import_sdk()
+    if args.rerun:
+        from traj_vln_mj.viz.rerun_log import require_rerun
+
+        require_rerun()  # a missing viz extra is bad input, before the robot is commanded
     out = args.out = run_dir(args)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
@@ -445,6 +451,11 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             execution=ExecutionMode.TRAJECTORY,
             follower=follower,
         )
+        rrd = None
+        if args.rerun:
+            from traj_vln_mj.viz.rerun_log import EpisodeRecording
+
+            rrd = EpisodeRecording(Path(args.out) / "episode.rrd", io)
         watchdog.start()
         result = run_episode(
             io,
@@ -452,10 +463,13 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             config,
             instruction=args.instruction,
             out_dir=args.out,
+            on_call=rrd.on_call if rrd is not None else None,
             progress=_say,
             run_config={"deploy": dataclasses.asdict(args)},
             video=args.video,
         )
+        if rrd is not None and result.out_dir is not None:
+            rrd.finish(result, path=Path(result.out_dir) / "episode.rrd")
         code = result.termination.exit_code
         if result.calls and result.calls[-1].error and code != 0:
             error = result.calls[-1].error  # e.g. robot_error: the robot link failed
