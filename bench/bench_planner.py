@@ -124,7 +124,13 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--arch", default="qwen3vl", choices=["qwen3vl", "qwen25vl"])
-    parser.add_argument("--max-new-tokens-stage2", type=int, default=128)
+    parser.add_argument(
+        "--max-new-tokens-stage2",
+        type=int,
+        default=None,
+        help="stage-2 token budget (default: auto, the longest answer of --max-points points)",
+    )
+    parser.add_argument("--max-points", type=int, default=16, help="the paper's card: 16")
     parser.add_argument("--skip-tiny", action="store_true")
     args = parser.parse_args(argv)
 
@@ -144,12 +150,17 @@ def main(argv=None) -> int:
         history_size=(392, 392),
         current_size=(640, 480),
         down_size=(640, 480),
-        max_new_tokens_stage2=args.max_new_tokens_stage2,
     )
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         ckpt = write_tiny_checkpoint(Path(tmp) / "tiny", args.arch)
-        card = write_tiny_card(Path(tmp) / "tiny.toml", ckpt, args.arch)
+        card = write_tiny_card(
+            Path(tmp) / "tiny.toml",
+            ckpt,
+            args.arch,
+            max_points=args.max_points,
+            max_new_tokens_stage2=args.max_new_tokens_stage2,
+        )
         print(f"tiny.write_s: {time.perf_counter() - t0:.2f}")
         if not args.skip_tiny:
             t0 = time.perf_counter()
