@@ -223,6 +223,12 @@ def load_response_profile(path: str | Path | None = None) -> ResponseProfile:
     return profile_from_dict(raw, source=str(path))
 
 
+def shipped_odometry_drift() -> OdometryDriftConfig:
+    """The G1's odometry drift of the shipped profile (``[odometry]`` of ``response.toml``), which
+    every simulated plant with odometry drift uses by default."""
+    return load_response_profile().odometry
+
+
 def profile_to_toml(profile: ResponseProfile, comments: dict[str, str] | None = None) -> str:
     """TOML text of ``profile``; ``comments`` maps ``section.key`` to a trailing comment."""
     comments = comments or {}
@@ -522,4 +528,5 @@ __all__ = [
     "load_response_profile",
     "profile_from_dict",
     "profile_to_toml",
+    "shipped_odometry_drift",
 ]
