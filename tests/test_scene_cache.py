@@ -189,3 +189,28 @@ def test_hand_made_scene_without_a_content_key_is_compiled_every_time():
     assert cached_model(Bare(), {}, lambda: calls.append(1) or "model") == "model"
     assert cached_model(Bare(), {}, lambda: calls.append(1) or "model") == "model"
     assert len(calls) == 2
+
+
+def test_build_world_compiles_a_scene_once_then_loads_it(tmp_path, monkeypatch):
+    """The second world of the same scene comes from the model cache: no compile, same render."""
+    from traj_vln_mj import world as world_mod
+
+    scene = _scene(tmp_path)
+    real = world_mod.compile_with_robot
+    calls = []
+    monkeypatch.setattr(
+        world_mod, "compile_with_robot", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    frames = []
+    for _ in range(2):
+        w = world_mod.build_world(scene)
+        try:
+            w.plant.reset(np.asarray(scene.default_start, float))
+            frames.append(w.sensors.render(w.data, "head", depth=True))
+        finally:
+            w.close()
+    assert len(calls) == 1
+    a, b = frames
+    assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 1.0
+    np.testing.assert_allclose(np.nan_to_num(a.depth), np.nan_to_num(b.depth), atol=1e-3)
+    np.testing.assert_allclose(a.world_T_cam, b.world_T_cam, atol=1e-9)

@@ -141,7 +141,15 @@ def make_sensors(
 
 
 def _kinematic_world(scene, mounts, robot_xml, config):
-    model = compile_with_robot(scene.make_spec(), mounts, robot_xml=robot_xml)
+    from traj_vln_mj.scene.cache_model import cached_model  # a cached scene is ready at once
+
+    model = cached_model(
+        scene,
+        mounts,
+        lambda: compile_with_robot(scene.make_spec(), mounts, robot_xml=robot_xml),
+        robot_xml=robot_xml,
+        variant=PlantKind.KINEMATIC.value,
+    )
     data = mujoco.MjData(model)
     kin = KinematicPlant(
         model,
