@@ -13,6 +13,7 @@ from traj_vln_mj.control.odometry import (
     compose_pose2d,
     relative_pose2d,
 )
+from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.errors import ConfigError
 
 
@@ -109,3 +110,41 @@ def test_response_plant_odometry_drifts_and_metrics_keep_the_truth():
     for _ in range(30):
         plant_exact.apply(Twist(0.4), 0.1)
     np.testing.assert_array_equal(plant_exact.odometry(), plant_exact.true_pose2d())
+
+
+def test_physics_plant_odometry_drifts_from_its_truth():
+    """The physics plant reads its true pelvis pose through the same drift (rates 0: truth)."""
+    pytest.importorskip("onnxruntime")
+    import mujoco
+
+    from traj_vln_mj.control.follower import Twist
+    from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy
+    from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
+    from traj_vln_mj.robot import attach_robot
+    from traj_vln_mj.robot.physics_model import make_physics_ready
+
+    try:
+        policy = OnnxPolicy()
+    except LocomotionPolicyError as err:
+        pytest.skip(str(err))
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[30, 30, 0.1])
+    attach_robot(spec, {})
+    make_physics_ready(spec)
+    model = spec.compile()
+    gaps = {}
+    for name, drift in (
+        ("drift", OdometryDriftConfig(position_rw=0.05, yaw_rw_per_s=0.01, seed=2)),
+        ("exact", OdometryDriftConfig()),
+    ):
+        plant = PhysicsPlant(
+            model, mujoco.MjData(model), config=PhysicsPlantConfig(odometry=drift), policy=policy
+        )
+        plant.reset(np.zeros(3))
+        np.testing.assert_array_equal(plant.odometry(), plant.true_pose2d())
+        for _ in range(30):
+            step = plant.apply(Twist(0.4), 0.1)
+        np.testing.assert_array_equal(step.pose2d, plant.odometry())
+        gaps[name] = float(np.linalg.norm(plant.odometry()[:2] - plant.true_pose2d()[:2]))
+    assert gaps["exact"] == 0.0 and gaps["drift"] > 1e-3
+    assert PhysicsPlantConfig().odometry == load_response_profile().odometry

@@ -149,7 +149,7 @@ def test_body_state_is_the_pelvis_attitude_in_its_yaw_frame(plant):
         plant.apply(Twist(0.4, 0.0, 0.3), DT)
         state = plant.body_state()
         rolls.append(state.pelvis_roll)
-        yaw = plant.odometry()[2]
+        yaw = plant.true_pose2d()[2]  # the truth (odometry drifts)
         pelvis = plant.model.body(G1.ROOT_BODY).id
         world_R_pelvis = plant.data.xmat[pelvis].reshape(3, 3)
         rebuilt = rot_z(yaw) @ rpy_to_matrix((state.pelvis_roll, state.pelvis_pitch, 0.0))

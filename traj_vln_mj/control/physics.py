@@ -8,8 +8,10 @@ error, sway and falls are whatever the simulated robot does.
 
 - ``reset(pose2d)``: the robot is placed at the policy's default pose with its soles on the floor,
   heading ``yaw``, then stands under a zero command for ``settle_s`` seconds; time restarts at 0.
-- Odometry: for now the true pelvis pose projected to the floor (drift comes with the response
-  plant). ``body_state()``: joint positions, pelvis roll / pitch relative to its yaw-only frame,
+- Odometry: the true pelvis pose projected to the floor, drifting
+  (:class:`~traj_vln_mj.control.odometry.OdometryDrift`, ``PhysicsPlantConfig.odometry``, by
+  default the G1 profile's ``[odometry]`` in ``assets/g1/response.toml``; rates 0: the truth).
+  ``body_state()``: joint positions, pelvis roll / pitch relative to its yaw-only frame,
   pelvis height above the floor (what the IMU and joint encoders give).
 - Collisions: a control period is a collision when a non-foot robot geom touched scene geometry
   (the floor, the obstacle boxes of :func:`~traj_vln_mj.robot.physics_model.add_obstacle_boxes`)
@@ -32,6 +34,7 @@ import numpy as np
 from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
+from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import rot_z, wrap_angle
 from traj_vln_mj.robot.constants import G1
@@ -58,6 +61,8 @@ class PhysicsPlantConfig:
     guard_lookahead_s: float = 0.5
     #: Height (m) of the lowest sole point above the floor when the robot is placed.
     drop_height: float = 0.002
+    #: Odometry drift (default: the shipped G1 profile's; all rates 0 gives the truth).
+    odometry: OdometryDriftConfig = field(default_factory=lambda: _shipped_drift())
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -68,6 +73,12 @@ class PhysicsPlantConfig:
             )
         if self.settle_s < 0:
             raise ConfigError(f"settle_s must be >= 0, got {self.settle_s}")
+
+
+def _shipped_drift() -> OdometryDriftConfig:
+    from traj_vln_mj.control.response import shipped_odometry_drift
+
+    return shipped_odometry_drift()
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -138,6 +149,7 @@ class PhysicsPlant:
         self._normals: np.ndarray | None = None
         self._clearance: np.ndarray | None = None
         self._debt = 0.0
+        self.drift = OdometryDrift(self.config.odometry)
         self.collisions = 0
         self.contact_collisions = 0
         self.grid_collisions = 0
@@ -177,11 +189,13 @@ class PhysicsPlant:
         self.collisions = self.contact_collisions = self.grid_collisions = 0
         self.fell = self._has_fallen()
         mujoco.mj_forward(m, d)
+        self.drift.reset(self.true_pose2d())
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
         twist, refused = self._grid_guard(twist, dt)
         touched = self._run(dt, twist)
+        self.drift.update(self.true_pose2d(), dt)
         collided = touched or refused
         self.contact_collisions += int(touched)
         self.grid_collisions += int(refused)
@@ -190,8 +204,8 @@ class PhysicsPlant:
         return PlantStep(self.odometry(), collided, self.fell)
 
     def odometry(self) -> np.ndarray:
-        """The true pelvis pose projected to the floor (x, y, yaw): no drift yet."""
-        return self.true_pose2d()
+        """The drifting estimate of the base pose (x, y, yaw); the truth with drift rates 0."""
+        return self.drift.estimate
 
     def true_pose2d(self) -> np.ndarray:
         """The true base pose (x, y, yaw) under the pelvis."""
