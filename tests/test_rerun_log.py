@@ -261,6 +261,8 @@ def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
             reference_path=None,
             twists=None,
             termination="stop",
+            collision_times=[],
+            fall_times=[],
             instruction="stand still",
             metrics=None,
         )
@@ -347,6 +349,8 @@ def test_pixels_without_depth_are_logged_as_skipped_with_the_reason(tmp_path):
             reference_path=None,
             twists=None,
             termination="stop",
+            collision_times=[],
+            fall_times=[],
             instruction="look down",
             metrics=None,
         )
@@ -364,3 +368,51 @@ def test_pixels_without_depth_are_logged_as_skipped_with_the_reason(tmp_path):
     assert np.allclose(np.asarray(true_pts)[0, 2], 2.0, atol=1e-6)
     (line,) = column(rrd["/planner/calls"], "TextLog:text")
     assert "1 pixels skipped: no valid depth" in line[0]
+
+
+def test_collisions_and_falls_are_events_at_their_control_period(tmp_path):
+    """Each control period in collision is one 'collision' event at its simulated time (a plant
+    wrapped here reports every 5th period in collision and a fall at the 12th)."""
+    from traj_vln_mj.control.base import PlantStep
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.viz.rerun_log import EpisodeRecording
+    from traj_vln_mj.world import build_world
+
+    world = build_world(load_scene("plain_room"))
+    apply = world.plant.apply
+    count = {"n": 0}
+
+    def flaky_apply(twist, dt):
+        step = apply(twist, dt)
+        count["n"] += 1
+        return PlantStep(step.pose2d, count["n"] % 5 == 0, count["n"] == 12)
+
+    world.plant.apply = flaky_apply
+    try:
+        recording = EpisodeRecording(tmp_path / "episode.rrd", world)
+        result = run_episode(
+            world,
+            make_planner("teacher"),
+            EpisodeConfig(max_calls=6),
+            episode=world.scene.episodes[1],
+            video=False,
+            on_call=recording.on_call,
+        )
+        path = recording.finish(result)
+    finally:
+        world.close()
+    assert str(result.termination) == "fell" and len(result.fall_times) == 1
+    assert len(result.collision_times) == 2  # periods 5 and 10
+    events = read_rrd(path)["/events"]
+    texts = [v[0] for v in column(events, "TextLog:text")]
+    assert texts.count("collision") == 2 and texts.count("the robot fell") == 1
+    times = [t for rb in events for t in rb.column("sim_time").to_pylist()]
+    for t in result.collision_times + result.fall_times:
+        assert any(abs(_seconds(x) - t) < 1e-6 for x in times if x is not None)
+
+
+def _seconds(t) -> float:
+    """A sim_time cell (a timedelta or integer nanoseconds) in seconds."""
+    return t.total_seconds() if hasattr(t, "total_seconds") else float(t) * 1e-9

@@ -179,6 +179,9 @@ class EpisodeResult:
     twists: np.ndarray | None = None
     falls: int = 0
     grounded: list[dict[str, Any]] = field(default_factory=list)
+    #: Simulated (or robot) time at the end of every control period in collision, and of a fall.
+    collision_times: list[float] = field(default_factory=list)
+    fall_times: list[float] = field(default_factory=list)
 
 
 class _Clock:
@@ -432,6 +435,8 @@ class _Loop:
         self.parse_failures = 0
         self.falls = 0
         self.fell = False
+        self.collision_times: list[float] = []
+        self.fall_times: list[float] = []
         self.clock = _Clock()
         mode = config.execution
         if mode is ExecutionMode.AUTO:
@@ -564,6 +569,8 @@ class _Loop:
             odometry=np.asarray(self.odometry, dtype=np.float64).reshape(-1, 4),
             twists=np.asarray(self.twists, dtype=np.float64).reshape(-1, 4),
             falls=self.falls,
+            collision_times=self.collision_times,
+            fall_times=self.fall_times,
         )
 
     def _episode_goal(self, episode) -> bool:
@@ -778,9 +785,12 @@ class _Loop:
         self.clock.add("control", time.perf_counter() - t0)
         self._log_pose()
         self._step_count += 1
+        if step.collided:
+            self.collision_times.append(float(self.plant.time))
         if step.fell:
             self.falls += 1
             self.fell = True
+            self.fall_times.append(float(self.plant.time))
             return False
         if self._step_count % max(1, self.config.video_every) == 0:
             t0 = time.perf_counter()

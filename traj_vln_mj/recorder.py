@@ -216,6 +216,8 @@ class RunRecorder:
                 "odometry": {"columns": ["t", "x", "y", "yaw"], "values": result.odometry},
                 "twists": {"columns": ["t", "vx", "vy", "wz"], "values": result.twists},
                 "falls": result.falls,
+                "collision_times": result.collision_times,
+                "fall_times": result.fall_times,
                 "grounded": result.grounded,
                 "timing_s": result.timing,
             }

@@ -37,7 +37,8 @@ frame z up, metres; camera entities use the OpenCV optical frame, x right, y dow
 ``control/commanded/{vx,vy,wz}``    the twist sent each control period (m/s, rad/s, base frame)
 ``control/achieved/{vx,vy,wz}``     the base velocity achieved (finite differences of the true
                                     poses, base frame)
-``events``                          collisions (per call) and falls, as warning / error lines
+``events``                          each control period in collision and each fall, at its
+                                    time, as warning / error lines
 ==================================  ============================================================
 
 Size: RGB as JPEG (quality :data:`JPEG_QUALITY`), depth as 16-bit PNG, the mesh once (static);
@@ -449,24 +450,14 @@ class EpisodeRecording:
             if record.down_frame is not None:
                 self._log_down(rec, record, note, poses)
             if note is not None:
-                if record.collisions:
-                    rec.set_time("sim_time", duration=note["t_end"])
-                    rec.log(
-                        "events",
-                        rr.TextLog(
-                            f"call {record.index}: {record.collisions} control periods in "
-                            "collision",
-                            level=rr.TextLogLevel.WARN,
-                        ),
-                    )
                 t_start = note["t_end"]
+        for t in result.collision_times:  # one event per control period in collision
+            rec.set_time("sim_time", duration=t)
+            rec.log("events", rr.TextLog("collision", level=rr.TextLogLevel.WARN))
+        for t in result.fall_times:
+            rec.set_time("sim_time", duration=t)
+            rec.log("events", rr.TextLog("the robot fell", level=rr.TextLogLevel.ERROR))
         rec.set_time("sim_time", duration=t_start)
-        falls = int(getattr(result, "falls", 0) or 0)
-        if falls or str(result.termination) == "fell":
-            rec.log(
-                "events",
-                rr.TextLog(f"the robot fell ({max(falls, 1)}x)", level=rr.TextLogLevel.ERROR),
-            )
         rec.log("events", rr.TextLog(f"episode ended: {result.termination}"))
 
     def _log_down(self, rec, record, note, poses) -> None:
