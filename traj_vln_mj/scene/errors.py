@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from traj_vln_mj.errors import EpisodeError, SceneError
+from traj_vln_mj.errors import EpisodeError, SceneError, UnreachableGoalError
 
 
 class SceneFileNotFoundError(SceneError):
@@ -37,5 +37,14 @@ class StartPoseError(EpisodeError):
     """An episode start (or goal) lies inside furniture/walls or outside the walkable floor."""
 
 
-class UnreachableGoalError(EpisodeError):
-    """An episode goal cannot be reached from its start on the walkable floor."""
+__all__ = [
+    "EmptyMeshError",
+    "EpisodeFileNotFoundError",
+    "EpisodeFormatError",
+    "NoWalkableFloorError",
+    "NonFiniteMeshError",
+    "SceneFileNotFoundError",
+    "StartPoseError",
+    "UnreachableGoalError",  # the package's one class, re-exported for the scene modules
+    "UnsupportedFormatError",
+]
