@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -217,3 +219,21 @@ def test_grounding_skips_objects_reachable_only_from_another_component(tmp_path)
     with pytest.raises(UnreachableGoalError, match="table the instruction names"):
         ground_instruction("go to the table", [boxed], walkable=grid, start_xy=start)
     assert ground_instruction("go to the table", [boxed]) == [boxed]  # no start: as before
+
+
+def test_eval_runs_each_episode_on_its_own_storey(tmp_path, monkeypatch):
+    """eval builds the world of the storey each episode starts on (the teacher succeeds on both)."""
+    from traj_vln_mj.eval.__main__ import main as eval_main
+
+    monkeypatch.setenv("TRAJ_VLN_MJ_CACHE", str(tmp_path / "c"))
+    folder = _house_folder(tmp_path)
+    out = tmp_path / "eval"
+    argv = [str(folder / "episodes.json"), "--scene", str(folder), "--planner", "teacher"]
+    rc = eval_main([*argv, "--workers", "1", "--out", str(out), "--save-runs", "--no-video"])
+    records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert rc == 0, records
+    assert {r["episode_id"] for r in records} == {"storey0", "storey1"}
+    assert all(r["status"] == "ok" and r["metrics"]["sr"] == 1.0 for r in records), records
+    for r in records:  # each ran in the world of its own storey
+        episode = json.loads((Path(r["run_dir"]) / "episode.json").read_text())
+        assert episode["scene_placement"]["storey"] == int(r["episode_id"][-1]), r["episode_id"]

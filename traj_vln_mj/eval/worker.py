@@ -114,37 +114,45 @@ class EvalWorker:
         self._scene_error: str | None = None
 
     def _world_for(self, job: Job) -> Any:
+        """The world of the job's scene on the storey its episode starts on (built once per
+        scene and storey in a row)."""
         if job.scene_source != self._scene_source:
             self._close_world()
             self._scene_source = job.scene_source
             self._scene_error = None
             try:
                 from traj_vln_mj.scene import load_scene
-                from traj_vln_mj.world import build_world
 
                 self._scene = load_scene(job.scene_source)
-                self._world = build_world(
-                    self._scene,
-                    mounts=self.settings.mounts,
-                    robot_xml=self.settings.robot_xml,
-                    depth_noise=self.settings.depth_noise,
-                    seed=job.seed,
-                    plant=self.settings.plant,
-                )
             except Exception as exc:  # one bad scene fails its episodes, not the run
                 self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
                 raise
         elif self._scene_error is not None:
             raise _SceneUnavailableError(self._scene_error)
+        scene = self._scene.for_start(episode=job.episode)
+        if self._world is None or self._world.scene.storey != scene.storey:
+            from traj_vln_mj.world import build_world
+
+            if self._world is not None:
+                self._world.close()
+                self._world = None
+            self._world = build_world(
+                scene,
+                mounts=self.settings.mounts,
+                robot_xml=self.settings.robot_xml,
+                depth_noise=self.settings.depth_noise,
+                seed=job.seed,
+                plant=self.settings.plant,
+            )
         return self._world
 
     def _close_world(self) -> None:
-        if self._world is not None:
-            try:
+        try:
+            if self._world is not None:
                 self._world.close()
-            finally:
-                self._world = None
-                self._scene = None
+        finally:
+            self._world = None
+            self._scene = None
 
     def run(self, job: Job, attempt: int = 1) -> dict[str, Any]:
         """Run one job and return its result record (``status`` ok or error)."""
