@@ -319,3 +319,21 @@ def test_the_run_prints_and_records_what_the_instruction_was_grounded_to(tmp_pat
     grounded = json.loads((out / "episode.json").read_text())["grounded"]
     assert [g["label"] for g in grounded] == ["box"] and grounded[0]["colour"] == "blue"
     assert grounded[0]["position"][:2] == pytest.approx([4.5, 2.0], abs=0.3)
+
+
+def test_world_camera_models_follow_the_mounts_they_were_built_for(world):
+    """One camera model per distinct set of mounts, built once, found by content: a dict freed
+    after use cannot hand its model to a new dict that reuses its id."""
+    from traj_vln_mj.extrinsics.mount_edit import perturbed_mounts
+
+    world.plant.reset(np.array([3.0, 2.0, 0.3]))
+    truth = world.base_T_cam("head")
+    assert world.cameras() is world.cameras(dict(world.mounts))
+    believed = perturbed_mounts(world.mounts, "head", z=0.05)
+    moved = world.base_T_cam("head", believed)
+    assert moved[2, 3] == pytest.approx(truth[2, 3] + 0.05, abs=1e-6)
+    assert world.cameras(believed) is world.cameras(perturbed_mounts(world.mounts, "head", z=0.05))
+    del believed
+    fresh = [dict(world.mounts) for _ in range(200)]  # some reuse the freed dict's id
+    for mounts in fresh:
+        np.testing.assert_allclose(world.base_T_cam("head", mounts), truth, atol=1e-9)

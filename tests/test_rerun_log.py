@@ -72,6 +72,22 @@ def column(batches, name) -> list:
     return [v for _, v in rows]
 
 
+def _result(poses, calls, instruction):
+    """A stopped episode's result with these poses and calls (no goal, no metrics)."""
+    from traj_vln_mj.episode import EpisodeResult
+    from traj_vln_mj.outcomes import Termination
+
+    return EpisodeResult(
+        termination=Termination.STOP,
+        calls=calls,
+        poses=poses,
+        metrics=None,
+        goal=None,
+        subgoals=[],
+        instruction=instruction,
+    )
+
+
 def n_rows(batches, name) -> int:
     return sum(1 for v in column(batches, name) if v is not None)
 
@@ -245,8 +261,6 @@ def test_eval_rerun_needs_save_runs(tmp_path, capsys):
 
 def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
     """Over MESH_FACE_LIMIT triangles the mesh is left out; the walkable map lies on the floor."""
-    from types import SimpleNamespace
-
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.viz import rerun_log
     from traj_vln_mj.world import build_world
@@ -254,18 +268,7 @@ def test_a_large_scene_is_shown_as_its_walkable_map(tmp_path, monkeypatch):
     monkeypatch.setattr(rerun_log, "MESH_FACE_LIMIT", 10)
     world = build_world(load_scene("plain_room"))
     try:
-        result = SimpleNamespace(
-            poses=np.array([[0.0, 1.0, 1.0, 0.0], [0.1, 1.05, 1.0, 0.0]]),
-            calls=[],
-            goal=None,
-            reference_path=None,
-            twists=None,
-            termination="stop",
-            collision_times=[],
-            fall_times=[],
-            instruction="stand still",
-            metrics=None,
-        )
+        result = _result(np.array([[0.0, 1.0, 1.0, 0.0], [0.1, 1.05, 1.0, 0.0]]), [], "stand still")
         path = rerun_log.EpisodeRecording(tmp_path / "episode.rrd", world).finish(result)
     finally:
         world.close()
@@ -308,8 +311,6 @@ def test_an_episode_io_is_recorded_from_the_robots_own_camera_model(tmp_path):
 
 
 def test_pixels_without_depth_are_logged_as_skipped_with_the_reason(tmp_path):
-    from types import SimpleNamespace
-
     from traj_vln_mj.episode import CallRecord
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.sensors import Frame
@@ -342,18 +343,7 @@ def test_pixels_without_depth_are_logged_as_skipped_with_the_reason(tmp_path):
         )
         recording = EpisodeRecording(tmp_path / "episode.rrd", world)
         recording.on_call(record)
-        result = SimpleNamespace(
-            poses=np.array([[0.0, 1.0, 1.0, 0.0]]),
-            calls=[record],
-            goal=None,
-            reference_path=None,
-            twists=None,
-            termination="stop",
-            collision_times=[],
-            fall_times=[],
-            instruction="look down",
-            metrics=None,
-        )
+        result = _result(np.array([[0.0, 1.0, 1.0, 0.0]]), [record], "look down")
         rrd = read_rrd(recording.finish(result))
     finally:
         world.close()

@@ -29,7 +29,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -57,6 +57,9 @@ from traj_vln_mj.planners.base import (
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import believed_intrinsics
 from traj_vln_mj.sensors import Frame, FrameSource
+
+if TYPE_CHECKING:  # pinocchio is imported where the camera model is built
+    from traj_vln_mj.robot.extrinsics import PinocchioCameras
 
 #: Accepted ``execution`` values (kept for callers that list them).
 EXECUTION_MODES = tuple(m.value for m in ExecutionMode)
@@ -107,7 +110,7 @@ class EpisodeIO:
 
     plant: Plant
     frames: FrameSource
-    cameras: Any
+    cameras: PinocchioCameras
     mounts: dict
     believed: bool = False
     scene: Any = None
@@ -447,6 +450,10 @@ class _Loop:
                 "scene (use execution 'trajectory' on a robot)"
             )
         self.mode = mode
+        # the truth where the plant knows it (simulation), else its odometry; decided once (a
+        # runtime protocol check per control period is not free)
+        simulated = isinstance(self.plant, SimulatedPlant)
+        self._true_pose = self.plant.true_pose2d if simulated else self.plant.odometry
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
         self.reference: np.ndarray | None = None
@@ -800,12 +807,6 @@ class _Loop:
             self.clock.add("rendering", time.perf_counter() - t0)
         moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0
         return not (step.collided and not moved)
-
-    def _true_pose(self) -> np.ndarray:
-        """The true pose where the plant knows it (simulation), else its odometry."""
-        if isinstance(self.plant, SimulatedPlant):
-            return self.plant.true_pose2d()
-        return self.plant.odometry()
 
     def _last_odometry(self) -> np.ndarray:
         """The odometry now, or the last logged one when the robot link has failed."""

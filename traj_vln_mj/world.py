@@ -51,7 +51,8 @@ class World:
     sensors: RgbdSensors
     plant: KinematicPlant
     robot_xml: str | Path | None = None
-    _cameras: dict[int, PinocchioCameras] = field(default_factory=dict, repr=False)
+    #: camera models by what they depend on (each mount's parent and parent_T_camlink)
+    _cameras: dict[tuple, PinocchioCameras] = field(default_factory=dict, repr=False)
 
     @property
     def frames(self) -> MujocoFrames:
@@ -69,7 +70,10 @@ class World:
     def cameras(self, mounts: dict[str, CameraMount] | None = None) -> PinocchioCameras:
         """The robot's camera model for ``mounts`` (default: the true mounts), built once."""
         mounts = mounts or self.mounts
-        key = id(mounts)
+        key = tuple(
+            (name, m.parent, np.asarray(m.parent_T_camlink, dtype=np.float64).tobytes())
+            for name, m in sorted(mounts.items())
+        )
         if key not in self._cameras:
             self._cameras[key] = PinocchioCameras(self.robot_xml, mounts=mounts)
         return self._cameras[key]
