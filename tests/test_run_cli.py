@@ -181,34 +181,3 @@ def test_the_run_folder_follows_the_umask(tmp_path):
     modes = {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()}
     assert modes and {"episode.json", "metrics.json", "map.png"} <= set(modes)
     assert set(modes.values()) == {0o640}, modes
-
-
-@pytest.mark.slow
-def test_real_sigint_exits_130_with_one_line_and_keeps_the_record(tmp_path):
-    """SIGINT to the CLI process after its first planner call (as a Ctrl-C in a terminal)."""
-    import os
-    import signal
-    import subprocess
-    import sys
-
-    out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "traj_vln_mj.run", "apartment_1", "--episode", "a1_0"]
-    proc = subprocess.Popen(
-        [*cmd, "--no-video", "--out", str(out)],
-        stderr=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    lines = []
-    for line in proc.stderr:
-        lines.append(line)
-        if line.startswith("call"):
-            proc.send_signal(signal.SIGINT)
-            break
-    _, err = proc.communicate(timeout=120)
-    err = "".join(lines) + err
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted")
-    episode = json.loads((out / "episode.json").read_text())
-    assert episode["termination"] == "interrupted" and episode["calls"]

@@ -54,7 +54,17 @@ from typing import Any
 
 import numpy as np
 
-from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.interrupts import (
+    SignalInterrupt,
+    checkpoint,
+    received,
+    received_name,
+    signal_flags,
+    signal_name,
+)
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
 from traj_vln_mj.planners.card import PolicyCard, card_from_dict, load_card
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
 
@@ -247,19 +257,28 @@ def export_samples(
     from traj_vln_mj.world import build_world
 
     world = build_world(scene, plant=plant) if plant != "kinematic" else scene
-    with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
-        for ep in eps:
-            sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-            result = run_episode(
-                world, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
-            )
-            terminations.append(result.termination)
-            for s in sampler.samples:
-                counts[s["kind"]] += 1
-                fh.write(json.dumps(s, ensure_ascii=False) + "\n")
-    teacher.close()
-    if world is not scene:
-        world.close()
+    interrupted: SignalInterrupt | None = None
+    try:
+        with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
+            for ep in eps:
+                checkpoint()  # between episodes: a signal ends the export, the record kept
+                sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
+                result = run_episode(
+                    world, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
+                )
+                terminations.append(result.termination)
+                if result.termination == Termination.INTERRUPTED:
+                    break  # its samples are left out: the export holds whole episodes only
+                for s in sampler.samples:
+                    counts[s["kind"]] += 1
+                    fh.write(json.dumps(s, ensure_ascii=False) + "\n")
+            checkpoint()
+    except SignalInterrupt as exc:
+        interrupted = exc
+    finally:
+        teacher.close()
+        if world is not scene:
+            world.close()
     info = {
         "format": "jsonl+images; messages in the Hugging Face multimodal chat format "
         "(see traj_vln_mj.dataset)",
@@ -278,8 +297,12 @@ def export_samples(
         "coord_scale": card.coord_scale,
         "decimals": card.decimals,
         "card": str(card.source) if card.source else None,
+        # the signal that ended the export early (the samples hold the finished episodes)
+        "signal": received_name(),
     }
-    (out / "dataset_info.json").write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    atomic_write_json(out / "dataset_info.json", info)
+    if interrupted is not None or received() is not None:
+        raise interrupted or SignalInterrupt(received() or 2)
     return info
 
 
@@ -295,7 +318,27 @@ def read_samples(folder: str | Path) -> list[dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI (see the module doc)."""
+    """CLI (see the module doc). A signal (SIGINT, SIGTERM) ends the export after the episode in
+    progress is cut at its next safe point: ``samples.jsonl`` keeps the finished episodes,
+    ``dataset_info.json`` is written with ``signal``, exit code 128 + the signal (130, 143)."""
+    with signal_flags():
+        try:
+            return _main(argv)
+        except TrajVlnError as exc:
+            if received() is None:
+                print(f"error: {exc}", file=sys.stderr)
+                return BAD_INPUT_EXIT
+            signum = received()
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", None) or received() or 2
+        print(
+            f"interrupted ({signal_name(signum)}): the finished episodes' samples are kept",
+            file=sys.stderr,
+        )
+        return signal_exit_code(signum)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m traj_vln_mj.dataset", description="Export teacher samples for fine-tuning."
     )

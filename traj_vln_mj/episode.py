@@ -45,6 +45,7 @@ from traj_vln_mj.geometry import (
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
 from traj_vln_mj.grounding import ground_instruction, grounding_record, object_goal
+from traj_vln_mj.interrupts import SignalInterrupt, checkpoint
 from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
 from traj_vln_mj.outcomes import Termination
 from traj_vln_mj.planners.base import (
@@ -54,6 +55,7 @@ from traj_vln_mj.planners.base import (
     Stage1Request,
     Stage2Request,
 )
+from traj_vln_mj.planners.members import complete_planner
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import believed_intrinsics
 from traj_vln_mj.sensors import Frame, FrameSource
@@ -185,6 +187,8 @@ class EpisodeResult:
     #: Simulated (or robot) time at the end of every control period in collision, and of a fall.
     collision_times: list[float] = field(default_factory=list)
     fall_times: list[float] = field(default_factory=list)
+    #: The signal that interrupted the episode (``"SIGINT"``, ``"SIGTERM"``), else None.
+    signal: str | None = None
 
 
 class _Clock:
@@ -320,10 +324,13 @@ def run_episode(
 
     ``target``: a scene (a world is built for it), a :class:`~traj_vln_mj.world.World`, or an
     :class:`EpisodeIO` (a plant and frame source without a scene: the real robot, the twin).
+    ``planner`` needs ``stage1``, ``stage2``, ``images`` and ``coord_scale``; ``execution``,
+    ``reset``, ``close`` and ``name`` are optional (:mod:`traj_vln_mj.planners.members`).
     Ctrl-C ends the episode as ``interrupted`` with its partial record kept.
     """
     from traj_vln_mj.world import World, build_world
 
+    planner = complete_planner(planner)  # a planner missing a required member: refused here
     config = config or EpisodeConfig()
     own_world = not isinstance(target, World | EpisodeIO)
     world = build_world(target, seed=config.seed) if own_world else target
@@ -441,6 +448,7 @@ class _Loop:
         self.collision_times: list[float] = []
         self.fall_times: list[float] = []
         self.clock = _Clock()
+        self.signal: str | None = None
         mode = config.execution
         if mode is ExecutionMode.AUTO:
             mode = ExecutionMode(planner.execution)
@@ -491,15 +499,18 @@ class _Loop:
             record = CallRecord(index=len(self.calls), pose_before=plant.odometry().tolist())
             self._record_error(record, exc.original)
             self._close_record(record)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             termination = Termination.INTERRUPTED
+            self.signal = exc.name if isinstance(exc, SignalInterrupt) else "SIGINT"
             if record is not None:
-                record.error = "interrupted (Ctrl-C)"
+                record.error = f"interrupted ({self.signal})"
                 record.error_type = "KeyboardInterrupt"
                 self._close_record(record)
         wall = time.perf_counter() - wall0
         self.clock.add("total", wall)
-        return self._result(termination, episode, wall)
+        result = self._result(termination, episode, wall)
+        result.signal = self.signal
+        return result
 
     def _call_guarded(self, record: CallRecord) -> Termination | None:
         """One call; the termination it causes, or None to go on."""
@@ -612,6 +623,7 @@ class _Loop:
         """
         last_error = ""
         for attempt in range(1, self.config.max_parse_retries + 2):
+            checkpoint()  # a safe point: a signal ends the episode here, its record kept
             t0 = time.perf_counter()
             try:
                 text = ask()
@@ -638,6 +650,7 @@ class _Loop:
         return None
 
     def _call(self, record: CallRecord) -> str:
+        checkpoint()
         cfg = self.config
         images = self.planner.images
         t0 = time.perf_counter()
@@ -785,6 +798,7 @@ class _Loop:
     def _apply(self, twist: Twist) -> bool:
         """One control period; False when the plant refused the whole move (blocked) or the
         robot fell."""
+        checkpoint()  # a safe point between control periods (and the renders between them)
         t0 = time.perf_counter()
         before = self.plant.odometry()
         self.twists.append((self.plant.time, twist.vx, twist.vy, twist.wz))

@@ -18,11 +18,18 @@ fell         the robot fell (a plant that can fall)                   7
 robot_error  the link to the robot failed mid-episode (stale          1
              odometry, commands refused or unanswered); the robot is
              stopped and the record kept
-interrupted  Ctrl-C (SIGINT); the partial record is kept              130
+interrupted  a signal: Ctrl-C (SIGINT) or SIGTERM; the partial record   130 / 143
+             is kept and ``episode.json`` names the signal
 ===========  =======================================================  =========
 
+A signal always exits with ``128 + its number`` (:func:`signal_exit_code`: SIGINT 130, SIGTERM
+143), also when it arrives while the run folder of a finished episode is written: that episode's
+own termination is kept and ``episode.json``'s ``signal`` names what arrived (see
+:mod:`traj_vln_mj.interrupts`).
+
 ``eval`` exits with :class:`EvalExit`: 0 all done, 1 some episodes crashed or failed, 2 bad input,
-3 a ``--min-*`` / ``--max-*`` threshold not met, 130 interrupted.
+3 a ``--min-*`` / ``--max-*`` threshold not met, 130 interrupted (SIGINT), 143 terminated
+(SIGTERM).
 """
 
 from __future__ import annotations
@@ -33,6 +40,13 @@ from enum import IntEnum, StrEnum
 BAD_INPUT_EXIT = 2
 #: Exit code after Ctrl-C (128 + SIGINT), as shells report it.
 INTERRUPTED_EXIT = 130
+#: Exit code after SIGTERM (128 + 15).
+TERMINATED_EXIT = 143
+
+
+def signal_exit_code(signum: int) -> int:
+    """The exit code of every entry point after signal ``signum``: 128 + its number."""
+    return 128 + int(signum)
 
 
 class Termination(StrEnum):
@@ -74,12 +88,15 @@ class EvalExit(IntEnum):
     BAD_INPUT = BAD_INPUT_EXIT
     THRESHOLD_MISSED = 3
     INTERRUPTED = INTERRUPTED_EXIT
+    TERMINATED = TERMINATED_EXIT
 
 
 __all__ = [
     "BAD_INPUT_EXIT",
     "INTERRUPTED_EXIT",
     "RUN_EXIT_CODES",
+    "TERMINATED_EXIT",
     "EvalExit",
     "Termination",
+    "signal_exit_code",
 ]

@@ -13,7 +13,9 @@
   legend (:func:`traj_vln_mj.viz.topdown.draw_topdown`).
 
 Everything is written into a hidden sibling folder and renamed into place at the end, so an
-interrupted run leaves no half-written run folder.
+interrupted run leaves no half-written run folder. A signal (:mod:`traj_vln_mj.interrupts`) that
+arrives while the folder is written does not stop the writing: the video stops at its next frame
+(``episode.json``'s ``video_cut`` says so) and ``episode.json`` names the signal (``signal``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json, temp_dir
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.interrupts import received, received_name
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder, label_panel
 from traj_vln_mj.viz.topdown import draw_topdown
 
@@ -89,6 +92,8 @@ class RunRecorder:
         self._held: tuple[np.ndarray, Any, int, float | None] | None = None
         self._calls: list = []
         self._frames_written = 0
+        #: True once a signal stopped the video before its last frame.
+        self.video_cut = False
 
     def add_video_frame(
         self,
@@ -129,8 +134,13 @@ class RunRecorder:
         self._latest_emitted = entry is self._latest
 
     def _flush(self, finished: int) -> None:
-        """Write the pending frames whose call (index < ``finished``) is over."""
+        """Write the pending frames whose call (index < ``finished``) is over; after a signal,
+        none (the video ends at the frame before)."""
         while self._pending and self._pending[0][2] < finished:
+            if received() is not None:
+                self.video_cut = True
+                self._pending.clear()
+                return
             self._write_frame(*self._pending.pop(0))
 
     def compose_frame(
@@ -220,13 +230,16 @@ class RunRecorder:
                 "fall_times": result.fall_times,
                 "grounded": result.grounded,
                 "timing_s": result.timing,
+                # the signal that interrupted the episode or arrived while this folder was written
+                "signal": getattr(result, "signal", None) or received_name(),
+                "video_cut": self.video_cut,
             }
             atomic_write_json(self.tmp / "episode.json", payload)
             if result.metrics is not None:
                 atomic_write_json(self.tmp / "metrics.json", result.metrics.as_dict())
             reference = result.reference_path
             if scene is None:  # a robot without a simulated scene: nothing to map
-                return self._move_into_place()
+                return self._move_into_place(payload)
             img = draw_topdown(
                 scene.walkable,
                 objects=getattr(scene, "objects", ()),
@@ -236,12 +249,15 @@ class RunRecorder:
                 goal=None if result.goal is None else result.goal[:2],
             )
             cv2.imwrite(str(self.tmp / "map.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            return self._move_into_place()
+            return self._move_into_place(payload)
         except BaseException:
             self.abort()
             raise
 
-    def _move_into_place(self) -> Path:
+    def _move_into_place(self, payload: dict[str, Any]) -> Path:
+        if payload["signal"] is None and received_name() is not None:  # arrived while writing
+            payload["signal"] = received_name()
+            atomic_write_json(self.tmp / "episode.json", payload)
         if self.out_dir.exists():
             self.out_dir.rmdir()
         os.replace(self.tmp, self.out_dir)

@@ -9,7 +9,9 @@ command-line options win. The resolved configuration is saved in ``episode.json`
 
 Exit codes (:mod:`traj_vln_mj.outcomes`, one table for every entry point): 0 ``stop``, 2 bad input
 (one line, nothing run), 3 ``max_calls``, 4 ``stuck``, 5 ``parse_failure``, 6 ``planner_error``,
-7 ``fell``, 130 ``interrupted`` (Ctrl-C; the partial record is kept).
+7 ``fell``, 130 / 143 ``interrupted`` by SIGINT (Ctrl-C) / SIGTERM: the signal only sets a flag,
+the episode ends at its next safe point and its record is kept, ``episode.json``'s ``signal`` naming
+the signal (:mod:`traj_vln_mj.interrupts`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ from typing import Annotated, Literal
 import tyro
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT, Termination
+from traj_vln_mj.interrupts import SignalEvent, SignalInterrupt, checkpoint, received, signal_flags
+from traj_vln_mj.interrupts import signal_name as name_of_signal
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
 
 DEFAULT_SCENE = "apartment_1"
 
@@ -128,30 +132,48 @@ def parse_args(argv: list[str] | None) -> RunArgs:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code (see the module doc and :mod:`outcomes`)."""
-    try:
-        args = parse_args(argv)
-        result = execute(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return BAD_INPUT_EXIT
-    except KeyboardInterrupt as exc:
-        out = exc.out_dir if isinstance(exc, RunInterruptedError) else None
-        kept = out is not None and (Path(out) / "episode.json").is_file()
-        where = f"the partial record is in {out}" if kept else "nothing was recorded"
-        print(f"interrupted (Ctrl-C): {where}", file=sys.stderr)
-        return INTERRUPTED_EXIT
-    termination = Termination(result.termination)
-    if result.out_dir is not None:
-        print(result.out_dir)
-    return termination.exit_code
+    with signal_flags():
+        try:
+            args = parse_args(argv)
+            result = execute(args)
+        except TrajVlnError as exc:
+            if received() is None:
+                print(f"error: {exc}", file=sys.stderr)
+                return BAD_INPUT_EXIT
+            return _interrupted(None, received())
+        except KeyboardInterrupt as exc:
+            out = exc.out_dir if isinstance(exc, RunInterruptedError) else None
+            return _interrupted(out, getattr(exc, "signum", None) or received())
+        except Exception:
+            if received() is None:
+                raise
+            # a second signal raised inside a C call (ctypes wraps it): still an interruption
+            return _interrupted(None, received())
+        if result.out_dir is not None:
+            print(result.out_dir)
+        signum = received()
+        if signum is not None:  # interrupted, or a signal while the run folder was written
+            return signal_exit_code(signum)
+        return Termination(result.termination).exit_code
+
+
+def _interrupted(out: Path | None, signum: int | None) -> int:
+    """The one line of an interrupted run; its exit code (128 + the signal)."""
+    signum = int(signum or 2)
+    kept = out is not None and (Path(out) / "episode.json").is_file()
+    where = f"the partial record is in {out}" if kept else "nothing was recorded"
+    print(f"interrupted ({name_of_signal(signum)}): {where}", file=sys.stderr)
+    return signal_exit_code(signum)
 
 
 class RunInterruptedError(KeyboardInterrupt):
-    """Ctrl-C during the episode; ``out_dir`` is the run folder (holding the partial record)."""
+    """A signal during the episode; ``out_dir`` is the run folder (holding the partial record)
+    and ``signum`` the signal's number."""
 
-    def __init__(self, out_dir: Path) -> None:
+    def __init__(self, out_dir: Path, signum: int | None = None) -> None:
         super().__init__(str(out_dir))
         self.out_dir = out_dir
+        self.signum = signum
 
 
 def execute(args: RunArgs):
@@ -159,6 +181,7 @@ def execute(args: RunArgs):
     :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.planners.cancel import Cancellable
     from traj_vln_mj.robot import load_mounts
     from traj_vln_mj.robot.mounts import check_believed_mounts
     from traj_vln_mj.scene import load_scene
@@ -198,6 +221,8 @@ def execute(args: RunArgs):
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
     planner = make_planner(args.planner)
+    if isinstance(planner, Cancellable) and planner.cancel is None:
+        planner.cancel = SignalEvent()  # a signal stops a VLM's decoding at its next token
     world = build_world(
         scene,
         mounts=mounts,
@@ -207,6 +232,7 @@ def execute(args: RunArgs):
         plant=args.plant,
     )
     try:
+        checkpoint()  # a signal while the world was built: nothing was recorded
         print(
             f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
             file=sys.stderr,
@@ -233,8 +259,9 @@ def execute(args: RunArgs):
         )
         if recording is not None and result.out_dir is not None:
             recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
-    except KeyboardInterrupt:
-        raise RunInterruptedError(out) from None
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, SignalInterrupt) else None
+        raise RunInterruptedError(out, signum) from None
     finally:
         world.close()
         planner.close()
@@ -248,8 +275,10 @@ def execute(args: RunArgs):
         )
     else:
         print(f"{result.termination}", file=sys.stderr)
-    if result.termination == Termination.INTERRUPTED:
-        print(f"interrupted (Ctrl-C): the partial record is in {result.out_dir}", file=sys.stderr)
+    signum = received()
+    if result.termination == Termination.INTERRUPTED or signum is not None:
+        name = result.signal or name_of_signal(signum or 2)
+        print(f"interrupted ({name}): the record is in {result.out_dir}", file=sys.stderr)
     return result
 
 

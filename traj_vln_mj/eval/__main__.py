@@ -8,12 +8,16 @@ same command resumes: finished episodes are skipped. Exit codes (:class:`outcome
 0 done, 1 some episodes failed or crashed, 2 bad input, 3 a ``--min-sr`` / ``--min-ndtw`` /
 ``--min-spl`` / ``--max-ne`` threshold not met (judged on the overall group, failed episodes
 counting as failures: :mod:`traj_vln_mj.eval.thresholds`; it takes precedence over 1), 130
-interrupted (rerun to resume). A folder is locked to its settings (``run.json``) only once it
-holds a result, so a run that failed at start does not refuse the corrected rerun.
+interrupted by SIGINT, 143 by SIGTERM (rerun to resume; the signal only sets a flag, which the
+scheduler checks between its steps: finished episodes stay in ``results.jsonl``, the episodes in
+flight are stopped with their workers and run again on resume). A folder is locked to its
+settings (``run.json``) only once it holds a result, so a run that failed at start does not
+refuse the corrected rerun.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +27,8 @@ import tyro
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
-from traj_vln_mj.outcomes import EvalExit
+from traj_vln_mj.interrupts import received, signal_flags, signal_name
+from traj_vln_mj.outcomes import EvalExit, signal_exit_code
 
 
 @dataclass(kw_only=True)
@@ -228,13 +233,14 @@ def execute(args: EvalArgs) -> int:
             progress=args.progress,
             episode_timeout=args.episode_timeout,
         )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", None) or received() or signal.SIGINT
         print(
-            f"interrupted; finished episodes are in {args.out / 'results.jsonl'}: rerun the "
-            "same command to resume",
+            f"interrupted ({signal_name(signum)}); finished episodes are in "
+            f"{args.out / 'results.jsonl'}: rerun the same command to resume",
             file=sys.stderr,
         )
-        return EvalExit.INTERRUPTED
+        return signal_exit_code(signum)
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
     if args.plant != "kinematic":
         falls = sum(int(r.get("falls") or 0) for r in outcome.records)
@@ -274,20 +280,29 @@ def execute(args: EvalArgs) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
-    try:
-        args = tyro.cli(
-            EvalArgs,
-            args=list(sys.argv[1:] if argv is None else argv),
-            prog="python -m traj_vln_mj.eval",
-        )
-        return execute(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EvalExit.BAD_INPUT
-    except KeyboardInterrupt:  # before or after the episodes (during them: execute's message)
-        print("interrupted (Ctrl-C)", file=sys.stderr)
-        return EvalExit.INTERRUPTED
+    """Entry point; returns the process exit code (a signal: 128 + its number, SIGINT 130,
+    SIGTERM 143; it only sets a flag, checked between scheduling steps and episodes)."""
+    with signal_flags():
+        try:
+            args = tyro.cli(
+                EvalArgs,
+                args=list(sys.argv[1:] if argv is None else argv),
+                prog="python -m traj_vln_mj.eval",
+            )
+            code = execute(args)
+        except TrajVlnError as exc:
+            if received() is None:
+                print(f"error: {exc}", file=sys.stderr)
+                return EvalExit.BAD_INPUT
+            code = None
+        except KeyboardInterrupt:  # before or after the episodes (during them: execute's)
+            code = None
+        signum = received()
+        if signum is None:
+            return int(code if code is not None else EvalExit.INTERRUPTED)
+        if code != signal_exit_code(signum):  # execute printed no interruption line
+            print(f"interrupted ({signal_name(signum)})", file=sys.stderr)
+        return signal_exit_code(signum)
 
 
 __all__ = ["EvalArgs", "execute", "identity", "main"]

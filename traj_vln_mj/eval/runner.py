@@ -33,6 +33,7 @@ from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record, thread_env
+from traj_vln_mj.interrupts import checkpoint
 
 #: Attempts per job when its worker process dies (the first try + one retry).
 MAX_ATTEMPTS = 2
@@ -319,6 +320,7 @@ def run_jobs(
     started: dict[int, float] = {}
     slot_scene: dict[int, str | None] = dict.fromkeys(range(pool.size))
     while queue or in_flight:
+        checkpoint()  # a signal (SIGINT, SIGTERM) stops the scheduler here: finished ones are kept
         for slot in range(pool.size):
             if slot in in_flight or not queue:
                 continue
