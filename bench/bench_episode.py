@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
 from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
+from traj_vln_mj.extras import missing_extra  # noqa: E402
 from traj_vln_mj.planners import make_planner  # noqa: E402
 from traj_vln_mj.scene import load_scene  # noqa: E402
 from traj_vln_mj.world import build_world  # noqa: E402
@@ -147,10 +148,17 @@ def main() -> None:
         print(f"{name}: {value:.3f}")
     for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
         print(f"{name}: {value:.3f}")
-    for name, value in bench_rerun_overhead(world, scene.episodes[: args.episodes]).items():
-        print(f"{name}: {value:.3f}")
+    skip = missing_extra("viz")
+    if skip is None:
+        for name, value in bench_rerun_overhead(world, scene.episodes[: args.episodes]).items():
+            print(f"{name}: {value:.3f}")
+    else:
+        print(f"skipped rerun_overhead_ratio, rerun_mb_per_episode: {skip}")
     world.close()
-    if not args.no_physics:
+    skip = None if args.no_physics else missing_extra("physics")
+    if skip is not None:
+        print(f"skipped physics_real_time_factor: {skip}")
+    if not args.no_physics and skip is None:
         world = build_world(scene, plant="physics")
         for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
             print(f"physics_{name}: {value:.3f}")

@@ -31,6 +31,12 @@ def main() -> int:
     parser.add_argument("--domain", type=int, default=200 + os.getpid() % 30)
     parser.add_argument("--rate-hz", type=float, default=50.0)
     args = parser.parse_args()
+    from traj_vln_mj.extras import missing_extra
+
+    skip = missing_extra("g1")
+    if skip is not None:
+        print(f"skipped every twin figure: {skip}")
+        return 0
 
     from unitree_sdk2py.core.channel import ChannelFactoryInitialize, ChannelSubscriber
     from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient

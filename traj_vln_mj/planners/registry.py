@@ -14,6 +14,7 @@ from typing import Any
 
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.planners.base import Planner
+from traj_vln_mj.planners.members import complete_planner
 
 PlannerFactory = Callable[..., Planner]
 
@@ -57,7 +58,7 @@ def make_planner(spec: str, **options: Any) -> Planner:
     _ensure_builtin()
     for entry in _REGISTRY:
         if entry.matches(spec):
-            return entry.factory()(spec, **options)
+            return complete_planner(entry.factory()(spec, **options))
     raise UnknownNameError(
         "planner",
         spec,
