@@ -59,6 +59,7 @@ from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.interrupts import (
     SignalInterrupt,
     checkpoint,
+    exit_with,
     received,
     received_name,
     signal_flags,
@@ -399,4 +400,4 @@ def _main(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import NoReturn
 
 #: The signals the entry points treat as "stop now, keep the record".
 HANDLED_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
@@ -89,6 +91,19 @@ def signal_flags(signums: tuple[int, ...] = HANDLED_SIGNALS) -> Iterator[None]:
         _FLAGS.installed -= 1
 
 
+def exit_with(main: Callable[[], int]) -> NoReturn:
+    """``sys.exit(main())`` for an entry point's ``__main__`` block, with the flags installed
+    for the rest of the process: a signal before ``main`` installs its own is kept (its first
+    safe point ends the work), and one after it returned (during the interpreter's shutdown)
+    cannot raise a traceback over a finished run."""
+    if not _FLAGS.installed:
+        _FLAGS.received.clear()
+    _FLAGS.installed += 1  # never taken back: the process ends here
+    for s in HANDLED_SIGNALS:
+        signal.signal(s, _FLAGS.handler)
+    sys.exit(main())
+
+
 def received() -> int | None:
     """The first signal received under :func:`signal_flags` (its number), or None."""
     return _FLAGS.received[0] if _FLAGS.installed and _FLAGS.received else None
@@ -120,6 +135,7 @@ class SignalEvent:
 
 __all__ = [
     "HANDLED_SIGNALS",
+    "exit_with",
     "SignalEvent",
     "SignalInterrupt",
     "checkpoint",

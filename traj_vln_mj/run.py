@@ -27,7 +27,14 @@ from typing import Annotated, Literal
 import tyro
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
-from traj_vln_mj.interrupts import SignalEvent, SignalInterrupt, checkpoint, received, signal_flags
+from traj_vln_mj.interrupts import (
+    SignalEvent,
+    SignalInterrupt,
+    checkpoint,
+    exit_with,
+    received,
+    signal_flags,
+)
 from traj_vln_mj.interrupts import signal_name as name_of_signal
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
 
@@ -283,4 +290,4 @@ def execute(args: RunArgs):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

@@ -27,7 +27,7 @@ import tyro
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
-from traj_vln_mj.interrupts import received, signal_flags, signal_name
+from traj_vln_mj.interrupts import exit_with, received, signal_flags, signal_name
 from traj_vln_mj.outcomes import EvalExit, signal_exit_code
 
 
@@ -308,4 +308,4 @@ def main(argv: list[str] | None = None) -> int:
 __all__ = ["EvalArgs", "execute", "identity", "main"]
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)
