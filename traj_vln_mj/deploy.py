@@ -103,6 +103,9 @@ class DeployArgs:
     """The navigation instruction."""
     planner: str
     """Planner: http://GPU_HOST:PORT (python -m traj_vln_mj.serve), or a card / checkpoint."""
+    planner_token_file: Path | None = None
+    """File holding the token of a --planner http:// server that needs one (else the environment
+    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
     mounts: Path
     """The robot's calibrated camera mounts (e.g. fitted/mounts.toml from the extrinsics fit)."""
     iface: str
@@ -301,9 +304,10 @@ def _is_http(spec: str) -> bool:
 def _make_planner(args: DeployArgs):
     from traj_vln_mj.planners import make_planner
 
+    token_file = args.planner_token_file
     if _is_http(args.planner):
-        return make_planner(args.planner, timeout_s=args.planner_timeout)
-    return make_planner(args.planner)
+        return make_planner(args.planner, timeout_s=args.planner_timeout, token_file=token_file)
+    return make_planner(args.planner, token_file=token_file)
 
 
 def _interrupt(signum, frame) -> None:  # noqa: ARG001

@@ -53,6 +53,9 @@ class ReplayArgs:
     """A recording folder (deploy --record) or a deploy run folder that recorded one."""
     planner: str
     """Planner spec (a policy card, a checkpoint, http://HOST:PORT, or a built-in name)."""
+    planner_token_file: Path | None = None
+    """File holding the token of a --planner http:// server that needs one (else the environment
+    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
     instruction: str | None = None
     """The instruction (default: the recording's)."""
     mounts: Path | None = None
@@ -409,7 +412,7 @@ def run_replay(args: ReplayArgs) -> Path:
     plans = plan_calls(rec, args)
     if not plans:
         raise RecordingError(f"{rec.folder} has no {args.forward_camera} frame to replay")
-    planner = make_planner(args.planner)
+    planner = make_planner(args.planner, token_file=args.planner_token_file)
     try:
         check_servable(planner)  # privileged planners need the simulator's truth
         results = replay_calls(

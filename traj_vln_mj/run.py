@@ -42,6 +42,9 @@ class RunArgs:
     """The navigation instruction (default: the episode's, with --episode)."""
     planner: str = "teacher"
     """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
+    planner_token_file: Path | None = None
+    """File holding the token of a --planner http:// server that needs one (else the environment
+    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
     episode: str | None = None
     """Episode id from the scene's episodes (start, goal, instruction, reference path)."""
     start: tuple[float, float, float] | None = None
@@ -197,7 +200,7 @@ def execute(args: RunArgs):
             robot_xml=args.robot_xml,
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
-    planner = make_planner(args.planner)
+    planner = make_planner(args.planner, token_file=args.planner_token_file)
     world = build_world(
         scene,
         mounts=mounts,

@@ -7,20 +7,33 @@ The request and answer bodies are the pydantic models of :mod:`traj_vln_mj.plann
 with the client.
 
 Options: ``--host`` (default ``127.0.0.1``: loopback only unless told), ``--port`` (8765),
-``--max-request-mb`` (32: larger bodies get 413), ``--timeout-s`` (120: a call running longer gets
-504 and is cancelled), ``--option KEY=VALUE`` (planner options, e.g. ``device=cpu``).
+``--token-file FILE`` (the bearer tokens clients must send, :mod:`traj_vln_mj.planners.auth`;
+else the environment variable ``TRAJVLN_PLANNER_TOKEN``), ``--insecure`` (serve a non-loopback
+address without a token), ``--max-request-mb`` (32: larger bodies get 413), ``--timeout-s`` (120:
+a call running longer gets 504 and is cancelled), ``--option KEY=VALUE`` (planner options, e.g.
+``device=cpu``).
+
+Authentication: with a token configured, every request but ``GET /health`` must carry
+``Authorization: Bearer TOKEN`` with a listed token, or it is answered 401 ``{"error": reason}``
+before anything else (its body is not read, the planner is not reached). Tokens are compared in
+constant time and never logged; the access log (stderr) names each request's client by its
+token's name. Binding an address other than loopback without a token is refused at start (one
+line, exit 2) unless ``--insecure`` is given, which prints a warning line.
 
 Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
 
 - ``GET /health`` -> ``{"status", "planner", "images": {history_count, history_size, current_size,
-  down_size, patch_multiple}, "coord_scale"}``
+  down_size, patch_multiple}, "coord_scale"}`` (never needs a token: deploy polls it)
+- ``GET /whoami`` -> ``{"client": token name or null, "token_required"}`` (clients check their
+  token with it when they are built)
 - ``POST /reset`` ``{"instruction"}`` -> ``{"status": "ok"}``
 - ``POST /stage1`` ``{"instruction", "history": [img...], "current": img, "call_index"}`` ->
   ``{"text", "seconds"}``
 - ``POST /stage2`` ``{"stage1": <stage1 body>, "stage1_answer", "down": img}`` ->
   ``{"text", "seconds"}``
 
-Every error is JSON ``{"error": reason}``: 400 undecodable images / invalid values, 404 / 405 no
+Every error is JSON ``{"error": reason}``: 400 undecodable images / invalid values, 401 no or a
+wrong token, 404 / 405 no
 such endpoint, 413 too large, 422 malformed JSON or missing fields, 500 the planner failed, 504
 timed out. ``privileged`` is never sent over HTTP, so a privileged planner (the teacher) is refused
 at start. Calls are served one at a time. A call past ``--timeout-s`` is answered 504 and
@@ -32,18 +45,54 @@ the planner for the next request; a queued call whose client already got 504 is 
 # No `from __future__ import annotations`: FastAPI must resolve the request models' annotations.
 import argparse
 import asyncio
+import ipaddress
+import json
+import logging
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, server_tokens
 from traj_vln_mj.planners.wire import BadImageError, decode_image, encode_image  # noqa: F401
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
+#: The access log: one line per request naming its client (the token's name), never a token.
+ACCESS_LOG = logging.getLogger("traj_vln_mj.serve.access")
+#: Where the endpoints find the authenticated client's name in the ASGI scope.
+_CLIENT_KEY = "traj_vln_mj.client"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is this machine only (``localhost``, ``127.0.0.0/8``, ``::1``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # another host name: it may resolve to anything
+        return False
+
+
+def check_bind(host: str, port: int, tokens: ServerTokens | None, insecure: bool) -> str | None:
+    """Refuse (:class:`ConfigError`) to serve a non-loopback ``host`` without a token unless
+    ``insecure``; returns the warning line to print when it is served open that way."""
+    if tokens is not None or is_loopback(host):
+        return None
+    if not insecure:
+        raise ConfigError(
+            f"--host {host} is not loopback and no token is configured, so anyone who can reach "
+            f"port {port} could drive the planner; give --token-file FILE or set {TOKEN_ENV} "
+            "(docs/deploy.md), or --insecure to serve it open anyway"
+        )
+    return (
+        f"warning: --insecure: serving {host}:{port} WITHOUT a token; anyone who can reach the "
+        "port can drive the planner"
+    )
 
 
 def check_servable(planner: Any) -> None:
@@ -62,8 +111,15 @@ class _TimedOutError(Exception):
     pass
 
 
-def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: float = 120.0) -> Any:
-    """The FastAPI app serving ``planner`` (see the module doc); refuses a privileged planner."""
+def create_app(
+    planner: Any,
+    *,
+    max_request_bytes: int = 32 << 20,
+    timeout_s: float = 120.0,
+    tokens: ServerTokens | None = None,
+) -> Any:
+    """The ASGI app serving ``planner`` (see the module doc): ``tokens`` (None: none needed)
+    guard every endpoint but ``GET /health``; refuses a privileged planner."""
     from fastapi import FastAPI, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import JSONResponse
@@ -143,6 +199,10 @@ def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: fl
             coord_scale=float(planner.coord_scale),
         )
 
+    @app.get("/whoami")
+    def whoami(request: Request) -> wire.WhoAmI:
+        return wire.WhoAmI(client=request.scope.get(_CLIENT_KEY), token_required=tokens is not None)
+
     @app.post("/reset")
     async def reset(body: wire.ResetBody) -> JSONResponse:
         try:
@@ -161,7 +221,85 @@ def create_app(planner: Any, *, max_request_bytes: int = 32 << 20, timeout_s: fl
     async def stage2(body: wire.Stage2Body) -> JSONResponse:
         return await answer(planner.stage2, lambda: wire.stage2_request(body))
 
-    return _BodyLimit(app, max_request_bytes)
+    return _TokenGate(_BodyLimit(app, max_request_bytes), tokens)
+
+
+class _TokenGate:
+    """ASGI middleware: 401 for a request without a listed bearer token (``GET /health`` needs
+    none), before the body is read; one access-log line per request naming its client."""
+
+    def __init__(self, app: Any, tokens: ServerTokens | None) -> None:
+        self.app = app
+        self.tokens = tokens
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        open_path = scope["method"] in ("GET", "HEAD") and scope["path"] == "/health"
+        client, refused = None, None
+        if self.tokens is not None and not open_path:
+            client, refused = self._client(dict(scope.get("headers") or []).get(b"authorization"))
+        if refused is not None:
+            await _send_json(send, 401, refused[1], [(b"www-authenticate", b"Bearer")])
+            self._log(scope, client, 401, t0, refused[0], open_path)
+            return
+        scope[_CLIENT_KEY] = client
+        status = [0]
+
+        async def tracking_send(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        finally:
+            self._log(scope, client, status[0], t0, None, open_path)
+
+    def _client(self, header: bytes | None) -> tuple[str | None, tuple[str, str] | None]:
+        """(client name, None) for a listed token; (None, (log note, 401 reason)) otherwise."""
+        if header is None:
+            return None, (
+                "no token",
+                f"this server needs a token: send 'Authorization: Bearer TOKEN' (clients: "
+                f"--planner-token-file FILE or {TOKEN_ENV})",
+            )
+        scheme, _, presented = header.partition(b" ")
+        if scheme.lower() != b"bearer" or not presented.strip():
+            return None, ("not bearer", "the Authorization header must be 'Bearer TOKEN'")
+        name = self.tokens.client(presented.strip()) if self.tokens is not None else None
+        if name is None:
+            return None, ("wrong token", "the token is not accepted by this server")
+        return name, None
+
+    @staticmethod
+    def _log(scope: dict, client: str | None, status: int, t0: float, note: Any, quiet: bool):
+        peer = scope.get("client") or ("-", 0)
+        line = (
+            f'{peer[0]}:{peer[1]} {client or "-"} "{scope["method"]} {scope["path"]}" {status} '
+            f"{(time.perf_counter() - t0) * 1e3:.0f} ms" + (f" ({note})" if note else "")
+        )
+        # /health at debug level: deploy polls it every second while the robot walks
+        ACCESS_LOG.log(logging.DEBUG if quiet else logging.INFO, line)
+
+
+async def _send_json(send: Any, status: int, reason: str, headers: list | None = None) -> None:
+    """An ``{"error": reason}`` answer straight from the ASGI layer."""
+    body = json.dumps({"error": reason}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                *(headers or []),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
 
 
 class _BodyLimit:
@@ -204,21 +342,10 @@ class _BodyLimit:
                 await self._reject(send)
 
     async def _reject(self, send: Any) -> None:
-        body = (
-            f'{{"error": "request body exceeds the limit of {self.limit} bytes '
-            f'({self.limit / 2**20:g} MiB)"}}'
-        ).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                ],
-            }
+        mib = self.limit / 2**20
+        await _send_json(
+            send, 413, f"request body exceeds the limit of {self.limit} bytes ({mib:g} MiB)"
         )
-        await send({"type": "http.response.body", "body": body})
 
 
 class _TooLargeError(Exception):
@@ -246,18 +373,27 @@ def serve_in_thread(
     port: int = 0,
     max_request_bytes: int = 32 << 20,
     timeout_s: float = 120.0,
+    tokens: ServerTokens | None = None,
+    insecure: bool = False,
 ) -> ServerHandle:
-    """Serve ``planner`` from a daemon thread (``port=0`` picks a free port); call ``.stop()``."""
+    """Serve ``planner`` from a daemon thread (``port=0`` picks a free port); call ``.stop()``.
+    ``tokens`` and ``insecure`` as ``--token-file`` and ``--insecure`` (:func:`check_bind`)."""
     import socket
 
     import uvicorn
 
+    warning = check_bind(host, port, tokens, insecure)
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     port = sock.getsockname()[1]
-    app = create_app(planner, max_request_bytes=max_request_bytes, timeout_s=timeout_s)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+    app = create_app(
+        planner, max_request_bytes=max_request_bytes, timeout_s=timeout_s, tokens=tokens
+    )
+    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False)
+    server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
@@ -294,6 +430,16 @@ def main(argv: list[str] | None = None) -> int:
         help="address to bind (default 127.0.0.1: this machine only)",
     )
     parser.add_argument("--port", type=int, default=DEFAULT_PORT)
+    parser.add_argument(
+        "--token-file",
+        type=Path,
+        help=f"bearer tokens clients must send, one per line, [name:]token (else ${TOKEN_ENV})",
+    )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="serve a non-loopback --host without a token (anyone reaching it drives the planner)",
+    )
     parser.add_argument("--max-request-mb", type=float, default=32.0)
     parser.add_argument("--timeout-s", type=float, default=120.0)
     parser.add_argument(
@@ -312,12 +458,15 @@ def main(argv: list[str] | None = None) -> int:
     from traj_vln_mj.planners import make_planner
 
     try:
+        tokens = server_tokens(args.token_file)
+        warning = check_bind(args.host, args.port, tokens, args.insecure)  # before the model loads
         planner = make_planner(args.planner, **_parse_options(args.option))
         try:
             app = create_app(
                 planner,
                 max_request_bytes=int(args.max_request_mb * 2**20),
                 timeout_s=args.timeout_s,
+                tokens=tokens,
             )
         except BaseException:
             planner.close()
@@ -325,12 +474,28 @@ def main(argv: list[str] | None = None) -> int:
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return BAD_INPUT_EXIT
-    print(f"serving planner {planner.name!r} on http://{args.host}:{args.port}", flush=True)
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
+    _log_access_to_stderr()
+    clients = f"clients {', '.join(tokens.names)} ({tokens.source})" if tokens else "no token"
+    print(
+        f"serving planner {planner.name!r} on http://{args.host}:{args.port}, {clients}",
+        flush=True,
+    )
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info")
+        uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False)
     finally:
         planner.close()
     return 0
+
+
+def _log_access_to_stderr() -> None:
+    """The access log's lines on stderr (uvicorn's own access log is off: it names no client)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s access: %(message)s"))
+    ACCESS_LOG.addHandler(handler)
+    ACCESS_LOG.setLevel(logging.INFO)
+    ACCESS_LOG.propagate = False
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ class EvalArgs:
     """Output folder: results.jsonl, summary.json, sweep.png. Rerun with it to resume."""
     planner: str = "teacher"
     """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
+    planner_token_file: Path | None = None
+    """File holding the token of a --planner http:// server that needs one (else the environment
+    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
     workers: int = 1
     """Worker processes (or Ray actors); each builds its own planner and renderer."""
     ray: str | None = None
@@ -199,6 +202,7 @@ def execute(args: EvalArgs) -> int:
     )
     settings = WorkerSettings(
         planner=args.planner,
+        planner_token_file=str(args.planner_token_file) if args.planner_token_file else None,
         episode=episode_settings(config),
         depth_noise=args.depth_noise,
         plant=args.plant,

@@ -54,6 +54,8 @@ class WorkerSettings:
     """
 
     planner: str = "teacher"
+    planner_token_file: str | None = None
+    """The token file of a planner server (``--planner-token-file``; read by each worker)."""
     planner_factory: PlannerFactory | None = None
     episode: tuple[tuple[str, Any], ...] = ()
     depth_noise: bool = False
@@ -77,7 +79,7 @@ class WorkerSettings:
             return self.planner_factory()
         from traj_vln_mj.planners import make_planner
 
-        return make_planner(self.planner)
+        return make_planner(self.planner, token_file=self.planner_token_file)
 
 
 def planner_factory_for(spec: str) -> PlannerFactory:

@@ -41,6 +41,7 @@ register_planner(
     _lazy("traj_vln_mj.planners.remote", "RemotePlanner"),
     matches=_is_url,
     description="http://HOST:PORT of a `python -m traj_vln_mj.serve` planner server",
+    takes_token=True,
 )
 register_planner(
     "vlm",

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 from traj_vln_mj.planners.base import Planner
 
 PlannerFactory = Callable[..., Planner]
@@ -24,6 +25,7 @@ class _Entry:
     factory: Callable[[], PlannerFactory]
     matches: Callable[[str], bool]
     description: str
+    takes_token: bool = False
 
 
 _REGISTRY: list[_Entry] = []
@@ -35,15 +37,18 @@ def register_planner(
     *,
     matches: Callable[[str], bool] | None = None,
     description: str = "",
+    takes_token: bool = False,
 ) -> None:
     """Register a planner kind.
 
     ``factory`` is a zero-argument callable returning the planner constructor (so that importing
     the backend happens only when it is used). The constructor is called as
-    ``constructor(spec, **options)``. ``matches`` defaults to ``spec == name``.
+    ``constructor(spec, **options)``. ``matches`` defaults to ``spec == name``. ``takes_token``:
+    the constructor takes a ``token_file`` option (a planner server's client).
     """
     _REGISTRY[:] = [e for e in _REGISTRY if e.name != name]
-    _REGISTRY.append(_Entry(name, factory, matches or (lambda s, n=name: s == n), description))
+    match = matches or (lambda s, n=name: s == n)
+    _REGISTRY.append(_Entry(name, factory, match, description, takes_token))
 
 
 def planner_kinds() -> dict[str, str]:
@@ -52,11 +57,22 @@ def planner_kinds() -> dict[str, str]:
     return {e.name: e.description for e in _REGISTRY}
 
 
-def make_planner(spec: str, **options: Any) -> Planner:
-    """Build the planner a spec names (see module doc). Unknown specs list the valid kinds."""
+def make_planner(spec: str, *, token_file: str | Path | None = None, **options: Any) -> Planner:
+    """Build the planner a spec names (see module doc). Unknown specs list the valid kinds.
+
+    ``token_file`` (the entry points' ``--planner-token-file``): the file holding the bearer token
+    of a planner server (``http://HOST:PORT``); given with any other spec it is an error.
+    """
     _ensure_builtin()
     for entry in _REGISTRY:
         if entry.matches(spec):
+            if token_file is not None:
+                if not entry.takes_token:
+                    raise ConfigError(
+                        f"--planner-token-file is for a planner server (--planner "
+                        f"http://HOST:PORT); planner {spec!r} ({entry.name}) takes no token"
+                    )
+                options["token_file"] = token_file
             return entry.factory()(spec, **options)
     raise UnknownNameError(
         "planner",

@@ -1,12 +1,17 @@
 """Client of a ``python -m traj_vln_mj.serve`` planner server: ``--planner http://HOST:PORT``.
 
 ``RemotePlanner(spec, **options)`` asks ``GET /health`` for the served planner's name, image
-config and coordinate scale, then sends each stage as JSON with base64 images (``privileged`` is
-never sent), built and read with the models of :mod:`traj_vln_mj.planners.wire`, the server's
-own. Options: ``timeout_s`` (per request, default 120), ``connect_timeout_s`` (10),
-``image_format`` (``png`` lossless, or ``jpeg``), ``jpeg_quality`` (95). Any failure (unreachable
-server, timeout, an error status) raises :class:`~traj_vln_mj.errors.PlannerError` with the
-server's reason.
+config and coordinate scale, then checks its token with ``GET /whoami``, then sends each stage as
+JSON with base64 images (``privileged`` is never sent), built and read with the models of
+:mod:`traj_vln_mj.planners.wire`, the server's own. Options: ``timeout_s`` (per request, default
+120), ``connect_timeout_s`` (10), ``image_format`` (``png`` lossless, or ``jpeg``),
+``jpeg_quality`` (95), ``token_file`` (a file holding the bearer token; else the environment
+variable ``TRAJVLN_PLANNER_TOKEN``; :func:`traj_vln_mj.planners.auth.client_token`). A server
+that needs a token and gets none or a wrong one fails the build with
+:class:`PlannerAuthError` (one line naming what to set), before anything is asked of the
+planner. Any other failure (unreachable server, timeout, an error status) raises
+:class:`~traj_vln_mj.errors.PlannerError` with the server's reason. The token is never part of
+a message.
 """
 
 from __future__ import annotations
@@ -15,9 +20,19 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.planners import wire
+from traj_vln_mj.planners.auth import TOKEN_ENV, ClientToken, client_token
 from traj_vln_mj.planners.base import ExecutionMode, Stage1Request, Stage2Request
 
-_OPTIONS = ("timeout_s", "connect_timeout_s", "image_format", "jpeg_quality")
+_OPTIONS = ("timeout_s", "connect_timeout_s", "image_format", "jpeg_quality", "token_file")
+
+
+class PlannerAuthError(PlannerError):
+    """The planner server refused this client's token (or its missing token): 401.
+    ``reason`` is the server's."""
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class RemotePlanner:
@@ -41,7 +56,17 @@ class RemotePlanner:
             raise ConfigError(f"image_format {self.image_format!r} is invalid; valid: png, jpeg")
         self.jpeg_quality = int(options.get("jpeg_quality", 95))
         timeout = httpx.Timeout(self.timeout_s, connect=float(options.get("connect_timeout_s", 10)))
-        self._client = httpx.Client(base_url=self.url, timeout=timeout)
+        token = client_token(options.get("token_file"))
+        headers = {"Authorization": f"Bearer {token.value}"} if token is not None else None
+        self._client = httpx.Client(base_url=self.url, timeout=timeout, headers=headers)
+        try:
+            self._connect(token)
+        except BaseException:
+            self._client.close()
+            raise
+
+    def _connect(self, token: ClientToken | None) -> None:
+        """The served planner's config from ``/health``, then the token checked (``/whoami``)."""
         health_data = self._call("GET", "/health")
         try:
             health = wire.Health.model_validate(health_data)
@@ -56,6 +81,29 @@ class RemotePlanner:
             ) from exc
         self.name = f"remote:{self.remote_name}"
         self.last_call: dict[str, Any] = {}
+        self.client_name = self._whoami(token)
+
+    def _whoami(self, token: ClientToken | None) -> str | None:
+        """The name the server knows this client's token by (None: it needs no token)."""
+        try:
+            data = self._call("GET", "/whoami")
+        except PlannerAuthError as exc:
+            if token is None:
+                raise PlannerAuthError(
+                    f"planner server {self.url} needs a token: give --planner-token-file FILE "
+                    f"(a file holding the token) or set {TOKEN_ENV}"
+                ) from None
+            raise PlannerAuthError(
+                f"planner server {self.url} did not accept the token of {token.source}; give "
+                f"--planner-token-file FILE or set {TOKEN_ENV} with a token the server lists "
+                f"({exc.reason})"
+            ) from None
+        try:
+            return wire.WhoAmI.model_validate(data).client
+        except ValueError:
+            raise PlannerError(
+                f"planner server {self.url} sent an unexpected /whoami answer {data!r}"
+            ) from None
 
     def _call(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
         import httpx
@@ -76,9 +124,12 @@ class RemotePlanner:
             data = {"error": response.text[:300]}
         if response.status_code != 200:
             reason = data.get("error") if isinstance(data, dict) else None
-            raise PlannerError(
+            message = (
                 f"planner server {self.url}{path} answered {response.status_code}: {reason or data}"
             )
+            if response.status_code == 401:
+                raise PlannerAuthError(message, str(reason or data))
+            raise PlannerError(message)
         if not isinstance(data, dict):
             raise PlannerError(f"planner server {self.url}{path} sent {data!r}, not an object")
         return data

@@ -5,9 +5,10 @@ bodies with these models) and :class:`traj_vln_mj.planners.remote.RemotePlanner`
 bodies and reads the answers with them), so the two cannot drift apart. Images travel as base64
 PNG (lossless) or JPEG text of RGB uint8 (H, W, 3) arrays. ``privileged`` is never sent.
 
-Endpoints: ``GET /health`` -> :class:`Health`; ``POST /reset`` :class:`ResetBody` ->
-:class:`ResetAnswer`; ``POST /stage1`` :class:`Stage1Body` -> :class:`Answer`; ``POST /stage2``
-:class:`Stage2Body` -> :class:`Answer`; any error -> :class:`ErrorBody` with its HTTP status.
+Endpoints: ``GET /health`` -> :class:`Health`; ``GET /whoami`` -> :class:`WhoAmI`; ``POST /reset``
+:class:`ResetBody` -> :class:`ResetAnswer`; ``POST /stage1`` :class:`Stage1Body` -> :class:`Answer`;
+``POST /stage2`` :class:`Stage2Body` -> :class:`Answer`; any error -> :class:`ErrorBody` with its
+HTTP status.
 """
 
 from __future__ import annotations
@@ -43,6 +44,16 @@ class Health(_Model):
     planner: str
     images: ImageConfig  # validated field by field, so new ImageConfig fields travel as well
     coord_scale: float
+
+
+class WhoAmI(_Model):
+    """``GET /whoami``: the name of the token the request carried (None: the server takes none).
+
+    With tokens configured it needs a valid token like every endpoint but ``/health``, so a
+    client checks its token with it when it is built."""
+
+    client: str | None
+    token_required: bool
 
 
 class ResetBody(_Model):
@@ -82,7 +93,7 @@ class Answer(_Model):
 
 
 class ErrorBody(_Model):
-    """Every error status (400, 404, 409, 413, 422, 500, 504) carries one of these."""
+    """Every error status (400, 401, 404, 409, 413, 422, 500, 504) carries one of these."""
 
     error: str
 
@@ -179,6 +190,7 @@ __all__ = [
     "ResetBody",
     "Stage1Body",
     "Stage2Body",
+    "WhoAmI",
     "decode_image",
     "encode_image",
     "stage1_body",
