@@ -4,6 +4,7 @@ clients, no token in any log line or error, and deploy stopping before the robot
 from __future__ import annotations
 
 import logging
+import re
 import subprocess
 import sys
 import threading
@@ -247,6 +248,7 @@ class _FakeUvicorn:
 
     def run(self, app, **kwargs):
         self.served.append(kwargs)
+        ACCESS_LOG.info("probe")  # while serving, the access log goes to stderr
 
 
 def _fake_serving(monkeypatch) -> _FakeUvicorn:
@@ -269,8 +271,9 @@ def test_insecure_serves_an_open_address_with_a_warning(monkeypatch, capsys):
     assert [(s["host"], s["port"]) for s in fake.served] == [("0.0.0.0", 8765)]
     assert fake.served[0]["access_log"] is False  # ours names the client; uvicorn's does not
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("warning: --insecure: serving 0.0.0.0:8765")
-    assert "WITHOUT a token" in err[0]
+    assert len(err) == 2 and err[0].startswith("warning: --insecure: serving 0.0.0.0:8765")
+    assert "WITHOUT a token" in err[0] and err[1].endswith(" access: probe")
+    assert ACCESS_LOG.handlers == [] and ACCESS_LOG.propagate  # as before, once it stopped
 
 
 def test_a_token_from_the_environment_lets_the_server_bind_the_network(monkeypatch, capsys):
@@ -284,6 +287,57 @@ def test_a_token_from_the_environment_lets_the_server_bind_the_network(monkeypat
     assert "warning" not in captured.err
     assert f"clients robot ({TOKEN_ENV})" in captured.out
     assert not any(p in captured.out + captured.err for p in _pieces(ROBOT))
+
+
+def test_the_server_process_logs_each_client_by_name_and_never_a_token(tmp_path, monkeypatch):
+    """``python -m traj_vln_mj.serve`` itself (uvicorn's logs at info level included), serving a
+    relay of an open in-process fake server so that no model has to load."""
+    import socket
+    import time
+
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    planner = _Counting()
+    upstream = serve_in_thread(planner)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tokens = _token_file(tmp_path, f"robot:{ROBOT}\nlaptop:{LAPTOP}\n")
+    log = tmp_path / "server.log"
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "traj_vln_mj.serve", "--planner", upstream.url,
+             "--port", str(port), "--token-file", str(tokens)],
+            stdout=stderr, stderr=stderr,  # TOKEN_ENV is unset above, for the child too
+        )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):  # bounded: at most ~60 s
+            try:
+                if httpx.get(url + "/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            pytest.fail(f"the server did not start: {log.read_text()}")
+        for token, status in ((ROBOT, 200), (LAPTOP, 200), (WRONG, 401), (None, 401)):
+            headers = {"Authorization": f"Bearer {token}"} if token else {}
+            r = httpx.post(url + "/reset", json={"instruction": "go"}, headers=headers, timeout=10)
+            assert r.status_code == status, r.text
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        upstream.stop()
+    text = log.read_text()
+    assert f"clients robot, laptop (token file {tokens})" in text
+    for pattern in (
+        r'access: 127\.0\.0\.1:\d+ robot "POST /reset" 200 \d+ ms\n',
+        r'access: 127\.0\.0\.1:\d+ laptop "POST /reset" 200 \d+ ms\n',
+        r'access: 127\.0\.0\.1:\d+ - "POST /reset" 401 \d+ ms \(wrong token\)\n',
+        r'access: 127\.0\.0\.1:\d+ - "POST /reset" 401 \d+ ms \(no token\)\n',
+    ):
+        assert len(re.findall(pattern, text)) == 1, (pattern, text)
+    assert planner.calls == ["reset", "reset"]  # the refused two never reached it
+    assert not [p for p in [*_pieces(ROBOT), *_pieces(LAPTOP), *_pieces(WRONG)] if p in text]
 
 
 # -- the entry points forward --planner-token-file ---------------------------------------------

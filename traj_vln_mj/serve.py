@@ -45,12 +45,14 @@ the planner for the next request; a queued call whose client already got 504 is 
 # No `from __future__ import annotations`: FastAPI must resolve the request models' annotations.
 import argparse
 import asyncio
+import contextlib
 import ipaddress
 import json
 import logging
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -233,6 +235,9 @@ class _TokenGate:
         self.tokens = tokens
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] == "websocket":  # no endpoint speaks it: refused, token or not
+            await send({"type": "websocket.close", "code": 1008})
+            return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -476,26 +481,34 @@ def main(argv: list[str] | None = None) -> int:
         return BAD_INPUT_EXIT
     if warning is not None:
         print(warning, file=sys.stderr, flush=True)
-    _log_access_to_stderr()
     clients = f"clients {', '.join(tokens.names)} ({tokens.source})" if tokens else "no token"
     print(
         f"serving planner {planner.name!r} on http://{args.host}:{args.port}, {clients}",
         flush=True,
     )
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False)
+        with _access_log_on_stderr():  # uvicorn's own access log is off: it names no client
+            uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False)
     finally:
         planner.close()
     return 0
 
 
-def _log_access_to_stderr() -> None:
-    """The access log's lines on stderr (uvicorn's own access log is off: it names no client)."""
+@contextlib.contextmanager
+def _access_log_on_stderr() -> Iterator[None]:
+    """:data:`ACCESS_LOG`'s info lines on stderr while the server runs (then as before)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(asctime)s access: %(message)s"))
+    level, propagate = ACCESS_LOG.level, ACCESS_LOG.propagate
     ACCESS_LOG.addHandler(handler)
     ACCESS_LOG.setLevel(logging.INFO)
     ACCESS_LOG.propagate = False
+    try:
+        yield
+    finally:
+        ACCESS_LOG.removeHandler(handler)
+        ACCESS_LOG.setLevel(level)
+        ACCESS_LOG.propagate = propagate
 
 
 if __name__ == "__main__":
