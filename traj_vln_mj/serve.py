@@ -33,13 +33,13 @@ Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
   ``{"text", "seconds"}``
 
 Every error is JSON ``{"error": reason}``: 400 undecodable images / invalid values, 401 no or a
-wrong token, 404 / 405 no
-such endpoint, 413 too large, 422 malformed JSON or missing fields, 500 the planner failed, 504
-timed out. ``privileged`` is never sent over HTTP, so a privileged planner (the teacher) is refused
-at start. Calls are served one at a time. A call past ``--timeout-s`` is answered 504 and
-CANCELLED: a :class:`~traj_vln_mj.planners.cancel.Cancellable` planner (the VLM: a stopping
-criterion checked at every decoding step) stops at its next step, the call returns and releases
-the planner for the next request; a queued call whose client already got 504 is skipped.
+wrong token, 404 / 405 no such endpoint, 413 too large, 422 malformed JSON or missing fields, 500
+the planner failed, 504 timed out. ``privileged`` is never sent over HTTP, so a privileged
+planner (the teacher) is refused at start. Calls are served one at a time. A call past
+``--timeout-s`` is answered 504 and CANCELLED: a
+:class:`~traj_vln_mj.planners.cancel.Cancellable` planner (the VLM: a stopping criterion checked
+at every decoding step) stops at its next step, the call returns and releases the planner for the
+next request; a queued call whose client already got 504 is skipped.
 """
 
 # No `from __future__ import annotations`: FastAPI must resolve the request models' annotations.
