@@ -302,6 +302,7 @@ def test_the_server_process_logs_each_client_by_name_and_never_a_token(tmp_path,
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     tokens = _token_file(tmp_path, f"robot:{ROBOT}\nlaptop:{LAPTOP}\n")
+    tokens.chmod(0o644)
     log = tmp_path / "server.log"
     with log.open("w") as stderr:
         proc = subprocess.Popen(
@@ -329,6 +330,7 @@ def test_the_server_process_logs_each_client_by_name_and_never_a_token(tmp_path,
         upstream.stop()
     text = log.read_text()
     assert f"clients robot, laptop (token file {tokens})" in text
+    assert f"warning: other users can read the token file {tokens}; chmod 600 it" in text
     for pattern in (
         r'access: 127\.0\.0\.1:\d+ robot "POST /reset" 200 \d+ ms\n',
         r'access: 127\.0\.0\.1:\d+ laptop "POST /reset" 200 \d+ ms\n',

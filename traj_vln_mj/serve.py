@@ -59,7 +59,7 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
-from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, server_tokens
+from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, readable_by_others, server_tokens
 from traj_vln_mj.planners.wire import BadImageError, decode_image, encode_image  # noqa: F401
 
 DEFAULT_HOST = "127.0.0.1"
@@ -479,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return BAD_INPUT_EXIT
+    if args.token_file is not None and readable_by_others(args.token_file):
+        warning = f"warning: other users can read the token file {args.token_file}; chmod 600 it"
     if warning is not None:
         print(warning, file=sys.stderr, flush=True)
     clients = f"clients {', '.join(tokens.names)} ({tokens.source})" if tokens else "no token"

@@ -117,6 +117,13 @@ def _token_lines(path: Path) -> list[tuple[int, str]]:
     return [(i, line) for i, line in lines if line and not line.startswith("#")]
 
 
+def readable_by_others(path: str | Path) -> bool:
+    """Whether users other than the owner may read ``path`` (a token file should be mode 600)."""
+    import stat
+
+    return bool(stat.S_IMODE(Path(path).stat().st_mode) & (stat.S_IRGRP | stat.S_IROTH))
+
+
 def _env_token() -> str | None:
     value = os.environ.get(TOKEN_ENV, "").strip()
     return value or None
@@ -172,5 +179,6 @@ __all__ = [
     "ServerTokens",
     "TokenError",
     "client_token",
+    "readable_by_others",
     "server_tokens",
 ]
