@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
 from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
 from traj_vln_mj.extras import missing_extra  # noqa: E402
+from traj_vln_mj.gl import require_backend  # noqa: E402
 from traj_vln_mj.planners import make_planner  # noqa: E402
 from traj_vln_mj.scene import load_scene  # noqa: E402
 from traj_vln_mj.world import build_world  # noqa: E402
@@ -48,6 +48,7 @@ def bench_sensors(world, frames: int) -> dict[str, float]:
     """Interleaved rounds of the sensor path and the bare renderer (same model, camera, size)."""
     k = world.mounts["head"].intrinsics
     cam_id = world.model.camera("head").id
+    require_backend()  # a bare renderer: choose the headless backend as the project does
     bare = mujoco.Renderer(world.model, height=k.height, width=k.width)
     ours_t, bare_t = 0.0, 0.0
     world.sensors.render(world.data, "head")  # warm up both

@@ -1,3 +1,6 @@
-"""Test session set-up: choose the headless GL backend before any test module imports mujoco."""
+"""Test session set-up: choose the headless GL backend before any test module imports mujoco
+(some tests build a bare ``mujoco.Renderer``; the package itself chooses at its first renderer)."""
 
-import traj_vln_mj  # noqa: F401  (sets MUJOCO_GL / PYOPENGL_PLATFORM; see traj_vln_mj.gl)
+from traj_vln_mj import gl
+
+gl.select_backend()

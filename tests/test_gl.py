@@ -29,13 +29,20 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("order", ["import traj_vln_mj, mujoco", "import mujoco, traj_vln_mj"])
 def test_renders_headless_whatever_the_import_order(order):
-    out = _python(f"import os; {order}; {RENDER}")
+    """The backend is chosen at the first renderer; a mujoco imported first is re-bound."""
+    out = _python(
+        f"import os; {order}; import traj_vln_mj.gl; traj_vln_mj.gl.require_backend(); {RENDER}"
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["(8,", "8,", "3)", "egl"]
 
 
 def test_a_user_choice_is_respected():
-    out = _python("import os, traj_vln_mj; print(os.environ['MUJOCO_GL'])", MUJOCO_GL="osmesa")
+    out = _python(
+        "import os, traj_vln_mj.gl; traj_vln_mj.gl.require_backend(); "
+        "print(os.environ['MUJOCO_GL'])",
+        MUJOCO_GL="osmesa",
+    )
     assert out.stdout.strip() == "osmesa"
 
 

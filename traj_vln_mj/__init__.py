@@ -1,11 +1,8 @@
 """traj_vln_mj: a MuJoCo testbed for Traj-VLN planners on a Unitree G1.
 
-Importing the package chooses the headless OpenGL backend (EGL, then OSMesa) before MuJoCo is
-first imported; see :mod:`traj_vln_mj.gl`.
+Importing the package (or any of its modules) has no side effects: no environment variable is
+set and no GL library is loaded. The headless OpenGL backend (EGL, then OSMesa) is chosen when the
+first off-screen renderer is built; see :mod:`traj_vln_mj.gl`.
 """
-
-from traj_vln_mj import gl as _gl
-
-_gl.select_backend()
 
 __version__ = "0.1.0"

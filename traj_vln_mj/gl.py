@@ -1,7 +1,10 @@
 """Headless OpenGL backend selection for MuJoCo's off-screen renderer.
 
-MuJoCo reads ``MUJOCO_GL`` when ``mujoco`` is first imported, so the choice is made here, by the
-package's ``__init__``, before any module imports mujoco:
+MuJoCo reads ``MUJOCO_GL`` when ``mujoco`` is first imported (with it unset, MuJoCo binds GLFW,
+which needs a display). The choice is made when the project builds its first off-screen renderer
+(:func:`require_backend`, called by :class:`traj_vln_mj.sensors.RgbdSensors`), never at import:
+importing the package sets no environment variable and loads no GL library. A mujoco imported
+earlier is re-bound to the chosen backend. The order of preference:
 
 1. a ``MUJOCO_GL`` the user set is respected;
 2. otherwise EGL (Mesa llvmpipe on CPU machines, the NVIDIA driver on GPU machines), if libEGL
@@ -9,7 +12,8 @@ package's ``__init__``, before any module imports mujoco:
 3. otherwise OSMesa, if libOSMesa loads.
 
 If neither works :func:`require_backend` raises :class:`RenderBackendError` naming both and how to
-install them. ``PYOPENGL_PLATFORM`` is set to match, as MuJoCo's own backends expect.
+install them. ``PYOPENGL_PLATFORM`` is set to match, as MuJoCo's own backends expect. Code that
+builds its own ``mujoco.Renderer`` calls :func:`require_backend` first.
 """
 
 from __future__ import annotations

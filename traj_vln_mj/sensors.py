@@ -18,6 +18,7 @@ import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.gl import require_backend
 from traj_vln_mj.robot.model import world_T_cam_mujoco
 
 
@@ -191,6 +192,7 @@ class RgbdSensors:
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (width, height)
         if key not in self._renderers:
+            require_backend()  # the headless GL backend is chosen here, at the first renderer
             self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
         return self._renderers[key]
 
