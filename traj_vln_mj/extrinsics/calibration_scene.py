@@ -20,6 +20,7 @@ import numpy as np
 from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.extrinsics.target import CalibrationTarget
+from traj_vln_mj.geometry import transform_points
 from traj_vln_mj.robot import CameraMount, RobotState
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.sensors import Frame, RgbdSensors
@@ -28,7 +29,9 @@ from traj_vln_mj.world import compile_with_robot, make_sensors
 _MAT = "calib/mat"
 
 
-def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
+def _add_mat(
+    spec: mujoco.MjSpec, target: CalibrationTarget, base_T_layout: np.ndarray | None = None
+) -> None:
     img = np.ascontiguousarray(target.mat_image())
     h, w = img.shape[:2]
     tex = spec.add_texture(
@@ -40,6 +43,8 @@ def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
     # corners in mat edge coordinates -> base points; texcoord (s, t) = (a / W, b / H)
     ab = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)
     verts = target.mat_to_base(ab)
+    if base_T_layout is not None:  # the mat laid off the layout's placement
+        verts = transform_points(base_T_layout, verts)
     st = ab / np.array([w, h], dtype=np.float64)
     mesh = spec.add_mesh(name=_MAT)
     mesh.uservert = verts.astype(np.float32).ravel()
@@ -59,8 +64,16 @@ def _add_mat(spec: mujoco.MjSpec, target: CalibrationTarget) -> None:
     )
 
 
-def calibration_spec(target: CalibrationTarget, *, floor_rgb=(0.45, 0.45, 0.43)) -> mujoco.MjSpec:
-    """MjSpec of the calibration scene without the robot: grey floor, the mat, even lighting."""
+def calibration_spec(
+    target: CalibrationTarget,
+    *,
+    floor_rgb=(0.45, 0.45, 0.43),
+    base_T_layout: np.ndarray | None = None,
+) -> mujoco.MjSpec:
+    """MjSpec of the calibration scene without the robot: grey floor, the mat, even lighting.
+
+    ``base_T_layout``: 4x4 pose of the layout frame (the frame the target's layout describes,
+    nominally the base frame) where the mat actually lies; None = exactly as the layout says."""
     spec = mujoco.MjSpec()
     spec.modelname = "calibration"
     spec.compiler.degree = False
@@ -86,7 +99,7 @@ def calibration_spec(target: CalibrationTarget, *, floor_rgb=(0.45, 0.45, 0.43))
         castshadow=False,
         type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
     )
-    _add_mat(spec, target)
+    _add_mat(spec, target, base_T_layout)
     return spec
 
 
@@ -114,6 +127,13 @@ class CalibrationRig:
     def base_T_cam(self, camera: str) -> np.ndarray:
         """4x4 TRUE optical frame of the rendered ``camera`` in the base frame (MuJoCo's)."""
         return self.robot.base_T_cam(camera)
+
+    def set_joints(self, joints: Mapping[str, float]) -> None:
+        """Pose joints (radians by name; the others keep theirs) of the kinematic robot, e.g.
+        the waist for a multi-pose calibration; the feet and pelvis stay where they are."""
+        if self.plant is not None:
+            raise ConfigError("joints cannot be set under the physics plant (the policy holds them)")
+        self.robot.set_joint_positions(joints)
 
     def joint_positions(self) -> dict[str, float]:
         """The robot's joint pose (radians by joint name) the frames were rendered in."""
@@ -148,6 +168,7 @@ def build_rig(
     seed: int = 0,
     joints: Mapping[str, float] | None = None,
     plant: PlantKind | str = PlantKind.KINEMATIC,
+    base_T_layout: np.ndarray | None = None,
 ) -> CalibrationRig:
     """Compile the calibration scene with the G1 carrying ``mounts`` (the truth it renders).
 
@@ -155,13 +176,14 @@ def build_rig(
     (listing the bodies). ``joints``: joint positions (radians) other than the stand pose.
     ``plant="physics"``: the G1 stands on its locomotion policy instead (settled, then placed at
     the origin; its pelvis sways and sits lower: see :meth:`CalibrationRig.body_state`).
+    ``base_T_layout``: where the mat really lies (see :func:`calibration_spec`).
     """
     target = target or CalibrationTarget()
     try:
         kind = PlantKind(plant)
     except ValueError:
         raise ConfigError(f"unknown plant {plant!r}; use kinematic or physics") from None
-    spec = calibration_spec(target)
+    spec = calibration_spec(target, base_T_layout=base_T_layout)
     model = compile_with_robot(spec, dict(mounts), robot_xml=robot_xml)
     physics = None
     if kind is PlantKind.PHYSICS:

@@ -1,0 +1,431 @@
+"""Joint estimation: the head mount and the target's placement together, from several waist poses.
+
+A single view fixes the camera relative to the target, so on a real robot a single-pose fit is
+only as good as the mat's placement (1 cm off on the floor = 1 cm off in the mount). Seen from
+several torso poses of a robot whose feet do not move, the camera moves on a known path (forward
+kinematics of the recorded joint states and IMU: :meth:`PinocchioCameras.base_T_cam`), which
+separates the two: this module solves, by nonlinear least squares
+(``scipy.optimize.least_squares``) over the reprojection residuals of every detected marker and
+ChArUco corner in every view,
+
+- the mount ``parent_T_camlink = [Rz(yaw) Ry(pitch) Rx(roll) | (x, y, z)]`` (all six, the
+  parameters of ``mounts.toml``; metres, radians), and
+- the placement ``base_T_layout`` of the layout frame (the frame the target TOML describes, where
+  the layout says it is: nominally the base frame): on the floor (``Placement.FLOOR``: x, y, yaw;
+  the mat lies flat on the floor the robot stands on) or anywhere (``Placement.FREE``: six, e.g. a
+  board on a wall).
+
+Each view ``i``: ``cam_T_layout = inv(base_T_parent_i @ parent_T_camlink @ CAMLINK_T_CAM) @
+base_T_layout``. A hand-measured placement is optional: given (``prior_sigma_m`` /
+``prior_sigma_deg``), the layout's placement enters as a Gaussian prior, not as the truth.
+
+Uncertainty: the covariance ``inv(J^T J / s^2 + prior information)`` at the solution, with
+``s^2`` the residual variance (sum of squared pixel residuals / (pixel residuals - parameters)).
+Observability: the singular values of the column-normalised Jacobian; a direction below
+``rank_tolerance`` is undetermined and the parameters it moves are named (a yaw-only pose set
+cannot tell the mount's rotation about the waist-yaw axis from the mat's: rotating both about that
+vertical axis changes no pixel). Degenerate sets are refused with the reason before any fit.
+"""
+
+# ruff: noqa: N802, N806, N815 - transforms are named a_T_b (docs/architecture.md)
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from traj_vln_mj.errors import CalibrationError
+from traj_vln_mj.geometry import (
+    CAMLINK_T_CAM,
+    Intrinsics,
+    invert_transform,
+    make_transform,
+    matrix_to_rpy,
+    project_points,
+    rpy_to_matrix,
+    transform_points,
+)
+
+#: The mount's parameters (parent_T_camlink: metres, radians), in the fit's order.
+MOUNT_PARAMS = ("x", "y", "z", "roll", "pitch", "yaw")
+_ANGLES = {"roll", "pitch", "yaw", "layout_roll", "layout_pitch", "layout_yaw"}
+
+
+class Placement(StrEnum):
+    """How the target's layout frame may lie relative to the robot's base frame."""
+
+    FLOOR = "floor"  # flat on the floor: x, y, yaw
+    FREE = "free"  # anywhere: x, y, z, roll, pitch, yaw
+
+
+PLACEMENT_PARAMS = {
+    Placement.FLOOR: ("layout_x", "layout_y", "layout_yaw"),
+    Placement.FREE: (
+        "layout_x",
+        "layout_y",
+        "layout_z",
+        "layout_roll",
+        "layout_pitch",
+        "layout_yaw",
+    ),
+}
+
+
+class DegenerateViewsError(CalibrationError):
+    """The views cannot determine the mount (one pose, points on a line, yaw only, ...)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class View:
+    """One frame's evidence. ``base_T_parent``: 4x4 pose of the mount's parent body in the base
+    frame from the frame's body state (forward kinematics); ``uv`` (N, 2) undistorted pixels of
+    detected target points and ``layout_pts`` (N, 3) their layout-frame positions (metres);
+    ``waist``: (yaw, roll, pitch) joint positions (rad) the frame was taken in."""
+
+    source: str
+    base_T_parent: np.ndarray
+    uv: np.ndarray
+    layout_pts: np.ndarray
+    labels: tuple[str, ...]
+    intrinsics: Intrinsics
+    waist: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def n_points(self) -> int:
+        """Detected target points."""
+        return len(self.uv)
+
+
+@dataclass(frozen=True, kw_only=True)
+class JointFitConfig:
+    """Options of :func:`fit_joint` (angles in degrees, lengths in metres, pixels)."""
+
+    placement: Placement = Placement.FLOOR
+    #: Hand-measured placement as a prior: std of its x, y (z) and of its angles; None = no prior.
+    prior_sigma_m: float | None = None
+    prior_sigma_deg: float | None = None
+    min_poses: int = 3
+    min_points_per_view: int = 8
+    #: Two views whose parent bodies differ by less than this (deg and 5 mm) are one pose.
+    same_pose_deg: float = 0.5
+    #: Relative singular value of the column-normalised Jacobian below which a direction counts
+    #: as undetermined.
+    rank_tolerance: float = 1e-4
+    #: Points whose residual exceeds max(this, 5 sigma) pixels are dropped and the fit redone.
+    outlier_px: float = 3.0
+
+    @property
+    def has_prior(self) -> bool:
+        """True when the layout's placement enters as a prior."""
+        return self.prior_sigma_m is not None and self.prior_sigma_deg is not None
+
+
+class Observability(NamedTuple):
+    """Singular values (relative to the largest) of the column-normalised Jacobian, its
+    condition number, numerical rank and the parameters the undetermined directions move."""
+
+    singular_values: np.ndarray
+    condition: float
+    rank: int
+    undetermined: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        """True when every parameter is determined."""
+        return not self.undetermined
+
+
+@dataclass(frozen=True)
+class JointFit:
+    """Outcome of :func:`fit_joint` (metres and radians; ``std`` 1-sigma of ``params``)."""
+
+    names: tuple[str, ...]
+    params: np.ndarray
+    std: np.ndarray
+    covariance: np.ndarray
+    parent_T_camlink: np.ndarray
+    base_T_layout: np.ndarray
+    sigma_px: float
+    rms_px: float
+    initial_view_rms_px: tuple[float, ...]
+    view_rms_px: tuple[float, ...]
+    view_residuals: tuple[np.ndarray, ...]
+    n_points: int
+    n_outliers: int
+    n_poses: int
+    observability: Observability
+
+    def value(self, name: str) -> float:
+        """One parameter by name."""
+        return float(self.params[self.names.index(name)])
+
+    def sigma(self, name: str) -> float:
+        """One parameter's standard deviation by name."""
+        return float(self.std[self.names.index(name)])
+
+
+# --- parameterisation ----------------------------------------------------------------------------
+
+
+def mount_params(parent_T_camlink: np.ndarray) -> np.ndarray:
+    """(x, y, z, roll, pitch, yaw) of a mount transform (metres, URDF rpy radians)."""
+    T = np.asarray(parent_T_camlink, dtype=np.float64)
+    return np.concatenate([T[:3, 3], matrix_to_rpy(T[:3, :3])])
+
+
+def mount_from_params(p: np.ndarray) -> np.ndarray:
+    """4x4 ``parent_T_camlink`` from (x, y, z, roll, pitch, yaw)."""
+    return make_transform(rpy_to_matrix(p[3:6]), p[0:3])
+
+
+def layout_from_params(q: np.ndarray, placement: Placement) -> np.ndarray:
+    """4x4 ``base_T_layout`` from the placement parameters (see :data:`PLACEMENT_PARAMS`)."""
+    if placement is Placement.FLOOR:
+        return make_transform(rpy_to_matrix((0.0, 0.0, q[2])), (q[0], q[1], 0.0))
+    return make_transform(rpy_to_matrix(q[3:6]), q[0:3])
+
+
+def layout_params(base_T_layout: np.ndarray, placement: Placement) -> np.ndarray:
+    """Inverse of :func:`layout_from_params` (a floor placement keeps x, y and yaw)."""
+    full = np.concatenate([base_T_layout[:3, 3], matrix_to_rpy(base_T_layout[:3, :3])])
+    return full[[0, 1, 5]] if placement is Placement.FLOOR else full
+
+
+def param_names(placement: Placement) -> tuple[str, ...]:
+    """Names of the fitted parameters in order."""
+    return MOUNT_PARAMS + PLACEMENT_PARAMS[Placement(placement)]
+
+
+# --- residuals -----------------------------------------------------------------------------------
+
+
+def _view_residuals(theta: np.ndarray, views, placement: Placement) -> list[np.ndarray]:
+    camlink_T_cam = CAMLINK_T_CAM
+    M = mount_from_params(theta[:6])
+    L = layout_from_params(theta[6:], placement)
+    out = []
+    for v in views:
+        cam_T_layout = invert_transform(v.base_T_parent @ M @ camlink_T_cam) @ L
+        uv, _ = project_points(transform_points(cam_T_layout, v.layout_pts), v.intrinsics)
+        out.append(np.nan_to_num(uv - v.uv, nan=1e3))
+    return out
+
+
+def _prior_weights(cfg: JointFitConfig) -> np.ndarray:
+    names = PLACEMENT_PARAMS[cfg.placement]
+    sig_m = cfg.prior_sigma_m or math.inf
+    sig_r = math.radians(cfg.prior_sigma_deg) if cfg.prior_sigma_deg else math.inf
+    return np.array([1.0 / (sig_r if n in _ANGLES else sig_m) for n in names])
+
+
+def _residual_vector(theta, views, cfg: JointFitConfig) -> np.ndarray:
+    r = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg.placement)])
+    if cfg.has_prior:
+        r = np.concatenate([r, theta[6:] * _prior_weights(cfg)])
+    return r
+
+
+def _numeric_jacobian(theta, views, cfg: JointFitConfig) -> np.ndarray:
+    """Central-difference Jacobian of the pixel residuals (no prior rows)."""
+    cols = []
+    for j in range(len(theta)):
+        h = 1e-6
+        tp, tm = theta.copy(), theta.copy()
+        tp[j] += h
+        tm[j] -= h
+        rp = np.concatenate([e.ravel() for e in _view_residuals(tp, views, cfg.placement)])
+        rm = np.concatenate([e.ravel() for e in _view_residuals(tm, views, cfg.placement)])
+        cols.append((rp - rm) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+# --- observability and degeneracy ----------------------------------------------------------------
+
+
+def observability(
+    jac: np.ndarray, names: tuple[str, ...], *, tolerance: float = 1e-4, prior=None
+) -> Observability:
+    """Rank analysis of a residual Jacobian ``jac`` (rows: residuals, columns: ``names``):
+    singular values of the column-normalised Jacobian (so metres and radians compare), with the
+    optional ``prior`` weights (per placement parameter, appended to the last columns) as rows."""
+    J = np.asarray(jac, dtype=np.float64)
+    if prior is not None:
+        rows = np.zeros((len(prior), J.shape[1]))
+        rows[:, J.shape[1] - len(prior) :] = np.diag(prior)
+        J = np.vstack([J, rows])
+    norms = np.linalg.norm(J, axis=0)
+    norms[norms == 0] = 1.0
+    _, s, vt = np.linalg.svd(J / norms, full_matrices=False)
+    rel = s / s[0] if s[0] > 0 else np.zeros_like(s)
+    null = vt[rel < tolerance]
+    moved = np.linalg.norm(null, axis=0) if len(null) else np.zeros(len(names))
+    undetermined = tuple(n for n, m in zip(names, moved, strict=True) if m > 0.2)
+    cond = float(1.0 / rel[-1]) if rel[-1] > 0 else math.inf
+    return Observability(
+        singular_values=rel, condition=cond, rank=int(np.sum(rel >= tolerance)), undetermined=undetermined
+    )
+
+
+def distinct_poses(views, same_pose_deg: float = 0.5, same_pose_m: float = 0.005) -> list[int]:
+    """Pose index of every view: views whose parent bodies lie within ``same_pose_deg`` and
+    ``same_pose_m`` of each other's share one."""
+    reps: list[np.ndarray] = []
+    out = []
+    for v in views:
+        for i, T in enumerate(reps):
+            d = invert_transform(T) @ v.base_T_parent
+            ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(d[:3, :3]) - 1) / 2))))
+            if ang < same_pose_deg and np.linalg.norm(d[:3, 3]) < same_pose_m:
+                out.append(i)
+                break
+        else:
+            reps.append(v.base_T_parent)
+            out.append(len(reps) - 1)
+    return out
+
+
+def check_views(views, cfg: JointFitConfig) -> int:
+    """Refuse a degenerate view set with the reason; returns the number of distinct poses."""
+    if not views:
+        raise DegenerateViewsError("no views with the target in them: nothing to fit")
+    few = [f"{v.source} ({v.n_points})" for v in views if v.n_points < cfg.min_points_per_view]
+    if few:
+        raise DegenerateViewsError(
+            f"too few target points in {', '.join(few)}: need {cfg.min_points_per_view} per "
+            "view; drop those frames or turn the torso so the mat is in view"
+        )
+    n_poses = max(distinct_poses(views, cfg.same_pose_deg)) + 1
+    if n_poses == 1:
+        raise DegenerateViewsError(
+            f"all {len(views)} frames are from one waist pose: the mat's placement and the "
+            "mount's x, y and yaw cannot be told apart; record the poses `extrinsics calibrate` "
+            f"asks for (waist yaw and pitch), at least {cfg.min_poses}"
+        )
+    if n_poses < cfg.min_poses:
+        raise DegenerateViewsError(
+            f"the {len(views)} frames come from only {n_poses} distinct waist poses; need at "
+            f"least {cfg.min_poses} (waist yaw and pitch)"
+        )
+    xy = np.concatenate([v.layout_pts for v in views])
+    xy = xy - xy.mean(axis=0)
+    s = np.linalg.svd(xy, compute_uv=False)
+    if s[1] < 0.02 * s[0]:
+        raise DegenerateViewsError(
+            "the detected target points lie on a line: the rotation about that line is not "
+            "determined; put markers on both sides of it in view (the whole mat)"
+        )
+    return n_poses
+
+
+def analyse_views(views, prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig | None = None):
+    """Observability of ``views`` at the believed mount and the layout's placement (no fit)."""
+    cfg = cfg or JointFitConfig()
+    theta = np.concatenate(
+        [mount_params(prior_parent_T_camlink), np.zeros(len(PLACEMENT_PARAMS[cfg.placement]))]
+    )
+    jac = _numeric_jacobian(theta, views, cfg)
+    prior = _prior_weights(cfg) if cfg.has_prior else None
+    return observability(jac, param_names(cfg.placement), tolerance=cfg.rank_tolerance, prior=prior)
+
+
+def undetermined_message(obs: Observability) -> str:
+    """Why a set is refused: which parameters it cannot determine."""
+    return (
+        f"these views cannot determine {', '.join(obs.undetermined)} (Jacobian rank "
+        f"{obs.rank} of {len(obs.singular_values)}, condition {obs.condition:.3g}): a yaw-only "
+        "pose set cannot tell the mount's rotation about the waist-yaw axis from the mat's; add "
+        "waist pitch poses, or give the measured placement as a prior (--prior-sigma-mm/-deg)"
+    )
+
+
+# --- the fit -------------------------------------------------------------------------------------
+
+
+def _solve(theta0, views, cfg):
+    sol = least_squares(_residual_vector, theta0, args=(views, cfg), method="lm", x_scale="jac")
+    return sol.x
+
+
+def fit_joint(
+    views: list[View],
+    prior_parent_T_camlink: np.ndarray,
+    cfg: JointFitConfig | None = None,
+) -> JointFit:
+    """Fit the mount and the placement (see the module docstring); raises
+    :class:`DegenerateViewsError` for a set that cannot determine them."""
+    cfg = cfg or JointFitConfig()
+    n_poses = check_views(views, cfg)
+    names = param_names(cfg.placement)
+    theta0 = np.concatenate(
+        [mount_params(prior_parent_T_camlink), np.zeros(len(PLACEMENT_PARAMS[cfg.placement]))]
+    )
+    obs0 = analyse_views(views, prior_parent_T_camlink, cfg)
+    if not obs0.ok:
+        raise DegenerateViewsError(undetermined_message(obs0))
+    initial = _view_residuals(theta0, views, cfg.placement)
+    theta = _solve(theta0, views, cfg)
+    # one outlier pass: drop points far off the fit (a misdetected corner), refit
+    res = _view_residuals(theta, views, cfg.placement)
+    flat = np.concatenate(res)
+    sigma = float(np.sqrt(np.mean(flat**2)))
+    limit = max(cfg.outlier_px, 5.0 * sigma)
+    kept, n_out = [], 0
+    for v, e in zip(views, res, strict=True):
+        good = np.linalg.norm(e, axis=1) <= limit
+        n_out += int((~good).sum())
+        kept.append(
+            v
+            if good.all()
+            else View(
+                source=v.source,
+                base_T_parent=v.base_T_parent,
+                uv=v.uv[good],
+                layout_pts=v.layout_pts[good],
+                labels=tuple(lb for lb, g in zip(v.labels, good, strict=True) if g),
+                intrinsics=v.intrinsics,
+                waist=v.waist,
+            )
+        )
+    if n_out:
+        check_views(kept, cfg)
+        theta = _solve(theta, kept, cfg)
+    views = kept
+    res = _view_residuals(theta, views, cfg.placement)
+    flat = np.concatenate([e.ravel() for e in res])
+    dof = max(len(flat) - len(theta), 1)
+    s2 = float(flat @ flat / dof)
+    jac = _numeric_jacobian(theta, views, cfg)
+    info = jac.T @ jac / max(s2, 1e-12)
+    prior = None
+    if cfg.has_prior:
+        prior = _prior_weights(cfg)
+        info[6:, 6:] += np.diag(prior**2)
+    cov = np.linalg.pinv(info)
+    obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
+    return JointFit(
+        names=names,
+        params=theta,
+        std=np.sqrt(np.clip(np.diag(cov), 0.0, None)),
+        covariance=cov,
+        parent_T_camlink=mount_from_params(theta[:6]),
+        base_T_layout=layout_from_params(theta[6:], cfg.placement),
+        sigma_px=math.sqrt(s2),
+        rms_px=float(np.sqrt(np.mean(np.sum(np.concatenate(res) ** 2, axis=1)))),
+        initial_view_rms_px=tuple(_rms(e) for e in initial),
+        view_rms_px=tuple(_rms(e) for e in res),
+        view_residuals=tuple(res),
+        n_points=int(sum(v.n_points for v in views)),
+        n_outliers=n_out,
+        n_poses=n_poses,
+        observability=obs,
+    )
+
+
+def _rms(e: np.ndarray) -> float:
+    """RMS pixel distance of (N, 2) residuals."""
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else math.nan
