@@ -109,10 +109,19 @@ class Sensitivity:
 
 @dataclass(kw_only=True)
 class Target:
-    """Write the printable calibration mat PNG and its layout TOML."""
+    """Write the print-ready calibration mat: mat.pdf (exact size, tiled over sheets, crop
+    marks, marker ids, robot side), layout.toml (what fit / check / calibrate read with
+    --target) and mat.png (its physical resolution in the PNG's pHYs metadata)."""
 
     out: Path = Path("calibration_target")
+    layout: Literal["default", "compact"] = "default"
+    """Built-in layout: default (2.8 x 2.3 m) or compact (1.2 x 0.9 m, 25 A4 sheets)."""
     target: Path | None = None
+    """A layout TOML instead of a built-in layout."""
+    paper: Literal["A4", "Letter", "A3"] = "A4"
+    """Sheet size the PDF is tiled over (portrait or landscape, whichever needs fewer)."""
+    margin_mm: float = 12.0
+    """Unprinted margin on every side of a sheet (printers cannot print to the edge)."""
 
 
 @dataclass(kw_only=True)
@@ -309,15 +318,36 @@ def argv_of(args: Sensitivity) -> list[str]:
 
 
 def _target_cmd(args: Target) -> int:
-    from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.extrinsics.outputs import write_all
+    from traj_vln_mj.extrinsics.pdf import mat_pdf, png_with_dpi, tiling
+    from traj_vln_mj.extrinsics.target import named_target, target_toml
 
-    t = _target(args.target)
+    if not 0 <= args.margin_mm < 50:
+        raise ConfigError(f"--margin-mm must be in [0, 50), got {args.margin_mm}")
+    t = _target(args.target) if args.target else named_target(args.layout)
     w, h = t.mat_size_px
-    atomic_write_bytes(args.out / "mat.png", encode_png(t.mat_image()))
+    tiles = tiling(t, args.paper, args.margin_mm)
+    header = (
+        f"Calibration mat layout written by `python -m traj_vln_mj.extrinsics target` "
+        f"({args.target or args.layout}).\nLayout frame = the robot's base frame when the mat "
+        f"lies as laid out: near edge {t.near_x} m ahead of the point under the pelvis, centred."
+        "\nGive it to fit / check / calibrate with --target."
+    )
+    files = {
+        args.out / "mat.pdf": mat_pdf(t, args.paper, args.margin_mm),
+        args.out / "layout.toml": target_toml(t, header).encode(),
+        args.out / "mat.png": png_with_dpi(t.mat_image(), t.res),
+    }
+    write_all(files)
     print(
-        f"{args.out / 'mat.png'}: {w}x{h} px; print at {1000 * t.res:g} mm per pixel "
-        f"({w * t.res:.2f} x {h * t.res:.2f} m), lay it flat with its near edge {t.near_x} m "
-        "in front of the point under the pelvis, centred, text upright seen from the robot"
+        f"{args.out / 'mat.pdf'}: {w * t.res:.2f} x {h * t.res:.2f} m on {tiles.n_pages} "
+        f"{args.paper} sheets ({tiles.cols} x {tiles.rows}{', landscape' if tiles.landscape else ''}"
+        f"); print at 100 %, check each sheet's 100 mm bar, trim at the crop marks and butt the "
+        f"sheets edge to edge; lay the mat flat, its ROBOT SIDE edge toward the robot, about "
+        f"{t.near_x} m in front of the point under the pelvis, centred (the joint fit estimates "
+        f"the exact placement). {args.out / 'layout.toml'}: the layout for --target; "
+        f"{args.out / 'mat.png'}: {w}x{h} px at {1000 * t.res:g} mm per pixel"
     )
     return 0
 

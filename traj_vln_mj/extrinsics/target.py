@@ -244,6 +244,63 @@ class CalibrationTarget:
         return np.repeat(img[:, :, None], 3, axis=2)
 
 
+def compact_target() -> CalibrationTarget:
+    """A 1.2 x 0.9 m mat (25 A4 sheets): 8 markers of 14.4 cm and a 5 x 4 ChArUco board of 10 cm
+    squares, near edge 0.55 m ahead; enough for the joint fit from several waist poses."""
+    rows = ((0.66, (-0.46, 0.0, 0.46)), (1.0, (-0.46, 0.46)), (1.34, (-0.46, 0.0, 0.46)))
+    markers = []
+    for x, ys in rows:
+        for y in ys:
+            markers.append(FloorMarker(id=20 + len(markers), x=x, y=y))
+    return CalibrationTarget(
+        near_x=0.55,
+        far_x=1.45,
+        half_width=0.60,
+        marker_px=72,
+        markers=tuple(markers),
+        board=BoardSpec(squares=(5, 4), square_px=50, marker_px=36, center=(1.0, 0.0)),
+    )
+
+
+#: Built-in layouts by name (``extrinsics target --layout``).
+LAYOUTS = {"default": CalibrationTarget, "compact": compact_target}
+
+
+def named_target(name: str) -> CalibrationTarget:
+    """A built-in layout (:data:`LAYOUTS`); :class:`UnknownNameError` lists them."""
+    if name not in LAYOUTS:
+        from traj_vln_mj.errors import UnknownNameError
+
+        raise UnknownNameError("target layout", name, LAYOUTS)
+    return LAYOUTS[name]()
+
+
+def target_toml(target: CalibrationTarget, header: str = "") -> str:
+    """The layout TOML :func:`load_target` reads back (every field written out)."""
+    import tomli_w
+
+    data: dict = {
+        "dictionary": target.dictionary,
+        "res": target.res,
+        "near_x": target.near_x,
+        "far_x": target.far_x,
+        "half_width": target.half_width,
+        "marker_px": target.marker_px,
+        "thickness": target.thickness,
+        "markers": [{"id": m.id, "x": m.x, "y": m.y} for m in target.markers],
+    }
+    if target.board is not None:
+        b = target.board
+        data["board"] = {
+            "squares": list(b.squares),
+            "square_px": b.square_px,
+            "marker_px": b.marker_px,
+            "center": list(b.center),
+        }
+    lines = "".join(f"# {ln}\n" if ln else "#\n" for ln in header.splitlines())
+    return lines + tomli_w.dumps(data)
+
+
 def load_target(path: str | Path) -> CalibrationTarget:
     """Read a target layout TOML: the :class:`CalibrationTarget` fields, ``[[markers]]`` tables
     (id, x, y) and an optional ``[board]`` table (squares, square_px, marker_px, center)."""
