@@ -74,6 +74,27 @@ class Fit(_Common):
     """Fewest detected target points (4 per marker + board corners) for a 6-DoF fit."""
     save_frames: bool = False
     """Also write the frame used (rendered frames: to re-run on them with --frames)."""
+    poses: list[Path] = field(default_factory=list)
+    """Joint fit: recordings (recording capture, extrinsics calibrate) and / or frame folders
+    from several waist poses; estimates the mount and the mat's placement together."""
+    joint: bool = False
+    """Joint fit on renders of the calibration scene in the default waist poses (simulation)."""
+    stride: int = 1
+    """--poses RECORDING: use every stride-th frame."""
+    placement: Literal["floor", "free"] = "floor"
+    """The mat lies on the floor (x, y, yaw estimated) or anywhere (6 DoF, e.g. a wall)."""
+    prior_sigma_mm: float | None = None
+    """Hand-measured placement (the layout's) as a prior with this std in x, y (with
+    --prior-sigma-deg); needed for a yaw-only pose set (23-DoF G1)."""
+    prior_sigma_deg: float | None = None
+    tolerance_mm: float = 5.0
+    """Verdict: largest acceptable 95 % interval / change of x, y, z."""
+    tolerance_deg: float = 0.2
+    """Verdict: largest acceptable 95 % interval / change of roll, pitch, yaw."""
+    mat_offset: tuple[float, float, float] | None = None
+    """Rendered frames only: lay the mat off its layout by (x m, y m, yaw deg)."""
+    image_noise: float = 0.0
+    """Rendered frames only: Gaussian noise (grey levels) on the colour images."""
 
 
 @dataclass(kw_only=True)
@@ -186,6 +207,8 @@ def _check(args: Check) -> int:
 def _fit(args: Fit) -> int:
     from traj_vln_mj.extrinsics.commands import fit_markdown, run_fit
 
+    if args.poses or args.joint:
+        return _joint_fit(args)
     target = _target(args.target)
     rep = run_fit(
         _inputs(args, target),
@@ -198,6 +221,67 @@ def _fit(args: Fit) -> int:
     print(fit_markdown(rep))
     print(args.out)
     return 0
+
+
+def _joint_cfg(args):
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.extrinsics.joint_fit import JointFitConfig, Placement
+
+    if (args.prior_sigma_mm is None) != (args.prior_sigma_deg is None):
+        raise ConfigError("give both --prior-sigma-mm and --prior-sigma-deg, or neither")
+    if args.prior_sigma_mm is not None and not (args.prior_sigma_mm > 0 and args.prior_sigma_deg > 0):
+        raise ConfigError("--prior-sigma-mm and --prior-sigma-deg must be > 0")
+    return JointFitConfig(
+        placement=Placement(args.placement),
+        prior_sigma_m=args.prior_sigma_mm / 1000 if args.prior_sigma_mm is not None else None,
+        prior_sigma_deg=args.prior_sigma_deg,
+    )
+
+
+def _mat_offset(offset):
+    import math
+
+    from traj_vln_mj.geometry import make_transform, rpy_to_matrix
+
+    if offset is None:
+        return None
+    x, y, yaw = offset
+    return make_transform(rpy_to_matrix((0.0, 0.0, math.radians(yaw))), (x, y, 0.0))
+
+
+def _joint_fit(args: Fit) -> int:
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.extrinsics.commands import default_mounts_path
+    from traj_vln_mj.extrinsics.multi_pose import gather_poses
+    from traj_vln_mj.extrinsics.report import Tolerance, report_markdown, run_joint_fit
+    from traj_vln_mj.extrinsics.views import WAIST_POSES_29DOF
+
+    if args.frames is not None:
+        raise ConfigError("--frames is one folder (single-pose fit); give --poses for a joint fit")
+    if args.stride < 1:
+        raise ConfigError(f"--stride must be >= 1, got {args.stride}")
+    if args.poses and (args.mat_offset is not None or args.image_noise):
+        raise ConfigError("--mat-offset and --image-noise apply to rendered frames only")
+    cfg = _joint_cfg(args)
+    target = _target(args.target)
+    ps = gather_poses(
+        args.camera,
+        args.mounts or default_mounts_path(),
+        target,
+        inputs=args.poses,
+        stride=args.stride,
+        render_with=args.render_with,
+        poses=WAIST_POSES_29DOF,
+        base_T_layout=_mat_offset(args.mat_offset),
+        depth_noise=args.depth_noise,
+        image_noise=args.image_noise,
+        seed=args.seed,
+    )
+    tol = Tolerance(mm=args.tolerance_mm, deg=args.tolerance_deg)
+    rep = run_joint_fit(ps, args.out, cfg, tol)
+    print(report_markdown(rep))
+    print(args.out)
+    return 0 if rep["good"] else 1
 
 
 def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
