@@ -1,10 +1,11 @@
-"""``python -m traj_vln_mj.extrinsics check|fit|sensitivity|target|capture``.
+"""``python -m traj_vln_mj.extrinsics check|fit|sensitivity|target|capture|calibrate``.
 
 - ``check``: does a mount config put the calibration markers where they are? (exit 0 pass, 1 fail)
 - ``fit``: estimate the camera's mount from RGB-D frames; writes an updated mounts TOML + report.
 - ``sensitivity``: waypoint error and teacher-episode effect of each parameter's error.
 - ``target``: write the printable calibration mat (PNG) for the real robot.
 - ``capture``: grab a frame folder from a RealSense camera (needs pyrealsense2).
+- ``calibrate``: the guided multi-pose procedure (waist poses, coverage, joint fit, report).
 
 Frames come from ``--frames FOLDER`` (recorded: color.png, depth.png in mm, intrinsics.json) or,
 by default, from a render of the calibration scene with the TRUE mounts ``--render-with``
@@ -98,6 +99,45 @@ class Fit(_Common):
 
 
 @dataclass(kw_only=True)
+class Calibrate:
+    """Guided calibration: take the waist poses one by one (simulation: the robot is driven;
+    --robot: a person sets them), record frame + joint states + IMU of each, show the coverage,
+    then fit the mount and the mat's placement jointly (OUT/recording, OUT/fit/report.md)."""
+
+    out: Path = Path("calibration")
+    """Output folder: recording/ (the frames and states) and fit/ (mounts.toml, report)."""
+    mounts: Path | None = None
+    """The robot's believed mounts (default the shipped)."""
+    camera: str = "head"
+    target: Path | None = None
+    """The mat's layout TOML (written by `target`; default the built-in layout)."""
+    variant: Literal["29dof", "23dof"] = "29dof"
+    """29dof: waist yaw and pitch poses; 23dof: waist roll / pitch locked, yaw only (then give
+    the measured placement as a prior)."""
+    robot: bool = False
+    """The real robot: prompt for each pose; frames from --realsense, states from --iface."""
+    realsense: tuple[str, ...] = ()
+    """--robot: CAMERA=SERIAL of the camera (e.g. head=123456789012)."""
+    iface: str | None = None
+    """--robot: record the joint states and IMU from DDS on this interface (listen only)."""
+    domain: int = 0
+    stop_when_enough: bool = False
+    """Stop taking poses once the coverage says enough."""
+    render_with: Path | None = None
+    """Simulation: the TRUE mounts the scene renders (default shipped)."""
+    mat_offset: tuple[float, float, float] | None = None
+    """Simulation: lay the mat off its layout by (x m, y m, yaw deg)."""
+    depth_noise: bool = False
+    image_noise: float = 0.0
+    seed: int = 0
+    placement: Literal["floor", "free"] = "floor"
+    prior_sigma_mm: float | None = None
+    prior_sigma_deg: float | None = None
+    tolerance_mm: float = 5.0
+    tolerance_deg: float = 0.2
+
+
+@dataclass(kw_only=True)
 class Sensitivity:
     """Perturb each parameter, report waypoint error at given ranges and teacher episodes."""
 
@@ -160,6 +200,7 @@ Command = (
     | Annotated[Sensitivity, tyro.conf.subcommand("sensitivity")]
     | Annotated[Target, tyro.conf.subcommand("target")]
     | Annotated[Capture, tyro.conf.subcommand("capture")]
+    | Annotated[Calibrate, tyro.conf.subcommand("calibrate")]
 )
 
 
@@ -281,6 +322,87 @@ def _joint_fit(args: Fit) -> int:
     rep = run_joint_fit(ps, args.out, cfg, tol)
     print(report_markdown(rep))
     print(args.out)
+    return 0 if rep["good"] else 1
+
+
+def _calibrate(args: Calibrate) -> int:
+    from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.extrinsics.calibrate import (
+        GuidedRobot,
+        SimulatedRobot,
+        check_poses,
+        record_poses,
+    )
+    from traj_vln_mj.extrinsics.commands import default_mounts_path
+    from traj_vln_mj.extrinsics.multi_pose import gather_poses
+    from traj_vln_mj.extrinsics.report import Tolerance, report_markdown, run_joint_fit
+    from traj_vln_mj.extrinsics.views import WAIST_POSES_29DOF, WAIST_POSES_YAW_ONLY
+    from traj_vln_mj.recording import check_recording_target
+    from traj_vln_mj.robot import load_mounts
+
+    cfg = _joint_cfg(args)
+    poses = WAIST_POSES_29DOF if args.variant == "29dof" else WAIST_POSES_YAW_ONLY
+    check_poses(poses, args.variant)
+    if args.variant == "23dof" and not cfg.has_prior:
+        raise ConfigError(
+            "a 23-DoF G1 (waist yaw only) cannot separate the mount's yaw from the mat's: give "
+            "the measured placement as a prior (--prior-sigma-mm 20 --prior-sigma-deg 2)"
+        )
+    if args.robot and (args.mat_offset is not None or args.image_noise or args.render_with):
+        raise ConfigError("--mat-offset, --image-noise and --render-with are for simulation")
+    mounts_path = args.mounts or default_mounts_path()
+    mounts = load_mounts(mounts_path)
+    if args.camera not in mounts:
+        from traj_vln_mj.errors import UnknownNameError
+
+        raise UnknownNameError("camera", args.camera, mounts)
+    target = _target(args.target)
+    recording = args.out / "recording"
+    check_recording_target(recording)
+    offset = _mat_offset(args.mat_offset)
+    if args.robot:
+        from traj_vln_mj.realsense import RealsenseFrames
+
+        plant = None
+        if args.iface is not None:
+            from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
+
+            plant = SdkBase(SdkBaseConfig(interface=args.iface, domain=args.domain, dry_run=True))
+            plant.wait_odometry(2.0)
+        frames = RealsenseFrames.from_serials(args.realsense, (args.camera,))
+        robot = GuidedRobot(frames=frames, plant=plant, camera=args.camera)
+    else:
+        from traj_vln_mj.extrinsics.calibration_scene import build_rig
+
+        true_mounts = load_mounts(args.render_with) if args.render_with else load_mounts()
+        rig = build_rig(
+            true_mounts, target, depth_noise=args.depth_noise, seed=args.seed, base_T_layout=offset
+        )
+        robot = SimulatedRobot(rig=rig, camera=args.camera, image_noise=args.image_noise, seed=args.seed)
+    try:
+        record_poses(
+            robot,
+            poses,
+            recording,
+            target,
+            mounts_path,
+            cfg,
+            tolerance_mm=args.tolerance_mm,
+            tolerance_deg=args.tolerance_deg,
+            stop_when_enough=args.stop_when_enough,
+        )
+    finally:
+        robot.close()
+    ps = gather_poses(args.camera, mounts_path, target, inputs=[recording])
+    if not args.robot:
+        import numpy as np
+
+        ps.true_parent_T_camlink = true_mounts[args.camera].parent_T_camlink
+        ps.true_base_T_layout = offset if offset is not None else np.eye(4)
+    tol = Tolerance(mm=args.tolerance_mm, deg=args.tolerance_deg)
+    rep = run_joint_fit(ps, args.out / "fit", cfg, tol)
+    print(report_markdown(rep))
+    print(args.out / "fit")
     return 0 if rep["good"] else 1
 
 
@@ -456,6 +578,8 @@ def main(argv: list[str] | None = None) -> int:
             return _sensitivity(args)
         if isinstance(args, Target):
             return _target_cmd(args)
+        if isinstance(args, Calibrate):
+            return _calibrate(args)
         return _capture(args)
     except TrajVlnError as exc:
         print(f"error: {exc}", file=sys.stderr)
