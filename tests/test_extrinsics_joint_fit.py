@@ -91,9 +91,7 @@ def test_single_pose_fit_in_the_same_setup_misses_x_and_yaw(scene):
     frame = scene["frames"][WaistPose()]
     believed = scene["pin"].base_T_cam("head", body_of(frame))
     res = fit_frame(frame, believed, TARGET)
-    d = params_from_base_T_cam(res.fitted_base_T_cam) - params_from_base_T_cam(
-        scene["stand_truth"]
-    )
+    d = params_from_base_T_cam(res.fitted_base_T_cam) - params_from_base_T_cam(scene["stand_truth"])
     # the mat's 5 cm / 5 deg placement error becomes the mount's error
     assert abs(d[0]) > 0.005 and abs(d[5]) > 0.2 * DEG
     assert abs(d[5]) == pytest.approx(5 * DEG, abs=0.5 * DEG)

@@ -270,7 +270,9 @@ def _joint_cfg(args):
 
     if (args.prior_sigma_mm is None) != (args.prior_sigma_deg is None):
         raise ConfigError("give both --prior-sigma-mm and --prior-sigma-deg, or neither")
-    if args.prior_sigma_mm is not None and not (args.prior_sigma_mm > 0 and args.prior_sigma_deg > 0):
+    if args.prior_sigma_mm is not None and not (
+        args.prior_sigma_mm > 0 and args.prior_sigma_deg > 0
+    ):
         raise ConfigError("--prior-sigma-mm and --prior-sigma-deg must be > 0")
     return JointFitConfig(
         placement=Placement(args.placement),
@@ -378,7 +380,9 @@ def _calibrate(args: Calibrate) -> int:
         rig = build_rig(
             true_mounts, target, depth_noise=args.depth_noise, seed=args.seed, base_T_layout=offset
         )
-        robot = SimulatedRobot(rig=rig, camera=args.camera, image_noise=args.image_noise, seed=args.seed)
+        robot = SimulatedRobot(
+            rig=rig, camera=args.camera, image_noise=args.image_noise, seed=args.seed
+        )
     try:
         record_poses(
             robot,
@@ -548,8 +552,9 @@ def _target_cmd(args: Target) -> int:
     write_all(files)
     print(
         f"{args.out / 'mat.pdf'}: {w * t.res:.2f} x {h * t.res:.2f} m on {tiles.n_pages} "
-        f"{args.paper} sheets ({tiles.cols} x {tiles.rows}{', landscape' if tiles.landscape else ''}"
-        f"); print at 100 %, check each sheet's 100 mm bar, trim at the crop marks and butt the "
+        f"{args.paper} sheets ({tiles.cols} x {tiles.rows}"
+        f"{', landscape' if tiles.landscape else ''}); print at 100 %, check each sheet's "
+        "100 mm bar, trim at the crop marks and butt the "
         f"sheets edge to edge; lay the mat flat, its ROBOT SIDE edge toward the robot, about "
         f"{t.near_x} m in front of the point under the pelvis, centred (the joint fit estimates "
         f"the exact placement). {args.out / 'layout.toml'}: the layout for --target; "

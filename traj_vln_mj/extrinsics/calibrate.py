@@ -61,7 +61,8 @@ class Coverage(NamedTuple):
     def line(self) -> str:
         """One line for the live display."""
         ci = ", ".join(
-            f"{n} +-{v:.2f}" for n, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), self.ci95, strict=True)
+            f"{n} +-{v:.2f}"
+            for n, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), self.ci95, strict=True)
         )
         return f"{self.n_views} views, {self.n_poses} poses; 95 %: {ci} (mm, deg); {self.reason}"
 
@@ -88,9 +89,7 @@ def coverage(
         poses = max(distinct_poses(views, cfg.same_pose_deg)) + 1 if views else 0
         return Coverage(n, poses, inf, (), False, f"not yet: {err}")
     names = param_names(cfg.placement)
-    theta = np.concatenate(
-        [mount_params(believed_parent_T_camlink), np.zeros(len(names) - 6)]
-    )
+    theta = np.concatenate([mount_params(believed_parent_T_camlink), np.zeros(len(names) - 6)])
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None
     obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
@@ -112,7 +111,9 @@ def coverage(
     tol = (tolerance_mm,) * 3 + (tolerance_deg,) * 3
     wide = [n for n, c, t in zip(names[:6], ci, tol, strict=True) if c > t]
     if n_poses < cfg.min_poses:
-        return Coverage(len(views), n_poses, ci, (), False, f"not yet: {cfg.min_poses} poses needed")
+        return Coverage(
+            len(views), n_poses, ci, (), False, f"not yet: {cfg.min_poses} poses needed"
+        )
     if wide:
         return Coverage(
             len(views), n_poses, ci, (), False, f"not yet: {', '.join(wide)} still too uncertain"
@@ -250,7 +251,10 @@ def record_poses(
                 tolerance_deg=tolerance_deg,
             )
             out.append(cov)
-            report(f"pose {i + 1}/{len(poses)} {pose.label()}: {views[-1].n_points} points; {cov.line()}")
+            report(
+                f"pose {i + 1}/{len(poses)} {pose.label()}: {views[-1].n_points} points; "
+                f"{cov.line()}"
+            )
             if stop_when_enough and cov.enough:
                 break
     if not out[-1].enough:

@@ -132,7 +132,9 @@ class CalibrationRig:
         """Pose joints (radians by name; the others keep theirs) of the kinematic robot, e.g.
         the waist for a multi-pose calibration; the feet and pelvis stay where they are."""
         if self.plant is not None:
-            raise ConfigError("joints cannot be set under the physics plant (the policy holds them)")
+            raise ConfigError(
+                "joints cannot be set under the physics plant (the policy holds them)"
+            )
         self.robot.set_joint_positions(joints)
 
     def joint_positions(self) -> dict[str, float]:

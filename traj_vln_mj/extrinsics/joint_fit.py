@@ -267,7 +267,10 @@ def observability(
     undetermined = tuple(n for n, m in zip(names, moved, strict=True) if m > 0.2)
     cond = float(1.0 / rel[-1]) if rel[-1] > 0 else math.inf
     return Observability(
-        singular_values=rel, condition=cond, rank=int(np.sum(rel >= tolerance)), undetermined=undetermined
+        singular_values=rel,
+        condition=cond,
+        rank=int(np.sum(rel >= tolerance)),
+        undetermined=undetermined,
     )
 
 

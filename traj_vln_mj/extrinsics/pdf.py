@@ -195,7 +195,12 @@ def _draw_marks(c, box, t: Tiling, row: int, col: int, target: CalibrationTarget
     c.setStrokeColorRGB(0, 0, 0)
     c.setLineWidth(0.4)
     gap, length = 2 * PT_PER_M / 1000, 8 * PT_PER_M / 1000
-    for cx, cy, sx, sy in ((x, y, -1, -1), (x + w, y, 1, -1), (x, y + h, -1, 1), (x + w, y + h, 1, 1)):
+    for cx, cy, sx, sy in (
+        (x, y, -1, -1),
+        (x + w, y, 1, -1),
+        (x, y + h, -1, 1),
+        (x + w, y + h, 1, 1),
+    ):
         c.line(cx + sx * gap, cy, cx + sx * (gap + length), cy)  # crop marks, outside the tile
         c.line(cx, cy + sy * gap, cx, cy + sy * (gap + length))
     c.setFillColorRGB(0, 0, 0)

@@ -74,7 +74,9 @@ class Tolerance:
 def predicted(view: View, parent_T_camlink: np.ndarray, base_T_layout: np.ndarray) -> np.ndarray:
     """(N, 2) pixels where ``view``'s target points land with this mount and placement."""
     cam_T_layout = invert_transform(view.base_T_parent @ parent_T_camlink @ CAMLINK_T_CAM)
-    uv, _ = project_points(transform_points(cam_T_layout @ base_T_layout, view.layout_pts), view.intrinsics)
+    uv, _ = project_points(
+        transform_points(cam_T_layout @ base_T_layout, view.layout_pts), view.intrinsics
+    )
     return uv
 
 
