@@ -58,6 +58,17 @@ def _unit(name: str) -> str:
     return _UNIT.get(name, "deg")
 
 
+#: Systematic floor added to every 95 % interval (mm for lengths, deg for angles): the bias of
+#: sub-pixel corner detection on rendered frames that the residuals cannot show, measured by the
+#: coverage study (tests/test_extrinsics_coverage_study.py: height about +0.5 mm).
+BIAS_FLOOR = {"mm": 0.5, "deg": 0.02}
+
+
+def ci95(name: str, sigma: float) -> float:
+    """95 % half-interval in report units: 1.96 sigma plus :data:`BIAS_FLOOR`."""
+    return 1.96 * _display(name, sigma) + BIAS_FLOOR[_unit(name)]
+
+
 @dataclass(frozen=True, kw_only=True)
 class Tolerance:
     """Verdict tolerance: lengths (mm), angles (deg), reprojection RMS (px)."""
@@ -110,7 +121,7 @@ def build_report(
             "after": _display(name, a),
             "change": _display(name, a - b),
             "sigma": _display(name, s),
-            "ci95": 1.96 * _display(name, s),
+            "ci95": ci95(name, s),
             "tolerance": tol.of(name),
         }
         if ps.true_parent_T_camlink is not None:
@@ -219,7 +230,9 @@ def report_markdown(rep: dict) -> str:
         "",
         "Mount `parent_T_camlink` (x, y, z, roll, pitch, yaw as in mounts.toml) and the mat's "
         "placement relative to its layout (layout_*). 95 %: 1.96 sigma from the Jacobian, scaled "
-        "by the residual variance.",
+        f"by the residual variance, plus a bias floor of {BIAS_FLOOR['mm']} mm / "
+        f"{BIAS_FLOOR['deg']} deg (sub-pixel detection bias measured on rendered frames; a "
+        "printed mat adds its own print-scale and flatness errors).",
         "",
     ]
     has_truth = "truth" in rep["parameters"][0]
