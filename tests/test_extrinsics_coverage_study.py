@@ -17,7 +17,6 @@ import pytest
 from traj_vln_mj.extrinsics.joint_fit import (
     View,
     fit_joint,
-    layout_from_params,
     mount_from_params,
     mount_params,
 )
@@ -144,9 +143,7 @@ def test_rendered_intervals_cover_the_truth_in_90_of_100_runs():
         rig = build_rig(true, target, depth_noise=True, seed=run, base_T_layout=placement)
         try:
             noise = rng.uniform(0.5, 3.0)
-            frames = render_pose_frames(
-                rig, "head", WAIST_POSES_29DOF, image_noise=noise, seed=run
-            )
+            frames = render_pose_frames(rig, "head", WAIST_POSES_29DOF, image_noise=noise, seed=run)
         finally:
             rig.close()
         views = [view_from_frame(f, target, pin, "head") for f in frames]

@@ -141,3 +141,27 @@ def test_one_pose_and_collinear_points_are_refused_with_the_reason(scene):
         )
     with pytest.raises(DegenerateViewsError, match="lie on a line"):
         fit_joint(lines, mount, JointFitConfig(min_points_per_view=2))
+
+
+def test_optional_depth_scale_is_estimated_from_the_depth_at_the_markers(scene):
+    import dataclasses
+
+    from traj_vln_mj.extrinsics.views import marker_depths
+
+    views = []
+    for p in WAIST_POSES_29DOF:
+        v, f = scene["views"][p], scene["frames"][p]
+        scaled = dataclasses.replace(f, depth=f.depth * np.float32(1.03))  # a 3 % scale error
+        from traj_vln_mj.extrinsics.detect import detect_target
+
+        pts, d, std = marker_depths(scaled, detect_target(scaled, TARGET), TARGET)
+        assert len(d) >= 4
+        views.append(dataclasses.replace(v, depth_pts=pts, depth_m=d, depth_std_m=std))
+    mount = scene["wrong"]["head"].parent_T_camlink
+    res = fit_joint(views, mount, JointFitConfig(depth_scale=True))
+    assert res.names[-1] == "depth_scale"
+    assert res.depth_scale == pytest.approx(1.03, abs=0.005)
+    assert abs(res.depth_scale - 1.03) < 4 * res.sigma("depth_scale") + 1e-3
+    # the mount is unchanged by the extra parameter
+    err = _errors_mm_deg(res.params, mount_params(scene["true"]["head"].parent_T_camlink))
+    assert np.all(np.abs(err[:3]) < 5.0) and np.all(np.abs(err[3:]) < 0.2)

@@ -88,6 +88,8 @@ class Fit(_Common):
     """Hand-measured placement (the layout's) as a prior with this std in x, y (with
     --prior-sigma-deg); needed for a yaw-only pose set (23-DoF G1)."""
     prior_sigma_deg: float | None = None
+    depth_scale: bool = False
+    """Also estimate the depth scale (measured / true depth) from the depth at the markers."""
     tolerance_mm: float = 5.0
     """Verdict: largest acceptable 95 % interval / change of x, y, z."""
     tolerance_deg: float = 0.2
@@ -133,6 +135,8 @@ class Calibrate:
     placement: Literal["floor", "free"] = "floor"
     prior_sigma_mm: float | None = None
     prior_sigma_deg: float | None = None
+    depth_scale: bool = False
+    """Also estimate the depth scale (measured / true depth) from the depth at the markers."""
     tolerance_mm: float = 5.0
     tolerance_deg: float = 0.2
 
@@ -278,6 +282,7 @@ def _joint_cfg(args):
         placement=Placement(args.placement),
         prior_sigma_m=args.prior_sigma_mm / 1000 if args.prior_sigma_mm is not None else None,
         prior_sigma_deg=args.prior_sigma_deg,
+        depth_scale=args.depth_scale,
     )
 
 

@@ -37,7 +37,7 @@ from traj_vln_mj.extrinsics.joint_fit import (
     _numeric_jacobian,
     _prior_weights,
     check_views,
-    mount_params,
+    initial_params,
     observability,
     param_names,
 )
@@ -88,8 +88,8 @@ def coverage(
 
         poses = max(distinct_poses(views, cfg.same_pose_deg)) + 1 if views else 0
         return Coverage(n, poses, inf, (), False, f"not yet: {err}")
-    names = param_names(cfg.placement)
-    theta = np.concatenate([mount_params(believed_parent_T_camlink), np.zeros(len(names) - 6)])
+    names = param_names(cfg.placement, cfg.depth_scale)
+    theta = initial_params(believed_parent_T_camlink, cfg)
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None
     obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
@@ -105,7 +105,8 @@ def coverage(
         )
     info = jac.T @ jac / sigma_px**2
     if prior is not None:
-        info[6:, 6:] += np.diag(prior**2)
+        k = len(prior)
+        info[6 : 6 + k, 6 : 6 + k] += np.diag(prior**2)
     std = np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0, None))[:6]
     ci = tuple(float(1.96 * s * u) for s, u in zip(std, _MOUNT_UNITS, strict=True))
     tol = (tolerance_mm,) * 3 + (tolerance_deg,) * 3

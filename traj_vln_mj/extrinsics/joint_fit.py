@@ -85,7 +85,9 @@ class View:
     """One frame's evidence. ``base_T_parent``: 4x4 pose of the mount's parent body in the base
     frame from the frame's body state (forward kinematics); ``uv`` (N, 2) undistorted pixels of
     detected target points and ``layout_pts`` (N, 3) their layout-frame positions (metres);
-    ``waist``: (yaw, roll, pitch) joint positions (rad) the frame was taken in."""
+    ``waist``: (yaw, roll, pitch) joint positions (rad) the frame was taken in.
+    ``depth_pts`` (M, 3) / ``depth_m`` (M,) / ``depth_std_m`` (M,): layout points (marker
+    centres) with the depth measured there and its noise, for the optional depth scale."""
 
     source: str
     base_T_parent: np.ndarray
@@ -94,6 +96,9 @@ class View:
     labels: tuple[str, ...]
     intrinsics: Intrinsics
     waist: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth_pts: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+    depth_std_m: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -118,6 +123,10 @@ class JointFitConfig:
     rank_tolerance: float = 1e-4
     #: Points whose residual exceeds max(this, 5 sigma) pixels are dropped and the fit redone.
     outlier_px: float = 3.0
+    #: Also estimate a depth scale (measured depth = scale x true depth) from the depth at the
+    #: marker centres; a depth residual of one noise std weighs as ``depth_weight_px`` pixels.
+    depth_scale: bool = False
+    depth_weight_px: float = 0.5
 
     @property
     def has_prior(self) -> bool:
@@ -159,6 +168,8 @@ class JointFit:
     n_outliers: int
     n_poses: int
     observability: Observability
+    #: The fitted depth scale (measured / true), None when not estimated.
+    depth_scale: float | None = None
 
     def value(self, name: str) -> float:
         """One parameter by name."""
@@ -196,9 +207,18 @@ def layout_params(base_T_layout: np.ndarray, placement: Placement) -> np.ndarray
     return full[[0, 1, 5]] if placement is Placement.FLOOR else full
 
 
-def param_names(placement: Placement) -> tuple[str, ...]:
+def param_names(placement: Placement, depth_scale: bool = False) -> tuple[str, ...]:
     """Names of the fitted parameters in order."""
-    return MOUNT_PARAMS + PLACEMENT_PARAMS[Placement(placement)]
+    extra = ("depth_scale",) if depth_scale else ()
+    return MOUNT_PARAMS + PLACEMENT_PARAMS[Placement(placement)] + extra
+
+
+def initial_params(parent_T_camlink: np.ndarray, cfg: JointFitConfig) -> np.ndarray:
+    """The believed mount, the layout's placement and a depth scale of 1."""
+    k = len(PLACEMENT_PARAMS[cfg.placement])
+    return np.concatenate(
+        [mount_params(parent_T_camlink), np.zeros(k), [1.0] if cfg.depth_scale else []]
+    )
 
 
 # --- residuals -----------------------------------------------------------------------------------
@@ -207,13 +227,37 @@ def param_names(placement: Placement) -> tuple[str, ...]:
 def _view_residuals(theta: np.ndarray, views, placement: Placement) -> list[np.ndarray]:
     camlink_T_cam = CAMLINK_T_CAM
     M = mount_from_params(theta[:6])
-    L = layout_from_params(theta[6:], placement)
+    L = layout_from_params(theta[6 : 6 + len(PLACEMENT_PARAMS[placement])], placement)
     out = []
     for v in views:
         cam_T_layout = invert_transform(v.base_T_parent @ M @ camlink_T_cam) @ L
         uv, _ = project_points(transform_points(cam_T_layout, v.layout_pts), v.intrinsics)
         out.append(np.nan_to_num(uv - v.uv, nan=1e3))
     return out
+
+
+def _depth_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarray:
+    """Depth residuals at the marker centres (pixel-equivalent units), empty without a scale."""
+    if not cfg.depth_scale:
+        return np.zeros(0)
+    k = len(PLACEMENT_PARAMS[cfg.placement])
+    M = mount_from_params(theta[:6])
+    L = layout_from_params(theta[6 : 6 + k], cfg.placement)
+    scale = theta[6 + k]
+    out = []
+    for v in views:
+        if v.depth_pts is None or not len(v.depth_pts):
+            continue
+        cam_T_layout = invert_transform(v.base_T_parent @ M @ CAMLINK_T_CAM) @ L
+        z = transform_points(cam_T_layout, v.depth_pts)[:, 2]
+        out.append((v.depth_m - scale * z) / v.depth_std_m * cfg.depth_weight_px)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _data_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarray:
+    """Pixel residuals of every view, then the depth residuals (no prior rows)."""
+    px = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg.placement)])
+    return np.concatenate([px, _depth_residuals(theta, views, cfg)])
 
 
 def _prior_weights(cfg: JointFitConfig) -> np.ndarray:
@@ -224,23 +268,22 @@ def _prior_weights(cfg: JointFitConfig) -> np.ndarray:
 
 
 def _residual_vector(theta, views, cfg: JointFitConfig) -> np.ndarray:
-    r = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg.placement)])
+    r = _data_residuals(theta, views, cfg)
     if cfg.has_prior:
-        r = np.concatenate([r, theta[6:] * _prior_weights(cfg)])
+        k = len(PLACEMENT_PARAMS[cfg.placement])
+        r = np.concatenate([r, theta[6 : 6 + k] * _prior_weights(cfg)])
     return r
 
 
 def _numeric_jacobian(theta, views, cfg: JointFitConfig) -> np.ndarray:
-    """Central-difference Jacobian of the pixel residuals (no prior rows)."""
+    """Central-difference Jacobian of the data residuals (no prior rows)."""
     cols = []
     for j in range(len(theta)):
         h = 1e-6
         tp, tm = theta.copy(), theta.copy()
         tp[j] += h
         tm[j] -= h
-        rp = np.concatenate([e.ravel() for e in _view_residuals(tp, views, cfg.placement)])
-        rm = np.concatenate([e.ravel() for e in _view_residuals(tm, views, cfg.placement)])
-        cols.append((rp - rm) / (2 * h))
+        cols.append((_data_residuals(tp, views, cfg) - _data_residuals(tm, views, cfg)) / (2 * h))
     return np.stack(cols, axis=1)
 
 
@@ -252,11 +295,12 @@ def observability(
 ) -> Observability:
     """Rank analysis of a residual Jacobian ``jac`` (rows: residuals, columns: ``names``):
     singular values of the column-normalised Jacobian (so metres and radians compare), with the
-    optional ``prior`` weights (per placement parameter, appended to the last columns) as rows."""
+    optional ``prior`` weights (per placement parameter, the columns after the mount's six) as
+    rows."""
     J = np.asarray(jac, dtype=np.float64)
     if prior is not None:
         rows = np.zeros((len(prior), J.shape[1]))
-        rows[:, J.shape[1] - len(prior) :] = np.diag(prior)
+        rows[:, 6 : 6 + len(prior)] = np.diag(prior)
         J = np.vstack([J, rows])
     norms = np.linalg.norm(J, axis=0)
     norms[norms == 0] = 1.0
@@ -328,12 +372,11 @@ def check_views(views, cfg: JointFitConfig) -> int:
 def analyse_views(views, prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig | None = None):
     """Observability of ``views`` at the believed mount and the layout's placement (no fit)."""
     cfg = cfg or JointFitConfig()
-    theta = np.concatenate(
-        [mount_params(prior_parent_T_camlink), np.zeros(len(PLACEMENT_PARAMS[cfg.placement]))]
-    )
+    theta = initial_params(prior_parent_T_camlink, cfg)
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None
-    return observability(jac, param_names(cfg.placement), tolerance=cfg.rank_tolerance, prior=prior)
+    names = param_names(cfg.placement, cfg.depth_scale)
+    return observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
 
 
 def undetermined_message(obs: Observability) -> str:
@@ -363,10 +406,10 @@ def fit_joint(
     :class:`DegenerateViewsError` for a set that cannot determine them."""
     cfg = cfg or JointFitConfig()
     n_poses = check_views(views, cfg)
-    names = param_names(cfg.placement)
-    theta0 = np.concatenate(
-        [mount_params(prior_parent_T_camlink), np.zeros(len(PLACEMENT_PARAMS[cfg.placement]))]
-    )
+    if cfg.depth_scale and not any(v.depth_m is not None and len(v.depth_m) for v in views):
+        raise DegenerateViewsError("a depth scale needs valid depth at the markers; none has")
+    names = param_names(cfg.placement, cfg.depth_scale)
+    theta0 = initial_params(prior_parent_T_camlink, cfg)
     obs0 = analyse_views(views, prior_parent_T_camlink, cfg)
     if not obs0.ok:
         raise DegenerateViewsError(undetermined_message(obs0))
@@ -392,6 +435,9 @@ def fit_joint(
                 labels=tuple(lb for lb, g in zip(v.labels, good, strict=True) if g),
                 intrinsics=v.intrinsics,
                 waist=v.waist,
+                depth_pts=v.depth_pts,
+                depth_m=v.depth_m,
+                depth_std_m=v.depth_std_m,
             )
         )
     if n_out:
@@ -399,7 +445,7 @@ def fit_joint(
         theta = _solve(theta, kept, cfg)
     views = kept
     res = _view_residuals(theta, views, cfg.placement)
-    flat = np.concatenate([e.ravel() for e in res])
+    flat = _data_residuals(theta, views, cfg)
     dof = max(len(flat) - len(theta), 1)
     s2 = float(flat @ flat / dof)
     jac = _numeric_jacobian(theta, views, cfg)
@@ -407,7 +453,8 @@ def fit_joint(
     prior = None
     if cfg.has_prior:
         prior = _prior_weights(cfg)
-        info[6:, 6:] += np.diag(prior**2)
+        k = len(prior)
+        info[6 : 6 + k, 6 : 6 + k] += np.diag(prior**2)
     cov = np.linalg.pinv(info)
     obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
     return JointFit(
@@ -417,6 +464,7 @@ def fit_joint(
         covariance=cov,
         parent_T_camlink=mount_from_params(theta[:6]),
         base_T_layout=layout_from_params(theta[6:], cfg.placement),
+        depth_scale=float(theta[-1]) if cfg.depth_scale else None,
         sigma_px=math.sqrt(s2),
         rms_px=float(np.sqrt(np.mean(np.sum(np.concatenate(res) ** 2, axis=1)))),
         initial_view_rms_px=tuple(_rms(e) for e in initial),

@@ -11,7 +11,6 @@ target points are left out (and listed); the device's intrinsics and serial come
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -212,8 +211,3 @@ def intrinsics_differences(
         "differs": not same,
     }
     return out
-
-
-def frame_angle_deg(T: np.ndarray) -> float:
-    """Rotation angle (degrees) of a 4x4 transform."""
-    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(T[:3, :3]) - 1) / 2))))

@@ -29,6 +29,7 @@ from traj_vln_mj.extrinsics.joint_fit import (
     JointFit,
     JointFitConfig,
     View,
+    initial_params,
     layout_from_params,
     layout_params,
     mount_from_params,
@@ -50,18 +51,20 @@ _UNIT = {n: "mm" for n in _SCALE}
 
 
 def _display(name: str, v: float) -> float:
-    """A parameter in report units: mm for lengths, degrees for angles."""
+    """A parameter in report units: mm for lengths, degrees for angles, a ratio as is."""
+    if name == "depth_scale":
+        return float(v)
     return v * _SCALE[name] if name in _SCALE else math.degrees(v)
 
 
 def _unit(name: str) -> str:
-    return _UNIT.get(name, "deg")
+    return "ratio" if name == "depth_scale" else _UNIT.get(name, "deg")
 
 
 #: Systematic floor added to every 95 % interval (mm for lengths, deg for angles): the bias of
 #: sub-pixel corner detection on rendered frames that the residuals cannot show, measured by the
 #: coverage study (tests/test_extrinsics_coverage_study.py: height about +0.5 mm).
-BIAS_FLOOR = {"mm": 0.5, "deg": 0.02}
+BIAS_FLOOR = {"mm": 0.5, "deg": 0.02, "ratio": 0.0}
 
 
 def ci95(name: str, sigma: float) -> float:
@@ -78,8 +81,8 @@ class Tolerance:
     max_rms_px: float = 1.0
 
     def of(self, name: str) -> float:
-        """The tolerance of a parameter in report units."""
-        return self.mm if _unit(name) == "mm" else self.deg
+        """The tolerance of a parameter in report units (a depth scale: 1 %)."""
+        return {"mm": self.mm, "deg": self.deg}.get(_unit(name), 0.01)
 
 
 def predicted(view: View, parent_T_camlink: np.ndarray, base_T_layout: np.ndarray) -> np.ndarray:
@@ -110,7 +113,7 @@ def build_report(
 ) -> dict:
     """JSON-ready report (see the module docstring)."""
     old = ps.mounts[ps.camera]
-    before = np.concatenate([mount_params(old.parent_T_camlink), np.zeros(len(fit.names) - 6)])
+    before = initial_params(old.parent_T_camlink, cfg)
     params = []
     for i, name in enumerate(fit.names):
         b, a, s = before[i], fit.params[i], fit.std[i]
@@ -129,6 +132,7 @@ def build_report(
                 [
                     mount_params(ps.true_parent_T_camlink),
                     layout_params(ps.true_base_T_layout, cfg.placement),
+                    [1.0] if cfg.depth_scale else [],
                 ]
             )
             row["truth"] = _display(name, truth[i])

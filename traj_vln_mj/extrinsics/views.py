@@ -111,6 +111,7 @@ def view_from_frame(
     uv, pts, labels = correspondences(det, target)
     base_T_cam = pin.base_T_cam(camera, body_of(frame))
     base_T_parent = base_T_cam @ invert_transform(pin.mounts[camera].parent_T_cam)
+    depth_pts, depth_m, depth_std = marker_depths(frame, det, target)
     return View(
         source=frame.source,
         base_T_parent=base_T_parent,
@@ -119,7 +120,47 @@ def view_from_frame(
         labels=tuple(labels),
         intrinsics=frame.intrinsics,
         waist=waist_of(frame.joints),
+        depth_pts=depth_pts,
+        depth_m=depth_m,
+        depth_std_m=depth_std,
     )
+
+
+def _diagonal_crossing(c: np.ndarray) -> np.ndarray:
+    """Pixel where a quadrilateral's diagonals cross: the image of the square's centre."""
+    p, r = c[0], c[2] - c[0]
+    q, s = c[1], c[3] - c[1]
+    den = r[0] * s[1] - r[1] * s[0]
+    if abs(den) < 1e-9:
+        return c.mean(axis=0)
+    t = ((q - p)[0] * s[1] - (q - p)[1] * s[0]) / den
+    return p + t * r
+
+
+def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int = 2):
+    """Depth at each detected floor marker's centre: (M, 3) layout points, (M,) median depth of
+    the valid pixels within ``window`` of the centre (metres) and (M,) its noise std (the D435
+    model plus 2 mm)."""
+    from traj_vln_mj.extrinsics.fit import D435_DEPTH_F_PX
+    from traj_vln_mj.sensors import DepthNoise
+
+    centres = target.marker_centers_base()
+    h, w = frame.depth.shape
+    pts, depth = [], []
+    for mid, corners in det.markers.items():
+        u, v = np.rint(_diagonal_crossing(corners)).astype(int)
+        if not (window <= u < w - window and window <= v < h - window):
+            continue
+        patch = frame.depth[v - window : v + window + 1, u - window : u + window + 1]
+        good = patch[np.isfinite(patch) & (patch > 0)]
+        if len(good) >= 3:
+            pts.append(centres[mid])
+            depth.append(float(np.median(good)))
+    if not pts:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    d = np.array(depth)
+    std = DepthNoise().std(d, D435_DEPTH_F_PX) + 0.002
+    return np.array(pts), d, std
 
 
 def render_pose_frames(
