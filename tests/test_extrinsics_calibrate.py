@@ -146,3 +146,51 @@ def test_degenerate_and_bad_requests_are_refused_with_the_reason(wrong_path, tmp
     assert main(argv) == 2
     assert "all 3 frames are from one waist pose" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_guided_procedure_prompts_each_pose_and_records_what_the_robot_reports(tmp_path):
+    """The real-robot path with stand-ins: a 'person' sets the waist when prompted, the camera
+    and the state come from objects with the RealSense / SDK base interface."""
+    from traj_vln_mj.extrinsics.calibrate import GuidedRobot, record_poses
+    from traj_vln_mj.extrinsics.joint_fit import JointFitConfig
+    from traj_vln_mj.robot import DEFAULT_MOUNTS_PATH
+
+    target = CalibrationTarget()
+    rig = build_rig(load_mounts(), target)
+    poses = iter(WAIST_POSES_29DOF)
+    prompts: list[str] = []
+
+    def person(prompt: str) -> str:
+        prompts.append(prompt)
+        rig.set_joints(next(poses).joints())
+        return ""
+
+    class Camera:
+        def frame(self, camera, depth=True):
+            return rig.render(camera)
+
+    class Plant:
+        def body_state(self):
+            return rig.body_state()
+
+    robot = GuidedRobot(frames=Camera(), plant=Plant(), camera="head", ask=person)
+    lines: list[str] = []
+    try:
+        cov = record_poses(
+            robot,
+            WAIST_POSES_29DOF,
+            tmp_path / "rec",
+            target,
+            DEFAULT_MOUNTS_PATH,
+            JointFitConfig(),
+            stop_when_enough=True,
+            report=lines.append,
+        )
+    finally:
+        rig.close()
+    assert cov[-1].enough and len(cov) < len(WAIST_POSES_29DOF)  # stopped once enough
+    assert len(prompts) == len(cov) and "yaw +18" in prompts[1] and "press Enter" in prompts[0]
+    states = [s for s in Recording.open(tmp_path / "rec").states if s.event == "frame"]
+    assert [s.body.joint_positions["waist_pitch_joint"] for s in states] == pytest.approx(
+        [p.pitch for p in WAIST_POSES_29DOF[: len(cov)]]
+    )

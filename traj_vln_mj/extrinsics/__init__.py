@@ -5,6 +5,11 @@ ChArUco board at known base-frame positions), :mod:`calibration_scene` (the mat 
 MuJoCo), :mod:`detect` (OpenCV aruco detection), :mod:`frames_io` (colour PNG + 16-bit depth PNG
 + intrinsics JSON, RealSense capture), :mod:`check`, :mod:`fit` (floor plane -> height, roll,
 pitch; board -> 6 DoF), :mod:`sensitivity`, :mod:`mount_edit` (perturb / write mounts),
-:mod:`outputs` (atomic writes), :mod:`commands` (the CLI's work). Command line:
-``python -m traj_vln_mj.extrinsics check|fit|sensitivity|target|capture`` (see docs/extrinsics.md).
+:mod:`outputs` (atomic writes), :mod:`commands` (the CLI's work). The multi-pose calibration:
+:mod:`joint_fit` (mount + mat placement from several waist poses, uncertainty, observability),
+:mod:`views` (waist poses, a frame's evidence), :mod:`multi_pose` (frames of several poses from
+recordings, frame folders or renders), :mod:`report` (report.md, overlays, fitted mounts),
+:mod:`calibrate` (the guided procedure, coverage), :mod:`pdf` (the print-ready mat). Command
+line: ``python -m traj_vln_mj.extrinsics check|fit|sensitivity|target|capture|calibrate`` (see
+docs/extrinsics.md).
 """

@@ -63,8 +63,9 @@ def _unit(name: str) -> str:
 
 #: Systematic floor added to every 95 % interval (mm for lengths, deg for angles): the bias of
 #: sub-pixel corner detection on rendered frames that the residuals cannot show, measured by the
-#: coverage study (tests/test_extrinsics_coverage_study.py: height about +0.5 mm).
-BIAS_FLOOR = {"mm": 0.5, "deg": 0.02, "ratio": 0.0}
+#: coverage study (tests/test_extrinsics_coverage_study.py: height about +0.5 mm); the depth
+#: scale's 0.3 % covers the +0.2 % its depth samples at the marker centres show in simulation.
+BIAS_FLOOR = {"mm": 0.5, "deg": 0.02, "ratio": 0.003}
 
 
 def ci95(name: str, sigma: float) -> float:
