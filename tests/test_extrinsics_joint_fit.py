@@ -154,7 +154,7 @@ def test_optional_depth_scale_is_estimated_from_the_depth_at_the_markers(scene):
         scaled = dataclasses.replace(f, depth=f.depth * np.float32(1.03))  # a 3 % scale error
         from traj_vln_mj.extrinsics.detect import detect_target
 
-        pts, d, std = marker_depths(scaled, detect_target(scaled, TARGET), TARGET)
+        pts, d, std, _ = marker_depths(scaled, detect_target(scaled, TARGET), TARGET)
         assert len(d) >= 4
         views.append(dataclasses.replace(v, depth_pts=pts, depth_m=d, depth_std_m=std))
     mount = scene["wrong"]["head"].parent_T_camlink

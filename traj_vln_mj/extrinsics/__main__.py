@@ -268,7 +268,7 @@ def _fit(args: Fit) -> int:
     return 0
 
 
-def _joint_cfg(args):
+def _joint_cfg(args, target):
     from traj_vln_mj.errors import ConfigError
     from traj_vln_mj.extrinsics.joint_fit import JointFitConfig, Placement
 
@@ -283,6 +283,7 @@ def _joint_cfg(args):
         prior_sigma_m=args.prior_sigma_mm / 1000 if args.prior_sigma_mm is not None else None,
         prior_sigma_deg=args.prior_sigma_deg,
         depth_scale=args.depth_scale,
+        groups=target.group_names,
     )
 
 
@@ -310,8 +311,8 @@ def _joint_fit(args: Fit) -> int:
         raise ConfigError(f"--stride must be >= 1, got {args.stride}")
     if args.poses and (args.mat_offset is not None or args.image_noise):
         raise ConfigError("--mat-offset and --image-noise apply to rendered frames only")
-    cfg = _joint_cfg(args)
     target = _target(args.target)
+    cfg = _joint_cfg(args, target)
     ps = gather_poses(
         args.camera,
         args.mounts or default_mounts_path(),
@@ -347,7 +348,8 @@ def _calibrate(args: Calibrate) -> int:
     from traj_vln_mj.recording import check_recording_target
     from traj_vln_mj.robot import load_mounts
 
-    cfg = _joint_cfg(args)
+    target = _target(args.target)
+    cfg = _joint_cfg(args, target)
     poses = WAIST_POSES_29DOF if args.variant == "29dof" else WAIST_POSES_YAW_ONLY
     check_poses(poses, args.variant)
     if args.variant == "23dof" and not cfg.has_prior:
@@ -363,7 +365,6 @@ def _calibrate(args: Calibrate) -> int:
         from traj_vln_mj.errors import UnknownNameError
 
         raise UnknownNameError("camera", args.camera, mounts)
-    target = _target(args.target)
     recording = args.out / "recording"
     check_recording_target(recording)
     offset = _mat_offset(args.mat_offset)

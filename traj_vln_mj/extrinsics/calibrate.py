@@ -88,7 +88,7 @@ def coverage(
 
         poses = max(distinct_poses(views, cfg.same_pose_deg)) + 1 if views else 0
         return Coverage(n, poses, inf, (), False, f"not yet: {err}")
-    names = param_names(cfg.placement, cfg.depth_scale)
+    names = param_names(cfg)
     theta = initial_params(believed_parent_T_camlink, cfg)
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None

@@ -99,6 +99,9 @@ class View:
     depth_pts: np.ndarray | None = None
     depth_m: np.ndarray | None = None
     depth_std_m: np.ndarray | None = None
+    #: (N,) / (M,) group index of each point and depth point (None: all in group 0).
+    groups: np.ndarray | None = None
+    depth_groups: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -127,6 +130,14 @@ class JointFitConfig:
     #: marker centres; a depth residual of one noise std weighs as ``depth_weight_px`` pixels.
     depth_scale: bool = False
     depth_weight_px: float = 0.5
+    #: The target's rigid pieces (sheets laid independently: their relative placement unknown),
+    #: each with its own placement; the default is one piece, the whole layout.
+    groups: tuple[str, ...] = ("layout",)
+
+    @property
+    def n_placement(self) -> int:
+        """Number of placement parameters (all groups)."""
+        return len(PLACEMENT_PARAMS[self.placement]) * len(self.groups)
 
     @property
     def has_prior(self) -> bool:
@@ -170,6 +181,8 @@ class JointFit:
     observability: Observability
     #: The fitted depth scale (measured / true), None when not estimated.
     depth_scale: float | None = None
+    #: ``base_T_layout`` of every group (the first is ``base_T_layout``).
+    base_T_groups: tuple[np.ndarray, ...] = ()
 
     def value(self, name: str) -> float:
         """One parameter by name."""
@@ -207,31 +220,55 @@ def layout_params(base_T_layout: np.ndarray, placement: Placement) -> np.ndarray
     return full[[0, 1, 5]] if placement is Placement.FLOOR else full
 
 
-def param_names(placement: Placement, depth_scale: bool = False) -> tuple[str, ...]:
-    """Names of the fitted parameters in order."""
-    extra = ("depth_scale",) if depth_scale else ()
-    return MOUNT_PARAMS + PLACEMENT_PARAMS[Placement(placement)] + extra
+def param_names(cfg: JointFitConfig) -> tuple[str, ...]:
+    """Names of the fitted parameters in order: the mount's six, each group's placement
+    (``layout_x`` ... for the default single group, ``<group>_x`` ... otherwise), the depth
+    scale."""
+    names = list(MOUNT_PARAMS)
+    for g in cfg.groups:
+        names += [f"{g}_{p.removeprefix('layout_')}" for p in PLACEMENT_PARAMS[cfg.placement]]
+    return tuple(names) + (("depth_scale",) if cfg.depth_scale else ())
 
 
 def initial_params(parent_T_camlink: np.ndarray, cfg: JointFitConfig) -> np.ndarray:
-    """The believed mount, the layout's placement and a depth scale of 1."""
-    k = len(PLACEMENT_PARAMS[cfg.placement])
+    """The believed mount, every group where the layout says, a depth scale of 1."""
     return np.concatenate(
-        [mount_params(parent_T_camlink), np.zeros(k), [1.0] if cfg.depth_scale else []]
+        [mount_params(parent_T_camlink), np.zeros(cfg.n_placement), [1.0] * cfg.depth_scale]
     )
+
+
+def group_layouts(theta: np.ndarray, cfg: JointFitConfig) -> list[np.ndarray]:
+    """4x4 ``base_T_layout`` of every group from the parameters."""
+    k = len(PLACEMENT_PARAMS[cfg.placement])
+    return [
+        layout_from_params(theta[6 + i * k : 6 + (i + 1) * k], cfg.placement)
+        for i in range(len(cfg.groups))
+    ]
+
+
+def layout_points_in_base(pts: np.ndarray, groups, layouts: list[np.ndarray]) -> np.ndarray:
+    """(N, 3) layout points in the base frame, each moved by its group's ``base_T_layout``."""
+    if groups is None or len(layouts) == 1:
+        return transform_points(layouts[0], pts)
+    out = np.empty_like(pts, dtype=np.float64)
+    for g, L in enumerate(layouts):
+        mask = groups == g
+        if mask.any():
+            out[mask] = transform_points(L, pts[mask])
+    return out
 
 
 # --- residuals -----------------------------------------------------------------------------------
 
 
-def _view_residuals(theta: np.ndarray, views, placement: Placement) -> list[np.ndarray]:
-    camlink_T_cam = CAMLINK_T_CAM
+def _view_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> list[np.ndarray]:
     M = mount_from_params(theta[:6])
-    L = layout_from_params(theta[6 : 6 + len(PLACEMENT_PARAMS[placement])], placement)
+    Ls = group_layouts(theta, cfg)
     out = []
     for v in views:
-        cam_T_layout = invert_transform(v.base_T_parent @ M @ camlink_T_cam) @ L
-        uv, _ = project_points(transform_points(cam_T_layout, v.layout_pts), v.intrinsics)
+        cam_T_base = invert_transform(v.base_T_parent @ M @ CAMLINK_T_CAM)
+        pts = layout_points_in_base(v.layout_pts, v.groups, Ls)
+        uv, _ = project_points(transform_points(cam_T_base, pts), v.intrinsics)
         out.append(np.nan_to_num(uv - v.uv, nan=1e3))
     return out
 
@@ -240,23 +277,23 @@ def _depth_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarra
     """Depth residuals at the marker centres (pixel-equivalent units), empty without a scale."""
     if not cfg.depth_scale:
         return np.zeros(0)
-    k = len(PLACEMENT_PARAMS[cfg.placement])
     M = mount_from_params(theta[:6])
-    L = layout_from_params(theta[6 : 6 + k], cfg.placement)
-    scale = theta[6 + k]
+    Ls = group_layouts(theta, cfg)
+    scale = theta[6 + cfg.n_placement]
     out = []
     for v in views:
         if v.depth_pts is None or not len(v.depth_pts):
             continue
-        cam_T_layout = invert_transform(v.base_T_parent @ M @ CAMLINK_T_CAM) @ L
-        z = transform_points(cam_T_layout, v.depth_pts)[:, 2]
+        cam_T_base = invert_transform(v.base_T_parent @ M @ CAMLINK_T_CAM)
+        pts = layout_points_in_base(v.depth_pts, v.depth_groups, Ls)
+        z = transform_points(cam_T_base, pts)[:, 2]
         out.append((v.depth_m - scale * z) / v.depth_std_m * cfg.depth_weight_px)
     return np.concatenate(out) if out else np.zeros(0)
 
 
 def _data_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarray:
     """Pixel residuals of every view, then the depth residuals (no prior rows)."""
-    px = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg.placement)])
+    px = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg)])
     return np.concatenate([px, _depth_residuals(theta, views, cfg)])
 
 
@@ -264,14 +301,14 @@ def _prior_weights(cfg: JointFitConfig) -> np.ndarray:
     names = PLACEMENT_PARAMS[cfg.placement]
     sig_m = cfg.prior_sigma_m or math.inf
     sig_r = math.radians(cfg.prior_sigma_deg) if cfg.prior_sigma_deg else math.inf
-    return np.array([1.0 / (sig_r if n in _ANGLES else sig_m) for n in names])
+    one = [1.0 / (sig_r if n in _ANGLES else sig_m) for n in names]
+    return np.array(one * len(cfg.groups))
 
 
 def _residual_vector(theta, views, cfg: JointFitConfig) -> np.ndarray:
     r = _data_residuals(theta, views, cfg)
     if cfg.has_prior:
-        k = len(PLACEMENT_PARAMS[cfg.placement])
-        r = np.concatenate([r, theta[6 : 6 + k] * _prior_weights(cfg)])
+        r = np.concatenate([r, theta[6 : 6 + cfg.n_placement] * _prior_weights(cfg)])
     return r
 
 
@@ -375,7 +412,7 @@ def analyse_views(views, prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig
     theta = initial_params(prior_parent_T_camlink, cfg)
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None
-    names = param_names(cfg.placement, cfg.depth_scale)
+    names = param_names(cfg)
     return observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
 
 
@@ -408,15 +445,15 @@ def fit_joint(
     n_poses = check_views(views, cfg)
     if cfg.depth_scale and not any(v.depth_m is not None and len(v.depth_m) for v in views):
         raise DegenerateViewsError("a depth scale needs valid depth at the markers; none has")
-    names = param_names(cfg.placement, cfg.depth_scale)
+    names = param_names(cfg)
     theta0 = initial_params(prior_parent_T_camlink, cfg)
     obs0 = analyse_views(views, prior_parent_T_camlink, cfg)
     if not obs0.ok:
         raise DegenerateViewsError(undetermined_message(obs0))
-    initial = _view_residuals(theta0, views, cfg.placement)
+    initial = _view_residuals(theta0, views, cfg)
     theta = _solve(theta0, views, cfg)
     # one outlier pass: drop points far off the fit (a misdetected corner), refit
-    res = _view_residuals(theta, views, cfg.placement)
+    res = _view_residuals(theta, views, cfg)
     flat = np.concatenate(res)
     sigma = float(np.sqrt(np.mean(flat**2)))
     limit = max(cfg.outlier_px, 5.0 * sigma)
@@ -438,13 +475,15 @@ def fit_joint(
                 depth_pts=v.depth_pts,
                 depth_m=v.depth_m,
                 depth_std_m=v.depth_std_m,
+                groups=v.groups[good] if v.groups is not None else None,
+                depth_groups=v.depth_groups,
             )
         )
     if n_out:
         check_views(kept, cfg)
         theta = _solve(theta, kept, cfg)
     views = kept
-    res = _view_residuals(theta, views, cfg.placement)
+    res = _view_residuals(theta, views, cfg)
     flat = _data_residuals(theta, views, cfg)
     dof = max(len(flat) - len(theta), 1)
     s2 = float(flat @ flat / dof)
@@ -463,7 +502,8 @@ def fit_joint(
         std=np.sqrt(np.clip(np.diag(cov), 0.0, None)),
         covariance=cov,
         parent_T_camlink=mount_from_params(theta[:6]),
-        base_T_layout=layout_from_params(theta[6:], cfg.placement),
+        base_T_layout=group_layouts(theta, cfg)[0],
+        base_T_groups=tuple(group_layouts(theta, cfg)),
         depth_scale=float(theta[-1]) if cfg.depth_scale else None,
         sigma_px=math.sqrt(s2),
         rms_px=float(np.sqrt(np.mean(np.sum(np.concatenate(res) ** 2, axis=1)))),

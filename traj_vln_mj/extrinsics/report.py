@@ -29,9 +29,10 @@ from traj_vln_mj.extrinsics.joint_fit import (
     JointFit,
     JointFitConfig,
     View,
+    group_layouts,
     initial_params,
-    layout_from_params,
     layout_params,
+    layout_points_in_base,
     mount_from_params,
     mount_params,
 )
@@ -86,12 +87,12 @@ class Tolerance:
         return {"mm": self.mm, "deg": self.deg}.get(_unit(name), 0.01)
 
 
-def predicted(view: View, parent_T_camlink: np.ndarray, base_T_layout: np.ndarray) -> np.ndarray:
-    """(N, 2) pixels where ``view``'s target points land with this mount and placement."""
-    cam_T_layout = invert_transform(view.base_T_parent @ parent_T_camlink @ CAMLINK_T_CAM)
-    uv, _ = project_points(
-        transform_points(cam_T_layout @ base_T_layout, view.layout_pts), view.intrinsics
-    )
+def predicted(view: View, parent_T_camlink: np.ndarray, layouts: list[np.ndarray]) -> np.ndarray:
+    """(N, 2) pixels where ``view``'s target points land with this mount and the groups'
+    placements ``layouts`` (4x4 ``base_T_layout`` each)."""
+    cam_T_base = invert_transform(view.base_T_parent @ parent_T_camlink @ CAMLINK_T_CAM)
+    pts = layout_points_in_base(view.layout_pts, view.groups, layouts)
+    uv, _ = project_points(transform_points(cam_T_base, pts), view.intrinsics)
     return uv
 
 
@@ -132,14 +133,16 @@ def build_report(
             truth = np.concatenate(
                 [
                     mount_params(ps.true_parent_T_camlink),
-                    layout_params(ps.true_base_T_layout, cfg.placement),
+                    np.tile(
+                        layout_params(ps.true_base_T_layout, cfg.placement), len(cfg.groups)
+                    ),
                     [1.0] if cfg.depth_scale else [],
                 ]
             )
             row["truth"] = _display(name, truth[i])
             row["error"] = _display(name, a - truth[i])
         params.append(row)
-    M0, L0 = old.parent_T_camlink, np.eye(4)
+    M0, L0 = old.parent_T_camlink, [np.eye(4)] * len(cfg.groups)
     frames = []
     for v, e in zip(ps.views, fit.view_residuals, strict=False):
         frames.append(
@@ -338,7 +341,7 @@ def mounts_file(ps: PoseSet, new_mount: CameraMount, rep: dict) -> str:
     return mounts_toml(mounts, header)
 
 
-def overlay_grid(ps: PoseSet, M: np.ndarray, L: np.ndarray, color, label: str) -> np.ndarray:
+def overlay_grid(ps: PoseSet, M: np.ndarray, L: list, color, label: str) -> np.ndarray:
     """Every frame at half size in a grid: detected points (green) and predicted (``color``)."""
     tiles = []
     for f, v in zip(ps.frames, ps.views, strict=True):
@@ -368,11 +371,11 @@ def overlay_grid(ps: PoseSet, M: np.ndarray, L: np.ndarray, color, label: str) -
 def overlays(ps: PoseSet, fit: JointFit, cfg: JointFitConfig) -> tuple[np.ndarray, np.ndarray]:
     """(before, after) overlay grids."""
     old = ps.mounts[ps.camera].parent_T_camlink
-    before = overlay_grid(ps, old, np.eye(4), (255, 60, 60), "before")
+    before = overlay_grid(ps, old, [np.eye(4)] * len(cfg.groups), (255, 60, 60), "before")
     after = overlay_grid(
         ps,
         mount_from_params(fit.params[:6]),
-        layout_from_params(fit.params[6:], cfg.placement),
+        group_layouts(fit.params, cfg),
         (0, 120, 255),
         "after",
     )

@@ -57,6 +57,17 @@ class BoardSpec:
     center: tuple[float, float] = (1.30, 0.0)
 
 
+@dataclass(frozen=True, kw_only=True)
+class MarkerGroup:
+    """A rigid piece of the target (e.g. one printed sheet) laid independently of the others:
+    its placement relative to them is unknown and is estimated by the joint fit. ``markers``:
+    the floor marker ids on it; ``board``: the ChArUco board is on it."""
+
+    name: str
+    markers: tuple[int, ...] = ()
+    board: bool = False
+
+
 def _default_markers() -> tuple[FloorMarker, ...]:
     rows = (
         (0.80, (-0.40, 0.0, 0.40)),
@@ -90,6 +101,8 @@ class CalibrationTarget:
     thickness: float = 0.001
     markers: tuple[FloorMarker, ...] = field(default_factory=_default_markers)
     board: BoardSpec | None = field(default_factory=BoardSpec)
+    #: Rigid pieces with unknown relative placement (empty: the whole layout is one rigid mat).
+    groups: tuple[MarkerGroup, ...] = ()
 
     def __post_init__(self) -> None:
         if self.dictionary not in DICTIONARIES:
@@ -112,6 +125,44 @@ class CalibrationTarget:
                 f"target floor marker ids {bad} must lie in [{low}, {self.dictionary_size}) "
                 f"(ids below {low} belong to the ChArUco board)"
             )
+        if self.groups:
+            self._check_groups(ids)
+
+    def _check_groups(self, ids: list[int]) -> None:
+        names = [g.name for g in self.groups]
+        if len(set(names)) != len(names) or not all(n.isidentifier() for n in names):
+            raise ConfigError(f"target group names must be unique identifiers, got {names}")
+        placed = [i for g in self.groups for i in g.markers]
+        if sorted(placed) != sorted(ids):
+            raise ConfigError(
+                f"every floor marker must be in exactly one target group: markers {sorted(ids)}, "
+                f"groups hold {sorted(placed)}"
+            )
+        boards = sum(g.board for g in self.groups)
+        if boards != (self.board is not None):
+            raise ConfigError(
+                "the ChArUco board must be in exactly one target group"
+                if self.board is not None
+                else "a target group has board = true but the target has no board"
+            )
+        empty = [g.name for g in self.groups if not g.markers and not g.board]
+        if empty:
+            raise ConfigError(f"target groups {empty} hold no marker and no board")
+
+    @property
+    def group_names(self) -> tuple[str, ...]:
+        """Names of the rigid pieces (``("layout",)`` when the layout is one rigid mat)."""
+        return tuple(g.name for g in self.groups) or ("layout",)
+
+    def group_of(self, label: str) -> int:
+        """Group index of a correspondence label (``marker20.tl``, ``board.5``; 0 without
+        groups)."""
+        if not self.groups:
+            return 0
+        if label.startswith("board."):
+            return next(i for i, g in enumerate(self.groups) if g.board)
+        mid = int(label.removeprefix("marker").split(".", 1)[0])
+        return next(i for i, g in enumerate(self.groups) if mid in g.markers)
 
     # --- sizes -----------------------------------------------------------------------------------
 
@@ -297,13 +348,19 @@ def target_toml(target: CalibrationTarget, header: str = "") -> str:
             "marker_px": b.marker_px,
             "center": list(b.center),
         }
+    if target.groups:
+        data["groups"] = [
+            {"name": g.name, "markers": list(g.markers), "board": g.board} for g in target.groups
+        ]
     lines = "".join(f"# {ln}\n" if ln else "#\n" for ln in header.splitlines())
     return lines + tomli_w.dumps(data)
 
 
 def load_target(path: str | Path) -> CalibrationTarget:
     """Read a target layout TOML: the :class:`CalibrationTarget` fields, ``[[markers]]`` tables
-    (id, x, y) and an optional ``[board]`` table (squares, square_px, marker_px, center)."""
+    (id, x, y), an optional ``[board]`` table (squares, square_px, marker_px, center) and
+    optional ``[[groups]]`` tables (name, markers, board: pieces laid independently, their
+    relative placement unknown)."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -321,11 +378,12 @@ def load_target(path: str | Path) -> CalibrationTarget:
         "thickness",
         "markers",
         "board",
+        "groups",
     }
     unknown = sorted(set(raw) - valid)
     if unknown:
         raise ConfigError(f"{path}: unknown keys {', '.join(unknown)}; valid: {sorted(valid)}")
-    kwargs = {k: v for k, v in raw.items() if k not in ("markers", "board")}
+    kwargs = {k: v for k, v in raw.items() if k not in ("markers", "board", "groups")}
     try:
         if "markers" in raw:
             kwargs["markers"] = tuple(FloorMarker(**m) for m in raw["markers"])
@@ -335,6 +393,10 @@ def load_target(path: str | Path) -> CalibrationTarget:
                 if key in b:
                     b[key] = tuple(b[key])
             kwargs["board"] = BoardSpec(**b) if b else None
+        if "groups" in raw:
+            kwargs["groups"] = tuple(
+                MarkerGroup(**{**g, "markers": tuple(g.get("markers", ()))}) for g in raw["groups"]
+            )
         return CalibrationTarget(**kwargs)
     except TypeError as err:
         raise ConfigError(f"{path}: {err}") from None

@@ -111,7 +111,9 @@ def view_from_frame(
     uv, pts, labels = correspondences(det, target)
     base_T_cam = pin.base_T_cam(camera, body_of(frame))
     base_T_parent = base_T_cam @ invert_transform(pin.mounts[camera].parent_T_cam)
-    depth_pts, depth_m, depth_std = marker_depths(frame, det, target)
+    depth_pts, depth_m, depth_std, depth_ids = marker_depths(frame, det, target)
+    groups = np.array([target.group_of(lb) for lb in labels], dtype=int)
+    depth_groups = np.array([target.group_of(f"marker{i}.c") for i in depth_ids], dtype=int)
     return View(
         source=frame.source,
         base_T_parent=base_T_parent,
@@ -123,6 +125,8 @@ def view_from_frame(
         depth_pts=depth_pts,
         depth_m=depth_m,
         depth_std_m=depth_std,
+        groups=groups if target.groups else None,
+        depth_groups=depth_groups if target.groups else None,
     )
 
 
@@ -139,14 +143,14 @@ def _diagonal_crossing(c: np.ndarray) -> np.ndarray:
 
 def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int = 2):
     """Depth at each detected floor marker's centre: (M, 3) layout points, (M,) median depth of
-    the valid pixels within ``window`` of the centre (metres) and (M,) its noise std (the D435
-    model plus 2 mm)."""
+    the valid pixels within ``window`` of the centre (metres), (M,) its noise std (the D435
+    model plus 2 mm) and the (M,) marker ids."""
     from traj_vln_mj.extrinsics.fit import D435_DEPTH_F_PX
     from traj_vln_mj.sensors import DepthNoise
 
     centres = target.marker_centers_base()
     h, w = frame.depth.shape
-    pts, depth = [], []
+    pts, depth, ids = [], [], []
     for mid, corners in det.markers.items():
         u, v = np.rint(_diagonal_crossing(corners)).astype(int)
         if not (window <= u < w - window and window <= v < h - window):
@@ -156,11 +160,12 @@ def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int 
         if len(good) >= 3:
             pts.append(centres[mid])
             depth.append(float(np.median(good)))
+            ids.append(mid)
     if not pts:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0), []
     d = np.array(depth)
     std = DepthNoise().std(d, D435_DEPTH_F_PX) + 0.002
-    return np.array(pts), d, std
+    return np.array(pts), d, std, ids
 
 
 def render_pose_frames(
