@@ -133,9 +133,7 @@ def build_report(
             truth = np.concatenate(
                 [
                     mount_params(ps.true_parent_T_camlink),
-                    np.tile(
-                        layout_params(ps.true_base_T_layout, cfg.placement), len(cfg.groups)
-                    ),
+                    np.tile(layout_params(ps.true_base_T_layout, cfg.placement), len(cfg.groups)),
                     [1.0] if cfg.depth_scale else [],
                 ]
             )
