@@ -31,15 +31,13 @@ import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
 from traj_vln_mj.extrinsics.joint_fit import (
+    MOUNT_PARAMS,
     DegenerateViewsError,
     JointFitConfig,
     View,
-    _numeric_jacobian,
-    _prior_weights,
     check_views,
-    initial_params,
-    observability,
-    param_names,
+    distinct_poses,
+    predicted_uncertainty,
 )
 from traj_vln_mj.extrinsics.views import WaistPose
 from traj_vln_mj.robot.body_state import BodyState
@@ -84,15 +82,9 @@ def coverage(
         n_poses = check_views(views, cfg)
     except DegenerateViewsError as err:
         n = len(views)
-        from traj_vln_mj.extrinsics.joint_fit import distinct_poses
-
         poses = max(distinct_poses(views, cfg.same_pose_deg)) + 1 if views else 0
         return Coverage(n, poses, inf, (), False, f"not yet: {err}")
-    names = param_names(cfg)
-    theta = initial_params(believed_parent_T_camlink, cfg)
-    jac = _numeric_jacobian(theta, views, cfg)
-    prior = _prior_weights(cfg) if cfg.has_prior else None
-    obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
+    obs, std = predicted_uncertainty(views, believed_parent_T_camlink, cfg, sigma_px)
     if not obs.ok:
         return Coverage(
             len(views),
@@ -103,14 +95,9 @@ def coverage(
             f"not yet: cannot determine {', '.join(obs.undetermined)} (add waist pitch poses, "
             "or a placement prior)",
         )
-    info = jac.T @ jac / sigma_px**2
-    if prior is not None:
-        k = len(prior)
-        info[6 : 6 + k, 6 : 6 + k] += np.diag(prior**2)
-    std = np.sqrt(np.clip(np.diag(np.linalg.pinv(info)), 0, None))[:6]
-    ci = tuple(float(1.96 * s * u) for s, u in zip(std, _MOUNT_UNITS, strict=True))
+    ci = tuple(float(1.96 * s * u) for s, u in zip(std[:6], _MOUNT_UNITS, strict=True))
     tol = (tolerance_mm,) * 3 + (tolerance_deg,) * 3
-    wide = [n for n, c, t in zip(names[:6], ci, tol, strict=True) if c > t]
+    wide = [n for n, c, t in zip(MOUNT_PARAMS, ci, tol, strict=True) if c > t]
     if n_poses < cfg.min_poses:
         return Coverage(
             len(views), n_poses, ci, (), False, f"not yet: {cfg.min_poses} poses needed"

@@ -408,12 +408,30 @@ def check_views(views, cfg: JointFitConfig) -> int:
 
 def analyse_views(views, prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig | None = None):
     """Observability of ``views`` at the believed mount and the layout's placement (no fit)."""
-    cfg = cfg or JointFitConfig()
-    theta = initial_params(prior_parent_T_camlink, cfg)
+    return predicted_uncertainty(views, prior_parent_T_camlink, cfg or JointFitConfig())[0]
+
+
+def covariance(jac: np.ndarray, sigma_px: float, cfg: JointFitConfig) -> np.ndarray:
+    """Parameter covariance ``inv(J^T J / sigma^2 + prior information)`` (pseudo-inverse)."""
+    info = jac.T @ jac / max(sigma_px**2, 1e-12)
+    if cfg.has_prior:
+        prior = _prior_weights(cfg)
+        k = len(prior)
+        info[6 : 6 + k, 6 : 6 + k] += np.diag(prior**2)
+    return np.linalg.pinv(info)
+
+
+def predicted_uncertainty(
+    views, parent_T_camlink: np.ndarray, cfg: JointFitConfig, sigma_px: float = 0.5
+) -> tuple[Observability, np.ndarray]:
+    """What ``views`` can give before any fit: the observability at the believed mount and the
+    1-sigma of every parameter for detections with ``sigma_px`` noise (metres, radians)."""
+    theta = initial_params(parent_T_camlink, cfg)
     jac = _numeric_jacobian(theta, views, cfg)
     prior = _prior_weights(cfg) if cfg.has_prior else None
-    names = param_names(cfg)
-    return observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
+    obs = observability(jac, param_names(cfg), tolerance=cfg.rank_tolerance, prior=prior)
+    std = np.sqrt(np.clip(np.diag(covariance(jac, sigma_px, cfg)), 0.0, None))
+    return obs, std
 
 
 def undetermined_message(obs: Observability) -> str:
@@ -488,13 +506,8 @@ def fit_joint(
     dof = max(len(flat) - len(theta), 1)
     s2 = float(flat @ flat / dof)
     jac = _numeric_jacobian(theta, views, cfg)
-    info = jac.T @ jac / max(s2, 1e-12)
-    prior = None
-    if cfg.has_prior:
-        prior = _prior_weights(cfg)
-        k = len(prior)
-        info[6 : 6 + k, 6 : 6 + k] += np.diag(prior**2)
-    cov = np.linalg.pinv(info)
+    cov = covariance(jac, math.sqrt(s2), cfg)
+    prior = _prior_weights(cfg) if cfg.has_prior else None
     obs = observability(jac, names, tolerance=cfg.rank_tolerance, prior=prior)
     return JointFit(
         names=names,
