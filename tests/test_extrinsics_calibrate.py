@@ -194,3 +194,13 @@ def test_guided_procedure_prompts_each_pose_and_records_what_the_robot_reports(t
     assert [s.body.joint_positions["waist_pitch_joint"] for s in states] == pytest.approx(
         [p.pitch for p in WAIST_POSES_29DOF[: len(cov)]]
     )
+
+
+def test_fit_serial_option_names_the_camera_in_the_report_and_mounts(
+    calibrated, wrong_path, tmp_path
+):
+    out, _, _ = calibrated
+    argv = ["fit", "--poses", str(out / "recording"), "--mounts", str(wrong_path)]
+    assert main([*argv, "--serial", "213622070142", "--out", str(tmp_path / "s")]) == 0
+    assert json.loads((tmp_path / "s" / "report.json").read_text())["serial"] == "213622070142"
+    assert "serial = '213622070142'" in (tmp_path / "s" / "mounts.toml").read_text()

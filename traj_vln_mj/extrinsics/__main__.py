@@ -90,6 +90,9 @@ class Fit(_Common):
     prior_sigma_deg: float | None = None
     depth_scale: bool = False
     """Also estimate the depth scale (measured / true depth) from the depth at the markers."""
+    serial: str | None = None
+    """The camera's serial for the report and the fitted mounts (default: what the recording
+    names; the project's recorder stores the camera name there)."""
     tolerance_mm: float = 5.0
     """Verdict: largest acceptable 95 % interval / change of x, y, z."""
     tolerance_deg: float = 0.2
@@ -326,6 +329,8 @@ def _joint_fit(args: Fit) -> int:
         image_noise=args.image_noise,
         seed=args.seed,
     )
+    if args.serial:
+        ps.serial = args.serial
     tol = Tolerance(mm=args.tolerance_mm, deg=args.tolerance_deg)
     rep = run_joint_fit(ps, args.out, cfg, tol)
     print(report_markdown(rep))
@@ -404,6 +409,9 @@ def _calibrate(args: Calibrate) -> int:
     finally:
         robot.close()
     ps = gather_poses(args.camera, mounts_path, target, inputs=[recording])
+    serials = dict(w.partition("=")[::2] for w in args.realsense)
+    if args.robot and serials.get(args.camera):
+        ps.serial = serials[args.camera]  # the recorder stores the camera's name as its serial
     if not args.robot:
         import numpy as np
 
