@@ -165,3 +165,35 @@ def test_optional_depth_scale_is_estimated_from_the_depth_at_the_markers(scene):
     # the mount is unchanged by the extra parameter
     err = _errors_mm_deg(res.params, mount_params(scene["true"]["head"].parent_T_camlink))
     assert np.all(np.abs(err[:3]) < 5.0) and np.all(np.abs(err[3:]) < 0.2)
+
+
+def test_why_yaw_only_is_degenerate_rotating_mount_and_mat_about_the_waist_axis():
+    """The null direction the rank analysis finds, checked geometrically: turn the mat about the
+    waist-yaw axis by G and the mount by inv(B0) G B0 (B0, B1: the parent body at waist yaw 0 and
+    +18 deg, G = B1 inv(B0) a rotation about that axis): no pixel of a yaw-only view moves; a
+    waist-pitch view moves by pixels."""
+    from traj_vln_mj.extrinsics.report import predicted
+    from traj_vln_mj.geometry import invert_transform
+
+    mounts = load_mounts()
+    pin = PinocchioCameras(mounts=mounts)
+    mount = mounts["head"]
+
+    def parent(pose: WaistPose) -> np.ndarray:
+        return pin.base_T_cam("head", pose.joints()) @ invert_transform(mount.parent_T_cam)
+
+    B0, B1 = parent(WaistPose()), parent(WaistPose(yaw=18 * DEG))
+    G = B1 @ invert_transform(B0)
+    M, M2 = mount.parent_T_camlink, invert_transform(B0) @ G @ B0 @ mount.parent_T_camlink
+    pts = np.concatenate(list(TARGET.marker_corners_base().values()))
+    for pose, moves in ((WaistPose(yaw=-9 * DEG), False), (WaistPose(pitch=10 * DEG), True)):
+        v = View(
+            source="",
+            base_T_parent=parent(pose),
+            uv=np.zeros((len(pts), 2)),
+            layout_pts=pts,
+            labels=(),
+            intrinsics=mount.intrinsics,
+        )
+        shift = np.abs(predicted(v, M2, [G]) - predicted(v, M, [np.eye(4)]))
+        assert (shift.max() > 1.0) if moves else (shift.max() < 1e-6)

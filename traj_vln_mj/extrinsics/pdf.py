@@ -6,7 +6,8 @@ marker is one black square of its full side with its white cells on top. The mat
 tiles of the sheet's printable area (``margin_mm`` on every side); each sheet carries crop marks
 at its tile's corners (trim along them and butt the sheets edge to edge), its row and column, a
 100 mm scale bar to check the print, the ids of the markers on it, and an arrow to the robot's
-side; the sheets of the near edge say "ROBOT SIDE". Written with ReportLab (BSD licence),
+side; the sheets of the near edge say "ROBOT SIDE". Grey alignment ticks at the middle of each
+tile edge (inside it, 4 mm) meet the neighbouring sheet's ticks when the sheets are butted. Written with ReportLab (BSD licence),
 imported lazily.
 
 Mat coordinates as in :mod:`target`: ``(a, b)`` from the mat's top-left (far, left) corner,
@@ -203,6 +204,13 @@ def _draw_marks(c, box, t: Tiling, row: int, col: int, target: CalibrationTarget
     ):
         c.line(cx + sx * gap, cy, cx + sx * (gap + length), cy)  # crop marks, outside the tile
         c.line(cx, cy + sy * gap, cx, cy + sy * (gap + length))
+    # alignment ticks inside the tile at each edge's midpoint: they meet the neighbour's
+    c.setStrokeColorRGB(0.5, 0.5, 0.5)
+    tick = 4 * PT_PER_M / 1000
+    c.line(x + w / 2, y, x + w / 2, y + tick)
+    c.line(x + w / 2, y + h, x + w / 2, y + h - tick)
+    c.line(x, y + h / 2, x + tick, y + h / 2)
+    c.line(x + w, y + h / 2, x + w - tick, y + h / 2)
     c.setFillColorRGB(0, 0, 0)
     c.setFont("Helvetica", 8)
     top = ph - 0.6 * t.margin_m * PT_PER_M
