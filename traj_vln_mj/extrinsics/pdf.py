@@ -7,8 +7,8 @@ tiles of the sheet's printable area (``margin_mm`` on every side); each sheet ca
 at its tile's corners (trim along them and butt the sheets edge to edge), its row and column, a
 100 mm scale bar to check the print, the ids of the markers on it, and an arrow to the robot's
 side; the sheets of the near edge say "ROBOT SIDE". Grey alignment ticks at the middle of each
-tile edge (inside it, 4 mm) meet the neighbouring sheet's ticks when the sheets are butted. Written with ReportLab (BSD licence),
-imported lazily.
+tile edge (inside it, 4 mm) meet the neighbouring sheet's ticks when the sheets are butted.
+Written with ReportLab (BSD licence), imported lazily.
 
 Mat coordinates as in :mod:`target`: ``(a, b)`` from the mat's top-left (far, left) corner,
 ``a`` to the right, ``b`` down towards the robot, here in metres.
