@@ -132,12 +132,13 @@ def test_floor_to_zero_shifts_scan(tmp_path, cache):
     assert raw.floor_z == pytest.approx(-1.3, abs=1e-5)
 
 
-@pytest.mark.filterwarnings("ignore:.*(ambiguous|implausible)")  # a sphere is no room
+@pytest.mark.filterwarnings("ignore:.*implausible")  # a sphere is no room
 def test_chunking_respects_limit(tmp_path, cache):
     sphere = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
     stl = tmp_path / "s.stl"
     stl.write_bytes(sphere.export(file_type="stl"))
-    imp = import_mesh(stl, ImportOptions(chunk_faces=1000), cache_dir=cache)
+    # a sphere has no up (an STL of it with up_axis auto is refused as ambiguous): name one
+    imp = import_mesh(stl, ImportOptions(up_axis="z", chunk_faces=1000), cache_dir=cache)
     assert len(imp.parts) == 6 and max(len(p.faces) for p in imp.parts) <= 1000
     assert imp.n_faces == 5120
 

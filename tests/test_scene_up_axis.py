@@ -16,6 +16,8 @@ from _scene_scans import (
     write_mesh,
 )
 
+from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.scene.errors import AmbiguousUpAxisError
 from traj_vln_mj.scene.mesh_import import ImportOptions, SceneWarning, import_mesh
 from traj_vln_mj.scene.up_axis import AMBIGUOUS_BELOW, UP_AXES, check_scale, detect_up_axis
 
@@ -41,14 +43,18 @@ def test_detects_each_orientation(name, axis):
     )
 
 
-def test_symmetric_empty_box_is_ambiguous_and_import_warns_how_to_override(tmp_path):
-    """A closed empty box (floor and ceiling alike) has no sign cue: say so, don't guess."""
+def test_symmetric_empty_box_is_ambiguous_and_import_refuses_naming_both_axes(tmp_path):
+    """A closed empty box (floor and ceiling alike) has no sign cue: an OBJ/PLY/STL of it is
+    refused in one line naming both signs of the axis, not run on a guess; naming it works."""
     tris = np.asarray(scan_room(furnished=False, ceiling=True).triangles)
     assert detect_up_axis(tris).ambiguous
     ply = write_mesh(tmp_path / "box.ply", scan_room(furnished=False, ceiling=True))
-    with pytest.warns(SceneWarning, match=r"ambiguous.*--up-axis="):
-        imp = import_mesh(ply, cache_dir=tmp_path / "c")
-    assert imp.placement.source == "detected" and imp.placement.confidence < AMBIGUOUS_BELOW
+    with pytest.raises(AmbiguousUpAxisError, match=r"--up-axis=z or --up-axis=-z") as err:
+        import_mesh(ply, cache_dir=tmp_path / "c")
+    assert "\n" not in str(err.value) and isinstance(err.value, TrajVlnError)
+    assert not list((tmp_path / "c").glob("mesh/*/manifest.json"))  # nothing cached
+    imp = import_mesh(ply, ImportOptions(up_axis="z"), cache_dir=tmp_path / "c")
+    assert imp.placement.source == "given" and imp.placement.up_axis == "z"
 
 
 @pytest.mark.parametrize(("axis", "suffix"), [("-y", ".obj"), ("x", ".ply"), ("-z", ".stl")])

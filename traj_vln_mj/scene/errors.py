@@ -21,6 +21,11 @@ class NonFiniteMeshError(SceneError):
     """A mesh has NaN or infinite vertex coordinates."""
 
 
+class AmbiguousUpAxisError(SceneError):
+    """A mesh file without an up-axis convention (OBJ, PLY, STL) whose geometry does not say
+    which way is up; the message names the two likeliest axes and the ``--up-axis`` to pass."""
+
+
 class NoWalkableFloorError(SceneError):
     """No free floor cell was found for the robot's footprint."""
 
@@ -38,6 +43,7 @@ class StartPoseError(EpisodeError):
 
 
 __all__ = [
+    "AmbiguousUpAxisError",
     "EmptyMeshError",
     "EpisodeFileNotFoundError",
     "EpisodeFormatError",

@@ -4,7 +4,8 @@ Output frame: world, z up, metres. ``world = R_up @ (scale * p_file) + origin`` 
 the file's up axis to +z (glTF is y-up by specification: ``(x, y, z)_file -> (x, -z, y)_world``).
 Node transforms of glTF/GLB scene graphs are applied before the up-axis rotation. With
 ``up_axis="auto"`` (the default) the axis is detected from the geometry
-(:mod:`traj_vln_mj.scene.up_axis`; glTF keeps +y unless the geometry confidently says otherwise);
+(:mod:`traj_vln_mj.scene.up_axis`; glTF keeps +y unless the geometry confidently says otherwise,
+an OBJ/PLY/STL whose geometry is ambiguous is refused with ``AmbiguousUpAxisError``);
 the choice, its confidence, the floor size and any warnings are in :attr:`ImportedMesh.placement`.
 A texture a material names but that is missing or unreadable gives a warning naming the file.
 
@@ -55,7 +56,7 @@ from traj_vln_mj.scene.walkable import floor_triangles
 
 SUPPORTED_FORMATS: tuple[str, ...] = (".glb", ".gltf", ".obj", ".ply", ".stl")
 FORMAT_UP_AXIS: dict[str, str] = {".glb": "y", ".gltf": "y"}  # glTF: y-up by specification
-IMPORTER_VERSION = "5"
+IMPORTER_VERSION = "6"
 MIN_STOREY_HEIGHT_M = 1.8
 
 
@@ -693,7 +694,9 @@ def import_mesh(
 ) -> ImportedMesh:
     """Import a mesh file into world-frame :class:`MeshPart` s (z up, metres), using the cache.
 
-    Raises SceneFileNotFoundError, UnsupportedFormatError, EmptyMeshError, NonFiniteMeshError.
+    Raises SceneFileNotFoundError, UnsupportedFormatError, EmptyMeshError, NonFiniteMeshError,
+    AmbiguousUpAxisError (OBJ/PLY/STL with ``up_axis="auto"`` whose geometry does not say which
+    way is up; nothing is cached then).
     Each call (cached or not) warns (:class:`SceneWarning`) with the placement's warnings.
     """
     p = check_mesh_path(path)
