@@ -182,7 +182,9 @@ def _furnish(sx: float, sy: float, kind: str, rng: np.random.Generator) -> list:
     meshes = [_open_box(s, c) for s, c in items]
     feet = [(c[0] - s[0] / 2, c[1] - s[1] / 2, c[0] + s[0] / 2, c[1] + s[1] / 2) for s, c in items]
     tops = [(s, c) for s, c in items if s[2] < 1.0 and s[0] * s[1] > 0.3]
-    for _ in range(12 if kind not in ("sparse", "corridor") else 3):  # clutter on tops and on the floor
+    for _ in range(
+        12 if kind not in ("sparse", "corridor") else 3
+    ):  # clutter on tops and on the floor
         w = rng.uniform(0.08, 0.35, 3)
         if tops and rng.random() < 0.6:
             s, c = tops[rng.integers(len(tops))]
@@ -218,7 +220,10 @@ def _thick_walls(
     y = sy + t / 2
     out += [box((w0 + t, t, h), ((w0 - t) / 2, y, h / 2))]
     out += [box((sx - w1 + t, t, h), ((w1 + sx + t) / 2, y, h / 2))]
-    out += [box((1.2, t, 0.9), (0.5 * sx, y, 0.45)), box((1.2, t, h - 2.0), (0.5 * sx, y, 1.0 + h / 2))]
+    out += [
+        box((1.2, t, 0.9), (0.5 * sx, y, 0.45)),
+        box((1.2, t, h - 2.0), (0.5 * sx, y, 1.0 + h / 2)),
+    ]
     return out
 
 
@@ -247,7 +252,10 @@ def scan_like(
     rng = np.random.default_rng(seed)
     sx, sy, h = size[0], size[1], height
     cell = 0.2
-    u, v = np.linspace(0, sx, int(round(sx / cell)) + 1), np.linspace(0, sy, int(round(sy / cell)) + 1)
+    u, v = (
+        np.linspace(0, sx, int(round(sx / cell)) + 1),
+        np.linspace(0, sy, int(round(sy / cell)) + 1),
+    )
     cu, cv = np.meshgrid((u[:-1] + u[1:]) / 2, (v[:-1] + v[1:]) / 2)
     keep = rng.random(cu.shape) >= floor_holes
     parts: list = []
@@ -266,7 +274,9 @@ def scan_like(
         top = rng.random(cu.shape) >= (floor_holes if ceiling == "full" else 0.1)
         if ceiling == "partial":
             top &= cu < 0.4 * sx
-        parts.append(_sheet(v, u, top.T, lambda y, x: np.stack([x, y, np.full_like(x, h)], 1), rng, 0.006))
+        parts.append(
+            _sheet(v, u, top.T, lambda y, x: np.stack([x, y, np.full_like(x, h)], 1), rng, 0.006)
+        )
     for wall in _thick_walls(sx, sy, h, wall_thickness, missing_wall, doorway):
         parts.append(wall.subdivide_to_size(0.3, max_iter=8))
     mesh = trimesh.util.concatenate(parts)

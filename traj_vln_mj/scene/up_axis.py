@@ -135,9 +135,7 @@ def _face_geometry(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return unit, 0.5 * a2, t.mean(axis=1)
 
 
-def _surface_points(
-    tris: np.ndarray, samples: int, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
+def _surface_points(tris: np.ndarray, samples: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(points (S, 3), their face indices (S,)) drawn area-weighted on triangles (F, 3, 3) with
     a fixed seed; empty arrays when there is no area."""
     e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
@@ -214,7 +212,9 @@ def _plane_groups(sh: _Sheets) -> list[np.ndarray]:
     if not len(sh.big):
         return []
     cuts = np.nonzero(np.diff(sh.big) > 1)[0] + 1
-    return [sh.faces[np.abs(sh.idx[:, None] - g[None, :]).min(1) <= 1] for g in np.split(sh.big, cuts)]
+    return [
+        sh.faces[np.abs(sh.idx[:, None] - g[None, :]).min(1) <= 1] for g in np.split(sh.big, cuts)
+    ]
 
 
 def _doorways(tris: np.ndarray, j: int, seed: int) -> dict[tuple[int, int], int]:
@@ -242,7 +242,7 @@ def _doorways(tris: np.ndarray, j: int, seed: int) -> dict[tuple[int, int], int]
             door = (empty >= DOOR_MIN_HEIGHT * DOOR_CELLS) & (empty < DOOR_CELLS)
             edges = np.diff(np.concatenate([[0], door.astype(np.int8), [0]]))
             count = 0
-            for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
+            for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True):
                 if a == 0 or b == DOOR_CELLS or b - a < 2:
                     continue
                 closed = max(empty[a - 1], empty[b]) <= DOOR_JAMB * DOOR_CELLS
@@ -339,7 +339,7 @@ def axis_evidence(triangles: np.ndarray) -> dict[str, AxisEvidence]:
             for (k, sign), count in _doorways(tris[faces], j, seed=n).items():
                 doors[k, 0 if sign == 1 else 1] += count
     out = {}
-    for k, (name, sh) in enumerate(zip("xyz", sheets)):
+    for k, (name, sh) in enumerate(zip("xyz", sheets, strict=True)):
         grid = _Grid(k, np.delete(box[0], k), np.maximum(np.delete(box[1] - box[0], k), 1e-12))
         walls = np.delete(structure, k, axis=1).any(1)  # planes standing along k
         in_walls = np.isin(grid.cells(cen), grid.cells(pts[walls[pts_face]]))
@@ -534,6 +534,6 @@ def ambiguity_message(det: UpAxisDetection, source: str) -> str:
     return (
         f"{source}: the up axis cannot be told from the geometry: {a} (p {p.get(a, 0):.2f}) "
         f"or {b} (p {p.get(b, 0):.2f}), confidence {det.confidence:.2f} < {AMBIGUOUS_BELOW}; "
-        f"pass --up-axis={a} or --up-axis={b} to the run (or up_axis in scene.toml [mesh], "
+        f"pass --up-axis={a} or --up-axis={b} (run, scene show; up_axis in scene.toml [mesh]; "
         f"ImportOptions(up_axis=...) in Python), whichever puts the floor down"
     )
