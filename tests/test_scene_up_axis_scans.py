@@ -24,6 +24,7 @@ from traj_vln_mj.scene.up_axis import (
     UP_AXES,
     UpAxisDetection,
     choose_up_axis,
+    detect_up_axis,
 )
 
 DETECTED, REFUSED = "detected", "refused"
@@ -149,3 +150,17 @@ def test_run_refuses_an_ambiguous_obj_before_the_episode(tmp_path, monkeypatch, 
     scene = load_scene(obj, up_axis="-y", with_episodes=False)
     assert scene.placement.source == "given"
     np.testing.assert_allclose(scene.mesh.bounds()[:, 2], [0.0, 2.8], atol=0.05)
+
+
+@pytest.mark.parametrize("variant", ["all faces flipped", "double-sided", "in centimetres"])
+def test_winding_and_units_do_not_change_the_axis(variant):
+    """The phone bedroom (the least certain detected room) with its winding reversed everywhere
+    (an exporter's handedness flip), every face doubled the other way, or in centimetres."""
+    tris = np.asarray(_world("phone bedroom").triangles)
+    tris = {
+        "all faces flipped": tris[:, ::-1],
+        "double-sided": np.concatenate([tris, tris[:, ::-1]]),
+        "in centimetres": tris * 100.0,
+    }[variant]
+    det = detect_up_axis(tris)
+    assert det.axis == "z" and not det.ambiguous, det

@@ -157,6 +157,11 @@ class _Grid(NamedTuple):
     lo: np.ndarray
     size: np.ndarray
 
+    @classmethod
+    def along(cls, k: int, box: tuple[np.ndarray, np.ndarray]) -> _Grid:
+        """The grid over ``box`` ((lo, hi) corners) seen along axis k."""
+        return cls(k, np.delete(box[0], k), np.maximum(np.delete(box[1] - box[0], k), 1e-12))
+
     def cells(self, pts: np.ndarray) -> np.ndarray:
         """Cell number of each point (S, 3)."""
         uv = np.delete(pts, self.k, axis=1)
@@ -191,7 +196,7 @@ def _axis_sheets(
     idx = np.clip(((cen[faces, k] - lo) / extent * nbins).astype(np.int64), 0, nbins - 1)
     hist = np.bincount(idx, weights=area[faces], minlength=nbins)
     window = np.convolve(hist, np.ones(3), mode="same")
-    grid = _Grid(k, np.delete(box[0], k), np.maximum(np.delete(box[1] - box[0], k), 1e-12))
+    grid = _Grid.along(k, box)
     bin_of_face = np.full(len(area), -1, np.int64)
     bin_of_face[faces] = idx
     pbin = bin_of_face[pts_face]
@@ -340,7 +345,7 @@ def axis_evidence(triangles: np.ndarray) -> dict[str, AxisEvidence]:
                 doors[k, 0 if sign == 1 else 1] += count
     out = {}
     for k, (name, sh) in enumerate(zip("xyz", sheets, strict=True)):
-        grid = _Grid(k, np.delete(box[0], k), np.maximum(np.delete(box[1] - box[0], k), 1e-12))
+        grid = _Grid.along(k, box)
         walls = np.delete(structure, k, axis=1).any(1)  # planes standing along k
         in_walls = np.isin(grid.cells(cen), grid.cells(pts[walls[pts_face]]))
         things = ~structure.any(1) & ~in_walls
