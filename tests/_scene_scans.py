@@ -303,6 +303,10 @@ SCAN_LIKE: dict[str, dict] = {
     "long hall": dict(size=(12.0, 3.0), height=3.2, ceiling="partial", seed=2),
     # a narrow study lined with bookcases: each long wall has 1.3 x the floor's area
     "narrow study": dict(size=(2.0, 5.0), height=2.6, ceiling="partial", furniture_kind="study"),
+    # the same study with its door shut: its desk wall could be the floor, nothing says not
+    "narrow study, door shut": dict(
+        size=(2.0, 5.0), height=2.6, ceiling="partial", furniture_kind="study", doorway=False
+    ),
     # a corridor, 10 x 2 m, half a ceiling, things along both walls
     "corridor": dict(
         size=(10.0, 2.0), height=2.6, ceiling="partial", furniture_kind="corridor", seed=3

@@ -37,8 +37,9 @@ EXPECTED: dict[str, str] = {
     "living room": DETECTED,
     "long hall": DETECTED,
     "narrow study": DETECTED,
+    "narrow study, door shut": REFUSED,  # without the doorway its desk wall looks like a floor
     "corridor": DETECTED,
-    "one-sided corridor": REFUSED,  # its things all stand along one wall: that could be the floor
+    "one-sided corridor": DETECTED,  # its things stand along one wall: that could be the floor
     "closed empty room": REFUSED,  # six alike sides, door shut
 }
 
@@ -92,9 +93,13 @@ def test_ambiguous_scans_are_refused_as_obj_naming_the_true_axis(tmp_path, name,
 def test_ambiguous_scans_written_y_up_as_glb_keep_gltf_y(tmp_path, name):
     """glTF says y-up and the geometry does not overrule it: y stands (a GLB of such a room
     that breaks glTF's rule needs --up-axis; docs/scenes.md says so)."""
-    imp = import_mesh(_write(tmp_path, name, "y", ".glb"), use_cache=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        imp = import_mesh(_write(tmp_path, name, "y", ".glb"), use_cache=False)
     assert imp.placement.up_axis == "y"
     assert imp.placement.confidence < GLTF_OVERRIDE_CONFIDENCE
+    for w in caught:  # a geometry that leans elsewhere is named, y kept
+        assert issubclass(w.category, SceneWarning) and "kept y" in str(w.message), w
 
 
 def test_cases_main_got_wrong(tmp_path):

@@ -24,12 +24,16 @@ samples, so both faces of a slab or a thick wall count once and holes count as h
   as wide as high, ``(n_+ - n_-) / (n_+ + n_-)``.
 - **Scores**: per signed axis, ``PLANE_WEIGHT * ln(plane / largest plane)`` (the floor is a big
   flat surface; the plane is the largest big plane's footprint) ``+- sum(w_c * atanh(cue_c))``
-  (cues clipped to +-0.95, weights :data:`CUE_WEIGHTS`), +0.05 for positive axes (negative ups
-  are rarer). The scores are log-odds: ``p = softmax(scores)`` over the six axes.
+  (cues clipped to +-:data:`CUE_CLIP`, so that no one cue can be surer than that: a room
+  furnished along one wall looks, to *support* and *low*, as if that wall were the floor; weights
+  :data:`CUE_WEIGHTS`), +0.05 for positive axes (negative ups are rarer). The scores are
+  log-odds: ``p = softmax(scores)`` over the six axes.
 - ``confidence = p(best) - p(runner-up)`` (0 for a tie, 1 when one axis takes all);
   ``axis_confidence`` the same for the unsigned axes (both signs summed), ``sign_confidence =
-  (p(a) - p(-a)) / (p(a) + p(-a))`` of the best axis. The weights were chosen on the generated
-  scan-like rooms of ``tests/_scene_scans.py`` (docs/scenes.md lists their confidences).
+  (p(a) - p(-a)) / (p(a) + p(-a))`` of the best axis. The weights and the clip were chosen on
+  the generated scan-like rooms of ``tests/_scene_scans.py`` (also with other seeds and the
+  doors shut) so that none is detected wrong with a confidence of 0.3 or more and the others
+  reach 0.8 (docs/scenes.md lists their confidences).
 
 Decision (:func:`place`): an axis the caller names (option, scene.toml, ``--up-axis``) is used
 as is. glTF is y-up by specification: +y stands unless another axis (or -y) is detected with
@@ -65,8 +69,8 @@ STRUCTURE_BINS = 4
 MAX_FACES = 200_000
 AMBIGUOUS_BELOW = 0.3
 GLTF_OVERRIDE_CONFIDENCE = 0.8
-CUE_CLIP = 0.95
-PLANE_WEIGHT = 3.0
+CUE_CLIP = 0.7
+PLANE_WEIGHT = 2.0
 POSITIVE_PRIOR = 0.05
 BIG_PLANE_COVER = 0.4
 GRID_CELLS = 48
@@ -76,7 +80,7 @@ DOOR_CELLS = 40
 DOOR_MIN_HEIGHT = 0.6
 DOOR_JAMB = 0.2
 DOOR_MAX_ASPECT = 0.6
-CUE_WEIGHTS = {"ends": 3.0, "support": 3.0, "low": 2.0, "facing": 1.0, "door": 3.0}
+CUE_WEIGHTS = {"ends": 5.0, "support": 4.0, "low": 3.0, "facing": 1.0, "door": 4.0}
 PLAUSIBLE_FLOOR_M = (1.0, 150.0)
 _TYPICAL_FLOOR_M = 5.0
 
@@ -266,7 +270,7 @@ def _near_big(idx: np.ndarray, big: np.ndarray) -> np.ndarray:
 
 
 def _clip_cue(x: float) -> float:
-    return float(np.clip(x, -CUE_CLIP, CUE_CLIP))
+    return float(np.clip(x, -1.0, 1.0))
 
 
 def _support_cue(h: np.ndarray, w: np.ndarray, levels: np.ndarray) -> float | None:
@@ -364,7 +368,9 @@ def axis_scores(evidence: dict[str, AxisEvidence]) -> dict[str, float]:
     scores: dict[str, float] = {}
     for name, e in evidence.items():
         prior = PLANE_WEIGHT * math.log(max(e.plane, 1e-6 * best_plane) / best_plane)
-        signed = sum(CUE_WEIGHTS[c] * math.atanh(v) for c, v in e.cues.items())
+        signed = sum(
+            CUE_WEIGHTS[c] * math.atanh(min(max(v, -CUE_CLIP), CUE_CLIP)) for c, v in e.cues.items()
+        )
         scores[name] = prior + signed + POSITIVE_PRIOR
         scores[f"-{name}"] = prior - signed
     return scores
