@@ -102,7 +102,7 @@ def write_mesh(path: Path, mesh: trimesh.Trimesh) -> Path:
 # What real scans look like and the rooms above do not: an uneven, noisy floor with holes (and
 # none under furniture, which the camera never saw), thick walls with a doorway, open-bottomed
 # furniture and clutter, no ceiling or a partial or holed one, rooms much longer than wide whose
-# walls have more area than the floor, 1 cm vertex noise and 30 % of faces wound the other way.
+# walls have more area than the floor, 5 mm vertex noise and 30 % of faces wound the other way.
 
 
 def _sheet(
