@@ -49,18 +49,32 @@ import contextlib
 import ipaddress
 import json
 import logging
+import re
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, readable_by_others, server_tokens
+from traj_vln_mj.planners.session_cache import SessionCache, SessionCacheConfig
 from traj_vln_mj.planners.wire import BadImageError, decode_image, encode_image  # noqa: F401
+from traj_vln_mj.serve_queue import (
+    Call,
+    CallCancelledError,
+    CallResult,
+    PlannerQueue,
+    Priority,
+    QueueConfig,
+    QueueFullError,
+    ShuttingDownError,
+    Stage,
+)
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -113,30 +127,49 @@ class _TimedOutError(Exception):
     pass
 
 
+class _GoneError(Exception):
+    pass
+
+
+class _BadHeaderError(Exception):
+    pass
+
+
+#: Where the endpoints leave a call's queue facts for the access log, in the ASGI scope.
+_CALL_KEY = "traj_vln_mj.call"
+#: A session id, client id or request id a client may send.
+_ID = re.compile(r"[A-Za-z0-9_.:@-]{1,128}")
+
+
 def create_app(
     planner: Any,
     *,
     max_request_bytes: int = 32 << 20,
     timeout_s: float = 120.0,
     tokens: ServerTokens | None = None,
+    queue: QueueConfig | None = None,
+    caches: SessionCacheConfig | None = None,
 ) -> Any:
     """The ASGI app serving ``planner`` (see the module doc): ``tokens`` (None: none needed)
-    guard every endpoint but ``GET /health``; refuses a privileged planner."""
+    guard every endpoint but ``GET /health``; ``queue`` bounds the call queue and its batches,
+    ``caches`` the sessions' stage-1 caches; refuses a privileged planner. The app's
+    ``close(timeout_s)`` stops its queue (refusing new calls) once the server stopped."""
     from fastapi import FastAPI, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import JSONResponse
     from starlette.exceptions import HTTPException
 
     from traj_vln_mj.planners import wire
-    from traj_vln_mj.planners.cancel import Cancellable
 
     check_servable(planner)
     app = FastAPI(title="traj_vln_mj planner server", version="1")
-    lock = threading.Lock()
-    cancellable = isinstance(planner, Cancellable)
+    session_caches = SessionCache(caches)
+    calls = PlannerQueue(planner, queue, caches=session_caches)
+    started = time.monotonic()
 
-    def error(status: int, reason: str) -> JSONResponse:
-        return JSONResponse(status_code=status, content=wire.ErrorBody(error=reason).model_dump())
+    def error(status: int, reason: str, headers: dict | None = None) -> JSONResponse:
+        body = wire.ErrorBody(error=reason).model_dump()
+        return JSONResponse(status_code=status, content=body, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -154,51 +187,80 @@ def create_app(
     async def _any(_: Request, exc: Exception) -> JSONResponse:  # the server must answer JSON
         return error(500, f"server error: {type(exc).__name__}: {exc}")
 
-    async def call(fn: Any, *args: Any) -> tuple[Any, float]:
-        """``fn(*args)`` on a thread, one call at a time; cancelled past ``timeout_s``."""
-        cancel = threading.Event()
+    def caller(request: Request) -> tuple[Priority, str, str]:
+        """(priority, the client whose turn it is, the session) of a request."""
+        headers = request.headers
+        role = headers.get(wire.ROLE_HEADER, "eval").strip().lower()
+        if role not in wire.ROLES:
+            raise _BadHeaderError(
+                f"{wire.ROLE_HEADER} {role[:32]!r} is invalid; valid: {', '.join(wire.ROLES)}"
+            )
+        session = _header_id(headers, wire.SESSION_HEADER) or ""
+        client = request.scope.get(_CLIENT_KEY)
+        if tokens is not None:  # only the token decides: a header cannot promote a client
+            priority = Priority.ROBOT if str(client).startswith("robot-") else Priority.EVAL
+            return priority, str(client), session
+        peer = (request.scope.get("client") or ("-", 0))[0]
+        who = _header_id(headers, wire.CLIENT_HEADER) or str(peer)
+        return (Priority.ROBOT if role == "robot" else Priority.EVAL), who, session
 
-        def run() -> tuple[Any, float]:
-            with lock:
-                if cancel.is_set():  # its client already got 504 while it waited
-                    raise _TimedOutError()
-                if cancellable:
-                    planner.cancel = cancel
-                try:
-                    t0 = time.perf_counter()
-                    value = fn(*args)
-                    return value, time.perf_counter() - t0
-                finally:
-                    if cancellable:
-                        planner.cancel = None
+    async def run(request: Request, stage: Stage, build: Any) -> tuple[Any, JSONResponse | None]:
+        """Queue the call ``build()`` makes (off the event loop) and wait for its answer, the
+        client's timeout or its going away; (result, None) or (None, the error answer)."""
+        try:
+            priority, client, session = caller(request)
+            payload = await asyncio.to_thread(build)
+        except (_BadHeaderError, BadImageError) as exc:
+            return None, error(400, str(exc))
+        facts = {"priority": priority.name.lower(), "session": session or None}
+        request.scope[_CALL_KEY] = facts
+        call = Call(stage, payload, session=session, client=client, priority=priority)
+        try:
+            future = calls.submit(call)
+        except QueueFullError as exc:
+            return None, error(503, str(exc), {"Retry-After": str(exc.retry_after_s)})
+        except ShuttingDownError as exc:
+            return None, error(503, str(exc), {"Retry-After": "5"})
+        try:
+            result = await _wait(future, request.receive, timeout_s)
+        except (_TimedOutError, _GoneError, asyncio.CancelledError):
+            calls.cancel(call)  # the planner stops at its next step (or never starts it)
+            raise
+        facts.update(
+            batch=result.batch,
+            queued_ms=round(result.waited_s * 1e3, 1),
+            planner_ms=round(result.seconds * 1e3, 1),
+        )
+        return result, None
 
+    async def answer(request: Request, stage: Stage, build: Any) -> JSONResponse:
         try:
-            return await asyncio.wait_for(asyncio.to_thread(run), timeout_s)
-        except TimeoutError:
-            cancel.set()  # the planner stops at its next step; the lock is released then
-            raise _TimedOutError() from None
-
-    async def answer(fn: Any, build: Any) -> JSONResponse:
-        try:
-            request = build()
-        except BadImageError as exc:
-            return error(400, str(exc))
-        try:
-            text, seconds = await call(fn, request)
+            result, refused = await run(request, stage, build)
         except _TimedOutError:
             return error(504, f"the planner did not answer within {timeout_s:g} s")
+        except _GoneError:
+            return error(499, "the client went away")  # nobody reads it
+        except (CallCancelledError, ShuttingDownError) as exc:
+            return error(503, str(exc), {"Retry-After": "5"})
         except Exception as exc:  # the server must answer, whatever the planner raised
             return error(500, f"planner failed: {type(exc).__name__}: {exc}")
-        if not isinstance(text, str):
-            return error(500, f"planner answered {type(text).__name__}, not text")
-        return JSONResponse(wire.Answer(text=text, seconds=seconds).model_dump())
+        if refused is not None:
+            return refused
+        if not isinstance(result.text, str):
+            return error(500, f"planner answered {type(result.text).__name__}, not text")
+        return JSONResponse(wire.Answer(text=result.text, seconds=result.seconds).model_dump())
 
     @app.get("/health")
-    def health() -> wire.Health:
+    async def health() -> wire.Health:
+        stats = calls.stats()
         return wire.Health(
             planner=planner.name,
             images=planner.images,
             coord_scale=float(planner.coord_scale),
+            queue=wire.QueueHealth(
+                **stats._asdict(), max_queued=calls.config.max_queued, max_batch=calls.max_batch
+            ),
+            uptime_s=round(time.monotonic() - started, 3),
         )
 
     @app.get("/whoami")
@@ -206,33 +268,80 @@ def create_app(
         return wire.WhoAmI(client=request.scope.get(_CLIENT_KEY), token_required=tokens is not None)
 
     @app.post("/reset")
-    async def reset(body: wire.ResetBody) -> JSONResponse:
+    async def reset(body: wire.ResetBody, request: Request) -> JSONResponse:
         try:
-            await call(planner.reset, body.instruction)
+            _, refused = await run(request, Stage.RESET, lambda: body.instruction)
         except _TimedOutError:
             return error(504, f"the planner did not reset within {timeout_s:g} s")
+        except _GoneError:
+            return error(499, "the client went away")
+        except (CallCancelledError, ShuttingDownError) as exc:
+            return error(503, str(exc), {"Retry-After": "5"})
         except Exception as exc:
             return error(500, f"planner reset failed: {type(exc).__name__}: {exc}")
+        if refused is not None:
+            return refused
         return JSONResponse(wire.ResetAnswer().model_dump())
 
     @app.post("/stage1")
-    async def stage1(body: wire.Stage1Body) -> JSONResponse:
-        return await answer(planner.stage1, lambda: wire.stage1_request(body))
+    async def stage1(body: wire.Stage1Body, request: Request) -> JSONResponse:
+        return await answer(request, Stage.STAGE1, lambda: wire.stage1_request(body))
 
     @app.post("/stage2")
-    async def stage2(body: wire.Stage2Body) -> JSONResponse:
-        return await answer(planner.stage2, lambda: wire.stage2_request(body))
+    async def stage2(body: wire.Stage2Body, request: Request) -> JSONResponse:
+        return await answer(request, Stage.STAGE2, lambda: wire.stage2_request(body))
 
-    return _TokenGate(_BodyLimit(app, max_request_bytes), tokens)
+    return _TokenGate(_BodyLimit(app, max_request_bytes), tokens, calls)
+
+
+def _header_id(headers: Any, name: str) -> str | None:
+    """The id a client sent in header ``name`` (None: none); :class:`_BadHeaderError` for one
+    that is not 1-128 of ``A-Z a-z 0-9 _ . : @ -``."""
+    value = headers.get(name)
+    if value is None:
+        return None
+    if not _ID.fullmatch(value):
+        raise _BadHeaderError(f"{name} must be 1-128 characters of A-Z a-z 0-9 _ . : @ -")
+    return value
+
+
+async def _wait(future: Any, receive: Any, timeout_s: float) -> CallResult:
+    """``future``'s result; :class:`_TimedOutError` past ``timeout_s``, :class:`_GoneError` once
+    the client disconnected (its ``http.disconnect``)."""
+    waiter = asyncio.wrap_future(future)
+    waiter.add_done_callback(lambda f: f.cancelled() or f.exception())  # retrieved, always
+    gone = asyncio.ensure_future(_disconnected(receive))
+    try:
+        done, _ = await asyncio.wait(
+            {waiter, gone}, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED
+        )
+    finally:
+        gone.cancel()
+    if waiter in done:
+        return waiter.result()
+    raise _GoneError() if gone in done else _TimedOutError()
+
+
+async def _disconnected(receive: Any) -> None:
+    """Return once the client has gone (the request body was read before)."""
+    while (await receive())["type"] != "http.disconnect":
+        pass
 
 
 class _TokenGate:
     """ASGI middleware: 401 for a request without a listed bearer token (``GET /health`` needs
-    none), before the body is read; one access-log line per request naming its client."""
+    none), before the body is read; a request id in every answer (the client's
+    ``X-Request-Id`` if it sent a valid one); one access-log line per request naming its client.
+    ``close(timeout_s)`` stops the call queue (after the server stopped)."""
 
-    def __init__(self, app: Any, tokens: ServerTokens | None) -> None:
+    def __init__(self, app: Any, tokens: ServerTokens | None, queue: PlannerQueue) -> None:
         self.app = app
         self.tokens = tokens
+        self.queue = queue
+
+    def close(self, timeout_s: float | None = None) -> None:
+        """Refuse new calls, fail the waiting ones, wait for the running one (``timeout_s``)."""
+        self.queue.close(timeout_s)
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] == "websocket":  # no endpoint speaks it: refused, token or not
@@ -242,13 +351,16 @@ class _TokenGate:
             await self.app(scope, receive, send)
             return
         t0 = time.perf_counter()
+        headers = dict(scope.get("headers") or [])
+        rid = _request_id(headers.get(b"x-request-id"))
+        rid_header = (b"x-request-id", rid.encode())
         open_path = scope["method"] in ("GET", "HEAD") and scope["path"] == "/health"
         client, refused = None, None
         if self.tokens is not None and not open_path:
-            client, refused = self._client(dict(scope.get("headers") or []).get(b"authorization"))
+            client, refused = self._client(headers.get(b"authorization"))
         if refused is not None:
-            await _send_json(send, 401, refused[1], [(b"www-authenticate", b"Bearer")])
-            self._log(scope, client, 401, t0, refused[0], open_path)
+            await _send_json(send, 401, refused[1], [(b"www-authenticate", b"Bearer"), rid_header])
+            self._log(scope, rid, client, 401, t0, refused[0], open_path)
             return
         scope[_CLIENT_KEY] = client
         status = [0]
@@ -256,12 +368,13 @@ class _TokenGate:
         async def tracking_send(message: dict) -> None:
             if message["type"] == "http.response.start":
                 status[0] = message["status"]
+                message = {**message, "headers": [*message.get("headers", ()), rid_header]}
             await send(message)
 
         try:
             await self.app(scope, receive, tracking_send)
         finally:
-            self._log(scope, client, status[0], t0, None, open_path)
+            self._log(scope, rid, client, status[0], t0, None, open_path)
 
     def _client(self, header: bytes | None) -> tuple[str | None, tuple[str, str] | None]:
         """(client name, None) for a listed token; (None, (log note, 401 reason)) otherwise."""
@@ -280,14 +393,41 @@ class _TokenGate:
         return name, None
 
     @staticmethod
-    def _log(scope: dict, client: str | None, status: int, t0: float, note: Any, quiet: bool):
+    def _log(
+        scope: dict, rid: str, client: str | None, status: int, t0: float, note: Any, quiet: bool
+    ) -> None:
         peer = scope.get("client") or ("-", 0)
+        ms = (time.perf_counter() - t0) * 1e3
         line = (
             f'{peer[0]}:{peer[1]} {client or "-"} "{scope["method"]} {scope["path"]}" {status} '
-            f"{(time.perf_counter() - t0) * 1e3:.0f} ms" + (f" ({note})" if note else "")
+            f"{ms:.0f} ms" + (f" ({note})" if note else "")
         )
+        fields = {
+            "request_id": rid,
+            "peer": f"{peer[0]}:{peer[1]}",
+            "client": client,
+            "method": scope["method"],
+            "path": scope["path"],
+            "status": status,
+            "ms": round(ms, 1),
+            "note": note,
+            **(scope.get(_CALL_KEY) or {}),
+        }
         # /health at debug level: deploy polls it every second while the robot walks
-        ACCESS_LOG.log(logging.DEBUG if quiet else logging.INFO, line)
+        ACCESS_LOG.log(
+            logging.DEBUG if quiet else logging.INFO,
+            line,
+            extra={"request_id": rid, "access": fields},
+        )
+
+
+def _request_id(sent: bytes | None) -> str:
+    """The client's request id if it is a valid one (:data:`_ID`), else a new random one."""
+    if sent is not None:
+        text = sent.decode("latin-1")
+        if _ID.fullmatch(text):
+            return text
+    return uuid.uuid4().hex[:16]
 
 
 async def _send_json(send: Any, status: int, reason: str, headers: list | None = None) -> None:
@@ -359,16 +499,20 @@ class _TooLargeError(Exception):
 
 @dataclass(frozen=True)
 class ServerHandle:
-    """A server running in a thread (see :func:`serve_in_thread`)."""
+    """A server running in a thread (see :func:`serve_in_thread`); ``app`` is its ASGI app."""
 
     url: str
     server: Any
     thread: threading.Thread
+    app: Any = None
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """Ask the server to exit and wait for its thread."""
+        """Ask the server to exit (it answers the calls it has, within its grace time), wait for
+        its thread, then stop the call queue."""
         self.server.should_exit = True
         self.thread.join(timeout_s)
+        if self.app is not None:
+            self.app.close(timeout_s)
 
 
 def serve_in_thread(
@@ -380,9 +524,13 @@ def serve_in_thread(
     timeout_s: float = 120.0,
     tokens: ServerTokens | None = None,
     insecure: bool = False,
+    queue: QueueConfig | None = None,
+    caches: SessionCacheConfig | None = None,
+    shutdown_grace_s: float = 30.0,
 ) -> ServerHandle:
     """Serve ``planner`` from a daemon thread (``port=0`` picks a free port); call ``.stop()``.
-    ``tokens`` and ``insecure`` as ``--token-file`` and ``--insecure`` (:func:`check_bind`)."""
+    ``tokens`` and ``insecure`` as ``--token-file`` and ``--insecure`` (:func:`check_bind`);
+    ``queue`` and ``caches`` as in :func:`create_app`."""
     import socket
 
     import uvicorn
@@ -390,23 +538,35 @@ def serve_in_thread(
     warning = check_bind(host, port, tokens, insecure)
     if warning is not None:
         print(warning, file=sys.stderr, flush=True)
+    app = create_app(
+        planner,
+        max_request_bytes=max_request_bytes,
+        timeout_s=timeout_s,
+        tokens=tokens,
+        queue=queue,
+        caches=caches,
+    )
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     port = sock.getsockname()[1]
-    app = create_app(
-        planner, max_request_bytes=max_request_bytes, timeout_s=timeout_s, tokens=tokens
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        lifespan="off",
+        access_log=False,
+        timeout_graceful_shutdown=shutdown_grace_s,
     )
-    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
     while not server.started:
         if time.monotonic() > deadline or not thread.is_alive():
+            app.close(1.0)
             raise RuntimeError("the planner server did not start")
         time.sleep(0.02)
-    return ServerHandle(f"http://{host}:{port}", server, thread)
+    return ServerHandle(f"http://{host}:{port}", server, thread, app)
 
 
 def _parse_options(items: list[str]) -> dict[str, Any]:
@@ -448,6 +608,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-request-mb", type=float, default=32.0)
     parser.add_argument("--timeout-s", type=float, default=120.0)
     parser.add_argument(
+        "--max-queued", type=int, default=64, help="evaluation calls that may wait (more: 503)"
+    )
+    parser.add_argument(
+        "--max-robot-queued", type=int, default=8, help="robot calls that may wait (more: 503)"
+    )
+    parser.add_argument(
+        "--max-batch", type=int, default=8, help="most calls answered by one batch call"
+    )
+    parser.add_argument(
+        "--gather-ms", type=float, default=5.0, help="how long a batch waits for more calls"
+    )
+    parser.add_argument(
+        "--session-cache-mb",
+        type=float,
+        default=2048.0,
+        help="memory for the sessions' stage-1 caches",
+    )
+    parser.add_argument(
+        "--session-cache-entries", type=int, default=64, help="most stage-1 caches kept"
+    )
+    parser.add_argument(
+        "--session-max-age-s", type=float, default=300.0, help="a stage-1 cache older is dropped"
+    )
+    parser.add_argument(
+        "--shutdown-grace-s",
+        type=float,
+        default=30.0,
+        help="on SIGINT/SIGTERM, seconds to finish the calls already taken",
+    )
+    parser.add_argument(
+        "--access-log",
+        choices=ACCESS_LOG_FORMATS,
+        default="text",
+        help="access log lines on stderr: text, or one JSON object per line",
+    )
+    parser.add_argument(
         "--option",
         action="append",
         default=[],
@@ -463,6 +659,19 @@ def main(argv: list[str] | None = None) -> int:
     from traj_vln_mj.planners import make_planner
 
     try:
+        queue = QueueConfig(
+            max_queued=args.max_queued,
+            max_robot_queued=args.max_robot_queued,
+            max_batch=args.max_batch,
+            gather_s=args.gather_ms / 1e3,
+        )
+        caches = SessionCacheConfig(
+            max_entries=args.session_cache_entries,
+            max_bytes=max(1, int(args.session_cache_mb * 2**20)),
+            max_age_s=args.session_max_age_s,
+        )
+        if not args.shutdown_grace_s >= 0:
+            raise ConfigError(f"--shutdown-grace-s must be >= 0, got {args.shutdown_grace_s:g}")
         tokens = server_tokens(args.token_file)
         warning = check_bind(args.host, args.port, tokens, args.insecure)  # before the model loads
         planner = make_planner(args.planner, **_parse_options(args.option))
@@ -472,6 +681,8 @@ def main(argv: list[str] | None = None) -> int:
                 max_request_bytes=int(args.max_request_mb * 2**20),
                 timeout_s=args.timeout_s,
                 tokens=tokens,
+                queue=queue,
+                caches=caches,
             )
         except BaseException:
             planner.close()
@@ -489,18 +700,48 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     try:
-        with _access_log_on_stderr():  # uvicorn's own access log is off: it names no client
-            uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=False)
+        with _access_log_on_stderr(args.access_log):  # uvicorn's own names no client
+            uvicorn.run(
+                app,
+                host=args.host,
+                port=args.port,
+                log_level="info",
+                access_log=False,
+                timeout_graceful_shutdown=args.shutdown_grace_s,
+            )
     finally:
+        app.close(args.shutdown_grace_s + args.timeout_s)
         planner.close()
     return 0
 
 
+#: How the access log's lines look on stderr.
+AccessLogFormat = Literal["text", "json"]
+ACCESS_LOG_FORMATS: tuple[AccessLogFormat, ...] = ("text", "json")
+
+
+class _AccessFormatter(logging.Formatter):
+    """``TIME REQUEST_ID access: LINE`` (text), or the record's fields as one JSON object: time,
+    request id, peer, client, method, path, status, ms, note, and for planner calls priority,
+    session, batch, queued_ms, planner_ms (json). Never a body, an image or a token."""
+
+    def __init__(self, fmt: AccessLogFormat) -> None:
+        super().__init__()
+        self.fmt = fmt
+
+    def format(self, record: logging.LogRecord) -> str:
+        rid = getattr(record, "request_id", "-")
+        if self.fmt == "json":
+            fields = getattr(record, "access", None) or {"message": record.getMessage()}
+            return json.dumps({"time": self.formatTime(record), "request_id": rid, **fields})
+        return f"{self.formatTime(record)} {rid} access: {record.getMessage()}"
+
+
 @contextlib.contextmanager
-def _access_log_on_stderr() -> Iterator[None]:
+def _access_log_on_stderr(fmt: AccessLogFormat = "text") -> Iterator[None]:
     """:data:`ACCESS_LOG`'s info lines on stderr while the server runs (then as before)."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(asctime)s access: %(message)s"))
+    handler.setFormatter(_AccessFormatter(fmt))
     level, propagate = ACCESS_LOG.level, ACCESS_LOG.propagate
     ACCESS_LOG.addHandler(handler)
     ACCESS_LOG.setLevel(logging.INFO)

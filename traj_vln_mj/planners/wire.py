@@ -9,6 +9,13 @@ Endpoints: ``GET /health`` -> :class:`Health`; ``GET /whoami`` -> :class:`WhoAmI
 :class:`ResetBody` -> :class:`ResetAnswer`; ``POST /stage1`` :class:`Stage1Body` -> :class:`Answer`;
 ``POST /stage2`` :class:`Stage2Body` -> :class:`Answer`; any error -> :class:`ErrorBody` with its
 HTTP status.
+
+Headers a client may send (:data:`ROLE_HEADER`, :data:`SESSION_HEADER`, :data:`CLIENT_HEADER`,
+:data:`REQUEST_ID_HEADER`): its role (``robot`` or ``eval``: a robot's calls go first, honoured
+only on a server without tokens, where a token named ``robot-...`` decides instead), its
+conversation (stage 1's cache is kept for the same session's stage 2), its client id (evaluation
+clients share the planner in turn by token name, else by this id, else by address) and a request
+id (the server makes one if none is sent, and answers it in every response).
 """
 
 from __future__ import annotations
@@ -26,6 +33,13 @@ from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
 #: Most history images one stage-1 body may carry.
 MAX_HISTORY = 256
 ImageFormat = Literal["png", "jpeg"]
+#: A client's role: a robot's calls go ahead of an evaluation's.
+Role = Literal["robot", "eval"]
+ROLES: tuple[Role, ...] = ("robot", "eval")
+ROLE_HEADER = "X-TrajVLN-Role"
+SESSION_HEADER = "X-TrajVLN-Session"
+CLIENT_HEADER = "X-TrajVLN-Client"
+REQUEST_ID_HEADER = "X-Request-Id"
 
 
 class BadImageError(ValueError):
@@ -37,13 +51,29 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
 
 
+class QueueHealth(_Model):
+    """The server's queue in ``GET /health``: calls waiting (all; of robots), running, calls and
+    batches answered since the start, the most evaluation calls that may wait, the largest batch."""
+
+    queued: int = 0
+    robot_queued: int = 0
+    running: int = 0
+    calls: int = 0
+    batches: int = 0
+    max_queued: int = 0
+    max_batch: int = 1
+
+
 class Health(_Model):
-    """``GET /health``: the served planner's name, image sizes and coordinate scale."""
+    """``GET /health``: the served planner's name, image sizes and coordinate scale, its queue and
+    the server's uptime (seconds; older servers send neither)."""
 
     status: Literal["ok"] = "ok"
     planner: str
     images: ImageConfig  # validated field by field, so new ImageConfig fields travel as well
     coord_scale: float
+    queue: QueueHealth | None = None
+    uptime_s: float | None = None
 
 
 class WhoAmI(_Model):
@@ -93,7 +123,7 @@ class Answer(_Model):
 
 
 class ErrorBody(_Model):
-    """Every error status (400, 401, 404, 409, 413, 422, 500, 504) carries one of these."""
+    """Every error status (400, 401, 404, 409, 413, 422, 500, 503, 504) carries one of these."""
 
     error: str
 
@@ -181,12 +211,19 @@ def stage2_request(body: Stage2Body) -> Stage2Request:
 
 
 __all__ = [
+    "CLIENT_HEADER",
     "MAX_HISTORY",
+    "REQUEST_ID_HEADER",
+    "ROLES",
+    "ROLE_HEADER",
+    "SESSION_HEADER",
     "Answer",
     "BadImageError",
     "ErrorBody",
     "Health",
+    "QueueHealth",
     "ResetAnswer",
+    "Role",
     "ResetBody",
     "Stage1Body",
     "Stage2Body",
