@@ -306,7 +306,9 @@ def _make_planner(args: DeployArgs):
 
     token_file = args.planner_token_file
     if _is_http(args.planner):
-        return make_planner(args.planner, timeout_s=args.planner_timeout, token_file=token_file)
+        return make_planner(
+            args.planner, timeout_s=args.planner_timeout, token_file=token_file, role="robot"
+        )
     return make_planner(args.planner, token_file=token_file)
 
 

@@ -49,7 +49,6 @@ import contextlib
 import ipaddress
 import json
 import logging
-import re
 import sys
 import threading
 import time
@@ -63,7 +62,13 @@ from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, readable_by_others, server_tokens
 from traj_vln_mj.planners.session_cache import SessionCache, SessionCacheConfig
-from traj_vln_mj.planners.wire import BadImageError, decode_image, encode_image  # noqa: F401
+from traj_vln_mj.planners.wire import (  # noqa: F401
+    HEADER_ID,
+    HEADER_ID_RULE,
+    BadImageError,
+    decode_image,
+    encode_image,
+)
 from traj_vln_mj.serve_queue import (
     Call,
     CallCancelledError,
@@ -137,8 +142,6 @@ class _BadHeaderError(Exception):
 
 #: Where the endpoints leave a call's queue facts for the access log, in the ASGI scope.
 _CALL_KEY = "traj_vln_mj.call"
-#: A session id, client id or request id a client may send.
-_ID = re.compile(r"[A-Za-z0-9_.:@-]{1,128}")
 
 
 def create_app(
@@ -296,12 +299,12 @@ def create_app(
 
 def _header_id(headers: Any, name: str) -> str | None:
     """The id a client sent in header ``name`` (None: none); :class:`_BadHeaderError` for one
-    that is not 1-128 of ``A-Z a-z 0-9 _ . : @ -``."""
+    that is not :data:`~traj_vln_mj.planners.wire.HEADER_ID`."""
     value = headers.get(name)
     if value is None:
         return None
-    if not _ID.fullmatch(value):
-        raise _BadHeaderError(f"{name} must be 1-128 characters of A-Z a-z 0-9 _ . : @ -")
+    if not HEADER_ID.fullmatch(value):
+        raise _BadHeaderError(f"{name} must be {HEADER_ID_RULE}")
     return value
 
 
@@ -422,10 +425,10 @@ class _TokenGate:
 
 
 def _request_id(sent: bytes | None) -> str:
-    """The client's request id if it is a valid one (:data:`_ID`), else a new random one."""
+    """The client's request id if it is a valid one (``HEADER_ID``), else a new random one."""
     if sent is not None:
         text = sent.decode("latin-1")
-        if _ID.fullmatch(text):
+        if HEADER_ID.fullmatch(text):
             return text
     return uuid.uuid4().hex[:16]
 

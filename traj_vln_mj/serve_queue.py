@@ -266,8 +266,8 @@ class PlannerQueue:
                     self._running = []
                     self._calls += len(batch)
                     self._batches += 1
-                    self._batch_s = seconds if self._batches == 1 else 0.8 * self._batch_s + (
-                        0.2 * seconds
+                    self._batch_s = (
+                        seconds if self._batches == 1 else 0.8 * self._batch_s + (0.2 * seconds)
                     )
 
     def _gather(self) -> list[Call]:

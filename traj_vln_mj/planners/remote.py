@@ -6,7 +6,13 @@ JSON with base64 images (``privileged`` is never sent), built and read with the 
 :mod:`traj_vln_mj.planners.wire`, the server's own. Options: ``timeout_s`` (per request, default
 120), ``connect_timeout_s`` (10), ``image_format`` (``png`` lossless, or ``jpeg``),
 ``jpeg_quality`` (95), ``token_file`` (a file holding the bearer token; else the environment
-variable ``TRAJVLN_PLANNER_TOKEN``; :func:`traj_vln_mj.planners.auth.client_token`). A server
+variable ``TRAJVLN_PLANNER_TOKEN``; :func:`traj_vln_mj.planners.auth.client_token`), ``role``
+(``robot`` or ``eval``, sent as ``X-TrajVLN-Role``: a robot's calls go ahead of an evaluation's on
+a server without tokens; ``deploy`` sends ``robot``), ``client_id`` (sent as ``X-TrajVLN-Client``:
+evaluation clients share the server in turn by it when there are no tokens), ``session`` (sent as
+``X-TrajVLN-Session`` with every call so the server keeps this conversation's stage-1 cache for
+its stage 2; default a random id per client). A server answering 503 (its queue is full) is asked
+again after its ``Retry-After``, for at most ``timeout_s`` in all. A server
 that needs a token and gets none or a wrong one fails the build with
 :class:`PlannerAuthError` (one line naming what to set), before anything is asked of the
 planner. Any other failure (unreachable server, timeout, an error status) raises
@@ -16,6 +22,8 @@ a message.
 
 from __future__ import annotations
 
+import time
+import uuid
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, PlannerError
@@ -23,7 +31,18 @@ from traj_vln_mj.planners import wire
 from traj_vln_mj.planners.auth import TOKEN_ENV, ClientToken, client_token
 from traj_vln_mj.planners.base import ExecutionMode, Stage1Request, Stage2Request
 
-_OPTIONS = ("timeout_s", "connect_timeout_s", "image_format", "jpeg_quality", "token_file")
+_OPTIONS = (
+    "timeout_s",
+    "connect_timeout_s",
+    "image_format",
+    "jpeg_quality",
+    "token_file",
+    "role",
+    "client_id",
+    "session",
+)
+#: Longest a 503's Retry-After is waited at once (seconds).
+_MAX_RETRY_AFTER_S = 10.0
 
 
 class PlannerAuthError(PlannerError):
@@ -57,7 +76,10 @@ class RemotePlanner:
         self.jpeg_quality = int(options.get("jpeg_quality", 95))
         timeout = httpx.Timeout(self.timeout_s, connect=float(options.get("connect_timeout_s", 10)))
         token = client_token(options.get("token_file"))
-        headers = {"Authorization": f"Bearer {token.value}"} if token is not None else None
+        headers = _identity_headers(options)
+        if token is not None:
+            headers["Authorization"] = f"Bearer {token.value}"
+        self.session = headers[wire.SESSION_HEADER]
         self._client = httpx.Client(base_url=self.url, timeout=timeout, headers=headers)
         try:
             self._connect(token)
@@ -109,8 +131,12 @@ class RemotePlanner:
         import httpx
 
         payload = body.model_dump() if body is not None else None
+        deadline = time.monotonic() + self.timeout_s
         try:
             response = self._client.request(method, path, json=payload)
+            while (wait := _busy_wait(response, deadline)) is not None:  # the queue was full
+                time.sleep(wait)
+                response = self._client.request(method, path, json=payload)
         except httpx.TimeoutException as exc:
             raise PlannerError(
                 f"planner server {self.url}{path} timed out after "
@@ -165,3 +191,36 @@ class RemotePlanner:
     def close(self) -> None:
         """Close the connection pool (the server keeps running)."""
         self._client.close()
+
+
+def _identity_headers(options: dict[str, Any]) -> dict[str, str]:
+    """The role, client id and session headers of the ``role``, ``client_id`` and ``session``
+    options (:class:`ConfigError` for an invalid one, naming what is valid)."""
+    headers = {}
+    role = options.get("role")
+    if role is not None:
+        if role not in wire.ROLES:
+            raise ConfigError(f"remote planner role {role!r} is invalid; valid: robot, eval")
+        headers[wire.ROLE_HEADER] = str(role)
+    session = options.get("session") or uuid.uuid4().hex[:16]
+    for name, value in (("client_id", options.get("client_id")), ("session", session)):
+        if value is not None and not wire.HEADER_ID.fullmatch(str(value)):
+            raise ConfigError(
+                f"remote planner {name} {value!r} is invalid; valid: {wire.HEADER_ID_RULE}"
+            )
+    if options.get("client_id") is not None:
+        headers[wire.CLIENT_HEADER] = str(options["client_id"])
+    headers[wire.SESSION_HEADER] = str(session)
+    return headers
+
+
+def _busy_wait(response: Any, deadline: float) -> float | None:
+    """Seconds to wait before asking again after a 503 with ``Retry-After`` (None: do not,
+    the answer stands: not 503, no Retry-After, or past ``deadline``)."""
+    if response.status_code != 503:
+        return None
+    try:
+        wait = min(float(response.headers.get("retry-after", "")), _MAX_RETRY_AFTER_S)
+    except ValueError:
+        return None
+    return wait if time.monotonic() + wait < deadline else None

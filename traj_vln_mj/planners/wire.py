@@ -23,6 +23,7 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+import re
 from typing import Literal
 
 import numpy as np
@@ -40,6 +41,9 @@ ROLE_HEADER = "X-TrajVLN-Role"
 SESSION_HEADER = "X-TrajVLN-Session"
 CLIENT_HEADER = "X-TrajVLN-Client"
 REQUEST_ID_HEADER = "X-Request-Id"
+#: A session id, client id or request id in a header: 1-128 of these characters.
+HEADER_ID = re.compile(r"[A-Za-z0-9_.:@-]{1,128}")
+HEADER_ID_RULE = "1-128 characters of A-Z a-z 0-9 _ . : @ -"
 
 
 class BadImageError(ValueError):
@@ -212,6 +216,8 @@ def stage2_request(body: Stage2Body) -> Stage2Request:
 
 __all__ = [
     "CLIENT_HEADER",
+    "HEADER_ID",
+    "HEADER_ID_RULE",
     "MAX_HISTORY",
     "REQUEST_ID_HEADER",
     "ROLES",
