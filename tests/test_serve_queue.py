@@ -324,6 +324,24 @@ def test_batched_answers_through_the_server_equal_unbatched():
         handle.stop()
 
 
+def test_a_robot_call_is_batched_only_with_robot_calls():
+    planner = _GatedBatch()
+    handle = serve_in_thread(planner, queue=QueueConfig(max_batch=8, gather_s=0.0))
+    try:
+        hold = _Post(handle.url, "/stage1", _body1("hold"), {"X-TrajVLN-Session": "h"})
+        _until(planner.holding.is_set, "the planner holds")
+        calls = [(f"e{i}", {"X-TrajVLN-Session": f"e{i}"}) for i in range(3)]
+        calls.append(("r", {"X-TrajVLN-Session": "r", "X-TrajVLN-Role": "robot"}))
+        posts = _submit_in_order(handle, handle.url, calls)
+        planner.release.set()
+        assert all(p.result().status_code == 200 for p in [hold, *posts])
+    finally:
+        planner.release.set()
+        handle.stop()
+    # the robot's call costs one call, not a batch of four
+    assert planner.batches == [["h"], ["r"], ["e0", "e1", "e2"]]
+
+
 def test_stage1_caches_reach_their_stage2_and_are_evicted_within_their_bound():
     from traj_vln_mj.planners.remote import RemotePlanner
 

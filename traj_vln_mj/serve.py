@@ -10,8 +10,30 @@ Options: ``--host`` (default ``127.0.0.1``: loopback only unless told), ``--port
 ``--token-file FILE`` (the bearer tokens clients must send, :mod:`traj_vln_mj.planners.auth`;
 else the environment variable ``TRAJVLN_PLANNER_TOKEN``), ``--insecure`` (serve a non-loopback
 address without a token), ``--max-request-mb`` (32: larger bodies get 413), ``--timeout-s`` (120:
-a call running longer gets 504 and is cancelled), ``--option KEY=VALUE`` (planner options, e.g.
-``device=cpu``).
+a call waiting and running longer gets 504 and is cancelled), ``--max-queued`` (64 evaluation
+calls may wait), ``--max-robot-queued`` (8 robot calls may wait), ``--max-batch`` (8 calls per
+batch call), ``--gather-ms`` (5: how long a batch waits for more calls), ``--session-cache-mb``
+(2048), ``--session-cache-entries`` (64) and ``--session-max-age-s`` (300): the bounds of the
+sessions' stage-1 caches, ``--shutdown-grace-s`` (30: on SIGINT/SIGTERM the calls already taken
+are answered for this long), ``--access-log text|json``, ``--option KEY=VALUE`` (planner
+options, e.g. ``device=cpu``).
+
+The queue (:mod:`traj_vln_mj.serve_queue`): one worker thread owns the planner. Robot calls go
+first: with tokens, those of a token whose name starts with ``robot-``; without, those sent with
+``X-TrajVLN-Role: robot`` (``deploy`` sends it). Evaluation clients take turns (by token name,
+else ``X-TrajVLN-Client``, else address). A call past the bound is answered 503 with
+``Retry-After``. A planner with the batch form (``stage1_batch`` / ``stage2_batch``) answers the
+calls of a stage gathered in one batch call; one without is asked call by call. A call whose
+client times out (504) or disconnects is dropped if waiting, or cancelled at the planner's next
+step (:class:`~traj_vln_mj.planners.cancel.Cancellable`) if running. Stage 1's cache is kept per
+``X-TrajVLN-Session`` and handed back for its stage 2 (:mod:`traj_vln_mj.planners.session_cache`,
+evicted by that session's ``/reset``, by age and by its bounds).
+
+Every answer carries ``X-Request-Id`` (the client's, if it sent a valid one); each request gives
+one access-log line (stderr) with it: text ``TIME REQUEST_ID access: PEER CLIENT "METHOD PATH"
+STATUS MS ms``, or with ``--access-log json`` one object of those fields plus, for planner calls,
+``priority``, ``session``, ``batch``, ``queued_ms`` and ``planner_ms`` (never a body, an image or
+a token).
 
 Authentication: with a token configured, every request but ``GET /health`` must carry
 ``Authorization: Bearer TOKEN`` with a listed token, or it is answered 401 ``{"error": reason}``
@@ -23,7 +45,9 @@ line, exit 2) unless ``--insecure`` is given, which prints a warning line.
 Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
 
 - ``GET /health`` -> ``{"status", "planner", "images": {history_count, history_size, current_size,
-  down_size, patch_multiple}, "coord_scale"}`` (never needs a token: deploy polls it)
+  down_size, patch_multiple}, "coord_scale", "queue": {queued, robot_queued, running, calls,
+  batches, max_queued, max_batch}, "uptime_s"}`` (never needs a token: deploy polls it; cheap: it
+  never waits for the planner)
 - ``GET /whoami`` -> ``{"client": token name or null, "token_required"}`` (clients check their
   token with it when they are built)
 - ``POST /reset`` ``{"instruction"}`` -> ``{"status": "ok"}``
@@ -34,9 +58,9 @@ Endpoints (JSON; images are base64 PNG or JPEG of RGB uint8 arrays):
 
 Every error is JSON ``{"error": reason}``: 400 undecodable images / invalid values, 401 no or a
 wrong token, 404 / 405 no such endpoint, 413 too large, 422 malformed JSON or missing fields, 500
-the planner failed, 504 timed out. ``privileged`` is never sent over HTTP, so a privileged
-planner (the teacher) is refused at start. Calls are served one at a time. A call past
-``--timeout-s`` is answered 504 and CANCELLED: a
+the planner failed, 503 the queue is full or the server is shutting down (with ``Retry-After``),
+504 timed out. ``privileged`` is never sent over HTTP, so a privileged planner (the teacher) is
+refused at start. A call past ``--timeout-s`` is answered 504 and CANCELLED: a
 :class:`~traj_vln_mj.planners.cancel.Cancellable` planner (the VLM: a stopping criterion checked
 at every decoding step) stops at its next step, the call returns and releases the planner for the
 next request; a queued call whose client already got 504 is skipped.

@@ -11,8 +11,10 @@ One worker thread owns the planner; request handlers :meth:`PlannerQueue.submit`
 With a planner that has the batch form (``stage1_batch(requests)`` / ``stage2_batch(requests)``
 over session requests, see :mod:`traj_vln_mj.planners.base`), the worker then gathers more calls
 of the same stage in the same order, up to ``max_batch``, waiting at most ``gather_s`` for them,
-and answers them with one batch call. A planner without it is answered one call at a time (a
-gathered batch answered call by call would only make a robot call wait behind it).
+and answers them with one batch call (a robot's call is batched only with other robots' calls,
+without waiting, so it never pays for a batch of evaluation calls). A planner without it is
+answered one call at a time (a gathered batch answered call by call would only make a robot call
+wait behind it).
 
 Bounds: at most ``max_queued`` evaluation calls and, separately, ``max_robot_queued`` robot calls
 wait (so an evaluation flood cannot lock a walking robot out); one more is refused with
@@ -271,16 +273,19 @@ class PlannerQueue:
                     )
 
     def _gather(self) -> list[Call]:
-        """The next call, and (batch form) more of its stage, waiting up to ``gather_s``."""
+        """The next call, and (batch form) more of its stage, waiting up to ``gather_s``. A
+        robot's call is batched with robots' calls only and waits for none: it costs one call,
+        not a batch of evaluation calls."""
         first = self._next(None)
         if first is None:  # not reached: the caller waited for a call under the lock
             return []
         batch = [first]
         if first.stage is Stage.RESET or self.max_batch == 1:
             return batch
-        deadline = time.monotonic() + self.config.gather_s
+        robots_only = first.priority is Priority.ROBOT
+        deadline = time.monotonic() + (0.0 if robots_only else self.config.gather_s)
         while len(batch) < self.max_batch:
-            more = self._next(first.stage)
+            more = self._next(first.stage, robots_only=robots_only)
             if more is not None:
                 batch.append(more)
                 continue
@@ -290,13 +295,15 @@ class PlannerQueue:
             self._cond.wait(left)
         return batch
 
-    def _next(self, stage: Stage | None) -> Call | None:
+    def _next(self, stage: Stage | None, *, robots_only: bool = False) -> Call | None:
         """Remove and return the next waiting call (of ``stage`` if given): robots first, then
-        evaluation clients in turn."""
+        (unless ``robots_only``) evaluation clients in turn."""
         for call in self._robot:
             if stage is None or call.stage is stage:
                 self._robot.remove(call)
                 return call
+        if robots_only:
+            return None
         for client, calls in self._eval.items():
             for call in calls:
                 if stage is None or call.stage is stage:
