@@ -14,13 +14,15 @@
    the server loaded: the robot's p99 latency, and the evaluation clients' p50 beside it.
 
 Prints ``name: value`` lines: ``serve_clients16_calls_per_s``, ``serve_p50_ms``, ``serve_p99_ms``,
-``serve_errors``, ``serve_robot_p99_ms``, ``serve_over_local_throughput`` (2's calls/s over 1's),
+``serve_errors``, ``serve_robot_p99_ms``, ``serve_over_local_throughput`` (2's calls/s over 1's,
+measured before and after the server ran),
 ``serve_mean_batch`` (calls per planner call, from ``/health``), ``local_calls_per_s``,
 ``serve_client1_calls_per_s`` (one client alone: the server's per-call overhead), the load
 average before and after (the machine may be shared). ``tiny_batch8_over_sequential``: the
-planner's own batch of 8 over 8 calls one at a time, measured here when the planner has the batch
-form (``stage1_batch``), else skipped with one line; ``bench/bench_planner.py`` measures the same
-figure at the paper's image sizes where it offers it.
+planner's own batch of 8 over 8 calls one at a time (median of 3 rounds), measured here when the
+planner has the batch form (``stage1_batch``), else skipped with one line
+(``bench/bench_planner.py`` measures the same figure at the paper's image sizes where it offers
+it).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import argparse
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -80,8 +83,9 @@ def _local(planner, requests: list[Stage1Request], calls: int) -> float:
     return calls / (time.perf_counter() - t0)
 
 
-def _batch8(planner, requests: list[Stage1Request]) -> float | None:
-    """The planner's batch of 8 over 8 calls one at a time (None: no batch form)."""
+def _batch8(planner, requests: list[Stage1Request], rounds: int = 3) -> float | None:
+    """The planner's batch of 8 over 8 calls one at a time, the median of ``rounds`` alternating
+    rounds (None: no batch form)."""
     batch = getattr(planner, "stage1_batch", None)
     if not callable(batch):
         return None
@@ -90,13 +94,16 @@ def _batch8(planner, requests: list[Stage1Request]) -> float | None:
     eight = [requests[i % len(requests)] for i in range(8)]
     rows = [session_request(f"s{i}", r) for i, r in enumerate(eight)]
     batch(rows)  # warm-up
-    t0 = time.perf_counter()
-    for r in eight:
-        planner.stage1(r)
-    one_at_a_time = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    batch(rows)
-    return one_at_a_time / (time.perf_counter() - t0)
+    ratios = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for r in eight:
+            planner.stage1(r)
+        one_at_a_time = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        batch(rows)
+        ratios.append(one_at_a_time / (time.perf_counter() - t0))
+    return statistics.median(ratios)
 
 
 class _Client(threading.Thread):
@@ -208,9 +215,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.torch_threads)  # the server: OMP_NUM_THREADS, inherited
     planner = make_planner(str(card), device="cpu")
     requests = _requests(planner.images, args.clients)
-    local = _local(planner, requests, args.local_calls)
+    local_before = _local(planner, requests, args.local_calls)
     batch8 = _batch8(planner, requests)
-    planner.close()
     bodies = [json.dumps(wire.stage1_body(r).model_dump()).encode() for r in requests]
 
     proc, url, log = _serve(card, args)
@@ -246,10 +252,14 @@ def main(argv=None) -> int:
     finally:
         proc.terminate()
         proc.wait(timeout=60)
+    local_after = _local(planner, requests, args.local_calls)  # the load moves: before and after
+    planner.close()
+    local = (local_before + local_after) / 2
 
     n = args.clients
     calls_per_s = len(latencies) / wall
     print(f"local_calls_per_s: {local:.1f}")
+    print(f"local_calls_per_s_before_after: {local_before:.1f} {local_after:.1f}")
     print(f"serve_client1_calls_per_s: {one_client:.1f}")
     print(f"serve_clients{n}_calls_per_s: {calls_per_s:.1f}")
     print(f"serve_p50_ms: {_percentile(latencies, 50) * 1e3:.0f}")

@@ -260,19 +260,27 @@ def create_app(
         )
         return result, None
 
+    def failed(exc: Exception, stage: Stage) -> JSONResponse:
+        """The answer to a call that raised ``exc`` (the planner's own error: 500)."""
+        verb = "reset" if stage is Stage.RESET else "answer"
+        if isinstance(exc, _TimedOutError):
+            return error(504, f"the planner did not {verb} within {timeout_s:g} s")
+        if isinstance(exc, _GoneError):
+            return error(499, "the client went away")  # nobody reads it
+        if isinstance(exc, (CallCancelledError, ShuttingDownError)):
+            return error(503, str(exc), {"Retry-After": "5"})
+        what = "planner reset failed" if stage is Stage.RESET else "planner failed"
+        return error(500, f"{what}: {type(exc).__name__}: {exc}")
+
     async def answer(request: Request, stage: Stage, build: Any) -> JSONResponse:
         try:
             result, refused = await run(request, stage, build)
-        except _TimedOutError:
-            return error(504, f"the planner did not answer within {timeout_s:g} s")
-        except _GoneError:
-            return error(499, "the client went away")  # nobody reads it
-        except (CallCancelledError, ShuttingDownError) as exc:
-            return error(503, str(exc), {"Retry-After": "5"})
         except Exception as exc:  # the server must answer, whatever the planner raised
-            return error(500, f"planner failed: {type(exc).__name__}: {exc}")
+            return failed(exc, stage)
         if refused is not None:
             return refused
+        if stage is Stage.RESET:
+            return JSONResponse(wire.ResetAnswer().model_dump())
         if not isinstance(result.text, str):
             return error(500, f"planner answered {type(result.text).__name__}, not text")
         return JSONResponse(wire.Answer(text=result.text, seconds=result.seconds).model_dump())
@@ -296,19 +304,7 @@ def create_app(
 
     @app.post("/reset")
     async def reset(body: wire.ResetBody, request: Request) -> JSONResponse:
-        try:
-            _, refused = await run(request, Stage.RESET, lambda: body.instruction)
-        except _TimedOutError:
-            return error(504, f"the planner did not reset within {timeout_s:g} s")
-        except _GoneError:
-            return error(499, "the client went away")
-        except (CallCancelledError, ShuttingDownError) as exc:
-            return error(503, str(exc), {"Retry-After": "5"})
-        except Exception as exc:
-            return error(500, f"planner reset failed: {type(exc).__name__}: {exc}")
-        if refused is not None:
-            return refused
-        return JSONResponse(wire.ResetAnswer().model_dump())
+        return await answer(request, Stage.RESET, lambda: body.instruction)
 
     @app.post("/stage1")
     async def stage1(body: wire.Stage1Body, request: Request) -> JSONResponse:

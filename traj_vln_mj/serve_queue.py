@@ -36,8 +36,8 @@ import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Iterator
-from concurrent.futures import Future
-from contextlib import contextmanager
+from concurrent.futures import Future, InvalidStateError
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 from typing import Any, NamedTuple
@@ -150,6 +150,18 @@ def session_request(session: str, request: Any) -> Any:
     return cls(session=session, call_index=int(first.call_index), request=request)
 
 
+def _settle(future: Future, result: CallResult) -> None:
+    """Answer ``future`` unless it is already done (or was cancelled)."""
+    with suppress(InvalidStateError):
+        future.set_result(result)
+
+
+def _fail(future: Future, exc: BaseException) -> None:
+    """Fail ``future`` unless it is already done (or was cancelled)."""
+    with suppress(InvalidStateError):
+        future.set_exception(exc)
+
+
 class PlannerQueue:
     """The queue in front of one planner (see the module doc); a daemon worker thread."""
 
@@ -217,8 +229,7 @@ class PlannerQueue:
         with self._cond:
             call.cancel.set()
             if self._remove(call):
-                if not call.future.done():
-                    call.future.set_exception(CallCancelledError("cancelled before it ran"))
+                _fail(call.future, CallCancelledError("cancelled before it ran"))
             elif call in self._running and all(c.cancel.is_set() for c in self._running):
                 self._batch_cancel.set()
 
@@ -243,8 +254,7 @@ class PlannerQueue:
             self._eval.clear()
             self._eval_count = 0
             for call in waiting:
-                if not call.future.done():
-                    call.future.set_exception(ShuttingDownError("the server is shutting down"))
+                _fail(call.future, ShuttingDownError("the server is shutting down"))
             self._cond.notify_all()
         self._thread.join(timeout_s)
 
@@ -262,6 +272,9 @@ class PlannerQueue:
             t0 = time.perf_counter()
             try:
                 self._execute(batch)
+            except Exception as exc:  # the worker must live on: the calls get the failure
+                for call in batch:
+                    _fail(call.future, exc)
             finally:
                 seconds = time.perf_counter() - t0
                 with self._cond:
@@ -342,8 +355,8 @@ class PlannerQueue:
         """Answer ``batch`` (one stage): a reset, one batch call, or call by call."""
         live = [c for c in batch if not c.cancel.is_set()]
         for call in batch:
-            if call.cancel.is_set() and not call.future.done():
-                call.future.set_exception(CallCancelledError("cancelled before it ran"))
+            if call.cancel.is_set():
+                _fail(call.future, CallCancelledError("cancelled before it ran"))
         if not live:
             return
         if live[0].stage is Stage.RESET:
@@ -360,7 +373,7 @@ class PlannerQueue:
         """Answer ``calls`` one at a time (each with its own cancel event)."""
         for call in calls:
             if call.cancel.is_set():
-                call.future.set_exception(CallCancelledError("cancelled before it ran"))
+                _fail(call.future, CallCancelledError("cancelled before it ran"))
                 continue
             started = time.monotonic()
             try:
@@ -369,9 +382,9 @@ class PlannerQueue:
                     text = answer(call)
                     seconds = time.perf_counter() - t0
             except BaseException as exc:  # the handler answers it (500)
-                call.future.set_exception(exc)
+                _fail(call.future, exc)
                 continue
-            call.future.set_result(CallResult(text, seconds, 1, started - call.enqueued))
+            _settle(call.future, CallResult(text, seconds, 1, started - call.enqueued))
 
     def _as_batch(self, calls: list[Call]) -> None:
         """Answer ``calls`` (one stage) with one call of the planner's batch form."""
@@ -388,10 +401,10 @@ class PlannerQueue:
                 raise TypeError(f"the batch form answered {len(texts)} texts for {len(calls)}")
         except BaseException as exc:
             for call in calls:
-                call.future.set_exception(exc)
+                _fail(call.future, exc)
             return
         for call, text in zip(calls, texts, strict=True):
-            call.future.set_result(CallResult(text, seconds, len(calls), started - call.enqueued))
+            _settle(call.future, CallResult(text, seconds, len(calls), started - call.enqueued))
 
     def _cached(self, stage: Stage, calls: list[Call], run: Any) -> list[str]:
         """``run()`` with stage 1's caches handed over (:class:`KeepsStage1Cache`): given back
