@@ -479,3 +479,21 @@ def test_remote_options_role_session_and_a_busy_server():
     assert _busy_wait(busy, time.monotonic() + 1) is None  # past its own deadline: the 503 stands
     assert _busy_wait(SimpleNamespace(status_code=503, headers={}), time.monotonic() + 5) is None
     assert _busy_wait(SimpleNamespace(status_code=200, headers={}), time.monotonic() + 5) is None
+
+
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("--max-batch", "0", "queue bounds must be >= 1"),
+        ("--gather-ms", "5000", "gather window must be 0..1 s"),
+        ("--session-max-age-s", "0", "session cache bounds must be > 0"),
+    ],
+)
+def test_bad_queue_options_are_one_line_exit_2_before_the_planner_loads(
+    capsys, option, value, message
+):
+    from traj_vln_mj.serve import main
+
+    assert main(["--planner", "no-such-planner", option, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
