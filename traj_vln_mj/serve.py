@@ -570,8 +570,13 @@ def serve_in_thread(
         caches=caches,
     )
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((host, port))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        app.close(1.0)  # its queue's worker thread
+        raise
     port = sock.getsockname()[1]
     config = uvicorn.Config(
         app,
