@@ -219,12 +219,14 @@ def export_samples(
     max_episodes: int | None = None,
     append: bool = False,
     plant: str = "kinematic",
+    guard: str = "on",
 ) -> dict[str, Any]:
     """Run the teacher on ``episodes`` of ``scene`` (default: all its episodes) and export samples.
 
     ``plant``: ``kinematic`` or ``physics`` (the G1 walking on its locomotion policy: the images
-    are rendered from the swaying torso). Returns the dataset info (also written to
-    ``dataset_info.json``).
+    are rendered from the swaying torso); ``guard``: ``on`` or ``off`` (nothing keeps the robot
+    off obstacles before contact: :mod:`traj_vln_mj.control.guard`). Returns the dataset info
+    (also written to ``dataset_info.json``).
     """
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
@@ -257,7 +259,8 @@ def export_samples(
     jsonl = out / "samples.jsonl"
     from traj_vln_mj.world import build_world
 
-    world = build_world(scene, plant=plant) if plant != "kinematic" else scene
+    simulated = plant != "kinematic" or guard != "on"
+    world = build_world(scene, plant=plant, guard=guard) if simulated else scene
     interrupted: SignalInterrupt | None = None
     try:
         with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
@@ -289,6 +292,7 @@ def export_samples(
         "terminations": terminations,
         "every_actions": every_actions,
         "plant": plant,
+        "guard": guard,
         "images": {
             "history_count": images.history_count,
             "history_size": list(images.rounded(images.history_size)),
@@ -370,6 +374,13 @@ def _main(argv: list[str] | None) -> int:
         help="what realises the twists: kinematic (exact), physics (the G1 on its policy) or "
         "response (the G1 controller's measured response)",
     )
+    parser.add_argument(
+        "--guard",
+        choices=("on", "off"),
+        default="on",
+        help="simulation-only safety net: on keeps the robot off obstacles before contact, off "
+        "lets it touch them (it stops at the bump, or collides on the physics plant)",
+    )
     args = parser.parse_args(argv)
 
     from traj_vln_mj.scene import load_scene
@@ -390,6 +401,7 @@ def _main(argv: list[str] | None) -> int:
         patch_multiple=args.patch_multiple,
         max_episodes=args.max_episodes,
         plant=args.plant,
+        guard=args.guard,
     )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")

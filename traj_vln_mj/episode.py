@@ -187,6 +187,8 @@ class EpisodeResult:
     #: Simulated (or robot) time at the end of every control period in collision, and of a fall.
     collision_times: list[float] = field(default_factory=list)
     fall_times: list[float] = field(default_factory=list)
+    #: Simulated time of each contact's onset (``--guard off``; :mod:`traj_vln_mj.control.guard`).
+    contact_times: list[float] = field(default_factory=list)
     #: The signal that interrupted the episode (``"SIGINT"``, ``"SIGTERM"``), else None.
     signal: str | None = None
 
@@ -589,6 +591,7 @@ class _Loop:
             falls=self.falls,
             collision_times=self.collision_times,
             fall_times=self.fall_times,
+            contact_times=list(getattr(self.plant, "contact_times", ())),
         )
 
     def _episode_goal(self, episode) -> bool:

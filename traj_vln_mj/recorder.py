@@ -228,6 +228,8 @@ class RunRecorder:
                 "falls": result.falls,
                 "collision_times": result.collision_times,
                 "fall_times": result.fall_times,
+                # --guard off: the onset time of every contact with an obstacle
+                "contact_times": getattr(result, "contact_times", []),
                 "grounded": result.grounded,
                 "timing_s": result.timing,
                 # the signal that interrupted the episode or arrived while this folder was written

@@ -84,6 +84,10 @@ class RunArgs:
     """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
     its pretrained locomotion policy; needs the physics extra, see README) or response (the
     kinematic base behind the G1 controller's measured response, assets/g1/response.toml)."""
+    guard: Literal["on", "off"] = "on"
+    """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
+    grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
+    bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
@@ -240,6 +244,7 @@ def execute(args: RunArgs):
         depth_noise=args.depth_noise,
         seed=args.seed,
         plant=args.plant,
+        guard=args.guard,
     )
     try:
         checkpoint()  # a signal while the world was built: nothing was recorded

@@ -46,6 +46,7 @@ import tyro
 
 from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.guard import Guard
 from traj_vln_mj.control.sdk_base import (
     LOWSTATE_TOPIC,
     ODOM_TOPIC,
@@ -446,6 +447,7 @@ def build_twin(
     out_dir: Path,
     plant: PlantKind = PlantKind.KINEMATIC,
     mounts: Path | None = None,
+    guard: Guard | str = Guard.ON,
 ) -> Twin:
     """Load the scene, build the world and the plant, reset at the start; not yet serving."""
     from traj_vln_mj.robot import load_mounts
@@ -455,7 +457,9 @@ def build_twin(
     if PlantKind(plant) is PlantKind.SDK:
         raise ConfigError("the twin simulates the robot: --plant kinematic, physics or response")
     scene = load_scene(scene_name)
-    world = build_world(scene, mounts=load_mounts(mounts) if mounts else None, plant=plant)
+    world = build_world(
+        scene, mounts=load_mounts(mounts) if mounts else None, plant=plant, guard=guard
+    )
     the_plant = world.plant
     start = np.asarray(config.start if config.start is not None else scene.default_start, float)
     if not bool(scene.walkable.is_free(start[:2])):
@@ -476,6 +480,9 @@ class TwinArgs:
     """Shipped scene name or scene folder / scene.toml."""
     plant: Annotated[PlantKind, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """The plant realising the commands: kinematic, response or physics (world.build_world's)."""
+    guard: Annotated[Guard, tyro.conf.EnumChoicesFromValues] = Guard.ON
+    """Simulation-only safety net: on keeps the robot off obstacles before contact; off lets it
+    touch them (it stops at the bump; physics: collides and may trip)."""
     iface: str = "lo"
     """DDS network interface (lo: this machine only)."""
     domain: int = 0
@@ -522,7 +529,12 @@ def main(argv: list[str] | None = None) -> int:
             start=args.start,
         )
         twin = build_twin(
-            args.scene, config=config, out_dir=args.out, plant=args.plant, mounts=args.mounts
+            args.scene,
+            config=config,
+            out_dir=args.out,
+            plant=args.plant,
+            mounts=args.mounts,
+            guard=args.guard,
         )
         twin.start()
     except (TrajVlnError, SdkError) as exc:

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.guard import Guard, parse_guard
 from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import world_T_base_from_pose2d
@@ -144,7 +145,7 @@ def make_sensors(
     return RgbdSensors(model, cams, seed=seed)
 
 
-def _kinematic_world(scene, mounts, robot_xml, config):
+def _kinematic_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     from traj_vln_mj.scene.cache_model import cached_model  # a cached scene is ready at once
 
     model = cached_model(
@@ -162,13 +163,29 @@ def _kinematic_world(scene, mounts, robot_xml, config):
         stand_qpos=stand_qpos(model),
         floor_z=float(getattr(scene, "floor_z", 0.0)),
         config=config,
+        footprint=_footprint(scene, guard),
     )
     return model, data, kin
 
 
-def _physics_world(scene, mounts, robot_xml, config):
-    """The scene with obstacle collision boxes and the physics-ready G1 on its policy."""
-    from traj_vln_mj.control.physics import PhysicsPlant
+def _footprint(scene, guard: Guard):
+    """The guard off: the scene's uninflated obstacle cells the footprint stops at (else None)."""
+    if guard is Guard.ON:
+        return None
+    from traj_vln_mj.control.guard import scene_footprint
+
+    return scene_footprint(scene)
+
+
+def _physics_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+    """The scene with obstacle collision boxes and the physics-ready G1 on its policy (the guard
+    off: no walkable-grid second line)."""
+    import dataclasses
+
+    from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
+
+    if guard is Guard.OFF:
+        config = dataclasses.replace(config or PhysicsPlantConfig(), grid_guard=False)
     from traj_vln_mj.robot.physics_model import add_scene_obstacles, compile_physics_ready
 
     spec = scene.make_spec()
@@ -182,12 +199,12 @@ def _physics_world(scene, mounts, robot_xml, config):
     return model, data, PhysicsPlant(model, data, scene.walkable, floor_z=floor_z, config=config)
 
 
-def _response_world(scene, mounts, robot_xml, config):
+def _response_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     """The kinematic world behind the locomotion controller's response (``config``: a
     :class:`~traj_vln_mj.control.response.ResponseProfile`, default the shipped one)."""
     from traj_vln_mj.control.response import ResponsePlant
 
-    model, data, kin = _kinematic_world(scene, mounts, robot_xml, None)
+    model, data, kin = _kinematic_world(scene, mounts, robot_xml, None, guard)
     return model, data, ResponsePlant(kin, config)
 
 
@@ -209,6 +226,7 @@ def build_world(
     seed: int = 0,
     plant: PlantKind | str = PlantKind.KINEMATIC,
     plant_config: PlantConfig | PhysicsPlantConfig | None = None,
+    guard: Guard | str = Guard.ON,
 ) -> World:
     """Compile ``scene`` with the G1 and the camera mounts (default ``assets/g1/mounts.toml``).
 
@@ -216,6 +234,8 @@ def build_world(
     :class:`~traj_vln_mj.control.plant.PlantConfig`) or ``physics`` (the G1 walks in MuJoCo on
     its locomotion policy; the scene gets collision boxes; tuned by a
     :class:`~traj_vln_mj.control.physics.PhysicsPlantConfig`) as ``plant_config``.
+    ``guard``: ``on`` (the simulation keeps the robot off obstacles before contact) or ``off``
+    (contact happens: :mod:`traj_vln_mj.control.guard`).
     """
     try:
         kind = PlantKind(plant)
@@ -224,7 +244,7 @@ def build_world(
         known = ", ".join(k.value for k in _WORLD_BUILDERS)
         raise ConfigError(f"plant {plant!r} cannot be simulated here; use one of {known}") from None
     mounts = mounts or load_mounts(mounts_path or DEFAULT_MOUNTS_PATH)
-    model, data, the_plant = builder(scene, mounts, robot_xml, plant_config)
+    model, data, the_plant = builder(scene, mounts, robot_xml, plant_config, parse_guard(guard))
     sensors = make_sensors(model, mounts, depth_noise=depth_noise, seed=seed)
     return World(
         scene=scene,

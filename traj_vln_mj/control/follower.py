@@ -48,9 +48,10 @@ class FollowerConfig:
     min_vx: float = 0.0
     max_vy: float = 0.3
     max_wz: float = 0.8
-    #: Slowest linear speed (m/s) commanded while moving: above the G1's dead band (0.08 and
-    #: 0.12 m/s do not move it, 0.20 does); a final period may overshoot by min_speed * dt / 2.
-    min_speed: float = 0.2
+    #: Slowest linear speed (m/s) commanded while moving: clear above the G1's dead band (0.08
+    #: and 0.12 m/s do not move it, 0.20 does; the profile's range tops out at 0.20); a final
+    #: period may overshoot by min_speed * dt / 2.
+    min_speed: float = 0.25
     reach_tolerance: float = 0.15
     #: An intermediate waypoint counts as passed within this distance (m); small, so the robot
     #: turns at the waypoint instead of cutting the corner toward the next one.

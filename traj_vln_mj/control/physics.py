@@ -17,6 +17,13 @@ error, sway and falls are whatever the simulated robot does.
   (the floor, the obstacle boxes of :func:`~traj_vln_mj.robot.physics_model.add_obstacle_boxes`)
   or, second line, when the walkable grid refused part of the command: a commanded move that would
   leave the free (inflated) grid loses its component toward the nearest obstacle.
+- Command front end (Unitree's controller in front of the policy,
+  :class:`~traj_vln_mj.control.front_end.CommandFrontEnd`, ``PhysicsPlantConfig.front_end``, by
+  default the G1 profile's ``[command]``): each ``apply`` is a ``SetVelocity`` valid
+  ``command_duration_s``; dead band, speed limits and the latency the policy lacks are applied
+  before the policy sees it. ``front_end=None``: the bare policy holds the last twist.
+- Guard off (``grid_guard=False``): nothing stops the robot before contact; contacts (onsets of a
+  robot geom touching an obstacle box) are kept in :attr:`PhysicsPlant.contact_times`.
 - Falls: pelvis below ``fall_height`` above the floor or torso tilted more than ``fall_tilt_deg``
   from upright sets ``PlantStep.fell`` (and :attr:`PhysicsPlant.fell` for the rest of the episode).
 
@@ -27,19 +34,25 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
 from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.front_end import CommandFrontEnd
+from traj_vln_mj.control.guard import ContactLog
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import rot_z, wrap_angle
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.model import body_state_mujoco, write_free_joint
-from traj_vln_mj.robot.physics_model import FOOT_BODIES, PhysicsConfig
+from traj_vln_mj.robot.physics_model import FOOT_BODIES, OBSTACLE_PREFIX, PhysicsConfig
+
+if TYPE_CHECKING:
+    from traj_vln_mj.control.response import CommandResponse
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,6 +76,9 @@ class PhysicsPlantConfig:
     drop_height: float = 0.002
     #: Odometry drift (default: the shipped G1 profile's; all rates 0 gives the truth).
     odometry: OdometryDriftConfig = field(default_factory=lambda: _shipped_drift())
+    #: Unitree's command handling in front of the policy (default: the shipped G1 profile's
+    #: ``[command]``; None: the bare policy, which holds the last twist).
+    front_end: CommandResponse | None = field(default_factory=lambda: _shipped_command())
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -79,6 +95,12 @@ def _shipped_drift() -> OdometryDriftConfig:
     from traj_vln_mj.control.response import shipped_odometry_drift
 
     return shipped_odometry_drift()
+
+
+def _shipped_command() -> CommandResponse:
+    from traj_vln_mj.control.response import load_response_profile
+
+    return load_response_profile().command
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -146,6 +168,11 @@ class PhysicsPlant:
         self._joint_qadr = {
             n: int(model.jnt_qposadr[model.joint(prefix + n).id]) for n in G1.JOINT_NAMES
         }
+        names = [model.geom(g).name for g in range(model.ngeom)]
+        self._obstacle_geom = np.array([n.startswith(OBSTACLE_PREFIX) for n in names], bool)
+        fe = self.config.front_end
+        self.front_end = CommandFrontEnd(fe) if fe is not None else None
+        self.contacts = ContactLog()
         self._normals: np.ndarray | None = None
         self._clearance: np.ndarray | None = None
         self._debt = 0.0
@@ -167,6 +194,11 @@ class PhysicsPlant:
         """The odometry pose (x, y, yaw) (alias of :meth:`odometry`)."""
         return self.odometry()
 
+    @property
+    def contact_times(self) -> list[float]:
+        """Simulated times (s) of the onsets of robot contact with obstacle boxes."""
+        return list(self.contacts.times)
+
     def reset(self, pose2d: np.ndarray) -> None:
         """Stand the robot at ``pose2d`` (x, y, yaw), let it settle; time restarts at 0.
 
@@ -183,10 +215,15 @@ class PhysicsPlant:
         d.qpos[q + 2] += self.floor_z + self.config.drop_height - self._lowest_sole_z()
         mujoco.mj_forward(m, d)
         self._debt = 0.0
+        if self.front_end is not None:
+            self.front_end.reset()
         self._run(self.config.settle_s, Twist())
+        if self.front_end is not None:
+            self.front_end.reset()
         self._place(np.array([x, y, yaw]))
         d.time = 0.0
         self.collisions = self.contact_collisions = self.grid_collisions = 0
+        self.contacts.reset()
         self.fell = self._has_fallen()
         mujoco.mj_forward(m, d)
         self.drift.reset(self.true_pose2d())
@@ -194,6 +231,8 @@ class PhysicsPlant:
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
         twist, refused = self._grid_guard(twist, dt)
+        if self.front_end is not None:
+            self.front_end.send(twist, self.front_end.command.command_duration_s, self.time)
         touched = self._run(dt, twist)
         self.drift.update(self.true_pose2d(), dt)
         collided = touched or refused
@@ -263,16 +302,19 @@ class PhysicsPlant:
                 lowest = min(lowest, float(ends[:, 2].min() - m.geom_size[g, 0]))
         return lowest
 
-    def _touching(self) -> bool:
+    def _touching(self) -> tuple[bool, bool]:
+        """(a non-foot robot geom touches scene geometry, any robot geom touches an obstacle)."""
         n = self.data.ncon
         if n == 0:
-            return False
+            return False, False
         pairs = self.data.contact.geom[:n]
         a, b = pairs[:, 0], pairs[:, 1]
         hit = (self._nonfoot_geom[a] & self._scene_geom[b]) | (
             self._nonfoot_geom[b] & self._scene_geom[a]
         )
-        return bool(hit.any())
+        robot = self._robot_geom
+        box = (robot[a] & self._obstacle_geom[b]) | (robot[b] & self._obstacle_geom[a])
+        return bool(hit.any()), bool(box.any())
 
     # -- simulation -------------------------------------------------------------------------------
 
@@ -285,14 +327,18 @@ class PhysicsPlant:
         step = self.config.physics.control_dt
         ctl.set_command(twist.vx, twist.vy, twist.wz)
         self._debt += seconds
-        touched = False
+        touched = contact = False
         while self._debt >= step - 1e-9:
             self._debt -= step
+            if self.front_end is not None:
+                ctl.set_command(*self.front_end.target(float(d.time)))
             ctl.policy_step(d)
             for _ in range(self.config.physics.decimation):
                 ctl.apply_torques(d)
                 mujoco.mj_step(m, d)
-                touched = touched or self._touching()
+                hit, box = self._touching()
+                touched, contact = touched or hit, contact or box
+        self.contacts.update(contact, float(d.time))
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         return touched

@@ -4,10 +4,13 @@ Simulation only (a hardware backend replaces it behind the same ``apply(twist, d
 period the commanded twist is integrated into a planar base pose; the move is checked against the
 scene's walkable grid (free floor inflated by the robot radius): a move into an obstacle is refused,
 or reduced to its sliding component along the obstacle, and counted as a collision, so the robot
-never passes through walls or furniture. The whole-body pose is then solved with mink: a
-``FrameTask`` on the pelvis (at standing height over the new base pose), ``FrameTask``s on both feet
-(kept on the floor, alternately lifted by a small stepping gait), and a ``PostureTask`` holding the
-stand posture.
+never passes through walls or furniture. With the guard off (``footprint``: a
+:class:`~traj_vln_mj.control.guard.ContactFootprint`) nothing keeps it off them: a move stops where
+the footprint first touches an uninflated obstacle cell (a bump, no sliding), and each contact's
+onset time is kept in :attr:`KinematicPlant.contact_times`. The whole-body pose is then solved
+with mink: a ``FrameTask`` on the pelvis (at standing height over the new base pose),
+``FrameTask``s on both feet (kept on the floor, alternately lifted by a small stepping gait), and a
+``PostureTask`` holding the stand posture.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from traj_vln_mj.control.base import PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.guard import ContactFootprint, ContactLog
 from traj_vln_mj.geometry import (
     invert_transform,
     make_transform,
@@ -73,8 +77,12 @@ class KinematicPlant:
         floor_z: float = 0.0,
         free_joint: str = G1.FREE_JOINT,
         config: PlantConfig | None = None,
+        footprint: ContactFootprint | None = None,
     ) -> None:
         self.model = model
+        #: The guard off: moves stop at contact with these cells (None: the walkable grid guards).
+        self.footprint = footprint
+        self.contacts = ContactLog()
         self.data = data
         self.walkable = walkable
         self.config = config or PlantConfig()
@@ -109,6 +117,11 @@ class KinematicPlant:
         """Simulated seconds since :meth:`reset`."""
         return float(self.data.time)
 
+    @property
+    def contact_times(self) -> list[float]:
+        """Simulated times (s) of the contacts' onsets in this episode (guard off only)."""
+        return list(self.contacts.times)
+
     def odometry(self) -> np.ndarray:
         """The robot's pose estimate (x, y, yaw): exact for this plant."""
         return self._pose.copy()
@@ -127,6 +140,7 @@ class KinematicPlant:
         self.data.time = 0.0
         self._distance = 0.0
         self.collisions = 0
+        self.contacts.reset()
         self.data.qpos[:] = self._stand
         self._write_pelvis(self._pose)
         self._forward()
@@ -147,7 +161,10 @@ class KinematicPlant:
         dy = (s * twist.vx + c * twist.vy) * dt
         new_yaw = yaw + twist.wz * dt
         start = np.array([x, y])
-        target, collided = self._allowed_move(start, start + (dx, dy))
+        if self.footprint is not None:
+            target, collided = self.footprint.move(start, start + (dx, dy))
+        else:
+            target, collided = self._allowed_move(start, start + (dx, dy))
         if collided:
             self.collisions += 1
         self._distance += float(np.linalg.norm(target - start)) + 0.15 * abs(twist.wz * dt)
@@ -156,6 +173,8 @@ class KinematicPlant:
         )
         self._pose_body()
         self.data.time += dt
+        if self.footprint is not None:
+            self.contacts.update(collided, self.time)
         return PlantStep(self.pose2d, collided)
 
     # -- internals --------------------------------------------------------------------------------

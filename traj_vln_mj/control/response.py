@@ -70,17 +70,21 @@ class CommandResponse:
     """How commands reach the gait: latency (s), dead bands (m/s, rad/s), gait start (s)."""
 
     latency_s: float = 0.15
-    dead_band_linear: float = 0.15
+    dead_band_linear: float = 0.19
     dead_band_yaw: float = 0.15
     start_hold_s: float = 0.35
     #: Validity of one ``apply`` command (s); the SDK base re-sends every period with 0.25 s.
     command_duration_s: float = 0.25
+    #: Speed limits of the controller (m/s, m/s, rad/s): larger commands are clipped to them.
+    max_vx: float = 0.8
+    max_vy: float = 0.5
+    max_wz: float = 1.0
 
     def __post_init__(self) -> None:
         _check(
             "command",
             self,
-            positive=("command_duration_s",),
+            positive=("command_duration_s", "max_vx", "max_vy", "max_wz"),
             non_negative=("latency_s", "dead_band_linear", "dead_band_yaw", "start_hold_s"),
         )
 
@@ -288,7 +292,8 @@ class ResponseModel:
         self._queue.append((self.time, tuple(float(c) for c in v), float(duration)))
 
     def target(self, t: float) -> tuple[float, float, float]:
-        """The command in effect at the controller at time ``t`` (latency, lapse, dead band)."""
+        """The command in effect at the controller at time ``t`` (latency, lapse, dead band,
+        speed limits)."""
         cfg = self.profile.command
         seen = t - cfg.latency_s
         while self._queue and self._queue[0][0] <= seen + 1e-12:
@@ -302,7 +307,11 @@ class ResponseModel:
             vx = vy = 0.0
         if abs(wz) < cfg.dead_band_yaw:
             wz = 0.0
-        return (vx, vy, wz)
+        return (
+            max(-cfg.max_vx, min(cfg.max_vx, vx)),
+            max(-cfg.max_vy, min(cfg.max_vy, vy)),
+            max(-cfg.max_wz, min(cfg.max_wz, wz)),
+        )
 
     def advance(self, seconds: float) -> np.ndarray:
         """Integrate ``seconds`` in whole substeps; (n, 4) rows of (h, vx, vy, wz), the mean
@@ -462,6 +471,11 @@ class ResponsePlant:
     def time(self) -> float:
         """Simulated seconds since :meth:`reset`."""
         return self.base.time
+
+    @property
+    def contact_times(self) -> list[float]:
+        """Simulated times (s) of the contacts' onsets (the base's; guard off only)."""
+        return list(getattr(self.base, "contact_times", ()))
 
     @property
     def pose2d(self) -> np.ndarray:

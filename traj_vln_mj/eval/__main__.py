@@ -65,6 +65,10 @@ class EvalArgs:
     """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
     its locomotion policy; needs the physics extra) or response (the kinematic base behind the
     G1 controller's measured response, assets/g1/response.toml)."""
+    guard: Literal["on", "off"] = "on"
+    """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
+    grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
+    bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
     scene: str | None = None
     """Run every episode of the files in this scene (name or path), ignoring their scene_id."""
     scene_root: Path | None = None
@@ -124,6 +128,8 @@ def measurement_identity(args: EvalArgs) -> dict:
     plant = getattr(args, "plant", "kinematic")
     return {
         "plant": str(getattr(plant, "value", plant)),
+        # the guard off changes the results (absent when on: folders from before the option)
+        **({"guard": "off"} if str(getattr(args, "guard", "on")) == "off" else {}),
         "depth_noise": asdict(DepthNoise()) if args.depth_noise else "none",
         **MetricsConfig().as_dict(),
     }
@@ -211,6 +217,7 @@ def execute(args: EvalArgs) -> int:
         episode=episode_settings(config),
         depth_noise=args.depth_noise,
         plant=args.plant,
+        guard=args.guard,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
         rerun=args.rerun,

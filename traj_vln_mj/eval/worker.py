@@ -62,6 +62,9 @@ class WorkerSettings:
     plant: str = "kinematic"
     """Which plant realises the twists (``kinematic``, ``physics``, ``response``; see
     ``build_world``)."""
+    guard: str = "on"
+    """``on``: the simulation keeps the robot off obstacles before contact; ``off``: contact
+    (:mod:`traj_vln_mj.control.guard`)."""
     runs_dir: str | None = None
     video: bool = False
     rerun: bool = False
@@ -145,6 +148,7 @@ class EvalWorker:
                 depth_noise=self.settings.depth_noise,
                 seed=job.seed,
                 plant=self.settings.plant,
+                guard=self.settings.guard,
             )
         return self._world
 
@@ -214,6 +218,7 @@ class EvalWorker:
                 status="ok",
                 termination=result.termination,
                 falls=result.falls,
+                contacts=len(getattr(result, "contact_times", ())),
                 metrics=result.metrics.as_dict() if result.metrics is not None else None,
                 run_dir=str(result.out_dir) if result.out_dir is not None else None,
             )

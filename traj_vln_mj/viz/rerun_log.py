@@ -457,6 +457,9 @@ class EpisodeRecording:
         for t in result.fall_times:
             rec.set_time("sim_time", duration=t)
             rec.log("events", rr.TextLog("the robot fell", level=rr.TextLogLevel.ERROR))
+        for t in getattr(result, "contact_times", ()):  # --guard off: each contact's onset
+            rec.set_time("sim_time", duration=t)
+            rec.log("events", rr.TextLog("contact", level=rr.TextLogLevel.WARN))
         rec.set_time("sim_time", duration=t_start)
         rec.log("events", rr.TextLog(f"episode ended: {result.termination}"))
 
