@@ -69,6 +69,10 @@ class EvalArgs:
     """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
     grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
     bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
+    profile_sweep: int | None = None
+    """With --plant response: run every episode under N response profiles, each value drawn
+    uniformly over its plausible range (assets/g1/response_ranges.toml, seeded by --seed); report
+    per episode and scene the min SR, max NE and their spread, and the worst-profile SR."""
     scene: str | None = None
     """Run every episode of the files in this scene (name or path), ignoring their scene_id."""
     scene_root: Path | None = None
@@ -113,6 +117,7 @@ def identity(args: EvalArgs) -> dict:
         "max_moves_per_call": args.max_moves_per_call,
         "execution": args.execution,
         **measurement_identity(args),
+        **profile_identity(args),
         **camera_identity(args),
     }
 
@@ -133,6 +138,19 @@ def measurement_identity(args: EvalArgs) -> dict:
         "depth_noise": asdict(DepthNoise()) if args.depth_noise else "none",
         **MetricsConfig().as_dict(),
     }
+
+
+def profile_identity(args: EvalArgs) -> dict:
+    """A profile sweep's ranges file by content (absent without a sweep; the number of draws is
+    not part of it: draw i is the same for any N, so a larger N resumes a smaller one)."""
+    if getattr(args, "profile_sweep", None) is None:
+        return {}
+    import hashlib
+
+    from traj_vln_mj.control.profile_ranges import DEFAULT_RANGES_PATH
+
+    digest = hashlib.sha256(DEFAULT_RANGES_PATH.read_bytes()).hexdigest()[:16]
+    return {"profile_ranges": digest}
 
 
 def camera_identity(args: EvalArgs) -> dict:
@@ -187,6 +205,17 @@ def execute(args: EvalArgs) -> int:
     gate = Thresholds(
         min_sr=args.min_sr, min_ndtw=args.min_ndtw, min_spl=args.min_spl, max_ne=args.max_ne
     )
+    if args.profile_sweep is not None:
+        if args.plant != "response":
+            raise ConfigError(
+                f"--profile-sweep draws response profiles: use it with --plant response, "
+                f"not {args.plant}"
+            )
+        if args.profile_sweep < 1:
+            raise ConfigError(f"--profile-sweep must be >= 1, got {args.profile_sweep}")
+        from traj_vln_mj.control.profile_ranges import load_profile_ranges
+
+        load_profile_ranges()  # a broken ranges file is bad input before any job runs
     mounts, believed = load_cameras(args)
     if args.plant == "physics":  # a missing policy package is bad input, before any job runs
         from traj_vln_mj.control.locomotion import require_policy
@@ -210,6 +239,7 @@ def execute(args: EvalArgs) -> int:
         seed=args.seed,
         scene=args.scene,
         scene_root=args.scene_root,
+        profiles=args.profile_sweep,
     )
     settings = WorkerSettings(
         planner=args.planner,
@@ -218,6 +248,7 @@ def execute(args: EvalArgs) -> int:
         depth_noise=args.depth_noise,
         plant=args.plant,
         guard=args.guard,
+        profile_seed=args.seed,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
         rerun=args.rerun,
@@ -262,6 +293,18 @@ def execute(args: EvalArgs) -> int:
     if rows:
         plot_summary(rows, args.out / "summary.png")
     print(format_table(rows))
+    if args.profile_sweep is not None:
+        from traj_vln_mj.eval.profile_sweep import (
+            append_sweep_panel,
+            format_sweep_table,
+            sweep_rows,
+            worst_profile,
+        )
+
+        table, worst = sweep_rows(outcome.records), worst_profile(outcome.records)
+        print(format_sweep_table(table, worst))
+        if rows:
+            append_sweep_panel(args.out / "summary.png", table, worst)
     if sweep is not None:
         points = sweep_points(rows)
         if points:

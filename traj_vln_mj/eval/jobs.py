@@ -2,10 +2,12 @@
 
 An EPISODES argument is an episode file (ours, ``.json``, or VLN-CE's, ``.json.gz``) or a shipped
 scene name (its own episodes). Each episode becomes one :class:`Job` per ``waypoints_per_call``
-value. A job's identity is its :attr:`Job.key` = ``(scene, episode_id, waypoints_per_call)``; the
-results file is keyed by it (resume), and the episode's seed is derived from the run seed and
-``(scene, episode_id)`` alone, so results do not depend on worker count or order, and the
-waypoints sweep of one episode sees the same noise at every setting (paired comparison).
+value (and, with ``--profile-sweep N``, per response-profile draw ``0 .. N-1``). A job's
+identity is its :attr:`Job.key` = ``(scene, episode_id, waypoints_per_call)`` (``+ (profile,)``
+in a profile sweep); the results file is keyed by it (resume), and the episode's seed is derived
+from the run seed and ``(scene, episode_id)`` alone, so results do not depend on worker count or
+order, and the waypoints sweep of one episode sees the same noise at every setting (paired
+comparison).
 
 Only episode files are read here (and shipped scenes loaded for their episodes); worlds are built
 in the workers.
@@ -34,7 +36,9 @@ class Job:
 
     ``scene`` is the scene's name (the key and the summary use it); ``scene_source`` is what
     :func:`traj_vln_mj.scene.load_scene` is given in the worker (a shipped name or a path).
-    ``episode`` is the :class:`traj_vln_mj.scene.Episode` itself (picklable).
+    ``episode`` is the :class:`traj_vln_mj.scene.Episode` itself (picklable). ``profile``: the
+    response-profile draw of a profile sweep (:mod:`traj_vln_mj.control.profile_ranges`), else
+    None.
     """
 
     split: str
@@ -45,21 +49,26 @@ class Job:
     seed: int
     source: str
     episode: Any
+    profile: int | None = None
 
     @property
-    def key(self) -> tuple[str, str, int]:
-        """The resume key ``(scene, episode_id, waypoints_per_call)``."""
-        return (self.scene, self.episode_id, self.waypoints_per_call)
+    def key(self) -> tuple:
+        """The resume key ``(scene, episode_id, waypoints_per_call)`` (``+ (profile,)`` in a
+        profile sweep)."""
+        base = (self.scene, self.episode_id, self.waypoints_per_call)
+        return base if self.profile is None else (*base, self.profile)
 
     @property
     def job_id(self) -> str:
-        """The key as one string, ``scene/episode_id/w<k>`` (the ``key`` field of a result)."""
-        return job_id(self.scene, self.episode_id, self.waypoints_per_call)
+        """The key as one string, ``scene/episode_id/w<k>`` (``.../p<i>`` in a profile sweep;
+        the ``key`` field of a result)."""
+        return job_id(self.scene, self.episode_id, self.waypoints_per_call, self.profile)
 
 
-def job_id(scene: str, episode_id: str, waypoints_per_call: int) -> str:
-    """``scene/episode_id/w<k>``: the string form of a job key."""
-    return f"{scene}/{episode_id}/w{int(waypoints_per_call)}"
+def job_id(scene: str, episode_id: str, waypoints_per_call: int, profile: int | None = None) -> str:
+    """``scene/episode_id/w<k>`` (``/p<i>`` added for profile draw i): a job key as a string."""
+    base = f"{scene}/{episode_id}/w{int(waypoints_per_call)}"
+    return base if profile is None else f"{base}/p{int(profile)}"
 
 
 def episode_seed(run_seed: int, scene: str, episode_id: str) -> int:
@@ -155,8 +164,11 @@ def build_jobs(
     seed: int = 0,
     scene: str | None = None,
     scene_root: Path | None = None,
+    profiles: int | None = None,
 ) -> list[Job]:
     """The job list of the EPISODES arguments, in a stable order.
+
+    ``profiles``: a profile sweep, each episode once per response-profile draw ``0 .. N-1``.
 
     ``scene`` forces every episode of the files into that scene (name or path). Duplicates of the
     same episode (a scene name and its own episodes file) are kept once; two DIFFERENT episodes
@@ -170,6 +182,9 @@ def build_jobs(
             "give at least one EPISODES argument: an episode file (.json, VLN-CE "
             ".json.gz) or a shipped scene name"
         )
+    if profiles is not None and int(profiles) < 1:
+        raise ConfigError(f"--profile-sweep must be a whole number >= 1, got {profiles}")
+    draws = [None] if profiles is None else list(range(int(profiles)))
     wpcs = sorted({int(w) for w in waypoints})
     if not wpcs or wpcs[0] < 1:
         raise ConfigError(f"waypoints per call must be >= 1, got {list(waypoints)}")
@@ -224,11 +239,13 @@ def build_jobs(
             seed=episode_seed(seed, name, str(ep.episode_id)),
             source=origin,
             episode=ep,
+            profile=p,
         )
         for (split, name, src, origin, ep) in unique
         for w in wpcs
+        for p in draws
     ]
-    jobs.sort(key=lambda j: (j.scene, j.waypoints_per_call, _natural(j.episode_id)))
+    jobs.sort(key=lambda j: (j.scene, j.waypoints_per_call, _natural(j.episode_id), j.profile or 0))
     return jobs
 
 

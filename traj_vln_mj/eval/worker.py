@@ -65,6 +65,8 @@ class WorkerSettings:
     guard: str = "on"
     """``on``: the simulation keeps the robot off obstacles before contact; ``off``: contact
     (:mod:`traj_vln_mj.control.guard`)."""
+    profile_seed: int = 0
+    """Run seed of a profile sweep's draws (a job's ``profile`` is the draw's index)."""
     runs_dir: str | None = None
     video: bool = False
     rerun: bool = False
@@ -171,6 +173,8 @@ class EvalWorker:
         t0 = time.perf_counter()
         try:
             world = self._world_for(job)
+            if job.profile is not None:
+                record["profile_values"] = self._use_profile(world, job.profile)
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )
@@ -188,6 +192,8 @@ class EvalWorker:
                     / job.episode_id
                     / (f"w{job.waypoints_per_call}")
                 )
+                if job.profile is not None:
+                    out_dir = out_dir / f"p{job.profile}"
             recording = None
             if out_dir is not None and self.settings.rerun:
                 from traj_vln_mj.viz.rerun_log import EpisodeRecording
@@ -233,6 +239,18 @@ class EvalWorker:
         record["wall_s"] = round(time.perf_counter() - t0, 4)
         return record
 
+    def _use_profile(self, world: Any, index: int) -> dict[str, float]:
+        """Give the world's response plant profile draw ``index``; returns the drawn values."""
+        from traj_vln_mj.control.profile_ranges import draw_profile
+        from traj_vln_mj.control.response import ResponsePlant
+
+        base = getattr(world.plant, "base", None)
+        if not isinstance(world.plant, ResponsePlant) or base is None:
+            raise TypeError("a profile sweep needs the response plant (--plant response)")
+        draw = draw_profile(index, seed=self.settings.profile_seed)
+        world.plant = ResponsePlant(base, draw.profile)
+        return draw.values
+
     def _start_geodesic(self, job: Job) -> float | None:
         """Start-to-goal geodesic (m) of a failed job's episode, if its scene is loaded."""
         if self._scene is None or self._scene_source != job.scene_source:
@@ -273,6 +291,7 @@ def base_record(job: Job, attempt: int) -> dict[str, Any]:
         "scene": job.scene,
         "episode_id": job.episode_id,
         "waypoints_per_call": job.waypoints_per_call,
+        **({"profile": job.profile} if job.profile is not None else {}),
         "seed": job.seed,
         "source": job.source,
         "instruction": job.episode.instruction,
