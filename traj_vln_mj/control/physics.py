@@ -233,6 +233,22 @@ class PhysicsPlant:
         twist, refused = self._grid_guard(twist, dt)
         if self.front_end is not None:
             self.front_end.send(twist, self.front_end.command.command_duration_s, self.time)
+        return self._step(dt, twist, refused)
+
+    def command(self, twist: Twist, duration: float) -> None:
+        """Send ``twist`` now, valid for ``duration`` seconds (the SDK's ``SetVelocity``; the
+        front end lapses it); needs the front end."""
+        if self.front_end is None:
+            raise ConfigError("timed commands need the command front end (front_end=None here)")
+        self.front_end.send(twist, duration, self.time)
+
+    def advance(self, dt: float) -> PlantStep:
+        """Let ``dt`` seconds pass under the commands sent so far (front end only)."""
+        if self.front_end is None:
+            raise ConfigError("timed commands need the command front end (front_end=None here)")
+        return self._step(dt, Twist(), False)
+
+    def _step(self, dt: float, twist: Twist, refused: bool) -> PlantStep:
         touched = self._run(dt, twist)
         self.drift.update(self.true_pose2d(), dt)
         collided = touched or refused
