@@ -37,8 +37,9 @@ INSTANT = ResponseProfile(
     substep_s=1e-3,
 )
 
-#: A new plan whose first waypoint is 12 mm ahead (where the last plan left the robot).
-PLAN = np.array([[0.012, 0.0], [0.6, 0.0], [0.6, 0.5]])
+#: A new plan whose first waypoint is 18 mm ahead (where the last plan left the robot; a follower
+#: slowing to reach it in one period commands 0.18 m/s, inside the 0.19 m/s dead band).
+PLAN = np.array([[0.018, 0.0], [0.6, 0.0], [0.6, 0.5]])
 
 
 def _follow(profile: ResponseProfile, config: FollowerConfig, periods: int = 200):

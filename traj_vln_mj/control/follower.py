@@ -54,8 +54,10 @@ class FollowerConfig:
     min_speed: float = 0.25
     reach_tolerance: float = 0.15
     #: An intermediate waypoint counts as passed within this distance (m); small, so the robot
-    #: turns at the waypoint instead of cutting the corner toward the next one.
-    pass_tolerance: float = 0.01
+    #: turns at the waypoint instead of cutting the corner toward the next one, but more than the
+    #: overshoot of one period at min_speed (min_speed * dt / 2 = 12.5 mm), or a waypoint just
+    #: ahead is overshot and turned back to for good.
+    pass_tolerance: float = 0.015
     heading_gain: float = 2.0
     lateral_gain: float = 1.0
     #: Turn in place (vx = 0) while the target is more than this far off the heading (radians).
