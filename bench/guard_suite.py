@@ -2,7 +2,7 @@
 simulation-only safety net, and under drawn response profiles.
 
     python bench/guard_suite.py [--episodes plain_room apartment_1 ...] [--max-episodes K]
-                                [--profiles 8] [--skip-physics] [--out DIR]
+                                [--profiles 8] [--skip-physics] [--skip-baseline] [--out DIR]
 
 Runs through ``python -m traj_vln_mj.eval`` (each into its own folder under ``--out``, so a rerun
 resumes): the response plant with ``--guard on`` (the baseline, today's behaviour) and with
@@ -78,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-episodes", type=int, default=None)
     parser.add_argument("--profiles", type=int, default=8)
     parser.add_argument("--skip-physics", action="store_true")
+    parser.add_argument(
+        "--skip-baseline", action="store_true", help="no response run with the guard on"
+    )
     parser.add_argument("--out", type=Path, default=None, help="results folders (default: temp)")
     args = parser.parse_args(argv)
     tmp = None
@@ -87,10 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     k, n = args.max_episodes, args.profiles
     out: dict[str, float] = {}
     try:
-        runs = [
-            ("response_guard_on", ["--plant", "response"], k),
-            ("response_guard_off", ["--plant", "response", "--guard", "off"], k),
-        ]
+        runs = [] if args.skip_baseline else [("response_guard_on", ["--plant", "response"], k)]
+        runs.append(("response_guard_off", ["--plant", "response", "--guard", "off"], k))
         if not args.skip_physics:
             runs.append(("physics_guard_off", ["--plant", "physics", "--guard", "off"], k))
         for name, extra, limit in runs:
