@@ -133,9 +133,13 @@ def format_sweep_table(rows: Sequence[SweepRow], worst: WorstProfile | None) -> 
     widths = [
         max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(head)
     ]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))]
+
+    def line(cells) -> str:
+        return "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()
+
+    lines = [line(head)]
     lines.append("-" * len(lines[0]))
-    lines += ["  ".join(c.ljust(w) for c, w in zip(b, widths, strict=True)) for b in body]
+    lines += [line(b) for b in body]
     if worst is not None:
         lines.append(
             f"worst-profile SR {100 * worst.sr:.1f}% (profile {worst.profile}, "
