@@ -62,6 +62,11 @@ class WorkerSettings:
     plant: str = "kinematic"
     """Which plant realises the twists (``kinematic``, ``physics``, ``response``; see
     ``build_world``)."""
+    guard: str = "on"
+    """``on``: the simulation keeps the robot off obstacles before contact; ``off``: contact
+    (:mod:`traj_vln_mj.control.guard`)."""
+    profile_seed: int = 0
+    """Run seed of a profile sweep's draws (a job's ``profile`` is the draw's index)."""
     runs_dir: str | None = None
     video: bool = False
     rerun: bool = False
@@ -145,6 +150,7 @@ class EvalWorker:
                 depth_noise=self.settings.depth_noise,
                 seed=job.seed,
                 plant=self.settings.plant,
+                guard=self.settings.guard,
             )
         return self._world
 
@@ -167,6 +173,8 @@ class EvalWorker:
         t0 = time.perf_counter()
         try:
             world = self._world_for(job)
+            if job.profile is not None:
+                record["profile_values"] = self._use_profile(world, job.profile)
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )
@@ -184,6 +192,8 @@ class EvalWorker:
                     / job.episode_id
                     / (f"w{job.waypoints_per_call}")
                 )
+                if job.profile is not None:
+                    out_dir = out_dir / f"p{job.profile}"
             recording = None
             if out_dir is not None and self.settings.rerun:
                 from traj_vln_mj.viz.rerun_log import EpisodeRecording
@@ -214,6 +224,7 @@ class EvalWorker:
                 status="ok",
                 termination=result.termination,
                 falls=result.falls,
+                contacts=len(getattr(result, "contact_times", ())),
                 metrics=result.metrics.as_dict() if result.metrics is not None else None,
                 run_dir=str(result.out_dir) if result.out_dir is not None else None,
             )
@@ -227,6 +238,18 @@ class EvalWorker:
             record["start_geodesic_m"] = self._start_geodesic(job)
         record["wall_s"] = round(time.perf_counter() - t0, 4)
         return record
+
+    def _use_profile(self, world: Any, index: int) -> dict[str, float]:
+        """Give the world's response plant profile draw ``index``; returns the drawn values."""
+        from traj_vln_mj.control.profile_ranges import draw_profile
+        from traj_vln_mj.control.response import ResponsePlant
+
+        base = getattr(world.plant, "base", None)
+        if not isinstance(world.plant, ResponsePlant) or base is None:
+            raise TypeError("a profile sweep needs the response plant (--plant response)")
+        draw = draw_profile(index, seed=self.settings.profile_seed)
+        world.plant = ResponsePlant(base, draw.profile)
+        return draw.values
 
     def _start_geodesic(self, job: Job) -> float | None:
         """Start-to-goal geodesic (m) of a failed job's episode, if its scene is loaded."""
@@ -268,6 +291,7 @@ def base_record(job: Job, attempt: int) -> dict[str, Any]:
         "scene": job.scene,
         "episode_id": job.episode_id,
         "waypoints_per_call": job.waypoints_per_call,
+        **({"profile": job.profile} if job.profile is not None else {}),
         "seed": job.seed,
         "source": job.source,
         "instruction": job.episode.instruction,
