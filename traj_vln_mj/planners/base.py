@@ -16,6 +16,7 @@ simulator's truth for planners that are allowed it (the teacher); a VLM must ign
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Protocol, runtime_checkable
@@ -159,3 +160,63 @@ class Planner(Protocol):
 
     def close(self) -> None:
         """Release resources (models, connections)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionRequest:
+    """One request of a batch: a stage-1 or stage-2 request of conversation ``session`` (e.g. an
+    episode's key), call ``call_index`` of it. Caches are keyed on ``(session, call_index)``."""
+
+    session: str
+    call_index: int
+    request: Stage1Request | Stage2Request
+
+    @classmethod
+    def of(cls, session: str, request: Stage1Request | Stage2Request) -> SessionRequest:
+        """The request with its call index read from it (stage 2: its stage 1's)."""
+        first = request.stage1 if isinstance(request, Stage2Request) else request
+        return cls(session=session, call_index=first.call_index, request=request)
+
+
+@runtime_checkable
+class BatchPlanner(Planner, Protocol):
+    """A planner that answers many requests of a stage at once (answers in request order)."""
+
+    def stage1_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`Planner.stage1` of each request."""
+
+    def stage2_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`Planner.stage2` of each request."""
+
+
+def has_batch_form(planner: Any) -> bool:
+    """True if ``planner`` answers batches itself (``stage1_batch`` and ``stage2_batch``)."""
+    return callable(getattr(planner, "stage1_batch", None)) and callable(
+        getattr(planner, "stage2_batch", None)
+    )
+
+
+class SequentialBatch:
+    """A planner without a batch form, given one: each batch is answered one request at a time.
+
+    Everything else (``name``, ``images``, ``reset``, ...) is the wrapped planner's.
+    """
+
+    def __init__(self, planner: Planner) -> None:
+        self.planner = planner
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.planner, name)
+
+    def stage1_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`Planner.stage1` of each request, in order."""
+        return [self.planner.stage1(r.request) for r in requests]
+
+    def stage2_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`Planner.stage2` of each request, in order."""
+        return [self.planner.stage2(r.request) for r in requests]
+
+
+def batched(planner: Planner) -> BatchPlanner:
+    """``planner`` itself if it has a batch form, else :class:`SequentialBatch` around it."""
+    return planner if has_batch_form(planner) else SequentialBatch(planner)  # type: ignore[return-value]

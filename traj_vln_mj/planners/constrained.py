@@ -220,6 +220,16 @@ class TrajectoryGrammar:
         return self._rest_of_number(num) + 1
 
 
+#: Answer prefixes whose grammar state a :class:`TokenConstraint` remembers before it forgets all.
+_MAX_REMEMBERED_STATES = 200_000
+
+
+def forced_positions(constraint: TokenConstraint, ids: Sequence[int]) -> list[int]:
+    """Indices ``i`` of ``ids`` (an answer's tokens) where the grammar allows only ``ids[i]``
+    after ``ids[:i]``: the tokens decoding appends without a model step of their own."""
+    return [i for i, t in enumerate(ids) if constraint.allowed(ids[:i]) == [t]]
+
+
 def answer_token_budget(grammar: Any, tokenizer: Any) -> tuple[int, str]:
     """``(tokens, answer)``: the most tokens any of ``grammar.longest_answers()`` takes under
     ``tokenizer`` plus one end token, and that answer.
@@ -287,17 +297,29 @@ class TokenConstraint:
             (i, b) for i, b in enumerate(vocab_bytes) if b and all(x in alphabet for x in b)
         ]
         self._cache: dict[Any, list[int]] = {}
+        self._states: dict[tuple[int, ...], Any] = {}
+        self._eos_set = frozenset(self.eos_ids)
         self._bytes = vocab_bytes
 
     def state_of(self, generated: Sequence[int]) -> Any:
-        state = self.grammar.start()
-        for t in generated:
-            if t in self.eos_ids:
-                break
+        """The grammar state after ``generated`` (answers are decoded a token at a time, so the
+        state of ``generated[:-1]`` is usually remembered: one step instead of all of them)."""
+        key = tuple(generated)
+        end = next((i for i, t in enumerate(key) if t in self._eos_set), None)
+        if end is not None:  # what follows an end token does not count
+            key = key[:end]
+        if key in self._states:
+            return self._states[key]
+        if key and key[:-1] in self._states:
+            state, tail = self._states[key[:-1]], key[-1:]
+        else:
+            state, tail = self.grammar.start(), key
+        for t in tail:
             data = self._bytes[t] if 0 <= t < len(self._bytes) else None
-            if data is None:
-                return None
-            state = self.grammar.step(state, data)
+            state = None if data is None or state is None else self.grammar.step(state, data)
+        if len(self._states) > _MAX_REMEMBERED_STATES:
+            self._states.clear()
+        self._states[key] = state
         return state
 
     def allowed(self, generated: Sequence[int], remaining: int | None = None) -> list[int]:

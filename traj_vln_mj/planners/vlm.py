@@ -42,9 +42,12 @@ recorder saves them in ``episode.json`` under ``config.planner``):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import threading
 import time
+from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -52,8 +55,13 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError, PlannerError, UnknownNameError
-from traj_vln_mj.planners.base import ExecutionMode, ImageConfig, Stage1Request, Stage2Request
-from traj_vln_mj.planners.cancel import stopping_criteria
+from traj_vln_mj.planners.base import (
+    ExecutionMode,
+    ImageConfig,
+    SessionRequest,
+    Stage1Request,
+    Stage2Request,
+)
 from traj_vln_mj.planners.card import (
     BACKBONES,
     PolicyCard,
@@ -61,6 +69,7 @@ from traj_vln_mj.planners.card import (
     load_card,
 )
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
+from traj_vln_mj.planners.decoding import RowPrefix
 
 #: config.json ``model_type`` -> (backbone key, model class name, processor class name).
 SUPPORTED_MODEL_TYPES: dict[str, tuple[str, str, str]] = {
@@ -446,9 +455,15 @@ class VlmPlanner:
     (1, 2) to the token budget in force; ``generation`` to its greedy ``GenerationConfig``.
     """
 
-    #: Once set, the running ``generate`` ends at its next decoding step (the planner server sets
-    #: it on ``--timeout-s``; :mod:`traj_vln_mj.planners.cancel`).
+    #: Once set, the running call ends at its next decoding step (the planner server sets it on
+    #: ``--timeout-s``; :mod:`traj_vln_mj.planners.cancel`).
     cancel: threading.Event | None = None
+    #: Append grammar-forced tokens without a model step of their own (same answers).
+    force_tokens: bool = True
+    #: Stage 2 starts from stage 1's KV cache instead of re-encoding the conversation.
+    reuse_stage1_cache: bool = True
+    #: Sessions whose latest stage-1 cache is kept (least recently answered dropped first).
+    prefix_cache_size: int = 64
 
     def __init__(self, spec: str, **options: Any) -> None:
         card = resolve_card(spec, **options)
@@ -546,6 +561,7 @@ class VlmPlanner:
         self.instruction = ""
         self.last_call: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._prefixes: OrderedDict[str, tuple[int, bytes, Any]] = OrderedDict()
 
     def run_config(self) -> dict[str, Any]:
         """What a run records about this planner (settled at load; see the module doc).
@@ -584,39 +600,124 @@ class VlmPlanner:
         return self.processor(text=[text], images=images or None, return_tensors="pt")
 
     # -- decoding --------------------------------------------------------------------------
-    def _generate(self, inputs: Any, constraint: Any, stage: int) -> str:
-        import torch
-        from transformers import LogitsProcessorList
+    def _row(
+        self,
+        messages: list[dict[str, Any]],
+        images: list[Any],
+        stage: int,
+        prefix: RowPrefix | None = None,
+    ) -> Any:
+        """One sequence of a batch: the processor's tokens and RoPE positions, after the part of
+        ``prefix`` (cached keys and values) that the tokens start with."""
+        from traj_vln_mj.planners.decoding import RowInput
 
-        inputs = inputs.to(self.loaded.device)
-        if "pixel_values" in inputs:
-            inputs["pixel_values"] = inputs["pixel_values"].to(self.loaded.dtype)
-        prompt_len = int(inputs["input_ids"].shape[1])
-        processors = LogitsProcessorList()
-        if self.card.constrained:
-            processors.append(constraint.logits_processor(prompt_len, self.max_new_tokens[stage]))
-        gen_cfg = self.generation[stage]
-        with self._lock, torch.inference_mode():
-            t0 = time.perf_counter()
-            out = self.model.generate(
-                **inputs,
-                generation_config=gen_cfg,
-                logits_processor=processors,
-                stopping_criteria=stopping_criteria(self.cancel),  # set: stop at the next token
+        enc = self.encode(messages, images)
+        ids = enc["input_ids"][0].tolist()
+        grid = enc.get("image_grid_thw")
+        positions, _ = self._rope_model().get_rope_index(
+            enc["input_ids"],
+            mm_token_type_ids=enc["mm_token_type_ids"],
+            image_grid_thw=grid,
+            attention_mask=enc["attention_mask"],
+        )
+        positions = positions[:, 0, :]
+        kind = enc["mm_token_type_ids"][0].tolist()
+        cut = 0 if prefix is None else _reusable_length(prefix.ids, ids, kind)
+        pixels, grid_kept = _images_from(enc.get("pixel_values"), grid, kind, cut)
+        reused = None
+        if cut:
+            reused = RowPrefix(
+                ids=prefix.ids[:cut],
+                layers=tuple((k[:, :, :cut], v[:, :, :cut]) for k, v in prefix.layers),
+                next_position=int(positions[:, cut].max()),
             )
-            if str(self.loaded.device).startswith("cuda"):
-                torch.cuda.synchronize()
+        return RowInput(
+            ids=ids[cut:],
+            positions=positions[:, cut:],
+            budget=self.max_new_tokens[stage],
+            prefix=reused,
+            pixel_values=pixels,
+            image_grid_thw=grid_kept,
+        )
+
+    def _rope_model(self) -> Any:
+        """The module whose ``get_rope_index`` gives the multimodal RoPE positions."""
+        base = self.model.get_base_model() if hasattr(self.model, "get_base_model") else self.model
+        return base.model
+
+    def _decode(self, rows: list[Any], stage: int, *, keep_cache: bool) -> Any:
+        from traj_vln_mj.planners.decoding import decode
+
+        constraint = self._stage1_constraint if stage == 1 else self._stage2_constraint
+        return decode(
+            self.model,
+            rows,
+            constraint=constraint,
+            constrained=self.card.constrained,
+            eos_ids=self.eos_ids,
+            pad_id=self.pad_id,
+            dtype=self.loaded.dtype,
+            device=self.loaded.device,
+            force=self.force_tokens,
+            keep_cache=keep_cache,
+            cancel=self.cancel,
+        )
+
+    def _answer(self, calls: list[tuple[str, Any]], stage: int) -> list[str]:
+        """Answers of ``(session, request)`` pairs of one stage, in one batch."""
+        with self._lock:
+            t0 = time.perf_counter()
+            rows = []
+            for session, request in calls:
+                if stage == 1:
+                    rows.append(self._row(*self.stage1_conversation(request), 1))
+                else:
+                    prefix = self._take_prefix(session, request.stage1)
+                    rows.append(self._row(*self.stage2_conversation(request), 2, prefix))
+            preprocess = time.perf_counter() - t0
+            keep = stage == 1 and self.reuse_stage1_cache
+            result = self._decode(rows, stage, keep_cache=keep)
             seconds = time.perf_counter() - t0
-        new = out[0, prompt_len:].tolist()
-        text = self.tokenizer.decode(new, skip_special_tokens=True)
+            if keep:
+                for (session, request), prefix in zip(calls, result.prefixes, strict=True):
+                    self._store_prefix(session, request, prefix)
+        texts = [self.tokenizer.decode(t, skip_special_tokens=True) for t in result.tokens]
+        st = result.stats
         self.last_call = {
             "stage": stage,
-            "prompt_tokens": prompt_len,
-            "new_tokens": len(new),
+            "batch": len(calls),
+            "prompt_tokens": sum(st.prompt_tokens),
+            "reused_tokens": sum(st.reused_tokens),
+            "new_tokens": st.new_tokens,
+            "forced_tokens": st.forced,
+            "forwards": st.forwards,
             "seconds": seconds,
-            "text": text,
+            "preprocess_s": preprocess,
+            "prefill_s": st.prefill_s,
+            "decode_s": st.decode_s,
+            "grammar_s": st.grammar_s,
+            "text": texts[0] if len(texts) == 1 else texts,
+            "token_ids": result.tokens,
         }
-        return text
+        return texts
+
+    # -- stage 1's cache, reused by stage 2 ------------------------------------------------
+    def _store_prefix(self, session: str, request: Stage1Request, prefix: Any) -> None:
+        self._prefixes.pop(session, None)
+        self._prefixes[session] = (request.call_index, _stage1_digest(request), prefix)
+        while len(self._prefixes) > self.prefix_cache_size:
+            self._prefixes.popitem(last=False)
+
+    def _take_prefix(self, session: str, stage1: Stage1Request) -> Any:
+        """The cache stage 1 of this session left, if it was this very request (same call, same
+        instruction and images); else None (stage 2 then encodes everything)."""
+        entry = self._prefixes.pop(session, None)
+        if entry is None or not self.reuse_stage1_cache:
+            return None
+        call_index, digest, prefix = entry
+        if call_index != stage1.call_index or digest != _stage1_digest(stage1):
+            return None
+        return prefix
 
     # -- the Planner protocol --------------------------------------------------------------
     def reset(self, instruction: str) -> None:
@@ -625,13 +726,20 @@ class VlmPlanner:
 
     def stage1(self, request: Stage1Request) -> str:
         """STOP, ↓ or a run of arrows (constrained greedy decoding; raw text)."""
-        messages, images = self.stage1_conversation(request)
-        return self._generate(self.encode(messages, images), self._stage1_constraint, 1)
+        return self._answer([("", request)], 1)[0]
 
     def stage2(self, request: Stage2Request) -> str:
         """A pixel trajectory ``[u,v] ...`` (constrained greedy decoding; raw text)."""
-        messages, images = self.stage2_conversation(request)
-        return self._generate(self.encode(messages, images), self._stage2_constraint, 2)
+        return self._answer([("", request)], 2)[0]
+
+    def stage1_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`stage1` of every request, in one padded batch (answers in request order)."""
+        return self._answer([(r.session, r.request) for r in requests], 1) if requests else []
+
+    def stage2_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
+        """:meth:`stage2` of every request, in one padded batch; each session's stage-1 cache is
+        reused when its stage 1 was answered by this planner."""
+        return self._answer([(r.session, r.request) for r in requests], 2) if requests else []
 
     def close(self) -> None:
         """Drop the model (and free CUDA memory)."""
@@ -644,3 +752,38 @@ class VlmPlanner:
                 torch.cuda.empty_cache()
         except ImportError:  # pragma: no cover
             pass
+
+
+def _stage1_digest(request: Stage1Request) -> bytes:
+    """A digest of what a stage-1 prompt is made of (instruction and image pixels)."""
+    h = hashlib.blake2b(request.instruction.encode(), digest_size=16)
+    for image in (*request.history, request.current):
+        arr = np.ascontiguousarray(image)
+        h.update(repr(arr.shape).encode())
+        h.update(arr.data)
+    return h.digest()
+
+
+def _reusable_length(cached: Sequence[int], ids: Sequence[int], kind: Sequence[int]) -> int:
+    """How many leading tokens of ``ids`` a cache of ``cached`` tokens can stand for: their common
+    prefix, cut back to the start of an image it would split (``kind`` nonzero: image tokens),
+    leaving at least one token to encode."""
+    n = 0
+    limit = min(len(cached), len(ids) - 1)
+    while n < limit and cached[n] == ids[n]:
+        n += 1
+    while 0 < n < len(ids) and kind[n] and kind[n - 1]:
+        n -= 1
+    return n
+
+
+def _images_from(pixels: Any, grid: Any, kind: Sequence[int], cut: int) -> tuple[Any, Any]:
+    """``(pixel_values, image_grid_thw)`` of the images whose tokens start at or after ``cut``."""
+    if grid is None or pixels is None:
+        return None, None
+    starts = [i for i, k in enumerate(kind) if k and (i == 0 or not kind[i - 1])]
+    patches = [int(t) * int(h) * int(w) for t, h, w in grid.tolist()]
+    first = next((j for j, s in enumerate(starts) if s >= cut), len(starts))
+    if first == len(starts):
+        return None, None
+    return pixels[sum(patches[:first]) :], grid[first:]
