@@ -38,6 +38,9 @@ class EvalArgs:
     """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
     workers: int = 1
     """Worker processes (or Ray actors); each builds its own planner and renderer."""
+    lockstep: int = 1
+    """Episodes each worker runs at once, their planner calls answered together in one batch
+    (a VLM planner: one padded forward pass for all); same results as one at a time."""
     ray: str | None = None
     """Run the workers on Ray: a cluster ADDRESS (ray://HOST:10001, HOST:6379, auto) or 'local'."""
     sweep: str | None = None
@@ -208,6 +211,7 @@ def execute(args: EvalArgs) -> int:
         mounts=mounts,
         believed_mounts=believed,
         robot_xml=str(args.robot_xml) if args.robot_xml is not None else None,
+        lockstep=args.lockstep,
     )
     n_scenes = len({j.scene for j in jobs})
     print(

@@ -452,6 +452,10 @@ def evaluate(
 
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if settings.lockstep < 1:
+        raise ConfigError(f"--lockstep must be >= 1, got {settings.lockstep}")
+    if settings.lockstep > 1 and ray is not None:
+        raise ConfigError("--lockstep runs in local worker processes; with --ray give --lockstep 1")
     if episode_timeout is not None and episode_timeout <= 0:
         raise ConfigError(f"--episode-timeout must be > 0 seconds, got {episode_timeout}")
     if limit is not None and limit < 0:
@@ -496,6 +500,11 @@ def evaluate(
                     from traj_vln_mj.eval.ray_backend import RayPool
 
                     pool: Any = RayPool(size, settings, address=ray)
+                elif settings.lockstep > 1:
+                    from traj_vln_mj.eval.lockstep import LockstepPool
+
+                    n = -(-len(pending) // settings.lockstep)  # processes the jobs can fill
+                    pool = LockstepPool(min(workers, n), settings, settings.lockstep)
                 else:
                     pool = LocalPool(size, settings)
                 try:

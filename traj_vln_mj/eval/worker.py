@@ -70,6 +70,9 @@ class WorkerSettings:
     """Mounts the robot plans and deprojects with (calibration-error study; None: the true)."""
     robot_xml: str | None = None
     """Another G1 MJCF (None: the bundled one)."""
+    lockstep: int = 1
+    """Episodes a worker runs at once, their planner calls answered together in batches
+    (:mod:`traj_vln_mj.eval.lockstep`; 1: one episode at a time)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -102,11 +105,15 @@ def _reseed(world: Any, seed: int) -> None:
 
 
 class EvalWorker:
-    """Runs jobs one at a time; :meth:`run` never raises for a failing episode."""
+    """Runs jobs one at a time; :meth:`run` never raises for a failing episode.
 
-    def __init__(self, settings: WorkerSettings) -> None:
+    ``planner``: the planner to use (default: ``settings.make_planner()``; a lockstep slot's
+    :class:`~traj_vln_mj.eval.lockstep.SlotPlanner`).
+    """
+
+    def __init__(self, settings: WorkerSettings, planner: Any = None) -> None:
         self.settings = settings
-        self.planner = settings.make_planner()
+        self.planner = planner if planner is not None else settings.make_planner()
         self.planner_name = str(getattr(self.planner, "name", settings.planner))
         self._scene_source: str | None = None
         self._scene: Any = None
@@ -117,7 +124,7 @@ class EvalWorker:
         """The world of the job's scene on the storey its episode starts on (built once per
         scene and storey in a row)."""
         if job.scene_source != self._scene_source:
-            self._close_world()
+            self.close_world()
             self._scene_source = job.scene_source
             self._scene_error = None
             try:
@@ -146,7 +153,8 @@ class EvalWorker:
             )
         return self._world
 
-    def _close_world(self) -> None:
+    def close_world(self) -> None:
+        """Free the world (its GL contexts: call from the thread that rendered with them)."""
         try:
             if self._world is not None:
                 self._world.close()
@@ -241,7 +249,7 @@ class EvalWorker:
     def close(self) -> None:
         """Free the world's renderers and the planner."""
         try:
-            self._close_world()
+            self.close_world()
         finally:
             close = getattr(self.planner, "close", None)
             if callable(close):
