@@ -116,8 +116,8 @@ class Batcher:
 def _answer_group(stage: int, items: list[tuple[str, Any, Any]]) -> dict[str, tuple[bool, Any]]:
     """One batch call of one planner for one stage: ``session -> (ok, answer or exception)``."""
     planner = batched(items[0][2])
-    calls = [SessionRequest.of(session, request) for session, request, _ in items]
     try:
+        calls = [SessionRequest.of(session, request) for session, request, _ in items]
         answers = (planner.stage1_batch if stage == 1 else planner.stage2_batch)(calls)
         if len(answers) != len(calls):
             raise RuntimeError(f"the planner gave {len(answers)} answers to {len(calls)} requests")
