@@ -132,7 +132,12 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def bench(
-    planner, prefix: str, repeats: int, batch_sizes=BATCH_SIZES, unprefixed: bool = False
+    planner,
+    prefix: str,
+    repeats: int,
+    batch_sizes=BATCH_SIZES,
+    unprefixed: bool = False,
+    reuse_conversations: int = 4,
 ) -> dict[str, float]:
     """The per-call figures (see the module doc); returns the main ones."""
     n = max(batch_sizes)
@@ -158,10 +163,11 @@ def bench(
     out = {"batch_over_sequential": throughput[n] / throughput[1]}
     _print_split(prefix, sequential, unprefixed)
     # stage 2 from stage 1's cache against re-encoding (single calls, same conversations)
-    s2 = {}
-    for reuse in (True, False):
-        planner.reuse_stage1_cache = reuse
-        s2[reuse] = [run_call(planner, [r], f"s2{reuse}").stage2_s for r in requests]
+    s2: dict[bool, list[float]] = {True: [], False: []}
+    for i, r in enumerate(requests[:reuse_conversations]):
+        for reuse in (True, False) if i % 2 == 0 else (False, True):  # interleaved: fair load
+            planner.reuse_stage1_cache = reuse
+            s2[reuse].append(run_call(planner, [r], f"s2{reuse}").stage2_s)
     planner.reuse_stage1_cache = True
     out["stage2_cache_reuse_speedup"] = statistics.median(s2[False]) / statistics.median(s2[True])
     print(f"{prefix}.stage2_reencode_s: {statistics.median(s2[False]):.4f}")
@@ -323,6 +329,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--cuda-batch", type=int, default=32, help="largest batch of the 8B-sized model on CUDA"
     )
+    parser.add_argument(
+        "--batch-sizes", type=int, nargs="+", default=list(BATCH_SIZES), help="CPU batch sizes"
+    )
     parser.add_argument("--skip-tiny", action="store_true")
     parser.add_argument("--skip-sim", action="store_true", help="no sim_episodes_per_hour")
     args = parser.parse_args(argv)
@@ -369,8 +378,10 @@ def main(argv=None) -> int:
             tiny = VlmPlanner(str(card), device="cpu", dtype="float32", **paper)
             print(f"tiny.load_s: {time.perf_counter() - t0:.2f}")
             print(f"tiny.patch_multiple: {tiny.images.patch_multiple}")
-            figures = bench(tiny, f"tiny_{args.arch}_cpu", args.repeats, unprefixed=True)
-            print(f"tiny_batch8_over_sequential: {figures['batch_over_sequential']:.3f}")
+            sizes = tuple(sorted({1, *args.batch_sizes}))
+            figures = bench(tiny, f"tiny_{args.arch}_cpu", args.repeats, sizes, unprefixed=True)
+            top = max(sizes)
+            print(f"tiny_batch{top}_over_sequential: {figures['batch_over_sequential']:.3f}")
             print(f"stage2_cache_reuse_speedup: {figures['stage2_cache_reuse_speedup']:.3f}")
             print(f"forced_token_fraction: {figures['forced_token_fraction']:.3f}")
             print(f"load_after: {os.getloadavg()[0]:.2f}")

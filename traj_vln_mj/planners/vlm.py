@@ -20,9 +20,15 @@ planner never sends videos). See :func:`load_processor`.
 
 Each call renders the paper's conversation (:mod:`traj_vln_mj.planners.chat`) with
 ``processor.apply_chat_template`` and decodes greedily under the answer grammar
-(:mod:`traj_vln_mj.planners.constrained`). Stage 2 re-renders stage 1's conversation with its answer
-and the down-looking image (stateless, so a server can answer any client). torch and transformers
-are imported inside functions: importing this module is cheap.
+(:mod:`traj_vln_mj.planners.constrained`) with :func:`traj_vln_mj.planners.decoding.decode`: one
+left-padded loop on the KV cache for a whole batch (``stage1_batch`` / ``stage2_batch``; ``stage1``
+/ ``stage2`` are batches of one), tokens the grammar forces appended without a model step of their
+own (``force_tokens``). Stage 2 renders stage 1's conversation with its answer and the down-looking
+image, and starts from the KV cache stage 1 left when that stage 1 was answered here for the same
+session (``reuse_stage1_cache``; checked by call index, instruction and image pixels, and only the
+tokens the two prompts share are reused): a client or server that sends any stage 2 still gets the
+same answer, from a full encoding. torch and transformers are imported inside functions: importing
+this module is cheap.
 
 Three things are settled when a planner loads (:meth:`VlmPlanner.run_config` reports them and the
 recorder saves them in ``episode.json`` under ``config.planner``):
@@ -450,9 +456,13 @@ def eos_token_ids(tokenizer: Any, model: Any = None) -> list[int]:
 class VlmPlanner:
     """A Traj-VLN checkpoint as a :class:`~traj_vln_mj.planners.base.Planner`. See the module doc.
 
-    ``last_call`` holds the figures of the latest stage call: ``stage``, ``prompt_tokens``,
-    ``new_tokens``, ``seconds`` (generate only) and ``text``. ``max_new_tokens`` maps each stage
-    (1, 2) to the token budget in force; ``generation`` to its greedy ``GenerationConfig``.
+    ``last_call`` holds the figures of the latest call (a batch: summed over its rows):
+    ``stage``, ``batch``, ``prompt_tokens``, ``reused_tokens`` (from stage 1's cache),
+    ``new_tokens``, ``forced_tokens``, ``forwards`` (model steps), ``seconds`` (the whole call),
+    its split ``preprocess_s`` (processor), ``prefill_s`` (first forward), ``decode_s``,
+    ``grammar_s``, and ``text`` (a list for a batch) and ``token_ids`` (per row).
+    ``max_new_tokens`` maps each stage (1, 2) to the token budget in force; ``generation`` to its
+    greedy ``GenerationConfig`` (recorded; the decoding loop follows the same settings).
     """
 
     #: Once set, the running call ends at its next decoding step (the planner server sets it on
