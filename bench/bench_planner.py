@@ -145,14 +145,14 @@ def bench(
     run_call(planner, requests[:1], "warm")  # warm-up (one-off allocations)
     print(f"{prefix}.conversations: {n}")
     per_batch: dict[int, list[float]] = {}
-    sequential: list[CallRun] = []
+    runs: dict[int, list[CallRun]] = {}
     for rep in range(repeats):
         for b in batch_sizes:
             for k in range(0, n, b):
                 run = run_call(planner, requests[k : k + b], f"r{rep}b{b}")
                 per_batch.setdefault(b, []).append(run.wall_s)
-                if b == 1:
-                    sequential.append(run)
+                runs.setdefault(b, []).append(run)
+    sequential = runs[1]
     throughput = {}
     for b in batch_sizes:
         walls = per_batch[b]
@@ -180,11 +180,21 @@ def bench(
     print(f"{prefix}.stage2.prompt_tokens: {sequential[0].rows[1]['prompt_tokens']}")
     print(f"{prefix}.stage2.reused_tokens: {sequential[0].rows[1]['reused_tokens']}")
     print(f"{prefix}.stage2.new_tokens_median: {statistics.median(r['new_tokens'] for r in st2)}")
-    decode_steps = [r["decode_s"] / max(1, r["forwards"] - 1) for r in st2 if r["forwards"] > 1]
-    out["stage2_prefill_s"] = statistics.median(r["preprocess_s"] + r["prefill_s"] for r in st2)
-    out["decode_step_s"] = statistics.median(decode_steps) if decode_steps else float("nan")
-    out["stage1_s"] = statistics.median(r["seconds"] for r in (run.rows[0] for run in sequential))
+    out.update(workload_figures(runs[n]))
     return out
+
+
+def workload_figures(runs: list[CallRun]) -> dict[str, float]:
+    """Medians over calls of one batch size: the stage-1 call, the stage-2 prefill (processor +
+    first forward) and one stage-2 decoding step (seconds, for the whole batch)."""
+    st1 = [run.rows[0] for run in runs]
+    st2 = [run.rows[1] for run in runs]
+    steps = [r["decode_s"] / (r["forwards"] - 1) for r in st2 if r["forwards"] > 1]
+    return {
+        "stage1_s": statistics.median(r["seconds"] for r in st1),
+        "stage2_prefill_s": statistics.median(r["preprocess_s"] + r["prefill_s"] for r in st2),
+        "decode_step_s": statistics.median(steps) if steps else float("nan"),
+    }
 
 
 def _print_split(prefix: str, runs: list[CallRun], unprefixed: bool) -> None:
@@ -246,7 +256,8 @@ def episodes_per_hour(
 ) -> float:
     """Planner-only episodes per hour for a fixed workload: ``calls`` calls an episode, each a
     stage 1 (as measured) and a stage 2 of ``tokens`` new tokens (prefill as measured, then one
-    decoding step per token the grammar does not force), ``batch`` episodes per batch."""
+    decoding step per token the grammar does not force), ``batch`` episodes per batch;
+    ``figures``: :func:`workload_figures` of calls of that batch size."""
     steps = tokens * (1.0 - forced_fraction)
     call_s = figures["stage1_s"] + figures["stage2_prefill_s"] + steps * figures["decode_step_s"]
     return 3600.0 * batch / (calls * call_s)
