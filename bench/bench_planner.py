@@ -101,11 +101,13 @@ class CallRun:
     wall_s: float
     stage2_s: float
     rows: list = field(default_factory=list)  # last_call of stage 1 and of stage 2
+    cpu_s: float = 0.0  # this process's CPU time (all threads): less sensitive to other load
 
 
 def run_call(planner, requests: list[Stage1Request], tag: str) -> CallRun:
     """Stage 1 then stage 2 of every request, as one batch (a batch of 1: the single-call API)."""
     sessions = [f"{tag}.{i}" for i in range(len(requests))]
+    c0 = time.process_time()
     t0 = time.perf_counter()
     if len(requests) == 1:
         answers = [planner.stage1(requests[0])]
@@ -124,7 +126,8 @@ def run_call(planner, requests: list[Stage1Request], tag: str) -> CallRun:
     else:
         planner.stage2_batch([SessionRequest.of(s, r) for s, r in zip(sessions, r2, strict=True)])
     t2 = time.perf_counter()
-    return CallRun(len(requests), t2 - t0, t2 - t1, [first, dict(planner.last_call)])
+    cpu = time.process_time() - c0
+    return CallRun(len(requests), t2 - t0, t2 - t1, [first, dict(planner.last_call)], cpu)
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -153,14 +156,19 @@ def bench(
                 per_batch.setdefault(b, []).append(run.wall_s)
                 runs.setdefault(b, []).append(run)
     sequential = runs[1]
-    throughput = {}
+    throughput, per_cpu = {}, {}
     for b in batch_sizes:
         walls = per_batch[b]
         throughput[b] = b * len(walls) / sum(walls)
+        per_cpu[b] = b * len(walls) / sum(run.cpu_s for run in runs[b])
+        print(f"{prefix}.batch{b}.answers_per_cpu_s: {per_cpu[b]:.3f}")
         print(f"{prefix}.batch{b}.call_latency_p50_s: {_pct(walls, 50):.4f}")
         print(f"{prefix}.batch{b}.call_latency_p95_s: {_pct(walls, 95):.4f}")
         print(f"{prefix}.batch{b}.answers_per_s: {throughput[b]:.3f}")
-    out = {"batch_over_sequential": throughput[n] / throughput[1]}
+    out = {
+        "batch_over_sequential": throughput[n] / throughput[1],
+        "batch_over_sequential_cpu": per_cpu[n] / per_cpu[1],
+    }
     _print_split(prefix, sequential, unprefixed)
     # stage 2 from stage 1's cache against re-encoding (single calls, same conversations)
     s2: dict[bool, list[float]] = {True: [], False: []}
@@ -393,6 +401,8 @@ def main(argv=None) -> int:
             figures = bench(tiny, f"tiny_{args.arch}_cpu", args.repeats, sizes, unprefixed=True)
             top = max(sizes)
             print(f"tiny_batch{top}_over_sequential: {figures['batch_over_sequential']:.3f}")
+            ratio_cpu = figures["batch_over_sequential_cpu"]
+            print(f"tiny_batch{top}_over_sequential_cpu_time: {ratio_cpu:.3f}")
             print(f"stage2_cache_reuse_speedup: {figures['stage2_cache_reuse_speedup']:.3f}")
             print(f"forced_token_fraction: {figures['forced_token_fraction']:.3f}")
             print(f"load_after: {os.getloadavg()[0]:.2f}")
