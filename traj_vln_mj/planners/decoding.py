@@ -189,8 +189,9 @@ def decode(
         live = [r.budget > 0 for r in rows]
         while True:
             t1 = time.perf_counter()
-            pending = _choose(rows, logits, generated, live, chooser, force, stats)
-            if cancel is not None and cancel.is_set():
+            stop = cancel is not None and cancel.is_set()  # this token, then no more
+            pending = _choose(rows, logits, generated, live, chooser, force and not stop, stats)
+            if stop:
                 live = [False] * n
             stats.grammar_s += time.perf_counter() - t1
             if not any(live):
