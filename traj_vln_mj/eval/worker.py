@@ -33,14 +33,24 @@ PlannerFactory = Callable[[], Any]
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
 
 
+#: Mesa llvmpipe threads a worker gets at least (never more than the CPUs): rendering comes in
+#: bursts between physics and planning, so two workers on 2 cores render faster with 2 threads
+#: each than with 1 (bench/bench_eval.py --lp-threads 2, 23 episodes: 1,603 against 1,474
+#: episodes/hour, faster in each of 3 paired runs; docs/eval.md).
+LP_MIN_THREADS = 2
+
+
 def thread_env(workers: int, cpus: int | None = None) -> dict[str, str]:
-    """Environment variables giving each of ``workers`` workers its share of the CPUs.
+    """Environment variables giving each of ``workers`` workers its share of the CPUs
+    (``cpus // workers`` threads each; llvmpipe at least :data:`LP_MIN_THREADS`).
 
     Variables the user already set are left alone.
     """
     cpus = cpus or os.cpu_count() or 1
     threads = max(1, cpus // max(1, workers))
-    return {name: str(threads) for name in THREAD_VARS if name not in os.environ}
+    env = {name: str(threads) for name in THREAD_VARS}
+    env["LP_NUM_THREADS"] = str(min(cpus, max(LP_MIN_THREADS, threads)))
+    return {name: value for name, value in env.items() if name not in os.environ}
 
 
 @dataclass(frozen=True, kw_only=True)
