@@ -33,14 +33,24 @@ PlannerFactory = Callable[[], Any]
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
 
 
+#: Mesa llvmpipe threads a worker gets at least (never more than the CPUs): rendering comes in
+#: bursts between physics and planning, so two workers on 2 cores render faster with 2 threads
+#: each than with 1 (bench/bench_eval.py --lp-threads 2, 23 episodes: 1,603 against 1,474
+#: episodes/hour, faster in each of 3 paired runs; docs/eval.md).
+LP_MIN_THREADS = 2
+
+
 def thread_env(workers: int, cpus: int | None = None) -> dict[str, str]:
-    """Environment variables giving each of ``workers`` workers its share of the CPUs.
+    """Environment variables giving each of ``workers`` workers its share of the CPUs
+    (``cpus // workers`` threads each; llvmpipe at least :data:`LP_MIN_THREADS`).
 
     Variables the user already set are left alone.
     """
     cpus = cpus or os.cpu_count() or 1
     threads = max(1, cpus // max(1, workers))
-    return {name: str(threads) for name in THREAD_VARS if name not in os.environ}
+    env = {name: str(threads) for name in THREAD_VARS}
+    env["LP_NUM_THREADS"] = str(min(cpus, max(LP_MIN_THREADS, threads)))
+    return {name: value for name, value in env.items() if name not in os.environ}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,6 +87,9 @@ class WorkerSettings:
     """Mounts the robot plans and deprojects with (calibration-error study; None: the true)."""
     robot_xml: str | None = None
     """Another G1 MJCF (None: the bundled one)."""
+    lockstep: int = 1
+    """Episodes a worker runs at once, their planner calls answered together in batches
+    (:mod:`traj_vln_mj.eval.lockstep`; 1: one episode at a time)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -109,11 +122,15 @@ def _reseed(world: Any, seed: int) -> None:
 
 
 class EvalWorker:
-    """Runs jobs one at a time; :meth:`run` never raises for a failing episode."""
+    """Runs jobs one at a time; :meth:`run` never raises for a failing episode.
 
-    def __init__(self, settings: WorkerSettings) -> None:
+    ``planner``: the planner to use (default: ``settings.make_planner()``; a lockstep slot's
+    :class:`~traj_vln_mj.eval.lockstep.SlotPlanner`).
+    """
+
+    def __init__(self, settings: WorkerSettings, planner: Any = None) -> None:
         self.settings = settings
-        self.planner = settings.make_planner()
+        self.planner = planner if planner is not None else settings.make_planner()
         self.planner_name = str(getattr(self.planner, "name", settings.planner))
         self._scene_source: str | None = None
         self._scene: Any = None
@@ -124,7 +141,7 @@ class EvalWorker:
         """The world of the job's scene on the storey its episode starts on (built once per
         scene and storey in a row)."""
         if job.scene_source != self._scene_source:
-            self._close_world()
+            self.close_world()
             self._scene_source = job.scene_source
             self._scene_error = None
             try:
@@ -154,7 +171,8 @@ class EvalWorker:
             )
         return self._world
 
-    def _close_world(self) -> None:
+    def close_world(self) -> None:
+        """Free the world (its GL contexts: call from the thread that rendered with them)."""
         try:
             if self._world is not None:
                 self._world.close()
@@ -266,7 +284,7 @@ class EvalWorker:
     def close(self) -> None:
         """Free the world's renderers and the planner."""
         try:
-            self._close_world()
+            self.close_world()
         finally:
             close = getattr(self.planner, "close", None)
             if callable(close):
