@@ -28,25 +28,30 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from traj_vln_mj.control.base import Plant, SimulatedPlant
+from traj_vln_mj.control.base import CoastingPlant, Plant, PlantStep, SimulatedPlant
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
+from traj_vln_mj.control.settle import SettleRule
 from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
     deproject_pixels,
+    invert_transform,
     resample_path,
     transform_points,
     world_T_base_from_pose2d,
+    wrap_angle,
 )
 from traj_vln_mj.grammar import LookDown, Stop, Turn, parse_stage1, parse_trajectory
 from traj_vln_mj.grounding import ground_instruction, grounding_record, object_goal
-from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics
+from traj_vln_mj.metrics import EpisodeMetrics, MetricsConfig, compute_metrics, mean_max
 from traj_vln_mj.outcomes import Termination
+from traj_vln_mj.planner_latency import PlannerLatency, parse_planner_latency
 from traj_vln_mj.planners.base import (
     ExecutionMode,
     Planner,
@@ -63,6 +68,15 @@ if TYPE_CHECKING:  # pinocchio is imported where the camera model is built
 
 #: Accepted ``execution`` values (kept for callers that list them).
 EXECUTION_MODES = tuple(m.value for m in ExecutionMode)
+
+
+class PlanningMode(StrEnum):
+    """When the robot plans (``--planning``)."""
+
+    SYNC = "sync"
+    """The paper's loop: stop (zero twist), wait until settled, capture, think, act."""
+    ASYNC = "async"
+    """At most one call in flight; the robot follows the current plan while the next is made."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +99,12 @@ class EpisodeConfig:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     video_every: int = 4
     seed: int = 0
+    #: Seconds a planner attempt takes in simulated time: ``0``, SECONDS,
+    #: ``lognormal:MEDIAN:SIGMA``, ``measured`` or ``trace:RUN_DIR`` (:mod:`planner_latency`).
+    planner_latency: str = "0"
+    planning: PlanningMode = PlanningMode.SYNC
+    #: Standing still (before a sync capture, after a turn or a stop).
+    settle: SettleRule = field(default_factory=SettleRule)
 
     def __post_init__(self) -> None:
         try:
@@ -93,6 +113,19 @@ class EpisodeConfig:
             raise EpisodeError(
                 f"execution {self.execution!r} is not one of {', '.join(EXECUTION_MODES)}"
             ) from None
+        try:
+            object.__setattr__(self, "planning", PlanningMode(self.planning))
+        except ValueError:
+            valid = ", ".join(m.value for m in PlanningMode)
+            raise EpisodeError(f"planning {self.planning!r} is not one of {valid}") from None
+        latency = parse_planner_latency(self.planner_latency)
+        object.__setattr__(self, "planner_latency", latency.describe())
+        object.__setattr__(self, "_latency", latency)
+
+    @property
+    def latency(self) -> PlannerLatency:
+        """The parsed :attr:`planner_latency`."""
+        return self._latency  # type: ignore[attr-defined]
         for name in ("max_calls", "waypoints_per_call", "max_moves_per_call"):
             if getattr(self, name) < 1:
                 raise EpisodeError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -144,6 +177,23 @@ class CallRecord:
     attempts: int = 1
     base_T_cam: list[list[float]] | None = None
     wall_s: dict[str, float] = field(default_factory=dict)
+    #: Every planner attempt: stage (1, 2), attempt (from 1), its wall seconds and the latency
+    #: the loop let pass for it (simulated seconds; on a robot the wall time itself).
+    latency: list[dict[str, float]] = field(default_factory=list)
+    #: Times (plant clock, s): the forward capture, the down capture, the answer's arrival,
+    #: the execution's start and end (settled, in sync mode).
+    capture_time_s: float | None = None
+    down_capture_time_s: float | None = None
+    answer_time_s: float | None = None
+    execution_start_s: float | None = None
+    execution_end_s: float | None = None
+    #: Mean over the executed waypoints of the robot's waypoint against the truth (m; see
+    #: :meth:`_Loop._waypoint_error`); None for turn and STOP calls and off simulation.
+    waypoint_error_m: float | None = None
+    #: A turn: commanded, settled true yaw change, |error| and peak excursion past it (deg).
+    turn: dict[str, float] | None = None
+    #: Signed along-track distance (m) of the settled true position past the last waypoint.
+    stop_overshoot_m: float | None = None
     # not serialised: the requests the planner was given (for datasets and the video)
     stage1_request: Stage1Request | None = field(default=None, repr=False)
     stage2_request: Stage2Request | None = field(default=None, repr=False)
@@ -453,7 +503,13 @@ class _Loop:
         # the truth where the plant knows it (simulation), else its odometry; decided once (a
         # runtime protocol check per control period is not free)
         simulated = isinstance(self.plant, SimulatedPlant)
+        self._simulated = simulated
         self._true_pose = self.plant.true_pose2d if simulated else self.plant.odometry
+        self.asynchronous = config.planning is PlanningMode.ASYNC
+        if isinstance(self.plant, CoastingPlant):
+            self._coast = self.plant.coast
+        else:  # a plant without command lapse: a zero twist is the nearest behaviour
+            self._coast = lambda dt: self.plant.apply(Twist(), dt)
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
         self.reference: np.ndarray | None = None
@@ -477,7 +533,10 @@ class _Loop:
                 raise _PlannerRaisedError(exc) from exc
             for index in range(self.config.max_calls):
                 record = CallRecord(index=index, pose_before=plant.odometry().tolist())
+                started = float(plant.time)
                 outcome = self._call_guarded(record)
+                if outcome is None and self.asynchronous and float(plant.time) <= started:
+                    self._pending_step(self.config.follower.dt)  # a call spans >= one period
                 self._close_record(record)
                 record = None
                 if outcome is not None:
@@ -503,8 +562,10 @@ class _Loop:
 
     def _call_guarded(self, record: CallRecord) -> Termination | None:
         """One call; the termination it causes, or None to go on."""
+        collisions = self.plant.collisions
         try:
             outcome = self._call(record)
+            record.collisions = self.plant.collisions - collisions
         except _PlannerRaisedError as exc:
             self._record_error(record, exc.original)
             return Termination.PLANNER_ERROR
@@ -563,6 +624,7 @@ class _Loop:
                 success_distance=measure.success_distance,
                 path_sampling_m=measure.path_sampling_m,
             )
+            metrics = replace(metrics, **self._call_measures())
         return EpisodeResult(
             termination=termination,
             calls=self.calls,
@@ -579,6 +641,16 @@ class _Loop:
             collision_times=self.collision_times,
             fall_times=self.fall_times,
         )
+
+    def _call_measures(self) -> dict[str, dict[str, float] | None]:
+        """The per-call truth measures pooled over the calls (``{"mean", "max"}`` or None)."""
+        turns = [c.turn for c in self.calls if c.turn is not None]
+        return {
+            "waypoint_error_m": mean_max(c.waypoint_error_m for c in self.calls),
+            "turn_error_deg": mean_max(t["error_deg"] for t in turns),
+            "turn_overshoot_deg": mean_max(t["overshoot_deg"] for t in turns),
+            "stop_overshoot_m": mean_max(c.stop_overshoot_m for c in self.calls),
+        }
 
     def _episode_goal(self, episode) -> bool:
         """True when the goal in use is the episode's own (its reference path then applies)."""
@@ -607,10 +679,13 @@ class _Loop:
     ):
         """Ask the planner, parse; retry malformed answers up to ``max_parse_retries`` times.
 
-        Anything the planner raises becomes :class:`_PlannerRaisedError` (the episode then ends as
-        ``planner_error``, with the exception's type and message recorded).
+        Every attempt takes its latency (:attr:`EpisodeConfig.latency`) in simulated time, the
+        plant stepping meanwhile (:meth:`_elapse`). Anything the planner raises becomes
+        :class:`_PlannerRaisedError` (the episode then ends as ``planner_error``, with the
+        exception's type and message recorded).
         """
         last_error = ""
+        stage_no = 1 if stage == "stage1" else 2
         for attempt in range(1, self.config.max_parse_retries + 2):
             t0 = time.perf_counter()
             try:
@@ -621,7 +696,11 @@ class _Loop:
                 elapsed = time.perf_counter() - t0
                 self.clock.add("planning", elapsed)
                 record.wall_s[stage] = record.wall_s.get(stage, 0.0) + elapsed
+            self._pay_latency(record, stage_no, attempt, elapsed)
+            record.answer_time_s = float(self.plant.time)
             record.attempts = attempt
+            if self.fell:
+                return None
             if not isinstance(text, str):
                 self.parse_failures += 1
                 last_error = f"the planner answered {type(text).__name__}, not text"
@@ -637,12 +716,42 @@ class _Loop:
         record.error_type = "PlanParseError"
         return None
 
+    def _pay_latency(self, record: CallRecord, stage: int, attempt: int, wall: float) -> None:
+        """Let the attempt's latency pass in simulated time and record it."""
+        if self._simulated:
+            seconds = self.config.latency.seconds_for(
+                seed=self.config.seed, call=record.index, stage=stage, attempt=attempt, wall_s=wall
+            )
+            self._elapse(seconds)
+        else:  # a robot: the call took its wall time, which has passed already
+            seconds = wall
+        record.latency.append(
+            {"stage": stage, "attempt": attempt, "wall_s": float(wall), "latency_s": float(seconds)}
+        )
+
+    def _capture(self, camera: str, *, depth: bool) -> Frame:
+        """A frame of ``camera`` now, carrying the capture time, body state and odometry pose."""
+        t0 = time.perf_counter()
+        frame = self.frames.frame(camera, depth=depth)
+        if frame.body_state is None or frame.odometry_pose2d is None:
+            frame = replace(
+                frame,
+                body_state=self.plant.body_state(),
+                odometry_pose2d=self.plant.odometry(),
+                time=float(self.plant.time),
+            )
+        self.clock.add("rendering", time.perf_counter() - t0)
+        return frame
+
     def _call(self, record: CallRecord) -> str:
         cfg = self.config
         images = self.planner.images
-        t0 = time.perf_counter()
-        forward = self.frames.frame(cfg.forward_camera, depth=False)
-        self.clock.add("rendering", time.perf_counter() - t0)
+        if not self.asynchronous:
+            self._settle()  # the paper's loop: stop, wait until settled, then look
+            if self.fell:
+                return "fell"
+        forward = self._capture(cfg.forward_camera, depth=False)
+        record.capture_time_s = float(forward.time)
         current = resize_rgb(forward.rgb, images.rounded(images.current_size))
         hist = [
             resize_rgb(h, images.rounded(images.history_size))
@@ -665,6 +774,8 @@ class _Loop:
             record, lambda: self.planner.stage1(req1), parse_stage1, store1, "stage1"
         )
         self._video(forward.rgb)
+        if self.fell:
+            return "fell"
         if action is None:
             return "parse_failure"
         record.stage1_parsed = (
@@ -672,19 +783,21 @@ class _Loop:
         )
         if isinstance(action, Stop):
             record.executed = "stop"
+            self.follower.set_waypoints(np.zeros((0, 2)))  # a late STOP ends where it is
+            self._settle()
             return "stop"
         if isinstance(action, Turn):
-            self._turn(action.angle_rad)
+            self.follower.set_waypoints(np.zeros((0, 2)))  # a turn preempts the current plan
             record.executed = f"turn {math.degrees(action.angle_rad):+.0f} deg"
+            self._turn(record, action.angle_rad, float(forward.odometry_pose2d[2]))
             return "turn"
         if not isinstance(action, LookDown):  # pragma: no cover - grammar returns only these
             raise EpisodeError(f"unexpected stage-1 action {action!r}")
-        t0 = time.perf_counter()
-        down = self.frames.frame(cfg.down_camera, depth=True)
-        self.clock.add("rendering", time.perf_counter() - t0)
+        down = self._capture(cfg.down_camera, depth=True)
+        record.down_capture_time_s = float(down.time)
         record.down_frame = down
-        # the robot's own extrinsic (believed mount, joint states, pelvis attitude), once a call
-        base_T_cam = self.io.cameras.base_T_cam(cfg.down_camera, self.plant.body_state())
+        # the robot's own extrinsic (believed mount, joint states, pelvis attitude) at capture
+        base_T_cam = self.io.cameras.base_T_cam(cfg.down_camera, down.body_state)
         record.base_T_cam = base_T_cam.tolist()
         req2 = Stage2Request(
             stage1=req1,
@@ -705,9 +818,16 @@ class _Loop:
             store2,
             "stage2",
         )
+        if self.fell:
+            return "fell"
         if uv_norm is None:
             return "parse_failure"
         return self._execute_trajectory(record, uv_norm, down, base_T_cam)
+
+    def _placement_pose(self, down: Frame) -> np.ndarray:
+        """The odometry pose the waypoints are placed from: the down frame's capture-time one
+        (a plan made 1.5 s ago is then followed correctly from where the robot is now)."""
+        return np.asarray(down.odometry_pose2d, dtype=np.float64)
 
     def _execute_trajectory(
         self, record: CallRecord, uv_norm: np.ndarray, down: Frame, base_T_cam: np.ndarray
@@ -722,12 +842,14 @@ class _Loop:
         record.pixels = uv.tolist()
         record.skipped_pixels = int((~ok).sum())
         pts_base = pts_base[ok]
-        # waypoints go into the robot's odometry frame (what it believes the world is)
-        world_T_base = world_T_base_from_pose2d(*self.plant.odometry())
+        uv_ok = uv[ok]
+        # waypoints go into the robot's odometry frame (what it believes the world is), from
+        # where it was when it captured the frame
+        world_T_base = world_T_base_from_pose2d(*self._placement_pose(down))
         pts_world = transform_points(world_T_base, pts_base) if len(pts_base) else pts_base
         record.waypoints_base = pts_base.tolist()
         record.waypoints_world = pts_world.tolist()
-        self._last_down = (down.rgb, uv[ok])
+        self._last_down = (down.rgb, uv_ok)
         if len(pts_world) == 0:
             record.executed = "nothing (no valid depth under the trajectory)"
             return "empty"
@@ -737,18 +859,67 @@ class _Loop:
                 record.executed = "nothing executed: unreachable"
                 return "empty"
             record.executed = f"pixel-goal: {len(targets)} moves"
+            measured = (uv_ok[-1:], pts_world[-1:, :2])
         else:
-            targets = pts_world[: cfg.waypoints_per_call, :2]
+            count = len(pts_world) if self.asynchronous else cfg.waypoints_per_call
+            targets = pts_world[:count, :2]
             if self.scene is not None and not all(
                 self.scene.walkable.reachable(self.plant.odometry()[:2], t) for t in targets
             ):
                 record.executed = "nothing executed: unreachable"
                 return "empty"
             record.executed = f"trajectory: {len(targets)} of {len(pts_world)} waypoints"
-        before = self.plant.collisions
+            measured = (uv_ok[: len(targets)], targets)
+        record.execution_start_s = float(self.plant.time)
+        record.waypoint_error_m = self._waypoint_error(down, *measured)
+        if self.asynchronous:  # follow it while the next call is made
+            self.follower.set_waypoints(targets)
+            return "moved"
+        start_true = self._true_pose()
+        start_odometry = self.plant.odometry()
         self._follow(targets)
-        record.collisions = self.plant.collisions - before
+        self._settle()
+        record.execution_end_s = float(self.plant.time)
+        record.stop_overshoot_m = self._stop_overshoot(start_true, start_odometry, targets)
         return "moved"
+
+    def _waypoint_error(self, down: Frame, uv: np.ndarray, robot_xy: np.ndarray) -> float | None:
+        """Mean over the executed waypoints of the robot's waypoint against the truth (m).
+
+        Each waypoint as the robot will follow it, relative to its odometry pose now (the
+        execution's start), against the same pixel deprojected on the same depth map with the
+        TRUE camera pose at capture and the true intrinsics, relative to the TRUE pose now;
+        horizontal distance. None off simulation (no true camera pose).
+        """
+        if not self._simulated or down.world_T_cam is None or len(uv) == 0:
+            return None
+        truth_world = deproject_pixels(uv, down.depth, down.intrinsics, down.world_T_cam)
+        true_T = invert_transform(world_T_base_from_pose2d(*self._true_pose()))
+        odo_T = invert_transform(world_T_base_from_pose2d(*self.plant.odometry()))
+        robot = np.column_stack([robot_xy, np.zeros(len(robot_xy))])
+        a = transform_points(odo_T, robot)[:, :2]
+        b = transform_points(true_T, truth_world)[:, :2]
+        err = np.linalg.norm(a - b, axis=1)
+        return float(np.mean(err)) if np.all(np.isfinite(err)) else None
+
+    def _stop_overshoot(
+        self, start_true: np.ndarray, start_odometry: np.ndarray, targets: np.ndarray
+    ) -> float | None:
+        """Signed along-track distance (m) of the settled TRUE position past the last waypoint
+        (mapped into the true frame through the poses at the execution's start)."""
+        if not self._simulated or len(targets) == 0:
+            return None
+        true_T_odo = world_T_base_from_pose2d(*start_true) @ invert_transform(
+            world_T_base_from_pose2d(*start_odometry)
+        )
+        pts = transform_points(true_T_odo, np.column_stack([targets, np.zeros(len(targets))]))
+        goal = pts[-1, :2]
+        before = pts[-2, :2] if len(pts) > 1 else np.asarray(start_true[:2])
+        track = goal - before
+        norm = float(np.linalg.norm(track))
+        if norm < 1e-6:
+            return None
+        return float((self._true_pose()[:2] - goal) @ (track / norm))
 
     def _pixel_goal_moves(self, goal_xy: np.ndarray) -> np.ndarray | None:
         """The shortest-path follower of the paper's pixel-goal evaluation (Habitat's): at most
@@ -773,23 +944,87 @@ class _Loop:
             if not self._apply(twist):
                 return
 
-    def _turn(self, angle: float) -> None:
-        target = self.plant.odometry()[2] + angle
+    def _turn(self, record: CallRecord, angle: float, from_yaw: float) -> None:
+        """Turn by ``angle`` from the capture-time odometry yaw ``from_yaw``; settle; record the
+        settled true yaw change and the peak excursion past the target."""
+        record.execution_start_s = float(self.plant.time)
+        true0 = float(self._true_pose()[2])
+        true_target = true0 + angle + wrap_angle(from_yaw - float(self.plant.odometry()[2]))
+        first = len(self.poses)
+        target = from_yaw + angle
         for _ in range(self.config.max_steps_per_call):
             twist = turn_twist(self.plant.odometry()[2], target, self.config.follower)
             if twist is None:
-                return
+                break
             if not self._apply(twist):
-                return
+                break
+        self._settle()
+        record.execution_end_s = float(self.plant.time)
+        if not self._simulated:
+            return
+        yaws = np.unwrap(np.asarray(self.poses[first - 1 :], dtype=np.float64)[:, 3])
+        yaws = yaws - yaws[0] + true0
+        sign = 1.0 if angle >= 0 else -1.0
+        overshoot = max(0.0, float(np.max(sign * (yaws - true_target))))
+        settled = float(yaws[-1] - true0)
+        commanded = true_target - true0
+        record.turn = {
+            "commanded_deg": math.degrees(commanded),
+            "settled_deg": math.degrees(settled),
+            "error_deg": abs(math.degrees(settled - commanded)),
+            "overshoot_deg": math.degrees(overshoot),
+        }
 
-    def _apply(self, twist: Twist) -> bool:
+    def _settle(self) -> None:
+        """Send zero twists until the odometry says the robot stands (or ``max_wait_s``)."""
+        rule = self.config.settle
+        dt = self.config.follower.dt
+        waited = 0.0
+        while not self.fell and not rule.settled(self.odometry[-200:]):
+            if waited >= rule.max_wait_s - 1e-9:
+                return
+            self._apply(Twist())
+            waited += dt
+
+    def _elapse(self, seconds: float) -> None:
+        """Let ``seconds`` pass while a call is pending: in sync mode nothing is sent (the last
+        command lapses); in async mode the robot follows the current plan, standing at its end."""
+        dt = self.config.follower.dt
+        left = float(seconds)
+        while left > 1e-9 and not self.fell:
+            h = min(dt, left)
+            self._pending_step(h)
+            left -= h
+
+    def _pending_step(self, h: float) -> None:
+        """One control period of ``h`` s while a call is pending."""
+        if self.asynchronous:
+            twist = self.follower.step(self.plant.odometry())
+            if twist is None:
+                twist = Twist()
+            if not self._apply(twist, h):
+                self.follower.set_waypoints(np.zeros((0, 2)))  # blocked: drop the plan
+            return
+        t0 = time.perf_counter()
+        step = self._coast(h)
+        self.clock.add("control", time.perf_counter() - t0)
+        self._after_step(step)
+
+    def _apply(self, twist: Twist, dt: float | None = None) -> bool:
         """One control period; False when the plant refused the whole move (blocked) or the
         robot fell."""
         t0 = time.perf_counter()
         before = self.plant.odometry()
         self.twists.append((self.plant.time, twist.vx, twist.vy, twist.wz))
-        step = self.plant.apply(twist, self.config.follower.dt)
+        step = self.plant.apply(twist, self.config.follower.dt if dt is None else dt)
         self.clock.add("control", time.perf_counter() - t0)
+        if not self._after_step(step):
+            return False
+        moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0
+        return not (step.collided and not moved)
+
+    def _after_step(self, step: PlantStep) -> bool:
+        """Log a control period's outcome; False when the robot fell."""
         self._log_pose()
         self._step_count += 1
         if step.collided:
@@ -805,8 +1040,7 @@ class _Loop:
                 fwd = self.frames.frame(self.config.forward_camera, depth=False)
                 self._video(fwd.rgb)
             self.clock.add("rendering", time.perf_counter() - t0)
-        moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0
-        return not (step.collided and not moved)
+        return True
 
     def _last_odometry(self) -> np.ndarray:
         """The odometry now, or the last logged one when the robot link has failed."""

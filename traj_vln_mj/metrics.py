@@ -124,10 +124,25 @@ class EpisodeMetrics:
     called_stop: bool
     dtw: str = DtwMethod.FASTDTW.value
     path_sampling_m: float | None = None
+    #: Per-call truth measures, each ``{"mean": ..., "max": ...}`` over the calls that have one
+    #: (None when none has): the waypoint placement error (m), the settled turn error and the
+    #: peak overshoot past a turn's target (deg), the signed overshoot past a stop (m).
+    waypoint_error_m: dict[str, float] | None = None
+    turn_error_deg: dict[str, float] | None = None
+    turn_overshoot_deg: dict[str, float] | None = None
+    stop_overshoot_m: dict[str, float] | None = None
 
     def as_dict(self) -> dict[str, float | int | bool | str | None]:
         """JSON-ready dict."""
         return asdict(self)
+
+
+def mean_max(values) -> dict[str, float] | None:
+    """``{"mean": ..., "max": ...}`` of the non-None ``values``; None when there are none."""
+    kept = [float(v) for v in values if v is not None]
+    if not kept:
+        return None
+    return {"mean": float(np.mean(kept)), "max": float(np.max(kept))}
 
 
 def path_length(path: np.ndarray) -> float:

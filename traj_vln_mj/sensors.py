@@ -10,6 +10,8 @@ spatially correlated, and NaN where stereo fails (occlusion band, depth disconti
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -18,7 +20,11 @@ import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.model import world_T_cam_mujoco
+
+#: What a frame source asks the robot at capture: its (estimated) body state and odometry pose.
+CaptureState = Callable[[], tuple[BodyState, np.ndarray]]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -29,7 +35,11 @@ class Frame:
     ``world_T_cam``: the OpenCV optical frame in the world (z up, metres) where the source knows
     it (simulation: the true pose); ``base_T_cam``: the optical frame in the base frame where the
     source knows it (a robot computes it from its joint states). ``time``: seconds on the
-    source's clock (simulated time, or the capture time).
+    source's clock (simulated time, or the capture time). ``body_state`` and
+    ``odometry_pose2d`` (x, y, yaw in the odometry frame): what the robot's estimator reported
+    at the capture time (None where the source does not know; the episode loop fills them in
+    from the plant when it captures), so a plan made from this frame is deprojected with the
+    capture-time ``base_T_cam`` and placed from the capture-time pose.
     """
 
     camera: str
@@ -39,6 +49,8 @@ class Frame:
     world_T_cam: np.ndarray | None = None
     base_T_cam: np.ndarray | None = None
     time: float = 0.0
+    body_state: BodyState | None = None
+    odometry_pose2d: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         h, w = self.depth.shape
@@ -247,12 +259,16 @@ class RgbdSensors:
 class MujocoFrames:
     """:class:`FrameSource` over :class:`RgbdSensors` and the ``MjData`` a plant poses.
 
-    Frames are rendered at the data's current state and carry the true ``world_T_cam``.
+    Frames are rendered at the data's current state and carry the true ``world_T_cam``; with
+    ``state`` (the plant's estimator: body state, odometry) they carry the capture-time state.
     """
 
-    def __init__(self, sensors: RgbdSensors, data: mujoco.MjData) -> None:
+    def __init__(
+        self, sensors: RgbdSensors, data: mujoco.MjData, state: CaptureState | None = None
+    ) -> None:
         self.sensors = sensors
         self.data = data
+        self.state = state
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -266,5 +282,11 @@ class MujocoFrames:
         return self.sensors.cameras[camera].intrinsics
 
     def frame(self, camera: str, *, depth: bool = True) -> Frame:
-        """Render ``camera`` now."""
-        return self.sensors.render(self.data, camera, depth=depth)
+        """Render ``camera`` now (with the capture-time state where ``state`` is given)."""
+        frame = self.sensors.render(self.data, camera, depth=depth)
+        if self.state is None:
+            return frame
+        body, odometry = self.state()
+        return dataclasses.replace(
+            frame, body_state=body, odometry_pose2d=np.asarray(odometry, dtype=np.float64)
+        )

@@ -79,4 +79,13 @@ class SimulatedPlant(Plant, Protocol):
         """The true base pose (x, y, yaw)."""
 
 
-__all__ = ["BodyState", "Plant", "PlantKind", "PlantStep", "SimulatedPlant"]
+@runtime_checkable
+class CoastingPlant(Plant, Protocol):
+    """A plant that can let time pass with no new command, as the robot's command stream does
+    while the planner thinks: the last command stays valid for its duration, then lapses."""
+
+    def coast(self, dt: float) -> PlantStep:
+        """Let ``dt`` seconds pass without sending a command."""
+
+
+__all__ = ["BodyState", "CoastingPlant", "Plant", "PlantKind", "PlantStep", "SimulatedPlant"]

@@ -61,6 +61,9 @@ class PhysicsPlantConfig:
     guard_lookahead_s: float = 0.5
     #: Height (m) of the lowest sole point above the floor when the robot is placed.
     drop_height: float = 0.002
+    #: Validity (s) of one ``apply`` command when no new one follows (the SDK base re-sends
+    #: every period with 0.25 s): :meth:`PhysicsPlant.coast` runs it out, then commands zero.
+    command_duration_s: float = 0.25
     #: Odometry drift (default: the shipped G1 profile's; all rates 0 gives the truth).
     odometry: OdometryDriftConfig = field(default_factory=lambda: _shipped_drift())
 
@@ -150,6 +153,8 @@ class PhysicsPlant:
         self._clearance: np.ndarray | None = None
         self._debt = 0.0
         self.drift = OdometryDrift(self.config.odometry)
+        self._command = Twist()
+        self._command_until = 0.0
         self.collisions = 0
         self.contact_collisions = 0
         self.grid_collisions = 0
@@ -183,6 +188,7 @@ class PhysicsPlant:
         d.qpos[q + 2] += self.floor_z + self.config.drop_height - self._lowest_sole_z()
         mujoco.mj_forward(m, d)
         self._debt = 0.0
+        self._command, self._command_until = Twist(), 0.0
         self._run(self.config.settle_s, Twist())
         self._place(np.array([x, y, yaw]))
         d.time = 0.0
@@ -193,8 +199,28 @@ class PhysicsPlant:
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
+        self._command, self._command_until = twist, self.time + self.config.command_duration_s
         twist, refused = self._grid_guard(twist, dt)
         touched = self._run(dt, twist)
+        self.drift.update(self.true_pose2d(), dt)
+        collided = touched or refused
+        self.contact_collisions += int(touched)
+        self.grid_collisions += int(refused)
+        self.collisions += int(collided)
+        self.fell = self.fell or self._has_fallen()
+        return PlantStep(self.odometry(), collided, self.fell)
+
+    def coast(self, dt: float) -> PlantStep:
+        """No new command for ``dt`` seconds: the last one runs out its validity, then zero."""
+        valid = max(0.0, min(dt, self._command_until - self.time))
+        steps = [(valid, self._command), (dt - valid, Twist())]
+        touched = refused = False
+        for seconds, twist in steps:
+            if seconds <= 1e-9:
+                continue
+            twist, guard = self._grid_guard(twist, seconds)
+            touched = self._run(seconds, twist) or touched
+            refused = refused or guard
         self.drift.update(self.true_pose2d(), dt)
         collided = touched or refused
         self.contact_collisions += int(touched)

@@ -158,6 +158,10 @@ class KinematicPlant:
         self.data.time += dt
         return PlantStep(self.pose2d, collided)
 
+    def coast(self, dt: float) -> PlantStep:
+        """No new command for ``dt`` seconds: a kinematic robot stands (a zero twist)."""
+        return self.apply(Twist(), dt)
+
     # -- internals --------------------------------------------------------------------------------
 
     def _allowed_move(self, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -501,6 +501,10 @@ class ResponsePlant:
         self.command(twist, self.profile.command.command_duration_s)
         return self.advance(dt)
 
+    def coast(self, dt: float) -> PlantStep:
+        """No new command for ``dt`` seconds: the last one runs out its duration, then lapses."""
+        return self.advance(dt)
+
     def odometry(self) -> np.ndarray:
         """The drifting estimate (x, y, yaw); the truth when the drift rates are 0."""
         return self.drift.estimate
