@@ -34,7 +34,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from traj_vln_mj.control.base import CoastingPlant, Plant, PlantStep, SimulatedPlant
+from traj_vln_mj.control.base import CoastingPlant, Plant, PlantKind, PlantStep, SimulatedPlant
+from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
 from traj_vln_mj.control.settle import SettleRule
 from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
@@ -105,6 +106,13 @@ class EpisodeConfig:
     planning: PlanningMode = PlanningMode.SYNC
     #: Standing still (before a sync capture, after a turn or a stop).
     settle: SettleRule = field(default_factory=SettleRule)
+    #: Turns and stops account for the controller's latency and coast, predicted from the
+    #: believed response profile ``believed_response`` (None: the shipped
+    #: ``assets/g1/response.toml``); off on the kinematic plant (it has neither).
+    coast_prediction: bool = True
+    believed_response: str | None = None
+    #: Corrections (on odometry, after settling) of a turn or stop that settled off target.
+    max_corrections: int = 2
 
     def __post_init__(self) -> None:
         try:
@@ -506,6 +514,7 @@ class _Loop:
         self._simulated = simulated
         self._true_pose = self.plant.true_pose2d if simulated else self.plant.odometry
         self.asynchronous = config.planning is PlanningMode.ASYNC
+        self.predictor = self._make_predictor()
         if isinstance(self.plant, CoastingPlant):
             self._coast = self.plant.coast
         else:  # a plant without command lapse: a zero twist is the nearest behaviour
@@ -515,12 +524,22 @@ class _Loop:
         self.reference: np.ndarray | None = None
         self.episode_reference: np.ndarray | None = None
 
+    def _make_predictor(self) -> CoastPredictor | None:
+        cfg = self.config
+        if not cfg.coast_prediction or self.plant.kind is PlantKind.KINEMATIC:
+            return None
+        from traj_vln_mj.control.response import load_response_profile
+
+        return CoastPredictor(load_response_profile(cfg.believed_response))
+
     # -- top level --------------------------------------------------------------------------------
 
     def run(self, start_pose: np.ndarray, episode) -> EpisodeResult:
         wall0 = time.perf_counter()
         plant = self.plant
         plant.reset(start_pose)
+        if self.predictor is not None:
+            self.predictor.reset()
         if episode is not None and self.goal is not None and self._episode_goal(episode):
             self.episode_reference = np.asarray(episode.reference_path, dtype=np.float64)
         self._log_pose()
@@ -936,13 +955,70 @@ class _Loop:
     # -- execution through the real-robot controller ----------------------------------------------
 
     def _follow(self, targets: np.ndarray) -> None:
-        self.follower.set_waypoints(targets)
-        for _ in range(self.config.max_steps_per_call):
-            twist = self.follower.step(self.plant.odometry())
-            if twist is None:
+        """Follow ``targets`` (odometry frame); with a predictor, stop so the robot comes to rest
+        on the last one, settle, and correct on odometry up to ``max_corrections`` times."""
+        for attempt in range(self.config.max_corrections + 1):
+            if attempt and (self.fell or not self._off_target(targets[-1])):
                 return
-            if not self._apply(twist):
+            self.follower.set_waypoints(targets if not attempt else targets[-1:])
+            for _ in range(self.config.max_steps_per_call):
+                odometry = self.plant.odometry()
+                twist = self.follower.step(odometry)
+                if twist is not None and self._on_last_waypoint():
+                    twist = self._stop_in_time(twist, odometry, targets[-1])
+                if twist is None:
+                    break
+                if not self._apply(twist):
+                    return
+            if self.predictor is None:
                 return
+            self._settle()
+
+    def _on_last_waypoint(self) -> bool:
+        f = self.follower
+        return self.predictor is not None and f.reached == len(f.waypoints) - 1
+
+    def _off_target(self, goal_xy: np.ndarray) -> bool:
+        off = float(np.linalg.norm(np.asarray(goal_xy) - self.plant.odometry()[:2]))
+        return off > self.config.follower.reach_tolerance
+
+    def _stop_in_time(
+        self, twist: Twist, odometry: np.ndarray, goal_xy: np.ndarray
+    ) -> Twist | None:
+        """``twist`` when the robot, sending it once more, still comes to rest before the goal;
+        a slower one that rests on it; None (stop now) when resting now already reaches it.
+        Along-track distances in the base frame now."""
+        x, y, yaw = (float(v) for v in odometry)
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = float(goal_xy[0]) - x, float(goal_xy[1]) - y
+        fx, fy = c * dx + s * dy, -s * dx + c * dy
+        dist = math.hypot(fx, fy)
+        if dist < 1e-6:
+            return None
+        u = np.array([fx, fy]) / dist
+        dt = self.config.follower.dt
+
+        def rest(scale: float) -> float:
+            t = Twist(twist.vx * scale, twist.vy * scale, twist.wz) if scale > 0 else None
+            return float(self.predictor.rest_after(t, dt)[:2] @ u)
+
+        if rest(1.0) <= dist:
+            return twist
+        if rest(0.0) >= dist - 0.01:
+            return None
+        return self._scaled(twist, rest, dist, lambda t, k: Twist(t.vx * k, t.vy * k, t.wz))
+
+    @staticmethod
+    def _scaled(twist: Twist, rest: Callable[[float], float], goal: float, make) -> Twist:
+        """The twist scaled by the factor in [0, 1] whose predicted rest is ``goal`` (bisection)."""
+        lo, hi = 0.0, 1.0
+        for _ in range(6):
+            mid = 0.5 * (lo + hi)
+            if rest(mid) > goal:
+                hi = mid
+            else:
+                lo = mid
+        return make(twist, lo)
 
     def _turn(self, record: CallRecord, angle: float, from_yaw: float) -> None:
         """Turn by ``angle`` from the capture-time odometry yaw ``from_yaw``; settle; record the
@@ -952,13 +1028,14 @@ class _Loop:
         true_target = true0 + angle + wrap_angle(from_yaw - float(self.plant.odometry()[2]))
         first = len(self.poses)
         target = from_yaw + angle
-        for _ in range(self.config.max_steps_per_call):
-            twist = turn_twist(self.plant.odometry()[2], target, self.config.follower)
-            if twist is None:
+        for attempt in range(self.config.max_corrections + 1):
+            remaining = wrap_angle(target - float(self.plant.odometry()[2]))
+            if attempt and (self.fell or abs(remaining) <= self._turn_tolerance(angle)):
                 break
-            if not self._apply(twist):
+            self._turn_once(target)
+            self._settle()
+            if self.predictor is None:
                 break
-        self._settle()
         record.execution_end_s = float(self.plant.time)
         if not self._simulated:
             return
@@ -974,6 +1051,36 @@ class _Loop:
             "error_deg": abs(math.degrees(settled - commanded)),
             "overshoot_deg": math.degrees(overshoot),
         }
+
+    def _turn_tolerance(self, angle: float) -> float:
+        """How far off a settled turn may end before it is corrected (rad): half the accepted
+        max(2 deg, 5 %)."""
+        return 0.5 * max(math.radians(2.0), 0.05 * abs(angle))
+
+    def _turn_once(self, target: float) -> None:
+        """Turn toward odometry yaw ``target``, stopping in time for the predicted coast."""
+        cfg = self.config.follower
+        for _ in range(self.config.max_steps_per_call):
+            yaw = float(self.plant.odometry()[2])
+            twist = turn_twist(yaw, target, cfg)
+            if twist is None:
+                return
+            if self.predictor is not None:
+                err = wrap_angle(target - yaw)
+                sign = 1.0 if err >= 0 else -1.0
+
+                def rest(scale: float, twist=twist, sign=sign) -> float:
+                    t = Twist(0.0, 0.0, twist.wz * scale) if scale > 0 else None
+                    return sign * float(self.predictor.rest_after(t, cfg.dt)[2])
+
+                if rest(1.0) > abs(err):
+                    if rest(0.0) >= abs(err) - cfg.turn_tolerance:
+                        return
+                    twist = self._scaled(
+                        twist, rest, abs(err), lambda t, k: Twist(0.0, 0.0, t.wz * k)
+                    )
+            if not self._apply(twist):
+                return
 
     def _settle(self) -> None:
         """Send zero twists until the odometry says the robot stands (or ``max_wait_s``)."""
@@ -1007,6 +1114,8 @@ class _Loop:
             return
         t0 = time.perf_counter()
         step = self._coast(h)
+        if self.predictor is not None:
+            self.predictor.waited(h)
         self.clock.add("control", time.perf_counter() - t0)
         self._after_step(step)
 
@@ -1016,7 +1125,10 @@ class _Loop:
         t0 = time.perf_counter()
         before = self.plant.odometry()
         self.twists.append((self.plant.time, twist.vx, twist.vy, twist.wz))
-        step = self.plant.apply(twist, self.config.follower.dt if dt is None else dt)
+        dt = self.config.follower.dt if dt is None else dt
+        step = self.plant.apply(twist, dt)
+        if self.predictor is not None:
+            self.predictor.sent(twist, dt)
         self.clock.add("control", time.perf_counter() - t0)
         if not self._after_step(step):
             return False

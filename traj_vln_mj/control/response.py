@@ -282,6 +282,14 @@ class ResponseModel:
         """Base-frame velocity (vx, vy, wz) now (m/s, rad/s)."""
         return np.array(self._v)
 
+    def clone(self) -> ResponseModel:
+        """An independent copy of the state (the profile is shared: it is frozen)."""
+        other = ResponseModel.__new__(ResponseModel)
+        other.__dict__.update(self.__dict__)
+        other._v = list(self._v)
+        other._queue = deque(self._queue)
+        return other
+
     def command(self, twist: Twist | tuple[float, float, float], duration: float) -> None:
         """Send a command now, valid for ``duration`` seconds (replaces the previous one)."""
         v = twist.as_tuple() if isinstance(twist, Twist) else tuple(twist)
