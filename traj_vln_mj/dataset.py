@@ -208,17 +208,21 @@ def export_samples(
     max_episodes: int | None = None,
     append: bool = False,
     plant: str = "kinematic",
+    planner_latency: str = "0",
+    planning: str = "sync",
 ) -> dict[str, Any]:
     """Run the teacher on ``episodes`` of ``scene`` (default: all its episodes) and export samples.
 
     ``plant``: ``kinematic`` or ``physics`` (the G1 walking on its locomotion policy: the images
-    are rendered from the swaying torso). Returns the dataset info (also written to
-    ``dataset_info.json``).
+    are rendered from the swaying torso). ``planner_latency`` / ``planning``: the loop's timing
+    (:class:`~traj_vln_mj.episode.EpisodeConfig`; used when ``config`` is None). Returns the
+    dataset info (also written to ``dataset_info.json``).
     """
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.planners.base import ImageConfig
 
+    config = config or EpisodeConfig(planner_latency=planner_latency, planning=planning)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card = card or card_from_dict({"checkpoint": "unused"})
@@ -250,9 +254,7 @@ def export_samples(
     with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
         for ep in eps:
             sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-            result = run_episode(
-                world, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
-            )
+            result = run_episode(world, teacher, config, episode=ep, on_call=sampler)
             terminations.append(result.termination)
             for s in sampler.samples:
                 counts[s["kind"]] += 1
@@ -326,6 +328,18 @@ def main(argv: list[str] | None = None) -> int:
         help="what realises the twists: kinematic (exact), physics (the G1 on its policy) or "
         "response (the G1 controller's measured response)",
     )
+    parser.add_argument(
+        "--planner-latency",
+        default="0",
+        help="seconds each planner attempt takes in simulated time: 0, SECONDS, "
+        "lognormal:MEDIAN:SIGMA, measured or trace:RUN_DIR",
+    )
+    parser.add_argument(
+        "--planning",
+        choices=("sync", "async"),
+        default="sync",
+        help="sync: settle, capture, think, act; async: follow the plan while the next is made",
+    )
     args = parser.parse_args(argv)
 
     from traj_vln_mj.scene import load_scene
@@ -346,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         patch_multiple=args.patch_multiple,
         max_episodes=args.max_episodes,
         plant=args.plant,
+        planner_latency=args.planner_latency,
+        planning=args.planning,
     )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")

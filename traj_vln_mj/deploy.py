@@ -47,7 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -139,6 +139,9 @@ class DeployArgs:
     """Most control periods per planner call."""
     waypoints_per_call: int = 1
     """Waypoints executed per trajectory prediction (the paper's best: 1)."""
+    planning: Literal["sync", "async"] = "sync"
+    """sync: stop, wait until settled, capture, think, act; async: keep following the current
+    plan while the planner thinks (the call runs beside the control loop; docs/deploy.md)."""
     out: Path | None = None
     """Run folder (default runs/<time>-deploy)."""
     realsense: tuple[str, ...] = ()
@@ -450,6 +453,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             waypoints_per_call=args.waypoints_per_call,
             execution=ExecutionMode.TRAJECTORY,
             follower=follower,
+            planning=args.planning,
         )
         rrd = None
         if args.rerun:

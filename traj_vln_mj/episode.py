@@ -514,6 +514,11 @@ class _Loop:
         self._simulated = simulated
         self._true_pose = self.plant.true_pose2d if simulated else self.plant.odometry
         self.asynchronous = config.planning is PlanningMode.ASYNC
+        if not simulated and not config.latency.is_zero:
+            raise EpisodeError(
+                f"planner latency {config.planner_latency} is simulated time; on a robot the "
+                "planner's own time passes (use --planner-latency 0)"
+            )
         self.predictor = self._make_predictor()
         if isinstance(self.plant, CoastingPlant):
             self._coast = self.plant.coast
@@ -708,7 +713,7 @@ class _Loop:
         for attempt in range(1, self.config.max_parse_retries + 2):
             t0 = time.perf_counter()
             try:
-                text = ask()
+                text = self._answer(ask)
             except Exception as exc:  # the planner boundary
                 raise _PlannerRaisedError(exc) from exc
             finally:
@@ -734,6 +739,22 @@ class _Loop:
         record.error = f"PlanParseError: {last_error}"
         record.error_type = "PlanParseError"
         return None
+
+    def _answer(self, ask: Callable[[], str]) -> str:
+        """The planner's answer. On a robot in async mode the call runs beside the control
+        loop, which keeps following the current plan until the answer is there."""
+        if self._simulated or not self.asynchronous:
+            return ask()
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner-call")
+        try:
+            future = pool.submit(ask)
+            while not future.done() and not self.fell:
+                self._pending_step(self.config.follower.dt)
+            return future.result()
+        finally:
+            pool.shutdown(wait=False)
 
     def _pay_latency(self, record: CallRecord, stage: int, attempt: int, wall: float) -> None:
         """Let the attempt's latency pass in simulated time and record it."""

@@ -70,6 +70,13 @@ class RunArgs:
     """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
     its pretrained locomotion policy; needs the physics extra, see README) or response (the
     kinematic base behind the G1 controller's measured response, assets/g1/response.toml)."""
+    planner_latency: str = "0"
+    """Seconds each planner attempt takes in simulated time (the robot keeps stepping
+    meanwhile): 0 (none, the paper's protocol), SECONDS, lognormal:MEDIAN:SIGMA, measured (each
+    call's wall time) or trace:RUN_DIR (an earlier run's, e.g. a deploy run's; docs/deploy.md)."""
+    planning: Literal["sync", "async"] = "sync"
+    """sync: stop, wait until settled, capture, think, act (the paper's loop); async: follow the
+    current plan while the next call is made (at most one in flight)."""
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
@@ -186,6 +193,8 @@ def execute(args: RunArgs):
         max_moves_per_call=args.max_moves_per_call,
         execution=args.execution,
         seed=args.seed,
+        planner_latency=args.planner_latency,
+        planning=args.planning,
     )
     mounts = load_mounts(args.mounts) if args.mounts else None
     believed = load_mounts(args.believed_mounts) if args.believed_mounts else None

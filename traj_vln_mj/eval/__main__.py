@@ -53,6 +53,13 @@ class EvalArgs:
     execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
     depth_noise: bool = False
     """Add D435-like stereo depth noise (seeded per episode)."""
+    planner_latency: str = "0"
+    """Seconds each planner attempt takes in simulated time (the robot keeps stepping
+    meanwhile): 0 (none, the paper's protocol), SECONDS, lognormal:MEDIAN:SIGMA, measured (each
+    call's wall time) or trace:RUN_DIR (an earlier run's, e.g. a deploy run's; docs/deploy.md)."""
+    planning: Literal["sync", "async"] = "sync"
+    """sync: stop, wait until settled, capture, think, act (the paper's loop); async: follow the
+    current plan while the next call is made (at most one in flight)."""
     plant: Literal["kinematic", "physics", "response"] = "kinematic"
     """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
     its locomotion policy; needs the physics extra) or response (the kinematic base behind the
@@ -100,9 +107,21 @@ def identity(args: EvalArgs) -> dict:
         "max_calls": args.max_calls,
         "max_moves_per_call": args.max_moves_per_call,
         "execution": args.execution,
+        **timing_identity(args),
         **measurement_identity(args),
         **camera_identity(args),
     }
+
+
+def timing_identity(args: EvalArgs) -> dict:
+    """The planner latency and planning mode, where they differ from the defaults (so results
+    from before they existed still resume)."""
+    out = {}
+    if getattr(args, "planner_latency", "0") not in ("0", "0.0"):
+        out["planner_latency"] = str(args.planner_latency)
+    if getattr(args, "planning", "sync") != "sync":
+        out["planning"] = str(args.planning)
+    return out
 
 
 def measurement_identity(args: EvalArgs) -> dict:
@@ -189,6 +208,8 @@ def execute(args: EvalArgs) -> int:
         max_moves_per_call=args.max_moves_per_call,
         execution=args.execution,
         waypoints_per_call=args.waypoints_per_call,
+        planner_latency=args.planner_latency,
+        planning=args.planning,
     )
     jobs = build_jobs(
         args.episodes,
