@@ -58,9 +58,7 @@ def test_waypoint_error_is_under_a_millimetre_on_the_kinematic_plant_without_lat
 
 def _async_error(world, monkeypatch=None) -> float:
     cfg = EpisodeConfig(planning="async", planner_latency="1.5", max_calls=14)
-    result = run_episode(
-        world, make_planner("teacher"), cfg, episode=plain_episode(), video=False
-    )
+    result = run_episode(world, make_planner("teacher"), cfg, episode=plain_episode(), video=False)
     return result.metrics.waypoint_error_m["mean"]
 
 

@@ -195,5 +195,7 @@ def test_simulated_latency_is_refused_on_a_robot():
 
     io = EpisodeIO(plant=Robot(), frames=None, cameras=None, mounts={})
     with pytest.raises(EpisodeError, match="simulated time"):
-        _Loop(io, Scripted(["STOP"]), EpisodeConfig(planner_latency="1"), "go", None, [], *[None] * 3)
+        _Loop(
+            io, Scripted(["STOP"]), EpisodeConfig(planner_latency="1"), "go", None, [], *[None] * 3
+        )
     assert math.isfinite(EpisodeConfig(planner_latency="2").latency.seconds)

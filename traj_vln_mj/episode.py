@@ -111,8 +111,8 @@ class EpisodeConfig:
     #: ``assets/g1/response.toml``); off on the kinematic plant (it has neither).
     coast_prediction: bool = True
     believed_response: str | None = None
-    #: Corrections (on odometry, after settling) of a turn or stop that settled off target.
-    max_corrections: int = 2
+    #: Corrections (on odometry, while settling) of a turn or stop that settles off target.
+    max_corrections: int = 4
 
     def __post_init__(self) -> None:
         try:
@@ -1049,14 +1049,11 @@ class _Loop:
         true_target = true0 + angle + wrap_angle(from_yaw - float(self.plant.odometry()[2]))
         first = len(self.poses)
         target = from_yaw + angle
-        for attempt in range(self.config.max_corrections + 1):
-            remaining = wrap_angle(target - float(self.plant.odometry()[2]))
-            if attempt and (self.fell or abs(remaining) <= self._turn_tolerance(angle)):
-                break
-            self._turn_once(target)
+        self._turn_once(target)
+        if self.predictor is None:
             self._settle()
-            if self.predictor is None:
-                break
+        else:
+            self._hold_yaw(target, self._turn_tolerance(angle))
         record.execution_end_s = float(self.plant.time)
         if not self._simulated:
             return
@@ -1072,6 +1069,43 @@ class _Loop:
             "error_deg": abs(math.degrees(settled - commanded)),
             "overshoot_deg": math.degrees(overshoot),
         }
+
+    def _hold_yaw(self, target: float, tolerance: float) -> None:
+        """Wait until settled, closing the loop on odometry meanwhile: when the robot is
+        predicted to come to rest more than ``tolerance`` (rad) off ``target`` (a standing
+        legged robot creeps), turn again, at most ``max_corrections`` times per settle wait."""
+        rule = self.config.settle
+        dt = self.config.follower.dt
+        waited, corrections = 0.0, 0
+        while not self.fell:
+            err = wrap_angle(target - float(self.plant.odometry()[2]))
+            rest = float(self.predictor.rest_after(None, dt)[2])
+            off = err - rest
+            coasting_back = abs(rest) >= 0.5 * tolerance and off * err < 0
+            if abs(off) > tolerance and not coasting_back:
+                if corrections >= self.config.max_corrections:
+                    return
+                corrections += 1
+                self._correct_yaw(target, tolerance)
+                waited = 0.0
+                continue
+            if rule.settled(self.odometry[-200:]) or waited >= rule.max_wait_s - 1e-9:
+                return
+            self._apply(Twist())
+            waited += dt
+
+    def _correct_yaw(self, target: float, tolerance: float) -> None:
+        """Close the loop on odometry: turn slowly (just above the believed dead band) toward
+        ``target`` until within half of ``tolerance`` (rad)."""
+        cfg = self.config.follower
+        slow = 1.3 * self.predictor.profile.command.dead_band_yaw
+        for _ in range(self.config.max_steps_per_call):
+            err = wrap_angle(target - float(self.plant.odometry()[2]))
+            if abs(err) <= 0.5 * tolerance:
+                return
+            wz = math.copysign(min(cfg.max_wz, max(slow, cfg.heading_gain * abs(err))), err)
+            if not self._apply(Twist(0.0, 0.0, wz)):
+                return
 
     def _turn_tolerance(self, angle: float) -> float:
         """How far off a settled turn may end before it is corrected (rad): half the accepted
