@@ -59,7 +59,8 @@ class World:
         """The frame source: RGB-D frames rendered at the plant's current state, carrying the
         plant's estimated body state and odometry at capture."""
         plant = self.plant
-        return MujocoFrames(self.sensors, self.data, lambda: (plant.body_state(), plant.odometry()))
+        body = getattr(plant, "capture_body_state", plant.body_state)
+        return MujocoFrames(self.sensors, self.data, lambda: (body(), plant.odometry()))
 
     def world_T_body(self, body: str) -> np.ndarray:
         """TRUE pose of a body in the world (after the plant posed the robot)."""

@@ -35,6 +35,7 @@ from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig
+from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import rot_z, wrap_angle
 from traj_vln_mj.robot.constants import G1
@@ -66,6 +67,9 @@ class PhysicsPlantConfig:
     command_duration_s: float = 0.25
     #: Odometry drift (default: the shipped G1 profile's; all rates 0 gives the truth).
     odometry: OdometryDriftConfig = field(default_factory=lambda: _shipped_drift())
+    #: IMU / joint-state latency and noise, camera-IMU offset (default: the G1 profile's
+    #: ``[sensing]``; all 0: ``body_state()`` is the truth).
+    sensing: SensorTiming = field(default_factory=lambda: _shipped_sensing())
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -82,6 +86,12 @@ def _shipped_drift() -> OdometryDriftConfig:
     from traj_vln_mj.control.response import shipped_odometry_drift
 
     return shipped_odometry_drift()
+
+
+def _shipped_sensing() -> SensorTiming:
+    from traj_vln_mj.control.response import load_response_profile
+
+    return load_response_profile().sensing
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -153,6 +163,8 @@ class PhysicsPlant:
         self._clearance: np.ndarray | None = None
         self._debt = 0.0
         self.drift = OdometryDrift(self.config.odometry)
+        self.estimator = BodyEstimator(self.config.sensing)
+        self._recording = False
         self._command = Twist()
         self._command_until = 0.0
         self.collisions = 0
@@ -189,6 +201,7 @@ class PhysicsPlant:
         mujoco.mj_forward(m, d)
         self._debt = 0.0
         self._command, self._command_until = Twist(), 0.0
+        self._recording = False
         self._run(self.config.settle_s, Twist())
         self._place(np.array([x, y, yaw]))
         d.time = 0.0
@@ -196,6 +209,9 @@ class PhysicsPlant:
         self.fell = self._has_fallen()
         mujoco.mj_forward(m, d)
         self.drift.reset(self.true_pose2d())
+        self.estimator.reset()
+        self.estimator.record(self.time, self.true_body_state())
+        self._recording = True
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
@@ -241,7 +257,17 @@ class PhysicsPlant:
         return np.array([float(x), float(y), math.atan2(r[1, 0], r[0, 0])])
 
     def body_state(self) -> BodyState:
-        """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height."""
+        """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height, as
+        the robot's estimator reports them now (``sensing``: late and noisy)."""
+        return self.estimator.view(self.time)
+
+    def capture_body_state(self) -> BodyState:
+        """The body state the robot pairs with a camera frame captured now (the estimator's
+        view of ``camera_imu_offset_s`` earlier)."""
+        return self.estimator.view(self.time - self.config.sensing.camera_imu_offset_s)
+
+    def true_body_state(self) -> BodyState:
+        """The true joint positions, pelvis attitude and height now."""
         return body_state_mujoco(self.data, self._free_q, self._joint_qadr, self.floor_z)
 
     def _place(self, pose2d: np.ndarray) -> None:
@@ -319,6 +345,8 @@ class PhysicsPlant:
                 ctl.apply_torques(d)
                 mujoco.mj_step(m, d)
                 touched = touched or self._touching()
+            if self._recording:
+                self.estimator.record(float(d.time), self.true_body_state())
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
         return touched

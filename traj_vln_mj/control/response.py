@@ -47,6 +47,7 @@ import numpy as np
 from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig, relative_pose2d
+from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
 
@@ -143,6 +144,8 @@ class ResponseProfile:
     tracking: Tracking = field(default_factory=Tracking)
     sway: Sway = field(default_factory=Sway)
     odometry: OdometryDriftConfig = field(default_factory=OdometryDriftConfig)
+    #: IMU / joint-state latency and noise, camera-IMU offset (what ``body_state()`` reports).
+    sensing: SensorTiming = field(default_factory=SensorTiming)
     #: Integration step of the response (s); ``apply`` periods are split into whole substeps.
     substep_s: float = 0.01
 
@@ -156,6 +159,7 @@ _SECTIONS: dict[str, type] = {
     "tracking": Tracking,
     "sway": Sway,
     "odometry": OdometryDriftConfig,
+    "sensing": SensorTiming,
 }
 
 
@@ -443,6 +447,7 @@ class ResponsePlant:
         self.profile = profile or load_response_profile()
         self.response = ResponseModel(self.profile)
         self.drift = OdometryDrift(self.profile.odometry)
+        self.estimator = BodyEstimator(self.profile.sensing)
 
     # -- what the world and the twin read from the base
     @property
@@ -487,6 +492,8 @@ class ResponsePlant:
         self.base.pelvis_roll_pitch = (0.0, 0.0)
         self.base.reset(pose2d)
         self.drift.reset(self.base.true_pose2d())
+        self.estimator.reset()
+        self.estimator.record(self.time, self.base.body_state())
 
     def command(self, twist: Twist, duration: float) -> None:
         """Send ``twist`` now, valid for ``duration`` seconds (the SDK's ``SetVelocity``)."""
@@ -502,6 +509,7 @@ class ResponsePlant:
         self.base.pelvis_roll_pitch = tuple(self.response.sway())
         step = self.base.apply(Twist(rel[0] / dt, rel[1] / dt, dyaw / dt), dt)
         self.drift.update(self.base.true_pose2d(), dt)
+        self.estimator.record(self.time, self.base.body_state())
         return PlantStep(self.odometry(), step.collided, False)
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
@@ -522,7 +530,17 @@ class ResponsePlant:
         return self.base.true_pose2d()
 
     def body_state(self) -> BodyState:
-        """Joint positions and the pelvis attitude of the posed (swaying) body."""
+        """Joint positions and the pelvis attitude of the posed (swaying) body as the robot's
+        estimator reports them now (``[sensing]``: late and noisy)."""
+        return self.estimator.view(self.time)
+
+    def capture_body_state(self) -> BodyState:
+        """The body state the robot pairs with a camera frame captured now (the estimator's
+        view of ``camera_imu_offset_s`` earlier)."""
+        return self.estimator.view(self.time - self.profile.sensing.camera_imu_offset_s)
+
+    def true_body_state(self) -> BodyState:
+        """The posed body's true joint positions and pelvis attitude."""
         return self.base.body_state()
 
 
@@ -533,6 +551,7 @@ __all__ = [
     "ResponseModel",
     "ResponsePlant",
     "ResponseProfile",
+    "SensorTiming",
     "Sway",
     "SwayAngles",
     "Tracking",
