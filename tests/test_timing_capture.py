@@ -33,7 +33,7 @@ def test_a_frame_carries_the_estimators_state_at_its_capture(response_world):
     frame = w.frames.frame("head", depth=False)
     assert frame.time == pytest.approx(w.plant.time)
     assert np.allclose(frame.odometry_pose2d, w.plant.odometry())
-    assert frame.body_state == w.plant.body_state()
+    assert frame.body_state == w.plant.capture_body_state()
     assert frame.body_state.pelvis_roll != 0.0  # the swaying torso, as the IMU reports it
     w.plant.apply(Twist(0.4, 0.0, 0.2), 0.1)  # the robot moves on; the frame keeps its time
     assert not np.allclose(frame.odometry_pose2d, w.plant.odometry())

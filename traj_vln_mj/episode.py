@@ -526,6 +526,7 @@ class _Loop:
             self._coast = lambda dt: self.plant.apply(Twist(), dt)
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
+        self._waited_until: float | None = None
         self.reference: np.ndarray | None = None
         self.episode_reference: np.ndarray | None = None
 
@@ -1071,18 +1072,17 @@ class _Loop:
         }
 
     def _hold_yaw(self, target: float, tolerance: float) -> None:
-        """Wait until settled, closing the loop on odometry meanwhile: when the robot is
-        predicted to come to rest more than ``tolerance`` (rad) off ``target`` (a standing
-        legged robot creeps), turn again, at most ``max_corrections`` times per settle wait."""
+        """Wait until settled, closing the loop on odometry meanwhile: once the believed
+        response has come to rest, a robot more than ``tolerance`` (rad) off ``target`` (it
+        coasted otherwise than believed, or creeps while standing) turns again, at most
+        ``max_corrections`` times."""
         rule = self.config.settle
         dt = self.config.follower.dt
         waited, corrections = 0.0, 0
         while not self.fell:
             err = wrap_angle(target - float(self.plant.odometry()[2]))
-            rest = float(self.predictor.rest_after(None, dt)[2])
-            off = err - rest
-            coasting_back = abs(rest) >= 0.5 * tolerance and off * err < 0
-            if abs(off) > tolerance and not coasting_back:
+            believed_at_rest = abs(float(self.predictor.rest_after(None, dt)[2])) < 0.1 * tolerance
+            if believed_at_rest and abs(err) > tolerance:
                 if corrections >= self.config.max_corrections:
                     return
                 corrections += 1
@@ -1090,27 +1090,28 @@ class _Loop:
                 waited = 0.0
                 continue
             if rule.settled(self.odometry[-200:]) or waited >= rule.max_wait_s - 1e-9:
+                self._waited_until = self.plant.time
                 return
             self._apply(Twist())
             waited += dt
 
     def _correct_yaw(self, target: float, tolerance: float) -> None:
         """Close the loop on odometry: turn slowly (just above the believed dead band) toward
-        ``target`` until within half of ``tolerance`` (rad)."""
+        ``target`` until within a third of ``tolerance`` (rad)."""
         cfg = self.config.follower
         slow = 1.3 * self.predictor.profile.command.dead_band_yaw
         for _ in range(self.config.max_steps_per_call):
             err = wrap_angle(target - float(self.plant.odometry()[2]))
-            if abs(err) <= 0.5 * tolerance:
+            if abs(err) <= tolerance / 3:
                 return
             wz = math.copysign(min(cfg.max_wz, max(slow, cfg.heading_gain * abs(err))), err)
             if not self._apply(Twist(0.0, 0.0, wz)):
                 return
 
     def _turn_tolerance(self, angle: float) -> float:
-        """How far off a settled turn may end before it is corrected (rad): half the accepted
-        max(2 deg, 5 %)."""
-        return 0.5 * max(math.radians(2.0), 0.05 * abs(angle))
+        """How far off a settled turn may end before it is corrected (rad): three quarters of
+        the accepted max(2 deg, 5 %)."""
+        return 0.75 * max(math.radians(2.0), 0.05 * abs(angle))
 
     def _turn_once(self, target: float) -> None:
         """Turn toward odometry yaw ``target``, stopping in time for the predicted coast."""
@@ -1129,7 +1130,7 @@ class _Loop:
                     return sign * float(self.predictor.rest_after(t, cfg.dt)[2])
 
                 if rest(1.0) > abs(err):
-                    if rest(0.0) >= abs(err) - cfg.turn_tolerance:
+                    if rest(0.0) >= abs(err) - 0.2 * cfg.turn_tolerance:
                         return
                     twist = self._scaled(
                         twist, rest, abs(err), lambda t, k: Twist(0.0, 0.0, t.wz * k)
@@ -1141,12 +1142,15 @@ class _Loop:
         """Send zero twists until the odometry says the robot stands (or ``max_wait_s``)."""
         rule = self.config.settle
         dt = self.config.follower.dt
+        if self._waited_until == self.plant.time:
+            return  # a wait just ended and nothing happened since: no second wait
         waited = 0.0
         while not self.fell and not rule.settled(self.odometry[-200:]):
             if waited >= rule.max_wait_s - 1e-9:
-                return
+                break
             self._apply(Twist())
             waited += dt
+        self._waited_until = self.plant.time
 
     def _elapse(self, seconds: float) -> None:
         """Let ``seconds`` pass while a call is pending: in sync mode nothing is sent (the last

@@ -46,7 +46,7 @@ class SettleRule:
                 return True
         else:
             first = int(np.searchsorted(rows[:, 0], t_end - self.hold_s - 1e-9, side="left"))
-            window = rows[max(0, first - 1) :]
+            window = rows[min(first, len(rows) - 2) :]
         dt = np.diff(window[:, 0])
         ok = dt > 1e-9
         if not ok.any():
