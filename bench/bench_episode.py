@@ -12,7 +12,8 @@ and the recording's size. (d) With the physics extra installed, the same teacher
 ``physics_real_time_factor`` (target >= 8), next to (b)'s kinematic ``real_time_factor`` of the
 same run; ``--no-physics`` skips it. (e) The same under ``--plant response`` (the kinematic base
 behind the G1 controller's measured response): ``response_real_time_factor`` (target >= 10);
-``--no-response`` skips it.
+``--no-response`` skips it. (f) ``latency_real_time_factor``: the response plant's teacher
+episodes with ``--planner-latency 1.0`` (sync planning, video off; target >= 10), beside (e).
 """
 
 from __future__ import annotations
@@ -79,13 +80,13 @@ def bench_views(world, frames: int) -> dict[str, float]:
     return out
 
 
-def bench_episodes(world, episodes) -> dict[str, float]:
+def bench_episodes(world, episodes, config: EpisodeConfig | None = None) -> dict[str, float]:
     """Teacher episodes without video: real-time factor and wall-time split."""
     sim, wall = 0.0, 0.0
     split = {"rendering": 0.0, "planning": 0.0, "control": 0.0}
     for ep in episodes:
         result = run_episode(
-            world, make_planner("teacher"), EpisodeConfig(), episode=ep, video=False
+            world, make_planner("teacher"), config or EpisodeConfig(), episode=ep, video=False
         )
         sim += result.metrics.sim_time_s
         wall += result.timing["total"]
@@ -159,6 +160,11 @@ def main() -> None:
         world = build_world(scene, plant="response")
         for name, value in bench_episodes(world, scene.episodes[: args.episodes]).items():
             print(f"response_{name}: {value:.3f}")
+        # (f) the same with 1 s of simulated planner latency per stage (the robot coasts and
+        # stands meanwhile: more simulated time per call, the same planning work)
+        latency = EpisodeConfig(planner_latency="1.0")
+        rtf = bench_episodes(world, scene.episodes[: args.episodes], latency)["real_time_factor"]
+        print(f"latency_real_time_factor: {rtf:.3f}")
         world.close()
 
 

@@ -35,6 +35,9 @@ METRICS: tuple[tuple[str, str, float, int], ...] = (
     ("sdtw", "SDTW", 100.0, 1),
     ("collisions", "Coll", 1.0, 1),
 )
+#: Per-call truth measures (``{"mean", "max"}`` per episode, None when it has none): a group
+#: gets the mean of its episodes' means (with its interval) and ``NAME_max``, the largest max.
+CALL_MEASURES = ("waypoint_error_m", "turn_error_deg", "turn_overshoot_deg", "stop_overshoot_m")
 #: The metrics fields saying how the measures were computed (see traj_vln_mj.metrics).
 MEASURE_SETTINGS = ("dtw", "path_sampling_m")
 UNRECORDED = "unrecorded"
@@ -96,6 +99,11 @@ def _summarise(split: str, scene: str, wpc: int, records: list[dict[str, Any]]) 
         )
         for name, *_ in METRICS
     }
+    for name in CALL_MEASURES:
+        stats = [r["metrics"][name] for r in ok if isinstance(r["metrics"].get(name), dict)]
+        metrics[name] = mean_interval([v["mean"] for v in stats])
+        worst = max((v["max"] for v in stats), default=None)
+        metrics[f"{name}_max"] = Interval(worst, None, None)
     return GroupSummary(
         split=split,
         scene=scene,
