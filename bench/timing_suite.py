@@ -6,7 +6,8 @@ Run: ``python bench/timing_suite.py [--episodes N] [--only NAME ...]``. Configur
 - ``response_async``: ``--plant response --planner-latency 1.0 --planning async``;
 - ``physics``: ``--plant physics`` (the G1 walking on its policy; needs the physics extra).
 
-For each it prints ``name: value`` lines: episodes, SR, falls, the largest turn error and its
+For each it prints ``name: value`` lines: episodes, SR, falls, NE, nDTW, collisions and
+simulated seconds per episode, the largest turn error and its
 share within max(2 deg, 5 %) of the commanded angle, the mean and max ``waypoint_error_m``,
 and whether the targets hold (``CONFIG_targets_met: 1``; response SR >= 0.9, physics SR >= 0.8
 with 0 falls, every turn within max(2 deg, 5 %), ``waypoint_error_m`` mean <= 0.03 m).
@@ -52,6 +53,7 @@ def run_config(name: str, episodes) -> dict[str, float]:
     """Run one configuration over ``episodes``; its figures."""
     plant, settings, min_sr = CONFIGS[name]
     sr, falls, turn_ok, turn_max, wp_means, wp_max = [], 0, [], 0.0, [], 0.0
+    ne, ndtw, collisions, sim_s = [], [], [], 0.0
     t0 = time.perf_counter()
     worlds: dict[tuple[str, int], tuple] = {}  # (the storey's scene, kept alive; its world)
     try:
@@ -70,6 +72,10 @@ def run_config(name: str, episodes) -> dict[str, float]:
             m = result.metrics
             sr.append(m.sr)
             falls += m.falls
+            ne.append(m.ne)
+            ndtw.append(m.ndtw)
+            collisions.append(m.collisions)
+            sim_s += m.sim_time_s
             for call in result.calls:
                 if call.turn is not None:
                     limit = max(2.0, 0.05 * abs(call.turn["commanded_deg"]))
@@ -85,6 +91,10 @@ def run_config(name: str, episodes) -> dict[str, float]:
         "episodes": float(len(sr)),
         "sr": float(np.mean(sr)) if sr else float("nan"),
         "falls": float(falls),
+        "ne_m": float(np.mean(ne)) if ne else float("nan"),
+        "ndtw": float(np.mean(ndtw)) if ndtw else float("nan"),
+        "collisions_per_episode": float(np.mean(collisions)) if collisions else float("nan"),
+        "sim_s_per_episode": sim_s / max(1, len(sr)),
         "turns": float(len(turn_ok)),
         "turns_within_tolerance": float(np.mean(turn_ok)) if turn_ok else 1.0,
         "turn_error_deg_max": turn_max,
