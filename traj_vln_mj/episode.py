@@ -245,6 +245,10 @@ class EpisodeResult:
     fall_times: list[float] = field(default_factory=list)
 
 
+#: Timestamps above this (s) are system-clock epoch times (2001 on), not an episode's clock.
+_EPOCH_2001 = 978307200.0
+
+
 class _Clock:
     def __init__(self) -> None:
         self.totals: dict[str, float] = {}
@@ -775,14 +779,30 @@ class _Loop:
         t0 = time.perf_counter()
         frame = self.frames.frame(camera, depth=depth)
         if frame.body_state is None or frame.odometry_pose2d is None:
-            frame = replace(
+            frame = self._with_capture_state(frame)
+        self.clock.add("rendering", time.perf_counter() - t0)
+        return frame
+
+    def _with_capture_state(self, frame: Frame) -> Frame:
+        """``frame`` with the robot's body state and odometry pose at its capture, on the
+        plant's clock. A base with a state history (``state_at``: the SDK base) interpolates
+        it at the frame's timestamp where that is a system-clock (epoch) time, as RealSense
+        frames in the global time domain are (``time_of_epoch`` maps it); otherwise the
+        state now."""
+        now = float(self.plant.time)
+        state_at = getattr(self.plant, "state_at", None)
+        if state_at is None:
+            return replace(
                 frame,
                 body_state=self.plant.body_state(),
                 odometry_pose2d=self.plant.odometry(),
-                time=float(self.plant.time),
+                time=now,
             )
-        self.clock.add("rendering", time.perf_counter() - t0)
-        return frame
+        t = now
+        if frame.time > _EPOCH_2001 and hasattr(self.plant, "time_of_epoch"):
+            t = min(now, float(self.plant.time_of_epoch(frame.time)))
+        body, pose = state_at(t)
+        return replace(frame, body_state=body, odometry_pose2d=pose, time=t)
 
     def _call(self, record: CallRecord) -> str:
         cfg = self.config

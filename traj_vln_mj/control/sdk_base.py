@@ -26,6 +26,7 @@ import json
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -33,6 +34,12 @@ import numpy as np
 
 from traj_vln_mj.control.base import PlantKind, PlantStep
 from traj_vln_mj.control.follower import FollowerConfig, Twist
+from traj_vln_mj.control.sensing import (
+    HISTORY_S,
+    bracket,
+    interpolate_body_state,
+    interpolate_pose2d,
+)
 from traj_vln_mj.errors import ConfigError, PlantError, TrajVlnError
 from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.robot.body_state import BodyState
@@ -56,6 +63,13 @@ RPC_CLIENT_TIMEOUT = 3104
 MAX_UNANSWERED = 3
 #: Number of motor slots in ``unitree_hg`` ``LowState_``.
 HG_MOTOR_SLOTS = 35
+
+
+def _keep(history: deque, now: float, sample: Any) -> None:
+    """Append ``sample`` at ``now`` and drop what is older than the state history keeps."""
+    history.append((now, sample))
+    while len(history) > 2 and history[1][0] < now - HISTORY_S:
+        history.popleft()
 
 
 class SdkError(TrajVlnError, RuntimeError):
@@ -365,6 +379,9 @@ class SdkBase:
         self._low_sub.Init(self._on_low, 1)
         self._origin_odom = np.zeros(3)
         self._origin = np.zeros(3)
+        #: (arrival time.monotonic(), sample) of the last HISTORY_S of each topic
+        self._odom_history: deque[tuple[float, Odometry]] = deque()
+        self._low_history: deque[tuple[float, Any]] = deque()
         self._t0 = time.monotonic()
         self._next_tick: float | None = None
         self._halted: str | None = None
@@ -376,12 +393,47 @@ class SdkBase:
 
     def _on_odom(self, msg: Any) -> None:
         odom = decode_sport_state(msg)
+        now = time.monotonic()
         with self._lock:
-            self._odom, self._odom_at = odom, time.monotonic()
+            self._odom, self._odom_at = odom, now
+            _keep(self._odom_history, now, odom)
 
     def _on_low(self, msg: Any) -> None:
+        now = time.monotonic()
         with self._lock:
             self._low = msg
+            _keep(self._low_history, now, msg)
+
+    def state_at(self, t: float) -> tuple[BodyState, np.ndarray]:
+        """The body state and the odometry pose (episode frame) at ``t`` s of this base's clock
+        (:attr:`time`), interpolated between the ``rt/lowstate`` and ``rt/odommodestate``
+        samples received around it (their arrival times; the last ``HISTORY_S`` are kept);
+        outside the history the nearest sample, and the current state before any."""
+        when = self._t0 + float(t)
+        with self._lock:
+            odom = list(self._odom_history)
+            low = list(self._low_history)
+        if not odom:
+            return self.body_state(), self.odometry()
+        i, j, w = bracket([a for a, _ in odom], when)
+        raw = interpolate_pose2d(odom[i][1].pose2d, odom[j][1].pose2d, w)
+        pose = compose_pose2d(self._origin, relative_pose2d(self._origin_odom, raw))
+        height = (1 - w) * odom[i][1].body_height + w * odom[j][1].body_height
+        height = height if height > 0 else G1.STAND_PELVIS_HEIGHT
+        if not low:
+            return BodyState(pelvis_height=height), pose
+        i, j, w = bracket([a for a, _ in low], when)
+        body = interpolate_body_state(
+            decode_lowstate(low[i][1], pelvis_height=height),
+            decode_lowstate(low[j][1], pelvis_height=height),
+            w,
+        )
+        return body, pose
+
+    def time_of_epoch(self, epoch_s: float) -> float:
+        """This base's clock (:attr:`time`) at the system-clock (epoch) time ``epoch_s``: how a
+        RealSense frame's global-time timestamp is put on the robot's clock."""
+        return float(epoch_s) - (time.time() - self.time)
 
     # -- the robot's state ---------------------------------------------------------------------
 

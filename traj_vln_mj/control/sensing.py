@@ -135,17 +135,53 @@ class BodyEstimator:
         times = [s[0] for s in samples]
         k = int(np.searchsorted(times, t, side="right"))
         (t0, _, a), (t1, _, b) = samples[k - 1], samples[k]
-        w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
-        joints = {
-            name: (1 - w) * a.joint_positions[name] + w * b.joint_positions.get(name, value)
-            for name, value in a.joint_positions.items()
-        }
-        return BodyState(
-            joint_positions=joints,
-            pelvis_roll=(1 - w) * a.pelvis_roll + w * b.pelvis_roll,
-            pelvis_pitch=(1 - w) * a.pelvis_pitch + w * b.pelvis_pitch,
-            pelvis_height=(1 - w) * a.pelvis_height + w * b.pelvis_height,
-        )
+        return interpolate_body_state(a, b, 0.0 if t1 <= t0 else (t - t0) / (t1 - t0))
 
 
-__all__ = ["HISTORY_S", "BodyEstimator", "SensorTiming"]
+def interpolate_body_state(a: BodyState, b: BodyState, w: float) -> BodyState:
+    """``(1 - w) a + w b`` of two body states, joint by joint (``a``'s joints)."""
+    joints = {
+        name: (1 - w) * value + w * b.joint_positions.get(name, value)
+        for name, value in a.joint_positions.items()
+    }
+    return BodyState(
+        joint_positions=joints,
+        pelvis_roll=(1 - w) * a.pelvis_roll + w * b.pelvis_roll,
+        pelvis_pitch=(1 - w) * a.pelvis_pitch + w * b.pelvis_pitch,
+        pelvis_height=(1 - w) * a.pelvis_height + w * b.pelvis_height,
+    )
+
+
+def interpolate_pose2d(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """``(1 - w) a + w b`` of two poses (x, y, yaw), the yaw along the shorter way round."""
+    dyaw = math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))
+    yaw = float(a[2]) + w * dyaw
+    return np.array(
+        [
+            (1 - w) * float(a[0]) + w * float(b[0]),
+            (1 - w) * float(a[1]) + w * float(b[1]),
+            math.atan2(math.sin(yaw), math.cos(yaw)),
+        ]
+    )
+
+
+def bracket(times: list[float], t: float) -> tuple[int, int, float]:
+    """Indices of the samples around ``t`` in non-decreasing ``times`` and the weight of the
+    later one (outside the range: the nearest sample twice)."""
+    if t <= times[0]:
+        return 0, 0, 0.0
+    if t >= times[-1]:
+        return len(times) - 1, len(times) - 1, 0.0
+    k = int(np.searchsorted(times, t, side="right"))
+    t0, t1 = times[k - 1], times[k]
+    return k - 1, k, 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+
+
+__all__ = [
+    "HISTORY_S",
+    "BodyEstimator",
+    "SensorTiming",
+    "bracket",
+    "interpolate_body_state",
+    "interpolate_pose2d",
+]

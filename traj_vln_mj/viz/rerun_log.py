@@ -449,6 +449,7 @@ class EpisodeRecording:
                 )
             if record.down_frame is not None:
                 self._log_down(rec, record, note, poses)
+            self._log_call_times(rec, record)
             if note is not None:
                 t_start = note["t_end"]
         for t in result.collision_times:  # one event per control period in collision
@@ -459,6 +460,29 @@ class EpisodeRecording:
             rec.log("events", rr.TextLog("the robot fell", level=rr.TextLogLevel.ERROR))
         rec.set_time("sim_time", duration=t_start)
         rec.log("events", rr.TextLog(f"episode ended: {result.termination}"))
+
+    #: A call's times (episode.json's names) and what each marks, logged as timing events.
+    _CALL_TIMES = (
+        ("capture_time_s", "forward capture"),
+        ("down_capture_time_s", "down capture"),
+        ("answer_time_s", "answer arrives"),
+        ("execution_start_s", "execution starts"),
+        ("execution_end_s", "execution ends (settled)"),
+    )
+
+    def _log_call_times(self, rec, record) -> None:
+        """One ``timing`` event at each of the call's times (capture, answer, execution)."""
+        rr = self.rr
+        latency = sum(e.get("latency_s", 0.0) for e in getattr(record, "latency", ()) or ())
+        for key, what in self._CALL_TIMES:
+            t = getattr(record, key, None)
+            if t is None:
+                continue
+            rec.set_time("sim_time", duration=float(t))
+            line = f"call {record.index}: {what}"
+            if key == "answer_time_s":
+                line += f" (latency {latency:.2f} s)"
+            rec.log("timing", rr.TextLog(line))
 
     def _log_down(self, rec, record, note, poses) -> None:
         rr = self.rr
