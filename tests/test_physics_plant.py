@@ -147,7 +147,7 @@ def test_body_state_is_the_pelvis_attitude_in_its_yaw_frame(plant):
     rolls = []
     for _ in range(30):
         plant.apply(Twist(0.4, 0.0, 0.3), DT)
-        state = plant.body_state()
+        state = plant.true_body_state()  # body_state() is the estimator's (late, noisy) view
         rolls.append(state.pelvis_roll)
         yaw = plant.true_pose2d()[2]  # the truth (odometry drifts)
         pelvis = plant.model.body(G1.ROOT_BODY).id

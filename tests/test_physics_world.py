@@ -59,12 +59,13 @@ def test_base_T_cam_from_the_body_state_is_the_rendered_camera(world):
     for _ in range(20):
         plant.apply(Twist(0.4, 0.0, 0.1), 0.1)
         for cam in ("head", "neck"):
-            ours = world.base_T_cam(cam)
+            # from the TRUE body state (body_state() is the estimator's late, noisy view)
+            ours = world.cameras().base_T_cam(cam, plant.true_body_state())
             world_T_cam = world_T_cam_mujoco(world.data, world.model.camera(cam).id)
             truth = invert_transform(world.world_T_base()) @ world_T_cam
             np.testing.assert_allclose(ours[:3, 3], truth[:3, 3], atol=1e-5)
             assert rotation_angle(ours[:3, :3], truth[:3, :3]) < 1e-5
-        head = world.base_T_cam("head")
+        head = world.cameras().base_T_cam("head", plant.true_body_state())
         heights.append(head[2, 3])
     assert np.ptp(heights) > 0.005
 

@@ -151,13 +151,18 @@ def test_sway_reaches_the_rendered_cameras_and_the_body_state(world, start):
         plant.apply(Twist(0.0, 0.0, 0.0), DT)
     for _ in range(30):
         plant.apply(Twist(0.4), DT)
-        b = plant.body_state()
+        b = plant.true_body_state()
         rolls.append(b.pelvis_roll)
         world_T_cam = world.sensors.world_T_cam(world.data, G1.HEAD_CAMERA)
-        # what the robot computes from its body state is where the camera really is
+        # what the true body state gives is where the camera really is
         world_T_base = world_T_base_from_pose2d(*plant.true_pose2d())
         true_base_T_cam = invert_transform(world_T_base) @ world_T_cam
-        np.testing.assert_allclose(world.base_T_cam(G1.HEAD_CAMERA), true_base_T_cam, atol=2e-3)
+        cameras = world.cameras()
+        np.testing.assert_allclose(
+            cameras.base_T_cam(G1.HEAD_CAMERA, b), true_base_T_cam, atol=2e-3
+        )
+        # the robot's estimate (the IMU late and noisy, [sensing]) is near it, not on it
+        np.testing.assert_allclose(world.base_T_cam(G1.HEAD_CAMERA), true_base_T_cam, atol=1e-2)
         # the camera turned relative to the base versus the upright standing pose
         r = (invert_transform(base0) @ upright)[:3, :3].T @ true_base_T_cam[:3, :3]
         tilts.append(math.degrees(math.acos(min(1.0, (np.trace(r) - 1) / 2))))

@@ -367,6 +367,9 @@ class SdkBase:
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
 
         self._lock = threading.Lock()
+        #: (arrival time.monotonic(), sample) of the last HISTORY_S of each topic
+        self._odom_history: deque[tuple[float, Odometry]] = deque()
+        self._low_history: deque[tuple[float, Any]] = deque()
         self._odom: Odometry | None = None
         self._odom_at = 0.0  # monotonic receipt time
         self._low: Any = None
@@ -379,9 +382,6 @@ class SdkBase:
         self._low_sub.Init(self._on_low, 1)
         self._origin_odom = np.zeros(3)
         self._origin = np.zeros(3)
-        #: (arrival time.monotonic(), sample) of the last HISTORY_S of each topic
-        self._odom_history: deque[tuple[float, Odometry]] = deque()
-        self._low_history: deque[tuple[float, Any]] = deque()
         self._t0 = time.monotonic()
         self._next_tick: float | None = None
         self._halted: str | None = None
