@@ -112,7 +112,7 @@ class EpisodeConfig:
     coast_prediction: bool = True
     believed_response: str | None = None
     #: Corrections (on odometry, while settling) of a turn or stop that settles off target.
-    max_corrections: int = 4
+    max_corrections: int = 20
 
     def __post_init__(self) -> None:
         try:
@@ -1095,18 +1095,26 @@ class _Loop:
         """Wait until settled, closing the loop on odometry meanwhile: once the believed
         response has come to rest, a robot more than ``tolerance`` (rad) off ``target`` (it
         coasted otherwise than believed, or creeps while standing) turns again, at most
-        ``max_corrections`` times."""
+        ``max_corrections`` times: predicted as the turn itself, or slowly on odometry once a
+        predicted correction fell short (the robot stops sooner than believed)."""
         rule = self.config.settle
         dt = self.config.follower.dt
-        waited, corrections = 0.0, 0
+        waited, corrections, limit = 0.0, 0, self.config.max_corrections
+        last: float | None = None  # the error before the last predicted correction
         while not self.fell:
             err = wrap_angle(target - float(self.plant.odometry()[2]))
             believed_at_rest = abs(float(self.predictor.rest_after(None, dt)[2])) < 0.1 * tolerance
             if believed_at_rest and abs(err) > tolerance:
-                if corrections >= self.config.max_corrections:
-                    return
+                if corrections >= limit:
+                    return  # the next settle wait (sync capture) waits on
                 corrections += 1
-                self._correct_yaw(target, tolerance)
+                # predicted corrections while the belief holds; once one fell short by more
+                # than half (the robot stops sooner than believed), slow ones on odometry
+                if last is not None and err * last > 0 and abs(err) > 0.5 * abs(last):
+                    self._correct_yaw(target, tolerance)
+                else:
+                    last = err
+                    self._turn_once(target)
                 waited = 0.0
                 continue
             if rule.settled(self.odometry[-200:]) or waited >= rule.max_wait_s - 1e-9:
@@ -1129,9 +1137,9 @@ class _Loop:
                 return
 
     def _turn_tolerance(self, angle: float) -> float:
-        """How far off a settled turn may end before it is corrected (rad): three quarters of
-        the accepted max(2 deg, 5 %)."""
-        return 0.75 * max(math.radians(2.0), 0.05 * abs(angle))
+        """How far off a settled turn may end before it is corrected (rad): half the accepted
+        max(2 deg, 5 %)."""
+        return 0.5 * max(math.radians(2.0), 0.05 * abs(angle))
 
     def _turn_once(self, target: float) -> None:
         """Turn toward odometry yaw ``target``, stopping in time for the predicted coast."""
