@@ -1101,12 +1101,15 @@ class _Loop:
         dt = self.config.follower.dt
         waited, corrections, limit = 0.0, 0, self.config.max_corrections
         last: float | None = None  # the error before the last predicted correction
+        touching = len(self.collision_times)
         while not self.fell:
+            if len(self.collision_times) > touching:
+                limit = corrections  # the body touches something: stop turning, just settle
             err = wrap_angle(target - float(self.plant.odometry()[2]))
             believed_at_rest = abs(float(self.predictor.rest_after(None, dt)[2])) < 0.1 * tolerance
             if believed_at_rest and abs(err) > tolerance:
                 if corrections >= limit:
-                    return  # the next settle wait (sync capture) waits on
+                    return  # the next settle wait (a sync capture's) waits on
                 corrections += 1
                 # predicted corrections while the belief holds; once one fell short by more
                 # than half (the robot stops sooner than believed), slow ones on odometry
