@@ -220,18 +220,22 @@ def export_samples(
     append: bool = False,
     plant: str = "kinematic",
     guard: str = "on",
+    planner_latency: str = "0",
+    planning: str = "sync",
 ) -> dict[str, Any]:
     """Run the teacher on ``episodes`` of ``scene`` (default: all its episodes) and export samples.
 
     ``plant``: ``kinematic`` or ``physics`` (the G1 walking on its locomotion policy: the images
     are rendered from the swaying torso); ``guard``: ``on`` or ``off`` (nothing keeps the robot
-    off obstacles before contact: :mod:`traj_vln_mj.control.guard`). Returns the dataset info
-    (also written to ``dataset_info.json``).
+    off obstacles before contact: :mod:`traj_vln_mj.control.guard`). ``planner_latency`` /
+    ``planning``: the loop's timing (:class:`~traj_vln_mj.episode.EpisodeConfig`; used when
+    ``config`` is None). Returns the dataset info (also written to ``dataset_info.json``).
     """
     from traj_vln_mj.episode import EpisodeConfig, run_episode
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.planners.base import ImageConfig
 
+    config = config or EpisodeConfig(planner_latency=planner_latency, planning=planning)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card = card or card_from_dict({"checkpoint": "unused"})
@@ -267,9 +271,7 @@ def export_samples(
             for ep in eps:
                 checkpoint()  # between episodes: a signal ends the export, the record kept
                 sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-                result = run_episode(
-                    world, teacher, config or EpisodeConfig(), episode=ep, on_call=sampler
-                )
+                result = run_episode(world, teacher, config, episode=ep, on_call=sampler)
                 terminations.append(result.termination)
                 if result.termination == Termination.INTERRUPTED:
                     break  # its samples are left out: the export holds whole episodes only
@@ -381,6 +383,18 @@ def _main(argv: list[str] | None) -> int:
         help="simulation-only safety net: on keeps the robot off obstacles before contact, off "
         "lets it touch them (it stops at the bump, or collides on the physics plant)",
     )
+    parser.add_argument(
+        "--planner-latency",
+        default="0",
+        help="seconds each planner attempt takes in simulated time: 0, SECONDS, "
+        "lognormal:MEDIAN:SIGMA, measured or trace:RUN_DIR",
+    )
+    parser.add_argument(
+        "--planning",
+        choices=("sync", "async"),
+        default="sync",
+        help="sync: settle, capture, think, act; async: follow the plan while the next is made",
+    )
     args = parser.parse_args(argv)
 
     from traj_vln_mj.scene import load_scene
@@ -402,6 +416,8 @@ def _main(argv: list[str] | None) -> int:
         max_episodes=args.max_episodes,
         plant=args.plant,
         guard=args.guard,
+        planner_latency=args.planner_latency,
+        planning=args.planning,
     )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")

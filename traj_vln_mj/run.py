@@ -88,6 +88,13 @@ class RunArgs:
     """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
     grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
     bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
+    planner_latency: str = "0"
+    """Seconds each planner attempt takes in simulated time (the robot keeps stepping
+    meanwhile): 0 (none, the paper's protocol), SECONDS, lognormal:MEDIAN:SIGMA, measured (each
+    call's wall time) or trace:RUN_DIR (an earlier run's, e.g. a deploy run's; docs/deploy.md)."""
+    planning: Literal["sync", "async"] = "sync"
+    """sync: stop, wait until settled, capture, think, act (the paper's loop); async: follow the
+    current plan while the next call is made (at most one in flight)."""
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
@@ -223,6 +230,8 @@ def execute(args: RunArgs):
         max_moves_per_call=args.max_moves_per_call,
         execution=args.execution,
         seed=args.seed,
+        planner_latency=args.planner_latency,
+        planning=args.planning,
     )
     mounts = load_mounts(args.mounts) if args.mounts else None
     believed = load_mounts(args.believed_mounts) if args.believed_mounts else None

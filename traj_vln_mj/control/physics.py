@@ -45,6 +45,7 @@ from traj_vln_mj.control.front_end import CommandFrontEnd
 from traj_vln_mj.control.guard import ContactLog
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig
+from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import rot_z, wrap_angle
 from traj_vln_mj.robot.constants import G1
@@ -74,11 +75,17 @@ class PhysicsPlantConfig:
     guard_lookahead_s: float = 0.5
     #: Height (m) of the lowest sole point above the floor when the robot is placed.
     drop_height: float = 0.002
+    #: Validity (s) of one ``apply`` command when no new one follows (the SDK base re-sends
+    #: every period with 0.25 s): :meth:`PhysicsPlant.coast` runs it out, then commands zero.
+    command_duration_s: float = 0.25
     #: Odometry drift (default: the shipped G1 profile's; all rates 0 gives the truth).
     odometry: OdometryDriftConfig = field(default_factory=lambda: _shipped_drift())
     #: Unitree's command handling in front of the policy (default: the shipped G1 profile's
     #: ``[command]``; None: the bare policy, which holds the last twist).
     front_end: CommandResponse | None = field(default_factory=lambda: _shipped_command())
+    #: IMU / joint-state latency and noise, camera-IMU offset (default: the G1 profile's
+    #: ``[sensing]``; all 0: ``body_state()`` is the truth).
+    sensing: SensorTiming = field(default_factory=lambda: _shipped_sensing())
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -101,6 +108,12 @@ def _shipped_command() -> CommandResponse:
     from traj_vln_mj.control.response import load_response_profile
 
     return load_response_profile().command
+
+
+def _shipped_sensing() -> SensorTiming:
+    from traj_vln_mj.control.response import load_response_profile
+
+    return load_response_profile().sensing
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -177,6 +190,10 @@ class PhysicsPlant:
         self._clearance: np.ndarray | None = None
         self._debt = 0.0
         self.drift = OdometryDrift(self.config.odometry)
+        self.estimator = BodyEstimator(self.config.sensing)
+        self._recording = False
+        self._command = Twist()
+        self._command_until = 0.0
         self.collisions = 0
         self.contact_collisions = 0
         self.grid_collisions = 0
@@ -217,6 +234,8 @@ class PhysicsPlant:
         self._debt = 0.0
         if self.front_end is not None:
             self.front_end.reset()
+        self._command, self._command_until = Twist(), 0.0
+        self._recording = False
         self._run(self.config.settle_s, Twist())
         if self.front_end is not None:
             self.front_end.reset()
@@ -227,9 +246,13 @@ class PhysicsPlant:
         self.fell = self._has_fallen()
         mujoco.mj_forward(m, d)
         self.drift.reset(self.true_pose2d())
+        self.estimator.reset()
+        self.estimator.record(self.time, self.true_body_state())
+        self._recording = True
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
+        self._command, self._command_until = twist, self.time + self.config.command_duration_s
         twist, refused = self._grid_guard(twist, dt)
         if self.front_end is not None:
             self.front_end.send(twist, self.front_end.command.command_duration_s, self.time)
@@ -258,6 +281,28 @@ class PhysicsPlant:
         self.fell = self.fell or self._has_fallen()
         return PlantStep(self.odometry(), collided, self.fell)
 
+    def coast(self, dt: float) -> PlantStep:
+        """No new command for ``dt`` seconds: the last one runs out its validity, then zero (the
+        command front end lapses it where there is one: :meth:`advance`)."""
+        if self.front_end is not None:
+            return self.advance(dt)
+        valid = max(0.0, min(dt, self._command_until - self.time))
+        steps = [(valid, self._command), (dt - valid, Twist())]
+        touched = refused = False
+        for seconds, twist in steps:
+            if seconds <= 1e-9:
+                continue
+            twist, guard = self._grid_guard(twist, seconds)
+            touched = self._run(seconds, twist) or touched
+            refused = refused or guard
+        self.drift.update(self.true_pose2d(), dt)
+        collided = touched or refused
+        self.contact_collisions += int(touched)
+        self.grid_collisions += int(refused)
+        self.collisions += int(collided)
+        self.fell = self.fell or self._has_fallen()
+        return PlantStep(self.odometry(), collided, self.fell)
+
     def odometry(self) -> np.ndarray:
         """The drifting estimate of the base pose (x, y, yaw); the truth with drift rates 0."""
         return self.drift.estimate
@@ -270,7 +315,17 @@ class PhysicsPlant:
         return np.array([float(x), float(y), math.atan2(r[1, 0], r[0, 0])])
 
     def body_state(self) -> BodyState:
-        """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height."""
+        """Joint positions, pelvis roll / pitch (relative to its yaw frame), pelvis height, as
+        the robot's estimator reports them now (``sensing``: late and noisy)."""
+        return self.estimator.view(self.time)
+
+    def capture_body_state(self) -> BodyState:
+        """The body state the robot pairs with a camera frame captured now (the estimator's
+        view of ``camera_imu_offset_s`` earlier)."""
+        return self.estimator.view(self.time - self.config.sensing.camera_imu_offset_s)
+
+    def true_body_state(self) -> BodyState:
+        """The true joint positions, pelvis attitude and height now."""
         return body_state_mujoco(self.data, self._free_q, self._joint_qadr, self.floor_z)
 
     def _place(self, pose2d: np.ndarray) -> None:
@@ -354,6 +409,8 @@ class PhysicsPlant:
                 mujoco.mj_step(m, d)
                 hit, box = self._touching()
                 touched, contact = touched or hit, contact or box
+            if self._recording:
+                self.estimator.record(float(d.time), self.true_body_state())
         self.contacts.update(contact, float(d.time))
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)

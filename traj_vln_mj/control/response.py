@@ -47,6 +47,7 @@ import numpy as np
 from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig, relative_pose2d
+from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
 
@@ -147,6 +148,8 @@ class ResponseProfile:
     tracking: Tracking = field(default_factory=Tracking)
     sway: Sway = field(default_factory=Sway)
     odometry: OdometryDriftConfig = field(default_factory=OdometryDriftConfig)
+    #: IMU / joint-state latency and noise, camera-IMU offset (what ``body_state()`` reports).
+    sensing: SensorTiming = field(default_factory=SensorTiming)
     #: Integration step of the response (s); ``apply`` periods are split into whole substeps.
     substep_s: float = 0.01
 
@@ -160,6 +163,7 @@ _SECTIONS: dict[str, type] = {
     "tracking": Tracking,
     "sway": Sway,
     "odometry": OdometryDriftConfig,
+    "sensing": SensorTiming,
 }
 
 
@@ -285,6 +289,14 @@ class ResponseModel:
     def velocity(self) -> np.ndarray:
         """Base-frame velocity (vx, vy, wz) now (m/s, rad/s)."""
         return np.array(self._v)
+
+    def clone(self) -> ResponseModel:
+        """An independent copy of the state (the profile is shared: it is frozen)."""
+        other = ResponseModel.__new__(ResponseModel)
+        other.__dict__.update(self.__dict__)
+        other._v = list(self._v)
+        other._queue = deque(self._queue)
+        return other
 
     def command(self, twist: Twist | tuple[float, float, float], duration: float) -> None:
         """Send a command now, valid for ``duration`` seconds (replaces the previous one)."""
@@ -444,6 +456,7 @@ class ResponsePlant:
         self.profile = profile or load_response_profile()
         self.response = ResponseModel(self.profile)
         self.drift = OdometryDrift(self.profile.odometry)
+        self.estimator = BodyEstimator(self.profile.sensing)
 
     # -- what the world and the twin read from the base
     @property
@@ -493,6 +506,8 @@ class ResponsePlant:
         self.base.pelvis_roll_pitch = (0.0, 0.0)
         self.base.reset(pose2d)
         self.drift.reset(self.base.true_pose2d())
+        self.estimator.reset()
+        self.estimator.record(self.time, self.base.body_state())
 
     def command(self, twist: Twist, duration: float) -> None:
         """Send ``twist`` now, valid for ``duration`` seconds (the SDK's ``SetVelocity``)."""
@@ -508,11 +523,16 @@ class ResponsePlant:
         self.base.pelvis_roll_pitch = tuple(self.response.sway())
         step = self.base.apply(Twist(rel[0] / dt, rel[1] / dt, dyaw / dt), dt)
         self.drift.update(self.base.true_pose2d(), dt)
+        self.estimator.record(self.time, self.base.body_state())
         return PlantStep(self.odometry(), step.collided, False)
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Send ``twist`` (valid ``command_duration_s``) and let one control period pass."""
         self.command(twist, self.profile.command.command_duration_s)
+        return self.advance(dt)
+
+    def coast(self, dt: float) -> PlantStep:
+        """No new command for ``dt`` seconds: the last one runs out its duration, then lapses."""
         return self.advance(dt)
 
     def odometry(self) -> np.ndarray:
@@ -524,7 +544,17 @@ class ResponsePlant:
         return self.base.true_pose2d()
 
     def body_state(self) -> BodyState:
-        """Joint positions and the pelvis attitude of the posed (swaying) body."""
+        """Joint positions and the pelvis attitude of the posed (swaying) body as the robot's
+        estimator reports them now (``[sensing]``: late and noisy)."""
+        return self.estimator.view(self.time)
+
+    def capture_body_state(self) -> BodyState:
+        """The body state the robot pairs with a camera frame captured now (the estimator's
+        view of ``camera_imu_offset_s`` earlier)."""
+        return self.estimator.view(self.time - self.profile.sensing.camera_imu_offset_s)
+
+    def true_body_state(self) -> BodyState:
+        """The posed body's true joint positions and pelvis attitude."""
         return self.base.body_state()
 
 
@@ -535,6 +565,7 @@ __all__ = [
     "ResponseModel",
     "ResponsePlant",
     "ResponseProfile",
+    "SensorTiming",
     "Sway",
     "SwayAngles",
     "Tracking",
