@@ -42,6 +42,9 @@ class FakePlant:
         self._pose = np.asarray(pose2d, dtype=np.float64).copy()
         self._t = 0.0
 
+    def stop(self):
+        return None
+
     def apply(self, twist, dt):
         self.commands.append((self._t, twist.vx, twist.vy, twist.wz))
         x, y, yaw = self._pose

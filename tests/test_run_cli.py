@@ -78,6 +78,7 @@ def test_exit_code_table_is_the_documented_one():
         "planner_error": 6,
         "fell": 7,
         "robot_error": 1,
+        "stalled": 8,
         "interrupted": 130,
     }
     assert set(RUN_EXIT_CODES) == set(Termination) and BAD_INPUT_EXIT == 2

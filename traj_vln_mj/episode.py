@@ -35,6 +35,7 @@ import numpy as np
 
 from traj_vln_mj.control.base import Plant, SimulatedPlant
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
+from traj_vln_mj.control.stall import StallConfig, StallDetector
 from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
@@ -456,6 +457,7 @@ class _Loop:
         self._true_pose = self.plant.true_pose2d if simulated else self.plant.odometry
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
+        self.stall = StallDetector(StallConfig.from_profile())  # control/stall.py (issue 25)
         self.reference: np.ndarray | None = None
         self.episode_reference: np.ndarray | None = None
 
@@ -513,6 +515,8 @@ class _Loop:
             return Termination.ROBOT_ERROR
         if self.fell:
             return Termination.FELL
+        if self.stall.exhausted:
+            return Termination.STALLED
         if outcome == "stop":
             return Termination.STOP
         if outcome == "parse_failure":
@@ -746,8 +750,11 @@ class _Loop:
                 return "empty"
             record.executed = f"trajectory: {len(targets)} of {len(pts_world)} waypoints"
         before = self.plant.collisions
+        stalls = self.stall.stalls
         self._follow(targets)
         record.collisions = self.plant.collisions - before
+        if self.stall.stalls > stalls:
+            record.executed += "; stalled: the robot did not move (stopped)"
         return "moved"
 
     def _pixel_goal_moves(self, goal_xy: np.ndarray) -> np.ndarray | None:
@@ -766,6 +773,7 @@ class _Loop:
 
     def _follow(self, targets: np.ndarray) -> None:
         self.follower.set_waypoints(targets)
+        self.stall.reset_call()
         for _ in range(self.config.max_steps_per_call):
             twist = self.follower.step(self.plant.odometry())
             if twist is None:
@@ -798,6 +806,9 @@ class _Loop:
             self.falls += 1
             self.fell = True
             self.fall_times.append(float(self.plant.time))
+            return False
+        if self.stall.observe(float(self.plant.time), twist, step.pose2d):
+            self.plant.stop()  # commanded, not moving: stop it and end the call
             return False
         if self._step_count % max(1, self.config.video_every) == 0:
             t0 = time.perf_counter()

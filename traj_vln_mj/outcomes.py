@@ -18,6 +18,8 @@ fell         the robot fell (a plant that can fall)                   7
 robot_error  the link to the robot failed mid-episode (stale          1
              odometry, commands refused or unanswered); the robot is
              stopped and the record kept
+stalled      the robot did not move while commanded to, 3 times       8
+             (:mod:`traj_vln_mj.control.stall`); the robot was stopped
 interrupted  Ctrl-C (SIGINT); the partial record is kept              130
 ===========  =======================================================  =========
 
@@ -45,6 +47,7 @@ class Termination(StrEnum):
     PLANNER_ERROR = "planner_error"
     FELL = "fell"
     ROBOT_ERROR = "robot_error"
+    STALLED = "stalled"
     INTERRUPTED = "interrupted"
 
     @property
@@ -62,6 +65,7 @@ RUN_EXIT_CODES: dict[Termination, int] = {
     Termination.PLANNER_ERROR: 6,
     Termination.FELL: 7,
     Termination.ROBOT_ERROR: 1,
+    Termination.STALLED: 8,
     Termination.INTERRUPTED: INTERRUPTED_EXIT,
 }
 

@@ -64,6 +64,10 @@ class Plant(Protocol):
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` (base frame) for one control period of ``dt`` seconds."""
 
+    def stop(self) -> int | None:
+        """Stop now: on hardware ``StopMove`` (returns the robot's code); a simulated plant drops
+        whatever command it holds (zero twist at once, no lapse) and returns None."""
+
     def odometry(self) -> np.ndarray:
         """The robot's own estimate of its base pose (x, y, yaw): what the controller reads."""
 

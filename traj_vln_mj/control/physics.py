@@ -191,6 +191,9 @@ class PhysicsPlant:
         mujoco.mj_forward(m, d)
         self.drift.reset(self.true_pose2d())
 
+    def stop(self) -> None:
+        """Stop now (the policy is commanded per period: nothing held to drop)."""
+
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
         twist, refused = self._grid_guard(twist, dt)

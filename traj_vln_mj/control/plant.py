@@ -139,6 +139,9 @@ class KinematicPlant:
                 p = transform_points(base_T_world, self.data.site_xpos[sid][None])[0]
                 self._foot_offsets[site] = p
 
+    def stop(self) -> None:
+        """Stop now (the kinematic plant holds no command: nothing to drop)."""
+
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Integrate ``twist`` for ``dt`` seconds (refusing penetration) and pose the body."""
         x, y, yaw = self._pose

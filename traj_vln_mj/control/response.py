@@ -287,6 +287,11 @@ class ResponseModel:
         v = twist.as_tuple() if isinstance(twist, Twist) else tuple(twist)
         self._queue.append((self.time, tuple(float(c) for c in v), float(duration)))
 
+    def stop(self) -> None:
+        """Drop every command now (queued or in force): zero twist at once, no latency."""
+        self._queue.clear()
+        self._active = None
+
     def target(self, t: float) -> tuple[float, float, float]:
         """The command in effect at the controller at time ``t`` (latency, lapse, dead band)."""
         cfg = self.profile.command
@@ -483,6 +488,10 @@ class ResponsePlant:
     def command(self, twist: Twist, duration: float) -> None:
         """Send ``twist`` now, valid for ``duration`` seconds (the SDK's ``SetVelocity``)."""
         self.response.command(twist, duration)
+
+    def stop(self) -> None:
+        """Stop now: the controller drops its command (zero twist at once, no lapse)."""
+        self.response.stop()
 
     def advance(self, dt: float) -> PlantStep:
         """Let ``dt`` seconds pass under the commands sent so far; pose the body once."""

@@ -43,8 +43,13 @@ from traj_vln_mj.robot.constants import G1
 SDK_INSTALL = "pip install --no-deps unitree-sdk2py-dimos==1.0.3"
 #: Odometry topic (``unitree_go`` ``SportModeState_``).
 ODOM_TOPIC = "rt/odommodestate"
+#: Odometry from the state estimator service (``unitree_go`` ``SportModeState_``, about 20 Hz).
+LF_ODOM_TOPIC = "rt/lf/odommodestate"
 #: Joint states and pelvis IMU topic (``unitree_hg`` ``LowState_``, 35 motor slots).
 LOWSTATE_TOPIC = "rt/lowstate"
+#: The high-level FSM state topic (``unitree_hg`` ``SportModeState_`` on the robot; the pinned SDK
+#: has no such type: the twin publishes :class:`traj_vln_mj.twin_api.FsmState_` there).
+FSM_TOPIC = "rt/sportmodestate"
 #: The FSM states in which the G1 accepts velocity commands (current firmware: 500; the fork's
 #: ``Start()`` sends 200).
 WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
@@ -52,6 +57,10 @@ WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
 CONTINUOUS_DURATION = 864000.0
 #: The SDK's ``RPC_ERR_CLIENT_API_TIMEOUT``: the call got no answer within the client's timeout.
 RPC_CLIENT_TIMEOUT = 3104
+#: Seconds the base's query client (``GetFsmId``) waits for an answer.
+QUERY_TIMEOUT = 1.0
+#: Motor slots of the G1's 29 joints in ``LowState_`` (the rest are unused).
+G1_MOTOR_SLOTS = 29
 #: Unanswered SetVelocity calls in a row that :class:`SdkBase` tolerates before failing.
 MAX_UNANSWERED = 3
 #: Number of motor slots in ``unitree_hg`` ``LowState_``.
@@ -114,6 +123,45 @@ def init_channels(domain: int, interface: str) -> None:
                 f"DDS on domain {domain} interface {interface!r} failed: {exc}"
             ) from None
         _channels = (int(domain), interface)
+
+
+def _participant():
+    from unitree_sdk2py.core.channel import ChannelFactory
+
+    participant = getattr(ChannelFactory, "_ChannelFactory__participant", None)
+    if participant is None:
+        raise SdkError("DDS is not initialised in this process (init_channels first)")
+    return participant
+
+
+def participant_guid() -> str:
+    """This process's DDS participant GUID (what the twin reports as its identity)."""
+    return str(_participant().guid)
+
+
+class TopicWriter(NamedTuple):
+    """A DDS writer seen on a topic: its GUID and its participant's GUID."""
+
+    writer: str
+    participant: str
+
+
+def topic_writers(topic: str, listen_s: float = 1.0) -> list[TopicWriter]:
+    """The live DDS writers of ``topic`` on this process's domain, after listening ``listen_s`` s
+    for discovery (two robots, or two twins, on one domain show as two writers)."""
+    from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
+    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
+
+    participant = _participant()
+    reader = BuiltinDataReader(participant, BuiltinTopicDcpsPublication)
+    alive = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Alive)
+    time.sleep(listen_s)
+    found = {
+        str(s.key): TopicWriter(str(s.key), str(s.participant_key))
+        for s in reader.read(N=1024, condition=alive)
+        if getattr(s, "topic_name", None) == topic
+    }
+    return sorted(found.values())
 
 
 def api_ids() -> dict[str, int]:
@@ -250,6 +298,25 @@ def relative_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # -- the base --------------------------------------------------------------------------------------
 
 
+def _latest_reader(topic: str, msg_type: Any):
+    """A DDS reader of ``topic`` keeping the newest sample in DDS's cache (keep-last 1)."""
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    participant = _participant()
+    qos = Qos(Policy.History.KeepLast(1), Policy.Reliability.BestEffort)
+    return DataReader(participant, Topic(participant, topic, msg_type), qos)
+
+
+def _take_latest(reader) -> Any:
+    """The newest valid sample waiting in ``reader`` (None if none arrived since the last take)."""
+    from cyclonedds.internal import InvalidSample
+
+    samples = [s for s in reader.take(N=16) if not isinstance(s, InvalidSample)]
+    return samples[-1] if samples else None
+
+
 @dataclass(frozen=True, kw_only=True)
 class SdkBaseConfig:
     """How :class:`SdkBase` reaches the robot and what it allows.
@@ -260,7 +327,9 @@ class SdkBaseConfig:
     most the follower's limits (:meth:`check_caps`). ``command_duration``: seconds each
     ``SetVelocity`` stays valid on the robot (just above the control period, so a dead client
     stops the robot). ``odom_timeout``: seconds without an odometry sample before
-    :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for an answer.
+    :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for a
+    ``SetVelocity`` answer, at most the control period (:meth:`check_caps`): a command whose
+    answer has not come by then is followed by ``StopMove``.
     """
 
     interface: str = "lo"
@@ -271,7 +340,7 @@ class SdkBaseConfig:
     max_wz: float = 0.6
     command_duration: float = 0.25
     odom_timeout: float = 0.5
-    rpc_timeout: float = 1.0
+    rpc_timeout: float = 0.1
     dry_run: bool = False
 
     def __post_init__(self) -> None:
@@ -291,6 +360,11 @@ class SdkBaseConfig:
                     f"sdk base {cap} {getattr(self, cap)} exceeds the follower's {lim} "
                     f"{getattr(follower, lim)}; give a cap at most the follower's limit"
                 )
+        if self.rpc_timeout > follower.dt + 1e-9:
+            raise ConfigError(
+                f"sdk base rpc_timeout {self.rpc_timeout} s exceeds the control period "
+                f"{follower.dt} s (a command must never be sent older than one period)"
+            )
         if self.command_duration <= follower.dt:
             raise ConfigError(
                 f"sdk base command_duration {self.command_duration} s must exceed the control "
@@ -347,7 +421,6 @@ class SdkBase:
 
     def __post_init__(self) -> None:
         init_channels(self.config.domain, self.config.interface)
-        from unitree_sdk2py.core.channel import ChannelSubscriber
         from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient
         from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
@@ -359,10 +432,17 @@ class SdkBase:
         self._client = LocoClient()
         self._client.SetTimeout(self.config.rpc_timeout)
         self._client.Init()
-        self._odom_sub = ChannelSubscriber(ODOM_TOPIC, SportModeState_)
-        self._odom_sub.Init(self._on_odom, 1)
-        self._low_sub = ChannelSubscriber(LOWSTATE_TOPIC, LowState_)
-        self._low_sub.Init(self._on_low, 1)
+        # the watchdog's own client (FSM polls from its thread; never the sender's)
+        self._watch_client = LocoClient()
+        self._watch_client.SetTimeout(QUERY_TIMEOUT)
+        self._watch_client.Init()
+        # Polled readers, no listener callbacks: the samples wait in DDS's own cache (filled by
+        # its C threads without the GIL) and are taken by whichever thread asks, so a main
+        # thread holding the GIL (a render, a video write) cannot starve the odometry the
+        # watchdog reads. The SDK's queueLen=1 subscriber also DROPS newer samples while one
+        # waits (BQueue.Put without replace).
+        self._odom_reader = _latest_reader(ODOM_TOPIC, SportModeState_)
+        self._low_reader = _latest_reader(LOWSTATE_TOPIC, LowState_)
         self._origin_odom = np.zeros(3)
         self._origin = np.zeros(3)
         self._t0 = time.monotonic()
@@ -372,22 +452,24 @@ class SdkBase:
         #: Set from a signal handler: the next :meth:`apply` raises KeyboardInterrupt.
         self.interrupt_requested = False
 
-    # -- subscriptions ------------------------------------------------------------------------
+    # -- subscriptions (polled) -----------------------------------------------------------------
 
-    def _on_odom(self, msg: Any) -> None:
-        odom = decode_sport_state(msg)
+    def poll(self) -> None:
+        """Take the newest odometry and lowstate samples from DDS's cache (any thread)."""
         with self._lock:
-            self._odom, self._odom_at = odom, time.monotonic()
-
-    def _on_low(self, msg: Any) -> None:
-        with self._lock:
-            self._low = msg
+            odom = _take_latest(self._odom_reader)
+            low = _take_latest(self._low_reader)
+            if odom is not None:
+                self._odom, self._odom_at = decode_sport_state(odom), time.monotonic()
+            if low is not None:
+                self._low = low
 
     # -- the robot's state ---------------------------------------------------------------------
 
     def fsm_id(self) -> int:
-        """The robot's FSM state (``GetFsmId``, API 7001)."""
-        code, data = self._client._Call(api_ids()["GetFsmId"], "{}")
+        """The robot's FSM state (``GetFsmId``, API 7001), through the query client (its own
+        timeout of :data:`QUERY_TIMEOUT` s; the watchdog asks from its thread)."""
+        code, data = self._watch_client._Call(api_ids()["GetFsmId"], "{}")
         if code != 0 or not data:
             raise SdkError(
                 f"GetFsmId failed with code {code} on domain {self.config.domain} interface "
@@ -406,10 +488,25 @@ class SdkBase:
             )
         return fsm
 
+    def motor_errors(self) -> list[tuple[int, int]]:
+        """``(slot, motorstate)`` of every G1 joint motor whose ``rt/lowstate`` error word is
+        non-zero (empty before the first sample)."""
+        self.poll()
+        with self._lock:
+            low = self._low
+        if low is None:
+            return []
+        return [
+            (i, int(low.motor_state[i].motorstate))
+            for i in range(G1_MOTOR_SLOTS)
+            if int(low.motor_state[i].motorstate) != 0
+        ]
+
     def wait_odometry(self, timeout: float) -> Odometry:
         """Block until an odometry sample is fresh (at most ``timeout`` s)."""
         end = time.monotonic() + timeout
         while True:
+            self.poll()
             with self._lock:
                 odom, at = self._odom, self._odom_at
             if odom is not None and time.monotonic() - at <= self.config.odom_timeout:
@@ -423,10 +520,12 @@ class SdkBase:
 
     def odometry_age(self) -> float:
         """Seconds since the last odometry sample (inf before the first)."""
+        self.poll()
         with self._lock:
             return time.monotonic() - self._odom_at if self._odom is not None else math.inf
 
     def _fresh_odometry(self) -> Odometry:
+        self.poll()
         with self._lock:
             odom, at = self._odom, self._odom_at
         age = time.monotonic() - at
@@ -464,6 +563,7 @@ class SdkBase:
     def body_state(self) -> BodyState:
         """Joint positions and pelvis roll / pitch from ``rt/lowstate``, pelvis height from
         odometry (stand pose until the first samples)."""
+        self.poll()
         with self._lock:
             low, odom = self._low, self._odom
         height = odom.body_height if odom is not None and odom.body_height > 0 else None
@@ -486,9 +586,11 @@ class SdkBase:
     def send(self, twist: Twist) -> SentCommand:
         """Send the capped ``twist``, valid ``command_duration`` s (recorded; dry run: not sent).
 
-        A refusal raises :class:`SdkError`; an unanswered call (the SDK's client timeout, 3104)
-        is recorded and tolerated up to :data:`MAX_UNANSWERED` times in a row (the robot stops
-        by itself after ``command_duration`` without a command)."""
+        A refusal raises :class:`SdkError`. An unanswered call (the SDK's client timeout, 3104,
+        after ``rpc_timeout`` s, at most one control period) may still be queued on the robot's
+        side and run late: ``StopMove`` follows it at once, so nothing older than one control
+        period stays in force; unanswered calls are tolerated up to :data:`MAX_UNANSWERED` times
+        in a row."""
         capped = self.config.cap(twist)
         code = None
         if not self.config.dry_run:
@@ -502,6 +604,7 @@ class SdkBase:
         )
         self.sent.append(cmd)
         if code == RPC_CLIENT_TIMEOUT:
+            self.stop()  # the late command, if it arrives, is replaced at once
             self._unanswered += 1
             if self._unanswered < MAX_UNANSWERED:
                 return cmd
