@@ -37,7 +37,9 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple
 
@@ -47,31 +49,55 @@ import tyro
 from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.sdk_base import (
+    FSM_TOPIC,
+    LF_ODOM_TOPIC,
     LOWSTATE_TOPIC,
     ODOM_TOPIC,
     WALKING_FSM_IDS,
     Odometry,
     SdkError,
-    api_ids,
     encode_lowstate,
     encode_sport_state,
     import_sdk,
     init_channels,
+    participant_guid,
 )
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.twin_api import (
+    ARM_TASKS,
+    BALANCE_MODES,
+    G1_MODE_MACHINE,
+    G1_SPEED_LIMITS,
+    RPC_ERR_SERVER_API_NOT_IMPL,
+    RPC_ERR_SERVER_API_PARAMETER,
+    STANDING_FSM,
+    SWING_HEIGHT_RANGE_M,
+    LocoCode,
+    SpeedLimits,
+    fsm_mode,
+    fsm_transition_allowed,
+    loco_apis,
+    stand_height_m,
+)
 
-#: ``SetVelocity`` refused because the robot is not in a walking FSM state (the twin's code; the
-#: SDK fork publishes no G1 loco error codes).
-CODE_NOT_WALKING = 7400
+#: ``SetVelocity`` (and every motion API) refused outside a state that allows it: the G1's
+#: 7301 "LocoState not available" (``twin_api.LocoCode``; the twin used 7400 before, which is an
+#: arm error on the robot).
+CODE_NOT_WALKING = int(LocoCode.LOCO_STATE_NOT_AVAILABLE)
 #: The SDK's ``RPC_ERR_SERVER_API_PARAMETER``: malformed parameters.
-CODE_BAD_PARAMETER = 3204
+CODE_BAD_PARAMETER = RPC_ERR_SERVER_API_PARAMETER
 #: FSM id the twin starts in by default (damping, as a robot on its stand).
 DEFAULT_START_FSM = 1
 API_VERSION = "1.0.0.0"
 #: TCP port of the frame server on 127.0.0.1 by default (``deploy --frames-url`` default).
 DEFAULT_FRAMES_PORT = 8766
 SERVICE_NAME = "sport"
+#: Default topic rates (Hz): ``rt/odommodestate`` 500 (the robot's, facts.md), ``rt/lf/
+#: odommodestate`` 20 (the robot's), ``rt/lowstate`` 100 (the robot's is 500, assumed; lower here
+#: for the CPU: one LowState_ costs about 1 ms of Python), the FSM state topic 20 (assumed).
+DEFAULT_RATES_HZ = {"odom": 500.0, "lf_odom": 20.0, "lowstate": 100.0, "fsm": 20.0}
 
 
 # -- the command timeline (pure) ------------------------------------------------------------------
@@ -165,7 +191,9 @@ def parse_velocity(parameter: str) -> tuple[Twist, float]:
 
 @dataclass(frozen=True, kw_only=True)
 class TwinConfig:
-    """Settings of the twin (see the module docstring)."""
+    """Settings of the twin (see the module docstring). ``rate_hz``: simulation steps per second;
+    ``*_hz``: topic rates (:data:`DEFAULT_RATES_HZ`; a topic repeats the latest simulated state
+    between steps); ``limits``: the controller's speed limits and dead band."""
 
     interface: str = "lo"
     domain: int = 0
@@ -175,12 +203,20 @@ class TwinConfig:
     frames: bool = True
     frames_port: int = DEFAULT_FRAMES_PORT
     start: tuple[float, float, float] | None = None
+    odom_hz: float = DEFAULT_RATES_HZ["odom"]
+    lf_odom_hz: float = DEFAULT_RATES_HZ["lf_odom"]
+    lowstate_hz: float = DEFAULT_RATES_HZ["lowstate"]
+    fsm_hz: float = DEFAULT_RATES_HZ["fsm"]
+    limits: SpeedLimits = G1_SPEED_LIMITS
 
     def __post_init__(self) -> None:
         if not self.rate_hz >= 50.0:
             raise ConfigError(
-                f"twin rate_hz must be >= 50 (the robot's topics), got {self.rate_hz}"
+                f"twin rate_hz must be >= 50 (the control rate the plants need), got {self.rate_hz}"
             )
+        for name in ("odom_hz", "lf_odom_hz", "lowstate_hz", "fsm_hz"):
+            if not 0 < getattr(self, name) <= 1000:
+                raise ConfigError(f"twin {name} must be in (0, 1000] Hz, got {getattr(self, name)}")
         if not self.walking_fsm_ids:
             raise ConfigError("twin needs at least one walking FSM id (e.g. 500)")
         if not 0 <= self.frames_port <= 65535:
@@ -198,6 +234,32 @@ def _true_pose(plant) -> np.ndarray:
     return np.asarray(plant.true_pose2d() if hasattr(plant, "true_pose2d") else plant.pose2d)
 
 
+def _json_params(parameter: str) -> Any:
+    """The parameters as logged: parsed JSON when it is strict JSON (no NaN / Infinity: those
+    would make ``commands.jsonl`` invalid), else the raw text."""
+    try:
+        params = json.loads(parameter) if parameter else None
+        json.dumps(params, allow_nan=False)
+    except ValueError:
+        return parameter
+    return params
+
+
+def _data(parameter: str) -> Any:
+    """``{"data": value}`` -> value; ValueError when malformed."""
+    try:
+        return json.loads(parameter)["data"]
+    except (KeyError, TypeError) as exc:
+        raise ValueError('expected {"data": ...}') from exc
+
+
+def _finite(value: Any) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError("not a finite number")
+    return v
+
+
 class _CommandLog:
     """Append-only JSONL of every command received (flushed per line)."""
 
@@ -208,12 +270,20 @@ class _CommandLog:
 
     def write(self, entry: dict[str, Any]) -> None:
         with self._lock:
-            self._f.write(json.dumps(entry) + "\n")
+            self._f.write(json.dumps(entry, allow_nan=False) + "\n")
             self._f.flush()
 
     def close(self) -> None:
         with self._lock:
             self._f.close()
+
+
+class Answer(NamedTuple):
+    """An API's answer: the code, the data (JSON text) and what the twin did (for the log)."""
+
+    code: int
+    data: str = ""
+    note: str | None = None
 
 
 @dataclass
@@ -236,9 +306,21 @@ class Twin:
         self._t0 = time.monotonic()
         self._timeline = CommandTimeline(0.0)
         self._log = _CommandLog(self.out_dir / "commands.jsonl")
-        self._ids = api_ids()
+        self._apis = loco_apis()
         self._last_odom = _odometry(self.plant)
         self._frames = None
+        #: Per-start identity (a fresh one every start): the frames carry it, deploy checks it.
+        self.instance = uuid.uuid4().hex
+        self.participant: str | None = None
+        self.stand_height = stand_height_m(float(G1.STAND_PELVIS_HEIGHT))
+        self.balance_mode = 0
+        self.swing_height = 0.08
+        self.arm_task: tuple[int, float] | None = None  # (task id, twin time it started)
+        self.motor_errors: dict[int, int] = {}
+        self._walking = frozenset(self.config.walking_fsm_ids)
+        self._prev_q: dict[str, float] | None = None
+        self._latest: tuple[Any, Any] | None = None  # (SportModeState_, LowState_) of the last step
+        self._tau_dofs: dict[str, int] | None = None
 
     # -- clock -----------------------------------------------------------------------------------
 
@@ -248,62 +330,130 @@ class Twin:
 
     # -- RPC handlers (never sleep) -----------------------------------------------------------
 
-    def _record(self, api: int, name: str, parameter: str, code: int, t: float) -> None:
-        try:
-            params: Any = json.loads(parameter) if parameter else None
-        except ValueError:
-            params = parameter
-        self._log.write(
-            {
-                "wall": time.time(),
-                "time": t,
-                "api": api,
-                "name": name,
-                "params": params,
-                "code": code,
-                "fsm": self.fsm,
-            }
-        )
+    def _record(self, api: int, name: str, parameter: str, answer: Answer, t: float) -> None:
+        entry = {
+            "wall": time.time(),
+            "time": t,
+            "api": api,
+            "name": name,
+            "params": _json_params(parameter),
+            "code": int(answer.code),
+            "fsm": self.fsm,
+        }
+        if answer.note is not None:
+            entry["note"] = answer.note
+        self._log.write(entry)
 
-    def handle_get_fsm(self, parameter: str) -> tuple[int, str]:
-        """GetFsmId (7001): ``{"data": fsm}``."""
+    def _serve(self, api: int, name: str, parameter: str) -> tuple[int, str]:
+        """Answer one request (logged with its code, whatever it is)."""
         t = self.now()
-        self._record(self._ids["GetFsmId"], "GetFsmId", parameter, 0, t)
-        return 0, json.dumps({"data": int(self.fsm)})
-
-    def handle_set_fsm(self, parameter: str) -> tuple[int, str]:
-        """SetFsmId (7101) ``{"data": id}``; a non-walking state stops the robot."""
-        t = self.now()
+        handler = getattr(self, f"_api_{name}", None)
         try:
-            fsm = int(json.loads(parameter)["data"])
-        except (ValueError, KeyError, TypeError):
-            self._record(self._ids["SetFsmId"], "SetFsmId", parameter, CODE_BAD_PARAMETER, t)
-            return CODE_BAD_PARAMETER, ""
+            answer = handler(parameter, t) if handler else Answer(RPC_ERR_SERVER_API_NOT_IMPL)
+        except (ValueError, KeyError, TypeError) as exc:
+            answer = Answer(RPC_ERR_SERVER_API_PARAMETER, note=f"bad parameters: {exc}")
+        self._record(api, name, parameter, answer, t)
+        return int(answer.code), answer.data if answer.code == 0 else ""
+
+    def handler(self, api: int, name: str):
+        """The SDK server handler of one API (``parameter`` -> ``(code, data)``)."""
+        return lambda parameter: self._serve(api, name, parameter)
+
+    @staticmethod
+    def _value(value: Any) -> Answer:
+        return Answer(0, json.dumps({"data": value}))
+
+    def _api_GetFsmId(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        return self._value(int(self.fsm))
+
+    def _api_GetFsmMode(self, parameter: str, t: float) -> Answer:  # noqa: N802
         with self._lock:
-            self.fsm = fsm
-            if fsm not in self.config.walking_fsm_ids:
-                self._timeline.submit(VelocityCommand(Twist(), max(t, self._timeline.now), 0.0))
-        self._record(self._ids["SetFsmId"], "SetFsmId", parameter, 0, t)
-        return 0, ""
+            twist = self._timeline.twist_at_now()
+        return self._value(fsm_mode(self.fsm, twist, self._walking))
 
-    def handle_set_velocity(self, parameter: str) -> tuple[int, str]:
-        """SetVelocity (7105): queue the command at its receipt time (see module docstring)."""
-        t = self.now()
-        api = self._ids["SetVelocity"]
-        try:
-            twist, duration = parse_velocity(parameter)
-        except (ValueError, KeyError, TypeError):
-            self._record(api, "SetVelocity", parameter, CODE_BAD_PARAMETER, t)
-            return CODE_BAD_PARAMETER, ""
-        if self.fsm not in self.config.walking_fsm_ids:
-            self._record(api, "SetVelocity", parameter, CODE_NOT_WALKING, t)
-            return CODE_NOT_WALKING, ""
+    def _api_GetBalanceMode(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        return self._value(self.balance_mode)
+
+    def _api_GetSwingHeight(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        return self._value(self.swing_height)
+
+    def _api_GetStandHeight(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        return self._value(self.stand_height)
+
+    def _api_GetPhase(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        phase = getattr(self.plant, "gait_phase", None)
+        value = [float(p) for p in phase()] if callable(phase) else [0.0, 0.0]
+        return self._value(value)
+
+    def _api_SetFsmId(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        target = int(_data(parameter))
+        if not fsm_transition_allowed(self.fsm, target, self._walking):
+            return Answer(
+                int(LocoCode.INVALID_FSM_ID), note=f"no transition {self.fsm} -> {target}"
+            )
+        with self._lock:
+            self.fsm = target
+            if target not in self._walking:
+                self._timeline.submit(VelocityCommand(Twist(), max(t, self._timeline.now), 0.0))
+        return Answer(0)
+
+    def _api_SetBalanceMode(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        mode = int(_data(parameter))
+        if mode not in BALANCE_MODES:
+            raise ValueError(f"balance mode must be one of {BALANCE_MODES}")
+        self.balance_mode = mode
+        return Answer(0)
+
+    def _unsupported_by_policy(self, what: str) -> Answer | None:
+        if self.plant.kind is PlantKind.PHYSICS:
+            return Answer(
+                int(LocoCode.LOCO_STATE_NOT_AVAILABLE),
+                note=f"the physics plant's locomotion policy cannot {what}",
+            )
+        if self.fsm not in self._walking | STANDING_FSM:
+            return Answer(int(LocoCode.LOCO_STATE_NOT_AVAILABLE), note=f"FSM {self.fsm}")
+        return None
+
+    def _api_SetSwingHeight(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        h = _finite(_data(parameter))
+        lo, hi = SWING_HEIGHT_RANGE_M
+        if not lo <= h <= hi:
+            raise ValueError(f"swing height must be {lo}..{hi} m")
+        refused = self._unsupported_by_policy("change its swing height")
+        if refused:
+            return refused
+        self.swing_height = h
+        return Answer(0)
+
+    def _api_SetStandHeight(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        h = stand_height_m(_finite(_data(parameter)))
+        refused = self._unsupported_by_policy("change its stand height")
+        if refused:
+            return refused
+        self.stand_height = h
+        return Answer(0, note=f"stand height {h:.3f} m")
+
+    def _api_SetArmTask(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        task = int(_finite(_data(parameter)))
+        if task not in ARM_TASKS:
+            return Answer(int(LocoCode.INVALID_TASK_ID), note=f"tasks: {sorted(ARM_TASKS)}")
+        refused = self._unsupported_by_policy("play an arm task")
+        if refused:
+            return refused
+        self.arm_task = (task, t)
+        return Answer(0, note=ARM_TASKS[task])
+
+    def _api_SetVelocity(self, parameter: str, t: float) -> Answer:  # noqa: N802
+        twist, duration = parse_velocity(parameter)
+        if self.fsm not in self._walking:
+            return Answer(CODE_NOT_WALKING, note=f"FSM {self.fsm} is not a walking state")
+        walked = self.config.limits.apply(twist)
         with self._lock:
             # never before what the simulation has already integrated
             received = max(t, self._timeline.now)
-            self._timeline.submit(VelocityCommand(twist, received, duration))
-        self._record(api, "SetVelocity", parameter, 0, received)
-        return 0, ""
+            self._timeline.submit(VelocityCommand(walked, received, duration))
+        note = None if walked == twist else f"walked {list(walked.as_tuple())}"
+        return Answer(0, note=note)
 
     # -- simulation ------------------------------------------------------------------------------
 
@@ -319,9 +469,9 @@ class Twin:
                     break
             odom_pose = _odometry(self.plant)
             body = self._body_state()
-            twist = self._timeline.twist_at_now()
+            tau = self._joint_torques()
         dt = sum(s.dt for s in segments)
-        self._publish(odom_pose, body, twist, dt, until)
+        self._encode(odom_pose, body, tau, dt, until)
 
     def _body_state(self):
         if hasattr(self.plant, "body_state"):
@@ -332,14 +482,27 @@ class Twin:
         if not hasattr(self, "_qadr"):
             import mujoco
 
-            from traj_vln_mj.robot.constants import G1
-
             self._qadr = {n: int(model.jnt_qposadr[model.joint(n).id]) for n in G1.JOINT_NAMES}
             jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, G1.FREE_JOINT)
             self._free = int(model.jnt_qposadr[jid])
         return body_state_mujoco(data, self._free, self._qadr, float(self.plant.floor_z))
 
-    def _publish(self, pose: np.ndarray, body, twist: Twist, dt: float, t: float) -> None:
+    def _joint_torques(self) -> dict[str, float]:
+        """Actuator torques per joint (Nm) from the physics plant; empty for the others."""
+        model, data = getattr(self.plant, "model", None), getattr(self.plant, "data", None)
+        if self.plant.kind is not PlantKind.PHYSICS or model is None:
+            return {}
+        if self._tau_dofs is None:
+            names = [model.joint(j).name for j in range(model.njnt)]
+            self._tau_dofs = {
+                g: int(model.jnt_dofadr[j])
+                for g in G1.JOINT_NAMES
+                for j, n in enumerate(names)
+                if n == g or n.endswith("/" + g)
+            }
+        return {g: float(data.qfrc_actuator[a]) for g, a in self._tau_dofs.items()}
+
+    def _encode(self, pose: np.ndarray, body, tau: dict[str, float], dt: float, t: float) -> None:
         prev = self._last_odom
         self._last_odom = pose
         if dt > 0:
@@ -347,19 +510,71 @@ class Twin:
             yaw_rate = math.remainder(float(pose[2] - prev[2]), 2 * math.pi) / dt
         else:
             vel, yaw_rate = np.zeros(3), 0.0
+        q = dict(body.joint_positions)
+        prev_q, self._prev_q = self._prev_q, q
+        dq = {n: (v - prev_q.get(n, v)) / dt for n, v in q.items()} if prev_q and dt > 0 else {}
+        height = (
+            float(body.pelvis_height)
+            + self.stand_height
+            - stand_height_m(float(G1.STAND_PELVIS_HEIGHT))
+        )
         odom = Odometry(
             pose2d=pose,
             velocity=vel,
             yaw_speed=yaw_rate,
-            body_height=float(body.pelvis_height),
+            body_height=height,
             rpy=np.array([body.pelvis_roll, body.pelvis_pitch, pose[2]]),
             stamp=t,
         )
-        self._odom_pub.Write(encode_sport_state(odom))
-        self._low_pub.Write(
-            encode_lowstate(body, yaw=float(pose[2]), yaw_speed=yaw_rate, tick=int(t * 1000))
+        low = encode_lowstate(
+            body,
+            yaw=float(pose[2]),
+            yaw_speed=yaw_rate,
+            tick=int(t * 1000),
+            joint_velocities=dq,
+            joint_torques=tau,
+            mode_machine=G1_MODE_MACHINE,
+            motor_errors=self.motor_errors,
         )
-        self.published += 1
+        self._latest = (encode_sport_state(odom), low)
+
+    def _fsm_message(self):
+        from traj_vln_mj.twin_api import fsm_state_message
+
+        with self._lock:
+            twist = self._timeline.twist_at_now()
+        task, since = self.arm_task if self.arm_task is not None else (-1, self.now())
+        return fsm_state_message(
+            fsm_id=self.fsm,
+            fsm_mode=fsm_mode(self.fsm, twist, self._walking),
+            task_id=task,
+            task_time=self.now() - since,
+        )
+
+    def _publish_loop(self) -> None:
+        """Every topic at its own rate, from the latest simulated state."""
+        cfg = self.config
+        topics = [
+            (1.0 / cfg.odom_hz, lambda: self._odom_pub.Write(self._latest[0])),
+            (1.0 / cfg.lf_odom_hz, lambda: self._lf_pub.Write(self._latest[0])),
+            (1.0 / cfg.lowstate_hz, lambda: self._low_pub.Write(self._latest[1])),
+            (1.0 / cfg.fsm_hz, lambda: self._fsm_pub.Write(self._fsm_message())),
+        ]
+        due = [self.now()] * len(topics)
+        while not self._stop.is_set():
+            now = self.now()
+            for i, (period, write) in enumerate(topics):
+                if now >= due[i] and self._latest is not None:
+                    try:
+                        write()
+                    except Exception as exc:  # keep publishing the others
+                        self._log_event("publish_error", f"{type(exc).__name__}: {exc}")
+                    self.published += i == 0
+                    due[i] = max(due[i] + period, now - period)
+            self._stop.wait(max(0.0, min(due) - self.now()))
+
+    def _log_event(self, event: str, error: str) -> None:
+        self._log.write({"wall": time.time(), "time": self.now(), "event": event, "error": error})
 
     def _sim_loop(self) -> None:
         period = 1.0 / self.config.rate_hz
@@ -374,17 +589,42 @@ class Twin:
             try:
                 self._step(self.now())
             except Exception as exc:  # keep serving; a broken step is logged
-                self._log.write(
-                    {
-                        "wall": time.time(),
-                        "time": self.now(),
-                        "event": "step_error",
-                        "error": f"{type(exc).__name__}: {exc}",
-                    }
-                )
+                self._log_event("step_error", f"{type(exc).__name__}: {exc}")
                 self._stop.wait(period)
 
+    # -- faults a person causes on the robot (rehearsal) ----------------------------------------
+
+    def inject(self, *, fsm: int | None = None, motor: int | None = None, word: int = 1) -> None:
+        """A takeover (the remote's damp button: ``fsm``, no RPC) or a motor error word on
+        ``rt/lowstate`` (``motor`` slot 0..28, ``word`` 0 clears it); logged as an event."""
+        with self._lock:
+            if fsm is not None:
+                self.fsm = int(fsm)
+                if self.fsm not in self._walking:
+                    self._timeline.clear()
+            if motor is not None:
+                if not 0 <= int(motor) < 29:
+                    raise ValueError("motor slot must be 0..28")
+                if word:
+                    self.motor_errors[int(motor)] = int(word)
+                else:
+                    self.motor_errors.pop(int(motor), None)
+        self._log.write(
+            {"wall": time.time(), "time": self.now(), "event": "fault", "fsm": fsm,
+             "motor": motor, "word": word}
+        )  # fmt: skip
+
     # -- life cycle ------------------------------------------------------------------------------
+
+    def identity(self) -> dict[str, Any]:
+        """Who this twin is: its DDS domain, interface and participant GUID, and the per-start
+        instance id (frames carry it; deploy checks it against the twin it commands)."""
+        return {
+            "domain": self.config.domain,
+            "interface": self.config.interface,
+            "participant": self.participant,
+            "instance": self.instance,
+        }
 
     def start(self) -> Twin:
         """Start DDS (server and publishers), the simulation thread and the frame server."""
@@ -394,6 +634,8 @@ class Twin:
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
         from unitree_sdk2py.rpc.server import Server
 
+        from traj_vln_mj.twin_api import fsm_state_type
+
         twin = self
 
         class SportServer(Server):
@@ -402,21 +644,27 @@ class Twin:
 
             def Init(self) -> None:  # noqa: N802 - the SDK's name
                 self._SetApiVersion(API_VERSION)
-                self._RegistHandler(twin._ids["GetFsmId"], twin.handle_get_fsm, False)
-                self._RegistHandler(twin._ids["SetFsmId"], twin.handle_set_fsm, False)
-                self._RegistHandler(twin._ids["SetVelocity"], twin.handle_set_velocity, False)
+                for api in twin._apis:
+                    self._RegistHandler(api.id, twin.handler(api.id, api.name), False)
 
+        self.participant = participant_guid()
         self._odom_pub = ChannelPublisher(ODOM_TOPIC, SportModeState_)
         self._odom_pub.Init()
+        self._lf_pub = ChannelPublisher(LF_ODOM_TOPIC, SportModeState_)
+        self._lf_pub.Init()
         self._low_pub = ChannelPublisher(LOWSTATE_TOPIC, LowState_)
         self._low_pub.Init()
+        self._fsm_pub = ChannelPublisher(FSM_TOPIC, fsm_state_type())
+        self._fsm_pub.Init()
         self._server = SportServer()
         self._server.Init()
         self._server.Start(False)
         self._t0 = time.monotonic()
-        sim = threading.Thread(target=self._sim_loop, name="twin_sim", daemon=True)
-        sim.start()
-        self._threads.append(sim)
+        self._step(0.0)  # the first state, before anything is published
+        for target, name in ((self._sim_loop, "twin_sim"), (self._publish_loop, "twin_pub")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
         if self.config.frames:
             from traj_vln_mj.twin_frames import FrameServer
 
@@ -468,13 +716,21 @@ def build_twin(
 # -- command line ----------------------------------------------------------------------------------
 
 
+class TwinPlant(StrEnum):
+    """The plants the twin simulates with (``--plant``; not ``sdk``: that is the robot)."""
+
+    KINEMATIC = "kinematic"
+    RESPONSE = "response"
+    PHYSICS = "physics"
+
+
 @dataclass(kw_only=True)
 class TwinArgs:
     """The simulated G1 behind the Unitree SDK's DDS interface (loopback by default)."""
 
     scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")]
     """Shipped scene name or scene folder / scene.toml."""
-    plant: Annotated[PlantKind, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
+    plant: Annotated[TwinPlant, tyro.conf.EnumChoicesFromValues] = TwinPlant.KINEMATIC
     """The plant realising the commands: kinematic, response or physics (world.build_world's)."""
     iface: str = "lo"
     """DDS network interface (lo: this machine only)."""
@@ -483,7 +739,15 @@ class TwinArgs:
     out: Path = Path("twin_out")
     """Folder for commands.jsonl (every command received)."""
     rate_hz: float = 50.0
-    """Simulation and publishing rate (Hz, >= 50)."""
+    """Simulation rate (Hz, >= 50)."""
+    odom_hz: float = DEFAULT_RATES_HZ["odom"]
+    """rt/odommodestate rate (Hz; the robot's: about 500)."""
+    lf_odom_hz: float = DEFAULT_RATES_HZ["lf_odom"]
+    """rt/lf/odommodestate rate (Hz; the robot's: about 20)."""
+    lowstate_hz: float = DEFAULT_RATES_HZ["lowstate"]
+    """rt/lowstate rate (Hz; the robot's: 500, lower here for the CPU)."""
+    fsm_hz: float = DEFAULT_RATES_HZ["fsm"]
+    """FSM state topic (rt/sportmodestate) rate (Hz; assumed)."""
     fsm: int = DEFAULT_START_FSM
     """FSM id at start (1: damping; 500: already walking)."""
     walking_fsm: tuple[int, ...] = WALKING_FSM_IDS
@@ -520,9 +784,17 @@ def main(argv: list[str] | None = None) -> int:
             frames=not args.no_frames,
             frames_port=args.frames_port,
             start=args.start,
+            odom_hz=args.odom_hz,
+            lf_odom_hz=args.lf_odom_hz,
+            lowstate_hz=args.lowstate_hz,
+            fsm_hz=args.fsm_hz,
         )
         twin = build_twin(
-            args.scene, config=config, out_dir=args.out, plant=args.plant, mounts=args.mounts
+            args.scene,
+            config=config,
+            out_dir=args.out,
+            plant=PlantKind(args.plant.value),
+            mounts=args.mounts,
         )
         twin.start()
     except (TrajVlnError, SdkError) as exc:
@@ -545,6 +817,7 @@ def main(argv: list[str] | None = None) -> int:
                 "rate_hz": config.rate_hz,
                 "fsm": twin.fsm,
                 "commands": str(args.out / "commands.jsonl"),
+                **twin.identity(),
             }
         ),
         flush=True,

@@ -3,13 +3,19 @@
 Transport (documented in docs/deploy.md): plain HTTP/1.1 on ``127.0.0.1`` (never another
 interface), port chosen by the twin (``--frames-port``, 0 = any free one; the twin prints its URL).
 
+- ``GET /identity`` -> JSON ``{"domain", "interface", "participant", "instance"}``: the twin's DDS
+  domain, interface and participant GUID, and its per-start instance id.
+- ``GET /fault?fsm=ID`` or ``?motor=SLOT&word=N`` (rehearsal): a takeover (the FSM changes as
+  with the remote, no RPC) or a motor error word on ``rt/lowstate`` (0 clears); answers
+  ``{"ok": true}``.
 - ``GET /cameras`` -> JSON ``{"cameras": [names]}``.
 - ``GET /intrinsics?camera=NAME`` -> JSON ``{"fx", "fy", "cx", "cy", "width", "height"}`` (pixels).
 - ``GET /frame?camera=NAME&depth=1`` -> an ``.npz`` (``application/octet-stream``) with ``rgb``
   uint8 (H, W, 3), ``depth`` float32 (H, W) z-depth in metres (NaN: none; all NaN when
   ``depth=0``), ``world_T_cam`` and ``base_T_cam`` float64 (4, 4) (the OpenCV optical frame at the
   TRUE pose in the world and in the true base frame), ``intrinsics`` float64 [fx, fy, cx, cy, W,
-  H], ``time`` (twin seconds) and ``camera``.
+  H], ``time`` (twin seconds), ``camera``, and the twin's ``domain`` and ``instance`` (every frame
+  says which twin rendered it).
 - An unknown camera or path answers 404 with a one-line text naming the valid ones.
 
 The server renders on one thread of its own (its GL context lives there) from a copy of the
@@ -43,7 +49,13 @@ class FrameTransportError(TrajVlnError, RuntimeError):
     """The twin's frame server could not be reached or answered an error."""
 
 
-def encode_frame(frame: Frame, base_T_cam: np.ndarray) -> bytes:
+class FrameIdentityError(FrameTransportError):
+    """A frame came from another twin than the one deploy commands."""
+
+
+def encode_frame(
+    frame: Frame, base_T_cam: np.ndarray, *, domain: int = -1, instance: str = ""
+) -> bytes:
     """A frame as the ``.npz`` bytes of ``GET /frame`` (see the module docstring)."""
     k = frame.intrinsics
     buf = io.BytesIO()
@@ -56,6 +68,8 @@ def encode_frame(frame: Frame, base_T_cam: np.ndarray) -> bytes:
         intrinsics=np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], dtype=np.float64),
         time=np.array(float(frame.time)),
         camera=np.array(frame.camera),
+        domain=np.array(int(domain)),
+        instance=np.array(str(instance)),
     )
     return buf.getvalue()
 
@@ -69,6 +83,14 @@ def _intrinsics(v: np.ndarray) -> Intrinsics:
         width=int(v[4]),
         height=int(v[5]),
     )
+
+
+def frame_identity(payload: bytes) -> tuple[int, str]:
+    """(domain, instance) of the twin that rendered the ``GET /frame`` bytes ((-1, "") if none)."""
+    with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+        if "instance" not in z.files:
+            return -1, ""
+        return int(z["domain"]), str(z["instance"])
 
 
 def decode_frame(payload: bytes) -> Frame:
@@ -114,7 +136,12 @@ class FrameServer:
         frame = world.sensors.render(d, camera, depth=depth)
         world_T_base = world_T_base_from_pose2d(*pose)
         world_T_base[2, 3] = float(getattr(self.twin.plant, "floor_z", 0.0))
-        return encode_frame(frame, invert_transform(world_T_base) @ frame.world_T_cam)
+        return encode_frame(
+            frame,
+            invert_transform(world_T_base) @ frame.world_T_cam,
+            domain=int(self.twin.config.domain),
+            instance=str(self.twin.instance),
+        )
 
     def start(self) -> str:
         """Bind 127.0.0.1 and serve in a thread; returns the base URL."""
@@ -131,6 +158,17 @@ class FrameServer:
                 self.end_headers()
                 self.wfile.write(body)
 
+            def _fault(self, q) -> None:
+                try:
+                    fsm = int(q["fsm"][0]) if "fsm" in q else None
+                    motor = int(q["motor"][0]) if "motor" in q else None
+                    word = int(q.get("word", ["1"])[0])
+                    server.twin.inject(fsm=fsm, motor=motor, word=word)
+                except ValueError as exc:
+                    msg = f"bad fault {exc}; valid: fsm=ID or motor=0..28&word=N"
+                    return self._send(400, msg.encode(), "text/plain")
+                return self._send(200, b'{"ok": true}', "application/json")
+
             def do_GET(self) -> None:  # noqa: N802 - http.server's name
                 url = urllib.parse.urlparse(self.path)
                 q = urllib.parse.parse_qs(url.query)
@@ -139,8 +177,16 @@ class FrameServer:
                 if url.path == "/cameras":
                     body = json.dumps({"cameras": names}).encode()
                     return self._send(200, body, "application/json")
+                if url.path == "/identity":
+                    body = json.dumps(server.twin.identity()).encode()
+                    return self._send(200, body, "application/json")
+                if url.path == "/fault":
+                    return self._fault(q)
                 if url.path not in ("/frame", "/intrinsics"):
-                    msg = f"unknown path {url.path!r}; valid: /cameras /intrinsics /frame"
+                    msg = (
+                        f"unknown path {url.path!r}; valid: /identity /cameras /intrinsics "
+                        "/frame /fault"
+                    )
                     return self._send(404, msg.encode(), "text/plain")
                 if camera not in names:
                     msg = f"unknown camera {camera!r}; known cameras: {', '.join(names)}"
@@ -202,6 +248,8 @@ class TwinFrames:
         self.timeout = timeout
         self._k: dict[str, Intrinsics] = {}
         self._cameras: tuple[str, ...] | None = None
+        #: (domain, instance) every frame must carry (set by :meth:`bind`); None: not checked.
+        self.expected: tuple[int, str] | None = None
 
     def _get(self, path: str, **query: Any) -> bytes:
         full = f"{self.url}{path}?{urllib.parse.urlencode(query)}" if query else self.url + path
@@ -229,12 +277,37 @@ class TwinFrames:
             self._k[camera] = Intrinsics(**json.loads(self._get("/intrinsics", camera=camera)))
         return self._k[camera]
 
+    def identity(self) -> dict[str, Any]:
+        """The twin's identity (``GET /identity``: domain, interface, participant, instance)."""
+        return json.loads(self._get("/identity"))
+
+    def bind(self, domain: int, instance: str) -> None:
+        """From now on every frame must come from the twin ``instance`` on ``domain``."""
+        self.expected = (int(domain), str(instance))
+
     def frame(self, camera: str, *, depth: bool = True) -> Frame:
-        """A frame of ``camera`` rendered now at the twin's true pose."""
-        return decode_frame(self._get("/frame", camera=camera, depth=int(bool(depth))))
+        """A frame of ``camera`` rendered now at the twin's true pose (from the bound twin)."""
+        payload = self._get("/frame", camera=camera, depth=int(bool(depth)))
+        if self.expected is not None:
+            got = frame_identity(payload)
+            if got != self.expected:
+                raise FrameIdentityError(
+                    f"a frame from {self.url} came from twin {got[1] or '?'} on domain {got[0]}, "
+                    f"not the commanded twin {self.expected[1]} on domain {self.expected[0]} "
+                    "(the twin restarted, or another one answers there)"
+                )
+        return decode_frame(payload)
 
     def close(self) -> None:
         """Nothing to free (HTTP requests are one-shot)."""
 
 
-__all__ = ["FrameServer", "FrameTransportError", "TwinFrames", "decode_frame", "encode_frame"]
+__all__ = [
+    "FrameIdentityError",
+    "FrameServer",
+    "FrameTransportError",
+    "TwinFrames",
+    "decode_frame",
+    "encode_frame",
+    "frame_identity",
+]

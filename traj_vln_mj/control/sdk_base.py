@@ -246,17 +246,36 @@ def decode_sport_state(msg: Any) -> Odometry:
     )
 
 
-def encode_lowstate(body: BodyState, *, yaw: float, yaw_speed: float = 0.0, tick: int = 0) -> Any:
+def encode_lowstate(
+    body: BodyState,
+    *,
+    yaw: float,
+    yaw_speed: float = 0.0,
+    tick: int = 0,
+    joint_velocities: dict[str, float] | None = None,
+    joint_torques: dict[str, float] | None = None,
+    mode_machine: int = 0,
+    motor_errors: dict[int, int] | None = None,
+) -> Any:
     """``unitree_hg`` ``LowState_``: motor slots 0..28 hold the G1's joints in the official order
-    (:data:`G1.JOINT_NAMES`, radians), the IMU the pelvis roll / pitch and ``yaw`` (rad)."""
+    (:data:`G1.JOINT_NAMES`: ``q`` rad, ``dq`` rad/s, ``tau_est`` Nm), the IMU the pelvis roll /
+    pitch and ``yaw`` (rad); ``motor_errors``: slot -> ``motorstate`` error word."""
     from unitree_sdk2py.idl.default import unitree_hg_msg_dds__LowState_
     from unitree_sdk2py.utils.crc import CRC
 
     msg = unitree_hg_msg_dds__LowState_()
     stand = G1.STAND_JOINT_POSITIONS
+    dq = joint_velocities or {}
+    tau = joint_torques or {}
     for i, name in enumerate(G1.JOINT_NAMES):
-        msg.motor_state[i].q = float(body.joint_positions.get(name, stand.get(name, 0.0)))
-        msg.motor_state[i].mode = 1
+        m = msg.motor_state[i]
+        m.q = float(body.joint_positions.get(name, stand.get(name, 0.0)))
+        m.dq = float(dq.get(name, 0.0))
+        m.tau_est = float(tau.get(name, 0.0))
+        m.mode = 1
+    for slot, word in (motor_errors or {}).items():
+        msg.motor_state[int(slot)].motorstate = int(word)
+    msg.mode_machine = int(mode_machine)
     roll, pitch = float(body.pelvis_roll), float(body.pelvis_pitch)
     msg.imu_state.rpy = [roll, pitch, float(yaw)]
     msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, float(yaw))
