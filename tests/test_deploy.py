@@ -115,6 +115,7 @@ def test_deploy_refuses_speed_caps_above_the_followers_limits_before_sending(tmp
     res = subprocess.run(
         [sys.executable, "-m", "traj_vln_mj.deploy", "go", "--planner", "http://127.0.0.1:9",
          "--mounts", str(MOUNTS), "--iface", IFACE, "--domain", str(DOMAIN), "--max-vx", "0.9",
+         "--camera", "twin",
          "--out", str(tmp_path / "run")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -277,7 +278,7 @@ def test_deploy_refuses_outside_a_walking_state_naming_it(rig, tmp_path):
         assert len(err.strip().splitlines()) == 1
         assert _velocities_since(twin, n0) == []
     finally:
-        assert client.SetFsmId(500) == 0
+        assert client.SetFsmId(706) == 0 and client.SetFsmId(500) == 0
 
 
 def _wait_first_motion(twin, n0: int, proc, timeout: float = 180.0) -> None:

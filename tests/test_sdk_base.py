@@ -194,10 +194,10 @@ def test_sdk_base_refuses_outside_walking_naming_the_state(base_and_twin):
     try:
         with pytest.raises(SdkError, match="FSM state 3, not a walking state"):
             base.require_walking()
-        with pytest.raises(SdkError, match="refused with code 7400"):
+        with pytest.raises(SdkError, match="refused with code 7301"):
             base.send(Twist(0.1, 0.0, 0.0))
     finally:
-        assert base._client.SetFsmId(500) == 0
+        assert base._client.SetFsmId(706) == 0 and base._client.SetFsmId(500) == 0
 
 
 def test_sdk_base_halt_stops_and_sends_no_more_twists(base_and_twin):

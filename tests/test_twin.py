@@ -109,6 +109,7 @@ def twin(tmp_path_factory):
         client = LocoClient()
         client.SetTimeout(3.0)
         client.Init()
+        assert client.SetFsmId(706) == 0  # damp -> stand up (walking needs a standing robot)
         odom = _Latest("rt/odommodestate", SportModeState_)
         low = _Latest("rt/lowstate", LowState_)
         assert wait_until(lambda: odom.msg is not None and low.msg is not None, 10.0)
@@ -174,7 +175,7 @@ def test_set_velocity_outside_a_walking_state_is_refused_and_stops_nothing(twin)
     time.sleep(0.3)
     np.testing.assert_allclose(odom.position(), p0, atol=1e-9)
     assert proc.commands("SetVelocity")[-1]["code"] == CODE_NOT_WALKING
-    assert client.SetFsmId(500) == 0
+    assert client.SetFsmId(706) == 0 and client.SetFsmId(500) == 0
 
 
 def test_lowstate_carries_the_joints_and_pelvis_imu_in_the_official_order(twin):
@@ -249,16 +250,16 @@ def test_frame_server_serves_both_cameras_and_names_them_for_an_unknown_one(twin
         frames.frame("left")
 
 
-def test_twin_cli_refuses_a_plant_it_does_not_run_in_one_line():
+def test_twin_help_offers_only_the_plants_it_runs_and_refuses_sdk():
     import subprocess
     import sys
 
+    base = [sys.executable, "-m", "traj_vln_mj.twin", "plain_room", "--domain", str(DOMAIN)]
+    helped = subprocess.run([*base, "--help"], capture_output=True, text=True, timeout=120)
+    assert helped.returncode == 0
+    plant_line = next(line for line in helped.stdout.splitlines() if "--plant" in line)
+    assert "kinematic" in plant_line and "sdk" not in plant_line
     res = subprocess.run(
-        [sys.executable, "-m", "traj_vln_mj.twin", "plain_room", "--plant", "sdk", "--domain",
-         str(DOMAIN), "--out", "unused"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert res.returncode == 2
-    assert res.stderr.strip() == (
-        "error: the twin simulates the robot: --plant kinematic, physics or response"
+        [*base, "--plant", "sdk", "--out", "unused"], capture_output=True, text=True, timeout=120
     )
+    assert res.returncode == 2 and "invalid choice 'sdk'" in res.stderr

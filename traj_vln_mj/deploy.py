@@ -53,7 +53,7 @@ import tyro
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.control.sdk_base import WALKING_FSM_IDS, SdkBaseConfig
-from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
 
 #: Exit code of a failure during the episode (the robot was stopped first).
@@ -109,16 +109,17 @@ class DeployArgs:
     """DDS network interface: the one on the robot's network (e.g. eth0); lo for a local twin."""
     domain: int = 0
     """DDS domain id (the robot: 0)."""
-    camera: Annotated[CameraSource, tyro.conf.EnumChoicesFromValues] = CameraSource.TWIN
-    """Frame source: twin (the twin's frame server) or realsense."""
+    camera: Annotated[CameraSource | None, tyro.conf.EnumChoicesFromValues] = None
+    """Frame source (required): realsense (the robot's cameras) or twin (a DDS twin's frames;
+    they must come from the twin deploy commands)."""
     frames_url: str = DEFAULT_FRAMES_URL
     """The twin's frame server (--camera twin); the twin prints it."""
     dry_run: bool = False
     """Run the loop and log the twists, send nothing to the robot."""
     planner_timeout: float = 20.0
-    """Seconds without a planner answer before StopMove (and the call fails)."""
+    """Seconds without a planner answer before StopMove (and the call fails); at most 120."""
     odom_timeout: float = 0.5
-    """Seconds without odometry before StopMove (the episode then ends)."""
+    """Seconds without odometry before StopMove (the episode then ends); at most 2."""
     max_vx: float = 0.4
     """Forward speed cap (m/s), at most the follower's 0.5."""
     max_vy: float = 0.2
@@ -126,7 +127,7 @@ class DeployArgs:
     max_wz: float = 0.6
     """Yaw rate cap (rad/s), at most the follower's 0.8."""
     command_duration: float = 0.25
-    """Seconds each SetVelocity stays valid (just above the control period)."""
+    """Seconds each SetVelocity stays valid (just above the control period); at most 1."""
     walking_fsm: tuple[int, ...] = WALKING_FSM_IDS
     """FSM ids in which the robot walks; deploy refuses to start in any other."""
     max_calls: int = 80
@@ -146,6 +147,14 @@ class DeployArgs:
     record: Path | None = None
     """Also record every frame and the robot's state into this new folder (python -m
     traj_vln_mj.replay and extrinsics fit read it; docs/deploy.md)."""
+    accept_mounts: bool = False
+    """Run although the mounts look implausible for the device (intrinsics more than 5 % off,
+    a camera outside 0.3-1.8 m, an angle over pi); the problems are printed."""
+    preflight: bool = False
+    """Run every check (mounts, caps, watchdog bounds, one robot on the domain, the frames'
+    identity, the FSM state, odometry, the planner), print the result and move nothing."""
+    listen: float = 1.0
+    """Seconds to listen on the domain for other robots before the first command."""
 
 
 class WatchedPlanner:
@@ -201,8 +210,10 @@ class Watchdog:
     after it cleared). Every ``health_period`` s while the planner is idle (the robot executing),
     ``health()`` (e.g. the planner server's ``/health``) false -> the base is halted
     (``StopMove``, no more twists: the call ends and the next planner call fails as
-    ``planner_error``). Events are kept in :attr:`events` (wall time, kind, detail, StopMove's
-    code).
+    ``planner_error``). Every ``robot_period`` s, ``robot_check()`` (the robot's FSM state and
+    motor errors, :func:`robot_state_problem`) naming a problem -> the base is halted for good
+    (``StopMove``; the next control step ends the episode as ``robot_error``). Events are kept
+    in :attr:`events` (wall time, kind, detail, StopMove's code).
     """
 
     def __init__(
@@ -216,6 +227,8 @@ class Watchdog:
         period: float = 0.05,
         health_period: float = 1.0,
         report: Callable[[str], None] | None = None,
+        robot_check: Callable[[], str | None] | None = None,
+        robot_period: float = 0.2,
     ) -> None:
         self.base = base
         self.planner = planner
@@ -225,6 +238,8 @@ class Watchdog:
         self.period = period
         self.health_period = health_period
         self.report = report
+        self.robot_check = robot_check
+        self.robot_period = robot_period
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
         self._halt_reason: str | None = None
@@ -237,10 +252,14 @@ class Watchdog:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        if self._thread.is_alive():  # never started (a failure before the loop): nothing to join
+            self._thread.join(timeout=5.0)
 
-    def _fire(self, kind: str, detail: str, *, halt: bool = False) -> None:
-        code = self.base.halt(detail) if halt else self.base.stop()
+    def _fire(self, kind: str, detail: str, *, halt: bool = False, fatal: bool = False) -> None:
+        if fatal:
+            code = self.base.halt(detail, fatal=True)
+        else:
+            code = self.base.halt(detail) if halt else self.base.stop()
         event = {"wall": time.time(), "kind": kind, "detail": detail, "stop_code": code}
         self.events.append(event)
         if self.report is not None:
@@ -252,8 +271,9 @@ class Watchdog:
         self._halt.set()
 
     def _run(self) -> None:
-        planner_fired = odom_fired = health_fired = False
+        planner_fired = odom_fired = health_fired = robot_fired = False
         next_health = time.monotonic() + self.health_period
+        next_robot = time.monotonic() + self.robot_period
         while not self._stop.is_set():
             self._halt.wait(self.period)
             if self._halt.is_set():
@@ -273,11 +293,37 @@ class Watchdog:
             elif age <= self.odom_timeout:
                 odom_fired = False
             now = time.monotonic()
+            if self.robot_check is not None and not robot_fired and now >= next_robot:
+                next_robot = now + self.robot_period
+                problem = self.robot_check()
+                if problem is not None:
+                    robot_fired = True
+                    self._fire("robot_state", problem, fatal=True)
             if self.health is not None and busy == 0.0 and not health_fired and now >= next_health:
                 next_health = now + self.health_period
                 if not self.health():
                     health_fired = True
                     self._fire("planner_lost", "the planner server does not answer", halt=True)
+
+
+def robot_state_problem(base, walking: tuple[int, ...]) -> str | None:
+    """Why the robot is no longer in deploy's hands, or None: a motor error word on
+    ``rt/lowstate``, or an FSM state outside ``walking`` (the remote's damp button, another
+    program's takeover). An unanswered ``GetFsmId`` is not a problem here (the odometry
+    watchdog and the sender see a lost link)."""
+    from traj_vln_mj.control.sdk_base import SdkError
+
+    errors = base.motor_errors()
+    if errors:
+        slots = ", ".join(f"slot {i} motorstate {w:#x}" for i, w in errors)
+        return f"motor error on rt/lowstate ({slots})"
+    try:
+        fsm = base.fsm_id()
+    except SdkError:
+        return None
+    if fsm not in walking:
+        return f"the robot left walking: FSM state {fsm}"
+    return None
 
 
 def http_health(url: str, timeout: float = 1.0) -> Callable[[], bool]:
@@ -334,18 +380,46 @@ def main(argv: list[str] | None = None) -> int:
         return BAD_INPUT_EXIT
     except KeyboardInterrupt:
         return INTERRUPTED_EXIT
+    if args.preflight:
+        prepared[-1].close()
+        _say("preflight: every check passed; nothing was sent (run without --preflight to walk)")
+        return 0
     return execute(args, *prepared)
 
 
-def prepare(args: DeployArgs):
-    """Everything checked before the robot is commanded: mounts, caps, the robot's FSM state and
-    odometry, the frame source, the planner. Raises a one-line error; sends nothing."""
+def _device_serials(args: DeployArgs) -> dict[str, str]:
+    serials = {}
+    for word in args.realsense:
+        name, sep, serial = word.partition("=")
+        if not sep or not name or not serial:
+            raise ConfigError(
+                f"--realsense {word!r}: expected CAMERA=SERIAL, e.g. head=123456789012"
+            )
+        serials[name] = serial
+    return serials
+
+
+def check_configuration(args: DeployArgs):
+    """Every check that needs neither the robot nor the frame source: the flags, the watchdog
+    bounds, the run and recording folders, the mounts (cameras, parent bodies, through the
+    robot model), the caps. Returns (mounts, cameras, camera heights, base config, follower)."""
     from traj_vln_mj.control.follower import FollowerConfig
-    from traj_vln_mj.control.sdk_base import SdkBase, import_sdk
-    from traj_vln_mj.robot import load_mounts
+    from traj_vln_mj.preflight import camera_heights, check_watchdog_bounds
+    from traj_vln_mj.robot import PinocchioCameras, load_mounts
     from traj_vln_mj.robot.constants import G1
 
-    import_sdk()
+    if args.camera is None:
+        raise ConfigError(
+            "--camera is required: realsense (the robot's cameras) or twin (the frames of the "
+            "DDS twin deploy commands)"
+        )
+    check_watchdog_bounds(
+        command_duration=args.command_duration,
+        odom_timeout=args.odom_timeout,
+        planner_timeout=args.planner_timeout,
+    )
+    if not 0 < args.listen <= 10:
+        raise ConfigError(f"--listen must be in (0, 10] s, got {args.listen}")
     if args.rerun:
         from traj_vln_mj.viz.rerun_log import require_rerun
 
@@ -357,13 +431,19 @@ def prepare(args: DeployArgs):
         from traj_vln_mj.recording import check_recording_target
 
         check_recording_target(args.record)
-    for name in ("planner_timeout", "odom_timeout"):
-        if not getattr(args, name) > 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     mounts = load_mounts(args.mounts)
     for cam in (G1.HEAD_CAMERA, G1.NECK_CAMERA):
         if cam not in mounts:
-            raise UnknownNameError("camera in the mounts", cam, mounts)
+            raise ConfigError(
+                f"{args.mounts}: no [cameras.{cam}] table; deploy needs the {G1.HEAD_CAMERA} and "
+                f"{G1.NECK_CAMERA} cameras (cameras in the file: {', '.join(mounts) or '-'})"
+            )
+    cameras = PinocchioCameras(mounts=mounts)  # every parent body, through the robot model
+    heights = camera_heights(cameras, (G1.HEAD_CAMERA, G1.NECK_CAMERA))
+    if args.camera is CameraSource.REALSENSE:
+        from traj_vln_mj.preflight import check_serials
+
+        check_serials(mounts, _device_serials(args), str(args.mounts))
     defaults = FollowerConfig()
     base_config = SdkBaseConfig(
         interface=args.iface,
@@ -374,19 +454,54 @@ def prepare(args: DeployArgs):
         max_wz=args.max_wz,
         command_duration=args.command_duration,
         odom_timeout=args.odom_timeout,
+        rpc_timeout=defaults.dt,  # never a command older than one control period
         dry_run=args.dry_run,
     )
     base_config.check_caps(defaults)
     follower = dataclasses.replace(
         defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
     )
-    base = SdkBase(base_config)
-    fsm = base.require_walking()
-    base.wait_odometry(max(2.0, args.odom_timeout))
+    return mounts, cameras, heights, base_config, follower
+
+
+def check_frames(args: DeployArgs, frames, mounts, heights):
+    """The frame source's cameras and intrinsics against the mounts (plausibility, overridden
+    by ``--accept-mounts``); returns the mounts with the DEVICE's own intrinsics (what deploy
+    deprojects with)."""
+    from traj_vln_mj.preflight import check_mounts, mount_problems
+    from traj_vln_mj.robot.constants import G1
+
+    names = (G1.HEAD_CAMERA, G1.NECK_CAMERA)
+    device = {cam: frames.intrinsics(cam) for cam in names}  # reachable, and it has the camera
+    problems = check_mounts(mount_problems(mounts, device, heights), accept=args.accept_mounts)
+    for problem in problems:
+        _say(f"warning (--accept-mounts): {problem}")
+    return {
+        name: dataclasses.replace(m, intrinsics=device[name]) if name in device else m
+        for name, m in mounts.items()
+    }
+
+
+def prepare(args: DeployArgs):
+    """Everything checked before the robot is commanded: the configuration (before any RPC),
+    one robot on the domain, the frames' identity and intrinsics, the robot's FSM state and
+    odometry, the planner. Raises a one-line error; sends no command."""
+    from traj_vln_mj.control.sdk_base import ODOM_TOPIC, SdkBase, import_sdk, topic_writers
+    from traj_vln_mj.preflight import check_frames_identity, check_one_robot
+
+    import_sdk()
+    mounts, _cameras, heights, base_config, follower = check_configuration(args)
     frames = FRAME_SOURCES[args.camera](args)
-    for cam in (G1.HEAD_CAMERA, G1.NECK_CAMERA):
-        frames.intrinsics(cam)  # reachable, and it has the camera
+    mounts = check_frames(args, frames, mounts, heights)
     planner = _make_planner(args)
+    base = SdkBase(base_config)  # DDS joined; nothing sent yet
+    writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
+    if args.camera is CameraSource.TWIN:
+        identity = frames.identity()
+        check_frames_identity(identity, domain=args.domain, writers=writers)
+        frames.bind(args.domain, identity["instance"])
+    fsm = base.require_walking()  # the first RPC (a query)
+    base.wait_odometry(max(2.0, args.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
     return base, follower, mounts, frames, planner
 
@@ -405,6 +520,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         odom_timeout=args.odom_timeout,
         health=http_health(args.planner) if _is_http(args.planner) else None,
         report=_say,
+        robot_check=lambda: robot_state_problem(base, tuple(args.walking_fsm)),
     )
     code = FAILURE_EXIT
     result = None
@@ -416,14 +532,15 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
     def stop_then_interrupt(signum, frame) -> None:  # noqa: ARG001
         # The watchdog thread sends StopMove at once and halts the base (no twist after it); no
         # RPC here: the main thread may be inside the SDK holding its locks. The loop is then
-        # interrupted at its next control step or planner answer (not inside a video write);
-        # a second signal interrupts at once.
+        # interrupted at its next control step (at most one period away) or at once when it
+        # waits for the planner (the answer is abandoned: waiting for it took seconds); never
+        # inside a video write. A second signal interrupts at once.
         signals.append(signum)
         watchdog.halt_soon(f"signal {signal.Signals(signum).name}")
-        if len(signals) > 1:
-            raise KeyboardInterrupt
         base.interrupt_requested = True
         watchdog.planner.interrupt_requested = True  # the WatchedPlanner (wrappers may add)
+        if len(signals) > 1 or watchdog.planner.busy_for() > 0.0:
+            raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, stop_then_interrupt)
     signal.signal(signal.SIGTERM, stop_then_interrupt)
@@ -476,7 +593,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         _say(f"{result.termination}" + (f": {error}" if error else ""))
     except KeyboardInterrupt:
         code = INTERRUPTED_EXIT
-        error = "interrupted (Ctrl-C / SIGTERM)"
+        error = f"interrupted ({_signal_name(signals) or 'KeyboardInterrupt'})"
         _say("interrupted: StopMove sent")
     except Exception as exc:  # any failure: stop the robot, one line, exit 1
         error = f"{type(exc).__name__}: {exc}"
@@ -490,10 +607,37 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
                 recording.close()
             except Exception as exc:  # noqa: BLE001 - the run folder is still written
                 _say(f"error: the recording {args.record} could not be finished: {exc}")
-    folder = result.out_dir if result is not None and result.out_dir else args.out
-    write_deploy_log(Path(folder), base=base, watchdog=watchdog, error=error, stop_code=stop_code)
+    folder = Path(result.out_dir if result is not None and result.out_dir else args.out)
+    name = _signal_name(signals)
+    if name is not None and error is None:
+        error = f"interrupted ({name})"
+    write_deploy_log(
+        folder, base=base, watchdog=watchdog, error=error, stop_code=stop_code, signal_name=name
+    )
+    record_signal(folder / "episode.json", name)
     print(folder)
     return code
+
+
+def _signal_name(signals: list[int]) -> str | None:
+    """The first signal that ended the run (``SIGINT`` / ``SIGTERM``), or None."""
+    return signal.Signals(signals[0]).name if signals else None
+
+
+def record_signal(path: Path, name: str | None) -> None:
+    """``episode.json``'s ``signal`` field: the signal that ended the episode (``"SIGINT"``,
+    ``"SIGTERM"``) or null; the interrupted call's error says it too."""
+    import json
+
+    if not path.exists():
+        return
+    payload = json.loads(path.read_text(encoding="utf-8"))
+    payload["signal"] = name
+    if name is not None:
+        for call in payload.get("calls", []):
+            if call.get("error_type") == "KeyboardInterrupt":
+                call["error"] = f"interrupted ({name})"
+    atomic_write_json(path, payload)
 
 
 def run_dir(args: DeployArgs) -> Path:
@@ -517,7 +661,9 @@ def _stop_safely(base) -> int | None:
     return code
 
 
-def write_deploy_log(folder: Path, *, base, watchdog: Watchdog, error, stop_code) -> Path:
+def write_deploy_log(
+    folder: Path, *, base, watchdog: Watchdog, error, stop_code, signal_name: str | None = None
+) -> Path:
     """``deploy.json`` in the run folder (made if the episode failed before writing one): every
     command the base sent (dry run: would have sent) with wall times and the robot's codes, the
     watchdog's events, the error that ended the run (or None) and the final StopMove's code."""
@@ -530,6 +676,7 @@ def write_deploy_log(folder: Path, *, base, watchdog: Watchdog, error, stop_code
             "sent": [c.to_json() for c in base.sent],
             "watchdog": watchdog.events,
             "final_stop_code": stop_code,
+            "signal": signal_name,
         },
     )
 

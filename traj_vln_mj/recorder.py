@@ -196,6 +196,9 @@ class RunRecorder:
     def finish(self, result, *, scene, episode, config, run_config: dict, planner) -> Path:
         """Write episode.json, metrics.json, map.png (and close the video); move into place."""
         try:
+            if result.termination == "interrupted":  # exit now: the unfinished call's video is cut
+                self._pending.clear()
+                self._latest_emitted = True
             self.finish_video(result.calls)
             poses = result.poses
             payload = {

@@ -467,6 +467,7 @@ class SdkBase:
         self._t0 = time.monotonic()
         self._next_tick: float | None = None
         self._halted: str | None = None
+        self._fatal = False
         self._unanswered = 0
         #: Set from a signal handler: the next :meth:`apply` raises KeyboardInterrupt.
         self.interrupt_requested = False
@@ -572,6 +573,7 @@ class SdkBase:
         self._t0 = time.monotonic()
         self._next_tick = None
         self._halted = None
+        self._fatal = False
         self.collisions = 0
 
     def odometry(self) -> np.ndarray:
@@ -595,11 +597,14 @@ class SdkBase:
         """Why the base was halted (:meth:`halt`), or None."""
         return self._halted
 
-    def halt(self, reason: str) -> int | None:
+    def halt(self, reason: str, *, fatal: bool = False) -> int | None:
         """Stop the robot (``StopMove``) and send no more twists this episode: every later
         :meth:`apply` waits out its period and reports the move blocked, so the loop ends the
-        call. Returns StopMove's code."""
+        call; ``fatal`` (the robot is no longer in our hands: its FSM left walking, a motor
+        error): the next :meth:`apply` raises :class:`SdkLinkError` instead, ending the episode
+        as ``robot_error``. Returns StopMove's code."""
         self._halted = reason
+        self._fatal = fatal or self._fatal
         return self.stop()
 
     def send(self, twist: Twist) -> SentCommand:
@@ -644,6 +649,8 @@ class SdkBase:
         ``KeyboardInterrupt`` instead: the loop is interrupted between control steps."""
         if self.interrupt_requested:
             raise KeyboardInterrupt
+        if self._fatal:
+            raise SdkLinkError(f"the robot was stopped: {self._halted}")
         if self._halted is None:
             self.send(twist)
         now = time.monotonic()

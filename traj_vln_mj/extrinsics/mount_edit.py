@@ -76,7 +76,9 @@ def mount_table(mount: CameraMount) -> dict:
     """The ``[cameras.<name>]`` table of a mount (xyz + rpy, explicit intrinsics)."""
     T = mount.parent_T_camlink
     k = mount.intrinsics
+    serial = {"serial": mount.serial} if mount.serial else {}
     return {
+        **serial,
         "parent": mount.parent,
         "xyz": [round(float(v), 7) for v in T[:3, 3]],
         "rpy": [round(float(v), 9) for v in matrix_to_rpy(T[:3, :3])],

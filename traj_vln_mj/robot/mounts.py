@@ -51,6 +51,7 @@ _CAMERA_KEYS = (
     "intrinsics",
     "depth_min",
     "depth_max",
+    "serial",
 )
 _INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -63,6 +64,9 @@ class CameraMount:
     ``parent_T_camlink``: 4x4 pose (metres) of the camera's ROS body frame in the ``parent`` body
     frame. ``intrinsics``: pinhole model of the image, pixels. ``depth_min`` / ``depth_max``: valid
     z-depth range, metres. ``source``: the file it was read from (for error messages), or "".
+    ``serial``: the device's serial number (a RealSense's; deploy checks the device it streams
+    from against it), or None. ``rpy``: the roll, pitch, yaw the file gave (radians), kept as
+    written for :func:`mount_problems`, or None (a quaternion, or built in code).
     """
 
     name: str
@@ -72,6 +76,8 @@ class CameraMount:
     depth_min: float = DEFAULT_DEPTH_MIN
     depth_max: float = DEFAULT_DEPTH_MAX
     source: str = ""
+    serial: str | None = None
+    rpy: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         where = f"{self.source or '<mount>'}: cameras.{self.name}"
@@ -88,6 +94,10 @@ class CameraMount:
             raise ConfigError(f"{where}: parent_T_camlink rotation is not a proper rotation")
         arr.setflags(write=False)
         object.__setattr__(self, "parent_T_camlink", arr)
+        if self.rpy is not None and not np.allclose(
+            rpy_to_matrix(np.asarray(self.rpy, dtype=np.float64)), arr[:3, :3], atol=1e-9
+        ):  # a replaced transform: the written angles no longer describe it
+            object.__setattr__(self, "rpy", None)
         if not (0.0 < self.depth_min < self.depth_max and math.isfinite(self.depth_max)):
             raise ConfigError(
                 f"{where}: need 0 < depth_min < depth_max (metres), got "
@@ -159,8 +169,10 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
             f"{where}: give exactly one of rpy (3 radians) or quat_wxyz (4 numbers), "
             f"got {'both' if has_rpy else 'neither'}"
         )
+    rpy = None
     if has_rpy:
-        rot = rpy_to_matrix(_vector(table["rpy"], 3, f"{where}.rpy"))
+        rpy = tuple(float(v) for v in _vector(table["rpy"], 3, f"{where}.rpy"))
+        rot = rpy_to_matrix(np.array(rpy))
     else:
         quat = _vector(table["quat_wxyz"], 4, f"{where}.quat_wxyz")
         try:
@@ -202,6 +214,11 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
             f"{where}.depth_min/depth_max: need 0 < depth_min < depth_max (metres), "
             f"got {depth_min}, {depth_max}"
         )
+    serial = table.get("serial")
+    if serial is not None and (not isinstance(serial, str) or not serial.strip()):
+        raise ConfigError(
+            f"{where}.serial: expected the device's serial as a string, got {serial!r}"
+        )
     return CameraMount(
         name=name,
         parent=parent,
@@ -210,6 +227,8 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
         depth_min=depth_min,
         depth_max=depth_max,
         source=src,
+        serial=serial,
+        rpy=rpy,
     )
 
 
