@@ -20,6 +20,8 @@ import pytest
 
 #: This test process's DDS domain (unique per process, 100..199).
 DOMAIN = 100 + os.getpid() % 100
+#: A second domain for a twin this process does NOT talk to (201..232).
+OTHER_DOMAIN = 201 + os.getpid() % 32
 IFACE = "lo"
 
 
@@ -42,6 +44,15 @@ class TwinProcess:
     def frames_url(self) -> str:
         return self.ready["frames_url"]
 
+    def fault(self, **query) -> None:
+        """A rehearsal fault (``GET /fault``: ``fsm=ID`` or ``motor=SLOT, word=N``)."""
+        import urllib.parse
+        import urllib.request
+
+        url = f"{self.frames_url}/fault?{urllib.parse.urlencode(query)}"
+        with urllib.request.urlopen(url, timeout=10) as resp:
+            assert resp.status == 200
+
     def commands(self, name: str | None = None) -> list[dict]:
         """Commands the twin logged so far (optionally only those called ``name``)."""
         path = self.out_dir / "commands.jsonl"
@@ -60,8 +71,10 @@ class TwinProcess:
                 self.proc.wait(timeout=10)
 
 
-def start_twin(out_dir: Path, *args: str, timeout: float = 90.0) -> TwinProcess:
-    """Start a twin on :data:`DOMAIN` and wait for its ready line."""
+def start_twin(
+    out_dir: Path, *args: str, timeout: float = 90.0, domain: int = DOMAIN
+) -> TwinProcess:
+    """Start a twin on ``domain`` (default :data:`DOMAIN`) and wait for its ready line."""
     cmd = [
         sys.executable,
         "-m",
@@ -70,7 +83,7 @@ def start_twin(out_dir: Path, *args: str, timeout: float = 90.0) -> TwinProcess:
         "--iface",
         IFACE,
         "--domain",
-        str(DOMAIN),
+        str(domain),
         "--out",
         str(out_dir),
         "--frames-port",
