@@ -493,13 +493,13 @@ def prepare(args: DeployArgs):
     mounts, _cameras, heights, base_config, follower = check_configuration(args)
     frames = FRAME_SOURCES[args.camera](args)
     mounts = check_frames(args, frames, mounts, heights)
-    planner = _make_planner(args)
     base = SdkBase(base_config)  # DDS joined; nothing sent yet
     writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
     if args.camera is CameraSource.TWIN:
         identity = frames.identity()
         check_frames_identity(identity, domain=args.domain, writers=writers)
         frames.bind(args.domain, identity["instance"])
+    planner = _make_planner(args)  # a remote planner: its server must answer /health
     fsm = base.require_walking()  # the first RPC (a query)
     base.wait_odometry(max(2.0, args.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")

@@ -60,6 +60,7 @@ from traj_vln_mj.control.sdk_base import (
     encode_sport_state,
     import_sdk,
     init_channels,
+    leave_domain,
     participant_guid,
 )
 from traj_vln_mj.errors import ConfigError, TrajVlnError
@@ -827,6 +828,7 @@ def main(argv: list[str] | None = None) -> int:
             pass
     finally:
         twin.close()
+        leave_domain()  # its writers vanish from the domain now, not after the lease
     return 0
 
 

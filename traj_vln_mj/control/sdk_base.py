@@ -134,6 +134,16 @@ def _participant():
     return participant
 
 
+def leave_domain() -> None:
+    """Delete this process's DDS participant now (with its readers and writers), so the others
+    on the domain see its writers gone at once instead of after the 10 s lease (call last)."""
+    from unitree_sdk2py.core.channel import ChannelFactory
+
+    participant = getattr(ChannelFactory, "_ChannelFactory__participant", None)
+    if participant is not None:
+        participant.__del__()  # dds_delete; cyclonedds' own finaliser then does nothing
+
+
 def participant_guid() -> str:
     """This process's DDS participant GUID (what the twin reports as its identity)."""
     return str(_participant().guid)
@@ -702,6 +712,7 @@ __all__ = [
     "encode_sport_state",
     "import_sdk",
     "init_channels",
+    "leave_domain",
     "relative_pose2d",
     "sdk_available",
 ]

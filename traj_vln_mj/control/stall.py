@@ -108,7 +108,8 @@ class StallDetector:
             return False
         pose = np.asarray(pose2d, dtype=np.float64)
         self._samples.append((t, pose))
-        while self._samples and t - self._samples[0][0] > cfg.window_s + 1e-9:
+        # keep the newest sample at least a window old (and everything after it)
+        while len(self._samples) > 1 and t - self._samples[1][0] >= cfg.window_s - 1e-9:
             self._samples.popleft()
         t0, p0 = self._samples[0]
         if t - t0 < cfg.window_s - 1e-9:
