@@ -314,19 +314,40 @@ def test_killing_the_planner_server_mid_episode_stops_the_robot(rig, tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_sends_stop_move_before_exit(rig, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_then_exits_within_a_second_recorded_as_what_it_was(rig, tmp_path, signum):
     twin, url, _ = rig
     n0 = len(twin.commands("SetVelocity"))
     proc = _deploy(twin, url, tmp_path / "run", "--max-calls", "40")
     _wait_first_motion(twin, n0, proc)
     sent = time.time()
-    os.kill(proc.pid, signal.SIGINT)
+    os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=60)
+    exited = time.time()
     assert proc.returncode == INTERRUPTED_EXIT, err
     stops = [c for c in _velocities_since(twin, n0) if _is_stop_move(c) and c["wall"] >= sent]
     assert stops and stops[0]["wall"] - sent < 1.0, err
     later = [c for c in _velocities_since(twin, n0) if c["wall"] > stops[-1]["wall"]]
     assert later == []  # nothing after the StopMove
+    # exit within 1 s of the StopMove (x3 for a loaded machine; the interpreter's start-up and
+    # teardown are in it too), with episode.json complete and the signal recorded
+    assert exited - stops[0]["wall"] < 3 * 1.0, err
+    name = signal.Signals(signum).name
+    episode = json.loads((tmp_path / "run" / "episode.json").read_text())
+    assert episode["termination"] == "interrupted" and episode["signal"] == name
+    assert json.loads((tmp_path / "run" / "deploy.json").read_text())["signal"] == name
+
+
+@pytest.mark.slow
+def test_preflight_runs_every_check_and_moves_nothing(rig, tmp_path):
+    twin, url, _ = rig
+    n0 = len(twin.commands())
+    proc = _deploy(twin, url, tmp_path / "run", "--preflight")
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err
+    assert "preflight: every check passed; nothing was sent" in err
+    assert [c for c in twin.commands()[n0:] if c.get("name") != "GetFsmId"] == []
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.slow

@@ -39,6 +39,7 @@ was stopped; the message says what).
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -500,6 +501,9 @@ def prepare(args: DeployArgs):
         check_frames_identity(identity, domain=args.domain, writers=writers)
         frames.bind(args.domain, identity["instance"])
     planner = _make_planner(args)  # a remote planner: its server must answer /health
+    from traj_vln_mj.recorder import planner_config
+
+    planner_config(planner)  # imports the VLM processor now (seconds), not on the way out
     fsm = base.require_walking()  # the first RPC (a query)
     base.wait_odometry(max(2.0, args.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
@@ -681,5 +685,14 @@ def write_deploy_log(
     )
 
 
+def _exit_now(code: int) -> None:
+    """Exit without the interpreter's teardown: everything is written (atomically) and the robot
+    stopped; an abandoned planner request or the SDK's threads must not hold the exit for
+    seconds after a Ctrl-C."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit_now(main())
