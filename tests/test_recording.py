@@ -159,7 +159,19 @@ def test_deploy_refuses_a_record_folder_that_is_not_empty_before_anything_is_sen
     (tmp_path / "rec" / "old.txt").write_text("x")
     mounts = str(Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml")
     out = str(tmp_path / "r")
-    argv = ["go", "--planner", "x", "--mounts", mounts, "--iface", "lo", "--out", out]
+    argv = [
+        "go",
+        "--planner",
+        "x",
+        "--mounts",
+        mounts,
+        "--iface",
+        "lo",
+        "--out",
+        out,
+        "--camera",
+        "twin",
+    ]
     assert main([*argv, "--record", str(tmp_path / "rec")]) == BAD_INPUT_EXIT
     err = capsys.readouterr().err.strip()
     assert "recording folder" in err and "not empty" in err and len(err.splitlines()) == 1

@@ -165,7 +165,7 @@ def test_replay_on_a_twin_made_recording_gives_the_live_answers(tmp_path_factory
         cmd = [
             sys.executable, "-m", "traj_vln_mj.deploy", "walk to the door", "--planner", str(card),
             "--mounts", str(MOUNTS), "--iface", IFACE, "--domain", str(DOMAIN),
-            "--frames-url", twin.frames_url, "--out", str(tmp_path / "run"),
+            "--camera", "twin", "--frames-url", twin.frames_url, "--out", str(tmp_path / "run"),
             "--record", str(tmp_path / "rec"), "--max-calls", "3", "--no-video",
         ]  # fmt: skip
         env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")

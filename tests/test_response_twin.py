@@ -61,7 +61,7 @@ def twin(tmp_path_factory):
         client.Init()
         odom = _Odometry()
         assert wait_until(lambda: len(odom.samples) > 0, 10.0)
-        assert client.SetFsmId(500) == 0
+        assert client.SetFsmId(706) == 0 and client.SetFsmId(500) == 0  # stand up, then walk
         yield client, odom
     finally:
         proc.stop()
