@@ -150,3 +150,13 @@ def test_deploy_refuses_a_misspelled_parent_body_before_any_rpc(tmp_path):
     res = _deploy(tmp_path, "--mounts", str(missing), "--camera", "twin")
     (line,) = res.stderr.strip().splitlines()
     assert f"{missing}: no [cameras.neck] table" in line
+
+
+def test_a_watchdog_that_never_started_closes_quietly():
+    # a failure before the loop starts must not turn into "cannot join thread before it is started"
+    from traj_vln_mj.deploy import Watchdog, WatchedPlanner
+
+    class _Idle:
+        name = "idle"
+
+    Watchdog(None, WatchedPlanner(_Idle()), planner_timeout=1.0, odom_timeout=1.0).close()

@@ -2,31 +2,36 @@
 
 The twin is what a G1 looks like to a Unitree SDK program, with a simulated plant inside
 (``--plant kinematic``; ``response``: the G1 controller's measured response on top; ``physics``:
-the G1 walking on its locomotion policy in MuJoCo): it
-serves the ``"sport"`` RPC API (``GetFsmId`` 7001, ``SetFsmId`` 7101, ``SetVelocity`` 7105, the API
-version ``"1.0.0.0"``), publishes ``rt/odommodestate`` (``unitree_go`` ``SportModeState_``) and
-``rt/lowstate`` (``unitree_hg`` ``LowState_``) from the plant, and serves head and neck RGB-D
-frames rendered at the true pose over HTTP on 127.0.0.1 (:mod:`traj_vln_mj.twin_frames`). Any
-SDK client (``LocoClient``, this project's :class:`~traj_vln_mj.control.sdk_base.SdkBase`) drives
-it unchanged.
+the G1 walking on its locomotion policy in MuJoCo), as strict as the robot: it serves every API
+the pinned SDK's ``LocoClient.Init`` registers (the list generated from the SDK, answered by the
+FSM rules, codes, speed limits and dead band of :mod:`traj_vln_mj.twin_api`; API version
+``"1.0.0.0"``), publishes ``rt/odommodestate`` and ``rt/lf/odommodestate`` (``unitree_go``
+``SportModeState_``), ``rt/lowstate`` (``unitree_hg`` ``LowState_``: q, dq, tau_est,
+mode_machine, motor error words) and the FSM state (``rt/sportmodestate``) from the plant, each
+at its own rate (:data:`DEFAULT_RATES_HZ`), and serves head and neck RGB-D frames rendered at
+the true pose over HTTP on 127.0.0.1 (:mod:`traj_vln_mj.twin_frames`), each carrying the twin's
+domain and per-start identity. Any SDK client (``LocoClient``, Unitree's own G1 high-level
+example, this project's :class:`~traj_vln_mj.control.sdk_base.SdkBase`) drives it unchanged.
 
 Real time: one simulation thread steps the plant every control period (``--rate-hz``, default 50
-Hz) and publishes odometry and joint states after every step (both 50 Hz by default). Between two
-steps the commanded velocity is integrated piecewise in the twin's clock, so a command takes
-effect at the instant it was received and lapses exactly ``duration`` seconds later, however late
-the thread wakes. RPC handlers never sleep: they validate, log and queue; latency belongs in the
+Hz); a publishing thread writes each topic at its rate from the latest step. Between two steps
+the commanded velocity is integrated piecewise in the twin's clock, so a command takes effect at
+the instant it was received and lapses exactly ``duration`` seconds later, however late the
+thread wakes. RPC handlers never sleep: they validate, log and queue; latency belongs in the
 plant.
 
 ``SetVelocity`` semantics (as on the robot): ``{"velocity": [vx, vy, wz], "duration": s}``; a new
 command replaces the previous one; a command lapses after its duration (``Move`` without the
 continuous flag sends 1 s, with it 864000 s; ``StopMove`` is velocity 0). Outside a walking FSM
-state (``--walking-fsm``, default 200 500 501 801) it is refused with :data:`CODE_NOT_WALKING`;
-malformed parameters get the SDK's ``RPC_ERR_SERVER_API_PARAMETER`` (3204). The twin starts in
-``--fsm`` (default 1, damping); ``SetFsmId`` to a non-walking state also stops the robot.
+state (``--walking-fsm``, default 200 500 501 801) it is refused with :data:`CODE_NOT_WALKING`
+(7301); malformed parameters get the SDK's ``RPC_ERR_SERVER_API_PARAMETER`` (3204). The twin
+starts in ``--fsm`` (default 1, damping); ``SetFsmId`` follows the FSM rules (7302 otherwise), and
+a non-walking state stops the robot.
 
-Every command received is a line of ``OUT/commands.jsonl`` (``wall``: epoch seconds, ``time``:
-twin seconds since start, ``api``, ``name``, ``params``, ``code``); the twin prints one JSON line
-``{"ready": true, "frames_url": ..., "domain": ..., ...}`` on stdout once it serves.
+Every request answered is a line of ``OUT/commands.jsonl`` (``wall``: epoch seconds, ``time``:
+twin seconds since start, ``api``, ``name``, ``params``, ``code``, ``fsm``, ``note``); the twin
+prints one JSON line ``{"ready": true, "frames_url": ..., "domain": ..., "participant": ...,
+"instance": ...}`` on stdout once it serves.
 """
 
 from __future__ import annotations
