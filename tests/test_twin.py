@@ -201,7 +201,7 @@ def test_lowstate_carries_the_joints_and_pelvis_imu_in_the_official_order(twin):
 def test_frames_round_trip_through_the_npz_transport():
     from traj_vln_mj.geometry import Intrinsics
     from traj_vln_mj.sensors import Frame
-    from traj_vln_mj.twin_frames import decode_frame, encode_frame
+    from traj_vln_mj.twin_frames import decode_frame, encode_frame, frame_identity
 
     k = Intrinsics(fx=50.0, fy=51.0, cx=15.5, cy=11.5, width=32, height=24)
     rng = np.random.default_rng(1)
@@ -219,7 +219,9 @@ def test_frames_round_trip_through_the_npz_transport():
     )
     base_T_cam = np.eye(4)
     base_T_cam[2, 3] = 1.25
-    back = decode_frame(encode_frame(frame, base_T_cam))
+    payload = encode_frame(frame, base_T_cam, domain=7, instance="abc")
+    assert frame_identity(payload) == (7, "abc")  # every frame says which twin rendered it
+    back = decode_frame(payload)
     np.testing.assert_array_equal(back.rgb, frame.rgb)
     np.testing.assert_array_equal(back.depth, frame.depth)  # NaN where NaN
     np.testing.assert_array_equal(back.world_T_cam, world_T_cam)

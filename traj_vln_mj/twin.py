@@ -519,16 +519,11 @@ class Twin:
         q = dict(body.joint_positions)
         prev_q, self._prev_q = self._prev_q, q
         dq = {n: (v - prev_q.get(n, v)) / dt for n, v in q.items()} if prev_q and dt > 0 else {}
-        height = (
-            float(body.pelvis_height)
-            + self.stand_height
-            - stand_height_m(float(G1.STAND_PELVIS_HEIGHT))
-        )
         odom = Odometry(
             pose2d=pose,
             velocity=vel,
             yaw_speed=yaw_rate,
-            body_height=height,
+            body_height=float(body.pelvis_height),  # the simulated body's (stand height: not yet)
             rpy=np.array([body.pelvis_roll, body.pelvis_pitch, pose[2]]),
             stamp=t,
         )
