@@ -154,11 +154,24 @@ def _deploy_trips(args, ready: dict, work: Path) -> tuple[int, int, list[str]]:
     """(odometry watchdog trips, deploys run, terminations) over ``args.deploys`` deploys."""
     server, url = _serve_tiny(work)
     mounts = Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml"
-    load = subprocess.Popen(  # the eval running beside deploy
-        [sys.executable, "-m", "traj_vln_mj.eval", "plain_room", "--out", str(work / "eval"),
-         "--planner", "teacher", "--workers", "1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    stop_load = threading.Event()
+
+    def eval_beside() -> None:  # an eval of the teacher, restarted until the deploys are done
+        n = 0
+        while not stop_load.is_set():
+            n += 1
+            load = subprocess.Popen(
+                [sys.executable, "-m", "traj_vln_mj.eval", "plain_room",
+                 "--out", str(work / f"eval_{n}"), "--planner", "teacher", "--workers", "1"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            while load.poll() is None:
+                if stop_load.wait(0.5):
+                    load.terminate()
+            load.wait(timeout=30)
+
+    beside = threading.Thread(target=eval_beside, daemon=True)
+    beside.start()
     trips, terminations = 0, []
     try:
         for i in range(args.deploys):
@@ -181,9 +194,9 @@ def _deploy_trips(args, ready: dict, work: Path) -> tuple[int, int, list[str]]:
                 json.loads(episode.read_text())["termination"] if episode.exists() else "none"
             )
     finally:
-        load.terminate()
+        stop_load.set()
         server.kill()
-        load.wait(timeout=30)
+        beside.join(timeout=60)
         server.wait(timeout=30)
     return trips, args.deploys, terminations
 
