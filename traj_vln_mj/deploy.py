@@ -9,6 +9,16 @@ every twist sent and every odometry pose with timestamps, and ``video.mp4``; dep
 ``deploy.json``: every command the base actually sent (dry run: would have sent) with wall times
 and the robot's codes, every watchdog event, and the error that ended the run if one did.
 
+Before anything moves (:func:`prepare`; ``--preflight`` runs it all and sends nothing), each a
+one-line error with exit 2 (:mod:`traj_vln_mj.preflight`): ``--camera`` given; the watchdog
+bounds (``--command-duration`` <= 1 s, ``--odom-timeout`` <= 2 s, ``--planner-timeout`` <= 120 s);
+the run and recording folders; the mounts (cameras, parent bodies through the robot model,
+RealSense serials) and the caps, all before any DDS traffic; the mounts' plausibility for the
+frame source (intrinsics within 5 %, camera height 0.3-1.8 m, no angle over pi; override
+``--accept-mounts``), after which deploy deprojects with the device's own intrinsics; one
+odometry writer on the domain; the twin's frames from the twin deploy commands; the planner; the
+FSM state and odometry.
+
 Safety (docs/deploy.md):
 
 - ``--dry-run``: the whole loop runs and logs its twists; nothing is sent to the robot (not even
@@ -16,24 +26,30 @@ Safety (docs/deploy.md):
 - Speed caps (``--max-vx``, ``--max-vy``, ``--max-wz``), at most the follower's limits; the
   follower runs with the caps as its limits and the base clips every twist again.
 - Every twist is a ``SetVelocity`` valid for ``--command-duration`` s (0.25, just above the
-  0.1 s control period): a dead deploy stops the robot within that time.
+  0.1 s control period): a dead deploy stops the robot within that time. A command the robot
+  has not answered within one control period is followed by ``StopMove`` (never a stale one).
 - A watchdog thread sends ``StopMove`` when the planner has not answered within
   ``--planner-timeout`` s (20; the remote planner's own timeout too, so the episode then ends as
   ``planner_error``) or no odometry arrived within ``--odom-timeout`` s (0.5) while the loop
   runs (stale odometry also ends the episode as ``robot_error``, exit 1, record kept); while the
   robot executes it asks the planner server's ``/health`` every second, and a server that does
   not answer halts the base
-  (``StopMove``, no more twists; the next planner call then fails: ``planner_error``).
+  (``StopMove``, no more twists; the next planner call then fails: ``planner_error``); every
+  0.2 s an FSM state outside walking or a motor error on ``rt/lowstate`` halts it for good (the
+  episode ends as ``robot_error``).
+- The loop's stall detector (:mod:`traj_vln_mj.control.stall`): commanded motion the odometry
+  does not show -> ``StopMove``, the call ends; three -> ``stalled`` (exit 8).
 - Ctrl-C and SIGTERM send ``StopMove`` at once (and halt the base: no twist after it); the
-  loop then ends as ``interrupted`` at its next control step or planner answer, with its record
-  kept (a second Ctrl-C interrupts at once); any exception sends ``StopMove`` before exit.
+  loop then ends as ``interrupted`` at its next control step, or at once while it waits for the
+  planner, with its record kept and the signal in ``episode.json``'s ``signal`` (a second
+  signal interrupts at once); any exception sends ``StopMove`` before exit.
 - The robot must be in a walking FSM state (``--walking-fsm``, default 200 500 501 801) before
   anything is sent: otherwise a one-line error names the state (exit 2).
 
 Exit codes: per termination (:data:`traj_vln_mj.outcomes.RUN_EXIT_CODES`: 0 stop, 3 max_calls, 4
-stuck, 5 parse_failure, 6 planner_error, 7 fell, 1 robot_error, 130 interrupted), 2 bad input
-or a robot not ready (nothing sent), 1 also for any other failure during the episode (the robot
-was stopped; the message says what).
+stuck, 5 parse_failure, 6 planner_error, 7 fell, 8 stalled, 1 robot_error, 130 interrupted), 2
+bad input or a robot not ready (nothing sent), 1 also for any other failure during the episode
+(the robot was stopped; the message says what).
 """
 
 from __future__ import annotations
