@@ -172,3 +172,19 @@ def test_lowstate_is_filled_and_every_topic_comes(strict):
     assert wait_until(lambda: topics["low"].msg.motor_state[3].motorstate == 5, 5.0)
     proc.fault(motor=3, word=0)
     assert wait_until(lambda: topics["low"].msg.motor_state[3].motorstate == 0, 5.0)
+
+
+def test_an_arm_task_moves_the_arm_the_cameras_and_lowstate_see(strict):
+    proc, c, topics = strict
+    from traj_vln_mj.robot.constants import G1
+
+    if json.loads(c._Call(7001, "{}")[1])["data"] != 500:
+        assert c.SetFsmId(1) == 0 and c.SetFsmId(706) == 0 and c.SetFsmId(500) == 0
+    slot = G1.JOINT_NAMES.index("right_shoulder_pitch_joint")
+    stand = G1.STAND_JOINT_POSITIONS.get("right_shoulder_pitch_joint", 0.0)
+    assert abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05
+    c.WaveHand()
+    assert wait_until(lambda: topics["low"].msg.motor_state[slot].q < stand - 1.0, 3 * 1.5)
+    assert topics["fsm"].msg.task_id == 0
+    # the task ends after its 3 s: the arm is back at the stand pose
+    assert wait_until(lambda: abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05, 3 * 3.0)

@@ -82,6 +82,7 @@ from traj_vln_mj.twin_api import (
     SWING_HEIGHT_RANGE_M,
     LocoCode,
     SpeedLimits,
+    arm_task_offsets,
     fsm_mode,
     fsm_transition_allowed,
     loco_apis,
@@ -473,11 +474,28 @@ class Twin:
                     self._timeline.clear()
                     self._log.write({"wall": time.time(), "time": until, "event": "fell"})
                     break
+            self._play_arm(until)
             odom_pose = _odometry(self.plant)
             body = self._body_state()
             tau = self._joint_torques()
         dt = sum(s.dt for s in segments)
         self._encode(odom_pose, body, tau, dt, until)
+
+    def _play_arm(self, t: float) -> None:
+        """Pose the right arm of the running arm task (kinematic and response plants: the body
+        is posed per step, so the override lasts one step and the frames and lowstate show it)."""
+        if self.arm_task is None or self.plant.kind is PlantKind.PHYSICS:
+            return
+        task, since = self.arm_task
+        offsets = arm_task_offsets(task, t - since)
+        if not offsets:
+            self.arm_task = None
+            return
+        model, qpos = self.world.model, self.world.data.qpos
+        for name, delta in offsets.items():
+            lo, hi = G1.JOINT_LIMITS[name]
+            q = G1.STAND_JOINT_POSITIONS.get(name, 0.0) + delta
+            qpos[int(model.joint(name).qposadr[0])] = min(hi, max(lo, q))
 
     def _body_state(self):
         if hasattr(self.plant, "body_state"):

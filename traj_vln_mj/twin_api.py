@@ -175,6 +175,30 @@ def commanded_motion(twist: Twist, limits: SpeedLimits = G1_SPEED_LIMITS) -> boo
 
 #: ``SetArmTask`` ids (the SDK's wrappers): WaveHand 0, WaveHand with turn 1, ShakeHand 2, 3.
 ARM_TASKS: dict[int, str] = {0: "wave_hand", 1: "wave_hand_turn", 2: "shake_hand", 3: "shake_hand"}
+#: Seconds an arm task plays (assumed).
+ARM_TASK_SECONDS = 3.0
+
+
+def arm_task_offsets(task: int, elapsed: float) -> dict[str, float]:
+    """Right-arm joint offsets (rad, added to the stand pose) ``elapsed`` s into arm task
+    ``task``: the arm rises and lowers over :data:`ARM_TASK_SECONDS` (a half sine); waving (0, 1)
+    swings the shoulder roll at 1 Hz, shaking (2, 3) pumps the elbow at 2 Hz. Empty once over.
+    A simple motion for the cameras to see, not the robot's (assumed)."""
+    if not 0.0 <= elapsed <= ARM_TASK_SECONDS or task not in ARM_TASKS:
+        return {}
+    lift = math.sin(math.pi * elapsed / ARM_TASK_SECONDS)
+    if task in (0, 1):
+        return {
+            "right_shoulder_pitch_joint": -1.6 * lift,
+            "right_shoulder_roll_joint": lift * (-0.3 + 0.3 * math.sin(2 * math.pi * elapsed)),
+            "right_elbow_joint": -0.6 * lift,
+        }
+    return {
+        "right_shoulder_pitch_joint": -0.9 * lift,
+        "right_elbow_joint": -0.8 * lift + 0.15 * lift * math.sin(4 * math.pi * elapsed),
+    }
+
+
 #: ``SetStandHeight`` extremes the SDK sends (HighStand 2^32-1, LowStand 0) and the pelvis heights
 #: (m) they map to (assumed: the stand pose's 0.784 m +- 0.08 m).
 HIGH_STAND_VALUE = (1 << 32) - 1
@@ -212,6 +236,7 @@ def stand_height_m(value: float) -> float:
 
 __all__ = [
     "ARM_TASKS",
+    "ARM_TASK_SECONDS",
     "BALANCE_MODES",
     "G1_MODE_MACHINE",
     "G1_SPEED_LIMITS",
@@ -219,6 +244,7 @@ __all__ = [
     "PASSIVE_FSM",
     "STANDING_FSM",
     "WALKING_FSM",
+    "arm_task_offsets",
     "LocoApi",
     "LocoCode",
     "SpeedLimits",
