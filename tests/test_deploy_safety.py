@@ -208,6 +208,24 @@ def test_odometry_is_never_stale_to_the_watchdog_under_gil_bursts_and_a_slow_ren
     assert [e for e in dog.events if e["kind"] == "odom_timeout"] == []
 
 
+def test_a_gil_gap_right_after_a_sample_was_taken_never_reads_as_stale_odometry():
+    # the race the watchdog met under load: it takes a fresh sample, loses the GIL to a 0.8 s
+    # render, then reads the clock; the age is measured from a clock read BEFORE the poll
+    from traj_vln_mj.control.sdk_base import SdkBase
+
+    class _Base:
+        _lock = threading.Lock()
+        _odom = object()
+        _odom_at = 0.0
+
+        def poll(self) -> None:
+            self._odom_at = time.monotonic()  # a sample arrived and was taken ...
+            _hold_gil(0.8)  # ... then this thread lost the GIL for 0.8 s
+
+    odom, age = SdkBase._odometry_and_age(_Base())
+    assert age == 0.0
+
+
 def _deploy(frames_url: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "traj_vln_mj.deploy", "go", "--planner", "http://127.0.0.1:9",
            "--mounts", str(MOUNTS), "--iface", IFACE, "--domain", str(DOMAIN),

@@ -182,7 +182,8 @@ def test_an_arm_task_moves_the_arm_the_cameras_and_lowstate_see(strict):
         assert c.SetFsmId(1) == 0 and c.SetFsmId(706) == 0 and c.SetFsmId(500) == 0
     slot = G1.JOINT_NAMES.index("right_shoulder_pitch_joint")
     stand = G1.STAND_JOINT_POSITIONS.get("right_shoulder_pitch_joint", 0.0)
-    assert abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05
+    # an earlier test's task (ShakeHand) may still be playing: it ends within its 3 s
+    assert wait_until(lambda: abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05, 3 * 3.0)
     c.WaveHand()
     assert wait_until(lambda: topics["low"].msg.motor_state[slot].q < stand - 1.0, 3 * 1.5)
     assert topics["fsm"].msg.task_id == 0

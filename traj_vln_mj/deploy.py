@@ -261,16 +261,25 @@ class Watchdog:
         self._stop = threading.Event()
         self._halt_reason: str | None = None
         self._halt = threading.Event()
+        self._events_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="deploy_watchdog", daemon=True)
+        # the robot check asks the robot (an RPC that may wait its timeout): a thread of its own,
+        # so it never delays the odometry and planner checks
+        self._robot_thread = threading.Thread(
+            target=self._run_robot, name="deploy_robot_watch", daemon=True
+        )
 
     def start(self) -> Watchdog:
         self._thread.start()
+        if self.robot_check is not None:
+            self._robot_thread.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive():  # never started (a failure before the loop): nothing to join
-            self._thread.join(timeout=5.0)
+        for thread in (self._thread, self._robot_thread):
+            if thread.is_alive():  # never started (a failure before the loop): nothing to join
+                thread.join(timeout=5.0)
 
     def _fire(self, kind: str, detail: str, *, halt: bool = False, fatal: bool = False) -> None:
         if fatal:
@@ -278,7 +287,8 @@ class Watchdog:
         else:
             code = self.base.halt(detail) if halt else self.base.stop()
         event = {"wall": time.time(), "kind": kind, "detail": detail, "stop_code": code}
-        self.events.append(event)
+        with self._events_lock:
+            self.events.append(event)
         if self.report is not None:
             self.report(f"watchdog: {detail}: StopMove sent (code {code})")
 
@@ -287,10 +297,17 @@ class Watchdog:
         self._halt_reason = reason
         self._halt.set()
 
+    def _run_robot(self) -> None:
+        """Every ``robot_period`` s: the robot check; its first problem halts the base for good."""
+        while not self._stop.wait(self.robot_period):
+            problem = self.robot_check()
+            if problem is not None:
+                self._fire("robot_state", problem, fatal=True)
+                return
+
     def _run(self) -> None:
-        planner_fired = odom_fired = health_fired = robot_fired = False
+        planner_fired = odom_fired = health_fired = False
         next_health = time.monotonic() + self.health_period
-        next_robot = time.monotonic() + self.robot_period
         while not self._stop.is_set():
             self._halt.wait(self.period)
             if self._halt.is_set():
@@ -310,12 +327,6 @@ class Watchdog:
             elif age <= self.odom_timeout:
                 odom_fired = False
             now = time.monotonic()
-            if self.robot_check is not None and not robot_fired and now >= next_robot:
-                next_robot = now + self.robot_period
-                problem = self.robot_check()
-                if problem is not None:
-                    robot_fired = True
-                    self._fire("robot_state", problem, fatal=True)
             if self.health is not None and busy == 0.0 and not health_fired and now >= next_health:
                 next_health = now + self.health_period
                 if not self.health():

@@ -536,10 +536,8 @@ class SdkBase:
         """Block until an odometry sample is fresh (at most ``timeout`` s)."""
         end = time.monotonic() + timeout
         while True:
-            self.poll()
-            with self._lock:
-                odom, at = self._odom, self._odom_at
-            if odom is not None and time.monotonic() - at <= self.config.odom_timeout:
+            odom, age = self._odometry_and_age()
+            if odom is not None and age <= self.config.odom_timeout:
                 return odom
             if time.monotonic() >= end:
                 raise SdkError(
@@ -548,17 +546,22 @@ class SdkBase:
                 )
             time.sleep(0.005)
 
-    def odometry_age(self) -> float:
-        """Seconds since the last odometry sample (inf before the first)."""
-        self.poll()
-        with self._lock:
-            return time.monotonic() - self._odom_at if self._odom is not None else math.inf
-
-    def _fresh_odometry(self) -> Odometry:
+    def _odometry_and_age(self) -> tuple[Odometry | None, float]:
+        """The latest odometry and its age (s). The clock is read BEFORE the cache is polled:
+        a thread that loses the GIL in between (a render, another thread's burst) then only
+        finds fresher samples, so a pause of this process never reads as stale odometry."""
+        now = time.monotonic()
         self.poll()
         with self._lock:
             odom, at = self._odom, self._odom_at
-        age = time.monotonic() - at
+        return odom, (max(0.0, now - at) if odom is not None else math.inf)
+
+    def odometry_age(self) -> float:
+        """Seconds since the last odometry sample (inf before the first)."""
+        return self._odometry_and_age()[1]
+
+    def _fresh_odometry(self) -> Odometry:
+        odom, age = self._odometry_and_age()
         if odom is None or age > self.config.odom_timeout:
             raise SdkLinkError(
                 f"odometry on {ODOM_TOPIC} is stale ({age:.2f} s > odom_timeout "
