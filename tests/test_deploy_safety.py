@@ -179,8 +179,15 @@ def test_no_command_older_than_a_control_period_runs_after_a_paused_robot(wall):
 
 def test_odometry_is_never_stale_to_the_watchdog_under_gil_bursts_and_a_slow_render(wall):
     twin, base = wall
+    from unitree_sdk2py.core.channel import ChannelSubscriber
+    from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
+
     from traj_vln_mj.deploy import Watchdog, WatchedPlanner
 
+    # a listener callback on the same topic in this process (the SDK's own subscribers are
+    # such): DDS's receive thread blocks on the GIL in it, holding back every reader's samples
+    listener = ChannelSubscriber("rt/odommodestate", SportModeState_)
+    listener.Init(lambda _msg: None, 1)
     base.reset(np.zeros(3))
     dog = Watchdog(
         base, WatchedPlanner(_Forward()), planner_timeout=20.0, odom_timeout=0.5, period=0.02
@@ -211,9 +218,10 @@ def test_odometry_is_never_stale_to_the_watchdog_under_gil_bursts_and_a_slow_ren
 def test_a_gil_gap_right_after_a_sample_was_taken_never_reads_as_stale_odometry():
     # the race the watchdog met under load: it takes a fresh sample, loses the GIL to a 0.8 s
     # render, then reads the clock; the age is measured from a clock read BEFORE the poll
-    from traj_vln_mj.control.sdk_base import SdkBase
+    from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
 
     class _Base:
+        config = SdkBaseConfig(odom_timeout=0.5)
         _lock = threading.Lock()
         _odom = object()
         _odom_at = 0.0

@@ -57,6 +57,8 @@ WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
 CONTINUOUS_DURATION = 864000.0
 #: The SDK's ``RPC_ERR_CLIENT_API_TIMEOUT``: the call got no answer within the client's timeout.
 RPC_CLIENT_TIMEOUT = 3104
+#: Seconds an odometry check that found stale odometry yields the GIL before asking again.
+DELIVERY_GRACE_S = 0.02
 #: Seconds the base's query client (``GetFsmId``) waits for an answer.
 QUERY_TIMEOUT = 1.0
 #: Motor slots of the G1's 29 joints in ``LowState_`` (the rest are unused).
@@ -547,14 +549,27 @@ class SdkBase:
             time.sleep(0.005)
 
     def _odometry_and_age(self) -> tuple[Odometry | None, float]:
-        """The latest odometry and its age (s). The clock is read BEFORE the cache is polled:
-        a thread that loses the GIL in between (a render, another thread's burst) then only
-        finds fresher samples, so a pause of this process never reads as stale odometry."""
-        now = time.monotonic()
-        self.poll()
-        with self._lock:
-            odom, at = self._odom, self._odom_at
-        return odom, (max(0.0, now - at) if odom is not None else math.inf)
+        """The latest odometry and its age (s), as the robot's publishing shows it, not this
+        process's scheduling. The clock is read BEFORE the cache is polled: a thread that loses
+        the GIL in between (a render, another thread's burst) then only finds fresher samples.
+        An age past ``odom_timeout`` is asked again after yielding the GIL twice for
+        :data:`DELIVERY_GRACE_S`: DDS's receive thread delivers to every reader of the process
+        in turn, and one blocked on the GIL (a listener callback, e.g. the SDK client's own)
+        holds back the samples of all of them until this process runs Python again."""
+        for attempt in range(3):
+            if attempt:
+                time.sleep(DELIVERY_GRACE_S)
+            now = time.monotonic()
+            self.poll()
+            with self._lock:
+                odom, at = self._odom, self._odom_at
+            if odom is None:
+                age = math.inf
+                continue
+            age = max(0.0, now - at)
+            if age <= self.config.odom_timeout:
+                break
+        return odom, age
 
     def odometry_age(self) -> float:
         """Seconds since the last odometry sample (inf before the first)."""
