@@ -211,6 +211,7 @@ def test_odometry_is_never_stale_to_the_watchdog_under_gil_bursts_and_a_slow_ren
         stop.set()
         hog.join()
         dog.close()
+        listener.Close()
     assert max(ages) < 0.5, ages
     assert [e for e in dog.events if e["kind"] == "odom_timeout"] == []
 

@@ -114,6 +114,8 @@ def twin(tmp_path_factory):
         low = _Latest("rt/lowstate", LowState_)
         assert wait_until(lambda: odom.msg is not None and low.msg is not None, 10.0)
         yield proc, client, odom, low
+        for sub in (odom, low):  # their callbacks would load the GIL of later test modules
+            sub._sub.Close()
     finally:
         proc.stop()
 

@@ -58,6 +58,8 @@ def strict(tmp_path_factory):
         }
         assert wait_until(lambda: all(t.msg is not None for t in topics.values()), 10.0)
         yield proc, client, topics
+        for sub in topics.values():  # their callbacks would load the GIL of later test modules
+            sub._sub.Close()
     finally:
         proc.stop()
 
