@@ -38,6 +38,7 @@ from traj_vln_mj.control.base import CoastingPlant, Plant, PlantKind, PlantStep,
 from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
 from traj_vln_mj.control.settle import SettleRule
+from traj_vln_mj.control.stall import StallConfig, StallDetector
 from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
 from traj_vln_mj.geometry import (
     denormalize_pixels,
@@ -541,6 +542,7 @@ class _Loop:
         self._last_down: tuple[np.ndarray, np.ndarray] | None = None
         self._step_count = 0
         self._waited_until: float | None = None
+        self.stall = StallDetector(StallConfig.from_profile())  # control/stall.py (issue 25)
         self.reference: np.ndarray | None = None
         self.episode_reference: np.ndarray | None = None
 
@@ -616,6 +618,8 @@ class _Loop:
             return Termination.ROBOT_ERROR
         if self.fell:
             return Termination.FELL
+        if self.stall.exhausted:
+            return Termination.STALLED
         if outcome == "stop":
             return Termination.STOP
         if outcome == "parse_failure":
@@ -954,7 +958,10 @@ class _Loop:
             return "moved"
         start_true = self._true_pose()
         start_odometry = self.plant.odometry()
+        stalls = self.stall.stalls
         self._follow(targets)
+        if self.stall.stalls > stalls:
+            record.executed += "; stalled: the robot did not move (stopped)"
         self._settle()
         record.execution_end_s = float(self.plant.time)
         record.stop_overshoot_m = self._stop_overshoot(start_true, start_odometry, targets)
@@ -1015,6 +1022,7 @@ class _Loop:
     def _follow(self, targets: np.ndarray) -> None:
         """Follow ``targets`` (odometry frame); with a predictor, stop so the robot comes to rest
         on the last one, settle, and correct on odometry up to ``max_corrections`` times."""
+        self.stall.reset_call()
         for attempt in range(self.config.max_corrections + 1):
             if attempt and (self.fell or not self._off_target(targets[-1])):
                 return
@@ -1239,6 +1247,9 @@ class _Loop:
             self.predictor.sent(twist, dt)
         self.clock.add("control", time.perf_counter() - t0)
         if not self._after_step(step):
+            return False
+        if self.stall.observe(float(self.plant.time), twist, step.pose2d):
+            self.plant.stop()  # commanded, not moving: stop it and end the call
             return False
         moved = np.linalg.norm(step.pose2d[:2] - before[:2]) > 1e-6 or abs(twist.wz) > 0
         return not (step.collided and not moved)

@@ -250,6 +250,9 @@ class PhysicsPlant:
         self.estimator.record(self.time, self.true_body_state())
         self._recording = True
 
+    def stop(self) -> None:
+        """Stop now (the policy is commanded per period: nothing held to drop)."""
+
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Command ``twist`` for ``dt`` seconds of simulation (whole policy steps, carried over)."""
         self._command, self._command_until = twist, self.time + self.config.command_duration_s

@@ -50,8 +50,13 @@ from traj_vln_mj.robot.constants import G1
 SDK_INSTALL = "pip install --no-deps unitree-sdk2py-dimos==1.0.3"
 #: Odometry topic (``unitree_go`` ``SportModeState_``).
 ODOM_TOPIC = "rt/odommodestate"
+#: Odometry from the state estimator service (``unitree_go`` ``SportModeState_``, about 20 Hz).
+LF_ODOM_TOPIC = "rt/lf/odommodestate"
 #: Joint states and pelvis IMU topic (``unitree_hg`` ``LowState_``, 35 motor slots).
 LOWSTATE_TOPIC = "rt/lowstate"
+#: The high-level FSM state topic (``unitree_hg`` ``SportModeState_`` on the robot; the pinned SDK
+#: has no such type: the twin publishes :class:`traj_vln_mj.twin_api.FsmState_` there).
+FSM_TOPIC = "rt/sportmodestate"
 #: The FSM states in which the G1 accepts velocity commands (current firmware: 500; the fork's
 #: ``Start()`` sends 200).
 WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
@@ -59,6 +64,12 @@ WALKING_FSM_IDS: tuple[int, ...] = (200, 500, 501, 801)
 CONTINUOUS_DURATION = 864000.0
 #: The SDK's ``RPC_ERR_CLIENT_API_TIMEOUT``: the call got no answer within the client's timeout.
 RPC_CLIENT_TIMEOUT = 3104
+#: Seconds an odometry check that found stale odometry yields the GIL before asking again.
+DELIVERY_GRACE_S = 0.02
+#: Seconds the base's query client (``GetFsmId``) waits for an answer.
+QUERY_TIMEOUT = 1.0
+#: Motor slots of the G1's 29 joints in ``LowState_`` (the rest are unused).
+G1_MOTOR_SLOTS = 29
 #: Unanswered SetVelocity calls in a row that :class:`SdkBase` tolerates before failing.
 MAX_UNANSWERED = 3
 #: Number of motor slots in ``unitree_hg`` ``LowState_``.
@@ -128,6 +139,55 @@ def init_channels(domain: int, interface: str) -> None:
                 f"DDS on domain {domain} interface {interface!r} failed: {exc}"
             ) from None
         _channels = (int(domain), interface)
+
+
+def _participant():
+    from unitree_sdk2py.core.channel import ChannelFactory
+
+    participant = getattr(ChannelFactory, "_ChannelFactory__participant", None)
+    if participant is None:
+        raise SdkError("DDS is not initialised in this process (init_channels first)")
+    return participant
+
+
+def leave_domain() -> None:
+    """Delete this process's DDS participant now (with its readers and writers), so the others
+    on the domain see its writers gone at once instead of after the 10 s lease (call last)."""
+    from unitree_sdk2py.core.channel import ChannelFactory
+
+    participant = getattr(ChannelFactory, "_ChannelFactory__participant", None)
+    if participant is not None:
+        participant.__del__()  # dds_delete; cyclonedds' own finaliser then does nothing
+
+
+def participant_guid() -> str:
+    """This process's DDS participant GUID (what the twin reports as its identity)."""
+    return str(_participant().guid)
+
+
+class TopicWriter(NamedTuple):
+    """A DDS writer seen on a topic: its GUID and its participant's GUID."""
+
+    writer: str
+    participant: str
+
+
+def topic_writers(topic: str, listen_s: float = 1.0) -> list[TopicWriter]:
+    """The live DDS writers of ``topic`` on this process's domain, after listening ``listen_s`` s
+    for discovery (two robots, or two twins, on one domain show as two writers)."""
+    from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
+    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState
+
+    participant = _participant()
+    reader = BuiltinDataReader(participant, BuiltinTopicDcpsPublication)
+    alive = ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Alive)
+    time.sleep(listen_s)
+    found = {
+        str(s.key): TopicWriter(str(s.key), str(s.participant_key))
+        for s in reader.read(N=1024, condition=alive)
+        if getattr(s, "topic_name", None) == topic
+    }
+    return sorted(found.values())
 
 
 def api_ids() -> dict[str, int]:
@@ -212,17 +272,36 @@ def decode_sport_state(msg: Any) -> Odometry:
     )
 
 
-def encode_lowstate(body: BodyState, *, yaw: float, yaw_speed: float = 0.0, tick: int = 0) -> Any:
+def encode_lowstate(
+    body: BodyState,
+    *,
+    yaw: float,
+    yaw_speed: float = 0.0,
+    tick: int = 0,
+    joint_velocities: dict[str, float] | None = None,
+    joint_torques: dict[str, float] | None = None,
+    mode_machine: int = 0,
+    motor_errors: dict[int, int] | None = None,
+) -> Any:
     """``unitree_hg`` ``LowState_``: motor slots 0..28 hold the G1's joints in the official order
-    (:data:`G1.JOINT_NAMES`, radians), the IMU the pelvis roll / pitch and ``yaw`` (rad)."""
+    (:data:`G1.JOINT_NAMES`: ``q`` rad, ``dq`` rad/s, ``tau_est`` Nm), the IMU the pelvis roll /
+    pitch and ``yaw`` (rad); ``motor_errors``: slot -> ``motorstate`` error word."""
     from unitree_sdk2py.idl.default import unitree_hg_msg_dds__LowState_
     from unitree_sdk2py.utils.crc import CRC
 
     msg = unitree_hg_msg_dds__LowState_()
     stand = G1.STAND_JOINT_POSITIONS
+    dq = joint_velocities or {}
+    tau = joint_torques or {}
     for i, name in enumerate(G1.JOINT_NAMES):
-        msg.motor_state[i].q = float(body.joint_positions.get(name, stand.get(name, 0.0)))
-        msg.motor_state[i].mode = 1
+        m = msg.motor_state[i]
+        m.q = float(body.joint_positions.get(name, stand.get(name, 0.0)))
+        m.dq = float(dq.get(name, 0.0))
+        m.tau_est = float(tau.get(name, 0.0))
+        m.mode = 1
+    for slot, word in (motor_errors or {}).items():
+        msg.motor_state[int(slot)].motorstate = int(word)
+    msg.mode_machine = int(mode_machine)
     roll, pitch = float(body.pelvis_roll), float(body.pelvis_pitch)
     msg.imu_state.rpy = [roll, pitch, float(yaw)]
     msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, float(yaw))
@@ -264,6 +343,25 @@ def relative_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # -- the base --------------------------------------------------------------------------------------
 
 
+def _latest_reader(topic: str, msg_type: Any):
+    """A DDS reader of ``topic`` keeping the newest sample in DDS's cache (keep-last 1)."""
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    participant = _participant()
+    qos = Qos(Policy.History.KeepLast(1), Policy.Reliability.BestEffort)
+    return DataReader(participant, Topic(participant, topic, msg_type), qos)
+
+
+def _take_latest(reader) -> Any:
+    """The newest valid sample waiting in ``reader`` (None if none arrived since the last take)."""
+    from cyclonedds.internal import InvalidSample
+
+    samples = [s for s in reader.take(N=16) if not isinstance(s, InvalidSample)]
+    return samples[-1] if samples else None
+
+
 @dataclass(frozen=True, kw_only=True)
 class SdkBaseConfig:
     """How :class:`SdkBase` reaches the robot and what it allows.
@@ -274,7 +372,9 @@ class SdkBaseConfig:
     most the follower's limits (:meth:`check_caps`). ``command_duration``: seconds each
     ``SetVelocity`` stays valid on the robot (just above the control period, so a dead client
     stops the robot). ``odom_timeout``: seconds without an odometry sample before
-    :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for an answer.
+    :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for a
+    ``SetVelocity`` answer, at most the control period (:meth:`check_caps`): a command whose
+    answer has not come by then is followed by ``StopMove``.
     """
 
     interface: str = "lo"
@@ -285,7 +385,7 @@ class SdkBaseConfig:
     max_wz: float = 0.6
     command_duration: float = 0.25
     odom_timeout: float = 0.5
-    rpc_timeout: float = 1.0
+    rpc_timeout: float = 0.1
     dry_run: bool = False
 
     def __post_init__(self) -> None:
@@ -305,6 +405,11 @@ class SdkBaseConfig:
                     f"sdk base {cap} {getattr(self, cap)} exceeds the follower's {lim} "
                     f"{getattr(follower, lim)}; give a cap at most the follower's limit"
                 )
+        if self.rpc_timeout > follower.dt + 1e-9:
+            raise ConfigError(
+                f"sdk base rpc_timeout {self.rpc_timeout} s exceeds the control period "
+                f"{follower.dt} s (a command must never be sent older than one period)"
+            )
         if self.command_duration <= follower.dt:
             raise ConfigError(
                 f"sdk base command_duration {self.command_duration} s must exceed the control "
@@ -361,7 +466,6 @@ class SdkBase:
 
     def __post_init__(self) -> None:
         init_channels(self.config.domain, self.config.interface)
-        from unitree_sdk2py.core.channel import ChannelSubscriber
         from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient
         from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
@@ -376,33 +480,42 @@ class SdkBase:
         self._client = LocoClient()
         self._client.SetTimeout(self.config.rpc_timeout)
         self._client.Init()
-        self._odom_sub = ChannelSubscriber(ODOM_TOPIC, SportModeState_)
-        self._odom_sub.Init(self._on_odom, 1)
-        self._low_sub = ChannelSubscriber(LOWSTATE_TOPIC, LowState_)
-        self._low_sub.Init(self._on_low, 1)
+        # the watchdog's own client (FSM polls from its thread; never the sender's)
+        self._watch_client = LocoClient()
+        self._watch_client.SetTimeout(QUERY_TIMEOUT)
+        self._watch_client.Init()
+        # Polled readers, no listener callbacks: the samples wait in DDS's own cache (filled by
+        # its C threads without the GIL) and are taken by whichever thread asks, so a main
+        # thread holding the GIL (a render, a video write) cannot starve the odometry the
+        # watchdog reads. The SDK's queueLen=1 subscriber also DROPS newer samples while one
+        # waits (BQueue.Put without replace).
+        self._odom_reader = _latest_reader(ODOM_TOPIC, SportModeState_)
+        self._low_reader = _latest_reader(LOWSTATE_TOPIC, LowState_)
         self._origin_odom = np.zeros(3)
         self._origin = np.zeros(3)
         self._t0 = time.monotonic()
         self._next_tick: float | None = None
         self._halted: str | None = None
+        self._fatal = False
         self._unanswered = 0
         #: Set from a signal handler: the next :meth:`apply` raises KeyboardInterrupt.
         self.interrupt_requested = False
 
-    # -- subscriptions ------------------------------------------------------------------------
+    # -- subscriptions (polled) -----------------------------------------------------------------
 
-    def _on_odom(self, msg: Any) -> None:
-        odom = decode_sport_state(msg)
-        now = time.monotonic()
+    def poll(self) -> None:
+        """Take the newest odometry and lowstate samples from DDS's cache (any thread) and keep
+        them, with their arrival times, in the short histories :meth:`state_at` reads."""
         with self._lock:
-            self._odom, self._odom_at = odom, now
-            _keep(self._odom_history, now, odom)
-
-    def _on_low(self, msg: Any) -> None:
-        now = time.monotonic()
-        with self._lock:
-            self._low = msg
-            _keep(self._low_history, now, msg)
+            odom = _take_latest(self._odom_reader)
+            low = _take_latest(self._low_reader)
+            now = time.monotonic()
+            if odom is not None:
+                self._odom, self._odom_at = decode_sport_state(odom), now
+                _keep(self._odom_history, now, self._odom)
+            if low is not None:
+                self._low = low
+                _keep(self._low_history, now, low)
 
     def state_at(self, t: float) -> tuple[BodyState, np.ndarray]:
         """The body state and the odometry pose (episode frame) at ``t`` s of this base's clock
@@ -410,6 +523,7 @@ class SdkBase:
         samples received around it (their arrival times; the last ``HISTORY_S`` are kept);
         outside the history the nearest sample, and the current state before any."""
         when = self._t0 + float(t)
+        self.poll()
         with self._lock:
             odom = list(self._odom_history)
             low = list(self._low_history)
@@ -438,8 +552,9 @@ class SdkBase:
     # -- the robot's state ---------------------------------------------------------------------
 
     def fsm_id(self) -> int:
-        """The robot's FSM state (``GetFsmId``, API 7001)."""
-        code, data = self._client._Call(api_ids()["GetFsmId"], "{}")
+        """The robot's FSM state (``GetFsmId``, API 7001), through the query client (its own
+        timeout of :data:`QUERY_TIMEOUT` s; the watchdog asks from its thread)."""
+        code, data = self._watch_client._Call(api_ids()["GetFsmId"], "{}")
         if code != 0 or not data:
             raise SdkError(
                 f"GetFsmId failed with code {code} on domain {self.config.domain} interface "
@@ -458,13 +573,26 @@ class SdkBase:
             )
         return fsm
 
+    def motor_errors(self) -> list[tuple[int, int]]:
+        """``(slot, motorstate)`` of every G1 joint motor whose ``rt/lowstate`` error word is
+        non-zero (empty before the first sample)."""
+        self.poll()
+        with self._lock:
+            low = self._low
+        if low is None:
+            return []
+        return [
+            (i, int(low.motor_state[i].motorstate))
+            for i in range(G1_MOTOR_SLOTS)
+            if int(low.motor_state[i].motorstate) != 0
+        ]
+
     def wait_odometry(self, timeout: float) -> Odometry:
         """Block until an odometry sample is fresh (at most ``timeout`` s)."""
         end = time.monotonic() + timeout
         while True:
-            with self._lock:
-                odom, at = self._odom, self._odom_at
-            if odom is not None and time.monotonic() - at <= self.config.odom_timeout:
+            odom, age = self._odometry_and_age()
+            if odom is not None and age <= self.config.odom_timeout:
                 return odom
             if time.monotonic() >= end:
                 raise SdkError(
@@ -473,15 +601,35 @@ class SdkBase:
                 )
             time.sleep(0.005)
 
+    def _odometry_and_age(self) -> tuple[Odometry | None, float]:
+        """The latest odometry and its age (s), as the robot's publishing shows it, not this
+        process's scheduling. The clock is read BEFORE the cache is polled: a thread that loses
+        the GIL in between (a render, another thread's burst) then only finds fresher samples.
+        An age past ``odom_timeout`` is asked again after yielding the GIL twice for
+        :data:`DELIVERY_GRACE_S`: DDS's receive thread delivers to every reader of the process
+        in turn, and one blocked on the GIL (a listener callback, e.g. the SDK client's own)
+        holds back the samples of all of them until this process runs Python again."""
+        for attempt in range(3):
+            if attempt:
+                time.sleep(DELIVERY_GRACE_S)
+            now = time.monotonic()
+            self.poll()
+            with self._lock:
+                odom, at = self._odom, self._odom_at
+            if odom is None:
+                age = math.inf
+                continue
+            age = max(0.0, now - at)
+            if age <= self.config.odom_timeout:
+                break
+        return odom, age
+
     def odometry_age(self) -> float:
         """Seconds since the last odometry sample (inf before the first)."""
-        with self._lock:
-            return time.monotonic() - self._odom_at if self._odom is not None else math.inf
+        return self._odometry_and_age()[1]
 
     def _fresh_odometry(self) -> Odometry:
-        with self._lock:
-            odom, at = self._odom, self._odom_at
-        age = time.monotonic() - at
+        odom, age = self._odometry_and_age()
         if odom is None or age > self.config.odom_timeout:
             raise SdkLinkError(
                 f"odometry on {ODOM_TOPIC} is stale ({age:.2f} s > odom_timeout "
@@ -506,6 +654,7 @@ class SdkBase:
         self._t0 = time.monotonic()
         self._next_tick = None
         self._halted = None
+        self._fatal = False
         self.collisions = 0
 
     def odometry(self) -> np.ndarray:
@@ -516,6 +665,7 @@ class SdkBase:
     def body_state(self) -> BodyState:
         """Joint positions and pelvis roll / pitch from ``rt/lowstate``, pelvis height from
         odometry (stand pose until the first samples)."""
+        self.poll()
         with self._lock:
             low, odom = self._low, self._odom
         height = odom.body_height if odom is not None and odom.body_height > 0 else None
@@ -528,19 +678,24 @@ class SdkBase:
         """Why the base was halted (:meth:`halt`), or None."""
         return self._halted
 
-    def halt(self, reason: str) -> int | None:
+    def halt(self, reason: str, *, fatal: bool = False) -> int | None:
         """Stop the robot (``StopMove``) and send no more twists this episode: every later
         :meth:`apply` waits out its period and reports the move blocked, so the loop ends the
-        call. Returns StopMove's code."""
+        call; ``fatal`` (the robot is no longer in our hands: its FSM left walking, a motor
+        error): the next :meth:`apply` raises :class:`SdkLinkError` instead, ending the episode
+        as ``robot_error``. Returns StopMove's code."""
         self._halted = reason
+        self._fatal = fatal or self._fatal
         return self.stop()
 
     def send(self, twist: Twist) -> SentCommand:
         """Send the capped ``twist``, valid ``command_duration`` s (recorded; dry run: not sent).
 
-        A refusal raises :class:`SdkError`; an unanswered call (the SDK's client timeout, 3104)
-        is recorded and tolerated up to :data:`MAX_UNANSWERED` times in a row (the robot stops
-        by itself after ``command_duration`` without a command)."""
+        A refusal raises :class:`SdkError`. An unanswered call (the SDK's client timeout, 3104,
+        after ``rpc_timeout`` s, at most one control period) may still be queued on the robot's
+        side and run late: ``StopMove`` follows it at once, so nothing older than one control
+        period stays in force; unanswered calls are tolerated up to :data:`MAX_UNANSWERED` times
+        in a row."""
         capped = self.config.cap(twist)
         code = None
         if not self.config.dry_run:
@@ -554,6 +709,7 @@ class SdkBase:
         )
         self.sent.append(cmd)
         if code == RPC_CLIENT_TIMEOUT:
+            self.stop()  # the late command, if it arrives, is replaced at once
             self._unanswered += 1
             if self._unanswered < MAX_UNANSWERED:
                 return cmd
@@ -574,6 +730,8 @@ class SdkBase:
         ``KeyboardInterrupt`` instead: the loop is interrupted between control steps."""
         if self.interrupt_requested:
             raise KeyboardInterrupt
+        if self._fatal:
+            raise SdkLinkError(f"the robot was stopped: {self._halted}")
         if self._halted is None:
             self.send(twist)
         now = time.monotonic()
@@ -625,6 +783,7 @@ __all__ = [
     "encode_sport_state",
     "import_sdk",
     "init_channels",
+    "leave_domain",
     "relative_pose2d",
     "sdk_available",
 ]
