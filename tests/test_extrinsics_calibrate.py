@@ -204,3 +204,7 @@ def test_fit_serial_option_names_the_camera_in_the_report_and_mounts(
     assert main([*argv, "--serial", "213622070142", "--out", str(tmp_path / "s")]) == 0
     assert json.loads((tmp_path / "s" / "report.json").read_text())["serial"] == "213622070142"
     assert "serial = '213622070142'" in (tmp_path / "s" / "mounts.toml").read_text()
+    from traj_vln_mj.robot import load_mounts
+
+    fitted = load_mounts(tmp_path / "s" / "mounts.toml")  # the field deploy checks
+    assert fitted["head"].serial == "213622070142"

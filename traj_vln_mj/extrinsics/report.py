@@ -101,12 +101,16 @@ def _rms(view: View, M, L) -> float:
     return float(np.sqrt(np.nanmean(np.sum(e**2, axis=1))))
 
 
-def fitted_mount(old: CameraMount, fit: JointFit, device: Intrinsics | None) -> CameraMount:
-    """The mount with the fitted pose and the device's intrinsics (when known)."""
+def fitted_mount(
+    old: CameraMount, fit: JointFit, device: Intrinsics | None, serial: str | None = None
+) -> CameraMount:
+    """The mount with the fitted pose, the device's intrinsics (when known) and its serial (the
+    mounts' ``serial`` field, which ``deploy`` checks against the camera it streams from)."""
     return dataclasses.replace(
         old,
         parent_T_camlink=fit.parent_T_camlink,
         intrinsics=device if device is not None else old.intrinsics,
+        serial=serial or old.serial,
     )
 
 
@@ -395,7 +399,7 @@ def run_joint_fit(
     tol = tol or Tolerance()
     old = ps.mounts[ps.camera]
     fit = fit_joint(ps.views, old.parent_T_camlink, cfg)
-    new_mount = fitted_mount(old, fit, ps.device_intrinsics)
+    new_mount = fitted_mount(old, fit, ps.device_intrinsics, ps.serial)
     rep = build_report(ps, fit, cfg, tol, new_mount)
     before, after = overlays(ps, fit, cfg)
     out = Path(out)
