@@ -245,3 +245,25 @@ def test_forced_tokens_of_8_points_under_the_qwen_tokenizer(tmp_path_factory, fm
     found = forced_positions(constraint, ids)
     assert len(found) == forced, [tok.decode([ids[i]]) for i in found]
     assert {tok.decode([ids[i]]) for i in found} <= {"[", ".", ",", "]"}
+
+
+def test_stage1_cache_leaves_and_returns_through_the_server_hook(planner):
+    """The planner server keeps stage 1's cache between the two HTTP calls: the VLM hands it
+    out (``pop_stage1_cache``, sized in bytes), keeps none itself, and a stage 2 given it back
+    answers as one that re-encodes, reusing stage 1's tokens."""
+    from traj_vln_mj.planners.session_cache import KeepsStage1Cache
+
+    assert isinstance(planner, KeepsStage1Cache)
+    req = stage1_request(planner.images, INSTRUCTIONS[0])
+    answer = planner.stage1_batch([SessionRequest.of("robot-1", req)])[0]
+    req2 = stage2_request(planner.images, req, answer)
+    cache = planner.pop_stage1_cache("robot-1")
+    assert cache is not None and cache.nbytes > 0 and cache.call_index == req.call_index
+    assert planner.pop_stage1_cache("robot-1") is None  # the server holds it now
+    cold = planner.stage2_batch([SessionRequest.of("robot-1", req2)])
+    assert planner.last_call["reused_tokens"] == 0
+    planner.stage1_batch([SessionRequest.of("robot-1", req)])
+    cache = planner.pop_stage1_cache("robot-1")
+    planner.put_stage1_cache("robot-1", cache)
+    assert planner.stage2_batch([SessionRequest.of("robot-1", req2)]) == cold
+    assert planner.last_call["reused_tokens"] > 0

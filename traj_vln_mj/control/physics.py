@@ -275,7 +275,10 @@ class PhysicsPlant:
         return self._step(dt, Twist(), False)
 
     def _step(self, dt: float, twist: Twist, refused: bool) -> PlantStep:
-        touched = self._run(dt, twist)
+        return self._finish(dt, self._run(dt, twist), refused)
+
+    def _finish(self, dt: float, touched: bool, refused: bool) -> PlantStep:
+        """Odometry, collision counts and the fall check after ``dt`` s were simulated."""
         self.drift.update(self.true_pose2d(), dt)
         collided = touched or refused
         self.contact_collisions += int(touched)
@@ -298,13 +301,7 @@ class PhysicsPlant:
             twist, guard = self._grid_guard(twist, seconds)
             touched = self._run(seconds, twist) or touched
             refused = refused or guard
-        self.drift.update(self.true_pose2d(), dt)
-        collided = touched or refused
-        self.contact_collisions += int(touched)
-        self.grid_collisions += int(refused)
-        self.collisions += int(collided)
-        self.fell = self.fell or self._has_fallen()
-        return PlantStep(self.odometry(), collided, self.fell)
+        return self._finish(dt, touched, refused)
 
     def odometry(self) -> np.ndarray:
         """The drifting estimate of the base pose (x, y, yaw); the truth with drift rates 0."""

@@ -34,6 +34,7 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
+from traj_vln_mj.eval.processes import stop_processes
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, thread_env
 from traj_vln_mj.planners.base import SessionRequest, batched, has_batch_form
 
@@ -413,20 +414,4 @@ class LockstepPool:
 
     def close(self, *, terminate: bool = False) -> None:
         """Ask the processes to stop (or terminate them) and reap them."""
-        for proc, conn in zip(self._procs, self._conns, strict=True):
-            if proc is not None and not terminate:
-                with contextlib.suppress(OSError):
-                    conn.send(None)
-        deadline = time.monotonic() + (2.0 if terminate else 30.0)
-        for proc in self._procs:
-            if proc is None:
-                continue
-            if terminate:
-                proc.terminate()
-            proc.join(timeout=max(0.1, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.kill()
-                proc.join(timeout=5)
-        for conn in self._conns:
-            with contextlib.suppress(OSError):
-                conn.close()
+        stop_processes(self._procs, self._conns, terminate=terminate)

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
+from traj_vln_mj.eval.processes import stop_processes
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record, thread_env
 from traj_vln_mj.interrupts import checkpoint
@@ -223,26 +224,7 @@ class LocalPool:
 
     def close(self, *, terminate: bool = False) -> None:
         """Ask the workers to stop (or terminate them) and reap them."""
-        for slot in range(self.size):
-            proc, conn = self._procs[slot], self._conns[slot]
-            if proc is None:
-                continue
-            if not terminate:
-                with contextlib.suppress(OSError):
-                    conn.send(None)
-        deadline = time.monotonic() + (2.0 if terminate else 30.0)
-        for proc in self._procs:
-            if proc is None:
-                continue
-            if terminate:
-                proc.terminate()
-            proc.join(timeout=max(0.1, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.kill()
-                proc.join(timeout=5)
-        for conn in self._conns:
-            with contextlib.suppress(OSError):
-                conn.close()
+        stop_processes(self._procs, self._conns, terminate=terminate)
 
 
 @contextlib.contextmanager

@@ -410,21 +410,55 @@ def capture_realsense(
     return frame
 
 
+def open_recorded_camera(folder: str | Path, camera: str):
+    """(recording, distortion model, coefficients) of ``camera`` in a recording
+    (:mod:`traj_vln_mj.recording`); a camera it lacks is a :class:`CalibrationError` listing
+    its cameras. Raises the recording's own errors for a bad folder."""
+    from traj_vln_mj.recording import Recording
+
+    rec = Recording.open(folder)
+    if camera not in rec.cameras:
+        raise CalibrationError(
+            f"recording {folder} has no camera {camera!r}; cameras: {', '.join(rec.cameras)}"
+        )
+    with rec.frame_source((camera,)) as source:
+        model, coeffs = source.distortion(camera)
+    return rec, (model if model in DISTORTION_MODELS else "none"), coeffs
+
+
+def recorded_rgbd_frame(record, model: str, coeffs, source: str) -> RgbdFrame:
+    """An :class:`RgbdFrame` of one recorded frame with the joint states and pelvis attitude /
+    height of its paired state (None without one)."""
+    state = record.state
+    return RgbdFrame(
+        rgb=record.frame.rgb,
+        depth=record.frame.depth,
+        intrinsics=record.frame.intrinsics,
+        model=model,
+        coeffs=coeffs,
+        joints=dict(state.body.joint_positions) if state is not None else None,
+        source=source,
+        pelvis=(
+            {
+                "roll": state.body.pelvis_roll,
+                "pitch": state.body.pelvis_pitch,
+                "height": state.body.pelvis_height,
+            }
+            if state is not None
+            else None
+        ),
+    )
+
+
 def read_recorded_frame(folder: str | Path, camera: str, index: int = -1) -> RgbdFrame:
     """Frame ``index`` (-1: the last) of ``camera`` in a recording (:mod:`traj_vln_mj.recording`:
     RealSense ``.db3`` + ``state.jsonl``), with the joint states and pelvis attitude / height of
     the state nearest to it in time, as :func:`read_frame` gives a frame folder's."""
     from traj_vln_mj.realsense import RealsenseError
-    from traj_vln_mj.recording import Recording, RecordingError
+    from traj_vln_mj.recording import RecordingError
 
     try:
-        rec = Recording.open(folder)
-        if camera not in rec.cameras:
-            raise CalibrationError(
-                f"recording {folder} has no camera {camera!r}; cameras: {', '.join(rec.cameras)}"
-            )
-        with rec.frame_source((camera,)) as source:
-            model, coeffs = source.distortion(camera)
+        rec, model, coeffs = open_recorded_camera(folder, camera)
         # keep only the frame asked for (the last -index when counting from the end)
         kept: collections.deque = collections.deque(maxlen=-index if index < 0 else 1)
         count = 0
@@ -438,26 +472,9 @@ def read_recorded_frame(folder: str | Path, camera: str, index: int = -1) -> Rgb
         raise CalibrationError(
             f"recording {folder} has {count} {camera} frame(s); frame {index} is not one"
         )
-    chosen = kept[0]
-    state = chosen.state
     i = index % count
-    frame = RgbdFrame(
-        rgb=chosen.frame.rgb,
-        depth=chosen.frame.depth,
-        intrinsics=chosen.frame.intrinsics,
-        model=model if model in DISTORTION_MODELS else "none",
-        coeffs=coeffs,
-        joints=dict(state.body.joint_positions) if state is not None else None,
-        source=f"{folder} ({camera} frame {i + 1} of {count})",
-        pelvis=(
-            {
-                "roll": state.body.pelvis_roll,
-                "pitch": state.body.pelvis_pitch,
-                "height": state.body.pelvis_height,
-            }
-            if state is not None
-            else None
-        ),
+    frame = recorded_rgbd_frame(
+        kept[0], model, coeffs, f"{folder} ({camera} frame {i + 1} of {count})"
     )
     validate_frame(frame)
     return frame

@@ -18,7 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
-from traj_vln_mj.extrinsics.frames_io import RgbdFrame, read_frame
+from traj_vln_mj.extrinsics.frames_io import (
+    RgbdFrame,
+    open_recorded_camera,
+    read_frame,
+    recorded_rgbd_frame,
+)
 from traj_vln_mj.extrinsics.joint_fit import View
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.extrinsics.views import WaistPose, render_pose_frames, view_from_frame
@@ -49,43 +54,16 @@ class PoseSet:
 
 def recorded_frames(folder: Path, camera: str, stride: int = 1) -> tuple[list[RgbdFrame], str]:
     """Every ``stride``-th frame of ``camera`` in a recording and the device serial it names."""
-    from traj_vln_mj.extrinsics.frames_io import DISTORTION_MODELS
     from traj_vln_mj.realsense import RealsenseError
-    from traj_vln_mj.recording import Recording, RecordingError
+    from traj_vln_mj.recording import RecordingError
 
     try:
-        rec = Recording.open(folder)
-        if camera not in rec.cameras:
-            raise CalibrationError(
-                f"recording {folder} has no camera {camera!r}; cameras: {', '.join(rec.cameras)}"
-            )
-        with rec.frame_source((camera,)) as source:
-            model, coeffs = source.distortion(camera)
-        frames = []
-        for n, r in enumerate(rec.frames((camera,))):
-            if n % stride:
-                continue
-            s = r.state
-            frames.append(
-                RgbdFrame(
-                    rgb=r.frame.rgb,
-                    depth=r.frame.depth,
-                    intrinsics=r.frame.intrinsics,
-                    model=model if model in DISTORTION_MODELS else "none",
-                    coeffs=coeffs,
-                    joints=dict(s.body.joint_positions) if s is not None else None,
-                    pelvis=(
-                        {
-                            "roll": s.body.pelvis_roll,
-                            "pitch": s.body.pelvis_pitch,
-                            "height": s.body.pelvis_height,
-                        }
-                        if s is not None
-                        else None
-                    ),
-                    source=f"{folder} {camera} frame {n + 1}",
-                )
-            )
+        rec, model, coeffs = open_recorded_camera(folder, camera)
+        frames = [
+            recorded_rgbd_frame(r, model, coeffs, f"{folder} {camera} frame {n + 1}")
+            for n, r in enumerate(rec.frames((camera,)))
+            if n % stride == 0
+        ]
     except (RecordingError, RealsenseError) as err:
         raise CalibrationError(str(err)) from None
     return frames, recording_serial(folder, rec.manifest["cameras"][camera])

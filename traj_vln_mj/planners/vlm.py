@@ -76,6 +76,7 @@ from traj_vln_mj.planners.card import (
 )
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
 from traj_vln_mj.planners.decoding import RowPrefix
+from traj_vln_mj.planners.session_cache import Stage1Cache
 
 #: config.json ``model_type`` -> (backbone key, model class name, processor class name).
 SUPPORTED_MODEL_TYPES: dict[str, tuple[str, str, str]] = {
@@ -730,6 +731,27 @@ class VlmPlanner:
         return prefix
 
     # -- the Planner protocol --------------------------------------------------------------
+    def pop_stage1_cache(self, session: str) -> Stage1Cache | None:
+        """Take the KV cache the last stage 1 of ``session`` left out of the planner, for the
+        planner server to keep between the two HTTP calls (:mod:`traj_vln_mj.planners.
+        session_cache`: its bounds, ages and ``/reset`` then govern it); None when there is none."""
+        entry = self._prefixes.pop(session, None)
+        if entry is None:
+            return None
+        call_index, digest, prefix = entry
+        layers = getattr(prefix, "layers", ())
+        nbytes = sum(t.numel() * t.element_size() for pair in layers for t in pair)
+        return Stage1Cache(call_index=call_index, value=(digest, prefix), nbytes=int(nbytes))
+
+    def put_stage1_cache(self, session: str, cache: Stage1Cache) -> None:
+        """Give ``session``'s stage-1 cache back before its stage 2 (used only when it is that
+        very stage 1's: same call, instruction and images, as an in-process cache)."""
+        digest, prefix = cache.value
+        self._prefixes.pop(session, None)
+        self._prefixes[session] = (cache.call_index, digest, prefix)
+        while len(self._prefixes) > self.prefix_cache_size:
+            self._prefixes.popitem(last=False)
+
     def reset(self, instruction: str) -> None:
         """Start an episode (the planner is stateless between calls)."""
         self.instruction = instruction
