@@ -37,7 +37,7 @@ class StallConfig:
     window_s: float = 1.0
     min_distance_m: float = 0.03
     min_turn_rad: float = math.radians(2.0)
-    dead_band_linear: float = 0.15
+    dead_band_linear: float = 0.19
     dead_band_yaw: float = 0.15
     latency_s: float = 0.15
     start_hold_s: float = 0.35
