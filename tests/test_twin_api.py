@@ -51,9 +51,10 @@ def test_fsm_rules_need_a_standing_robot_before_walking_and_never_refuse_damp():
 def test_speed_limits_clip_and_the_dead_band_zeroes():
     lim = G1_SPEED_LIMITS
     assert lim.apply(Twist(2.0, -1.0, 3.0)) == Twist(0.8, -0.5, 1.0)
-    assert lim.apply(Twist(0.1, 0.05, 0.1)) == Twist(0.0, 0.0, 0.0)  # hypot 0.112 < 0.15
+    assert lim.apply(Twist(0.1, 0.05, 0.1)) == Twist(0.0, 0.0, 0.0)  # hypot 0.112 < 0.19
     assert lim.apply(Twist(0.3, 0.0, 0.1)) == Twist(0.3, 0.0, 0.0)  # yaw alone in its band
-    assert lim.apply(Twist(0.12, 0.12, 0.0)) == Twist(0.12, 0.12, 0.0)  # hypot 0.17 walks
+    assert lim.apply(Twist(0.12, 0.12, 0.0)) == Twist(0.0, 0.0, 0.0)  # hypot 0.17 < 0.19
+    assert lim.apply(Twist(0.15, 0.15, 0.0)) == Twist(0.15, 0.15, 0.0)  # hypot 0.21 walks
 
 
 def test_stand_height_maps_the_sdks_extremes_to_the_range():
