@@ -38,6 +38,7 @@ def _base() -> SdkBase:
     base._odom_history, base._low_history = deque(), deque()
     base._origin = base._origin_odom = np.zeros(3)
     base._t0 = 100.0
+    base.poll = lambda: None  # no DDS cache to take samples from
     return base
 
 

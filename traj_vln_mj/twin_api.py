@@ -138,9 +138,10 @@ class SpeedLimits:
 
     ``max_vx`` 0.8 (facts.md: "up to about 0.8"), ``max_vy`` 0.5 (assumed), ``max_wz`` 1.0 (the
     command range of the published G1 velocity policies, assumed for the controller). The dead
-    bands: a linear speed below ``dead_band_linear`` 0.19 m/s (the response profile's, just under
-    the 0.20 m/s that moved the robot; facts.md: 0.12 does not move the robot, 0.20 does) or a yaw rate below ``dead_band_yaw`` 0.15 rad/s (assumed) is not walked;
-    the same values as the shipped response profile (``assets/g1/response.toml``)."""
+    bands: a linear speed below ``dead_band_linear`` 0.19 m/s (just under the 0.20 m/s that moved
+    the robot; facts.md: 0.12 does not move it, 0.20 does) or a yaw rate below ``dead_band_yaw``
+    0.15 rad/s (assumed) is not walked; the same values as the shipped response profile
+    (``assets/g1/response.toml``)."""
 
     max_vx: float = 0.8
     max_vy: float = 0.5
