@@ -130,6 +130,13 @@ def test_every_loco_client_method_is_answered_and_logged_with_its_code(strict):
     assert topics["fsm"].msg.fsm_id == 500
 
 
+def _at_rest(odom, window_s: float = 0.1) -> bool:
+    """The published position does not change over ``window_s`` (the robot has stopped)."""
+    before = np.array(odom.msg.position[:2])
+    time.sleep(window_s)
+    return bool(np.allclose(np.array(odom.msg.position[:2]), before, atol=1e-6))
+
+
 def test_a_fast_move_is_limited_and_nan_is_refused_without_breaking_the_log(strict):
     proc, c, topics = strict
     assert c._Call(7001, "{}")[0] == 0
@@ -140,7 +147,7 @@ def test_a_fast_move_is_limited_and_nan_is_refused_without_breaking_the_log(stri
     c.Move(2.0, 0.0, 0.0, True)
     time.sleep(1.5)
     c.StopMove()
-    time.sleep(0.3)
+    assert wait_until(lambda: _at_rest(topics["odom"]), 10.0), "the twin did not stop"
     moved = float(np.linalg.norm(np.array(topics["odom"].msg.position[:2]) - p0))
     sent = proc.commands("SetVelocity")[n0:]
     logged = sent[-1]["time"] - sent[0]["time"]
