@@ -127,7 +127,8 @@ def test_every_loco_client_method_is_answered_and_logged_with_its_code(strict):
     assert {a.name for a in loco_apis()} <= served
     assert {r["code"] for r in rows if "code" in r} <= DOCUMENTED  # never 3203, no timeout
     assert json.loads(c._Call(7005, "{}")[1])["data"] == pytest.approx(0.78)
-    assert topics["fsm"].msg.fsm_id == 500
+    # the FSM state topic (20 Hz) shows the last SetFsmId(500) at its next message
+    assert wait_until(lambda: topics["fsm"].msg.fsm_id == 500, 3.0), topics["fsm"].msg
 
 
 def _at_rest(odom, window_s: float = 0.1) -> bool:
@@ -193,8 +194,16 @@ def test_an_arm_task_moves_the_arm_the_cameras_and_lowstate_see(strict):
     stand = G1.STAND_JOINT_POSITIONS.get("right_shoulder_pitch_joint", 0.0)
     # an earlier test's task (ShakeHand) may still be playing: it ends within its 3 s
     assert wait_until(lambda: abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05, 3 * 3.0)
-    c.WaveHand()
-    assert wait_until(lambda: topics["low"].msg.motor_state[slot].q < stand - 1.0, 3 * 1.5)
+    _, lines = _logged(proc, c.WaveHand)
+    assert [line["code"] for line in lines if "name" in line] == [0], lines
+    lowest = [0.0]
+
+    def raised() -> bool:
+        q = topics["low"].msg.motor_state[slot].q
+        lowest[0] = min(lowest[0], q - stand)
+        return q < stand - 1.0
+
+    assert wait_until(raised, 3 * 1.5), (lowest, lines, proc.commands()[-3:])
     assert topics["fsm"].msg.task_id == 0
     # the task ends after its 3 s: the arm is back at the stand pose
     assert wait_until(lambda: abs(topics["low"].msg.motor_state[slot].q - stand) < 0.05, 3 * 3.0)

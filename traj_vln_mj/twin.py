@@ -488,6 +488,8 @@ class Twin:
         if self.arm_task is None or self.plant.kind is PlantKind.PHYSICS:
             return
         task, since = self.arm_task
+        if t < since:  # asked after the time this step simulates up to: it starts next step
+            return
         offsets = arm_task_offsets(task, t - since)
         if not offsets:
             self.arm_task = None
