@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin, wait_until
+from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin, wait_at_rest, wait_until
 from traj_vln_mj.control.base import Plant, PlantKind
 from traj_vln_mj.control.follower import FollowerConfig, Twist
 from traj_vln_mj.control.sdk_base import (
@@ -160,7 +160,8 @@ def test_sdk_base_dead_client_stops_within_the_command_duration(base_and_twin):
     base, twin = base_and_twin
     base.reset(np.zeros(3))
     base.send(Twist(0.3, 0.0, 0.0))  # and then nothing more: the client "died"
-    time.sleep(0.6)
+    assert wait_until(lambda: base.odometry()[0] > 0.01, 10.0)  # it walks
+    assert wait_at_rest(base.odometry, 10.0)  # and stops once the command lapsed
     p1 = base.odometry()
     time.sleep(0.3)
     np.testing.assert_allclose(base.odometry(), p1, atol=1e-9)

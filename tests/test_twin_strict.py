@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin, wait_until
+from tests.twin_support import DOMAIN, IFACE, require_sdk, start_twin, wait_at_rest, wait_until
 
 #: The codes the twin may answer: 0, the G1 loco codes, the SDK's parameter error.
 DOCUMENTED = {0, 7301, 7302, 7303, 3204}
@@ -131,13 +131,6 @@ def test_every_loco_client_method_is_answered_and_logged_with_its_code(strict):
     assert wait_until(lambda: topics["fsm"].msg.fsm_id == 500, 3.0), topics["fsm"].msg
 
 
-def _at_rest(odom, window_s: float = 0.1) -> bool:
-    """The published position does not change over ``window_s`` (the robot has stopped)."""
-    before = np.array(odom.msg.position[:2])
-    time.sleep(window_s)
-    return bool(np.allclose(np.array(odom.msg.position[:2]), before, atol=1e-6))
-
-
 def test_a_fast_move_is_limited_and_nan_is_refused_without_breaking_the_log(strict):
     proc, c, topics = strict
     assert c._Call(7001, "{}")[0] == 0
@@ -148,7 +141,8 @@ def test_a_fast_move_is_limited_and_nan_is_refused_without_breaking_the_log(stri
     c.Move(2.0, 0.0, 0.0, True)
     time.sleep(1.5)
     c.StopMove()
-    assert wait_until(lambda: _at_rest(topics["odom"]), 10.0), "the twin did not stop"
+    odom = topics["odom"]
+    assert wait_at_rest(lambda: odom.msg.position[:2], 10.0), "the twin did not stop"
     moved = float(np.linalg.norm(np.array(topics["odom"].msg.position[:2]) - p0))
     sent = proc.commands("SetVelocity")[n0:]
     logged = sent[-1]["time"] - sent[0]["time"]

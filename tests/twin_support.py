@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 #: This test process's DDS domain (unique per process, 100..199).
@@ -120,3 +121,15 @@ def wait_until(predicate, timeout: float, interval: float = 0.02) -> bool:
             return True
         time.sleep(interval)
     return bool(predicate())
+
+
+def wait_at_rest(pose, timeout: float, window_s: float = 0.1) -> bool:
+    """Wait (bounded) until ``pose()`` (an array) stops changing over ``window_s``: the robot
+    has come to rest, however long its last command or its queue took under load."""
+
+    def still() -> bool:
+        before = np.asarray(pose(), dtype=float)
+        time.sleep(window_s)
+        return bool(np.allclose(np.asarray(pose(), dtype=float), before, atol=1e-9))
+
+    return wait_until(still, timeout)
