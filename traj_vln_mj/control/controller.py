@@ -1,4 +1,4 @@
-"""What the episode loop (and ``deploy``) needs from control logic: the :class:`Controller` protocol.
+"""What the episode loop (and ``deploy``) needs from control logic: the Controller protocol.
 
 A team's own controller implements this protocol and runs through ``--controller NAME`` or
 ``--controller module:Class`` (see ``control/registry.py`` and docs/controllers.md). The loop owns
