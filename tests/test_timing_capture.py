@@ -12,7 +12,8 @@ import pytest
 
 from tests.timing_support import plain_episode, plain_world
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.episode import EpisodeConfig, _Loop, run_episode
+from traj_vln_mj.conversation import Conversation
+from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.planners import make_planner
 
 pytestmark = pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
@@ -64,7 +65,8 @@ def _async_error(world, monkeypatch=None) -> float:
 
 def test_placing_waypoints_from_the_execution_time_pose_is_exposed(response_world, monkeypatch):
     shipped = _async_error(response_world)
-    monkeypatch.setattr(_Loop, "_placement_pose", lambda self, down: self.plant.odometry())
+    plant = response_world.plant
+    monkeypatch.setattr(Conversation, "placement_pose", lambda self, down: plant.odometry())
     wrong = _async_error(response_world)
     assert shipped <= 0.03
     assert wrong >= 0.10

@@ -174,7 +174,7 @@ def test_a_run_past_the_end_of_its_trace_is_refused_with_exit_2(world, tmp_path)
 
 
 def test_simulated_latency_is_refused_on_a_robot():
-    from traj_vln_mj.episode import EpisodeIO, _Loop
+    from traj_vln_mj.episode import EpisodeIO, GoalSpec, _Loop
 
     class Robot:  # a Plant that knows no truth
         kind = "sdk"
@@ -195,7 +195,6 @@ def test_simulated_latency_is_refused_on_a_robot():
 
     io = EpisodeIO(plant=Robot(), frames=None, cameras=None, mounts={})
     with pytest.raises(EpisodeError, match="simulated time"):
-        _Loop(
-            io, Scripted(["STOP"]), EpisodeConfig(planner_latency="1"), "go", None, [], *[None] * 3
-        )
+        spec = GoalSpec(None, [], "go", [])
+        _Loop(io, Scripted(["STOP"]), EpisodeConfig(planner_latency="1"), spec, None, None, None)
     assert math.isfinite(EpisodeConfig(planner_latency="2").latency.seconds)

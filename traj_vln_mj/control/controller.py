@@ -7,14 +7,18 @@ detector and the settle rule (``control/settle.py``); the controller owns the re
 
 One request at a time: a waypoint :class:`Plan` (a new one replaces the current) or a
 :class:`TurnRequest` (turn in place). Per control period the loop calls :meth:`Controller.step`
-with a :class:`ControlInput` and sends the returned twist; ``None`` means the request is done from
-the controller's side. The loop then settles (zero twists until the odometry stands, at most
-``SettleRule.max_wait_s``) and calls :meth:`Controller.step` again, so a controller may correct a
-turn or stop that came to rest off target (return twists again) or finish (return ``None``); the
-loop bounds these rounds. After every period the loop reports what really went out with
-:meth:`Controller.sent` (``None``: nothing was sent, the last command lapses, for example while a
-planner call is pending in sync mode), so a controller that models the robot's latency and coast
-stays in step with the command stream.
+with a :class:`ControlInput` and sends the returned twist (a zero twist: hold still); ``None``
+means the request is done. ``ControlInput.settled`` carries the loop's settle-rule verdict (the
+robot stands, or it has held still for ``SettleRule.max_wait_s``), so a controller that corrects
+a turn or stop only once the robot stands holds still (zero twists) until it is true, then
+corrects (twists again) or finishes (``None``). The loop bounds a request's length, drops a
+request whose moving command the plant refused (blocked, stalled), settles after a plan (before
+it measures the stop) and before every capture in sync planning. A :class:`Plan` without
+waypoints means: stand (the current request is dropped). After every period the loop reports
+what really went out with :meth:`Controller.sent` (``None``: nothing was sent, the last command
+lapses, for example while a planner call is pending in sync mode), so a controller that models
+the robot's latency and coast stays in step with the command stream. The loop does not wait
+after a turn: a controller that wants its turn measured at rest holds still until ``settled``.
 
 Frames and units: odometry frame poses ``(x, y, yaw)`` in metres and radians; ``base`` is the
 robot's base frame at capture (x forward, y left); twists in the base frame now (m/s, rad/s).
@@ -68,11 +72,20 @@ class TurnRequest:
 class ControlInput(NamedTuple):
     """What the controller sees each period: the time ``t_s`` (the plant's clock, s), the
     odometry pose ``odom_pose`` (x, y, yaw) and the estimator's body state (None when the plant
-    reports none)."""
+    reports none).
+
+    ``settled``: the loop's settle rule says the robot stands now (or it has held still for the
+    rule's ``max_wait_s``): the loop owns that rule, and a controller that corrects a stop or
+    turn only once the robot stands reads the verdict here. ``contacts``: how many control
+    periods so far ended with the body in contact (simulation; 0 where the plant reports none),
+    so a controller can stop correcting once the body touches something.
+    """
 
     t_s: float
     odom_pose: np.ndarray
     body: BodyState | None
+    settled: bool = False
+    contacts: int = 0
 
 
 @runtime_checkable
@@ -95,7 +108,8 @@ class Controller(Protocol):
         ...
 
     def step(self, state: ControlInput) -> Twist | None:
-        """One control period: the twist to send, or None when the request is done."""
+        """One control period: the twist to send (zero: hold still), or None when the request
+        is done."""
         ...
 
     def sent(self, twist: Twist | None, dt: float) -> None:

@@ -11,8 +11,13 @@ nothing heavy (CasADi for ``mpc``) is imported until one is chosen.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from pathlib import Path
+
+from traj_vln_mj.control.controller import Controller
+from traj_vln_mj.control.response import load_response_profile
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 
 #: Shipped controllers: name -> "module:Class" (imported when chosen).
 _SHIPPED: dict[str, str] = {
@@ -34,3 +39,26 @@ class ControllerSpec:
 def controller_names() -> list[str]:
     """The registered controller names."""
     return sorted(_SHIPPED)
+
+
+def make_controller(spec: ControllerSpec, *, kinematic: bool) -> Controller:
+    """The controller ``spec`` names, built as ``cls(cls.Config(), profile=believed)``.
+
+    ``kinematic``: the plant has neither latency nor coast (the kinematic plant), so no believed
+    response profile is handed over (``profile=None``); otherwise the shipped
+    ``assets/g1/response.toml``. This minimal version knows the shipped names only and their
+    default settings; loading ``module:Class`` and ``--controller-config`` settings come with
+    the registry of the controllers issue.
+    """
+    if spec.name not in _SHIPPED:
+        raise UnknownNameError("controller", spec.name, controller_names())
+    if spec.config is not None:
+        raise ConfigError(
+            f"controller settings files ({spec.config}) are not read yet; leave the config out "
+            "to run the shipped defaults"
+        )
+    module_name, _, class_name = _SHIPPED[spec.name].partition(":")
+    cls = getattr(importlib.import_module(module_name), class_name)
+    profile = None if kinematic else load_response_profile()
+    controller: Controller = cls(cls.Config(), profile=profile)
+    return controller
