@@ -2,6 +2,7 @@
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -170,3 +171,95 @@ def test_sample_depth_covers_the_whole_image_area_including_its_edges():
     # the plan text's bottom centre [0.5, 1.0] has depth
     k = g.Intrinsics.from_fovy(60, 4, 3)
     assert np.isfinite(g.sample_depth(depth, g.denormalize_pixels([[0.5, 1.0]], k))).all()
+
+
+# --- rotations against MuJoCo's own functions -----------------------------------------------------
+
+
+def _mj_quat_from_axis_angle(axis: tuple[float, float, float], angle: float) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, dtype=np.float64), float(angle))
+    return quat
+
+
+def _mj_mat_of_quat(quat: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+def _same_rotation(q_a: np.ndarray, q_b: np.ndarray) -> None:
+    """q and -q are the same rotation: compare up to sign."""
+    sign = 1.0 if float(np.dot(q_a, q_b)) >= 0 else -1.0
+    np.testing.assert_allclose(q_a, sign * q_b, atol=1e-12)
+
+
+def test_yaw_quaternions_match_mujoco_axis_angle_about_z():
+    yaws = np.array([-3.1, -math.pi / 2, -0.3, 0.0, 0.7, math.pi / 2, 3.0, 7.5])
+    wxyz = g.yaw_to_quat_wxyz(yaws)
+    xyzw = g.yaw_to_quat_xyzw(yaws)
+    assert wxyz.shape == xyzw.shape == (len(yaws), 4)
+    for yaw, q_wxyz, q_xyzw in zip(yaws, wxyz, xyzw, strict=True):
+        _same_rotation(q_wxyz, _mj_quat_from_axis_angle((0.0, 0.0, 1.0), yaw))
+        np.testing.assert_allclose(q_xyzw, np.roll(q_wxyz, -1), atol=1e-15)
+        # the rotated x axis points along the heading
+        np.testing.assert_allclose(
+            _mj_mat_of_quat(q_wxyz)[:, 0], [math.cos(yaw), math.sin(yaw), 0.0], atol=1e-12
+        )
+        assert g.wrap_angle(g.quat_xyzw_to_yaw(q_xyzw) - yaw) == pytest.approx(0.0, abs=1e-12)
+    assert g.yaw_to_quat_wxyz(0.4).shape == (4,)
+
+
+def test_rpy_quaternion_matches_mujoco_composition_and_rpy_to_matrix():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        roll, pitch, yaw = rng.uniform(-math.pi, math.pi, 3)
+        qx = _mj_quat_from_axis_angle((1.0, 0.0, 0.0), roll)
+        qy = _mj_quat_from_axis_angle((0.0, 1.0, 0.0), pitch)
+        qz = _mj_quat_from_axis_angle((0.0, 0.0, 1.0), yaw)
+        qzy, expected = np.zeros(4), np.zeros(4)
+        mujoco.mju_mulQuat(qzy, qz, qy)
+        mujoco.mju_mulQuat(expected, qzy, qx)  # fixed axes x, then y, then z: qz * qy * qx
+        q = g.rpy_to_quat_wxyz((roll, pitch, yaw))
+        _same_rotation(q, expected)
+        np.testing.assert_allclose(
+            _mj_mat_of_quat(q), g.rpy_to_matrix((roll, pitch, yaw)), atol=1e-12
+        )
+
+
+def test_quaternion_matrix_conversions_match_mujoco():
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        np.testing.assert_allclose(g.quat_wxyz_to_matrix(q), _mj_mat_of_quat(q), atol=1e-12)
+        back = np.zeros(4)
+        mujoco.mju_mat2Quat(back, g.quat_wxyz_to_matrix(q).reshape(-1))
+        got = g.matrix_to_quat_wxyz(g.quat_wxyz_to_matrix(q))
+        assert got[0] >= 0
+        _same_rotation(got, back)
+    with pytest.raises(ConfigError, match="no direction"):
+        g.quat_wxyz_to_matrix((0.0, 0.0, 0.0, 0.0))
+
+
+def test_wrap_angle_stays_in_half_open_range_and_keeps_the_direction():
+    for angle in (-7.0, -math.pi, -1.0, 0.0, 1.0, math.pi, 3 * math.pi + 0.2, 20.0):
+        w = g.wrap_angle(angle)
+        assert -math.pi <= w < math.pi
+        assert math.cos(w) == pytest.approx(math.cos(angle), abs=1e-12)
+        assert math.sin(w) == pytest.approx(math.sin(angle), abs=1e-12)
+
+
+def test_resample_keeping_vertices_cuts_each_segment_into_equal_pieces():
+    poly = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.5]])
+    pts = g.resample_path(poly, 0.3, keep_vertices=True)
+    # 1 m -> 4 pieces of 0.25 m, 0.5 m -> 2 pieces of 0.25 m; every vertex kept
+    np.testing.assert_allclose(
+        pts,
+        [[0, 0], [0.25, 0], [0.5, 0], [0.75, 0], [1, 0], [1, 0.25], [1, 0.5]],
+        atol=1e-12,
+    )
+    assert np.max(np.linalg.norm(np.diff(pts, axis=0), axis=1)) <= 0.3
+    np.testing.assert_array_equal(g.resample_path(poly[:1], 0.3, keep_vertices=True), poly[:1])
+    with pytest.raises(ConfigError, match="step"):
+        g.resample_path(poly, 0.0, keep_vertices=True)

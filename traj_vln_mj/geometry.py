@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
 
 from traj_vln_mj.errors import ConfigError
 
@@ -105,35 +107,38 @@ def quat_wxyz_to_matrix(quat: np.ndarray | tuple[float, ...]) -> np.ndarray:
     n = np.linalg.norm(q)
     if not np.isfinite(n) or n < 1e-12:
         raise ConfigError(f"quaternion {list(q)} has no direction; give a non-zero (w, x, y, z)")
-    w, x, y, z = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return Rotation.from_quat(np.roll(q / n, -1)).as_matrix()
 
 
 def matrix_to_quat_wxyz(rotation: np.ndarray) -> np.ndarray:
     """3x3 rotation to a unit quaternion (w, x, y, z) with w >= 0."""
-    r = np.asarray(rotation, dtype=np.float64)
-    tr = np.trace(r)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    out = np.asarray(q)
-    out /= np.linalg.norm(out)
-    return out if out[0] >= 0 else -out
+    q_xyzw = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat(canonical=True)
+    return np.roll(q_xyzw, 1)
+
+
+def yaw_to_quat_xyzw(yaw: ArrayLike) -> np.ndarray:
+    """``world_q_base`` (x, y, z, w) of headings ``yaw`` (radians, about world +z): shape
+    ``yaw.shape + (4,)``, in scipy's, Rerun's and Habitat's order."""
+    angles = np.asarray(yaw, dtype=np.float64)
+    return Rotation.from_euler("z", angles.reshape(-1, 1)).as_quat().reshape(*angles.shape, 4)
+
+
+def yaw_to_quat_wxyz(yaw: ArrayLike) -> np.ndarray:
+    """``world_q_base`` (w, x, y, z), MuJoCo's order (a free joint's ``qpos[3:7]``), of headings
+    ``yaw`` (radians, about world +z): shape ``yaw.shape + (4,)``."""
+    return np.roll(yaw_to_quat_xyzw(yaw), 1, axis=-1)
+
+
+def rpy_to_quat_wxyz(rpy: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    """URDF roll-pitch-yaw (radians, fixed axes x then y then z, as :func:`rpy_to_matrix`) to a
+    unit quaternion (w, x, y, z)."""
+    angles = np.asarray(rpy, dtype=np.float64).reshape(3)
+    return np.roll(Rotation.from_euler("xyz", angles).as_quat(), 1)
+
+
+def quat_xyzw_to_yaw(quat: ArrayLike) -> float:
+    """Heading (radians, about world +z) of the x axis rotated by a quaternion (x, y, z, w)."""
+    return yaw_of(Rotation.from_quat(np.asarray(quat, dtype=np.float64)).as_matrix())
 
 
 def yaw_of(rotation: np.ndarray) -> float:
@@ -549,12 +554,18 @@ def fit_plane_ransac(
 # --- polylines ------------------------------------------------------------------------------------
 
 
-def resample_path(path_xy: np.ndarray, step: float, *, include_start: bool = False) -> np.ndarray:
+def resample_path(
+    path_xy: np.ndarray, step: float, *, include_start: bool = False, keep_vertices: bool = False
+) -> np.ndarray:
     """Points every ``step`` metres of arc length along an (N, 2) polyline, the final point kept.
 
     Returns the points at arc lengths ``step, 2 step, ...`` below the total length, then the final
     point (``include_start``: the first point before them). A polyline of one point, or of zero
     length, gives its final point (twice with ``include_start``: start and end).
+
+    ``keep_vertices``: instead, every vertex is kept (the first included) and each segment is cut
+    into equal pieces at most ``step`` long, so the points stay on the polyline's corners (a path
+    planned clear of walls stays clear); ``include_start`` is then implied.
     """
     if not step > 0:
         raise ConfigError(f"resampling step must be > 0 m, got {step}")
@@ -564,6 +575,8 @@ def resample_path(path_xy: np.ndarray, step: float, *, include_start: bool = Fal
     seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(cum[-1])
+    if keep_vertices:
+        return _densify(p, seg, step)
     s = step * np.arange(1, int(total / step) + 1) if total > 1e-9 else np.zeros(0)
     s = np.append(s[s < total - 1e-9], total)
     if include_start:
@@ -571,3 +584,14 @@ def resample_path(path_xy: np.ndarray, step: float, *, include_start: bool = Fal
     if total <= 1e-9:
         return np.repeat(p[-1:], len(s), axis=0)
     return np.stack([np.interp(s, cum, p[:, 0]), np.interp(s, cum, p[:, 1])], axis=1)
+
+
+def _densify(p: np.ndarray, seg: np.ndarray, step: float) -> np.ndarray:
+    """The vertices of polyline ``p`` (N, 2) with each segment (lengths ``seg``) cut into
+    ``ceil(length / step)`` equal pieces (at least one)."""
+    out = [p[:1]]
+    for a, b, length in zip(p[:-1], p[1:], seg, strict=True):
+        n = max(1, math.ceil(length / step))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out)

@@ -70,6 +70,7 @@ from traj_vln_mj.control.sdk_base import (
     participant_guid,
 )
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.twin_api import (
@@ -534,7 +535,7 @@ class Twin:
         self._last_odom = pose
         if dt > 0:
             vel = np.array([(pose[0] - prev[0]) / dt, (pose[1] - prev[1]) / dt, 0.0])
-            yaw_rate = math.remainder(float(pose[2] - prev[2]), 2 * math.pi) / dt
+            yaw_rate = wrap_angle(float(pose[2] - prev[2])) / dt
         else:
             vel, yaw_rate = np.zeros(3), 0.0
         q = dict(body.joint_positions)

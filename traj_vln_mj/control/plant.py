@@ -34,6 +34,7 @@ from traj_vln_mj.geometry import (
     rot_z,
     transform_points,
     world_T_base_from_pose2d,
+    wrap_angle,
 )
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
@@ -171,9 +172,7 @@ class KinematicPlant:
         if collided:
             self.collisions += 1
         self._distance += float(np.linalg.norm(target - start)) + 0.15 * abs(twist.wz * dt)
-        self._pose = np.array(
-            [target[0], target[1], math.atan2(math.sin(new_yaw), math.cos(new_yaw))]
-        )
+        self._pose = np.array([target[0], target[1], wrap_angle(new_yaw)])
         self._pose_body()
         self.data.time += dt
         if self.footprint is not None:

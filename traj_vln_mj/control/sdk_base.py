@@ -41,7 +41,7 @@ from traj_vln_mj.control.sensing import (
     interpolate_pose2d,
 )
 from traj_vln_mj.errors import ConfigError, PlantError, TrajVlnError
-from traj_vln_mj.geometry import wrap_angle
+from traj_vln_mj.geometry import rpy_to_quat_wxyz, wrap_angle
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
 
@@ -221,18 +221,6 @@ class Odometry(NamedTuple):
     stamp: float
 
 
-def _quat_wxyz_from_rpy(roll: float, pitch: float, yaw: float) -> list[float]:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
-
-
 def _stamp(seconds: float) -> tuple[int, int]:
     sec = int(math.floor(seconds))
     return sec, int(round((seconds - sec) * 1e9)) % 1_000_000_000
@@ -252,7 +240,7 @@ def encode_sport_state(odometry: Odometry) -> Any:
     msg.velocity = [float(v) for v in odometry.velocity]
     msg.yaw_speed = float(odometry.yaw_speed)
     msg.imu_state.rpy = [roll, pitch, yaw]
-    msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, yaw)
+    msg.imu_state.quaternion = rpy_to_quat_wxyz((roll, pitch, yaw)).tolist()
     msg.imu_state.gyroscope = [0.0, 0.0, float(odometry.yaw_speed)]
     msg.imu_state.accelerometer = [0.0, 0.0, 9.81]
     msg.mode = 1
@@ -304,7 +292,7 @@ def encode_lowstate(
     msg.mode_machine = int(mode_machine)
     roll, pitch = float(body.pelvis_roll), float(body.pelvis_pitch)
     msg.imu_state.rpy = [roll, pitch, float(yaw)]
-    msg.imu_state.quaternion = _quat_wxyz_from_rpy(roll, pitch, float(yaw))
+    msg.imu_state.quaternion = rpy_to_quat_wxyz((roll, pitch, float(yaw))).tolist()
     msg.imu_state.gyroscope = [0.0, 0.0, float(yaw_speed)]
     msg.imu_state.accelerometer = [0.0, 0.0, 9.81]
     msg.tick = int(tick) & 0xFFFFFFFF

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.robot.body_state import BodyState
 
 #: Seconds of history kept (longer than any latency plus offset).
@@ -154,13 +155,13 @@ def interpolate_body_state(a: BodyState, b: BodyState, w: float) -> BodyState:
 
 def interpolate_pose2d(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
     """``(1 - w) a + w b`` of two poses (x, y, yaw), the yaw along the shorter way round."""
-    dyaw = math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))
+    dyaw = wrap_angle(float(b[2] - a[2]))
     yaw = float(a[2]) + w * dyaw
     return np.array(
         [
             (1 - w) * float(a[0]) + w * float(b[0]),
             (1 - w) * float(a[1]) + w * float(b[1]),
-            math.atan2(math.sin(yaw), math.cos(yaw)),
+            wrap_angle(yaw),
         ]
     )
 

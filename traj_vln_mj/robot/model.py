@@ -42,6 +42,7 @@ from traj_vln_mj.geometry import (
     make_transform,
     matrix_to_quat_wxyz,
     world_T_base_from_body,
+    yaw_to_quat_wxyz,
 )
 from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.robot.body_state import BodyState, roll_pitch_in_yaw_frame
@@ -271,7 +272,7 @@ def write_free_joint(qpos: np.ndarray, adr: int, position, yaw: float) -> None:
 
     The one place the G1's floating base is written (the plants and :class:`RobotState`)."""
     qpos[adr : adr + 3] = position
-    qpos[adr + 3 : adr + 7] = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+    qpos[adr + 3 : adr + 7] = yaw_to_quat_wxyz(yaw)
 
 
 def body_state_mujoco(

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from traj_vln_mj.atomic import atomic_write_bytes
 from traj_vln_mj.errors import EpisodeError
+from traj_vln_mj.geometry import quat_xyzw_to_yaw, yaw_to_quat_xyzw
 from traj_vln_mj.scene.errors import (
     EpisodeFileNotFoundError,
     EpisodeFormatError,
@@ -98,19 +99,7 @@ def habitat_quat_to_yaw(q_xyzw: Sequence[float]) -> float:
 
 def yaw_to_habitat_quat(yaw: float) -> list[float]:
     """Our yaw (rad) -> Habitat [x, y, z, w] rotation about +y (theta = yaw - pi/2)."""
-    th = yaw - math.pi / 2
-    return [0.0, math.sin(th / 2), 0.0, math.cos(th / 2)]
-
-
-def yaw_to_quat(yaw: float) -> list[float]:
-    """Our yaw (rad) -> [x, y, z, w] rotation about world +z."""
-    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
-
-
-def quat_to_yaw(q_xyzw: Sequence[float]) -> float:
-    """[x, y, z, w] (z-up world) -> yaw (rad) of the rotated +x axis."""
-    x = Rotation.from_quat(np.asarray(q_xyzw, float)).apply([1.0, 0.0, 0.0])
-    return float(math.atan2(x[1], x[0]))
+    return [float(v) for v in Rotation.from_euler("y", yaw - math.pi / 2).as_quat()]
 
 
 # ----------------------------------------------------------------------------- reading
@@ -150,7 +139,7 @@ def parse_episode(d: dict, up_axis: str, where: str) -> Episode:
     rot = _field(d, "start_rotation", where)
     if not (isinstance(rot, list) and len(rot) == 4):
         raise EpisodeFormatError(f"{where}.start_rotation: expected [x, y, z, w], got {rot!r}")
-    yaw = habitat_quat_to_yaw(rot) if up_axis == "y" else quat_to_yaw(rot)
+    yaw = habitat_quat_to_yaw(rot) if up_axis == "y" else quat_xyzw_to_yaw(rot)
     goals_raw = _field(d, "goals", where)
     if not isinstance(goals_raw, list) or not goals_raw:
         raise EpisodeFormatError(f"{where}.goals: need at least one {{position, radius}}")
@@ -304,7 +293,11 @@ def make_episode(
 def episode_to_dict(ep: Episode, up_axis: str = "z") -> dict:
     """Serialise an episode (VLN-CE field names) in the given up-axis convention."""
     conv = world_to_habitat if up_axis == "y" else (lambda p: np.asarray(p, float))
-    rot = yaw_to_habitat_quat(ep.start_yaw) if up_axis == "y" else yaw_to_quat(ep.start_yaw)
+    rot = (
+        yaw_to_habitat_quat(ep.start_yaw)
+        if up_axis == "y"
+        else yaw_to_quat_xyzw(ep.start_yaw).tolist()
+    )
     info = {k: v for k, v in ep.info.items() if isinstance(v, str | int | float | bool)}
     info["geodesic_distance"] = float(ep.geodesic_distance)
     return {

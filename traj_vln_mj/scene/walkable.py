@@ -24,7 +24,8 @@ import skfmm
 from scipy import ndimage
 from skimage import draw
 
-from traj_vln_mj.scene.errors import NoWalkableFloorError
+from traj_vln_mj.geometry import resample_path
+from traj_vln_mj.scene.errors import NoWalkableFloorError, StartPoseError, UnreachableGoalError
 
 _NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 _DIAGONALS = (0, 2, 5, 7)
@@ -185,13 +186,16 @@ class DistanceField:
         """Shortest path (N, 2) world m from start to the goal, points <= ``spacing`` apart.
 
         Descends the distance field cell by cell (8-neighbourhood), then shortcuts with line of
-        sight (:meth:`WalkableGrid.segment_free`) and resamples. Raises ValueError if unreachable.
+        sight (:meth:`WalkableGrid.segment_free`) and resamples. Raises
+        :class:`UnreachableGoalError` (a ValueError) if the goal cannot be reached.
         """
         g = self.grid
         start = np.asarray(start_xy, float)[:2]
         cell = g.world_to_cell(g.snap(start))
         if not np.isfinite(self.values[cell[0], cell[1]]):
-            raise ValueError(f"goal {self.goal.tolist()} is unreachable from {start.tolist()}")
+            raise UnreachableGoalError(
+                f"goal {self.goal.tolist()} is unreachable from {start.tolist()}"
+            )
         cells = [tuple(cell)]
         goal_cell = tuple(g.world_to_cell(self.goal))
         cur = np.array(cell)
@@ -221,8 +225,10 @@ class DistanceField:
         pts.append(self.goal)
         poly = _dedupe(np.asarray(pts, float))
         if self.keep_clearance:
-            return resample(smooth_keeping_free(poly, g), spacing)
-        return resample(shortcut(poly, g.segment_free), spacing)
+            poly = smooth_keeping_free(poly, g)
+        else:
+            poly = shortcut(poly, g.segment_free)
+        return resample_path(poly, spacing, keep_vertices=True)
 
 
 def _dedupe(poly: np.ndarray, eps: float = 1e-9) -> np.ndarray:
@@ -262,18 +268,6 @@ def smooth_keeping_free(poly: np.ndarray, grid: WalkableGrid, window: int = 9) -
     if all(grid.segment_free(a, b) for a, b in zip(smooth[:-1], smooth[1:], strict=True)):
         return smooth
     return poly
-
-
-def resample(poly: np.ndarray, spacing: float) -> np.ndarray:
-    """Insert points so consecutive points are at most ``spacing`` m apart (keeps vertices)."""
-    if len(poly) < 2:
-        return poly.copy()
-    out = [poly[0]]
-    for a, b in zip(poly[:-1], poly[1:], strict=True):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
-        t = np.arange(1, n + 1)[:, None] / n
-        out.extend(a + t * (b - a))
-    return np.asarray(out)
 
 
 # ----------------------------------------------------------------------------- grid
@@ -335,18 +329,19 @@ class WalkableGrid:
     def snap(self, xy: Sequence[float], max_distance: float = np.inf) -> np.ndarray:
         """Centre (2,) of the free cell nearest to world xy, or xy itself if it is free.
 
-        Raises ValueError if the grid has no free cell or the nearest is farther than max_distance.
+        Raises :class:`NoWalkableFloorError` if the grid has no free cell, or
+        :class:`StartPoseError` if the nearest is farther than ``max_distance`` (both ValueErrors).
         """
         p = np.asarray(xy, float)[:2]
         if not self.free.any():
-            raise ValueError("the walkable grid has no free cell")
+            raise NoWalkableFloorError("the walkable grid has no free cell")
         if self.is_free(p):
             return p.copy()
         ij = np.clip(self.world_to_cell(p), 0, np.array(self.shape) - 1)
         ni, nj = self.nearest_free_index[:, ij[0], ij[1]]
         c = self.cell_to_world((ni, nj))
         if np.hypot(*(c - p)) > max_distance:
-            raise ValueError(f"no free cell within {max_distance} m of {p.tolist()}")
+            raise StartPoseError(f"no free cell within {max_distance} m of {p.tolist()}")
         return c
 
     @cached_property

@@ -60,7 +60,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import file_mode
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d
+from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d, yaw_to_quat_xyzw
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -107,12 +107,6 @@ def depth_png_mm(depth_m: np.ndarray) -> bytes:
     if not ok:  # pragma: no cover
         raise ConfigError("could not PNG-encode a depth image for the Rerun recording")
     return buf.tobytes()
-
-
-def _quat_z(yaw: np.ndarray) -> np.ndarray:
-    """(N, 4) xyzw quaternions of rotations by ``yaw`` (rad) about world z."""
-    yaw = np.asarray(yaw, np.float64)
-    return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
 
 
 def achieved_velocity(poses: np.ndarray) -> np.ndarray:
@@ -396,7 +390,7 @@ class EpisodeRecording:
             indexes=[rr.TimeColumn("sim_time", duration=poses[:, 0])],
             columns=rr.Transform3D.columns(
                 translation=np.c_[poses[:, 1:3], np.full(len(poses), self.floor_z)],
-                quaternion=_quat_z(poses[:, 3]),
+                quaternion=yaw_to_quat_xyzw(poses[:, 3]),
             ),
         )
 
