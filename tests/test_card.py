@@ -37,7 +37,7 @@ def test_unset_env_var_is_explained(monkeypatch):
 def test_unknown_keys_list_valid_ones(tmp_path):
     with pytest.raises(ConfigError, match="valid keys: .*checkpoint"):
         card_from_dict({"checkpoint": "x", "chekpoint": "y"})
-    with pytest.raises(ConfigError, match=r"valid keys of \[images\]: .*history_count"):
+    with pytest.raises(ConfigError, match=r"images: unknown key .*valid keys: .*history_count"):
         card_from_dict({"checkpoint": "x", "images": {"histroy_count": 3}})
     with pytest.raises(UnknownNameError, match="qwen3vl_8b_trajvln"):
         load_card("no_such_card")

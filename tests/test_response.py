@@ -195,7 +195,7 @@ def test_profile_round_trips_through_toml(tmp_path):
 @pytest.mark.parametrize(
     ("raw", "names"),
     [
-        ({"tracking": {"gain_vz": 1.0}}, "tracking.gain_vz"),
+        ({"tracking": {"gain_vz": 1.0}}, "tracking: unknown key gain_vz"),
         ({"tracking": {"tau_rise_s": "fast"}}, "tracking.tau_rise_s"),
         ({"tracking": {"tau_rise_s": -1.0}}, "tracking.tau_rise_s"),
         ({"command": {"latency_s": -0.1}}, "command.latency_s"),

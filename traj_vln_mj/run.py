@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -37,6 +36,7 @@ from traj_vln_mj.interrupts import (
 )
 from traj_vln_mj.interrupts import signal_name as name_of_signal
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
+from traj_vln_mj.toml_config import check_keys, read_toml
 
 DEFAULT_SCENE = "apartment_1"
 
@@ -107,19 +107,8 @@ class RunArgs:
 
 
 def _load_config_file(path: Path) -> dict:
-    try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    valid = {f.name for f in dataclasses.fields(RunArgs)}
-    unknown = sorted(set(raw) - valid)
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown option(s) {', '.join(unknown)}; valid: {', '.join(sorted(valid))}"
-        )
+    raw = read_toml(path, what="config file")
+    check_keys(raw, sorted(f.name for f in dataclasses.fields(RunArgs)), str(path))
     return raw
 
 

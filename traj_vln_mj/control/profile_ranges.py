@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -25,6 +24,7 @@ import numpy as np
 from traj_vln_mj.control.response import ResponseProfile, load_response_profile
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
+from traj_vln_mj.toml_config import read_toml
 
 #: The shipped ranges of the G1 profile's values, with their sources.
 DEFAULT_RANGES_PATH = shipped_dir("assets") / "g1" / "response_ranges.toml"
@@ -85,14 +85,7 @@ def ranges_from_dict(raw: dict, *, source: str = "profile ranges") -> tuple[Valu
 def load_profile_ranges(path: str | Path | None = None) -> tuple[ValueRange, ...]:
     """Read a ranges TOML (default: the shipped ``assets/g1/response_ranges.toml``)."""
     path = Path(path) if path is not None else DEFAULT_RANGES_PATH
-    try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"profile ranges {path} do not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"profile ranges {path} are not valid TOML: {exc}") from None
-    return ranges_from_dict(raw, source=str(path))
+    return ranges_from_dict(read_toml(path, what="profile ranges"), source=str(path))
 
 
 def draw_values(ranges: tuple[ValueRange, ...], seed: int, index: int) -> dict[str, float]:

@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
-import typing
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +48,7 @@ from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig, rel
 from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
+from traj_vln_mj.toml_config import config_from_table, load_toml_config
 
 #: The shipped profile (fitted / field-report values with their sources).
 DEFAULT_PROFILE_PATH = shipped_dir("assets") / "g1" / "response.toml"
@@ -170,65 +169,13 @@ _SECTIONS: dict[str, type] = {
 def profile_from_dict(raw: dict, *, source: str = "response profile") -> ResponseProfile:
     """A :class:`ResponseProfile` from a TOML-shaped dict; one-line :class:`ConfigError` naming
     the field (unknown sections and keys, wrong types, out-of-range values)."""
-    top = {f.name for f in dataclasses.fields(ResponseProfile)} - set(_SECTIONS)
-    kwargs: dict = {}
-    for key, value in raw.items():
-        if key in _SECTIONS:
-            if not isinstance(value, dict):
-                raise ConfigError(f"{source}: [{key}] must be a table")
-            kwargs[key] = _section(key, value, source)
-        elif key in top:
-            kwargs[key] = _number(value, key, float, source)
-        else:
-            valid = ", ".join(sorted(set(_SECTIONS) | top))
-            raise ConfigError(f"{source}: unknown section or key {key!r}; valid: {valid}")
-    try:
-        return ResponseProfile(**kwargs)
-    except ConfigError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-
-
-def _section(name: str, raw: dict, source: str):
-    cls = _SECTIONS[name]
-    hints = typing.get_type_hints(cls)
-    valid = [f.name for f in dataclasses.fields(cls)]
-    values = {}
-    for key, value in raw.items():
-        if key not in valid:
-            raise ConfigError(
-                f"{source}: unknown key {name}.{key}; valid keys of [{name}]: {', '.join(valid)}"
-            )
-        values[key] = _number(value, f"{name}.{key}", hints[key], source)
-    try:
-        return cls(**values)
-    except ConfigError as exc:
-        msg = str(exc)
-        if not msg.startswith(f"{name}."):
-            msg = f"{name}: {msg}"
-        raise ConfigError(f"{source}: {msg}") from None
-
-
-def _number(value, where: str, kind: type, source: str):
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{source}: {where} must be a number, got {value!r}")
-    if kind is int:
-        if not float(value).is_integer():
-            raise ConfigError(f"{source}: {where} must be an integer, got {value!r}")
-        return int(value)
-    return float(value)
+    return config_from_table(ResponseProfile, raw, source=source)
 
 
 def load_response_profile(path: str | Path | None = None) -> ResponseProfile:
     """Read a response profile TOML (default: the shipped ``assets/g1/response.toml``)."""
     path = Path(path) if path is not None else DEFAULT_PROFILE_PATH
-    try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"response profile {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"response profile {path} is not valid TOML: {exc}") from None
-    return profile_from_dict(raw, source=str(path))
+    return load_toml_config(path, ResponseProfile, what="response profile")
 
 
 def shipped_odometry_drift() -> OdometryDriftConfig:

@@ -20,7 +20,6 @@ the pelvis, centred left-right, and measure: the check is only as good as this p
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.toml_config import check_keys, read_toml
 
 #: ArUco dictionaries the target may use (OpenCV names).
 DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_100", "DICT_6X6_250")
@@ -356,33 +356,29 @@ def target_toml(target: CalibrationTarget, header: str = "") -> str:
     return lines + tomli_w.dumps(data)
 
 
+#: The keys of a target layout TOML (see :func:`load_target`).
+_TARGET_KEYS = (
+    "dictionary",
+    "res",
+    "near_x",
+    "far_x",
+    "half_width",
+    "marker_px",
+    "thickness",
+    "markers",
+    "board",
+    "groups",
+)
+
+
 def load_target(path: str | Path) -> CalibrationTarget:
     """Read a target layout TOML: the :class:`CalibrationTarget` fields, ``[[markers]]`` tables
     (id, x, y), an optional ``[board]`` table (squares, square_px, marker_px, center) and
     optional ``[[groups]]`` tables (name, markers, board: pieces laid independently, their
     relative placement unknown)."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read the target file ({err.strerror})") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    valid = {
-        "dictionary",
-        "res",
-        "near_x",
-        "far_x",
-        "half_width",
-        "marker_px",
-        "thickness",
-        "markers",
-        "board",
-        "groups",
-    }
-    unknown = sorted(set(raw) - valid)
-    if unknown:
-        raise ConfigError(f"{path}: unknown keys {', '.join(unknown)}; valid: {sorted(valid)}")
+    raw = read_toml(path, what="calibration target")
+    check_keys(raw, _TARGET_KEYS, str(path))
     kwargs = {k: v for k, v in raw.items() if k not in ("markers", "board", "groups")}
     try:
         if "markers" in raw:

@@ -47,13 +47,13 @@ from __future__ import annotations
 
 import os
 import re
-import tomllib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from traj_vln_mj.errors import ConfigError, UnknownNameError
 from traj_vln_mj.resources import shipped_dir
+from traj_vln_mj.toml_config import check_keys, read_toml
 
 #: Folder of the shipped cards (``--planner NAME`` looks here).
 POLICIES_DIR = shipped_dir("policies")
@@ -294,10 +294,7 @@ def load_card(spec: str | Path, *, resolve_paths: bool = True) -> PolicyCard:
     unset variables): for tools that need only the prompts and image sizes (dataset export).
     """
     path = find_card(str(spec))
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"policy card {path} is not valid TOML: {exc}") from exc
+    data = read_toml(path, what="policy card")
     return card_from_dict(data, source=path, resolve_paths=resolve_paths)
 
 
@@ -306,10 +303,7 @@ def card_from_dict(
 ) -> PolicyCard:
     """Build a :class:`PolicyCard` from parsed TOML (keys checked, paths resolved)."""
     where = f" in {source}" if source else ""
-    valid_top = (*_TOP_KEYS, *_SECTIONS)
-    for key in data:
-        if key not in valid_top:
-            raise ConfigError(f"unknown key {key!r}{where}; valid keys: {', '.join(valid_top)}")
+    check_keys(data, (*_TOP_KEYS, *_SECTIONS), str(source or "policy card"))
     kw: dict[str, Any] = {}
     for key in _TOP_KEYS:
         if key in data:
@@ -318,12 +312,7 @@ def card_from_dict(
         table = data.get(section, {})
         if not isinstance(table, dict):
             raise ConfigError(f"[{section}]{where} must be a table with keys {', '.join(keys)}")
-        for key in table:
-            if key not in keys:
-                raise ConfigError(
-                    f"unknown key {section}.{key}{where}; valid keys of [{section}]: "
-                    f"{', '.join(keys)}"
-                )
+        check_keys(table, keys, f"{source or 'policy card'}: {section}")
         for key, value in table.items():
             full = f"{section}.{key}"
             if section == "prompts":

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from traj_vln_mj.geometry import (
     rpy_to_matrix,
 )
 from traj_vln_mj.resources import shipped_dir
+from traj_vln_mj.toml_config import check_keys, read_toml
 
 #: The mounts file shipped with the project.
 DEFAULT_MOUNTS_PATH = shipped_dir("assets") / "g1" / "mounts.toml"
@@ -118,15 +118,6 @@ class CameraMount:
 # --- loading ---------------------------------------------------------------------------------
 
 
-def _unknown_keys(table: Mapping[str, Any], valid: tuple[str, ...], where: str) -> None:
-    unknown = sorted(set(table) - set(valid))
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}; "
-            f"valid keys: {', '.join(valid)}"
-        )
-
-
 def _number(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ConfigError(f"{where}: expected a finite number, got {value!r}")
@@ -151,7 +142,7 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
         raise ConfigError(f"{where}: expected a table [cameras.{name}], got {table!r}")
     if not _NAME_RE.match(name):
         raise ConfigError(f"{where}: camera name {name!r} must be letters, digits and underscores")
-    _unknown_keys(table, _CAMERA_KEYS, where)
+    check_keys(table, _CAMERA_KEYS, where)
     for key in ("parent", "xyz", "width", "height"):
         if key not in table:
             raise ConfigError(f"{where}.{key}: missing (required: parent, xyz, width, height)")
@@ -196,7 +187,7 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
             k = table["intrinsics"]
             if not isinstance(k, dict):
                 raise ConfigError(f"{where}.intrinsics: expected a table of fx, fy, cx, cy")
-            _unknown_keys(k, _INTRINSICS_KEYS, f"{where}.intrinsics")
+            check_keys(k, _INTRINSICS_KEYS, f"{where}.intrinsics")
             missing = [key for key in _INTRINSICS_KEYS if key not in k]
             if missing:
                 raise ConfigError(
@@ -236,7 +227,7 @@ def parse_mounts(
     data: Mapping[str, Any], *, source: str = "<mounts>", bodies: Iterable[str] | None = None
 ) -> dict[str, CameraMount]:
     """Mounts from an already-parsed TOML document (see :func:`load_mounts`)."""
-    _unknown_keys(data, _TOP_KEYS, source)
+    check_keys(data, _TOP_KEYS, source)
     cameras = data.get("cameras")
     if not isinstance(cameras, dict) or not cameras:
         raise ConfigError(f"{source}: needs at least one [cameras.<name>] table")
@@ -254,14 +245,7 @@ def load_mounts(
     Raises :class:`ConfigError` naming the file and the field for anything invalid.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read camera mounts file ({err.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path, what="camera mounts file")
     return parse_mounts(data, source=str(path), bodies=bodies)
 
 

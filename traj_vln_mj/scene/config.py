@@ -8,7 +8,6 @@ the file are degrees (``*_deg``), lengths metres, world frame z up.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import ApartmentSpec, DoorwaySpec, FurnitureSpec, RoomSpec
 from traj_vln_mj.scene.up_axis import UP_AXES, UP_AXIS_CHOICES
 from traj_vln_mj.scene.walkable import WalkableParams
+from traj_vln_mj.toml_config import read_toml
 
 TOP_LEVEL_KEYS = (
     "name",
@@ -217,8 +217,4 @@ def load_config(path: str | Path) -> SceneConfig:
         p = p / "scene.toml"
     if not p.is_file():
         raise SceneFileNotFoundError(f"scene config not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
-    return parse_config(data, p.parent, str(p))
+    return parse_config(read_toml(p, what="scene config"), p.parent, str(p))
