@@ -62,3 +62,27 @@ def test_written_files_and_folders_follow_the_umask(tmp_path, umask_027):
 
     os.umask(0o022)
     assert atomic.atomic_write_json(tmp_path / "b.json", {}).stat().st_mode & 0o777 == 0o644
+
+
+def test_a_file_a_library_writes_by_name_is_moved_into_place_whole(tmp_path, umask_027):
+    target = tmp_path / "sub" / "rec.rrd"
+    seen: list[Path] = []
+
+    def save(tmp: Path) -> None:
+        seen.append(tmp)
+        assert tmp.parent == target.parent and tmp.name.startswith(".rec.rrd.")
+        assert not target.exists()  # nothing at the final name until the write is done
+        tmp.write_bytes(b"recording")
+
+    assert atomic.atomic_write_with(target, save) == target
+    assert target.read_bytes() == b"recording" and not seen[0].exists()
+    assert target.stat().st_mode & 0o777 == 0o640
+
+    def fail(tmp: Path) -> None:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("viewer crashed")
+
+    with pytest.raises(RuntimeError):
+        atomic.atomic_write_with(target, fail)
+    assert target.read_bytes() == b"recording"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["rec.rrd"]

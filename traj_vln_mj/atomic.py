@@ -16,7 +16,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -58,20 +58,45 @@ def temp_dir(parent: str | Path, prefix: str) -> Path:
     return path
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parent folders are created), mode per the umask."""
+def temp_sibling(path: str | Path) -> Path:
+    """A new empty hidden file ``.<name>.<random>.tmp`` beside ``path`` (parent folders are
+    created), with the umask's file mode, to be written and then :func:`commit` ted."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, file_mode())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+    finally:
+        os.close(fd)
+    return Path(tmp)
+
+
+def commit(tmp: str | Path, path: str | Path) -> Path:
+    """Move a finished temporary file or folder (:func:`temp_sibling`, :func:`temp_dir`, or a
+    hidden partial file a library streamed into) onto ``path`` in one rename; returns ``path``."""
+    os.replace(tmp, path)
+    return Path(path)
+
+
+def atomic_write_with(path: str | Path, write: Callable[[Path], None]) -> Path:
+    """Atomically write a file that ``write(tmp)`` produces by name (a library that saves to a
+    path, e.g. a Rerun recording): the temporary is removed if ``write`` raises."""
+    tmp = temp_sibling(path)
+    try:
+        write(tmp)
+        return commit(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
-    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (parent folders are created), mode per the umask."""
+
+    def write(tmp: Path) -> None:
+        tmp.write_bytes(data)
+
+    return atomic_write_with(path, write)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import collections
 import math
-import os
 import threading
 import time
 from collections.abc import Mapping
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from traj_vln_mj.atomic import commit
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
 from traj_vln_mj.geometry import Intrinsics
 from traj_vln_mj.sensors import Frame
@@ -639,8 +639,7 @@ class RealsenseWriter:
         if self._recorder is None:
             return None
         self._shutdown()
-        os.replace(self.partial, self.path)
-        return self.path
+        return commit(self.partial, self.path)
 
     def abort(self) -> None:
         """Drop the partial file."""

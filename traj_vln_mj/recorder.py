@@ -21,7 +21,6 @@ arrives while the folder is written does not stop the writing: the video stops a
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from traj_vln_mj.atomic import atomic_write_json, temp_dir
+from traj_vln_mj.atomic import atomic_write_json, commit, temp_dir
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.interrupts import received, received_name
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder, label_panel
@@ -265,8 +264,7 @@ class RunRecorder:
             atomic_write_json(self.tmp / "episode.json", payload)
         if self.out_dir.exists():
             self.out_dir.rmdir()
-        os.replace(self.tmp, self.out_dir)
-        return self.out_dir
+        return commit(self.tmp, self.out_dir)
 
     def abort(self) -> None:
         """Drop the partial run folder."""

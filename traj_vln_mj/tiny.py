@@ -31,6 +31,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from traj_vln_mj.atomic import atomic_write_text
 from traj_vln_mj.errors import UnknownNameError
 
 #: The special tokens of the real Qwen2.5-VL / Qwen3-VL tokenizers, in their real order.
@@ -259,13 +260,13 @@ def _save_processor(processor: Any, out: Path, arch: str) -> None:
     real_video = "Qwen3VLVideoProcessor" if arch == "qwen3vl" else "Qwen2VLVideoProcessor"
     video = processor.video_processor.to_dict()
     video["video_processor_type"] = real_video
-    (out / "video_preprocessor_config.json").write_text(json.dumps(video, indent=2) + "\n")
+    atomic_write_text(out / "video_preprocessor_config.json", json.dumps(video, indent=2) + "\n")
     path = out / "processor_config.json"
     if path.is_file():
         data = json.loads(path.read_text(encoding="utf-8"))
         if isinstance(data.get("video_processor"), dict):
             data["video_processor"]["video_processor_type"] = real_video
-        path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def write_tiny_checkpoint(path: str | Path, arch: str = "qwen3vl", *, seed: int = 0) -> Path:
@@ -341,7 +342,7 @@ def write_tiny_card(
         f"max_points = {max_points}",
         "",
     ]
-    card.write_text("\n".join(lines), encoding="utf-8")
+    atomic_write_text(card, "\n".join(lines))
     return card
 
 

@@ -1,8 +1,9 @@
 """Content-hashed on-disk cache with atomic entries.
 
 An entry is a directory ``<cache_root>/<namespace>/<key>/``. It is built in a temporary sibling
-directory and moved into place with :func:`os.replace`, so a crash while writing never leaves a
-half-written entry: readers see either no entry or a complete one (marked by ``COMPLETE``).
+directory and moved into place with :func:`traj_vln_mj.atomic.commit`, so a crash while writing
+never leaves a half-written entry: readers see either no entry or a complete one (marked by
+``COMPLETE``).
 The root is ``$TRAJ_VLN_MJ_CACHE`` or ``~/.cache/traj_vln_mj``.
 """
 
@@ -11,9 +12,10 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
+
+from traj_vln_mj.atomic import atomic_write_text, commit, temp_dir
 
 CACHE_ENV = "TRAJ_VLN_MJ_CACHE"
 COMPLETE_MARK = "COMPLETE"
@@ -67,14 +69,14 @@ def write_entry(root: Path, namespace: str, key: str, fill: Callable[[Path], Non
     ns = root / namespace
     ns.mkdir(parents=True, exist_ok=True)
     final = ns / key
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key}-", dir=ns))
+    tmp = temp_dir(ns, prefix=f".tmp-{key}-")
     try:
         fill(tmp)
-        (tmp / COMPLETE_MARK).write_text("ok\n")
+        atomic_write_text(tmp / COMPLETE_MARK, "ok\n")
         if final.exists() and not (final / COMPLETE_MARK).is_file():
             shutil.rmtree(final, ignore_errors=True)  # stale incomplete entry (pre-atomic writer)
         try:
-            os.replace(tmp, final)
+            commit(tmp, final)
         except OSError:
             if lookup(root, namespace, key) is None:
                 raise

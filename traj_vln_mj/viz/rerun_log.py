@@ -49,8 +49,6 @@ texture's mean colour.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -58,7 +56,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from traj_vln_mj.atomic import file_mode
+from traj_vln_mj.atomic import atomic_write_with
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d, yaw_to_quat_xyzw
 
@@ -203,20 +201,16 @@ class EpisodeRecording:
         rr = self.rr
         if path is not None:
             self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
-        )
-        os.close(fd)
-        try:
+        scene = scene if scene is not None else self.robot.scene
+
+        def save(tmp: Path) -> None:
             # a fresh id per file: the viewer merges recordings that share one
             rec = rr.RecordingStream("traj_vln_mj", recording_id=uuid.uuid4())
-            rec.save(tmp, default_blueprint=self.blueprint())
+            rec.save(str(tmp), default_blueprint=self.blueprint())
             name = "/".join(self.path.resolve().parent.parts[-3:])
             rr.send_recording_name(f"{name}: {result.instruction}"[:200], recording=rec)
             rr.set_log_time_enabled(False, recording=rec)
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            scene = scene if scene is not None else self.robot.scene
             if scene is not None:
                 self._log_scene(rec, scene)
             self._log_paths(rec, result)
@@ -226,12 +220,8 @@ class EpisodeRecording:
             self._log_summary(rec, result)
             rec.flush()
             rec.disconnect()
-            os.chmod(tmp, file_mode())  # the umask's mode, like the run folder's other files
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return self.path
+
+        return atomic_write_with(self.path, save)  # the umask's mode, like the run's other files
 
     def blueprint(self):
         """The viewer layout: the 3D world, the planner's two views, the twists, the text."""
