@@ -56,6 +56,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.image_io import atomic_write_png
 from traj_vln_mj.interrupts import (
     SignalInterrupt,
     checkpoint,
@@ -101,11 +102,7 @@ def sample_kind(record: Any) -> str | None:
 
 
 def _save_png(path: Path, rgb: np.ndarray) -> None:
-    from PIL import Image
-
-    Image.fromarray(np.ascontiguousarray(rgb), mode="RGB").save(
-        path, format="PNG", compress_level=3
-    )
+    atomic_write_png(path, rgb, compression=3)
 
 
 def sample_from_call(

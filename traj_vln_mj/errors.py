@@ -36,6 +36,10 @@ class PlanParseError(TrajVlnError, ValueError):
     """A planner answer does not follow the plan grammar (stage 1 action or pixel trajectory)."""
 
 
+class ImageError(TrajVlnError, ValueError):
+    """An image has a shape or dtype that cannot be encoded (the message lists the valid ones)."""
+
+
 class RenderBackendError(TrajVlnError, RuntimeError):
     """No headless OpenGL backend (EGL or OSMesa) could be used."""
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json, commit, temp_dir
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.image_io import atomic_write_png
 from traj_vln_mj.interrupts import received, received_name
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder, label_panel
 from traj_vln_mj.viz.topdown import draw_topdown
@@ -252,7 +253,7 @@ class RunRecorder:
                 start=poses[0, 1:3] if len(poses) else None,
                 goal=None if result.goal is None else result.goal[:2],
             )
-            cv2.imwrite(str(self.tmp / "map.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            atomic_write_png(self.tmp / "map.png", img)
             return self._move_into_place(payload)
         except BaseException:
             self.abort()

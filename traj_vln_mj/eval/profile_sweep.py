@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from traj_vln_mj.atomic import atomic_write_bytes
+from traj_vln_mj.image_io import atomic_write_png
 
 #: The ``episode`` column of a scene's row.
 SCENE_ROW = "(scene)"
@@ -197,10 +197,7 @@ def append_sweep_panel(
     width = top.shape[1] if top is not None else 1120
     panel = plot_sweep_panel(rows, worst, width=width)
     img = panel if top is None else np.vstack([top, panel])
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:  # pragma: no cover - PNG encoding of a uint8 image does not fail
-        raise ValueError(f"could not encode {path}")
-    return atomic_write_bytes(path, buf.tobytes())
+    return atomic_write_png(path, img, rgb=False)  # OpenCV's BGR, as read
 
 
 __all__ = [

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from traj_vln_mj.atomic import atomic_write_bytes, atomic_write_json
+from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.summary import ALL, GroupSummary, Interval
+from traj_vln_mj.image_io import atomic_write_png
 
 
 @dataclass(frozen=True)
@@ -141,10 +142,7 @@ def plot_sweep(
             legend_y += 22
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:  # pragma: no cover - PNG encoding of a uint8 image does not fail
-        raise ConfigError(f"could not encode the sweep plot for {p}")
-    return atomic_write_bytes(p, buf.tobytes())
+    return atomic_write_png(p, img, rgb=False)  # drawn in OpenCV's BGR
 
 
 def _segment(
@@ -279,7 +277,4 @@ def plot_summary(
     )
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:  # pragma: no cover - PNG encoding of a uint8 image does not fail
-        raise ConfigError(f"could not encode the summary plot for {p}")
-    return atomic_write_bytes(p, buf.tobytes())
+    return atomic_write_png(p, img, rgb=False)  # drawn in OpenCV's BGR

@@ -9,32 +9,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from traj_vln_mj.atomic import (  # noqa: F401  (re-exported for the extrinsics modules)
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     jsonable,
 )
-from traj_vln_mj.errors import CalibrationError
-
-
-def encode_png(image: np.ndarray, *, rgb: bool = True) -> bytes:
-    """PNG bytes of an (H, W, 3) RGB uint8 (converted to OpenCV's BGR) or an (H, W) uint8/uint16."""
-    img = np.asarray(image)
-    if img.ndim == 3 and rgb:
-        img = np.ascontiguousarray(img[:, :, ::-1])
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise CalibrationError(f"cannot encode a {img.shape} {img.dtype} image as PNG")
-    return buf.tobytes()
-
-
-def atomic_write_png(path: str | Path, image: np.ndarray, *, rgb: bool = True) -> Path:
-    """PNG, atomically (see :func:`encode_png`)."""
-    return atomic_write_bytes(path, encode_png(image, rgb=rgb))
+from traj_vln_mj.image_io import atomic_write_png, encode_png  # noqa: F401  (re-exported)
 
 
 def write_all(files: Mapping[str | Path, bytes]) -> list[Path]:

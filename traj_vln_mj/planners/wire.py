@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from traj_vln_mj.image_io import encode_png
 from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
 
 #: Most history images one stage-1 body may carry.
@@ -144,12 +145,13 @@ def encode_image(image: np.ndarray, fmt: ImageFormat = "png", quality: int = 95)
         raise ValueError(f"image must be an RGB uint8 (H, W, 3) array, got {arr.dtype} {arr.shape}")
     buf = io.BytesIO()
     if fmt == "png":
-        Image.fromarray(arr, mode="RGB").save(buf, format="PNG", compress_level=1)
+        data = encode_png(arr, compression=1)
     elif fmt == "jpeg":
         Image.fromarray(arr, mode="RGB").save(buf, format="JPEG", quality=quality)
+        data = buf.getvalue()
     else:
         raise ValueError(f"image format {fmt!r} is not supported; valid: png, jpeg")
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+    return base64.b64encode(data).decode("ascii")
 
 
 def decode_image(text: str, field: str) -> np.ndarray:

@@ -39,6 +39,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from traj_vln_mj.image_io import atomic_write_png, encode_png
 from traj_vln_mj.scene import cache as cache_mod
 from traj_vln_mj.scene import up_axis as up_axis_mod
 from traj_vln_mj.scene.errors import (
@@ -641,9 +642,7 @@ def _save_parts(
         if p.texture is not None:
             if id(p.texture) not in tex_names:
                 tex_names[id(p.texture)] = f"tex{len(tex_names)}.png"
-                Image.fromarray(p.texture).save(
-                    dirpath / tex_names[id(p.texture)], compress_level=1
-                )
+                atomic_write_png(dirpath / tex_names[id(p.texture)], p.texture)
             tex_file = tex_names[id(p.texture)]
         manifest["parts"].append(
             {
@@ -731,6 +730,4 @@ def _warned(mesh: ImportedMesh) -> ImportedMesh:
 
 def texture_png_bytes(texture: np.ndarray) -> bytes:
     """PNG encoding of an (H, W, 3) uint8 texture (for exporting/debugging)."""
-    buf = io.BytesIO()
-    Image.fromarray(texture).save(buf, format="PNG")
-    return buf.getvalue()
+    return encode_png(texture)

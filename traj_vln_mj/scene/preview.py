@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from traj_vln_mj.atomic import atomic_write_bytes
+from traj_vln_mj.image_io import encode_png
 from traj_vln_mj.scene.episodes import Episode
 from traj_vln_mj.scene.loader import Scene
 
@@ -132,21 +134,12 @@ def write_preview(preview: Preview, out_dir: str | Path) -> dict[str, Path]:
 
     Returns name ("map" or the camera) -> path. Images are encoded before anything is written.
     """
-    import cv2
-
-    from traj_vln_mj.atomic import atomic_write_bytes
-
     out = Path(out_dir)
     stem = preview.scene.name
     if preview.episode is not None:
         stem += f"-{preview.episode.episode_id}"
     images = {"map": preview.map, **preview.views}
-    encoded = {}
-    for name, rgb in images.items():
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise RuntimeError(f"could not encode the {name} image as PNG")
-        encoded[name] = buf.tobytes()
+    encoded = {name: encode_png(rgb) for name, rgb in images.items()}
     out.mkdir(parents=True, exist_ok=True)
     return {
         name: atomic_write_bytes(out / f"{stem}-{name}.png", data) for name, data in encoded.items()

@@ -59,6 +59,7 @@ import numpy as np
 from traj_vln_mj.atomic import atomic_write_with
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d, yaw_to_quat_xyzw
+from traj_vln_mj.image_io import encode_png
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -97,14 +98,8 @@ def _jpeg(rgb: np.ndarray) -> bytes:
 
 def depth_png_mm(depth_m: np.ndarray) -> bytes:
     """16-bit PNG of a depth image in millimetres (missing depth, NaN or <= 0, as 0)."""
-    import cv2
-
     d = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0)
-    mm = np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", mm)
-    if not ok:  # pragma: no cover
-        raise ConfigError("could not PNG-encode a depth image for the Rerun recording")
-    return buf.tobytes()
+    return encode_png(np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16))
 
 
 def achieved_velocity(poses: np.ndarray) -> np.ndarray:
