@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.fakes import ScriptedPlanner
 from traj_vln_mj.episode import EpisodeConfig, run_episode, uniform_history
 from traj_vln_mj.errors import EpisodeError, PlannerError, UnknownNameError
 from traj_vln_mj.planners import ImageConfig, make_planner
-from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.run import main
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.world import build_world
@@ -27,36 +27,9 @@ def world():
     w.close()
 
 
-class Scripted:
-    """A planner answering from fixed lists (cycling the last answer)."""
-
-    name = "scripted"
-    coord_scale = 1.0
-    execution = ExecutionMode.TRAJECTORY
-
-    def __init__(self, stage1, stage2=("[0.5,0.9]",), raise_on=None):
-        self.images = ImageConfig(history_count=8)
-        self._s1, self._s2 = list(stage1), list(stage2)
-        self.calls1 = self.calls2 = 0
-        self.raise_on = raise_on
-        self.requests = []
-
-    def reset(self, instruction):
-        self.calls1 = self.calls2 = 0
-
-    def stage1(self, request):
-        self.requests.append(request)
-        if self.raise_on == "stage1":
-            raise PlannerError("model crashed")
-        self.calls1 += 1
-        return self._s1[min(self.calls1 - 1, len(self._s1) - 1)]
-
-    def stage2(self, request):
-        self.calls2 += 1
-        return self._s2[min(self.calls2 - 1, len(self._s2) - 1)]
-
-    def close(self):
-        pass
+def scripted(*args, **kwargs) -> ScriptedPlanner:
+    """The shared scripted planner with the 8-frame history these tests check."""
+    return ScriptedPlanner(*args, images=ImageConfig(history_count=8), **kwargs)
 
 
 def test_teacher_succeeds_in_both_modes(world):
@@ -107,7 +80,7 @@ def test_cli_writes_the_run_folder(tmp_path, capsys):
 
 
 def test_malformed_answers_are_retried_then_end_the_episode(world):
-    planner = Scripted(["go forward please"])
+    planner = scripted(["go forward please"])
     result = run_episode(
         world, planner, EpisodeConfig(max_parse_retries=2), instruction="walk to the small box"
     )
@@ -118,7 +91,7 @@ def test_malformed_answers_are_retried_then_end_the_episode(world):
 
 
 def test_malformed_trajectory_then_recovery(world):
-    planner = Scripted(["↓", "STOP"], ["[0.5,0.9", "[0.5,0.85]"])
+    planner = scripted(["↓", "STOP"], ["[0.5,0.9", "[0.5,0.85]"])
     result = run_episode(world, planner, EpisodeConfig(), instruction="walk to the small box")
     assert result.termination == "stop"
     assert result.calls[0].attempts == 2 and result.calls[0].waypoints_world
@@ -127,7 +100,7 @@ def test_malformed_trajectory_then_recovery(world):
 def test_planner_errors_end_the_episode_with_a_reason(world):
     result = run_episode(
         world,
-        Scripted(["↓"], raise_on="stage1"),
+        scripted(["↓"], raise_at=("stage1", None, PlannerError("model crashed"))),
         EpisodeConfig(),
         instruction="walk to the small box",
     )
@@ -137,7 +110,7 @@ def test_planner_errors_end_the_episode_with_a_reason(world):
 
 def test_pixels_without_depth_are_skipped(world):
     # v = 0.0 is the top row of the down-looking view: far beyond the depth range -> NaN
-    planner = Scripted(["↓", "STOP"], ["[0.5,0.0] [0.5,0.8]"])
+    planner = scripted(["↓", "STOP"], ["[0.5,0.0] [0.5,0.8]"])
     result = run_episode(
         world, planner, EpisodeConfig(), instruction="walk to the small box", start=(3.0, 3.0, 0.0)
     )
@@ -147,13 +120,13 @@ def test_pixels_without_depth_are_skipped(world):
 
 
 def test_no_progress_ends_as_stuck(world):
-    planner = Scripted(["←", "→"])
+    planner = scripted(["←", "→"])
     result = run_episode(world, planner, EpisodeConfig(stuck_calls=4), instruction="the small box")
     assert result.termination == "stuck" and len(result.calls) == 4
 
 
 def test_turns_are_executed_by_the_controller(world):
-    planner = Scripted(["←←←", "STOP"])
+    planner = scripted(["←←←", "STOP"])
     result = run_episode(
         world, planner, EpisodeConfig(), instruction="walk to the small box", start=(3.0, 3.0, 0.0)
     )
@@ -162,7 +135,7 @@ def test_turns_are_executed_by_the_controller(world):
 
 
 def test_history_is_uniform_with_a_fixed_count(world):
-    planner = Scripted(["←"] * 11 + ["STOP"])
+    planner = scripted(["←"] * 11 + ["STOP"])
     run_episode(world, planner, EpisodeConfig(stuck_calls=50), instruction="walk to the small box")
     counts = [len(r.history) for r in planner.requests]
     assert counts[:9] == list(range(9)) and set(counts[9:]) == {8}
@@ -176,16 +149,16 @@ def test_history_is_uniform_with_a_fixed_count(world):
 
 def test_bad_input_gets_specific_errors(world, tmp_path):
     with pytest.raises(EpisodeError, match="empty"):
-        run_episode(world, Scripted(["STOP"]), instruction="  ")
+        run_episode(world, scripted(["STOP"]), instruction="  ")
     with pytest.raises(EpisodeError, match="known labels: box"):
-        run_episode(world, Scripted(["STOP"]), instruction="walk to the fireplace")
+        run_episode(world, scripted(["STOP"]), instruction="walk to the fireplace")
     with pytest.raises(EpisodeError, match="off the walkable floor"):
-        run_episode(world, Scripted(["STOP"]), instruction="go", goal=(-50.0, 0.0))
+        run_episode(world, scripted(["STOP"]), instruction="go", goal=(-50.0, 0.0))
     box = next(o for o in world.scene.objects)
     with pytest.raises(EpisodeError, match="not on free floor"):
         run_episode(
             world,
-            Scripted(["STOP"]),
+            scripted(["STOP"]),
             instruction="walk to the small box",
             start=(box.position[0], box.position[1], 0.0),
         )

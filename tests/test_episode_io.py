@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from tests.fakes import ScriptedPlanner
 from traj_vln_mj.control.base import BodyState, Plant, PlantKind, PlantStep, SimulatedPlant
 from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
 from traj_vln_mj.errors import PlantError
@@ -99,28 +100,13 @@ class FlatFloorFrames:
         )
 
 
-class Scripted:
-    name = "scripted"
-    coord_scale = 1.0
-    execution = ExecutionMode.AUTO  # resolved by the config below
-
-    def __init__(self, answers1, answers2):
-        self.images = ImageConfig(
-            history_count=2, history_size=(64, 64), current_size=(160, 120), down_size=(160, 120)
-        )
-        self.a1, self.a2 = list(answers1), list(answers2)
-
-    def reset(self, instruction):
-        pass
-
-    def stage1(self, request):
-        return self.a1.pop(0)
-
-    def stage2(self, request):
-        return self.a2.pop(0)
-
-    def close(self):
-        pass
+def scripted(stage1: list[str], stage2: list[str]) -> ScriptedPlanner:
+    """The shared scripted planner with this file's small images; execution resolved by the
+    episode config."""
+    images = ImageConfig(
+        history_count=2, history_size=(64, 64), current_size=(160, 120), down_size=(160, 120)
+    )
+    return ScriptedPlanner(stage1, stage2, images=images, execution=ExecutionMode.AUTO)
 
 
 def test_fakes_implement_the_protocols():
@@ -139,7 +125,7 @@ def test_an_episode_runs_on_a_fake_plant_and_frame_source(offset):
     frames = FlatFloorFrames(base_T_cam)
     io = EpisodeIO(plant=plant, frames=frames, cameras=cameras, mounts=cameras.mounts)
     # the bottom-centre-ish pixel of the down view: a floor point ahead of the robot
-    planner = Scripted(["↓", "STOP"], ["[0.5,0.8]"])
+    planner = scripted(["↓", "STOP"], ["[0.5,0.8]"])
     config = EpisodeConfig(execution=ExecutionMode.TRAJECTORY)
     result = run_episode(io, planner, config, instruction="walk ahead")
     assert result.termination is Termination.STOP
@@ -180,7 +166,7 @@ def test_a_robot_link_failure_ends_as_robot_error_with_the_record_kept(tmp_path)
         cameras=cameras,
         mounts=cameras.mounts,
     )
-    planner = Scripted(["↓", "STOP"], ["[0.5,0.8]"])
+    planner = scripted(["↓", "STOP"], ["[0.5,0.8]"])
     config = EpisodeConfig(execution=ExecutionMode.TRAJECTORY)
     out = tmp_path / "run"
     result = run_episode(io, planner, config, instruction="walk ahead", out_dir=out, video=False)

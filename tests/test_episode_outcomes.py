@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
+from tests.fakes import ScriptedPlanner
 from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import UnreachableGoalError
 from traj_vln_mj.outcomes import RUN_EXIT_CODES, Termination
-from traj_vln_mj.planners import ImageConfig
 from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.world import build_world
@@ -24,40 +24,6 @@ def world():
     w = build_world(load_scene("apartment_1"))
     yield w
     w.close()
-
-
-class Scripted:
-    """Answers from fixed lists; ``raise_at`` = (stage, call number, exception) raises once."""
-
-    name = "scripted"
-    coord_scale = 1.0
-    execution = ExecutionMode.TRAJECTORY
-
-    def __init__(self, stage1, stage2=("[0.5,0.9]",), raise_at=None):
-        self.images = ImageConfig(history_count=2, history_size=(64, 64))
-        self._s1, self._s2 = list(stage1), list(stage2)
-        self.calls1 = self.calls2 = 0
-        self.raise_at = raise_at
-
-    def reset(self, instruction):
-        self.calls1 = self.calls2 = 0
-
-    def _maybe_raise(self, stage, count):
-        if self.raise_at and self.raise_at[0] == stage and self.raise_at[1] == count:
-            raise self.raise_at[2]
-
-    def stage1(self, request):
-        self.calls1 += 1
-        self._maybe_raise("stage1", self.calls1)
-        return self._s1[min(self.calls1 - 1, len(self._s1) - 1)]
-
-    def stage2(self, request):
-        self.calls2 += 1
-        self._maybe_raise("stage2", self.calls2)
-        return self._s2[min(self.calls2 - 1, len(self._s2) - 1)]
-
-    def close(self):
-        pass
 
 
 def _other_component_point(walkable, start_xy) -> np.ndarray:
@@ -79,7 +45,7 @@ def _other_component_point(walkable, start_xy) -> np.ndarray:
     ],
 )
 def test_any_planner_exception_ends_as_planner_error(world, exc):
-    planner = Scripted(["↓"], raise_at=("stage2", 2, exc))
+    planner = ScriptedPlanner(["↓"], raise_at=("stage2", 2, exc))
     result = run_episode(world, planner, EpisodeConfig(), instruction="walk to the sofa")
     assert result.termination is Termination.PLANNER_ERROR
     assert len(result.calls) == 2
@@ -89,7 +55,7 @@ def test_any_planner_exception_ends_as_planner_error(world, exc):
 
 
 def test_a_planner_failing_in_reset_is_recorded(world):
-    class Failing(Scripted):
+    class Failing(ScriptedPlanner):
         def reset(self, instruction):
             raise RuntimeError("weights missing")
 
@@ -100,7 +66,7 @@ def test_a_planner_failing_in_reset_is_recorded(world):
 
 def test_an_answer_that_is_not_text_is_a_parse_failure(world):
     result = run_episode(
-        world, Scripted([None]), EpisodeConfig(max_parse_retries=1), instruction="the sofa"
+        world, ScriptedPlanner([None]), EpisodeConfig(max_parse_retries=1), instruction="the sofa"
     )
     assert result.termination is Termination.PARSE_FAILURE
     assert "not text" in result.calls[-1].error
@@ -110,7 +76,7 @@ def test_a_goal_in_another_free_component_is_one_line_unreachable(world):
     start = np.asarray(world.scene.default_start, dtype=np.float64)
     goal = _other_component_point(world.scene.walkable, start[:2])
     with pytest.raises(UnreachableGoalError, match="unreachable from the start") as info:
-        run_episode(world, Scripted(["STOP"]), instruction="go there", goal=tuple(goal[:2]))
+        run_episode(world, ScriptedPlanner(["STOP"]), instruction="go there", goal=tuple(goal[:2]))
     assert "\n" not in str(info.value)
 
 
@@ -133,7 +99,7 @@ def test_an_unreachable_pixel_goal_executes_nothing_and_goes_on(world, monkeypat
     # every point the planner draws lies in another free component (the goal check passes)
     monkeypatch.setattr("traj_vln_mj.episode.check_reachable", lambda *a, **k: None)
     monkeypatch.setattr(type(walkable), "reachable", lambda self, a, b: False)
-    planner = Scripted(["↓", "↓", "STOP"])
+    planner = ScriptedPlanner(["↓", "↓", "STOP"])
     planner.execution = ExecutionMode.PIXEL_GOAL
     result = run_episode(
         world, planner, EpisodeConfig(), instruction="walk to the sofa", start=tuple(start)
@@ -145,7 +111,7 @@ def test_an_unreachable_pixel_goal_executes_nothing_and_goes_on(world, monkeypat
 
 
 def test_ctrl_c_keeps_the_partial_record_as_interrupted(world, tmp_path):
-    planner = Scripted(["←", "→"], raise_at=("stage1", 3, KeyboardInterrupt()))
+    planner = ScriptedPlanner(["←", "→"], raise_at=("stage1", 3, KeyboardInterrupt()))
     out = tmp_path / "run"
     result = run_episode(
         world, planner, EpisodeConfig(), instruction="the sofa", out_dir=out, video=False

@@ -7,9 +7,9 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
+from tests.fakes import ScriptedPlanner
 from traj_vln_mj.episode import CallRecord, EpisodeConfig, run_episode
 from traj_vln_mj.planners import ImageConfig
-from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.recorder import RunRecorder
 from traj_vln_mj.scene import load_scene
 from traj_vln_mj.viz.caption import (
@@ -95,32 +95,6 @@ def test_the_last_view_is_shown_even_within_a_period(tmp_path):
     rec.abort()
 
 
-class Scripted:
-    """Turn left, look down once (a trajectory straight ahead), then STOP."""
-
-    name = "scripted"
-    coord_scale = 1.0
-    execution = ExecutionMode.TRAJECTORY
-
-    def __init__(self):
-        self.images = ImageConfig(history_count=2)
-        self.answers = ["←", "↓", "STOP"]
-        self.n = 0
-
-    def reset(self, instruction):
-        self.n = 0
-
-    def stage1(self, request):
-        self.n += 1
-        return self.answers[min(self.n, len(self.answers)) - 1]
-
-    def stage2(self, request):
-        return "[0.5,0.85] [0.5,0.7]"
-
-    def close(self):
-        pass
-
-
 @pytest.fixture(scope="module")
 def episode_video(tmp_path_factory):
     world = build_world(load_scene("plain_room"))
@@ -128,7 +102,9 @@ def episode_video(tmp_path_factory):
     try:
         result = run_episode(
             world,
-            Scripted(),
+            ScriptedPlanner(
+                ["←", "↓", "STOP"], ["[0.5,0.85] [0.5,0.7]"], images=ImageConfig(history_count=2)
+            ),
             EpisodeConfig(max_calls=3),
             instruction="walk to the small box",
             start=(3.0, 1.0, 1.5708),

@@ -10,12 +10,14 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
-from traj_vln_mj.planners.base import ExecutionMode, ImageConfig
+from tests.fakes import ScriptedPlanner
+from traj_vln_mj.planners.base import ExecutionMode
 
 pytest.importorskip("pyrealsense2", exc_type=ImportError)
 
@@ -23,38 +25,24 @@ MOUNTS = Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml"
 SCRIPT_SPEC = "test-replay-script"
 
 
-class _ScriptedPlanner:
-    """Looks down on even calls, turns left on odd ones; a two-point trajectory that depends on
-    the down image (so a different frame gives a different answer)."""
+def _down_shade_answer(request: Any) -> str:
+    """A two-point trajectory that depends on the down image (another frame, another answer)."""
+    shade = float(request.down.mean()) / 255.0
+    return f"[0.5,0.9] [{0.35 + 0.3 * shade:.3f},0.7]"
 
-    name = "scripted"
-    images = ImageConfig(history_count=2, history_size=(64, 64))
-    coord_scale = 1.0
-    execution = ExecutionMode.TRAJECTORY
 
-    def __init__(self, spec: str = SCRIPT_SPEC, **_: object) -> None:
-        self.calls = 0
-
-    def reset(self, instruction: str) -> None:
-        self.calls = 0
-
-    def stage1(self, request) -> str:
-        self.calls += 1
-        return "↓" if request.call_index % 2 == 0 else "←"
-
-    def stage2(self, request) -> str:
-        shade = float(request.down.mean()) / 255.0
-        return f"[0.5,0.9] [{0.35 + 0.3 * shade:.3f},0.7]"
-
-    def close(self) -> None:
-        pass
+def _scripted(spec: str = SCRIPT_SPEC, **_: object) -> ScriptedPlanner:
+    """Looks down on even calls, turns left on odd ones (answers that depend on the request)."""
+    return ScriptedPlanner(
+        lambda request: "↓" if request.call_index % 2 == 0 else "←", _down_shade_answer
+    )
 
 
 @pytest.fixture()
 def scripted():
     from traj_vln_mj.planners.registry import _REGISTRY, register_planner
 
-    register_planner(SCRIPT_SPEC, lambda: _ScriptedPlanner)
+    register_planner(SCRIPT_SPEC, lambda: _scripted)
     yield SCRIPT_SPEC
     _REGISTRY[:] = [e for e in _REGISTRY if e.name != SCRIPT_SPEC]
 
@@ -74,7 +62,7 @@ def test_replay_of_a_recorded_episode_gives_its_answers_and_its_waypoints(script
         io = record_io(world.episode_io(), writer)
         result = run_episode(
             io,
-            RecordingPlanner(_ScriptedPlanner(), writer),
+            RecordingPlanner(_scripted(), writer),
             EpisodeConfig(max_calls=4, execution=ExecutionMode.TRAJECTORY),
             instruction="walk to the blue box",
             start=(2.0, 2.0, 0.0),

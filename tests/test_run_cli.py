@@ -8,50 +8,33 @@ import math
 import numpy as np
 import pytest
 
+from tests.fakes import ScriptedPlanner
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, RUN_EXIT_CODES, Termination
 from traj_vln_mj.planners import ImageConfig
-from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.planners.registry import register_planner
 from traj_vln_mj.run import main
 
-
-class _Fake:
-    """Stage 1 answers ``answer``; raises ``raises`` (an exception instance) on the second call."""
-
-    coord_scale = 1.0
-    execution = ExecutionMode.TRAJECTORY
-
-    def __init__(self, name: str, answer: str = "←", raises: BaseException | None = None) -> None:
-        self.name = name
-        self.images = ImageConfig(history_count=1, history_size=(64, 64))
-        self.answer = answer
-        self.raises = raises
-
-    def reset(self, instruction: str) -> None:
-        pass
-
-    def stage1(self, request) -> str:
-        if self.raises is not None and request.call_index == 1:
-            raise self.raises
-        return self.answer
-
-    def stage2(self, request) -> str:
-        return "[0.5,0.9]"
-
-    def close(self) -> None:
-        pass
-
-
-_FAKES = {
-    "fake-turner": {"answer": "←"},
-    "fake-garbage": {"answer": "go forward please"},
-    "fake-runtime-error": {"raises": RuntimeError("CUDA out of memory (fake)")},
-    "fake-ctrl-c": {"raises": KeyboardInterrupt()},
+#: name -> (stage-1 answer, exception raised by the second call); stage 1 only, a 1-frame history
+_FAKES: dict[str, tuple[str, BaseException | None]] = {
+    "fake-turner": ("←", None),
+    "fake-garbage": ("go forward please", None),
+    "fake-runtime-error": ("←", RuntimeError("CUDA out of memory (fake)")),
+    "fake-ctrl-c": ("←", KeyboardInterrupt()),
 }
-for _name, _kwargs in _FAKES.items():
-    register_planner(
-        _name, lambda n=_name, kw=_kwargs: lambda spec, **_: _Fake(n, **kw), description="test"
+
+
+def _fake(name: str) -> ScriptedPlanner:
+    answer, raises = _FAKES[name]
+    return ScriptedPlanner(
+        [answer],
+        name=name,
+        images=ImageConfig(history_count=1, history_size=(64, 64)),
+        raise_at=None if raises is None else ("stage1", 2, raises),
     )
+
+
+for _name in _FAKES:
+    register_planner(_name, lambda n=_name: lambda spec, **_: _fake(n), description="test")
 
 
 def _run(tmp_path, planner: str, *extra: str, scene="plain_room") -> tuple[int, dict | None]:
