@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from _scene_fixtures import room_mesh
 
-from traj_vln_mj.scene.errors import NoWalkableFloorError
+from traj_vln_mj.scene.errors import NoWalkableFloorError, StartPoseError, UnreachableGoalError
 from traj_vln_mj.scene.walkable import WalkableParams, build_walkable
 
 
@@ -103,8 +103,11 @@ def test_snap_and_unreachable():
     s = g.snap((3.0, 3.0))
     assert g.is_free(s) and abs(s[0] - 3.0) == pytest.approx(0.35, abs=0.06)
     assert math.isinf(g.geodesic_distance((1, 3), (5, 3)))
-    with pytest.raises(ValueError, match="unreachable"):
+    with pytest.raises(UnreachableGoalError, match="unreachable") as info:
         g.shortest_path((1, 3), (5, 3))
+    assert isinstance(info.value, ValueError)  # still caught where a ValueError was
+    with pytest.raises(StartPoseError, match="no free cell within 0.01 m"):
+        g.snap((3.0, 3.0), max_distance=0.01)
 
 
 def test_height_band_ignores_low_and_high_geometry():

@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 import mujoco
 import numpy as np
 
-from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 from traj_vln_mj.geometry import Intrinsics
 from traj_vln_mj.gl import require_backend
 from traj_vln_mj.robot.body_state import BodyState
@@ -59,7 +59,7 @@ class Frame:
             self.intrinsics.width,
             self.intrinsics.height,
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"frame {self.camera}: rgb {self.rgb.shape[:2]}, depth {(h, w)} and intrinsics "
                 f"{self.intrinsics.width}x{self.intrinsics.height} disagree"
             )

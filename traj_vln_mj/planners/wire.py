@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from traj_vln_mj.errors import ImageError, TrajVlnError
 from traj_vln_mj.image_io import encode_png
 from traj_vln_mj.planners.base import ImageConfig, Stage1Request, Stage2Request
 
@@ -47,7 +48,7 @@ HEADER_ID = re.compile(r"[A-Za-z0-9_.:@-]{1,128}")
 HEADER_ID_RULE = "1-128 characters of A-Z a-z 0-9 _ . : @ -"
 
 
-class BadImageError(ValueError):
+class BadImageError(TrajVlnError, ValueError):
     """An image field could not be decoded (the message names the field)."""
 
 
@@ -142,7 +143,7 @@ def encode_image(image: np.ndarray, fmt: ImageFormat = "png", quality: int = 95)
 
     arr = np.asarray(image)
     if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"image must be an RGB uint8 (H, W, 3) array, got {arr.dtype} {arr.shape}")
+        raise ImageError(f"image must be an RGB uint8 (H, W, 3) array, got {arr.dtype} {arr.shape}")
     buf = io.BytesIO()
     if fmt == "png":
         data = encode_png(arr, compression=1)
@@ -150,7 +151,7 @@ def encode_image(image: np.ndarray, fmt: ImageFormat = "png", quality: int = 95)
         Image.fromarray(arr, mode="RGB").save(buf, format="JPEG", quality=quality)
         data = buf.getvalue()
     else:
-        raise ValueError(f"image format {fmt!r} is not supported; valid: png, jpeg")
+        raise ImageError(f"image format {fmt!r} is not supported; valid: png, jpeg")
     return base64.b64encode(data).decode("ascii")
 
 

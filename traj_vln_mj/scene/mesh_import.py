@@ -39,6 +39,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.image_io import atomic_write_png, encode_png
 from traj_vln_mj.scene import cache as cache_mod
 from traj_vln_mj.scene import up_axis as up_axis_mod
@@ -160,7 +161,7 @@ def up_rotation(up_axis: str) -> np.ndarray:
         "-x": np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float),
     }
     if up_axis not in mats:
-        raise ValueError(f"up_axis {up_axis!r} invalid; valid: {', '.join(UP_AXES)}")
+        raise ConfigError(f"up_axis {up_axis!r} invalid; valid: {', '.join(UP_AXES)}")
     return mats[up_axis]
 
 
@@ -215,7 +216,7 @@ def _gltf_document(path: Path) -> tuple[dict, bytes]:
     if path.suffix.lower() == ".gltf":
         return json.loads(raw.decode("utf-8")), b""
     if raw[:4] != b"glTF":
-        raise ValueError("not a GLB")
+        raise UnsupportedFormatError(f"{path}: not a GLB file (no glTF header)")
     doc, binary, off = None, b"", 12
     while off + 8 <= len(raw):
         length = int.from_bytes(raw[off : off + 4], "little")
@@ -227,7 +228,7 @@ def _gltf_document(path: Path) -> tuple[dict, bytes]:
             binary = chunk
         off += 8 + length
     if doc is None:
-        raise ValueError("GLB without a JSON chunk")
+        raise UnsupportedFormatError(f"{path}: a GLB file without a JSON chunk")
     return doc, binary
 
 

@@ -24,6 +24,7 @@ import skfmm
 from scipy import ndimage
 from skimage import draw
 
+from traj_vln_mj.errors import SceneError
 from traj_vln_mj.geometry import resample_path
 from traj_vln_mj.scene.errors import NoWalkableFloorError, StartPoseError, UnreachableGoalError
 
@@ -505,12 +506,13 @@ class WalkableGrid:
 
     @classmethod
     def load(cls, path) -> WalkableGrid:
-        """Read a grid written by :meth:`save` (raises OSError / ValueError / KeyError if bad)."""
+        """Read a grid written by :meth:`save` (raises OSError / SceneError, a ValueError / KeyError
+        if bad)."""
         with np.load(path) as d:
             free = np.asarray(d["free"], bool)
             floor = np.asarray(d["floor"], bool)
             if free.ndim != 2 or (floor.size and floor.shape != free.shape):
-                raise ValueError(f"{path}: inconsistent walkable grid arrays")
+                raise SceneError(f"{path}: inconsistent walkable grid arrays")
             return cls(
                 resolution=float(d["resolution"]),
                 origin=np.asarray(d["origin"], float).reshape(2),
