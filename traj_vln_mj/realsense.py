@@ -30,10 +30,11 @@ every entry point fails with one line naming :data:`INSTALL_HINT`.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -428,6 +429,18 @@ class LiveStream:
     fps: int = 30
 
 
+@contextlib.contextmanager
+def _closed_on_error() -> Iterator[dict[str, _Device]]:
+    """A dict to open devices into: if opening one fails, those already open are closed."""
+    devices: dict[str, _Device] = {}
+    try:
+        yield devices
+    except BaseException:
+        for d in devices.values():
+            d.close()
+        raise
+
+
 class RealsenseFrames:
     """:class:`~traj_vln_mj.sensors.FrameSource` over RealSense devices, one per camera name.
 
@@ -445,8 +458,7 @@ class RealsenseFrames:
     def from_recordings(cls, files: Mapping[str, str | Path]) -> RealsenseFrames:
         """Play back recordings: ``files`` maps camera names to ``.db3`` / ``.bag`` files."""
         rs = import_realsense()
-        devices: dict[str, _Device] = {}
-        try:
+        with _closed_on_error() as devices:
             for camera, path in files.items():
                 path = Path(path)
                 if path.suffix not in PLAYBACK_SUFFIXES:
@@ -455,26 +467,17 @@ class RealsenseFrames:
                         f"({' or '.join(PLAYBACK_SUFFIXES)})"
                     )
                 devices[camera] = _Playback(rs, camera, path)
-        except BaseException:
-            for d in devices.values():
-                d.close()
-            raise
         return cls(devices)
 
     @classmethod
     def live(cls, streams: Mapping[str, LiveStream]) -> RealsenseFrames:
         """Stream live cameras (``{camera: LiveStream}``)."""
         rs = import_realsense()
-        devices: dict[str, _Device] = {}
-        try:
+        with _closed_on_error() as devices:
             for camera, s in streams.items():
                 devices[camera] = _Live(
                     rs, camera, s.serial, width=s.width, height=s.height, fps=s.fps
                 )
-        except BaseException:
-            for d in devices.values():
-                d.close()
-            raise
         return cls(devices)
 
     @classmethod

@@ -25,7 +25,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.interrupts import (
     SignalEvent,
     SignalInterrupt,
@@ -203,12 +203,7 @@ def execute(args: RunArgs):
         require_rerun()  # a missing viz extra is bad input, before anything runs
     overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
     scene = load_scene(args.scene, **overrides)
-    episode = None
-    if args.episode is not None:
-        by_id = {e.episode_id: e for e in scene.episodes}
-        if args.episode not in by_id:
-            raise UnknownNameError("episode", args.episode, by_id)
-        episode = by_id[args.episode]
+    episode = scene.episode(args.episode)
     scene = scene.for_start(episode=episode, pose=args.start)  # the storey it starts on
     print(scene.describe(), file=sys.stderr)
     if args.instruction is None and episode is None:

@@ -34,7 +34,7 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
-from traj_vln_mj.eval.processes import stop_processes
+from traj_vln_mj.eval.processes import parent_messages, stop_processes
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, thread_env
 from traj_vln_mj.planners.base import SessionRequest, batched, has_batch_form
 
@@ -270,14 +270,7 @@ def _lockstep_main(conn: Any, settings: WorkerSettings, size: int) -> None:
     for t in threads:
         t.start()
     try:
-        while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):  # the parent is gone
-                break
-            if msg is None:
-                break
-            slot, job, attempt = msg
+        for slot, job, attempt in parent_messages(conn):
             inboxes[slot].put((job, attempt))
     finally:
         for inbox in inboxes:

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
-from traj_vln_mj.eval.processes import stop_processes
+from traj_vln_mj.eval.processes import parent_messages, stop_processes
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record, thread_env
 from traj_vln_mj.interrupts import checkpoint
@@ -121,14 +121,7 @@ def _worker_main(conn: Any, settings: WorkerSettings) -> None:
         conn.send(("init_failed", describe_init_error(exc)))
         return
     try:
-        while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):  # the parent is gone
-                break
-            if msg is None:
-                break
-            job, attempt = msg
+        for job, attempt in parent_messages(conn):
             conn.send(("started", None))
             conn.send(("done", worker.run(job, attempt)))
     finally:

@@ -13,7 +13,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from traj_vln_mj.errors import TrajVlnError, UnknownNameError
+from traj_vln_mj.errors import TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.scene.up_axis import UP_AXIS_CHOICES
 
@@ -42,12 +42,7 @@ def show(args: argparse.Namespace) -> list[str]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SceneWarning)  # the preview prints them as lines
         scene = load_scene(args.scene, **overrides)
-    episode = None
-    if args.episode is not None:
-        by_id = {e.episode_id: e for e in scene.episodes}
-        if args.episode not in by_id:
-            raise UnknownNameError("episode", args.episode, by_id)
-        episode = by_id[args.episode]
+    episode = scene.episode(args.episode)
     preview = make_preview(scene, episode)
     paths = write_preview(preview, args.out)
     return [*preview.lines, "wrote:", *(f"  {name}: {p}" for name, p in paths.items())]

@@ -128,6 +128,16 @@ class Scene:
                 return k
         return self.storey
 
+    def episode(self, episode_id: str | None) -> Episode | None:
+        """The episode ``episode_id`` of this scene (None: none asked); :class:`UnknownNameError`
+        listing this scene's episodes if it has no such one."""
+        if episode_id is None:
+            return None
+        by_id = {e.episode_id: e for e in self.episodes}
+        if episode_id not in by_id:
+            raise UnknownNameError("episode", episode_id, by_id)
+        return by_id[episode_id]
+
     def for_start(self, *, episode: Episode | None = None, pose=None) -> Scene:
         """This scene on the storey an episode starts on.
 
