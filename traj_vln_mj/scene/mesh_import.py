@@ -39,6 +39,8 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.image_io import atomic_write_png, encode_png
 from traj_vln_mj.scene import cache as cache_mod
 from traj_vln_mj.scene import up_axis as up_axis_mod
 from traj_vln_mj.scene.errors import (
@@ -159,7 +161,7 @@ def up_rotation(up_axis: str) -> np.ndarray:
         "-x": np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float),
     }
     if up_axis not in mats:
-        raise ValueError(f"up_axis {up_axis!r} invalid; valid: {', '.join(UP_AXES)}")
+        raise ConfigError(f"up_axis {up_axis!r} invalid; valid: {', '.join(UP_AXES)}")
     return mats[up_axis]
 
 
@@ -214,7 +216,7 @@ def _gltf_document(path: Path) -> tuple[dict, bytes]:
     if path.suffix.lower() == ".gltf":
         return json.loads(raw.decode("utf-8")), b""
     if raw[:4] != b"glTF":
-        raise ValueError("not a GLB")
+        raise UnsupportedFormatError(f"{path}: not a GLB file (no glTF header)")
     doc, binary, off = None, b"", 12
     while off + 8 <= len(raw):
         length = int.from_bytes(raw[off : off + 4], "little")
@@ -226,7 +228,7 @@ def _gltf_document(path: Path) -> tuple[dict, bytes]:
             binary = chunk
         off += 8 + length
     if doc is None:
-        raise ValueError("GLB without a JSON chunk")
+        raise UnsupportedFormatError(f"{path}: a GLB file without a JSON chunk")
     return doc, binary
 
 
@@ -641,9 +643,7 @@ def _save_parts(
         if p.texture is not None:
             if id(p.texture) not in tex_names:
                 tex_names[id(p.texture)] = f"tex{len(tex_names)}.png"
-                Image.fromarray(p.texture).save(
-                    dirpath / tex_names[id(p.texture)], compress_level=1
-                )
+                atomic_write_png(dirpath / tex_names[id(p.texture)], p.texture)
             tex_file = tex_names[id(p.texture)]
         manifest["parts"].append(
             {
@@ -731,6 +731,4 @@ def _warned(mesh: ImportedMesh) -> ImportedMesh:
 
 def texture_png_bytes(texture: np.ndarray) -> bytes:
     """PNG encoding of an (H, W, 3) uint8 texture (for exporting/debugging)."""
-    buf = io.BytesIO()
-    Image.fromarray(texture).save(buf, format="PNG")
-    return buf.getvalue()
+    return encode_png(texture)

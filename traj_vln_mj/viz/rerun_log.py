@@ -49,8 +49,6 @@ texture's mean colour.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -58,9 +56,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from traj_vln_mj.atomic import file_mode
+from traj_vln_mj.atomic import atomic_write_with
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d
+from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d, yaw_to_quat_xyzw
+from traj_vln_mj.image_io import encode_png
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -99,20 +98,8 @@ def _jpeg(rgb: np.ndarray) -> bytes:
 
 def depth_png_mm(depth_m: np.ndarray) -> bytes:
     """16-bit PNG of a depth image in millimetres (missing depth, NaN or <= 0, as 0)."""
-    import cv2
-
     d = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0)
-    mm = np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", mm)
-    if not ok:  # pragma: no cover
-        raise ConfigError("could not PNG-encode a depth image for the Rerun recording")
-    return buf.tobytes()
-
-
-def _quat_z(yaw: np.ndarray) -> np.ndarray:
-    """(N, 4) xyzw quaternions of rotations by ``yaw`` (rad) about world z."""
-    yaw = np.asarray(yaw, np.float64)
-    return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], -1)
+    return encode_png(np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16))
 
 
 def achieved_velocity(poses: np.ndarray) -> np.ndarray:
@@ -209,20 +196,16 @@ class EpisodeRecording:
         rr = self.rr
         if path is not None:
             self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
-        )
-        os.close(fd)
-        try:
+        scene = scene if scene is not None else self.robot.scene
+
+        def save(tmp: Path) -> None:
             # a fresh id per file: the viewer merges recordings that share one
             rec = rr.RecordingStream("traj_vln_mj", recording_id=uuid.uuid4())
-            rec.save(tmp, default_blueprint=self.blueprint())
+            rec.save(str(tmp), default_blueprint=self.blueprint())
             name = "/".join(self.path.resolve().parent.parts[-3:])
             rr.send_recording_name(f"{name}: {result.instruction}"[:200], recording=rec)
             rr.set_log_time_enabled(False, recording=rec)
             rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            scene = scene if scene is not None else self.robot.scene
             if scene is not None:
                 self._log_scene(rec, scene)
             self._log_paths(rec, result)
@@ -232,12 +215,8 @@ class EpisodeRecording:
             self._log_summary(rec, result)
             rec.flush()
             rec.disconnect()
-            os.chmod(tmp, file_mode())  # the umask's mode, like the run folder's other files
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return self.path
+
+        return atomic_write_with(self.path, save)  # the umask's mode, like the run's other files
 
     def blueprint(self):
         """The viewer layout: the 3D world, the planner's two views, the twists, the text."""
@@ -396,7 +375,7 @@ class EpisodeRecording:
             indexes=[rr.TimeColumn("sim_time", duration=poses[:, 0])],
             columns=rr.Transform3D.columns(
                 translation=np.c_[poses[:, 1:3], np.full(len(poses), self.floor_z)],
-                quaternion=_quat_z(poses[:, 3]),
+                quaternion=yaw_to_quat_xyzw(poses[:, 3]),
             ),
         )
 
