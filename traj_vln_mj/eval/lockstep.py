@@ -34,6 +34,15 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
+from traj_vln_mj.eval.pool import (
+    Died,
+    Done,
+    InitFailed,
+    Started,
+    describe_init_error,
+    environment,
+    exit_reason,
+)
 from traj_vln_mj.eval.processes import stop_processes
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, thread_env
 from traj_vln_mj.planners.base import SessionRequest, batched, has_batch_form
@@ -236,8 +245,6 @@ class LockstepWorker:
 def _lockstep_main(conn: Any, settings: WorkerSettings, size: int) -> None:
     """Body of a lockstep worker process: ``size`` slot threads fed through one pipe."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    from traj_vln_mj.eval.runner import describe_init_error
-
     try:
         worker = LockstepWorker(settings, size)
     except Exception as exc:
@@ -318,8 +325,6 @@ class LockstepPool:
         return range(proc * self.lockstep, (proc + 1) * self.lockstep)
 
     def _start(self, proc: int) -> None:
-        from traj_vln_mj.eval.runner import _environment
-
         parent, child = self._ctx.Pipe(duplex=True)
         process = self._ctx.Process(
             target=_lockstep_main,
@@ -327,7 +332,7 @@ class LockstepPool:
             name=f"traj-vln-eval-lockstep-{proc}",
             daemon=True,
         )
-        with _environment(self._env):  # a spawned child copies os.environ when it starts
+        with environment(self._env):  # a spawned child copies os.environ when it starts
             process.start()
         child.close()
         self._procs[proc] = process
@@ -344,8 +349,6 @@ class LockstepPool:
     def wait(self, timeout: float) -> list[Any]:
         """Messages from the processes, and a Died event for every busy slot of a dead one."""
         from multiprocessing.connection import wait
-
-        from traj_vln_mj.eval.runner import Died, Done, InitFailed, Started, _exit_reason
 
         events: list[Any] = list(self._orphans)
         self._orphans.clear()
@@ -375,7 +378,7 @@ class LockstepPool:
             process = self._procs[proc]
             if not process.is_alive():
                 process.join(timeout=5)
-                reason = _exit_reason(process.exitcode)
+                reason = exit_reason(process.exitcode)
                 for slot in self._slots_of(proc):
                     if self._busy[slot]:
                         self._busy[slot] = False
@@ -386,8 +389,6 @@ class LockstepPool:
     def restart(self, slot: int) -> None:
         """Replace the process of ``slot`` (killed first if it runs); its other busy slots are
         reported dead at the next :meth:`wait`, and their own restarts are then no-ops."""
-        from traj_vln_mj.eval.runner import Died
-
         self._told.discard(slot)
         if slot in self._replaced:
             self._replaced.discard(slot)

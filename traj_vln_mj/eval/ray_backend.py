@@ -16,7 +16,7 @@ from typing import Any
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job
-from traj_vln_mj.eval.runner import Died, Done, Event, InitFailed, describe_init_error
+from traj_vln_mj.eval.pool import Died, Done, Event, InitFailed, describe_init_error
 from traj_vln_mj.eval.worker import THREAD_VARS, EvalWorker, WorkerSettings
 
 LOCAL = "local"

@@ -21,17 +21,30 @@ import multiprocessing as mp
 import os
 import signal
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import ConfigError, PlannerError
 from traj_vln_mj.eval.jobs import Job
+from traj_vln_mj.eval.lockstep import LockstepPool
+from traj_vln_mj.eval.pool import (
+    Died,
+    Done,
+    Event,
+    InitFailed,
+    Pool,
+    Started,
+    describe_init_error,
+    environment,
+    exit_reason,
+)
 from traj_vln_mj.eval.processes import stop_processes
+from traj_vln_mj.eval.progress import Progress
+from traj_vln_mj.eval.ray_backend import RayPool
 from traj_vln_mj.eval.results import RESULTS_NAME, ResultsFile
 from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, crashed_record, thread_env
 from traj_vln_mj.interrupts import checkpoint
@@ -40,73 +53,6 @@ from traj_vln_mj.interrupts import checkpoint
 MAX_ATTEMPTS = 2
 MANIFEST_NAME = "run.json"
 LOCK_NAME = ".lock"
-
-
-# ----------------------------------------------------------------------------- pool protocol
-
-
-@dataclass(frozen=True)
-class Done:
-    """A worker finished a job (``record`` is its result line)."""
-
-    slot: int
-    record: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class Started:
-    """A worker began the job it was given (the job's clock starts)."""
-
-    slot: int
-
-
-@dataclass(frozen=True)
-class Died:
-    """A worker died while it held a job."""
-
-    slot: int
-    reason: str
-
-
-@dataclass(frozen=True)
-class InitFailed:
-    """A worker could not start (its planner could not be built).
-
-    ``message`` is the error; ``detail`` a traceback for an unexpected exception (else empty).
-    """
-
-    slot: int
-    message: str
-    detail: str = ""
-
-
-def describe_init_error(exc: BaseException) -> tuple[str, str]:
-    """(message, traceback or "") of an exception raised while a worker starts."""
-    from traj_vln_mj.errors import TrajVlnError
-
-    message = f"{type(exc).__name__}: {exc}"
-    return message, "" if isinstance(exc, TrajVlnError) else traceback.format_exc()
-
-
-Event = Started | Done | Died | InitFailed
-
-
-class Pool(Protocol):
-    """What the scheduler needs from a backend: ``size`` slots of one job each."""
-
-    size: int
-
-    def submit(self, slot: int, job: Job, attempt: int) -> None:
-        """Give the idle worker ``slot`` a job."""
-
-    def wait(self, timeout: float) -> list[Event]:
-        """Events that happened (possibly none within ``timeout`` seconds)."""
-
-    def restart(self, slot: int) -> None:
-        """Replace worker ``slot`` (dead, or hung: then it is killed) with a fresh one."""
-
-    def close(self, *, terminate: bool = False) -> None:
-        """Stop every worker (at once with ``terminate``)."""
 
 
 # ----------------------------------------------------------------------------- local processes
@@ -159,7 +105,7 @@ class LocalPool:
             name=f"traj-vln-eval-{slot}",
             daemon=True,
         )
-        with _environment(self._env):  # a spawned child copies os.environ when it starts
+        with environment(self._env):  # a spawned child copies os.environ when it starts
             proc.start()
         child.close()
         self._procs[slot] = proc
@@ -209,7 +155,7 @@ class LocalPool:
             proc = self._procs[slot]
             if kind == "proc" or not proc.is_alive():
                 proc.join(timeout=5)
-                events.append(Died(slot, _exit_reason(proc.exitcode)))
+                events.append(Died(slot, exit_reason(proc.exitcode)))
         return events
 
     def restart(self, slot: int) -> None:
@@ -225,33 +171,6 @@ class LocalPool:
     def close(self, *, terminate: bool = False) -> None:
         """Ask the workers to stop (or terminate them) and reap them."""
         stop_processes(self._procs, self._conns, terminate=terminate)
-
-
-@contextlib.contextmanager
-def _environment(values: dict[str, str]) -> Iterator[None]:
-    """Set environment variables for the duration of the block (restored afterwards)."""
-    saved = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, old in saved.items():
-            if old is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = old
-
-
-def _exit_reason(code: int | None) -> str:
-    if code is None:
-        return "the worker process stopped responding"
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        return f"the worker process was killed by {name}"
-    return f"the worker process exited with code {code}"
 
 
 # ----------------------------------------------------------------------------- scheduling
@@ -432,8 +351,6 @@ def evaluate(
     called after each line is on disk. ``ray`` is a Ray address or ``"local"``.
     ``episode_timeout``: see :func:`run_jobs`.
     """
-    from traj_vln_mj.eval.progress import Progress
-
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if settings.lockstep < 1:
@@ -481,12 +398,8 @@ def evaluate(
             if pending:
                 size = min(workers, len(pending))
                 if ray is not None:
-                    from traj_vln_mj.eval.ray_backend import RayPool
-
                     pool: Any = RayPool(size, settings, address=ray)
                 elif settings.lockstep > 1:
-                    from traj_vln_mj.eval.lockstep import LockstepPool
-
                     n = -(-len(pending) // settings.lockstep)  # processes the jobs can fill
                     pool = LockstepPool(min(workers, n), settings, settings.lockstep)
                 else:
