@@ -18,7 +18,6 @@ from traj_vln_mj.robot.physics_model import (  # noqa: E402
     add_scene_obstacles,
     compile_physics_ready,
     obstacle_rectangles,
-    scene_obstacle_cells,
 )
 from traj_vln_mj.scene import load_scene  # noqa: E402
 
@@ -39,7 +38,7 @@ def model(scene) -> mujoco.MjModel:
 def test_boxes_cover_the_blocked_cells_and_are_not_rendered(scene, model):
     """Every blocked cell centre lies in exactly one box (and no free cell's centre does); the
     boxes are in a group the cameras do not draw; the scene meshes stay visual-only."""
-    blocked, band = scene_obstacle_cells(scene)
+    blocked, band = scene.obstacle_cells()
     grid = scene.walkable
     boxes = [g for g in range(model.ngeom) if model.geom(g).name.startswith(OBSTACLE_PREFIX)]
     assert len(boxes) == len(obstacle_rectangles(blocked)) > 0

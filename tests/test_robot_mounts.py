@@ -224,7 +224,7 @@ def test_believed_intrinsics_are_the_believed_k_of_a_frame_sized_image():
 
 
 def test_believed_mounts_are_checked_against_the_robot_like_rendered_ones(tmp_path):
-    from traj_vln_mj.robot.mounts import check_believed_mounts
+    from traj_vln_mj.robot.model import check_believed_mounts
 
     true = load_mounts()
     path = tmp_path / "believed.toml"

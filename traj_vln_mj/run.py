@@ -204,7 +204,7 @@ def execute(args: RunArgs):
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.planners.cancel import Cancellable
     from traj_vln_mj.robot import load_mounts
-    from traj_vln_mj.robot.mounts import check_believed_mounts
+    from traj_vln_mj.robot.model import check_believed_mounts
     from traj_vln_mj.scene import load_scene
     from traj_vln_mj.world import build_world
 

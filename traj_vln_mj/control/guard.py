@@ -9,7 +9,7 @@ With the guard **off** nothing stops the robot before contact:
 
 - kinematic and response plants: a **contact** is the robot's footprint (a disc of the grid's
   ``robot_radius`` around the base) overlapping an UNINFLATED blocked cell (the scene's geometry in
-  the robot's height band, :func:`~traj_vln_mj.robot.physics_model.scene_obstacle_cells`), or the
+  the robot's height band, :meth:`~traj_vln_mj.scene.Scene.obstacle_cells`), or the
   base leaving the floor; the robot stops at the last contact-free point of the move, as at a
   bump, with no sliding (:class:`ContactFootprint`);
 - physics plant: the body collides with the obstacle boxes for real and may trip and fall.
@@ -150,10 +150,8 @@ class ContactFootprint:
 def scene_footprint(scene) -> ContactFootprint:
     """The :class:`ContactFootprint` of ``scene`` (its walkable grid's resolution, origin, floor
     mask and robot radius; the blocked cells before inflation)."""
-    from traj_vln_mj.robot.physics_model import scene_obstacle_cells
-
     grid = scene.walkable
-    blocked, _band = scene_obstacle_cells(scene)
+    blocked, _band = scene.obstacle_cells()
     return ContactFootprint(
         blocked,
         origin=grid.origin,

@@ -193,7 +193,7 @@ def load_cameras(args: EvalArgs) -> tuple[dict | None, dict | None]:
     """(mounts, believed mounts) of the arguments, checked against the robot model up front."""
     from traj_vln_mj.episode import EpisodeConfig
     from traj_vln_mj.robot import load_mounts, robot_spec
-    from traj_vln_mj.robot.mounts import check_believed_mounts
+    from traj_vln_mj.robot.model import check_believed_mounts
 
     mounts = load_mounts(args.mounts) if args.mounts is not None else None
     robot_spec(mounts or load_mounts(), args.robot_xml)  # --robot-xml and --mounts parents

@@ -46,7 +46,7 @@ from traj_vln_mj.geometry import (
 from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.robot.body_state import BodyState, roll_pitch_in_yaw_frame
 from traj_vln_mj.robot.constants import G1, camera_site_name
-from traj_vln_mj.robot.mounts import CameraMount
+from traj_vln_mj.robot.mounts import CameraMount, believed_intrinsics
 
 #: The G1 MJCF this project writes (simple geoms, official kinematics).
 DEFAULT_ROBOT_XML = shipped_dir("assets") / "g1" / "g1_29dof.xml"
@@ -438,12 +438,39 @@ def stand_qpos(
     return data.qpos.copy()
 
 
+def check_believed_mounts(
+    believed: Mapping[str, CameraMount],
+    rendered: Mapping[str, CameraMount],
+    *,
+    cameras: Iterable[str],
+    robot_xml: str | Path | None = None,
+) -> None:
+    """Validate believed mounts before an episode: one-line :class:`ConfigError` otherwise.
+
+    ``cameras`` (those the robot deprojects with) must be in ``believed``, with the image size of
+    the ``rendered`` mount (the frames' size, see :func:`believed_intrinsics`); every parent body
+    must exist in the robot model ``robot_xml`` (checked by the same code as the rendered mounts,
+    :func:`robot_spec`, so the errors name the same fields).
+    """
+    source = next((m.source for m in believed.values() if m.source), "<believed mounts>")
+    for camera in cameras:
+        if camera not in believed:
+            raise ConfigError(
+                f"{source}: no [cameras.{camera}] table; the robot deprojects the {camera!r} "
+                f"camera with it (cameras in the file: {', '.join(believed) or '-'})"
+            )
+        if camera in rendered:
+            believed_intrinsics(believed, camera, rendered[camera].intrinsics)
+    robot_spec(believed, robot_xml)
+
+
 __all__ = [
     "DEFAULT_ROBOT_XML",
     "RobotState",
     "attach_robot",
     "body_state_mujoco",
     "body_names",
+    "check_believed_mounts",
     "check_robot_spec",
     "robot_spec",
     "stand_qpos",

@@ -293,31 +293,3 @@ def believed_intrinsics(
             "frame's and scale fx, fy, cx, cy with them)"
         )
     return k
-
-
-def check_believed_mounts(
-    believed: Mapping[str, CameraMount],
-    rendered: Mapping[str, CameraMount],
-    *,
-    cameras: Iterable[str],
-    robot_xml: str | Path | None = None,
-) -> None:
-    """Validate believed mounts before an episode: one-line :class:`ConfigError` otherwise.
-
-    ``cameras`` (those the robot deprojects with) must be in ``believed``, with the image size of
-    the ``rendered`` mount (the frames' size, see :func:`believed_intrinsics`); every parent body
-    must exist in the robot model ``robot_xml`` (checked by the same code as the rendered mounts,
-    :func:`traj_vln_mj.robot.robot_spec`, so the errors name the same fields).
-    """
-    from traj_vln_mj.robot.model import robot_spec
-
-    source = next((m.source for m in believed.values() if m.source), "<believed mounts>")
-    for camera in cameras:
-        if camera not in believed:
-            raise ConfigError(
-                f"{source}: no [cameras.{camera}] table; the robot deprojects the {camera!r} "
-                f"camera with it (cameras in the file: {', '.join(believed) or '-'})"
-            )
-        if camera in rendered:
-            believed_intrinsics(believed, camera, rendered[camera].intrinsics)
-    robot_spec(believed, robot_xml)

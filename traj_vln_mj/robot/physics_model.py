@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Final
+from typing import Any, Final, Protocol
 
 import mujoco
 import numpy as np
@@ -271,31 +271,22 @@ def add_obstacle_boxes(
     return len(rects)
 
 
-def scene_obstacle_cells(scene) -> tuple[np.ndarray, tuple[float, float]]:
-    """The cells of ``scene``'s walkable grid blocked by geometry, before inflation, and the band.
+class ObstacleScene(Protocol):
+    """What :func:`add_scene_obstacles` reads of a scene (:class:`traj_vln_mj.scene.Scene`)."""
 
-    Recomputed from the scene's triangles exactly as :func:`~traj_vln_mj.scene.walkable.
-    build_walkable` rasterises them (the grid keeps only the inflated free mask), with the
-    parameters the scene's grid was built with (``scene.walkable_params``) and its storey's
-    floor height. Returns ``(blocked (H, W) bool, (z_low, z_high) world m)``.
-    """
-    from traj_vln_mj.scene.walkable import WalkableParams, rasterize_triangles
+    @property
+    def walkable(self) -> Any:
+        """The walkable grid (``origin`` world xy m, ``resolution`` m per cell)."""
 
-    grid = scene.walkable
-    params = getattr(scene, "walkable_params", None) or WalkableParams()
-    floor_z = float(scene.floor_z)
-    band = (floor_z + params.height_band[0], floor_z + params.height_band[1])
-    blocked = rasterize_triangles(
-        scene.mesh.triangles(), grid.shape, grid.origin, grid.resolution, z_range=band
-    )
-    return blocked, band
+    def obstacle_cells(self) -> tuple[np.ndarray, tuple[float, float]]:
+        """Blocked cells before inflation (H, W) bool and the height band (world z, m)."""
 
 
-def add_scene_obstacles(spec: mujoco.MjSpec, scene) -> int:
+def add_scene_obstacles(spec: mujoco.MjSpec, scene: ObstacleScene) -> int:
     """Give ``spec`` (the scene's world spec) collision boxes where ``scene``'s geometry blocks the
-    robot's height band (:func:`scene_obstacle_cells`, :func:`add_obstacle_boxes`); the scene
+    robot's height band (``scene.obstacle_cells()``, :func:`add_obstacle_boxes`); the scene
     meshes themselves stay visual-only. Returns the number of boxes."""
-    blocked, band = scene_obstacle_cells(scene)
+    blocked, band = scene.obstacle_cells()
     grid = scene.walkable
     return add_obstacle_boxes(
         spec, blocked, origin_xy=grid.origin, resolution=grid.resolution, z_range=band
@@ -329,7 +320,7 @@ def compile_physics_ready(
 __all__ = [
     "add_scene_obstacles",
     "compile_physics_ready",
-    "scene_obstacle_cells",
+    "ObstacleScene",
     "ARMATURE_KGM2",
     "EFFORT_LIMITS_NM",
     "FOOT_BODIES",

@@ -37,7 +37,12 @@ from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import generate_glb, placed_objects
 from traj_vln_mj.scene.spec_build import build_world_spec
 from traj_vln_mj.scene.up_axis import Placement
-from traj_vln_mj.scene.walkable import WalkableGrid, WalkableParams, build_walkable
+from traj_vln_mj.scene.walkable import (
+    WalkableGrid,
+    WalkableParams,
+    build_walkable,
+    rasterize_triangles,
+)
 
 SCENES_ENV = "TRAJ_VLN_MJ_SCENES"
 
@@ -96,6 +101,24 @@ class Scene:
                 repr((self.name, float(self.floor_z), self.has_floor_mesh)).encode(),
             ]
         )
+
+    def obstacle_cells(self) -> tuple[np.ndarray, tuple[float, float]]:
+        """The cells of this storey's walkable grid blocked by geometry, before inflation, and the
+        robot's height band.
+
+        Recomputed from the mesh's triangles exactly as :func:`~traj_vln_mj.scene.walkable.
+        build_walkable` rasterises them (the grid keeps only the inflated free mask), with the
+        parameters the grid was built with (``walkable_params``) and the storey's floor height.
+        Returns ``(blocked (H, W) bool, (z_low, z_high) world m)``.
+        """
+        grid = self.walkable
+        params = self.walkable_params
+        floor_z = float(self.floor_z)
+        band = (floor_z + params.height_band[0], floor_z + params.height_band[1])
+        blocked = rasterize_triangles(
+            self.mesh.triangles(), grid.shape, grid.origin, grid.resolution, z_range=band
+        )
+        return blocked, band
 
     def on_storey(self, index: int) -> Scene:
         """This scene on storey ``index`` (0 = lowest): its grid, floor height and start."""
