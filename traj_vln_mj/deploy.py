@@ -62,7 +62,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -71,45 +70,14 @@ import tyro
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.control.sdk_base import WALKING_FSM_IDS, SdkBaseConfig
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.frame_sources import FRAME_SOURCES
+from traj_vln_mj.frames import CameraSource
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
 
 #: Exit code of a failure during the episode (the robot was stopped first).
 FAILURE_EXIT = 1
 #: The twin's frame server by default (``python -m traj_vln_mj.twin --frames-port 8766``).
 DEFAULT_FRAMES_URL = "http://127.0.0.1:8766"
-
-
-class CameraSource(StrEnum):
-    """Where deploy gets its RGB-D frames (``--camera``)."""
-
-    TWIN = "twin"
-    REALSENSE = "realsense"
-
-
-def _twin_frames(args: DeployArgs):
-    from traj_vln_mj.twin_frames import TwinFrames
-
-    return TwinFrames(args.frames_url)
-
-
-def _realsense_frames(args: DeployArgs):
-    try:
-        from traj_vln_mj.realsense import RealsenseFrames  # type: ignore[import-not-found]
-    except ImportError:
-        raise ConfigError(
-            "--camera realsense needs the RealSense frame source (traj_vln_mj.realsense, "
-            "pyrealsense2), which this installation does not have; valid here: twin"
-        ) from None
-    from traj_vln_mj.robot.constants import G1
-
-    return RealsenseFrames.from_serials(args.realsense, (G1.HEAD_CAMERA, G1.NECK_CAMERA))
-
-
-#: Frame sources by ``--camera`` value.
-FRAME_SOURCES: dict[CameraSource, Callable[[Any], Any]] = {
-    CameraSource.TWIN: _twin_frames,
-    CameraSource.REALSENSE: _realsense_frames,
-}
 
 
 @dataclass(kw_only=True)

@@ -1,8 +1,8 @@
 """Intel RealSense RGB-D through ``pyrealsense2``: a frame source (live camera or recording) and a
 recording writer.
 
-:class:`RealsenseFrames` implements :class:`~traj_vln_mj.sensors.FrameSource` and gives the same
-:class:`~traj_vln_mj.sensors.Frame` the simulated sensors give: ``rgb`` uint8 (H, W, 3), ``depth``
+:class:`RealsenseFrames` implements :class:`~traj_vln_mj.frames.FrameSource` and gives the same
+:class:`~traj_vln_mj.frames.Frame` the simulated sensors give: ``rgb`` uint8 (H, W, 3), ``depth``
 float32 (H, W) z-depth in metres aligned to the colour image (NaN where the camera has no depth),
 the colour stream's intrinsics, and ``time`` = the frame's timestamp in seconds (epoch seconds for
 a live camera's global-time stamps and for this project's recordings). Each camera name maps to
@@ -42,16 +42,14 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
+from traj_vln_mj.frames import DEPTH_SCALE, Frame, depth_to_units, units_to_depth
 from traj_vln_mj.geometry import Intrinsics
-from traj_vln_mj.sensors import Frame
 
 #: How to install the RealSense library (the ``g1`` extra carries it).
 INSTALL_HINT = (
     "pip install pyrealsense2 (or pip install -e '.[g1]'); it needs the system library "
     "libusb-1.0-0 (apt-get install libusb-1.0-0)"
 )
-#: Metres per depth unit the writer records (the D435's default: millimetres).
-DEPTH_SCALE = 0.001
 #: Suffix ``rs.recorder`` 2.59 needs (ROS2 bag in one SQLite file).
 RECORDING_SUFFIX = ".db3"
 #: Recording files the frame source plays back.
@@ -119,20 +117,6 @@ def _rs_intrinsics(rs: Any, k: Intrinsics) -> Any:
     intr.model = rs.distortion.none
     intr.coeffs = [0.0] * 5
     return intr
-
-
-def depth_to_units(depth_m: np.ndarray, scale: float = DEPTH_SCALE) -> np.ndarray:
-    """float metres (NaN invalid) -> uint16 depth units (0: invalid or beyond 16 bits)."""
-    from traj_vln_mj.extrinsics.frames_io import depth_to_png16
-
-    return depth_to_png16(depth_m, scale)
-
-
-def units_to_depth(units: np.ndarray, scale: float) -> np.ndarray:
-    """uint16 depth units -> float32 metres, NaN where 0 (no depth)."""
-    from traj_vln_mj.extrinsics.frames_io import png16_to_depth
-
-    return png16_to_depth(units, scale)
 
 
 def _colour_array(rs: Any, frame: Any) -> np.ndarray:
@@ -429,7 +413,7 @@ class LiveStream:
 
 
 class RealsenseFrames:
-    """:class:`~traj_vln_mj.sensors.FrameSource` over RealSense devices, one per camera name.
+    """:class:`~traj_vln_mj.frames.FrameSource` over RealSense devices, one per camera name.
 
     Build with :meth:`from_recordings` (``{camera: file}``) or :meth:`live`
     (``{camera: LiveStream}``). Frames carry no pose (``world_T_cam``/``base_T_cam`` None): the
@@ -658,10 +642,8 @@ __all__ = [
     "RealsenseWriter",
     "RecordingEndedError",
     "connected_serials",
-    "depth_to_units",
     "distortion_from_rs",
     "import_realsense",
     "intrinsics_from_rs",
     "realsense_available",
-    "units_to_depth",
 ]

@@ -43,8 +43,8 @@ import tyro
 
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
+from traj_vln_mj.frames import Frame
 from traj_vln_mj.robot.body_state import BodyState
-from traj_vln_mj.sensors import Frame
 
 FORMAT = "traj_vln_mj-recording"
 VERSION = 1
@@ -540,8 +540,9 @@ class CaptureArgs:
 def capture(args: CaptureArgs) -> Path:
     """Write the recording of :class:`CaptureArgs`; returns its folder. Sends nothing to the
     robot (the SDK base runs as a dry run: it only listens)."""
-    from traj_vln_mj.deploy import FRAME_SOURCES, CameraSource
     from traj_vln_mj.errors import ConfigError
+    from traj_vln_mj.frame_sources import FRAME_SOURCES
+    from traj_vln_mj.frames import CameraSource
     from traj_vln_mj.robot.constants import G1
 
     try:

@@ -11,73 +11,16 @@ spatially correlated, and NaN where stereo fails (occlusion band, depth disconti
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.frames import CaptureState, Frame
 from traj_vln_mj.geometry import Intrinsics
 from traj_vln_mj.gl import require_backend
-from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.model import world_T_cam_mujoco
-
-#: What a frame source asks the robot at capture: its (estimated) body state and odometry pose.
-CaptureState = Callable[[], tuple[BodyState, np.ndarray]]
-
-
-@dataclass(frozen=True, kw_only=True)
-class Frame:
-    """One RGB-D image of a named camera, with its intrinsics and (where known) its pose.
-
-    ``rgb``: uint8 (H, W, 3); ``depth``: float32 (H, W) z-depth metres, NaN where invalid.
-    ``world_T_cam``: the OpenCV optical frame in the world (z up, metres) where the source knows
-    it (simulation: the true pose); ``base_T_cam``: the optical frame in the base frame where the
-    source knows it (a robot computes it from its joint states). ``time``: seconds on the
-    source's clock (simulated time, or the capture time). ``body_state`` and
-    ``odometry_pose2d`` (x, y, yaw in the odometry frame): what the robot's estimator reported
-    at the capture time (None where the source does not know; the episode loop fills them in
-    from the plant when it captures), so a plan made from this frame is deprojected with the
-    capture-time ``base_T_cam`` and placed from the capture-time pose.
-    """
-
-    camera: str
-    rgb: np.ndarray
-    depth: np.ndarray
-    intrinsics: Intrinsics
-    world_T_cam: np.ndarray | None = None
-    base_T_cam: np.ndarray | None = None
-    time: float = 0.0
-    body_state: BodyState | None = None
-    odometry_pose2d: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        h, w = self.depth.shape
-        if self.rgb.shape[:2] != (h, w) or (w, h) != (
-            self.intrinsics.width,
-            self.intrinsics.height,
-        ):
-            raise ValueError(
-                f"frame {self.camera}: rgb {self.rgb.shape[:2]}, depth {(h, w)} and intrinsics "
-                f"{self.intrinsics.width}x{self.intrinsics.height} disagree"
-            )
-
-
-@runtime_checkable
-class FrameSource(Protocol):
-    """Where the episode loop gets RGB-D :class:`Frame`s: MuJoCo, a RealSense, the DDS twin."""
-
-    @property
-    def cameras(self) -> tuple[str, ...]:
-        """Names of the cameras this source gives frames of."""
-
-    def intrinsics(self, camera: str) -> Intrinsics:
-        """Intrinsics of ``camera``'s frames."""
-
-    def frame(self, camera: str, *, depth: bool = True) -> Frame:
-        """The current frame of ``camera`` (``depth=False``: depth may be all NaN)."""
 
 
 @dataclass(frozen=True, kw_only=True)

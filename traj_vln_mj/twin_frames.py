@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.frames import Frame
 from traj_vln_mj.geometry import Intrinsics, invert_transform, world_T_base_from_pose2d
-from traj_vln_mj.sensors import Frame
 
 HOST = "127.0.0.1"
 

@@ -44,6 +44,7 @@ from traj_vln_mj.extrinsics.outputs import (
     atomic_write_png,
     encode_png,
 )
+from traj_vln_mj.frames import depth_to_units, units_to_depth
 from traj_vln_mj.geometry import Intrinsics
 
 COLOR_FILE = "color.png"
@@ -227,22 +228,6 @@ def intrinsics_json(
 # --- read / write --------------------------------------------------------------------------------
 
 
-def depth_to_png16(depth_m: np.ndarray, depth_scale: float = 0.001) -> np.ndarray:
-    """float metres (NaN invalid) -> uint16 depth units (0 invalid or out of the 16-bit range)."""
-    with np.errstate(invalid="ignore"):
-        units = np.rint(np.asarray(depth_m, dtype=np.float64) / depth_scale)
-        bad = ~np.isfinite(units) | (units <= 0) | (units > 65535)
-    units[bad] = 0
-    return units.astype(np.uint16)
-
-
-def png16_to_depth(units: np.ndarray, depth_scale: float = 0.001) -> np.ndarray:
-    """uint16 depth units -> float32 metres, NaN where 0."""
-    out = units.astype(np.float32) * np.float32(depth_scale)
-    out[units == 0] = np.nan
-    return out
-
-
 def read_frame(
     folder: str | Path | None = None,
     *,
@@ -305,7 +290,7 @@ def read_frame(
     pelvis = _read_pelvis(ppath) if ppath is not None and ppath.is_file() else None
     frame = RgbdFrame(
         rgb=rgb,
-        depth=png16_to_depth(raw, scale),
+        depth=units_to_depth(raw, scale),
         intrinsics=k,
         model=model,
         coeffs=coeffs,
@@ -322,7 +307,7 @@ def write_frame(folder: str | Path, frame: RgbdFrame, *, depth_scale: float = 0.
     folder = Path(folder)
     validate_frame(frame)
     color_png = encode_png(frame.rgb)
-    depth_png = encode_png(depth_to_png16(frame.depth, depth_scale), rgb=False)
+    depth_png = encode_png(depth_to_units(frame.depth, depth_scale), rgb=False)
     atomic_write_bytes(folder / COLOR_FILE, color_png)
     atomic_write_bytes(folder / DEPTH_FILE, depth_png)
     atomic_write_json(
@@ -393,7 +378,7 @@ def capture_realsense(
     model = str(intr.model).lower().removeprefix("distortion.")
     frame = RgbdFrame(
         rgb=rgb,
-        depth=png16_to_depth(raw, scale),
+        depth=units_to_depth(raw, scale),
         intrinsics=k,
         model=model if model in DISTORTION_MODELS else "none",
         coeffs=tuple(float(v) for v in intr.coeffs),
