@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.interrupts import (
     SignalInterrupt,
@@ -66,8 +67,12 @@ from traj_vln_mj.interrupts import (
     signal_name,
 )
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
+from traj_vln_mj.planners import make_planner
+from traj_vln_mj.planners.base import ImageConfig
 from traj_vln_mj.planners.card import PolicyCard, card_from_dict, load_card
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
+from traj_vln_mj.scene import load_scene
+from traj_vln_mj.world import build_world
 
 #: VLN-CE's forward step (metres); one action.
 FORWARD_STEP = 0.25
@@ -231,9 +236,6 @@ def export_samples(
     ``planning``: the loop's timing (:class:`~traj_vln_mj.episode.EpisodeConfig`; used when
     ``config`` is None). Returns the dataset info (also written to ``dataset_info.json``).
     """
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
-    from traj_vln_mj.planners import make_planner
-    from traj_vln_mj.planners.base import ImageConfig
 
     config = config or EpisodeConfig(planner_latency=planner_latency, planning=planning)
     out = Path(out_dir)
@@ -261,7 +263,6 @@ def export_samples(
     counts: dict[str, int] = {"trajectory": 0, "turn": 0, "stop": 0}
     terminations: list[str] = []
     jsonl = out / "samples.jsonl"
-    from traj_vln_mj.world import build_world
 
     simulated = plant != "kinematic" or guard != "on"
     world = build_world(scene, plant=plant, guard=guard) if simulated else scene
@@ -397,7 +398,6 @@ def _main(argv: list[str] | None) -> int:
     )
     args = parser.parse_args(argv)
 
-    from traj_vln_mj.scene import load_scene
 
     src = Path(args.source)
     if src.suffix in (".json", ".gz") and src.is_file():

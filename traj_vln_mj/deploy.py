@@ -68,11 +68,42 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from traj_vln_mj.atomic import atomic_write_json
-from traj_vln_mj.control.sdk_base import WALKING_FSM_IDS, SdkBaseConfig
+from traj_vln_mj.control.follower import FollowerConfig
+from traj_vln_mj.control.sdk_base import (
+    ODOM_TOPIC,
+    WALKING_FSM_IDS,
+    SdkBase,
+    SdkBaseConfig,
+    SdkError,
+    import_sdk,
+    topic_writers,
+)
+from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.frame_sources import FRAME_SOURCES
 from traj_vln_mj.frames import CameraSource
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
+from traj_vln_mj.planners import make_planner
+from traj_vln_mj.planners.base import ExecutionMode
+from traj_vln_mj.preflight import (
+    camera_heights,
+    check_frames_identity,
+    check_mounts,
+    check_one_robot,
+    check_serials,
+    check_watchdog_bounds,
+    mount_problems,
+)
+from traj_vln_mj.recorder import planner_config
+from traj_vln_mj.recording import (
+    RecordingPlanner,
+    RecordingWriter,
+    check_recording_target,
+    record_io,
+)
+from traj_vln_mj.robot import PinocchioCameras, load_mounts
+from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
 
 #: Exit code of a failure during the episode (the robot was stopped first).
 FAILURE_EXIT = 1
@@ -313,7 +344,6 @@ def robot_state_problem(base, walking: tuple[int, ...]) -> str | None:
     ``rt/lowstate``, or an FSM state outside ``walking`` (the remote's damp button, another
     program's takeover). An unanswered ``GetFsmId`` is not a problem here (the odometry
     watchdog and the sender see a lost link)."""
-    from traj_vln_mj.control.sdk_base import SdkError
 
     errors = base.motor_errors()
     if errors:
@@ -347,8 +377,6 @@ def _is_http(spec: str) -> bool:
 
 
 def _make_planner(args: DeployArgs):
-    from traj_vln_mj.planners import make_planner
-
     token_file = args.planner_token_file
     if _is_http(args.planner):
         return make_planner(
@@ -408,10 +436,6 @@ def check_configuration(args: DeployArgs):
     """Every check that needs neither the robot nor the frame source: the flags, the watchdog
     bounds, the run and recording folders, the mounts (cameras, parent bodies, through the
     robot model), the caps. Returns (mounts, cameras, camera heights, base config, follower)."""
-    from traj_vln_mj.control.follower import FollowerConfig
-    from traj_vln_mj.preflight import camera_heights, check_watchdog_bounds
-    from traj_vln_mj.robot import PinocchioCameras, load_mounts
-    from traj_vln_mj.robot.constants import G1
 
     if args.camera is None:
         raise ConfigError(
@@ -426,15 +450,11 @@ def check_configuration(args: DeployArgs):
     if not 0 < args.listen <= 10:
         raise ConfigError(f"--listen must be in (0, 10] s, got {args.listen}")
     if args.rerun:
-        from traj_vln_mj.viz.rerun_log import require_rerun
-
         require_rerun()  # a missing viz extra is bad input, before the robot is commanded
     out = args.out = run_dir(args)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
     if args.record is not None:
-        from traj_vln_mj.recording import check_recording_target
-
         check_recording_target(args.record)
     mounts = load_mounts(args.mounts)
     for cam in (G1.HEAD_CAMERA, G1.NECK_CAMERA):
@@ -446,8 +466,6 @@ def check_configuration(args: DeployArgs):
     cameras = PinocchioCameras(mounts=mounts)  # every parent body, through the robot model
     heights = camera_heights(cameras, (G1.HEAD_CAMERA, G1.NECK_CAMERA))
     if args.camera is CameraSource.REALSENSE:
-        from traj_vln_mj.preflight import check_serials
-
         check_serials(mounts, _device_serials(args), str(args.mounts))
     defaults = FollowerConfig()
     base_config = SdkBaseConfig(
@@ -473,8 +491,6 @@ def check_frames(args: DeployArgs, frames, mounts, heights):
     """The frame source's cameras and intrinsics against the mounts (plausibility, overridden
     by ``--accept-mounts``); returns the mounts with the DEVICE's own intrinsics (what deploy
     deprojects with)."""
-    from traj_vln_mj.preflight import check_mounts, mount_problems
-    from traj_vln_mj.robot.constants import G1
 
     names = (G1.HEAD_CAMERA, G1.NECK_CAMERA)
     device = {cam: frames.intrinsics(cam) for cam in names}  # reachable, and it has the camera
@@ -491,8 +507,6 @@ def prepare(args: DeployArgs):
     """Everything checked before the robot is commanded: the configuration (before any RPC),
     one robot on the domain, the frames' identity and intrinsics, the robot's FSM state and
     odometry, the planner. Raises a one-line error; sends no command."""
-    from traj_vln_mj.control.sdk_base import ODOM_TOPIC, SdkBase, import_sdk, topic_writers
-    from traj_vln_mj.preflight import check_frames_identity, check_one_robot
 
     import_sdk()
     mounts, _cameras, heights, base_config, follower = check_configuration(args)
@@ -505,7 +519,6 @@ def prepare(args: DeployArgs):
         check_frames_identity(identity, domain=args.domain, writers=writers)
         frames.bind(args.domain, identity["instance"])
     planner = _make_planner(args)  # a remote planner: its server must answer /health
-    from traj_vln_mj.recorder import planner_config
 
     planner_config(planner)  # imports the VLM processor now (seconds), not on the way out
     fsm = base.require_walking()  # the first RPC (a query)
@@ -516,9 +529,6 @@ def prepare(args: DeployArgs):
 
 def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
     """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
-    from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
-    from traj_vln_mj.planners.base import ExecutionMode
-    from traj_vln_mj.robot import PinocchioCameras
 
     watched = WatchedPlanner(planner)
     watchdog = Watchdog(
@@ -562,8 +572,6 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             scene=None,
         )
         if args.record is not None:
-            from traj_vln_mj.recording import RecordingPlanner, RecordingWriter, record_io
-
             recording = RecordingWriter(
                 args.record, instruction=args.instruction, source="deploy", mounts=args.mounts
             )
@@ -579,8 +587,6 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         )
         rrd = None
         if args.rerun:
-            from traj_vln_mj.viz.rerun_log import EpisodeRecording
-
             rrd = EpisodeRecording(Path(args.out) / "episode.rrd", io)
         watchdog.start()
         result = run_episode(

@@ -10,6 +10,8 @@ from __future__ import annotations
 import importlib.util
 from typing import Literal
 
+from traj_vln_mj.errors import UnknownNameError
+
 ExtraName = Literal["viz", "physics", "g1", "ray"]
 
 #: The modules each extra brings, and its install command.
@@ -37,7 +39,6 @@ def _installed(module: str) -> bool:
 def missing_extra(extra: ExtraName) -> str | None:
     """None when ``extra`` is installed, else one line naming the missing modules and the
     install command. Unknown names raise :class:`~traj_vln_mj.errors.UnknownNameError`."""
-    from traj_vln_mj.errors import UnknownNameError
 
     if extra not in EXTRAS:
         raise UnknownNameError("extra", extra, EXTRAS)

@@ -27,7 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from traj_vln_mj.dataset import read_samples
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.planners.vlm import load_vlm, resolve_card
 
 #: LoRA targets: the LLM's projections (the vision tower's modules live under ``visual``).
 LLM_LORA_TARGETS = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
@@ -143,8 +145,6 @@ def train_lora(
     import torch
     from peft import LoraConfig, get_peft_model
 
-    from traj_vln_mj.dataset import read_samples
-    from traj_vln_mj.planners.vlm import load_vlm, resolve_card
 
     settings = settings or LoraSettings()
     folder = Path(data_dir)

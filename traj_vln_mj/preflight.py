@@ -22,6 +22,7 @@ import numpy as np
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.robot.body_state import BodyState
 
 #: Upper bounds of deploy's watchdog settings (seconds).
 WATCHDOG_BOUNDS: dict[str, float] = {
@@ -171,7 +172,6 @@ def check_frames_identity(identity: Mapping[str, Any], *, domain: int, writers: 
 def camera_heights(cameras, names: Iterable[str]) -> dict[str, float]:
     """Each camera's optical centre height above the floor (m) with the robot standing (a
     :class:`~traj_vln_mj.robot.PinocchioCameras`)."""
-    from traj_vln_mj.robot.body_state import BodyState
 
     stand = BodyState()
     return {n: float(np.asarray(cameras.base_T_cam(n, stand))[2, 3]) for n in names}

@@ -42,9 +42,20 @@ import numpy as np
 import tyro
 
 from traj_vln_mj.atomic import atomic_write_json
-from traj_vln_mj.errors import TrajVlnError, UnknownNameError
-from traj_vln_mj.frames import Frame
+from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
+from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.frame_sources import FRAME_SOURCES
+from traj_vln_mj.frames import CameraSource, Frame
+from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.realsense import (
+    RECORDING_SUFFIX,
+    RealsenseFrames,
+    RealsenseWriter,
+    RecordingEndedError,
+    import_realsense,
+)
 from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.robot.constants import G1
 
 FORMAT = "traj_vln_mj-recording"
 VERSION = 1
@@ -153,7 +164,6 @@ def sample_plant(
 def check_recording_target(folder: str | Path) -> None:
     """Raise :class:`RecordingError` (or the RealSense install error) unless a recording can be
     written into ``folder`` (new or empty); creates nothing."""
-    from traj_vln_mj.realsense import import_realsense
 
     import_realsense()
     folder = Path(folder)
@@ -190,7 +200,6 @@ class RecordingWriter:
 
     def frame(self, frame: Frame, *, wall: float | None = None) -> None:
         """Append ``frame`` to its camera's file, stamped ``wall`` (epoch s, default now)."""
-        from traj_vln_mj.realsense import RECORDING_SUFFIX, RealsenseWriter
 
         if frame.camera not in self._writers:
             name = f"{frame.camera}{RECORDING_SUFFIX}"
@@ -465,7 +474,6 @@ class Recording:
 
     def frame_source(self, cameras: tuple[str, ...] | None = None):
         """A :class:`~traj_vln_mj.realsense.RealsenseFrames` playing back ``cameras`` (all)."""
-        from traj_vln_mj.realsense import RealsenseFrames
 
         files = self.manifest["cameras"]
         for c in cameras or ():
@@ -487,7 +495,6 @@ class Recording:
 
     def frames(self, cameras: tuple[str, ...] | None = None) -> Iterator[RecordedFrame]:
         """Every frame of ``cameras`` (default all), merged in time order, each with its state."""
-        from traj_vln_mj.realsense import RecordingEndedError
 
         source = self.frame_source(cameras)
         try:
@@ -540,10 +547,6 @@ class CaptureArgs:
 def capture(args: CaptureArgs) -> Path:
     """Write the recording of :class:`CaptureArgs`; returns its folder. Sends nothing to the
     robot (the SDK base runs as a dry run: it only listens)."""
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.frame_sources import FRAME_SOURCES
-    from traj_vln_mj.frames import CameraSource
-    from traj_vln_mj.robot.constants import G1
 
     try:
         source_kind = CameraSource(args.camera)
@@ -558,8 +561,6 @@ def capture(args: CaptureArgs) -> Path:
     check_recording_target(args.out)
     plant = None
     if args.iface is not None:
-        from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
-
         plant = SdkBase(SdkBaseConfig(interface=args.iface, domain=args.domain, dry_run=True))
         plant.wait_odometry(2.0)
     frames = FRAME_SOURCES[source_kind](args)
@@ -587,7 +588,6 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m traj_vln_mj.recording capture OUT ...``: 0 written, 2 bad input."""
     import sys
 
-    from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "capture":

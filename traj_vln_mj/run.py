@@ -26,6 +26,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
 from traj_vln_mj.interrupts import (
     SignalEvent,
@@ -37,6 +38,13 @@ from traj_vln_mj.interrupts import (
 )
 from traj_vln_mj.interrupts import signal_name as name_of_signal
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
+from traj_vln_mj.planners import make_planner
+from traj_vln_mj.planners.cancel import Cancellable
+from traj_vln_mj.robot import load_mounts
+from traj_vln_mj.robot.model import check_believed_mounts
+from traj_vln_mj.scene import list_scenes, load_scene
+from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
+from traj_vln_mj.world import build_world
 
 DEFAULT_SCENE = "apartment_1"
 
@@ -139,7 +147,6 @@ def parse_args(argv: list[str] | None) -> RunArgs:
             if key in raw:
                 raw[key] = Path(raw[key])
         defaults = dataclasses.replace(defaults, **raw)
-    from traj_vln_mj.scene import list_scenes
 
     description = f"{RunArgs.__doc__}\n\nShipped scenes: {', '.join(list_scenes())}."
     return tyro.cli(
@@ -200,17 +207,8 @@ class RunInterruptedError(KeyboardInterrupt):
 def execute(args: RunArgs):
     """Run the episode the arguments describe; returns its
     :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
-    from traj_vln_mj.planners import make_planner
-    from traj_vln_mj.planners.cancel import Cancellable
-    from traj_vln_mj.robot import load_mounts
-    from traj_vln_mj.robot.model import check_believed_mounts
-    from traj_vln_mj.scene import load_scene
-    from traj_vln_mj.world import build_world
 
     if args.rerun:
-        from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
-
         require_rerun()  # a missing viz extra is bad input, before anything runs
     overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
     scene = load_scene(args.scene, **overrides)

@@ -18,6 +18,7 @@ import numpy as np
 
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.frames import CaptureState, Frame
+from traj_vln_mj.frames import FrameSource as FrameSource  # re-exported: the loop imports it here
 from traj_vln_mj.geometry import Intrinsics
 from traj_vln_mj.gl import require_backend
 from traj_vln_mj.robot.model import world_T_cam_mujoco

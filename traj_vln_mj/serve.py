@@ -84,8 +84,10 @@ from typing import Any, Literal
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.planners import make_planner, wire
 from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, readable_by_others, server_tokens
 from traj_vln_mj.planners.session_cache import SessionCache, SessionCacheConfig
+from traj_vln_mj.planners.teacher import TeacherPlanner
 from traj_vln_mj.planners.wire import (  # noqa: F401
     HEADER_ID,
     HEADER_ID_RULE,
@@ -142,7 +144,6 @@ def check_bind(host: str, port: int, tokens: ServerTokens | None, insecure: bool
 
 def check_servable(planner: Any) -> None:
     """Refuse a planner that needs the simulator's privileged truth (never sent over HTTP)."""
-    from traj_vln_mj.planners.teacher import TeacherPlanner
 
     if isinstance(planner, TeacherPlanner):
         raise ConfigError(
@@ -186,7 +187,6 @@ def create_app(
     from fastapi.responses import JSONResponse
     from starlette.exceptions import HTTPException
 
-    from traj_vln_mj.planners import wire
 
     check_servable(planner)
     app = FastAPI(title="traj_vln_mj planner server", version="1")
@@ -684,7 +684,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import uvicorn
 
-    from traj_vln_mj.planners import make_planner
 
     try:
         queue = QueueConfig(

@@ -43,6 +43,7 @@ from enum import IntEnum, StrEnum
 from typing import Any, NamedTuple
 
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.planners import base
 from traj_vln_mj.planners.cancel import Cancellable
 from traj_vln_mj.planners.session_cache import KeepsStage1Cache, SessionCache
 
@@ -143,7 +144,6 @@ class _SessionRequest:
 
 def session_request(session: str, request: Any) -> Any:
     """The batch form's request: ``request`` of conversation ``session`` at its call index."""
-    from traj_vln_mj.planners import base
 
     first = getattr(request, "stage1", request)
     cls = getattr(base, "SessionRequest", _SessionRequest)

@@ -32,6 +32,11 @@ from pathlib import Path
 from typing import Any
 
 from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.planners.vlm import (
+    _VIDEO_PROCESSORS,
+    _ensure_video_mixin_exported,
+    _images_only_video_processor,
+)
 
 #: The special tokens of the real Qwen2.5-VL / Qwen3-VL tokenizers, in their real order.
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -225,11 +230,6 @@ def _processor(arch: str, tokenizer: Any) -> Any:
     from transformers import Qwen2_5_VLProcessor, Qwen3VLProcessor
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    from traj_vln_mj.planners.vlm import (
-        _VIDEO_PROCESSORS,
-        _ensure_video_mixin_exported,
-        _images_only_video_processor,
-    )
 
     _ensure_video_mixin_exported()
     patch = 16 if arch == "qwen3vl" else 14

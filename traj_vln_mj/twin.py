@@ -71,7 +71,10 @@ from traj_vln_mj.control.sdk_base import (
 )
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.robot import load_mounts
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.model import body_state_mujoco
+from traj_vln_mj.scene import list_scenes, load_scene
 from traj_vln_mj.twin_api import (
     ARM_TASKS,
     BALANCE_MODES,
@@ -85,10 +88,14 @@ from traj_vln_mj.twin_api import (
     SpeedLimits,
     arm_task_offsets,
     fsm_mode,
+    fsm_state_message,
+    fsm_state_type,
     fsm_transition_allowed,
     loco_apis,
     stand_height_m,
 )
+from traj_vln_mj.twin_frames import FrameServer
+from traj_vln_mj.world import build_world
 
 #: ``SetVelocity`` (and every motion API) refused outside a state that allows it: the G1's
 #: 7301 "LocoState not available" (``twin_api.LocoCode``; the twin used 7400 before, which is an
@@ -503,7 +510,6 @@ class Twin:
     def _body_state(self):
         if hasattr(self.plant, "body_state"):
             return self.plant.body_state()
-        from traj_vln_mj.robot.model import body_state_mujoco
 
         model, data = self.world.model, self.world.data
         if not hasattr(self, "_qadr"):
@@ -561,8 +567,6 @@ class Twin:
         self._latest = (encode_sport_state(odom), low)
 
     def _fsm_message(self):
-        from traj_vln_mj.twin_api import fsm_state_message
-
         with self._lock:
             twist = self._timeline.twist_at_now()
         task, since = self.arm_task if self.arm_task is not None else (-1, self.now())
@@ -656,7 +660,6 @@ class Twin:
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
         from unitree_sdk2py.rpc.server import Server
 
-        from traj_vln_mj.twin_api import fsm_state_type
 
         twin = self
 
@@ -688,8 +691,6 @@ class Twin:
             thread.start()
             self._threads.append(thread)
         if self.config.frames:
-            from traj_vln_mj.twin_frames import FrameServer
-
             self._frames = FrameServer(self, port=self.config.frames_port)
             self.frames_url = self._frames.start()
         return self
@@ -719,9 +720,6 @@ def build_twin(
     guard: Guard | str = Guard.ON,
 ) -> Twin:
     """Load the scene, build the world and the plant, reset at the start; not yet serving."""
-    from traj_vln_mj.robot import load_mounts
-    from traj_vln_mj.scene import load_scene
-    from traj_vln_mj.world import build_world
 
     if PlantKind(plant) is PlantKind.SDK:
         raise ConfigError("the twin simulates the robot: --plant kinematic, physics or response")
@@ -791,8 +789,6 @@ class TwinArgs:
 
 
 def _parse(argv: list[str] | None) -> TwinArgs:
-    from traj_vln_mj.scene import list_scenes
-
     desc = f"{TwinArgs.__doc__}\n\nShipped scenes: {', '.join(list_scenes())}."
     return tyro.cli(TwinArgs, args=argv, description=desc, prog="python -m traj_vln_mj.twin")
 

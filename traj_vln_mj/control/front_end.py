@@ -19,7 +19,12 @@ from __future__ import annotations
 import dataclasses
 
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.control.response import CommandResponse, ResponseModel, ResponseProfile
+from traj_vln_mj.control.response import (
+    CommandResponse,
+    ResponseModel,
+    ResponseProfile,
+    load_response_profile,
+)
 
 #: The walking policy's own command-to-motion latency (s): identify's fit on the physics plant.
 POLICY_LATENCY_S = 0.14
@@ -40,8 +45,6 @@ class CommandFrontEnd:
 
     def __init__(self, command: CommandResponse | None = None) -> None:
         if command is None:
-            from traj_vln_mj.control.response import load_response_profile
-
             command = load_response_profile().command
         #: The profile's command section as given (its latency includes the policy's).
         self.command = command

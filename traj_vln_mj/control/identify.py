@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from traj_vln_mj.atomic import atomic_write_text
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.odometry import relative_pose2d
 from traj_vln_mj.control.response import (
@@ -545,7 +546,6 @@ def main(argv: list[str] | None = None) -> int:
         help="what to fit: groups command, tracking, sway or section.key names (comma-separated)",
     )
     args = parser.parse_args(argv)
-    from traj_vln_mj.atomic import atomic_write_text
 
     try:
         base = load_response_profile(args.base)

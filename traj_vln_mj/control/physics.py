@@ -45,6 +45,7 @@ from traj_vln_mj.control.front_end import CommandFrontEnd
 from traj_vln_mj.control.guard import ContactLog
 from traj_vln_mj.control.locomotion import LocomotionConfig, LocomotionController, OnnxPolicy
 from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig
+from traj_vln_mj.control.response import load_response_profile, shipped_odometry_drift
 from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import rot_z, wrap_angle
@@ -99,20 +100,14 @@ class PhysicsPlantConfig:
 
 
 def _shipped_drift() -> OdometryDriftConfig:
-    from traj_vln_mj.control.response import shipped_odometry_drift
-
     return shipped_odometry_drift()
 
 
 def _shipped_command() -> CommandResponse:
-    from traj_vln_mj.control.response import load_response_profile
-
     return load_response_profile().command
 
 
 def _shipped_sensing() -> SensorTiming:
-    from traj_vln_mj.control.response import load_response_profile
-
     return load_response_profile().sensing
 
 

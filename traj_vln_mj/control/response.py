@@ -46,7 +46,12 @@ import numpy as np
 
 from traj_vln_mj.control.base import BodyState, PlantKind, PlantStep
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.control.odometry import OdometryDrift, OdometryDriftConfig, relative_pose2d
+from traj_vln_mj.control.odometry import (
+    OdometryDrift,
+    OdometryDriftConfig,
+    compose_pose2d,
+    relative_pose2d,
+)
 from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
@@ -434,7 +439,6 @@ class FreeFloorBase:
 
     def apply(self, twist: Twist, dt: float) -> PlantStep:
         """Move by ``twist`` (base frame) for ``dt`` seconds, exactly."""
-        from traj_vln_mj.control.odometry import compose_pose2d
 
         self._pose = compose_pose2d(self._pose, np.array(twist.as_tuple()) * dt)
         self.time += dt

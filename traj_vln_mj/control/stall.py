@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import wrap_angle
 
@@ -55,8 +56,6 @@ class StallConfig:
         """From a :class:`~traj_vln_mj.control.response.ResponseProfile` (default: the shipped
         one, ``assets/g1/response.toml``)."""
         if profile is None:
-            from traj_vln_mj.control.response import load_response_profile
-
             profile = load_response_profile()
         c = profile.command
         values = {

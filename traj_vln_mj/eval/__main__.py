@@ -25,10 +25,29 @@ from typing import Annotated, Literal
 
 import tyro
 
+from traj_vln_mj.control.locomotion import require_policy
+from traj_vln_mj.control.profile_ranges import DEFAULT_RANGES_PATH, load_profile_ranges
+from traj_vln_mj.episode import EpisodeConfig
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.eval.jobs import build_jobs, parse_sweep
+from traj_vln_mj.eval.profile_sweep import (
+    append_sweep_panel,
+    format_sweep_table,
+    sweep_rows,
+    worst_profile,
+)
+from traj_vln_mj.eval.runner import evaluate
+from traj_vln_mj.eval.summary import format_table, summarise, write_summary
+from traj_vln_mj.eval.sweep import plot_summary, plot_sweep, sweep_points, write_sweep_json
 from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
+from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
 from traj_vln_mj.interrupts import exit_with, received, signal_flags, signal_name
+from traj_vln_mj.metrics import MetricsConfig
 from traj_vln_mj.outcomes import EvalExit, signal_exit_code
+from traj_vln_mj.robot import load_mounts, robot_spec
+from traj_vln_mj.robot.model import check_believed_mounts
+from traj_vln_mj.sensors import DepthNoise
+from traj_vln_mj.viz.rerun_log import require_rerun
 
 
 @dataclass(kw_only=True)
@@ -149,8 +168,6 @@ def measurement_identity(args: EvalArgs) -> dict:
     the metrics settings (DTW method, executed-path sampling, success distance)."""
     from dataclasses import asdict
 
-    from traj_vln_mj.metrics import MetricsConfig
-    from traj_vln_mj.sensors import DepthNoise
 
     plant = getattr(args, "plant", "kinematic")
     return {
@@ -169,7 +186,6 @@ def profile_identity(args: EvalArgs) -> dict:
         return {}
     import hashlib
 
-    from traj_vln_mj.control.profile_ranges import DEFAULT_RANGES_PATH
 
     digest = hashlib.sha256(DEFAULT_RANGES_PATH.read_bytes()).hexdigest()[:16]
     return {"profile_ranges": digest}
@@ -191,9 +207,6 @@ def camera_identity(args: EvalArgs) -> dict:
 
 def load_cameras(args: EvalArgs) -> tuple[dict | None, dict | None]:
     """(mounts, believed mounts) of the arguments, checked against the robot model up front."""
-    from traj_vln_mj.episode import EpisodeConfig
-    from traj_vln_mj.robot import load_mounts, robot_spec
-    from traj_vln_mj.robot.model import check_believed_mounts
 
     mounts = load_mounts(args.mounts) if args.mounts is not None else None
     robot_spec(mounts or load_mounts(), args.robot_xml)  # --robot-xml and --mounts parents
@@ -211,17 +224,6 @@ def load_cameras(args: EvalArgs) -> tuple[dict | None, dict | None]:
 
 def execute(args: EvalArgs) -> int:
     """Run the evaluation the arguments describe; returns the exit code."""
-    from traj_vln_mj.episode import EpisodeConfig
-    from traj_vln_mj.eval.jobs import build_jobs, parse_sweep
-    from traj_vln_mj.eval.runner import evaluate
-    from traj_vln_mj.eval.summary import format_table, summarise, write_summary
-    from traj_vln_mj.eval.sweep import (
-        plot_summary,
-        plot_sweep,
-        sweep_points,
-        write_sweep_json,
-    )
-    from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
 
     sweep = parse_sweep(args.sweep)
     gate = Thresholds(
@@ -235,18 +237,15 @@ def execute(args: EvalArgs) -> int:
             )
         if args.profile_sweep < 1:
             raise ConfigError(f"--profile-sweep must be >= 1, got {args.profile_sweep}")
-        from traj_vln_mj.control.profile_ranges import load_profile_ranges
 
         load_profile_ranges()  # a broken ranges file is bad input before any job runs
     mounts, believed = load_cameras(args)
     if args.plant == "physics":  # a missing policy package is bad input, before any job runs
-        from traj_vln_mj.control.locomotion import require_policy
 
         require_policy()
     if args.rerun:
         if not args.save_runs:
             raise ConfigError("--rerun writes into the run folders: add --save-runs")
-        from traj_vln_mj.viz.rerun_log import require_rerun
 
         require_rerun()
     config = EpisodeConfig(
@@ -319,13 +318,6 @@ def execute(args: EvalArgs) -> int:
         plot_summary(rows, args.out / "summary.png")
     print(format_table(rows))
     if args.profile_sweep is not None:
-        from traj_vln_mj.eval.profile_sweep import (
-            append_sweep_panel,
-            format_sweep_table,
-            sweep_rows,
-            worst_profile,
-        )
-
         table, worst = sweep_rows(outcome.records), worst_profile(outcome.records)
         print(format_sweep_table(table, worst))
         if rows:

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.scene import list_scenes, load_episodes, load_scene
+from traj_vln_mj.scene.episodes import scene_matches
 
 #: Split name of the episodes a shipped scene brings with it (not from an episode file).
 SHIPPED_SPLIT = "shipped"
@@ -117,7 +119,6 @@ def resolve_scene_id(
     A shipped scene whose name the scene_id names (``plain_room``, ``mp3d/X/X.glb`` -> ``X``) wins;
     else ``scene_root / scene_id`` when that file exists (VLN-CE's ``mp3d/<scan>/<scan>.glb``).
     """
-    from traj_vln_mj.scene.episodes import scene_matches
 
     for name in shipped:
         if scene_matches(scene_id, name):
@@ -174,7 +175,6 @@ def build_jobs(
     same episode (a scene name and its own episodes file) are kept once; two DIFFERENT episodes
     with the same key are an error (their results would overwrite each other).
     """
-    from traj_vln_mj.scene import list_scenes, load_episodes, load_scene
 
     args = list(episodes)
     if not args:

@@ -18,7 +18,7 @@ import numpy as np
 
 from traj_vln_mj.atomic import atomic_write_bytes, atomic_write_json
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.eval.summary import ALL, GroupSummary, Interval
+from traj_vln_mj.eval.summary import ALL, GroupSummary, Interval, summarise
 
 
 @dataclass(frozen=True)
@@ -168,7 +168,6 @@ def _segment(
 
 def sweep_records(records: Sequence[dict[str, Any]]) -> list[SweepPoint]:
     """Shortcut: records -> summary rows -> sweep points."""
-    from traj_vln_mj.eval.summary import summarise
 
     return sweep_points(summarise(records))
 

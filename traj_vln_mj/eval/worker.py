@@ -21,9 +21,17 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from traj_vln_mj.control.profile_ranges import draw_profile
+from traj_vln_mj.control.response import ResponsePlant
+from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import SCHEMA
 from traj_vln_mj.outcomes import Termination
+from traj_vln_mj.planners import make_planner
+from traj_vln_mj.scene import load_scene
+from traj_vln_mj.scene.episodes import validate_episode
+from traj_vln_mj.viz.rerun_log import EpisodeRecording
+from traj_vln_mj.world import build_world
 
 PlannerFactory = Callable[[], Any]
 
@@ -95,14 +103,12 @@ class WorkerSettings:
         """Build the planner this worker uses for all its episodes."""
         if self.planner_factory is not None:
             return self.planner_factory()
-        from traj_vln_mj.planners import make_planner
 
         return make_planner(self.planner, token_file=self.planner_token_file)
 
 
 def planner_factory_for(spec: str) -> PlannerFactory:
     """The default factory: ``make_planner(spec)`` (picklable)."""
-    from traj_vln_mj.planners import make_planner
 
     return partial(make_planner, spec)
 
@@ -145,8 +151,6 @@ class EvalWorker:
             self._scene_source = job.scene_source
             self._scene_error = None
             try:
-                from traj_vln_mj.scene import load_scene
-
                 self._scene = load_scene(job.scene_source)
             except Exception as exc:  # one bad scene fails its episodes, not the run
                 self._scene_error = _describe(exc, f"loading scene {job.scene_source!r}")
@@ -155,8 +159,6 @@ class EvalWorker:
             raise _SceneUnavailableError(self._scene_error)
         scene = self._scene.for_start(episode=job.episode)
         if self._world is None or self._world.scene.storey != scene.storey:
-            from traj_vln_mj.world import build_world
-
             if self._world is not None:
                 self._world.close()
                 self._world = None
@@ -182,8 +184,6 @@ class EvalWorker:
 
     def run(self, job: Job, attempt: int = 1) -> dict[str, Any]:
         """Run one job and return its result record (``status`` ok or error)."""
-        from traj_vln_mj.episode import EpisodeConfig, run_episode
-        from traj_vln_mj.scene.episodes import validate_episode
 
         record = base_record(job, attempt)
         record["planner"] = self.planner_name
@@ -214,8 +214,6 @@ class EvalWorker:
                     out_dir = out_dir / f"p{job.profile}"
             recording = None
             if out_dir is not None and self.settings.rerun:
-                from traj_vln_mj.viz.rerun_log import EpisodeRecording
-
                 recording = EpisodeRecording(
                     out_dir / "episode.rrd", world, believed_mounts=self.settings.believed_mounts
                 )
@@ -259,8 +257,6 @@ class EvalWorker:
 
     def _use_profile(self, world: Any, index: int) -> dict[str, float]:
         """Give the world's response plant profile draw ``index``; returns the drawn values."""
-        from traj_vln_mj.control.profile_ranges import draw_profile
-        from traj_vln_mj.control.response import ResponsePlant
 
         base = getattr(world.plant, "base", None)
         if not isinstance(world.plant, ResponsePlant) or base is None:

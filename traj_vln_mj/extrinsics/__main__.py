@@ -21,7 +21,40 @@ from typing import Annotated, Literal
 
 import tyro
 
-from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
+from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.extrinsics.calibrate import GuidedRobot, SimulatedRobot, check_poses, record_poses
+from traj_vln_mj.extrinsics.calibration_scene import build_rig
+from traj_vln_mj.extrinsics.check import check_markdown
+from traj_vln_mj.extrinsics.commands import (
+    default_mounts_path,
+    fit_markdown,
+    gather,
+    run_check,
+    run_fit,
+)
+from traj_vln_mj.extrinsics.frames_io import capture_realsense
+from traj_vln_mj.extrinsics.joint_fit import JointFitConfig, Placement
+from traj_vln_mj.extrinsics.multi_pose import gather_poses
+from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable, write_all
+from traj_vln_mj.extrinsics.pdf import mat_pdf, png_with_dpi, tiling
+from traj_vln_mj.extrinsics.report import Tolerance, report_markdown, run_joint_fit
+from traj_vln_mj.extrinsics.sensitivity import (
+    DEFAULT_AMOUNTS,
+    episode_effects,
+    markdown_tables,
+    plot_png,
+    read_doc_with_markers,
+    sensitivity_table,
+    splice_markdown,
+    waypoint_csv,
+)
+from traj_vln_mj.extrinsics.target import CalibrationTarget, load_target, named_target, target_toml
+from traj_vln_mj.extrinsics.views import WAIST_POSES_29DOF, WAIST_POSES_YAW_ONLY
+from traj_vln_mj.geometry import invert_transform, make_transform, rpy_to_matrix
+from traj_vln_mj.realsense import RealsenseFrames
+from traj_vln_mj.recording import check_recording_target
+from traj_vln_mj.robot import PinocchioCameras, load_mounts
 
 
 @dataclass(kw_only=True)
@@ -212,14 +245,10 @@ Command = (
 
 
 def _target(path):
-    from traj_vln_mj.extrinsics.target import CalibrationTarget, load_target
-
     return load_target(path) if path else CalibrationTarget()
 
 
 def _inputs(args: _Common, target):
-    from traj_vln_mj.extrinsics.commands import default_mounts_path, gather
-
     return gather(
         args.camera,
         args.mounts or default_mounts_path(),
@@ -235,9 +264,6 @@ def _inputs(args: _Common, target):
 
 
 def _check(args: Check) -> int:
-    from traj_vln_mj.extrinsics.check import check_markdown
-    from traj_vln_mj.extrinsics.commands import run_check
-
     target = _target(args.target)
     res = run_check(
         _inputs(args, target),
@@ -253,8 +279,6 @@ def _check(args: Check) -> int:
 
 
 def _fit(args: Fit) -> int:
-    from traj_vln_mj.extrinsics.commands import fit_markdown, run_fit
-
     if args.poses or args.joint:
         return _joint_fit(args)
     target = _target(args.target)
@@ -272,9 +296,6 @@ def _fit(args: Fit) -> int:
 
 
 def _joint_cfg(args, target):
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.joint_fit import JointFitConfig, Placement
-
     if (args.prior_sigma_mm is None) != (args.prior_sigma_deg is None):
         raise ConfigError("give both --prior-sigma-mm and --prior-sigma-deg, or neither")
     if args.prior_sigma_mm is not None and not (
@@ -293,7 +314,6 @@ def _joint_cfg(args, target):
 def _mat_offset(offset):
     import math
 
-    from traj_vln_mj.geometry import make_transform, rpy_to_matrix
 
     if offset is None:
         return None
@@ -302,12 +322,6 @@ def _mat_offset(offset):
 
 
 def _joint_fit(args: Fit) -> int:
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.commands import default_mounts_path
-    from traj_vln_mj.extrinsics.multi_pose import gather_poses
-    from traj_vln_mj.extrinsics.report import Tolerance, report_markdown, run_joint_fit
-    from traj_vln_mj.extrinsics.views import WAIST_POSES_29DOF
-
     if args.frames is not None:
         raise ConfigError("--frames is one folder (single-pose fit); give --poses for a joint fit")
     if args.stride < 1:
@@ -339,20 +353,6 @@ def _joint_fit(args: Fit) -> int:
 
 
 def _calibrate(args: Calibrate) -> int:
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.calibrate import (
-        GuidedRobot,
-        SimulatedRobot,
-        check_poses,
-        record_poses,
-    )
-    from traj_vln_mj.extrinsics.commands import default_mounts_path
-    from traj_vln_mj.extrinsics.multi_pose import gather_poses
-    from traj_vln_mj.extrinsics.report import Tolerance, report_markdown, run_joint_fit
-    from traj_vln_mj.extrinsics.views import WAIST_POSES_29DOF, WAIST_POSES_YAW_ONLY
-    from traj_vln_mj.recording import check_recording_target
-    from traj_vln_mj.robot import load_mounts
-
     target = _target(args.target)
     cfg = _joint_cfg(args, target)
     poses = WAIST_POSES_29DOF if args.variant == "29dof" else WAIST_POSES_YAW_ONLY
@@ -367,26 +367,18 @@ def _calibrate(args: Calibrate) -> int:
     mounts_path = args.mounts or default_mounts_path()
     mounts = load_mounts(mounts_path)
     if args.camera not in mounts:
-        from traj_vln_mj.errors import UnknownNameError
-
         raise UnknownNameError("camera", args.camera, mounts)
     recording = args.out / "recording"
     check_recording_target(recording)
     offset = _mat_offset(args.mat_offset)
     if args.robot:
-        from traj_vln_mj.realsense import RealsenseFrames
-
         plant = None
         if args.iface is not None:
-            from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
-
             plant = SdkBase(SdkBaseConfig(interface=args.iface, domain=args.domain, dry_run=True))
             plant.wait_odometry(2.0)
         frames = RealsenseFrames.from_serials(args.realsense, (args.camera,))
         robot = GuidedRobot(frames=frames, plant=plant, camera=args.camera)
     else:
-        from traj_vln_mj.extrinsics.calibration_scene import build_rig
-
         true_mounts = load_mounts(args.render_with) if args.render_with else load_mounts()
         rig = build_rig(
             true_mounts, target, depth_noise=args.depth_noise, seed=args.seed, base_T_layout=offset
@@ -426,8 +418,6 @@ def _calibrate(args: Calibrate) -> int:
 
 def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
     """NAME=VALUE strings over the defaults, restricted to ``only`` if given."""
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.sensitivity import DEFAULT_AMOUNTS
 
     amounts = dict(DEFAULT_AMOUNTS)
     for item in items:
@@ -450,26 +440,9 @@ def parse_amounts(items: list[str], only: list[str]) -> dict[str, float]:
 
 
 def _sensitivity(args: Sensitivity) -> int:
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.commands import default_mounts_path
-    from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable
-    from traj_vln_mj.extrinsics.sensitivity import (
-        episode_effects,
-        markdown_tables,
-        plot_png,
-        read_doc_with_markers,
-        sensitivity_table,
-        splice_markdown,
-        waypoint_csv,
-    )
-    from traj_vln_mj.geometry import invert_transform
-    from traj_vln_mj.robot import PinocchioCameras, load_mounts
-
     amounts = parse_amounts(args.amounts, args.only)
     mounts = load_mounts(args.mounts or default_mounts_path())
     if args.camera not in mounts:
-        from traj_vln_mj.errors import UnknownNameError
-
         raise UnknownNameError("camera", args.camera, mounts)
     base_T_cam = PinocchioCameras(mounts=mounts).base_T_cam(args.camera)
     base_T_parent = base_T_cam @ invert_transform(mounts[args.camera].parent_T_cam)
@@ -542,11 +515,6 @@ def argv_of(args: Sensitivity) -> list[str]:
 
 
 def _target_cmd(args: Target) -> int:
-    from traj_vln_mj.errors import ConfigError
-    from traj_vln_mj.extrinsics.outputs import write_all
-    from traj_vln_mj.extrinsics.pdf import mat_pdf, png_with_dpi, tiling
-    from traj_vln_mj.extrinsics.target import named_target, target_toml
-
     if not 0 <= args.margin_mm < 50:
         raise ConfigError(f"--margin-mm must be in [0, 50), got {args.margin_mm}")
     t = _target(args.target) if args.target else named_target(args.layout)
@@ -578,8 +546,6 @@ def _target_cmd(args: Target) -> int:
 
 
 def _capture(args: Capture) -> int:
-    from traj_vln_mj.extrinsics.frames_io import capture_realsense
-
     capture_realsense(args.out, width=args.width, height=args.height)
     print(args.out)
     return 0

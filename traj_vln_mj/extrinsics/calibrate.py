@@ -30,6 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
+from traj_vln_mj.extrinsics.frames_io import RgbdFrame
 from traj_vln_mj.extrinsics.joint_fit import (
     MOUNT_PARAMS,
     DegenerateViewsError,
@@ -39,8 +40,12 @@ from traj_vln_mj.extrinsics.joint_fit import (
     distinct_poses,
     predicted_uncertainty,
 )
-from traj_vln_mj.extrinsics.views import WaistPose
+from traj_vln_mj.extrinsics.views import WaistPose, view_from_frame
+from traj_vln_mj.recording import RecordingWriter, StateSample
+from traj_vln_mj.robot import PinocchioCameras, load_mounts
 from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.sensors import Frame
 
 _MOUNT_UNITS = (1000.0, 1000.0, 1000.0, 180 / math.pi, 180 / math.pi, 180 / math.pi)
 
@@ -133,7 +138,6 @@ class SimulatedRobot:
 
     def take(self, pose: WaistPose) -> Shot:
         """Drive the waist to ``pose`` and take a frame."""
-        from traj_vln_mj.sensors import Frame
 
         self.rig.set_joints(pose.joints())
         f = self.rig.render(self.camera)
@@ -191,10 +195,6 @@ def record_poses(
     """Take every pose (until ENOUGH with ``stop_when_enough``), recording each frame and its
     body state into ``recording`` and reporting the coverage after each; returns the coverages.
     The recording is removed on error."""
-    from traj_vln_mj.extrinsics.frames_io import RgbdFrame
-    from traj_vln_mj.extrinsics.views import view_from_frame
-    from traj_vln_mj.recording import RecordingWriter, StateSample
-    from traj_vln_mj.robot import PinocchioCameras, load_mounts
 
     mounts = load_mounts(mounts_path)
     camera = robot.camera
@@ -252,7 +252,6 @@ def record_poses(
 
 def check_poses(poses: Sequence[WaistPose], variant: str) -> None:
     """Refuse waist poses the variant cannot take (23-DoF: waist roll / pitch locked)."""
-    from traj_vln_mj.robot.constants import G1
 
     for p in poses:
         for name, v in p.joints().items():

@@ -18,11 +18,13 @@ import mujoco
 import numpy as np
 
 from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.physics import PhysicsPlant
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import transform_points
 from traj_vln_mj.robot import CameraMount, RobotState
 from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.robot.physics_model import compile_physics_ready
 from traj_vln_mj.sensors import Frame, RgbdSensors
 from traj_vln_mj.world import compile_with_robot, make_sensors
 
@@ -189,9 +191,6 @@ def build_rig(
     model = compile_with_robot(spec, dict(mounts), robot_xml=robot_xml)
     physics = None
     if kind is PlantKind.PHYSICS:
-        from traj_vln_mj.control.physics import PhysicsPlant
-        from traj_vln_mj.robot.physics_model import compile_physics_ready
-
         if joints:
             raise ConfigError(
                 "joints cannot be set under the physics plant (the policy holds them)"

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
+from traj_vln_mj.extrinsics.calibration_scene import build_rig
 from traj_vln_mj.extrinsics.detect import Detections, correspondences, detect_target
 from traj_vln_mj.extrinsics.frames_io import RgbdFrame
 from traj_vln_mj.extrinsics.target import CalibrationTarget
@@ -27,6 +28,7 @@ from traj_vln_mj.geometry import (
     Intrinsics,
     deproject_pixels,
     invert_transform,
+    make_transform,
     matrix_to_rpy,
     project_points,
     rotation_angle,
@@ -253,7 +255,6 @@ def mujoco_vs_pinocchio(
 ) -> dict:
     """``base_T_cam`` of ``camera`` from MuJoCo (a calibration rig built with ``mounts``) and from
     pinocchio (:class:`PinocchioCameras`), and from the mount formula (parent body FK + mount)."""
-    from traj_vln_mj.extrinsics.calibration_scene import build_rig
 
     rig = build_rig(mounts, robot_xml=robot_xml, joints=joints)
     try:
@@ -262,7 +263,6 @@ def mujoco_vs_pinocchio(
         m = rig.model
         parent = rig.mounts[camera].parent
         bid = m.body(parent).id
-        from traj_vln_mj.geometry import make_transform
 
         world_T_parent = make_transform(rig.data.xmat[bid].reshape(3, 3), rig.data.xpos[bid])
         formula = (

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
+from traj_vln_mj.extrinsics.calibration_scene import build_rig
 from traj_vln_mj.extrinsics.check import (
     CheckResult,
     check_frame,
@@ -43,7 +44,8 @@ from traj_vln_mj.extrinsics.mount_edit import mount_table, mounts_toml
 from traj_vln_mj.extrinsics.outputs import atomic_write_bytes, encode_png, jsonable
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import Intrinsics, invert_transform, project_points, transform_points
-from traj_vln_mj.robot import CameraMount, PinocchioCameras, load_mounts
+from traj_vln_mj.recording import is_recording
+from traj_vln_mj.robot import DEFAULT_MOUNTS_PATH, CameraMount, PinocchioCameras, load_mounts
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
 
@@ -88,8 +90,6 @@ def gather(
     true_T = None
     body = None
     if frames is not None:
-        from traj_vln_mj.recording import is_recording
-
         recorded = is_recording(frames)  # a recording, or a frame folder
         if recorded:
             frame = read_recorded_frame(frames, camera, recording_frame)
@@ -106,8 +106,6 @@ def gather(
         ref = frame.intrinsics
         ref_src = f"{frame.source}'s stream" if recorded else f"{frames}/intrinsics.json"
     else:
-        from traj_vln_mj.extrinsics.calibration_scene import build_rig
-
         true_mounts = load_mounts(render_with) if render_with else load_mounts()
         if camera not in true_mounts:
             raise CalibrationError(f"{render_with}: no camera {camera!r} to render")
@@ -466,7 +464,6 @@ def run_fit(
 
 def default_mounts_path() -> Path:
     """The shipped mounts file."""
-    from traj_vln_mj.robot import DEFAULT_MOUNTS_PATH
 
     return Path(DEFAULT_MOUNTS_PATH)
 

@@ -46,6 +46,8 @@ from traj_vln_mj.extrinsics.outputs import (
 )
 from traj_vln_mj.frames import depth_to_units, units_to_depth
 from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.realsense import RealsenseError
+from traj_vln_mj.recording import Recording, RecordingError
 
 COLOR_FILE = "color.png"
 DEPTH_FILE = "depth.png"
@@ -399,7 +401,6 @@ def open_recorded_camera(folder: str | Path, camera: str):
     """(recording, distortion model, coefficients) of ``camera`` in a recording
     (:mod:`traj_vln_mj.recording`); a camera it lacks is a :class:`CalibrationError` listing
     its cameras. Raises the recording's own errors for a bad folder."""
-    from traj_vln_mj.recording import Recording
 
     rec = Recording.open(folder)
     if camera not in rec.cameras:
@@ -439,8 +440,6 @@ def read_recorded_frame(folder: str | Path, camera: str, index: int = -1) -> Rgb
     """Frame ``index`` (-1: the last) of ``camera`` in a recording (:mod:`traj_vln_mj.recording`:
     RealSense ``.db3`` + ``state.jsonl``), with the joint states and pelvis attitude / height of
     the state nearest to it in time, as :func:`read_frame` gives a frame folder's."""
-    from traj_vln_mj.realsense import RealsenseError
-    from traj_vln_mj.recording import RecordingError
 
     try:
         rec, model, coeffs = open_recorded_camera(folder, camera)

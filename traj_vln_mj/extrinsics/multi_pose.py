@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
+from traj_vln_mj.extrinsics.calibration_scene import build_rig
 from traj_vln_mj.extrinsics.frames_io import (
     RgbdFrame,
     open_recorded_camera,
@@ -28,6 +29,8 @@ from traj_vln_mj.extrinsics.joint_fit import View
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.extrinsics.views import WaistPose, render_pose_frames, view_from_frame
 from traj_vln_mj.geometry import Intrinsics
+from traj_vln_mj.realsense import RealsenseError
+from traj_vln_mj.recording import RecordingError, is_recording
 from traj_vln_mj.robot import CameraMount, PinocchioCameras, load_mounts
 
 
@@ -54,8 +57,6 @@ class PoseSet:
 
 def recorded_frames(folder: Path, camera: str, stride: int = 1) -> tuple[list[RgbdFrame], str]:
     """Every ``stride``-th frame of ``camera`` in a recording and the device serial it names."""
-    from traj_vln_mj.realsense import RealsenseError
-    from traj_vln_mj.recording import RecordingError
 
     try:
         rec, model, coeffs = open_recorded_camera(folder, camera)
@@ -102,7 +103,6 @@ def gather_poses(
     """Load the believed mounts and the frames of several poses (``inputs``: recordings or frame
     folders; without inputs: renders of ``render_with`` in ``poses``, the mat at
     ``base_T_layout``)."""
-    from traj_vln_mj.recording import is_recording
 
     mounts = load_mounts(mounts_path)
     if camera not in mounts:
@@ -127,8 +127,6 @@ def gather_poses(
                 )
             sources.append(str(p))
     else:
-        from traj_vln_mj.extrinsics.calibration_scene import build_rig
-
         true_mounts = load_mounts(render_with) if render_with else load_mounts()
         if camera not in true_mounts:
             raise CalibrationError(f"{render_with}: no camera {camera!r} to render")

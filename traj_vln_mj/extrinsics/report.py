@@ -29,6 +29,7 @@ from traj_vln_mj.extrinsics.joint_fit import (
     JointFit,
     JointFitConfig,
     View,
+    fit_joint,
     group_layouts,
     initial_params,
     layout_params,
@@ -38,6 +39,7 @@ from traj_vln_mj.extrinsics.joint_fit import (
 )
 from traj_vln_mj.extrinsics.mount_edit import mount_table, mounts_toml
 from traj_vln_mj.extrinsics.multi_pose import PoseSet, intrinsics_differences
+from traj_vln_mj.extrinsics.outputs import encode_png, jsonable, write_all
 from traj_vln_mj.geometry import (
     CAMLINK_T_CAM,
     Intrinsics,
@@ -392,8 +394,6 @@ def run_joint_fit(
     import json
     from pathlib import Path
 
-    from traj_vln_mj.extrinsics.joint_fit import fit_joint
-    from traj_vln_mj.extrinsics.outputs import encode_png, jsonable, write_all
 
     cfg = cfg or JointFitConfig()
     tol = tol or Tolerance()

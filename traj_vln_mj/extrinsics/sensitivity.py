@@ -27,7 +27,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.eval.summary import mean_interval
 from traj_vln_mj.extrinsics.mount_edit import PARAMETERS, perturbed_mount
 from traj_vln_mj.geometry import (
     deproject_pixels,
@@ -36,7 +38,10 @@ from traj_vln_mj.geometry import (
     project_points,
     transform_points,
 )
+from traj_vln_mj.planners import make_planner
 from traj_vln_mj.robot import CameraMount
+from traj_vln_mj.scene import load_scene
+from traj_vln_mj.world import build_world
 
 #: Default perturbation per parameter: metres, DEGREES for angles, pixels.
 DEFAULT_AMOUNTS = {
@@ -165,11 +170,6 @@ def episode_effects(
     perturbation and a baseline ``none`` row: the world renders ``mounts``; the robot deprojects
     with the perturbed ones (its ``base_T_cam`` and its intrinsics). ``plant``: what realises the
     twists (``kinematic`` or ``physics``, see ``build_world``)."""
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
-    from traj_vln_mj.eval.summary import mean_interval
-    from traj_vln_mj.planners import make_planner
-    from traj_vln_mj.scene import load_scene
-    from traj_vln_mj.world import build_world
 
     names = [scene_names] if isinstance(scene_names, str) else list(scene_names)
     cases = [("none", 0.0)] + list(amounts.items())

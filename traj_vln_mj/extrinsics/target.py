@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 
 #: ArUco dictionaries the target may use (OpenCV names).
 DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_100", "DICT_6X6_250")
@@ -320,8 +320,6 @@ LAYOUTS = {"default": CalibrationTarget, "compact": compact_target}
 def named_target(name: str) -> CalibrationTarget:
     """A built-in layout (:data:`LAYOUTS`); :class:`UnknownNameError` lists them."""
     if name not in LAYOUTS:
-        from traj_vln_mj.errors import UnknownNameError
-
         raise UnknownNameError("target layout", name, LAYOUTS)
     return LAYOUTS[name]()
 

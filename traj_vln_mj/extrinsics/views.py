@@ -22,11 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from traj_vln_mj.extrinsics.detect import correspondences, detect_target
+from traj_vln_mj.extrinsics.fit import D435_DEPTH_F_PX
 from traj_vln_mj.extrinsics.frames_io import RgbdFrame
 from traj_vln_mj.extrinsics.joint_fit import View
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import invert_transform
 from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.sensors import DepthNoise
 
 DEG = math.pi / 180
 
@@ -145,8 +147,6 @@ def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int 
     """Depth at each detected floor marker's centre: (M, 3) layout points, (M,) median depth of
     the valid pixels within ``window`` of the centre (metres), (M,) its noise std (the D435
     model plus 2 mm) and the (M,) marker ids."""
-    from traj_vln_mj.extrinsics.fit import D435_DEPTH_F_PX
-    from traj_vln_mj.sensors import DepthNoise
 
     centres = target.marker_centers_base()
     h, w = frame.depth.shape

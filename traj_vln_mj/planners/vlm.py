@@ -75,7 +75,14 @@ from traj_vln_mj.planners.card import (
     load_card,
 )
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
-from traj_vln_mj.planners.decoding import RowPrefix
+from traj_vln_mj.planners.constrained import (
+    Stage1Grammar,
+    TokenConstraint,
+    TrajectoryGrammar,
+    answer_token_budget,
+    token_bytes,
+)
+from traj_vln_mj.planners.decoding import RowInput, RowPrefix, decode
 from traj_vln_mj.planners.session_cache import Stage1Cache
 
 #: config.json ``model_type`` -> (backbone key, model class name, processor class name).
@@ -406,7 +413,6 @@ def resolve_token_budget(
     the card's value, refused with a :class:`ConfigError` if smaller. ``what`` names the longest
     answer in the message.
     """
-    from traj_vln_mj.planners.constrained import answer_token_budget
 
     needed, _ = answer_token_budget(grammar, tokenizer)
     value = getattr(card, key)
@@ -488,13 +494,6 @@ class VlmPlanner:
         return planner
 
     def _setup(self, card: PolicyCard, loaded: LoadedVlm) -> None:
-        from traj_vln_mj.planners.constrained import (
-            Stage1Grammar,
-            TokenConstraint,
-            TrajectoryGrammar,
-            token_bytes,
-        )
-
         self.card = card
         self.loaded = loaded
         self.model = self.loaded.model
@@ -620,7 +619,6 @@ class VlmPlanner:
     ) -> Any:
         """One sequence of a batch: the processor's tokens and RoPE positions, after the part of
         ``prefix`` (cached keys and values) that the tokens start with."""
-        from traj_vln_mj.planners.decoding import RowInput
 
         enc = self.encode(messages, images)
         ids = enc["input_ids"][0].tolist()
@@ -657,8 +655,6 @@ class VlmPlanner:
         return base.model
 
     def _decode(self, rows: list[Any], stage: int, *, keep_cache: bool) -> Any:
-        from traj_vln_mj.planners.decoding import decode
-
         constraint = self._stage1_constraint if stage == 1 else self._stage2_constraint
         return decode(
             self.model,

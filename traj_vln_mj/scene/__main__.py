@@ -15,7 +15,10 @@ from pathlib import Path
 
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.scene.loader import load_scene
+from traj_vln_mj.scene.mesh_import import SceneWarning
 from traj_vln_mj.scene.up_axis import UP_AXIS_CHOICES
+from traj_vln_mj.scene_preview import make_preview, write_preview
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -34,9 +37,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def show(args: argparse.Namespace) -> list[str]:
     """Run ``show``; returns the lines to print (the written paths last)."""
-    from traj_vln_mj.scene.loader import load_scene
-    from traj_vln_mj.scene.mesh_import import SceneWarning
-    from traj_vln_mj.scene.preview import make_preview, write_preview
 
     overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
     with warnings.catch_warnings():

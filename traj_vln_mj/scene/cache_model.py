@@ -28,6 +28,8 @@ from pathlib import Path
 
 import mujoco
 
+from traj_vln_mj.atomic import jsonable
+from traj_vln_mj.robot import DEFAULT_ROBOT_XML
 from traj_vln_mj.scene import cache as cache_mod
 
 NAMESPACE = "model"
@@ -42,7 +44,6 @@ def _package_root() -> Path:
 def robot_files(robot_xml: str | Path | None) -> list[Path]:
     """The robot MJCF and the files it names (``file="..."``, resolved against its meshdir /
     texturedir / its folder), existing ones only, in a stable order."""
-    from traj_vln_mj.robot import DEFAULT_ROBOT_XML
 
     path = Path(robot_xml) if robot_xml is not None else DEFAULT_ROBOT_XML
     path = path.resolve()
@@ -65,7 +66,6 @@ def robot_files(robot_xml: str | Path | None) -> list[Path]:
 
 def mounts_text(mounts: Mapping) -> str:
     """Stable JSON of camera mounts (everything but the file they were read from)."""
-    from traj_vln_mj.atomic import jsonable
 
     rows = {}
     for name, m in sorted(mounts.items()):

@@ -20,6 +20,7 @@ import numpy as np
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.scene import cache as cache_mod
+from traj_vln_mj.scene import walkable as walkable_mod
 from traj_vln_mj.scene.config import MeshSource, SceneConfig, load_config
 from traj_vln_mj.scene.episodes import Episode, load_episodes, scene_matches, validate_episode
 from traj_vln_mj.scene.errors import (
@@ -362,8 +363,6 @@ def _storey_grid(scene: Scene, index: int) -> WalkableGrid:
 
 def grid_cache_key(mesh_key: str, floor_z: float, params: WalkableParams) -> str:
     """Cache key of a walkable grid: mesh content key, floor height, parameters, grid code."""
-    from traj_vln_mj.scene import walkable as walkable_mod
-
     code = Path(walkable_mod.__file__).read_bytes()
     text = repr((mesh_key, round(floor_z, 6), dataclasses.astuple(params)))
     return cache_mod.hash_bytes([text.encode(), code])

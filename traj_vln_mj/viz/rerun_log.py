@@ -54,13 +54,14 @@ import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from traj_vln_mj.atomic import file_mode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d
+from traj_vln_mj.metrics import SUCCESS_DISTANCE
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -151,12 +152,27 @@ class RobotView(NamedTuple):
     scene: Any
 
 
-def robot_view(target) -> RobotView:
-    """:class:`RobotView` of a simulated ``World`` or of an ``EpisodeIO`` (a robot: its own camera
-    model, mounts and odometry are all the truth it has; floor at z = 0)."""
-    from traj_vln_mj.world import World
+@runtime_checkable
+class SimulatedWorld(Protocol):
+    """What :func:`robot_view` reads of a simulated :class:`traj_vln_mj.world.World` (the viz
+    layer sits below ``world``, so it names the members, not the class)."""
 
-    if isinstance(target, World):
+    data: Any
+    mounts: dict
+    scene: Any
+
+    def base_T_cam(self, camera: str, mounts: dict | None = None) -> np.ndarray:
+        """The true optical frame of ``camera`` in the base frame (4x4, metres)."""
+
+    def world_T_base(self) -> np.ndarray:
+        """The true base frame in the world (4x4, metres)."""
+
+
+def robot_view(target: Any) -> RobotView:
+    """:class:`RobotView` of a simulated ``World`` (:class:`SimulatedWorld`) or of an
+    ``EpisodeIO`` (a robot: its own camera model, mounts and odometry are all the truth it has;
+    floor at z = 0)."""
+    if isinstance(target, SimulatedWorld):
         return RobotView(
             time=lambda: float(target.data.time),
             base_T_cam=lambda camera, mounts=None: target.base_T_cam(camera, mounts),
@@ -358,8 +374,6 @@ class EpisodeRecording:
                 static=True,
             )
         if result.goal is not None:
-            from traj_vln_mj.metrics import SUCCESS_DISTANCE
-
             g = np.asarray(result.goal, np.float64)[:2]
             rec.log(
                 "world/goal",

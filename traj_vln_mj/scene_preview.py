@@ -16,8 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from traj_vln_mj.atomic import atomic_write_bytes
 from traj_vln_mj.scene.episodes import Episode
 from traj_vln_mj.scene.loader import Scene
+from traj_vln_mj.viz.topdown import draw_topdown
+from traj_vln_mj.world import build_world
 
 #: The cameras whose start-pose views a preview renders (names in assets/g1/mounts.toml).
 PREVIEW_CAMERAS = ("neck", "head")
@@ -81,7 +84,6 @@ def render_start_views(
     scene: Scene, start: np.ndarray, cameras: tuple[str, ...] = PREVIEW_CAMERAS
 ) -> dict[str, np.ndarray]:
     """RGB views (camera -> uint8 (H, W, 3)) of the G1 standing at ``start`` (x, y, yaw)."""
-    from traj_vln_mj.world import build_world
 
     world = build_world(scene)
     try:
@@ -94,7 +96,6 @@ def render_start_views(
 def make_preview(scene: Scene, episode: Episode | None = None) -> Preview:
     """Preview ``scene`` (on the storey ``episode`` starts on, from its start; else the scene's
     default start)."""
-    from traj_vln_mj.viz.topdown import draw_topdown
 
     if episode is not None:
         scene = scene.for_start(episode=episode)
@@ -134,7 +135,6 @@ def write_preview(preview: Preview, out_dir: str | Path) -> dict[str, Path]:
     """
     import cv2
 
-    from traj_vln_mj.atomic import atomic_write_bytes
 
     out = Path(out_dir)
     stem = preview.scene.name
