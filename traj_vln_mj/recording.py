@@ -388,6 +388,21 @@ class RecordedFrame:
     state_gap: float
 
 
+def _json_lines(path: Path) -> Iterator[tuple[str, Any]]:
+    """``("<path>:<line>", value)`` of each non-blank line of a JSON-lines file (none when the
+    file is absent); :class:`RecordingError` naming the line if one is not JSON."""
+    if not path.is_file():
+        return
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            value = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{path}:{n}: not valid JSON: {exc}") from None
+        yield f"{path}:{n}", value
+
+
 @dataclass
 class Recording:
     """A recording folder opened for reading (:meth:`open`)."""
@@ -424,27 +439,14 @@ class Recording:
         for camera, name in manifest.get("cameras", {}).items():
             if not (folder / name).is_file():
                 raise RecordingError(f"{folder}: camera {camera!r} file {name} is missing")
-        states: list[StateSample] = []
-        spath = folder / STATE_FILE
-        if spath.is_file():
-            for n, line in enumerate(spath.read_text(encoding="utf-8").splitlines(), 1):
-                if line.strip():
-                    try:
-                        d = json.loads(line)
-                    except json.JSONDecodeError as exc:
-                        raise RecordingError(f"{spath}:{n}: not valid JSON: {exc}") from None
-                    states.append(StateSample.from_json(d, f"{spath}:{n}"))
+        states = [StateSample.from_json(d, at) for at, d in _json_lines(folder / STATE_FILE)]
         states.sort(key=lambda s: s.wall)
         calls: list[dict[str, Any]] = []
-        cpath = folder / CALLS_FILE
-        if cpath.is_file():
-            for n, line in enumerate(cpath.read_text(encoding="utf-8").splitlines(), 1):
-                if line.strip():
-                    try:
-                        d = json.loads(line)
-                        calls.append({**d, "wall": float(d["wall"]), "stage": int(d["stage"])})
-                    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-                        raise RecordingError(f"{cpath}:{n}: malformed call line: {exc}") from None
+        for at, d in _json_lines(folder / CALLS_FILE):
+            try:
+                calls.append({**d, "wall": float(d["wall"]), "stage": int(d["stage"])})
+            except (KeyError, TypeError, ValueError) as exc:
+                raise RecordingError(f"{at}: malformed call line: {exc}") from None
         return cls(folder=folder, manifest=manifest, states=states, calls=calls)
 
     @property

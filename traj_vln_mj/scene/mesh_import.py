@@ -31,7 +31,7 @@ import re
 import shutil
 import warnings
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -165,24 +165,31 @@ def up_rotation(up_axis: str) -> np.ndarray:
     return mats[up_axis]
 
 
+_MTLLIB = re.compile(r"^\s*mtllib\s+(.+?)\s*$", flags=re.M)
+_TEXTURE_MAP = re.compile(r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", flags=re.M)
+
+
+def _obj_materials(path: Path) -> Iterator[tuple[str, Path, tuple[str, ...] | None]]:
+    """``(name, path, texture names)`` of every material library (``mtllib``) an OBJ file names;
+    the texture names (its ``map_*`` files) are None when the library does not exist."""
+    for mtl in _MTLLIB.findall(path.read_text(errors="ignore")):
+        mp = path.parent / mtl
+        if not mp.is_file():
+            yield mtl, mp, None
+            continue
+        yield mtl, mp, tuple(_TEXTURE_MAP.findall(mp.read_text(errors="ignore")))
+
+
 def referenced_files(path: Path) -> list[Path]:
     """Files a mesh file refers to (OBJ: mtllib + texture maps; glTF: buffers/images), existing."""
     out: list[Path] = []
     suffix = path.suffix.lower()
     try:
         if suffix == ".obj":
-            text = path.read_text(errors="ignore")
-            for mtl in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
-                mp = path.parent / mtl
-                if mp.is_file():
+            for _, mp, textures in _obj_materials(path):
+                if textures is not None:
                     out.append(mp)
-                    mtext = mp.read_text(errors="ignore")
-                    for tex in re.findall(
-                        r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtext, flags=re.M
-                    ):
-                        tp = mp.parent / tex
-                        if tp.is_file():
-                            out.append(tp)
+                    out += [mp.parent / t for t in textures if (mp.parent / t).is_file()]
         elif suffix == ".gltf":
             doc = json.loads(path.read_text())
             for item in doc.get("buffers", []) + doc.get("images", []):
@@ -242,16 +249,11 @@ def texture_problems(path: Path) -> list[str]:
     suffix = path.suffix.lower()
     try:
         if suffix == ".obj":
-            text = path.read_text(errors="ignore")
-            for mtl in re.findall(r"^\s*mtllib\s+(.+?)\s*$", text, flags=re.M):
-                mp = path.parent / mtl
-                if not mp.is_file():
+            for mtl, mp, textures in _obj_materials(path):
+                if textures is None:
                     out.append(f"{path}: material library {mtl} not found ({mp}); untextured")
                     continue
-                mtext = mp.read_text(errors="ignore")
-                for tex in re.findall(
-                    r"^\s*map_\w+\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", mtext, flags=re.M
-                ):
+                for tex in textures:
                     why = _image_problem(mp.parent / tex)
                     if why:
                         out.append(
