@@ -178,6 +178,10 @@ class _Device:
     depth_scale: float
     _align: Any | None
 
+    def close(self) -> None:
+        """Stop the device (each kind of device closes its own way)."""
+        raise NotImplementedError
+
     def _setup_profiles(self, colour_profile: Any, depth_profile: Any | None, scale: float) -> None:
         rs = self.rs
         self.colour_profile = colour_profile.as_video_stream_profile()

@@ -203,7 +203,9 @@ class RunRecorder:
             self._writer.close()
             self._writer = None
 
-    def finish(self, result, *, scene, episode, config, run_config: dict, planner) -> Path:
+    def finish(
+        self, result: Any, *, scene: Any, episode: Any, config: Any, run_config: dict, planner: Any
+    ) -> Path:
         """Write episode.json, metrics.json, map.png (and close the video); move into place."""
         try:
             if result.termination == "interrupted":  # exit now: the unfinished call's video is cut

@@ -530,7 +530,9 @@ class Twin:
             }
         return {g: float(data.qfrc_actuator[a]) for g, a in self._tau_dofs.items()}
 
-    def _encode(self, pose: np.ndarray, body, tau: dict[str, float], dt: float, t: float) -> None:
+    def _encode(
+        self, pose: np.ndarray, body: Any, tau: dict[str, float], dt: float, t: float
+    ) -> None:
         prev = self._last_odom
         self._last_odom = pose
         if dt > 0:

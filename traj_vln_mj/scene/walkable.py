@@ -15,6 +15,7 @@ fast-marching method (scikit-fmm) restricted to the free cells of the goal's con
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -505,7 +506,7 @@ class WalkableGrid:
             )
 
     @classmethod
-    def load(cls, path) -> WalkableGrid:
+    def load(cls, path: str | os.PathLike[str]) -> WalkableGrid:
         """Read a grid written by :meth:`save` (raises OSError / SceneError, a ValueError / KeyError
         if bad)."""
         with np.load(path) as d:

@@ -190,7 +190,7 @@ class EpisodeRecording:
 
     # -- writing ---------------------------------------------------------------------------------
 
-    def finish(self, result, *, scene=None, path: str | Path | None = None) -> Path:
+    def finish(self, result: Any, *, scene: Any = None, path: str | Path | None = None) -> Path:
         """Write the recording of ``result`` (an ``EpisodeResult``) to ``path`` (default
         :attr:`path`); returns the file written."""
         rr = self.rr
@@ -357,7 +357,7 @@ class EpisodeRecording:
                 static=True,
             )
 
-    def _log_robot(self, rec, result) -> None:
+    def _log_robot(self, rec: Any, result: Any) -> None:
         """The true base pose every control period, and a G1-sized box on it."""
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
