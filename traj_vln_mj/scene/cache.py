@@ -57,7 +57,7 @@ def lookup(root: Path, namespace: str, key: str) -> Path | None:
     return None
 
 
-def write_entry(root: Path, namespace: str, key: str, fill: Callable[[Path], None]) -> Path:
+def write_entry(root: Path, namespace: str, key: str, fill: Callable[[Path], object]) -> Path:
     """Create an entry atomically: ``fill(tmpdir)`` writes the files, then the dir is renamed.
 
     If ``fill`` raises, the temporary directory is removed; if the process dies, only a hidden

@@ -86,7 +86,7 @@ def model_cache_key(
 
 
 def cached_model(
-    scene,
+    scene: object,
     mounts: Mapping,
     build: Callable[[], mujoco.MjModel],
     *,
@@ -103,7 +103,8 @@ def cached_model(
     scene_key = scene.model_key() if hasattr(scene, "model_key") else None
     if scene_key is None:
         return build()
-    root = cache_mod.cache_root(cache_dir if cache_dir is not None else scene.cache_dir)
+    scene_dir = scene.cache_dir if hasattr(scene, "cache_dir") else None
+    root = cache_mod.cache_root(cache_dir if cache_dir is not None else scene_dir)
     key = model_cache_key(scene_key, mounts, robot_xml, variant)
     entry = cache_mod.lookup(root, NAMESPACE, key)
     if entry is not None:

@@ -11,7 +11,10 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import UnionType
 from typing import Any
+
+import numpy as np
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.scene.errors import SceneFileNotFoundError
@@ -59,7 +62,9 @@ class SceneConfig:
     episode_specs: tuple[dict, ...] = field(default=(), repr=False)
 
 
-def _get(d: dict, key: str, kind: type | tuple, where: str, default: Any = ...) -> Any:
+def _get(
+    d: dict, key: str, kind: type | UnionType | tuple[type, ...], where: str, default: Any = ...
+) -> Any:
     if key not in d:
         if default is ...:
             raise ConfigError(f"{where}: missing required field {key!r}")
@@ -76,12 +81,22 @@ def _vec(v: Any, n: int, where: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+def _vec2(v: Any, where: str) -> tuple[float, float]:
+    x, y = _vec(v, 2, where)
+    return (x, y)
+
+
+def _vec3(v: Any, where: str) -> tuple[float, float, float]:
+    x, y, z = _vec(v, 3, where)
+    return (x, y, z)
+
+
 def _rgb(v: Any, where: str) -> tuple[int, int, int]:
     """An sRGB colour [r, g, b], integers 0-255."""
-    rgb = _vec(v, 3, where)
-    if not all(0 <= c <= 255 and c == int(c) for c in rgb):
+    r, g, b = _vec3(v, where)
+    if not all(0 <= c <= 255 and c == int(c) for c in (r, g, b)):
         raise ConfigError(f"{where}: expected sRGB [r, g, b] integers 0-255, got {v!r}")
-    return tuple(int(c) for c in rgb)
+    return (int(r), int(g), int(b))
 
 
 def _procedural(d: dict, where: str) -> ApartmentSpec:
@@ -91,17 +106,19 @@ def _procedural(d: dict, where: str) -> ApartmentSpec:
         rooms.append(
             RoomSpec(
                 name=_get(r, "name", str, w),
-                min_xy=_vec(_get(r, "min", list, w), 2, w + ".min"),
-                max_xy=_vec(_get(r, "max", list, w), 2, w + ".max"),
+                min_xy=_vec2(_get(r, "min", list, w), w + ".min"),
+                max_xy=_vec2(_get(r, "max", list, w), w + ".max"),
                 floor=_get(r, "floor", str, w, "wood"),
-                floor_color=tuple(int(c) for c in _get(r, "floor_color", list, w, [150, 105, 65])),
+                floor_color=_rgb(
+                    _get(r, "floor_color", list, w, [150, 105, 65]), w + ".floor_color"
+                ),
                 wall=_get(r, "wall", str, w, "wallpaper"),
-                wall_color=tuple(int(c) for c in _get(r, "wall_color", list, w, [220, 210, 185])),
+                wall_color=_rgb(_get(r, "wall_color", list, w, [220, 210, 185]), w + ".wall_color"),
             )
         )
     doors = [
         DoorwaySpec(
-            at=_vec(_get(x, "at", list, f"{where} doorways[{k}]"), 2, where),
+            at=_vec2(_get(x, "at", list, f"{where} doorways[{k}]"), where),
             width=float(_get(x, "width", int | float, where, 1.1)),
         )
         for k, x in enumerate(_get(d, "doorways", list, where, []))
@@ -114,11 +131,11 @@ def _procedural(d: dict, where: str) -> ApartmentSpec:
         furniture.append(
             FurnitureSpec(
                 kind=_get(f, "kind", str, w),
-                at=_vec(_get(f, "at", list, w), 2, w + ".at"),
+                at=_vec2(_get(f, "at", list, w), w + ".at"),
                 yaw=math.radians(float(_get(f, "yaw_deg", int | float, w, 0.0))),
                 label=_get(f, "label", str, w, None),
-                size=_vec(size, 3, w + ".size") if size is not None else None,
-                color=tuple(int(c) for c in color) if color is not None else None,
+                size=_vec3(size, w + ".size") if size is not None else None,
+                color=_rgb(color, w + ".color") if color is not None else None,
             )
         )
     return ApartmentSpec(
@@ -142,7 +159,7 @@ def _mesh(d: dict, folder: Path, where: str) -> MeshSource:
         options=ImportOptions(
             up_axis=up,
             scale=float(_get(d, "scale", int | float, where, 1.0)),
-            origin=_vec(_get(d, "origin", list, where, [0, 0, 0]), 3, where + ".origin"),
+            origin=_vec3(_get(d, "origin", list, where, [0, 0, 0]), where + ".origin"),
             floor_to_zero=bool(_get(d, "floor_to_zero", bool, where, True)),
         ),
     )
@@ -164,8 +181,8 @@ def parse_config(data: dict, folder: Path, source: str = "scene.toml") -> SceneC
         objects.append(
             SemanticObject(
                 label=_get(o, "label", str, w),
-                position=_vec(_get(o, "position", list, w), 3, w),
-                extent=_vec(_get(o, "extent", list, w, [0.5, 0.5, 0.5]), 3, w),
+                position=np.asarray(_vec3(_get(o, "position", list, w), w)),
+                extent=np.asarray(_vec3(_get(o, "extent", list, w, [0.5, 0.5, 0.5]), w)),
                 room=_get(o, "room", str, w, None),
                 color=_rgb(o["color"], w + ".color") if "color" in o else None,
             )
@@ -176,7 +193,7 @@ def parse_config(data: dict, folder: Path, source: str = "scene.toml") -> SceneC
     walkable = WalkableParams(
         resolution=float(_get(wd, "resolution", int | float, w, defaults.resolution)),
         robot_radius=float(_get(wd, "robot_radius", int | float, w, defaults.robot_radius)),
-        height_band=_vec(_get(wd, "height_band", list, w, list(defaults.height_band)), 2, w),
+        height_band=_vec2(_get(wd, "height_band", list, w, list(defaults.height_band)), w),
         floor_tolerance=float(
             _get(wd, "floor_tolerance", int | float, w, defaults.floor_tolerance)
         ),

@@ -72,8 +72,10 @@ class Episode:
 
 
 class _HasWalkable(Protocol):
-    name: str
-    walkable: WalkableGrid
+    @property
+    def name(self) -> str: ...
+    @property
+    def walkable(self) -> WalkableGrid: ...
 
 
 # ----------------------------------------------------------------------------- conventions

@@ -36,7 +36,7 @@ from traj_vln_mj.scene.mesh_import import (
 from traj_vln_mj.scene.objects import Room, SemanticObject
 from traj_vln_mj.scene.procedural import generate_glb, placed_objects
 from traj_vln_mj.scene.spec_build import build_world_spec
-from traj_vln_mj.scene.up_axis import Placement
+from traj_vln_mj.scene.up_axis import Placement, UpAxisChoice
 from traj_vln_mj.scene.walkable import WalkableGrid, WalkableParams, build_walkable
 
 SCENES_ENV = "TRAJ_VLN_MJ_SCENES"
@@ -112,13 +112,13 @@ class Scene:
             self, walkable=grid, floor_z=levels[index], storey=index, default_start=start
         )
 
-    def storey_at(self, xyz: Sequence[float]) -> int:
+    def storey_at(self, xyz: np.ndarray | Sequence[float]) -> int:
         """Storey of a 3D world point: the highest storey floor at or below z + 0.5 m."""
         levels = self.storeys or (self.floor_z,)
         below = [k for k, z in enumerate(levels) if z <= float(xyz[2]) + 0.5]
         return below[-1] if below else 0
 
-    def storey_where_free(self, xy: Sequence[float]) -> int:
+    def storey_where_free(self, xy: np.ndarray | Sequence[float]) -> int:
         """This storey if world xy is free on it, else the lowest storey where it is (or this)."""
         levels = self.storeys or (self.floor_z,)
         if len(levels) == 1 or self.walkable.is_free(np.asarray(xy, float)[:2]):
@@ -128,7 +128,9 @@ class Scene:
                 return k
         return self.storey
 
-    def for_start(self, *, episode: Episode | None = None, pose=None) -> Scene:
+    def for_start(
+        self, *, episode: Episode | None = None, pose: Sequence[float] | None = None
+    ) -> Scene:
         """This scene on the storey an episode starts on.
 
         ``pose`` (x, y, yaw: a ``--start`` without a height) picks :meth:`storey_where_free`;
@@ -166,7 +168,7 @@ class Scene:
         """A fresh spec (same as :meth:`make_spec`)."""
         return self.make_spec()
 
-    def room_at(self, xy) -> str | None:
+    def room_at(self, xy: np.ndarray | Sequence[float]) -> str | None:
         """Name of the room containing world xy (m), or None."""
         for r in self.rooms:
             if r.contains(xy):
@@ -206,14 +208,14 @@ def _default_start(grid: WalkableGrid) -> tuple[float, float, float]:
 
     clearance = ndimage.distance_transform_edt(grid.largest_component)
     ij = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
-    xy = grid.cell_to_world(ij)
+    xy = grid.cell_to_world(np.asarray(ij))
     return (float(xy[0]), float(xy[1]), 0.0)
 
 
 def load_scene(
     source: str | os.PathLike,
     *,
-    up_axis: str | None = None,
+    up_axis: UpAxisChoice | None = None,
     scale: float | None = None,
     episodes: str | os.PathLike | None = None,
     walkable: WalkableParams | None = None,

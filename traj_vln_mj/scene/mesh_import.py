@@ -326,7 +326,7 @@ def _to_rgb_array(image: Image.Image, max_side: int) -> np.ndarray:
 def _material_of(visual: object, max_side: int) -> tuple[tuple[float, ...], np.ndarray | None]:
     """(rgba in [0,1], texture or None) of a trimesh TextureVisuals material."""
     mat = getattr(visual, "material", None)
-    rgba = (1.0, 1.0, 1.0, 1.0)
+    rgba: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     image = None
     if mat is None:
         return rgba, None
@@ -342,7 +342,7 @@ def _material_of(visual: object, max_side: int) -> tuple[tuple[float, ...], np.n
     tex = _to_rgb_array(image, max_side) if isinstance(image, Image.Image) else None
     if tex is not None and len(rgba) == 4 and rgba[3] == 0:
         rgba = (rgba[0], rgba[1], rgba[2], 1.0)
-    return tuple(rgba), tex  # type: ignore[return-value]
+    return tuple(rgba), tex
 
 
 def bake_palette(face_rgb: np.ndarray, block: int = 4) -> tuple[np.ndarray, np.ndarray]:
@@ -389,6 +389,8 @@ def _scene_meshes(path: Path) -> list[trimesh.Trimesh]:
         raise EmptyMeshError(
             f"could not read mesh {path}: {exc}; is it a valid {path.suffix} file?"
         ) from exc
+    if not isinstance(loaded, trimesh.Scene):  # force="scene" always gives one
+        raise EmptyMeshError(f"could not read mesh {path} as a scene (got {type(loaded).__name__})")
     meshes: list[trimesh.Trimesh] = []
     for node in loaded.graph.nodes_geometry:
         transform, geom_name = loaded.graph[node]
@@ -401,7 +403,9 @@ def _scene_meshes(path: Path) -> list[trimesh.Trimesh]:
     return meshes
 
 
-def _visual_key_and_material(mesh: trimesh.Trimesh, max_side: int):
+def _visual_key_and_material(
+    mesh: trimesh.Trimesh, max_side: int
+) -> tuple[tuple, tuple[float, ...], np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """(group key, rgba, texture, per-vertex uv or None, baked per-face uv or None)."""
     vis = mesh.visual
     if isinstance(vis, trimesh.visual.TextureVisuals):
@@ -474,7 +478,11 @@ def _read_parts(
         verts = np.concatenate(g.verts).astype(np.float32)
         faces = np.concatenate(g.faces)
         has_uv = g.texture is not None and all(u is not None for u in g.uvs)
-        uvs = np.concatenate(g.uvs).astype(np.float32) if has_uv else None
+        uvs = (
+            np.concatenate([u for u in g.uvs if u is not None]).astype(np.float32)
+            if has_uv
+            else None
+        )
         parts.extend(
             _chunk(
                 f"part{gi}",
@@ -493,7 +501,7 @@ def _read_parts(
     sample = world_tris[up_axis_mod.sample_faces(len(world_tris))]
     ftris = floor_triangles(sample, floor_z, max(0.04, 0.005 * extent_z))
     scale_check = up_axis_mod.check_scale(ftris[..., :2] if len(ftris) else world_tris[..., :2])
-    if not scale_check.plausible:
+    if scale_check.suggested_scale is not None:  # not plausible
         new = float(opts.scale) * float(scale_check.suggested_scale)
         notes.append(
             f"{path}: the floor is {scale_check.floor_across_m:.3g} m across at scale "
@@ -625,11 +633,12 @@ def _save_parts(
 ) -> None:
     """Write parts into an (uncommitted, temporary) cache entry directory."""
     arrays: dict[str, np.ndarray] = {}
+    part_entries: list[dict[str, object]] = []
     manifest = {
         "floor_z": floor_z,
         "placement": placement.as_dict(),
         "storeys": list(storeys),
-        "parts": [],
+        "parts": part_entries,
     }
     tex_names: dict[int, str] = {}
     for i, p in enumerate(parts):
@@ -645,7 +654,7 @@ def _save_parts(
                     dirpath / tex_names[id(p.texture)], compress_level=1
                 )
             tex_file = tex_names[id(p.texture)]
-        manifest["parts"].append(
+        part_entries.append(
             {
                 "name": p.name,
                 "rgba": list(p.rgba),
@@ -654,7 +663,8 @@ def _save_parts(
             }
         )
     with open(dirpath / "parts.npy.npz", "wb") as f:
-        np.savez(f, **arrays)
+        # numpy's stub types **kwds against the keyword-only allow_pickle: bool
+        np.savez(f, **arrays)  # type: ignore[arg-type]
     (dirpath / "manifest.json").write_text(json.dumps(manifest))
 
 

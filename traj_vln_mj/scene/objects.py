@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ class Room:
     min_xy: tuple[float, float]
     max_xy: tuple[float, float]
 
-    def contains(self, xy) -> bool:
+    def contains(self, xy: np.ndarray | Sequence[float]) -> bool:
         """Whether world xy (m) lies inside the footprint (edges included)."""
         return bool(
             self.min_xy[0] <= xy[0] <= self.max_xy[0] and self.min_xy[1] <= xy[1] <= self.max_xy[1]

@@ -11,6 +11,7 @@ is the command line.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,7 +43,7 @@ class Preview:
     views: dict[str, np.ndarray] = field(repr=False)
 
 
-def _fmt(v) -> str:
+def _fmt(v: np.ndarray | Sequence[float]) -> str:
     return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
 
 

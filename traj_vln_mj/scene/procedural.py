@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -125,7 +126,8 @@ class _Builder:
         self.materials: dict[str, Material] = {}
 
     def material(self, name: str, pattern: str, color: Sequence[int], size: int = 256) -> str:
-        self.materials.setdefault(name, Material(pattern, tuple(int(c) for c in color), size))
+        red, green, blue = (int(c) for c in color)
+        self.materials.setdefault(name, Material(pattern, (red, green, blue), size))
         return name
 
     def add(self, mat: str, verts: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> None:
@@ -231,13 +233,15 @@ def _paint(b: _Builder, color: RGB) -> str:
     return b.material(f"paint_{color[0]}_{color[1]}_{color[2]}", "noise", color, size=128)
 
 
-def _legs(b: _Builder, mat: str, w: float, d: float, h: float, t: np.ndarray, s: float = 0.06):
+def _legs(
+    b: _Builder, mat: str, w: float, d: float, h: float, t: np.ndarray, s: float = 0.06
+) -> None:
     for sx in (-1, 1):
         for sy in (-1, 1):
             b.box(mat, (sx * (w / 2 - s), sy * (d / 2 - s), h / 2), (s, s, h), t)
 
 
-def _sofa(b, w, d, h, t, color):
+def _sofa(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     m = _fabric(b, color)
     b.box(m, (0, 0.05, 0.21), (w - 0.3, d - 0.1, 0.42), t)
     b.box(m, (0, -d / 2 + 0.1, h / 2), (w, 0.2, h), t)
@@ -245,27 +249,27 @@ def _sofa(b, w, d, h, t, color):
         b.box(m, (sx * (w / 2 - 0.1), 0, 0.3), (0.2, d, 0.6), t)
 
 
-def _table(b, w, d, h, t, color):
+def _table(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     m = _wood(b, color)
     b.box(m, (0, 0, h - 0.025), (w, d, 0.05), t)
     _legs(b, m, w, d, h - 0.05, t)
 
 
-def _chair(b, w, d, h, t, color):
+def _chair(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     m = _wood(b, color)
     b.box(m, (0, 0, 0.45), (w, d, 0.05), t)
     b.box(m, (0, -d / 2 + 0.03, (0.45 + h) / 2), (w, 0.05, h - 0.45), t)
     _legs(b, m, w, d, 0.43, t, 0.04)
 
 
-def _bed(b, w, d, h, t, color):
+def _bed(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(_wood(b), (0, 0, 0.2), (w, d, 0.4), t)
     b.box(_fabric(b, color), (0, 0.05, 0.5), (w - 0.1, d - 0.2, 0.2), t)
     b.box(_fabric(b, (240, 240, 245)), (0, -d / 2 + 0.35, 0.65), (w - 0.5, 0.35, 0.12), t)
     b.box(_wood(b), (0, -d / 2 + 0.04, h / 2), (w, 0.08, h), t)
 
 
-def _fireplace(b, w, d, h, t, color):
+def _fireplace(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     s = b.material("stone", "stone", color)
     b.box(s, (-w / 2 + 0.2, 0, h / 2), (0.4, d, h), t)
     b.box(s, (w / 2 - 0.2, 0, h / 2), (0.4, d, h), t)
@@ -274,7 +278,7 @@ def _fireplace(b, w, d, h, t, color):
     b.box(_wood(b, (90, 60, 40)), (0, 0.05, h + 0.03), (w + 0.2, d + 0.1, 0.06), t)
 
 
-def _counter(b, w, d, h, t, color):
+def _counter(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(_paint(b, color), (0, 0, (h - 0.04) / 2), (w, d, h - 0.04), t)
     b.box(
         b.material("countertop", "stone", (70, 70, 75)),
@@ -284,11 +288,11 @@ def _counter(b, w, d, h, t, color):
     )
 
 
-def _cabinet(b, w, d, h, t, color):
+def _cabinet(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(_paint(b, color), (0, 0, h / 2), (w, d, h), t)
 
 
-def _bookshelf(b, w, d, h, t, color):
+def _bookshelf(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     m = _wood(b, color)
     for sx in (-1, 1):
         b.box(m, (sx * (w / 2 - 0.02), 0, h / 2), (0.04, d, h), t)
@@ -317,21 +321,21 @@ BOOK_COLORS: tuple[RGB, ...] = (
 )
 
 
-def _tv(b, w, d, h, t, color):
+def _tv(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     _cabinet(b, w, d, 0.5, t, color)
     b.box(_paint(b, (15, 15, 18)), (0, 0, 0.5 + 0.35), (w * 0.8, 0.05, 0.6), t)
 
 
-def _door(b, w, d, h, t, color):
+def _door(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(_wood(b, color), (0, 0, h / 2), (w, d, h), t)
     b.box(_paint(b, (200, 190, 120)), (w / 2 - 0.08, -d / 2 - 0.03, 1.0), (0.1, 0.04, 0.03), t)
 
 
-def _rug(b, w, d, h, t, color):
+def _rug(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(b.material(f"rug_{color}", "rug", color), (0, 0, h / 2), (w, d, h), t)
 
 
-def _plant(b, w, d, h, t, color):
+def _plant(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.cylinder(
         b.material("terracotta", "noise", (170, 90, 60), 128), (0, 0, 0.18), w * 0.4, 0.36, t
     )
@@ -345,12 +349,15 @@ def _plant(b, w, d, h, t, color):
     b.cylinder(_wood(b, (90, 70, 40)), (0, 0, (0.36 + h - 0.4) / 2), 0.02, h - 0.76, t, 6)
 
 
-def _box(b, w, d, h, t, color):
+def _box(b: _Builder, w: float, d: float, h: float, t: np.ndarray, color: RGB) -> None:
     b.box(_paint(b, color), (0, 0, h / 2), (w, d, h), t)
 
 
+FurnitureBuilder = Callable[[_Builder, float, float, float, np.ndarray, RGB], None]
+"""Adds one furniture kind to a builder: (builder, w, d, h m, world_T_object 4x4, colour)."""
+
 # kind -> (builder, default size (w, d, h) in metres, default colour of the main material: sRGB)
-FURNITURE: dict[str, tuple] = {
+FURNITURE: dict[str, tuple[FurnitureBuilder, tuple[float, float, float], RGB]] = {
     "sofa": (_sofa, (2.0, 0.9, 0.85), (80, 95, 130)),
     "armchair": (_sofa, (0.95, 0.9, 0.85), (80, 95, 130)),
     "coffee_table": (_table, (1.1, 0.6, 0.42), (120, 80, 50)),
@@ -382,7 +389,7 @@ def _room_of(rooms: Sequence[RoomSpec], xy: Sequence[float]) -> str | None:
     return None
 
 
-def _edges(room: RoomSpec, half_t: float):
+def _edges(room: RoomSpec, half_t: float) -> list[tuple[str, float, float, float, int, float]]:
     """The 4 inner wall lines of a room: (fixed axis, fixed coord (inner face), lo, hi, normal)."""
     (x0, y0), (x1, y1) = room.min_xy, room.max_xy
     return [
@@ -474,9 +481,9 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
                             (inner, along, DOOR_HEIGHT),
                             (line, along, DOOR_HEIGHT),
                         ]
-                    q = np.asarray(q, float)
-                    b.quad(trim, q)  # double-sided: both windings
-                    b.quad(trim, q[[1, 0, 3, 2]])
+                    jamb = np.asarray(q, float)
+                    b.quad(trim, jamb)  # double-sided: both windings
+                    b.quad(trim, jamb[[1, 0, 3, 2]])
                 cursor = ob
             _wall_quad(b, wm, axis, inner, normal, cursor, a1, 0.0, hgt)
     objects: list[PlacedObject] = []
@@ -486,7 +493,8 @@ def build_apartment(spec: ApartmentSpec) -> tuple[_Builder, tuple[PlacedObject, 
         fn, default, default_color = FURNITURE[f.kind]
         w, d, h = f.size or default
         t = _pose(f.at, f.yaw)
-        color = tuple(int(c) for c in (f.color or default_color))
+        red, green, blue = (int(c) for c in (f.color or default_color))
+        color = (red, green, blue)
         fn(b, w, d, h, t, color)
         corners = np.array([[sx * w / 2, sy * d / 2] for sx in (-1, 1) for sy in (-1, 1)])
         wc = corners @ t[:2, :2].T + t[:2, 3]
@@ -530,7 +538,7 @@ def to_trimesh_scene(builder: _Builder, seed: int = 0) -> trimesh.Scene:
     return scene
 
 
-def generate_glb(spec: ApartmentSpec, cache_dir: str | Path | None = None) -> Path:
+def generate_glb(spec: ApartmentSpec, cache_dir: str | os.PathLike[str] | None = None) -> Path:
     """Generate (or reuse from the cache) the GLB of a layout; returns its path (y-up)."""
     root = cache_mod.cache_root(cache_dir)
     key = spec.digest()

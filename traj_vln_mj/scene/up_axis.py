@@ -189,7 +189,13 @@ class _Sheets(NamedTuple):
 
 
 def _axis_sheets(
-    k: int, horiz: np.ndarray, area: np.ndarray, cen: np.ndarray, box, pts, pts_face
+    k: int,
+    horiz: np.ndarray,
+    area: np.ndarray,
+    cen: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    pts: np.ndarray,
+    pts_face: np.ndarray,
 ) -> _Sheets:
     """Big planes along axis k: windows of 3 bins holding >= BIG_PLANE_FRACTION of the heaviest
     window's area whose footprint is >= BIG_PLANE_COVER of the largest such footprint (so a
@@ -286,7 +292,13 @@ def _support_cue(h: np.ndarray, w: np.ndarray, levels: np.ndarray) -> float | No
 
 
 def _axis_cues(
-    k: int, sh: _Sheets, unit: np.ndarray, area: np.ndarray, cen: np.ndarray, things, box
+    k: int,
+    sh: _Sheets,
+    unit: np.ndarray,
+    area: np.ndarray,
+    cen: np.ndarray,
+    things: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
 ) -> dict[str, float]:
     """Signed cues in [-1, 1] for +axis k (see the module doc); a cue without data is left out.
 
@@ -350,7 +362,7 @@ def axis_evidence(triangles: np.ndarray) -> dict[str, AxisEvidence]:
     out = {}
     for k, (name, sh) in enumerate(zip("xyz", sheets, strict=True)):
         grid = _Grid.along(k, box)
-        walls = np.delete(structure, k, axis=1).any(1)  # planes standing along k
+        walls = np.asarray(np.delete(structure, k, axis=1).any(1))  # planes along k
         in_walls = np.isin(grid.cells(cen), grid.cells(pts[walls[pts_face]]))
         things = ~structure.any(1) & ~in_walls
         cues = _axis_cues(k, sh, unit, area, cen, things, box)
@@ -513,7 +525,10 @@ class Placement:
 
 
 def place(
-    triangles_file: np.ndarray, requested: str | None, format_default: str | None, source: str
+    triangles_file: np.ndarray | None,
+    requested: str | None,
+    format_default: str | None,
+    source: str,
 ) -> tuple[str, PlacementSource, UpAxisDetection | None, list[str]]:
     """(up axis, why, detection, warnings) for a file: ``requested`` wins unless "auto"/None.
 
@@ -521,8 +536,10 @@ def place(
     :class:`~traj_vln_mj.scene.errors.AmbiguousUpAxisError` for a file without a convention
     (``format_default`` None: OBJ, PLY, STL) whose detection is ambiguous.
     """
-    if requested not in (None, "auto"):
-        return requested, "given", None, []  # type: ignore[return-value]
+    if requested is not None and requested != "auto":
+        return requested, "given", None, []
+    if triangles_file is None:
+        raise TypeError(f"{source}: the triangles are needed to detect the up axis")
     det = detect_up_axis(triangles_file)
     axis, why = choose_up_axis(det, format_default)
     notes = []

@@ -15,7 +15,8 @@ fast-marching method (scikit-fmm) restricted to the free cells of the goal's con
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -150,7 +151,7 @@ class DistanceField:
     #: Smooth paths instead of shortcutting them (keeps a clearance-weighted path off the walls).
     keep_clearance: bool = False
 
-    def distance(self, xy: Sequence[float]) -> float:
+    def distance(self, xy: np.ndarray | Sequence[float]) -> float:
         """Geodesic distance (m) from world ``xy`` to the goal; inf if unreachable/outside.
 
         Off-grid-centre points take min over the 4 surrounding reachable cells of
@@ -181,7 +182,7 @@ class DistanceField:
         c = g.cell_to_world((ni, nj))
         return float(self.values[ni, nj] + np.hypot(*(p - c)))
 
-    def path(self, start_xy: Sequence[float], spacing: float = 0.2) -> np.ndarray:
+    def path(self, start_xy: np.ndarray | Sequence[float], spacing: float = 0.2) -> np.ndarray:
         """Shortest path (N, 2) world m from start to the goal, points <= ``spacing`` apart.
 
         Descends the distance field cell by cell (8-neighbourhood), then shortcuts with line of
@@ -231,7 +232,7 @@ def _dedupe(poly: np.ndarray, eps: float = 1e-9) -> np.ndarray:
     return poly[keep]
 
 
-def shortcut(poly: np.ndarray, visible) -> np.ndarray:
+def shortcut(poly: np.ndarray, visible: Callable[[np.ndarray, np.ndarray], bool]) -> np.ndarray:
     """Greedy line-of-sight simplification: from each kept point jump to the farthest visible."""
     if len(poly) <= 2:
         return poly
@@ -296,7 +297,8 @@ class WalkableGrid:
     @property
     def shape(self) -> tuple[int, int]:
         """(H, W) = (rows along y, columns along x)."""
-        return tuple(self.free.shape)  # type: ignore[return-value]
+        h, w = self.free.shape
+        return (h, w)
 
     def world_to_cell(self, xy: np.ndarray | Sequence[float]) -> np.ndarray:
         """Cell indices (i, j) (int, (2,) or (N, 2)) of world xy (m); may be out of bounds."""
@@ -332,7 +334,7 @@ class WalkableGrid:
         _, idx = ndimage.distance_transform_edt(~self.free, return_indices=True)
         return idx
 
-    def snap(self, xy: Sequence[float], max_distance: float = np.inf) -> np.ndarray:
+    def snap(self, xy: np.ndarray | Sequence[float], max_distance: float = np.inf) -> np.ndarray:
         """Centre (2,) of the free cell nearest to world xy, or xy itself if it is free.
 
         Raises ValueError if the grid has no free cell or the nearest is farther than max_distance.
@@ -355,14 +357,14 @@ class WalkableGrid:
         labels, _ = ndimage.label(self.free)
         return labels
 
-    def component_at(self, xy: Sequence[float]) -> int:
+    def component_at(self, xy: np.ndarray | Sequence[float]) -> int:
         """Label (>= 1) of the connected free component holding world xy; 0 if xy is not free."""
         if not self.is_free(xy):
             return 0
         i, j = self.world_to_cell(np.asarray(xy, float)[:2])
         return int(self._labels[i, j])
 
-    def reachable_from(self, start_xy: Sequence[float]) -> np.ndarray:
+    def reachable_from(self, start_xy: np.ndarray | Sequence[float]) -> np.ndarray:
         """Bool (H, W) mask of the free cells the robot can reach from world ``start_xy``.
 
         All False when the start is not on a free cell. Free cells outside the mask (inside a
@@ -374,7 +376,10 @@ class WalkableGrid:
         return self._labels == label
 
     def snap_reachable(
-        self, start_xy: Sequence[float], xy: Sequence[float], max_distance: float = np.inf
+        self,
+        start_xy: np.ndarray | Sequence[float],
+        xy: np.ndarray | Sequence[float],
+        max_distance: float = np.inf,
     ) -> np.ndarray | None:
         """Centre (2,) of the cell reachable from ``start_xy`` nearest to world xy (xy itself
         when it is reachable); None if none is within ``max_distance`` m or the start is not free.
@@ -410,7 +415,9 @@ class WalkableGrid:
         """(H, W) distance (m) from each free cell centre to the nearest non-free cell."""
         return ndimage.distance_transform_edt(self.free) * self.resolution
 
-    def distance_field(self, goal_xy: Sequence[float], clearance: float = 0.0) -> DistanceField:
+    def distance_field(
+        self, goal_xy: np.ndarray | Sequence[float], clearance: float = 0.0
+    ) -> DistanceField:
         """Geodesic distance field to ``goal_xy`` (snapped to the nearest free cell if needed).
 
         With ``clearance`` > 0 the field is a travel time (s at 1 m/s) whose speed falls
@@ -453,8 +460,8 @@ class WalkableGrid:
 
     def safe_path(
         self,
-        a_xy: Sequence[float],
-        b_xy: Sequence[float],
+        a_xy: np.ndarray | Sequence[float],
+        b_xy: np.ndarray | Sequence[float],
         clearance: float = 0.3,
         spacing: float = 0.2,
     ) -> np.ndarray:
@@ -465,7 +472,9 @@ class WalkableGrid:
         """
         return self.distance_field(b_xy, clearance).path(a_xy, spacing)
 
-    def reachable(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> bool:
+    def reachable(
+        self, a_xy: np.ndarray | Sequence[float], b_xy: np.ndarray | Sequence[float]
+    ) -> bool:
         """True if ``b`` can be walked to from ``a``: both snapped to their nearest free cell lie
         in one connected free component (4-connected, as the fast marching and the paths, which
         never cut a corner, move; see :meth:`reachable_from`)."""
@@ -473,7 +482,9 @@ class WalkableGrid:
         ib = tuple(self.world_to_cell(self.snap(b_xy)))
         return bool(self._labels[ia] == self._labels[ib])
 
-    def geodesic_distance(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> float:
+    def geodesic_distance(
+        self, a_xy: np.ndarray | Sequence[float], b_xy: np.ndarray | Sequence[float]
+    ) -> float:
         """Geodesic distance (m) from a to b over free cells; inf if unreachable.
 
         Both points are snapped to their nearest free cell; inf when those cells lie in
@@ -482,12 +493,17 @@ class WalkableGrid:
         return self.distance_field(b_xy).distance(a_xy)
 
     def shortest_path(
-        self, a_xy: Sequence[float], b_xy: Sequence[float], spacing: float = 0.2
+        self,
+        a_xy: np.ndarray | Sequence[float],
+        b_xy: np.ndarray | Sequence[float],
+        spacing: float = 0.2,
     ) -> np.ndarray:
         """Shortest free path (N, 2) world m from a to b (see :meth:`DistanceField.path`)."""
         return self.distance_field(b_xy).path(a_xy, spacing)
 
-    def segment_free(self, a_xy: Sequence[float], b_xy: Sequence[float]) -> bool:
+    def segment_free(
+        self, a_xy: np.ndarray | Sequence[float], b_xy: np.ndarray | Sequence[float]
+    ) -> bool:
         """True if every cell along the straight segment a -> b (world m) is free."""
         a = np.asarray(a_xy, float)[:2]
         b = np.asarray(b_xy, float)[:2]
@@ -495,7 +511,7 @@ class WalkableGrid:
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(np.all(self.is_free(a + t * (b - a))))
 
-    def save(self, path) -> None:
+    def save(self, path: str | os.PathLike[str]) -> None:
         """Write the grid (arrays and parameters) as an ``.npz`` file (see :meth:`load`)."""
         floor = self.floor if self.floor is not None else np.zeros((0, 0), bool)
         with open(path, "wb") as f:
@@ -509,7 +525,7 @@ class WalkableGrid:
             )
 
     @classmethod
-    def load(cls, path) -> WalkableGrid:
+    def load(cls, path: str | os.PathLike[str]) -> WalkableGrid:
         """Read a grid written by :meth:`save` (raises OSError / ValueError / KeyError if bad)."""
         with np.load(path) as d:
             free = np.asarray(d["free"], bool)
