@@ -16,6 +16,7 @@ coordinates (OpenCV), so the image spans ``[-0.5, width - 0.5] x [-0.5, height -
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -43,7 +44,7 @@ CAMLINK_T_CAM = np.array(
 # --- rigid transforms -----------------------------------------------------------------------------
 
 
-def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+def make_transform(rotation: np.ndarray, translation: np.ndarray | Sequence[float]) -> np.ndarray:
     """4x4 transform from a 3x3 rotation and a translation (metres)."""
     out = np.eye(4)
     out[:3, :3] = np.asarray(rotation, dtype=np.float64)

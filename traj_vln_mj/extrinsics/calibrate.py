@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
@@ -41,6 +41,11 @@ from traj_vln_mj.extrinsics.joint_fit import (
 )
 from traj_vln_mj.extrinsics.views import WaistPose
 from traj_vln_mj.robot.body_state import BodyState
+
+if TYPE_CHECKING:
+    from traj_vln_mj.extrinsics.calibration_scene import CalibrationRig
+    from traj_vln_mj.extrinsics.target import CalibrationTarget
+    from traj_vln_mj.sensors import Frame, FrameSource
 
 _MOUNT_UNITS = (1000.0, 1000.0, 1000.0, 180 / math.pi, 180 / math.pi, 180 / math.pi)
 
@@ -115,15 +120,41 @@ def coverage(
 class Shot(NamedTuple):
     """One pose's frame (a :class:`~traj_vln_mj.sensors.Frame`) and body state."""
 
-    frame: object
+    frame: Frame
     body: BodyState
+
+
+class BodyStateSource(Protocol):
+    """Whatever reports the robot's joint positions and pelvis attitude (a plant)."""
+
+    def body_state(self) -> BodyState:
+        """Joint positions and pelvis attitude / height now."""
+        ...
+
+
+class PosedRobot(Protocol):
+    """A robot :func:`record_poses` drives through waist poses (:class:`SimulatedRobot`,
+    :class:`GuidedRobot`)."""
+
+    @property
+    def camera(self) -> str:
+        """The camera whose frames are taken."""
+        ...
+
+    def take(self, pose: WaistPose) -> Shot:
+        """Put the waist at ``pose`` and take a frame with the body state."""
+        ...
+
+    def close(self) -> None:
+        """Release what the robot holds."""
+        ...
 
 
 @dataclass
 class SimulatedRobot:
     """The kinematic G1 in the calibration scene, posed by its waist (see :func:`build_rig`)."""
 
-    rig: object
+    rig: CalibrationRig
     camera: str
     image_noise: float = 0.0
     seed: int = 0
@@ -153,8 +184,8 @@ class SimulatedRobot:
 class GuidedRobot:
     """The real robot: a person sets each pose; frames from a RealSense, states over DDS."""
 
-    frames: object
-    plant: object | None
+    frames: FrameSource
+    plant: BodyStateSource | None
     camera: str
     ask: Callable[[str], str] = input
 
@@ -176,10 +207,10 @@ class GuidedRobot:
 
 
 def record_poses(
-    robot,
+    robot: PosedRobot,
     poses: Sequence[WaistPose],
     recording: Path,
-    target,
+    target: CalibrationTarget,
     mounts_path: Path,
     cfg: JointFitConfig,
     *,

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.base import Plant, PlantKind
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import transform_points
@@ -67,7 +68,7 @@ def _add_mat(
 def calibration_spec(
     target: CalibrationTarget,
     *,
-    floor_rgb=(0.45, 0.45, 0.43),
+    floor_rgb: tuple[float, float, float] = (0.45, 0.45, 0.43),
     base_T_layout: np.ndarray | None = None,
 ) -> mujoco.MjSpec:
     """MjSpec of the calibration scene without the robot: grey floor, the mat, even lighting.
@@ -118,7 +119,7 @@ class CalibrationRig:
     robot: RobotState
     sensors: RgbdSensors
     #: The physics plant the robot stands on (None: posed kinematically in the stand pose).
-    plant: object | None = None
+    plant: Plant | None = None
 
     def render(self, camera: str) -> Frame:
         """RGB-D frame of ``camera`` (depth metres, NaN where invalid)."""
@@ -165,7 +166,7 @@ def build_rig(
     mounts: Mapping[str, CameraMount],
     target: CalibrationTarget | None = None,
     *,
-    robot_xml=None,
+    robot_xml: str | Path | None = None,
     depth_noise: bool = False,
     seed: int = 0,
     joints: Mapping[str, float] | None = None,

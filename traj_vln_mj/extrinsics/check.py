@@ -15,7 +15,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from traj_vln_mj.errors import CalibrationError
@@ -50,6 +52,12 @@ class MarkerError:
     error: tuple[float, float, float]
     error_norm: float
     error_xy: float
+
+
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    """A 3-vector as a tuple of floats."""
+    x, y, z = (float(c) for c in v)
+    return (x, y, z)
 
 
 def marker_center_pixel(corners: np.ndarray) -> np.ndarray:
@@ -99,9 +107,9 @@ def marker_errors(
             MarkerError(
                 id=mid,
                 pixel=(float(uv[0]), float(uv[1])),
-                known=tuple(map(float, known[mid])),
-                measured=tuple(map(float, p)),
-                error=tuple(map(float, e)),
+                known=_xyz(known[mid]),
+                measured=_xyz(p),
+                error=_xyz(e),
                 error_norm=float(np.linalg.norm(e)),
                 error_xy=float(np.linalg.norm(e[:2])),
             )
@@ -206,7 +214,7 @@ def check_intrinsics(
     )
 
 
-def rendered_intrinsics(model, cam_id: int) -> Intrinsics:
+def rendered_intrinsics(model: mujoco.MjModel, cam_id: int) -> Intrinsics:
     """The pinhole K a compiled MuJoCo camera renders (``resolution``, ``sensorsize``,
     ``intrinsic``; the inverse of what ``traj_vln_mj.robot.model`` writes)."""
     w, h = (int(v) for v in model.cam_resolution[cam_id])
@@ -248,7 +256,7 @@ def mujoco_vs_pinocchio(
     mounts: Mapping[str, CameraMount],
     camera: str,
     *,
-    robot_xml=None,
+    robot_xml: str | Path | None = None,
     joints: Mapping[str, float] | None = None,
 ) -> dict:
     """``base_T_cam`` of ``camera`` from MuJoCo (a calibration rig built with ``mounts``) and from

@@ -95,7 +95,9 @@ class FloorFit:
     plane: Plane
 
 
-def floor_points_cam(frame: RgbdFrame, stride: int = 4, depth_range=(0.1, 10.0)) -> np.ndarray:
+def floor_points_cam(
+    frame: RgbdFrame, stride: int = 4, depth_range: tuple[float, float] = (0.1, 10.0)
+) -> np.ndarray:
     """(N, 3) optical-frame points (metres) of every ``stride``-th pixel with valid depth."""
     h, w = frame.depth.shape
     rows, cols = np.mgrid[0:h:stride, 0:w:stride]
@@ -120,7 +122,7 @@ def fit_floor(
     noise: DepthNoise | None = None,
     noise_f_px: float = D435_DEPTH_F_PX,
     base_tolerance_m: float = 0.005,
-    depth_range=(0.1, 10.0),
+    depth_range: tuple[float, float] = (0.1, 10.0),
     surface_height_m: float = 0.0,
     seed: int = 0,
 ) -> FloorFit:
@@ -193,7 +195,9 @@ class TargetFit:
     fused_rms_px: float | None
 
 
-def _reproj_residual(base_T_cam, uv, pts, k: Intrinsics) -> np.ndarray:
+def _reproj_residual(
+    base_T_cam: np.ndarray, uv: np.ndarray, pts: np.ndarray, k: Intrinsics
+) -> np.ndarray:
     proj, _ = project_points(transform_points(invert_transform(base_T_cam), pts), k)
     r = (proj - uv).ravel()
     return np.nan_to_num(r, nan=1e3)
@@ -289,7 +293,7 @@ def fit_frame(
     target: CalibrationTarget,
     *,
     mode: str = "auto",
-    depth_range=(0.1, 10.0),
+    depth_range: tuple[float, float] = (0.1, 10.0),
     min_points: int = 12,
     noise_f_px: float = D435_DEPTH_F_PX,
 ) -> FitResult:

@@ -30,9 +30,10 @@ from __future__ import annotations
 import collections
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -45,6 +46,9 @@ from traj_vln_mj.extrinsics.outputs import (
     encode_png,
 )
 from traj_vln_mj.geometry import Intrinsics
+
+if TYPE_CHECKING:  # recording imports this module's depth codec
+    from traj_vln_mj.recording import RecordedFrame, Recording
 
 COLOR_FILE = "color.png"
 DEPTH_FILE = "depth.png"
@@ -208,7 +212,11 @@ def parse_intrinsics_json(
 
 
 def intrinsics_json(
-    k: Intrinsics, *, model: str = "none", coeffs=(0.0,) * 5, depth_scale: float = 0.001
+    k: Intrinsics,
+    *,
+    model: str = "none",
+    coeffs: Sequence[float] = (0.0,) * 5,
+    depth_scale: float = 0.001,
 ) -> dict[str, Any]:
     """pyrealsense2-style intrinsics dict (see the module docstring)."""
     return {
@@ -254,7 +262,7 @@ def read_frame(
     """Read and validate a frame folder (or explicit file paths; see the module docstring)."""
     base = Path(folder) if folder is not None else None
 
-    def pick(given, name):
+    def pick(given: str | Path | None, name: str) -> Path:
         if given is not None:
             return Path(given)
         if base is None:
@@ -363,7 +371,7 @@ def capture_realsense(
     is not installed or no camera streams.
     """
     try:
-        import pyrealsense2 as rs  # type: ignore[import-not-found]
+        import pyrealsense2 as rs
     except ImportError:
         raise CalibrationError(
             "live capture needs pyrealsense2 (pip install pyrealsense2); or record color.png, "
@@ -410,7 +418,9 @@ def capture_realsense(
     return frame
 
 
-def open_recorded_camera(folder: str | Path, camera: str):
+def open_recorded_camera(
+    folder: str | Path, camera: str
+) -> tuple[Recording, str, tuple[float, ...]]:
     """(recording, distortion model, coefficients) of ``camera`` in a recording
     (:mod:`traj_vln_mj.recording`); a camera it lacks is a :class:`CalibrationError` listing
     its cameras. Raises the recording's own errors for a bad folder."""
@@ -426,7 +436,9 @@ def open_recorded_camera(folder: str | Path, camera: str):
     return rec, (model if model in DISTORTION_MODELS else "none"), coeffs
 
 
-def recorded_rgbd_frame(record, model: str, coeffs, source: str) -> RgbdFrame:
+def recorded_rgbd_frame(
+    record: RecordedFrame, model: str, coeffs: tuple[float, ...], source: str
+) -> RgbdFrame:
     """An :class:`RgbdFrame` of one recorded frame with the joint states and pelvis attitude /
     height of its paired state (None without one)."""
     state = record.state

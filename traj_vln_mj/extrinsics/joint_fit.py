@@ -32,6 +32,7 @@ vertical axis changes no pixel). Degenerate sets are refused with the reason bef
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import NamedTuple
@@ -246,7 +247,9 @@ def group_layouts(theta: np.ndarray, cfg: JointFitConfig) -> list[np.ndarray]:
     ]
 
 
-def layout_points_in_base(pts: np.ndarray, groups, layouts: list[np.ndarray]) -> np.ndarray:
+def layout_points_in_base(
+    pts: np.ndarray, groups: np.ndarray | None, layouts: list[np.ndarray]
+) -> np.ndarray:
     """(N, 3) layout points in the base frame, each moved by its group's ``base_T_layout``."""
     if groups is None or len(layouts) == 1:
         return transform_points(layouts[0], pts)
@@ -261,7 +264,9 @@ def layout_points_in_base(pts: np.ndarray, groups, layouts: list[np.ndarray]) ->
 # --- residuals -----------------------------------------------------------------------------------
 
 
-def _view_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> list[np.ndarray]:
+def _view_residuals(
+    theta: np.ndarray, views: Sequence[View], cfg: JointFitConfig
+) -> list[np.ndarray]:
     M = mount_from_params(theta[:6])
     Ls = group_layouts(theta, cfg)
     out = []
@@ -273,7 +278,7 @@ def _view_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> list[np.nd
     return out
 
 
-def _depth_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarray:
+def _depth_residuals(theta: np.ndarray, views: Sequence[View], cfg: JointFitConfig) -> np.ndarray:
     """Depth residuals at the marker centres (pixel-equivalent units), empty without a scale."""
     if not cfg.depth_scale:
         return np.zeros(0)
@@ -291,7 +296,7 @@ def _depth_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarra
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def _data_residuals(theta: np.ndarray, views, cfg: JointFitConfig) -> np.ndarray:
+def _data_residuals(theta: np.ndarray, views: Sequence[View], cfg: JointFitConfig) -> np.ndarray:
     """Pixel residuals of every view, then the depth residuals (no prior rows)."""
     px = np.concatenate([e.ravel() for e in _view_residuals(theta, views, cfg)])
     return np.concatenate([px, _depth_residuals(theta, views, cfg)])
@@ -305,14 +310,14 @@ def _prior_weights(cfg: JointFitConfig) -> np.ndarray:
     return np.array(one * len(cfg.groups))
 
 
-def _residual_vector(theta, views, cfg: JointFitConfig) -> np.ndarray:
+def _residual_vector(theta: np.ndarray, views: Sequence[View], cfg: JointFitConfig) -> np.ndarray:
     r = _data_residuals(theta, views, cfg)
     if cfg.has_prior:
         r = np.concatenate([r, theta[6 : 6 + cfg.n_placement] * _prior_weights(cfg)])
     return r
 
 
-def _numeric_jacobian(theta, views, cfg: JointFitConfig) -> np.ndarray:
+def _numeric_jacobian(theta: np.ndarray, views: Sequence[View], cfg: JointFitConfig) -> np.ndarray:
     """Central-difference Jacobian of the data residuals (no prior rows)."""
     cols = []
     for j in range(len(theta)):
@@ -328,7 +333,11 @@ def _numeric_jacobian(theta, views, cfg: JointFitConfig) -> np.ndarray:
 
 
 def observability(
-    jac: np.ndarray, names: tuple[str, ...], *, tolerance: float = 1e-4, prior=None
+    jac: np.ndarray,
+    names: tuple[str, ...],
+    *,
+    tolerance: float = 1e-4,
+    prior: np.ndarray | None = None,
 ) -> Observability:
     """Rank analysis of a residual Jacobian ``jac`` (rows: residuals, columns: ``names``):
     singular values of the column-normalised Jacobian (so metres and radians compare), with the
@@ -355,7 +364,9 @@ def observability(
     )
 
 
-def distinct_poses(views, same_pose_deg: float = 0.5, same_pose_m: float = 0.005) -> list[int]:
+def distinct_poses(
+    views: Sequence[View], same_pose_deg: float = 0.5, same_pose_m: float = 0.005
+) -> list[int]:
     """Pose index of every view: views whose parent bodies lie within ``same_pose_deg`` and
     ``same_pose_m`` of each other's share one."""
     reps: list[np.ndarray] = []
@@ -373,7 +384,7 @@ def distinct_poses(views, same_pose_deg: float = 0.5, same_pose_m: float = 0.005
     return out
 
 
-def check_views(views, cfg: JointFitConfig) -> int:
+def check_views(views: Sequence[View], cfg: JointFitConfig) -> int:
     """Refuse a degenerate view set with the reason; returns the number of distinct poses."""
     if not views:
         raise DegenerateViewsError("no views with the target in them: nothing to fit")
@@ -406,7 +417,9 @@ def check_views(views, cfg: JointFitConfig) -> int:
     return n_poses
 
 
-def analyse_views(views, prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig | None = None):
+def analyse_views(
+    views: Sequence[View], prior_parent_T_camlink: np.ndarray, cfg: JointFitConfig | None = None
+) -> Observability:
     """Observability of ``views`` at the believed mount and the layout's placement (no fit)."""
     return predicted_uncertainty(views, prior_parent_T_camlink, cfg or JointFitConfig())[0]
 
@@ -422,7 +435,7 @@ def covariance(jac: np.ndarray, sigma_px: float, cfg: JointFitConfig) -> np.ndar
 
 
 def predicted_uncertainty(
-    views, parent_T_camlink: np.ndarray, cfg: JointFitConfig, sigma_px: float = 0.5
+    views: Sequence[View], parent_T_camlink: np.ndarray, cfg: JointFitConfig, sigma_px: float = 0.5
 ) -> tuple[Observability, np.ndarray]:
     """What ``views`` can give before any fit: the observability at the believed mount and the
     1-sigma of every parameter for detections with ``sigma_px`` noise (metres, radians)."""
@@ -447,7 +460,7 @@ def undetermined_message(obs: Observability) -> str:
 # --- the fit -------------------------------------------------------------------------------------
 
 
-def _solve(theta0, views, cfg):
+def _solve(theta0: np.ndarray, views: Sequence[View], cfg: JointFitConfig) -> np.ndarray:
     sol = least_squares(_residual_vector, theta0, args=(views, cfg), method="lm", x_scale="jac")
     return sol.x
 

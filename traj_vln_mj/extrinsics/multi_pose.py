@@ -72,7 +72,7 @@ def recorded_frames(folder: Path, camera: str, stride: int = 1) -> tuple[list[Rg
 def recording_serial(folder: Path, name: str) -> str:
     """The serial number the RealSense recording file names ("unknown" if unreadable)."""
     try:
-        import pyrealsense2 as rs  # type: ignore[import-not-found]
+        import pyrealsense2 as rs
 
         ctx = rs.context()
         dev = ctx.load_device(str(Path(folder) / name))
@@ -170,10 +170,10 @@ def gather_poses(
 
 def intrinsics_differences(
     configured: Intrinsics, device: Intrinsics, tolerance_px: float = 0.5
-) -> dict[str, dict[str, float]]:
+) -> dict[str, dict[str, float | bool | list[int]]]:
     """fx, fy, cx, cy (pixels) of the mounts file against the device's: each with both values,
     the difference and whether it exceeds ``tolerance_px``; also the image size."""
-    out = {}
+    out: dict[str, dict[str, float | bool | list[int]]] = {}
     for name in ("fx", "fy", "cx", "cy"):
         a, b = float(getattr(configured, name)), float(getattr(device, name))
         out[name] = {

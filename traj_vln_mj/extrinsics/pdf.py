@@ -18,13 +18,23 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from traj_vln_mj.extrinsics.target import CalibrationTarget
+
+if TYPE_CHECKING:
+    from reportlab.pdfgen.canvas import Canvas
+
+Square = tuple[float, float, float]
+"""A filled square of the mat: (a, b, side) in metres, mat edge coordinates."""
+Label = tuple[int, float, float]
+"""A marker label: (id, a, b) in metres, mat edge coordinates."""
 
 #: Points per metre (1 pt = 1/72 inch).
 PT_PER_M = 72.0 / 0.0254
@@ -65,12 +75,14 @@ class Tiling:
         return self.cols * self.rows
 
 
-def tiling(target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm: float = 12.0):
+def tiling(
+    target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm: float = 12.0
+) -> Tiling:
     """The tiling with the fewest sheets (portrait or landscape)."""
     paper = Paper(paper)
     w_m, h_m = (n * target.res for n in target.mat_size_px)
     margin = margin_mm / 1000.0
-    best = None
+    options: list[Tiling] = []
     for landscape in (False, True):
         pw, ph = PAPER_PT[paper]
         if landscape:
@@ -86,17 +98,18 @@ def tiling(target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm: 
             rows=rows,
             margin_m=margin,
         )
-        if best is None or t.n_pages < best.n_pages:
-            best = t
-    return best
+        options.append(t)
+    return min(options, key=lambda t: t.n_pages)  # the first of equals: portrait
 
 
-def _squares(target: CalibrationTarget):
+def _squares(target: CalibrationTarget) -> tuple[list[Square], list[Square], list[Label]]:
     """Black squares of the mat: (a, b, side) in metres, plus white cells: (a, b, side), and the
     marker labels (id, a, b) (text under each floor marker)."""
     res = target.res
     d = target.cv_dictionary()
-    black, white, labels = [], [], []
+    black: list[Square] = []
+    white: list[Square] = []
+    labels: list[Label] = []
 
     def marker(mid: int, a0: float, b0: float, side: float) -> None:
         bits = d.markerSize + 2
@@ -130,7 +143,9 @@ def _squares(target: CalibrationTarget):
     return black, white, labels
 
 
-def mat_pdf(target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm: float = 12.0):
+def mat_pdf(
+    target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm: float = 12.0
+) -> bytes:
     """PDF bytes of the mat tiled over sheets of ``paper`` (see the module docstring)."""
     from reportlab.pdfgen import canvas
 
@@ -149,7 +164,7 @@ def mat_pdf(target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm:
             tw = min(t.tile_m[0], w_m - a0) * PT_PER_M
             th = min(t.tile_m[1], h_m - b0) * PT_PER_M
 
-            def page_xy(a: float, b: float, a0=a0, b0=b0) -> tuple[float, float]:
+            def page_xy(a: float, b: float, a0: float = a0, b0: float = b0) -> tuple[float, float]:
                 return m + (a - a0) * PT_PER_M, ph - m - (b - b0) * PT_PER_M
 
             _draw_tile(c, black, white, labels, page_xy, (m, ph - m - th, tw, th), t, (a0, b0))
@@ -159,7 +174,16 @@ def mat_pdf(target: CalibrationTarget, paper: Paper | str = Paper.A4, margin_mm:
     return buf.getvalue()
 
 
-def _draw_tile(c, black, white, labels, page_xy, box, t: Tiling, origin) -> None:
+def _draw_tile(
+    c: Canvas,
+    black: list[Square],
+    white: list[Square],
+    labels: list[Label],
+    page_xy: Callable[[float, float], tuple[float, float]],
+    box: tuple[float, float, float, float],
+    t: Tiling,
+    origin: tuple[float, float],
+) -> None:
     x, y, w, h = box
     c.saveState()
     p = c.beginPath()
@@ -168,7 +192,7 @@ def _draw_tile(c, black, white, labels, page_xy, box, t: Tiling, origin) -> None
     a0, b0 = origin
     a1, b1 = a0 + t.tile_m[0], b0 + t.tile_m[1]
 
-    def visible(a, b, s):
+    def visible(a: float, b: float, s: float) -> bool:
         return a < a1 and a + s > a0 and b < b1 and b + s > b0
 
     c.setFillColorRGB(0, 0, 0)
@@ -190,7 +214,14 @@ def _draw_tile(c, black, white, labels, page_xy, box, t: Tiling, origin) -> None
     c.restoreState()
 
 
-def _draw_marks(c, box, t: Tiling, row: int, col: int, target: CalibrationTarget) -> None:
+def _draw_marks(
+    c: Canvas,
+    box: tuple[float, float, float, float],
+    t: Tiling,
+    row: int,
+    col: int,
+    target: CalibrationTarget,
+) -> None:
     x, y, w, h = box
     pw, ph = t.page_pt
     c.setStrokeColorRGB(0, 0, 0)

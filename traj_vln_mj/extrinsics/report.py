@@ -21,6 +21,8 @@ import dataclasses
 import datetime as dt
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NotRequired, TypedDict
 
 import cv2
 import numpy as np
@@ -96,7 +98,22 @@ def predicted(view: View, parent_T_camlink: np.ndarray, layouts: list[np.ndarray
     return uv
 
 
-def _rms(view: View, M, L) -> float:
+class ParamRow(TypedDict):
+    """One fitted parameter of the report, in report units (:func:`_display`)."""
+
+    name: str
+    unit: str
+    before: float
+    after: float
+    change: float
+    sigma: float
+    ci95: float
+    tolerance: float
+    truth: NotRequired[float]
+    error: NotRequired[float]
+
+
+def _rms(view: View, M: np.ndarray, L: list[np.ndarray]) -> float:
     e = predicted(view, M, L) - view.uv
     return float(np.sqrt(np.nanmean(np.sum(e**2, axis=1))))
 
@@ -120,10 +137,10 @@ def build_report(
     """JSON-ready report (see the module docstring)."""
     old = ps.mounts[ps.camera]
     before = initial_params(old.parent_T_camlink, cfg)
-    params = []
+    params: list[ParamRow] = []
     for i, name in enumerate(fit.names):
         b, a, s = before[i], fit.params[i], fit.std[i]
-        row = {
+        row: ParamRow = {
             "name": name,
             "unit": _unit(name),
             "before": _display(name, b),
@@ -134,10 +151,12 @@ def build_report(
             "tolerance": tol.of(name),
         }
         if ps.true_parent_T_camlink is not None:
+            layout = ps.true_base_T_layout
+            true_layout = layout if layout is not None else np.eye(4)  # as multi_pose sets it
             truth = np.concatenate(
                 [
                     mount_params(ps.true_parent_T_camlink),
-                    np.tile(layout_params(ps.true_base_T_layout, cfg.placement), len(cfg.groups)),
+                    np.tile(layout_params(true_layout, cfg.placement), len(cfg.groups)),
                     [1.0] if cfg.depth_scale else [],
                 ]
             )
@@ -185,7 +204,7 @@ def build_report(
         "placement_model": cfg.placement.value,
         "prior": (
             {"sigma_mm": 1000 * cfg.prior_sigma_m, "sigma_deg": cfg.prior_sigma_deg}
-            if cfg.has_prior
+            if cfg.prior_sigma_m is not None and cfg.prior_sigma_deg is not None  # has_prior
             else None
         ),
         "verdict": verdict,
@@ -343,7 +362,13 @@ def mounts_file(ps: PoseSet, new_mount: CameraMount, rep: dict) -> str:
     return mounts_toml(mounts, header)
 
 
-def overlay_grid(ps: PoseSet, M: np.ndarray, L: list, color, label: str) -> np.ndarray:
+def overlay_grid(
+    ps: PoseSet,
+    M: np.ndarray,
+    L: list[np.ndarray],
+    color: tuple[int, int, int],
+    label: str,
+) -> np.ndarray:
     """Every frame at half size in a grid: detected points (green) and predicted (``color``)."""
     tiles = []
     for f, v in zip(ps.frames, ps.views, strict=True):
@@ -385,7 +410,10 @@ def overlays(ps: PoseSet, fit: JointFit, cfg: JointFitConfig) -> tuple[np.ndarra
 
 
 def run_joint_fit(
-    ps: PoseSet, out, cfg: JointFitConfig | None = None, tol: Tolerance | None = None
+    ps: PoseSet,
+    out: str | Path,
+    cfg: JointFitConfig | None = None,
+    tol: Tolerance | None = None,
 ) -> dict:
     """Fit ``ps`` jointly and write ``mounts.toml``, ``report.md``, ``report.json`` and the
     overlays to ``out`` (everything computed first; nothing written on error)."""

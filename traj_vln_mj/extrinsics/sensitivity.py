@@ -197,6 +197,8 @@ def episode_effects(
                         )
                     finally:
                         planner.close()
+                    if res.metrics is None:  # only an episode without a goal has none
+                        raise ConfigError(f"{scene_name} {ep.episode_id}: no metrics (no goal)")
                     srs[name].append(res.metrics.sr)
                     nes[name].append(res.metrics.ne)
         finally:
@@ -205,20 +207,20 @@ def episode_effects(
     rows: list[EpisodeRow] = []
     for name, amount in cases:
         sr = mean_interval(srs[name])
-        delta = mean_interval(list(np.asarray(nes[name]) - base))
+        ne_delta = mean_interval(list(np.asarray(nes[name]) - base))
         rows.append(
             EpisodeRow(
                 parameter=name,
                 amount=float(amount),
                 unit=_unit(name) if name != "none" else "",
                 episodes=len(nes[name]),
-                sr=float(sr.mean),
+                sr=math.nan if sr.mean is None else sr.mean,
                 sr_lo=sr.lo,
                 sr_hi=sr.hi,
                 ne_m=float(np.mean(nes[name])),
-                ne_delta_m=float(delta.mean),
-                ne_delta_lo_m=delta.lo,
-                ne_delta_hi_m=delta.hi,
+                ne_delta_m=math.nan if ne_delta.mean is None else ne_delta.mean,
+                ne_delta_lo_m=ne_delta.lo,
+                ne_delta_hi_m=ne_delta.hi,
             )
         )
     return rows

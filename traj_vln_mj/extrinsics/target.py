@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -201,7 +202,7 @@ class CalibrationTarget:
         y = self.half_width - ab[:, 0] * self.res
         return np.stack([x, y, np.full(len(ab), self.thickness)], axis=1)
 
-    def base_to_mat(self, xy: np.ndarray) -> np.ndarray:
+    def base_to_mat(self, xy: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
         """(N, 2) base (x, y) -> (N, 2) mat edge coordinates (a, b)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         return np.stack(
@@ -299,7 +300,7 @@ def compact_target() -> CalibrationTarget:
     """A 1.2 x 0.9 m mat (25 A4 sheets): 8 markers of 14.4 cm and a 5 x 4 ChArUco board of 10 cm
     squares, near edge 0.55 m ahead; enough for the joint fit from several waist poses."""
     rows = ((0.66, (-0.46, 0.0, 0.46)), (1.0, (-0.46, 0.46)), (1.34, (-0.46, 0.0, 0.46)))
-    markers = []
+    markers: list[FloorMarker] = []
     for x, ys in rows:
         for y in ys:
             markers.append(FloorMarker(id=20 + len(markers), x=x, y=y))
@@ -314,7 +315,10 @@ def compact_target() -> CalibrationTarget:
 
 
 #: Built-in layouts by name (``extrinsics target --layout``).
-LAYOUTS = {"default": CalibrationTarget, "compact": compact_target}
+LAYOUTS: dict[str, Callable[[], CalibrationTarget]] = {
+    "default": CalibrationTarget,
+    "compact": compact_target,
+}
 
 
 def named_target(name: str) -> CalibrationTarget:

@@ -16,17 +16,22 @@ and pitch locked), so a 23-DoF pose set is yaw-only and needs the measured place
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from traj_vln_mj.extrinsics.detect import correspondences, detect_target
+from traj_vln_mj.extrinsics.detect import Detections, correspondences, detect_target
 from traj_vln_mj.extrinsics.frames_io import RgbdFrame
 from traj_vln_mj.extrinsics.joint_fit import View
 from traj_vln_mj.extrinsics.target import CalibrationTarget
 from traj_vln_mj.geometry import invert_transform
 from traj_vln_mj.robot.body_state import BodyState
+
+if TYPE_CHECKING:
+    from traj_vln_mj.extrinsics.calibration_scene import CalibrationRig
+    from traj_vln_mj.robot import PinocchioCameras
 
 DEG = math.pi / 180
 
@@ -101,7 +106,7 @@ def body_of(frame: RgbdFrame) -> BodyState:
 def view_from_frame(
     frame: RgbdFrame,
     target: CalibrationTarget,
-    pin,
+    pin: PinocchioCameras,
     camera: str,
 ) -> View:
     """The joint fit's evidence from one frame: detected target points (layout frame) and the
@@ -141,7 +146,9 @@ def _diagonal_crossing(c: np.ndarray) -> np.ndarray:
     return p + t * r
 
 
-def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int = 2):
+def marker_depths(
+    frame: RgbdFrame, det: Detections, target: CalibrationTarget, window: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
     """Depth at each detected floor marker's centre: (M, 3) layout points, (M,) median depth of
     the valid pixels within ``window`` of the centre (metres), (M,) its noise std (the D435
     model plus 2 mm) and the (M,) marker ids."""
@@ -169,7 +176,12 @@ def marker_depths(frame: RgbdFrame, det, target: CalibrationTarget, window: int 
 
 
 def render_pose_frames(
-    rig, camera: str, poses, *, image_noise: float = 0.0, seed: int = 0
+    rig: CalibrationRig,
+    camera: str,
+    poses: Sequence[WaistPose],
+    *,
+    image_noise: float = 0.0,
+    seed: int = 0,
 ) -> list[RgbdFrame]:
     """Frames of ``camera`` with the simulated robot's waist in each of ``poses`` (the rig's
     kinematic G1; the feet and pelvis stay). ``image_noise``: std (grey levels) of Gaussian
