@@ -54,13 +54,22 @@ import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from traj_vln_mj.atomic import file_mode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d
+
+if TYPE_CHECKING:  # rerun is the optional viz extra; the episode and world import this module
+    import rerun.blueprint as rrb
+    from rerun import RecordingStream
+
+    from traj_vln_mj.episode import CallRecord, EpisodeIO, EpisodeResult
+    from traj_vln_mj.scene.loader import Scene
+    from traj_vln_mj.world import World
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -75,7 +84,7 @@ FORWARD_CAMERA = "neck"
 DOWN_CAMERA = "head"
 
 
-def require_rerun():
+def require_rerun() -> ModuleType:
     """The ``rerun`` module, or a :class:`ConfigError` naming the extra to install."""
     try:
         import rerun
@@ -151,23 +160,32 @@ class RobotView(NamedTuple):
     scene: Any
 
 
-def robot_view(target) -> RobotView:
+def robot_view(target: World | EpisodeIO) -> RobotView:
     """:class:`RobotView` of a simulated ``World`` or of an ``EpisodeIO`` (a robot: its own camera
     model, mounts and odometry are all the truth it has; floor at z = 0)."""
     from traj_vln_mj.world import World
 
     if isinstance(target, World):
+        world = target
+
+        def world_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+            return world.base_T_cam(camera, mounts)
+
         return RobotView(
-            time=lambda: float(target.data.time),
-            base_T_cam=lambda camera, mounts=None: target.base_T_cam(camera, mounts),
-            mounts=target.mounts,
-            floor_z=float(target.world_T_base()[2, 3]),
-            scene=target.scene,
+            time=lambda: float(world.data.time),
+            base_T_cam=world_base_T_cam,
+            mounts=world.mounts,
+            floor_z=float(world.world_T_base()[2, 3]),
+            scene=world.scene,
         )
     io = target
+
+    def io_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+        return io.cameras.base_T_cam(camera, io.plant.body_state())
+
     return RobotView(
         time=lambda: float(io.plant.time),
-        base_T_cam=lambda camera, mounts=None: io.cameras.base_T_cam(camera, io.plant.body_state()),
+        base_T_cam=io_base_T_cam,
         mounts=io.mounts,
         floor_z=0.0,
         scene=io.scene,
@@ -182,7 +200,9 @@ class EpisodeRecording:
     ``believed_mounts``: the mounts the robot plans with when they differ from the truth, or None.
     """
 
-    def __init__(self, path: str | Path, target, *, believed_mounts: dict | None = None) -> None:
+    def __init__(
+        self, path: str | Path, target: World | EpisodeIO, *, believed_mounts: dict | None = None
+    ) -> None:
         self.rr = require_rerun()
         self.path = Path(path)
         self.robot = robot_view(target)
@@ -190,7 +210,7 @@ class EpisodeRecording:
         self.floor_z = self.robot.floor_z
         self._calls: list[dict[str, Any]] = []
 
-    def on_call(self, record) -> None:
+    def on_call(self, record: CallRecord) -> None:
         """Note the call's end time and the true (and believed) camera extrinsics now."""
         note = {
             "t_end": self.robot.time(),
@@ -203,7 +223,9 @@ class EpisodeRecording:
 
     # -- writing ---------------------------------------------------------------------------------
 
-    def finish(self, result, *, scene=None, path: str | Path | None = None) -> Path:
+    def finish(
+        self, result: EpisodeResult, *, scene: Scene | None = None, path: str | Path | None = None
+    ) -> Path:
         """Write the recording of ``result`` (an ``EpisodeResult``) to ``path`` (default
         :attr:`path`); returns the file written."""
         rr = self.rr
@@ -239,7 +261,7 @@ class EpisodeRecording:
             raise
         return self.path
 
-    def blueprint(self):
+    def blueprint(self) -> rrb.Blueprint:
         """The viewer layout: the 3D world, the planner's two views, the twists, the text."""
         import rerun.blueprint as rrb
 
@@ -272,7 +294,7 @@ class EpisodeRecording:
             collapse_panels=False,
         )
 
-    def _log_scene(self, rec, scene) -> None:
+    def _log_scene(self, rec: RecordingStream, scene: Scene) -> None:
         rr = self.rr
         mesh = scene.mesh
         if mesh.n_faces <= MESH_FACE_LIMIT:
@@ -311,7 +333,7 @@ class EpisodeRecording:
                 static=True,
             )
 
-    def _log_walkable_plane(self, rec, scene) -> None:
+    def _log_walkable_plane(self, rec: RecordingStream, scene: Scene) -> None:
         """The walkable map (``WalkableGrid.to_image``) as a textured quad on the floor."""
         rr = self.rr
         grid = scene.walkable
@@ -332,7 +354,7 @@ class EpisodeRecording:
             static=True,
         )
 
-    def _log_paths(self, rec, result) -> None:
+    def _log_paths(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         z = self.floor_z + 0.02
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
@@ -378,7 +400,7 @@ class EpisodeRecording:
                 static=True,
             )
 
-    def _log_robot(self, rec, result) -> None:
+    def _log_robot(self, rec: RecordingStream, result: EpisodeResult) -> None:
         """The true base pose every control period, and a G1-sized box on it."""
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
@@ -405,7 +427,7 @@ class EpisodeRecording:
         i = int(np.searchsorted(poses[:, 0], t + 1e-9, side="right")) - 1
         return poses[max(i, 0), 1:]
 
-    def _log_calls(self, rec, result) -> None:
+    def _log_calls(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
         t_start = float(poses[0, 0]) if len(poses) else 0.0
@@ -473,7 +495,7 @@ class EpisodeRecording:
         ("execution_end_s", "execution ends (settled)"),
     )
 
-    def _log_call_times(self, rec, record) -> None:
+    def _log_call_times(self, rec: RecordingStream, record: CallRecord) -> None:
         """One ``timing`` event at each of the call's times (capture, answer, execution)."""
         rr = self.rr
         latency = sum(e.get("latency_s", 0.0) for e in getattr(record, "latency", ()) or ())
@@ -487,9 +509,17 @@ class EpisodeRecording:
                 line += f" (latency {latency:.2f} s)"
             rec.log("timing", rr.TextLog(line))
 
-    def _log_down(self, rec, record, note, poses) -> None:
+    def _log_down(
+        self,
+        rec: RecordingStream,
+        record: CallRecord,
+        note: dict[str, Any] | None,
+        poses: np.ndarray,
+    ) -> None:
         rr = self.rr
         down = record.down_frame
+        if down is None:  # the caller logs only calls with a down frame
+            return
         rec.set_time("sim_time", duration=float(down.time))
         k = down.intrinsics
         pinhole = rr.Pinhole(
@@ -570,7 +600,7 @@ class EpisodeRecording:
                 rr.LineStrips3D([true_ok], colors=[(40, 180, 255)], radii=0.01),
             )
 
-    def _log_summary(self, rec, result) -> None:
+    def _log_summary(self, rec: RecordingStream, result: EpisodeResult) -> None:
         """The instruction and the outcome (termination, measures) as static text."""
         rr = self.rr
         lines = [f"**instruction**: {result.instruction}", f"**termination**: {result.termination}"]
@@ -586,7 +616,7 @@ class EpisodeRecording:
             static=True,
         )
 
-    def _log_control(self, rec, result) -> None:
+    def _log_control(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         twists = getattr(result, "twists", None)
         if twists is not None and len(twists):

@@ -10,11 +10,17 @@ preview calls it with only ``objects``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from traj_vln_mj.metrics import SUCCESS_DISTANCE
+
+if TYPE_CHECKING:
+    from traj_vln_mj.scene.walkable import WalkableGrid
+
+#: A drawn legend entry: (kind "box" / "line" / "dot" / "ring" / "swatch", text, RGB colour).
+LegendEntry = tuple[str, str, tuple[int, int, int]]
 
 # RGB colours of the map's elements (also the legend's)
 REFERENCE_RGB = (40, 90, 255)
@@ -41,13 +47,13 @@ def nice_length(max_m: float) -> float:
 
 
 def draw_topdown(
-    walkable,
+    walkable: WalkableGrid,
     *,
     objects: Sequence[Any] = (),
-    executed_xy=None,
-    reference_xy=None,
-    start=None,
-    goal=None,
+    executed_xy: np.ndarray | None = None,
+    reference_xy: np.ndarray | None = None,
+    start: np.ndarray | Sequence[float] | None = None,
+    goal: np.ndarray | Sequence[float] | None = None,
     success_radius: float = SUCCESS_DISTANCE,
     scale: int = 4,
     legend: bool = True,
@@ -66,13 +72,13 @@ def draw_topdown(
     )
     px_per_m = scale / walkable.resolution
 
-    def px(xy) -> np.ndarray:
+    def px(xy: np.ndarray | Sequence[float]) -> np.ndarray:
         return (
             np.asarray(walkable.world_to_pixel(np.asarray(xy, float)[..., :2])) * scale + scale / 2
         ).astype(np.int32)
 
     font = cv2.FONT_HERSHEY_SIMPLEX
-    drawn: list[tuple[str, str, tuple[int, int, int]]] = []
+    drawn: list[LegendEntry] = []
     for obj in objects:
         half = np.asarray(obj.extent[:2], float) / 2
         c = np.asarray(obj.position[:2], float)
@@ -96,7 +102,8 @@ def draw_topdown(
         drawn.append(("dot", "goal", GOAL_RGB))
         drawn.append(("ring", f"success radius {success_radius:g} m", GOAL_RGB))
     for obj in objects:  # labels last, over the paths
-        _label(img, str(obj.label), tuple(int(v) for v in px(obj.position[:2])))
+        u, v = (int(c) for c in px(obj.position[:2]))
+        _label(img, str(obj.label), (u, v))
     _scale_bar(img, px_per_m)
     if not legend:
         return img
@@ -137,7 +144,7 @@ def _scale_bar(img: np.ndarray, px_per_m: float) -> None:
     )
 
 
-def _with_legend(img: np.ndarray, drawn, font) -> np.ndarray:
+def _with_legend(img: np.ndarray, drawn: list[LegendEntry], font: int) -> np.ndarray:
     """``img`` with a white legend panel on its right (the map padded to the panel's height)."""
     import cv2
 
