@@ -29,7 +29,7 @@ import contextlib
 import math
 import re
 import warnings
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import mujoco
@@ -266,7 +266,9 @@ def world_T_body_mujoco(data: mujoco.MjData, body_id: int) -> np.ndarray:
     return make_transform(data.xmat[body_id].reshape(3, 3), data.xpos[body_id])
 
 
-def write_free_joint(qpos: np.ndarray, adr: int, position, yaw: float) -> None:
+def write_free_joint(
+    qpos: np.ndarray, adr: int, position: np.ndarray | Sequence[float], yaw: float
+) -> None:
     """Write a free joint upright: ``position`` (x, y, z, world m) and heading ``yaw`` (rad).
 
     The one place the G1's floating base is written (the plants and :class:`RobotState`)."""

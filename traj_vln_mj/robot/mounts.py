@@ -169,9 +169,10 @@ def _parse_camera(name: str, table: Any, src: str, bodies: tuple[str, ...] | Non
             f"{where}: give exactly one of rpy (3 radians) or quat_wxyz (4 numbers), "
             f"got {'both' if has_rpy else 'neither'}"
         )
-    rpy = None
+    rpy: tuple[float, float, float] | None = None
     if has_rpy:
-        rpy = tuple(float(v) for v in _vector(table["rpy"], 3, f"{where}.rpy"))
+        roll, pitch, yaw = (float(v) for v in _vector(table["rpy"], 3, f"{where}.rpy"))
+        rpy = (roll, pitch, yaw)
         rot = rpy_to_matrix(np.array(rpy))
     else:
         quat = _vector(table["quat_wxyz"], 4, f"{where}.quat_wxyz")

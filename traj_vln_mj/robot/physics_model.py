@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Final
+from typing import Final, Protocol
 
 import mujoco
 import numpy as np
@@ -271,7 +271,34 @@ def add_obstacle_boxes(
     return len(rects)
 
 
-def scene_obstacle_cells(scene) -> tuple[np.ndarray, tuple[float, float]]:
+class _ObstacleGrid(Protocol):
+    """The walkable grid's geometry (a :class:`~traj_vln_mj.scene.walkable.WalkableGrid`)."""
+
+    @property
+    def shape(self) -> tuple[int, int]: ...
+    @property
+    def origin(self) -> np.ndarray: ...
+    @property
+    def resolution(self) -> float: ...
+
+
+class _TriangleMesh(Protocol):
+    def triangles(self) -> np.ndarray: ...
+
+
+class ObstacleScene(Protocol):
+    """What the obstacle boxes read from a scene (a :class:`~traj_vln_mj.scene.loader.Scene`;
+    a protocol, since the scene layer sits above the robot's)."""
+
+    @property
+    def walkable(self) -> _ObstacleGrid: ...
+    @property
+    def floor_z(self) -> float: ...
+    @property
+    def mesh(self) -> _TriangleMesh: ...
+
+
+def scene_obstacle_cells(scene: ObstacleScene) -> tuple[np.ndarray, tuple[float, float]]:
     """The cells of ``scene``'s walkable grid blocked by geometry, before inflation, and the band.
 
     Recomputed from the scene's triangles exactly as :func:`~traj_vln_mj.scene.walkable.
@@ -291,7 +318,7 @@ def scene_obstacle_cells(scene) -> tuple[np.ndarray, tuple[float, float]]:
     return blocked, band
 
 
-def add_scene_obstacles(spec: mujoco.MjSpec, scene) -> int:
+def add_scene_obstacles(spec: mujoco.MjSpec, scene: ObstacleScene) -> int:
     """Give ``spec`` (the scene's world spec) collision boxes where ``scene``'s geometry blocks the
     robot's height band (:func:`scene_obstacle_cells`, :func:`add_obstacle_boxes`); the scene
     meshes themselves stay visual-only. Returns the number of boxes."""
