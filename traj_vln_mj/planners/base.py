@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -210,11 +210,21 @@ class SequentialBatch:
 
     def stage1_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
         """:meth:`Planner.stage1` of each request, in order."""
-        return [self.planner.stage1(r.request) for r in requests]
+        return [self.planner.stage1(_expect(r.request, Stage1Request)) for r in requests]
 
     def stage2_batch(self, requests: Sequence[SessionRequest]) -> list[str]:
         """:meth:`Planner.stage2` of each request, in order."""
-        return [self.planner.stage2(r.request) for r in requests]
+        return [self.planner.stage2(_expect(r.request, Stage2Request)) for r in requests]
+
+
+_R = TypeVar("_R", "Stage1Request", "Stage2Request")
+
+
+def _expect(request: Stage1Request | Stage2Request, stage: type[_R]) -> _R:
+    """``request`` if it is of ``stage`` (a batch of one stage), else a TypeError."""
+    if not isinstance(request, stage):
+        raise TypeError(f"a {stage.__name__} batch holds a {type(request).__name__}")
+    return request
 
 
 def batched(planner: Planner) -> BatchPlanner:

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from pathlib import Path
 
-from traj_vln_mj.planners.registry import register_planner
+from traj_vln_mj.planners.registry import PlannerFactory, register_planner
 from traj_vln_mj.resources import shipped_dir
 
 POLICIES_DIR = shipped_dir("policies")
 
 
-def _lazy(module: str, attr: str):
+def _lazy(module: str, attr: str) -> Callable[[], PlannerFactory]:
     return lambda: getattr(importlib.import_module(module), attr)
 
 

@@ -28,9 +28,11 @@ def stopping_criteria(cancel: threading.Event | None) -> Any:
     import torch
     from transformers import StoppingCriteria, StoppingCriteriaList
 
+    event = cancel
+
     class _OnEvent(StoppingCriteria):
         def __call__(self, input_ids: torch.Tensor, scores: Any, **kwargs: Any) -> torch.Tensor:
-            stop = cancel.is_set()
+            stop = event.is_set()
             return torch.full(
                 (input_ids.shape[0],), stop, dtype=torch.bool, device=input_ids.device
             )

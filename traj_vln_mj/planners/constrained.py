@@ -332,7 +332,7 @@ class TokenConstraint:
         state = self.state_of(generated)
         # beyond this budget every live next state can still complete: no filtering needed
         tight = remaining is not None and remaining - 1 < self.grammar.max_min_bytes
-        budget = int(remaining) if tight else None
+        budget = int(remaining) if tight and remaining is not None else None
         key = (state if state is not None else ("<dead>",), budget)
         hit = self._cache.get(key)
         if hit is not None:
@@ -371,6 +371,7 @@ class TokenConstraint:
                     allowed = constraint.allowed(generated, remaining)
                     allowed = [a for a in allowed if a < scores.shape[1]]
                     mask[row, allowed] = 0.0
-                return scores + mask
+                # transformers types the processor's result FloatTensor; torch's + gives Tensor
+                return scores + mask  # type: ignore[return-value]
 
         return _GrammarLogits()

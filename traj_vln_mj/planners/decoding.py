@@ -283,7 +283,7 @@ def _prefill_cache(model: Any, rows: Sequence[RowInput], device: Any) -> tuple[A
             shape_v = (1, v0.shape[1], longest - m, v0.shape[3])
             pad_k = torch.zeros(shape_k, dtype=k0.dtype, device=k0.device)
             pad_v = torch.zeros(shape_v, dtype=v0.dtype, device=v0.device)
-            if m:
+            if m and r.prefix is not None:  # m > 0 only with a prefix
                 k, v = r.prefix.layers[li]
                 ks.append(torch.cat([pad_k, k], dim=2))
                 vs.append(torch.cat([pad_v, v], dim=2))

@@ -94,11 +94,11 @@ def _no_op(*_args: Any) -> None:
 def complete_planner(planner: Any) -> Planner:
     """``planner`` checked (:func:`check_planner`) with its optional members' defaults."""
     if isinstance(planner, _CompletedPlanner):
-        return planner  # type: ignore[return-value]
+        return planner
     check_planner(planner)
     if all(hasattr(planner, m) for m in OPTIONAL_MEMBERS):
         return planner
-    return _CompletedPlanner(planner)  # type: ignore[return-value]
+    return _CompletedPlanner(planner)
 
 
 __all__ = [

@@ -48,7 +48,11 @@ def register_planner(
     the constructor takes a ``token_file`` option (a planner server's client).
     """
     _REGISTRY[:] = [e for e in _REGISTRY if e.name != name]
-    match = matches or (lambda s, n=name: s == n)
+
+    def same_name(spec: str, n: str = name) -> bool:
+        return spec == n
+
+    match = matches or same_name
     _REGISTRY.append(_Entry(name, factory, match, description, takes_token))
 
 

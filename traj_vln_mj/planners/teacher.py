@@ -16,7 +16,7 @@ answers in exactly the text a fine-tuned VLM would, so its answers go through th
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from traj_vln_mj.planners.base import (
     Stage1Request,
     Stage2Request,
 )
+
+if TYPE_CHECKING:  # the scene package is heavy (mesh import); only its type is needed
+    from traj_vln_mj.scene.walkable import WalkableGrid
 
 
 class TeacherPlanner:
@@ -208,7 +211,9 @@ class TeacherPlanner:
             pts[dist <= self.max_distance + 1e-9] if np.any(dist <= self.max_distance) else pts[:1]
         )
 
-    def _reference_ahead(self, priv: Privileged, pose: np.ndarray, reference: np.ndarray):
+    def _reference_ahead(
+        self, priv: Privileged, pose: np.ndarray, reference: np.ndarray
+    ) -> np.ndarray:
         ref = resample_path(reference[:, :2], self.step)
         ref = np.vstack([reference[:1, :2], ref])
         window = ref[self._ref_index : self._ref_index + int(3.0 / self.step) + 1]
@@ -229,7 +234,7 @@ class TeacherPlanner:
             and np.linalg.norm(pose[:2] - goals[self._subgoal_index][:2]) < self.subgoal_radius
         ):
             self._subgoal_index += 1
-        pieces = []
+        pieces: list[np.ndarray] = []
         start = pose[:2]
         for goal in goals[self._subgoal_index :]:
             piece = self._shortest_path(priv.scene.walkable, start, goal[:2])
@@ -241,7 +246,7 @@ class TeacherPlanner:
                 break
         return np.concatenate(pieces) if pieces else np.zeros((0, 2))
 
-    def _shortest_path(self, grid, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def _shortest_path(self, grid: WalkableGrid, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Geodesic path that keeps ``clearance`` metres from obstacles where there is room."""
         try:
             path = grid.safe_path(start, goal, clearance=self.clearance)
@@ -280,7 +285,9 @@ class PixelGoalPlanner(TeacherPlanner):
         return pixels[:1]
 
 
-def straight_clearance(grid, a_xy: np.ndarray, b_xy: np.ndarray, skip: float = 0.1) -> float:
+def straight_clearance(
+    grid: WalkableGrid, a_xy: np.ndarray, b_xy: np.ndarray, skip: float = 0.1
+) -> float:
     """Least clearance (m, :attr:`WalkableGrid.clearance`) along the segment a -> b, world xy m.
 
     Points within ``skip`` m of ``a`` (the robot's own position, possibly next to a wall) are

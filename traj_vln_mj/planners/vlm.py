@@ -219,7 +219,7 @@ def _ensure_video_mixin_exported() -> None:
     from transformers import video_processing_utils
 
     if not hasattr(transformers, "VideoProcessorMixin"):
-        transformers.VideoProcessorMixin = video_processing_utils.VideoProcessorMixin
+        transformers.VideoProcessorMixin = video_processing_utils.VideoProcessorMixin  # type: ignore[misc]  # a module attribute transformers declares as a class
 
 
 def _images_only_video_processor(patch_size: int, merge_size: int, temporal_patch_size: int) -> Any:
@@ -232,7 +232,8 @@ def _images_only_video_processor(patch_size: int, merge_size: int, temporal_patc
         def __call__(self, *args: Any, **kwargs: Any) -> Any:
             raise PlannerError("this planner processes images only; videos need torchvision")
 
-    return ImagesOnlyVideoProcessor(
+    # BaseVideoProcessor's **kwargs are typed as VideosKwargs, which lacks the Qwen-VL options
+    return ImagesOnlyVideoProcessor(  # type: ignore[call-arg]
         patch_size=patch_size, merge_size=merge_size, temporal_patch_size=temporal_patch_size
     )
 
@@ -636,7 +637,7 @@ class VlmPlanner:
         cut = 0 if prefix is None else _reusable_length(prefix.ids, ids, kind)
         pixels, grid_kept = _images_from(enc.get("pixel_values"), grid, kind, cut)
         reused = None
-        if cut:
+        if cut and prefix is not None:  # cut > 0 only with a prefix
             reused = RowPrefix(
                 ids=prefix.ids[:cut],
                 layers=tuple((k[:, :, :cut], v[:, :, :cut]) for k, v in prefix.layers),
