@@ -26,6 +26,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
+from importlib.resources.abc import Traversable
 from types import MappingProxyType
 from typing import Final, NamedTuple
 
@@ -126,7 +127,7 @@ class PolicyMetadata(NamedTuple):
     command_ranges: Mapping[str, tuple[float, float]]
 
 
-def policy_resource(name: PolicyName | str = PolicyName.FASTSAC):
+def policy_resource(name: PolicyName | str = PolicyName.FASTSAC) -> Traversable:
     """The packaged ONNX file of policy ``name`` (an :mod:`importlib.resources` traversable).
 
     Raises :class:`LocomotionPolicyError` with the install command when the package is missing.
@@ -285,7 +286,7 @@ class LocomotionController:
     def __init__(
         self,
         model: mujoco.MjModel,
-        policy,
+        policy: OnnxPolicy,
         *,
         config: LocomotionConfig | None = None,
         prefix: str = "",

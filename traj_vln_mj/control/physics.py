@@ -54,6 +54,7 @@ from traj_vln_mj.robot.physics_model import FOOT_BODIES, OBSTACLE_PREFIX, Physic
 
 if TYPE_CHECKING:
     from traj_vln_mj.control.response import CommandResponse
+    from traj_vln_mj.scene.walkable import WalkableGrid
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,11 +142,11 @@ class PhysicsPlant:
         self,
         model: mujoco.MjModel,
         data: mujoco.MjData,
-        walkable=None,
+        walkable: WalkableGrid | None = None,
         *,
         floor_z: float = 0.0,
         config: PhysicsPlantConfig | None = None,
-        policy=None,
+        policy: OnnxPolicy | None = None,
         prefix: str = "",
     ) -> None:
         self.config = config or PhysicsPlantConfig()
@@ -450,15 +451,21 @@ class PhysicsPlant:
         if self._clearance is None:
             from scipy import ndimage
 
-            grid = self.walkable
+            grid = self._guard_grid()
             outside = ndimage.distance_transform_edt(~grid.free) * grid.resolution
             self._clearance = grid.clearance - outside
             gi, gj = np.gradient(self._clearance)  # along rows (y) and columns (x)
             self._normals = np.stack([gj, gi], axis=-1)
         return self._clearance
 
+    def _guard_grid(self) -> WalkableGrid:
+        """The walkable grid the second line guards with (only called when there is one)."""
+        if self.walkable is None:
+            raise RuntimeError("the grid guard needs a walkable grid")
+        return self.walkable
+
     def _cell(self, xy: np.ndarray) -> tuple[int, int]:
-        grid = self.walkable
+        grid = self._guard_grid()
         i, j = np.clip(grid.world_to_cell(xy), 0, np.array(grid.shape) - 1)
         return int(i), int(j)
 
@@ -469,7 +476,10 @@ class PhysicsPlant:
     def _normal_at(self, xy: np.ndarray) -> np.ndarray:
         """Unit vector (world xy) of increasing signed clearance, away from obstacles."""
         self._signed_clearance()
-        n = self._normals[self._cell(xy)]
+        normals = self._normals
+        if normals is None:  # unreachable: _signed_clearance sets both
+            raise RuntimeError("the clearance normals were not computed")
+        n = normals[self._cell(xy)]
         norm = float(np.linalg.norm(n))
         return n / norm if norm > 1e-9 else np.zeros(2)
 

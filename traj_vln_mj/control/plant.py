@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import mink
 import mujoco
@@ -38,6 +39,9 @@ from traj_vln_mj.geometry import (
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.model import body_state_mujoco, write_free_joint
+
+if TYPE_CHECKING:
+    from traj_vln_mj.scene.walkable import WalkableGrid
 
 _SLIDE_ANGLES = tuple(math.radians(a) for a in (15, 30, 45, 60, 75, 85))
 
@@ -70,7 +74,7 @@ class KinematicPlant:
         self,
         model: mujoco.MjModel,
         data: mujoco.MjData,
-        walkable,
+        walkable: WalkableGrid,
         *,
         stand_qpos: np.ndarray,
         pelvis_height: float = G1.STAND_PELVIS_HEIGHT,

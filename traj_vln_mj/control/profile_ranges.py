@@ -113,8 +113,11 @@ def with_values(base: ResponseProfile, values: dict[str, float]) -> ResponseProf
     )
 
 
-class ProfileDraw(NamedTuple):
-    """Profile draw ``index``: the profile and the drawn values (``section.key`` -> value)."""
+@dataclasses.dataclass(frozen=True)
+class ProfileDraw:
+    """Profile draw ``index``: the profile and the drawn values (``section.key`` -> value).
+
+    A dataclass, not a NamedTuple: a field ``index`` would shadow ``tuple.index``."""
 
     index: int
     profile: ResponseProfile

@@ -38,9 +38,10 @@ import math
 import tomllib
 import typing
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -51,11 +52,23 @@ from traj_vln_mj.control.sensing import BodyEstimator, SensorTiming
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.resources import shipped_dir
 
+if TYPE_CHECKING:
+    import mujoco
+
+    from traj_vln_mj.control.plant import KinematicPlant
+    from traj_vln_mj.scene.walkable import WalkableGrid
+
 #: The shipped profile (fitted / field-report values with their sources).
 DEFAULT_PROFILE_PATH = shipped_dir("assets") / "g1" / "response.toml"
 
 
-def _check(section: str, obj, *, positive=(), non_negative=()) -> None:
+def _check(
+    section: str,
+    obj: object,
+    *,
+    positive: Sequence[str] = (),
+    non_negative: Sequence[str] = (),
+) -> None:
     for name in positive:
         v = getattr(obj, name)
         if not (math.isfinite(v) and v > 0):
@@ -188,7 +201,7 @@ def profile_from_dict(raw: dict, *, source: str = "response profile") -> Respons
         raise ConfigError(f"{source}: {exc}") from None
 
 
-def _section(name: str, raw: dict, source: str):
+def _section(name: str, raw: dict, source: str) -> object:
     cls = _SECTIONS[name]
     hints = typing.get_type_hints(cls)
     valid = [f.name for f in dataclasses.fields(cls)]
@@ -208,7 +221,7 @@ def _section(name: str, raw: dict, source: str):
         raise ConfigError(f"{source}: {msg}") from None
 
 
-def _number(value, where: str, kind: type, source: str):
+def _number(value: object, where: str, kind: type, source: str) -> int | float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{source}: {where} must be a number, got {value!r}")
     if kind is int:
@@ -300,8 +313,8 @@ class ResponseModel:
 
     def command(self, twist: Twist | tuple[float, float, float], duration: float) -> None:
         """Send a command now, valid for ``duration`` seconds (replaces the previous one)."""
-        v = twist.as_tuple() if isinstance(twist, Twist) else tuple(twist)
-        self._queue.append((self.time, tuple(float(c) for c in v), float(duration)))
+        vx, vy, wz = twist.as_tuple() if isinstance(twist, Twist) else twist
+        self._queue.append((self.time, (float(vx), float(vy), float(wz)), float(duration)))
 
     def stop(self) -> None:
         """Drop every command now (queued or in force): zero twist at once, no latency."""
@@ -456,7 +469,7 @@ class ResponsePlant:
 
     kind = PlantKind.RESPONSE
 
-    def __init__(self, base, profile: ResponseProfile | None = None) -> None:
+    def __init__(self, base: KinematicPlant, profile: ResponseProfile | None = None) -> None:
         self.base = base
         self.profile = profile or load_response_profile()
         self.response = ResponseModel(self.profile)
@@ -465,15 +478,15 @@ class ResponsePlant:
 
     # -- what the world and the twin read from the base
     @property
-    def model(self):
+    def model(self) -> mujoco.MjModel:
         return self.base.model
 
     @property
-    def data(self):
+    def data(self) -> mujoco.MjData:
         return self.base.data
 
     @property
-    def walkable(self):
+    def walkable(self) -> WalkableGrid:
         return self.base.walkable
 
     @property
@@ -529,7 +542,8 @@ class ResponsePlant:
         end = integrate_pose2d(start, rows)
         rel = relative_pose2d(start, end)
         dyaw = float(end[2] - start[2])
-        self.base.pelvis_roll_pitch = tuple(self.response.sway())
+        roll, pitch = self.response.sway()
+        self.base.pelvis_roll_pitch = (roll, pitch)
         step = self.base.apply(Twist(rel[0] / dt, rel[1] / dt, dyaw / dt), dt)
         self.drift.update(self.base.true_pose2d(), dt)
         self.estimator.record(self.time, self.base.body_state())

@@ -28,7 +28,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -44,6 +44,10 @@ from traj_vln_mj.errors import ConfigError, PlantError, TrajVlnError
 from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.constants import G1
+
+if TYPE_CHECKING:  # the Unitree SDK's DDS, imported lazily
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.sub import DataReader
 
 #: How to install the SDK fork without letting it replace the headless OpenCV (it declares
 #: ``opencv-python`` but never imports cv2).
@@ -141,7 +145,7 @@ def init_channels(domain: int, interface: str) -> None:
         _channels = (int(domain), interface)
 
 
-def _participant():
+def _participant() -> DomainParticipant:
     from unitree_sdk2py.core.channel import ChannelFactory
 
     participant = getattr(ChannelFactory, "_ChannelFactory__participant", None)
@@ -343,7 +347,7 @@ def relative_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # -- the base --------------------------------------------------------------------------------------
 
 
-def _latest_reader(topic: str, msg_type: Any):
+def _latest_reader(topic: str, msg_type: Any) -> DataReader:
     """A DDS reader of ``topic`` keeping the newest sample in DDS's cache (keep-last 1)."""
     from cyclonedds.core import Policy, Qos
     from cyclonedds.sub import DataReader
@@ -354,7 +358,7 @@ def _latest_reader(topic: str, msg_type: Any):
     return DataReader(participant, Topic(participant, topic, msg_type), qos)
 
 
-def _take_latest(reader) -> Any:
+def _take_latest(reader: DataReader) -> Any:
     """The newest valid sample waiting in ``reader`` (None if none arrived since the last take)."""
     from cyclonedds.internal import InvalidSample
 

@@ -17,12 +17,16 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import wrap_angle
+
+if TYPE_CHECKING:  # response imports this module
+    from traj_vln_mj.control.response import ResponseProfile
 
 #: Stalls in one episode that end it (Termination ``stalled``).
 MAX_STALLS = 3
@@ -51,7 +55,9 @@ class StallConfig:
                 raise ConfigError(f"stall {name} must be >= 0, got {getattr(self, name)}")
 
     @classmethod
-    def from_profile(cls, profile=None, **overrides) -> StallConfig:
+    def from_profile(
+        cls, profile: ResponseProfile | None = None, **overrides: float
+    ) -> StallConfig:
         """From a :class:`~traj_vln_mj.control.response.ResponseProfile` (default: the shipped
         one, ``assets/g1/response.toml``)."""
         if profile is None:
