@@ -107,11 +107,11 @@ def _rebind_imported_mujoco(backend: str) -> None:
         return  # PyOpenGL is bound to another platform already; require_backend will report it
     os.environ.setdefault("PYOPENGL_PLATFORM", backend)
     module = importlib.import_module(f"mujoco.{backend}")
-    gl_context.GLContext = module.GLContext
-    gl_context._MUJOCO_GL = backend
+    # module attributes mujoco sets at its import (not declared by its stubs): set by namespace
+    vars(gl_context).update(GLContext=module.GLContext, _MUJOCO_GL=backend)
     mujoco = sys.modules.get("mujoco")
     if mujoco is not None and hasattr(mujoco, "GLContext"):
-        mujoco.GLContext = module.GLContext
+        vars(mujoco)["GLContext"] = module.GLContext
 
 
 def require_backend() -> str:

@@ -26,11 +26,15 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from traj_vln_mj.errors import EpisodeError, UnreachableGoalError
+
+if TYPE_CHECKING:
+    from traj_vln_mj.scene.objects import Room, SemanticObject
+    from traj_vln_mj.scene.walkable import WalkableGrid
 
 #: Slack (m) beyond an object's half-diagonal plus the robot radius within which a reachable
 #: free cell counts as "next to" the object.
@@ -137,7 +141,7 @@ class ObjectAttributes:
     room: str | None
 
 
-def _room_of(obj, rooms: Sequence) -> str | None:
+def _room_of(obj: SemanticObject, rooms: Sequence[Room]) -> str | None:
     if getattr(obj, "room", None):
         return obj.room
     xy = np.asarray(obj.position, dtype=np.float64)[:2]
@@ -180,7 +184,7 @@ def object_attributes(objects: Sequence, rooms: Sequence = ()) -> list[ObjectAtt
     return out
 
 
-def describe(obj, attributes: ObjectAttributes) -> str:
+def describe(obj: SemanticObject, attributes: ObjectAttributes) -> str:
     """One line naming an object: ``blue box at (4.50, 2.00) in room, largest``."""
     words = " ".join(w for w in (attributes.colour, obj.label) if w)
     x, y = np.asarray(obj.position, dtype=np.float64)[:2]
@@ -281,8 +285,8 @@ def ground_instruction(
     objects: Sequence,
     rooms: Sequence = (),
     *,
-    walkable=None,
-    start_xy=None,
+    walkable: WalkableGrid | None = None,
+    start_xy: np.ndarray | Sequence[float] | None = None,
 ) -> list:
     """Scene objects named by ``instruction``, in order of first mention.
 
@@ -319,11 +323,11 @@ def ground_instruction(
         label = [_singular(w) for w in _words(obj.label)]
         if not label:
             continue
-        for exact, pattern in ((1, label), (0, label[-1:])):
+        for whole, pattern in ((1, label), (0, label[-1:])):
             n = len(pattern)
             for pos in range(len(words) - n + 1):
                 if words[pos : pos + n] == pattern:
-                    spans.setdefault((pos, n), []).append((exact, idx))
+                    spans.setdefault((pos, n), []).append((whole, idx))
     if not spans:
         labels = sorted({o.label for o in objects})
         raise EpisodeError(
@@ -361,7 +365,9 @@ def ground_instruction(
     return chosen
 
 
-def _reachable_point(obj, walkable, start_xy) -> np.ndarray | None:
+def _reachable_point(
+    obj: SemanticObject, walkable: WalkableGrid, start_xy: np.ndarray | Sequence[float]
+) -> np.ndarray | None:
     """The free cell reachable from ``start_xy`` nearest the object's centre, if next to it.
 
     "Next to": within the object's half-diagonal + robot radius + :data:`REACH_SLACK_M`, and no
@@ -381,7 +387,11 @@ def _reachable_point(obj, walkable, start_xy) -> np.ndarray | None:
     return xy
 
 
-def object_goal(obj, walkable, start_xy=None) -> np.ndarray:
+def object_goal(
+    obj: SemanticObject,
+    walkable: WalkableGrid,
+    start_xy: np.ndarray | Sequence[float] | None = None,
+) -> np.ndarray:
     """A reachable floor point (x, y, 0) next to an object: its centre snapped to free floor.
 
     With ``start_xy`` (world m) the point is the nearest one reachable from the start, within
@@ -391,11 +401,12 @@ def object_goal(obj, walkable, start_xy=None) -> np.ndarray:
     if start_xy is None:
         xy = walkable.snap(np.asarray(obj.position, dtype=np.float64)[:2])
     else:
-        xy = _reachable_point(obj, walkable, start_xy)
-        if xy is None:
+        reachable = _reachable_point(obj, walkable, start_xy)
+        if reachable is None:
             p = np.asarray(obj.position, dtype=np.float64)
             raise UnreachableGoalError(
                 f"the {obj.label} at ({p[0]:.2f}, {p[1]:.2f}) cannot be reached from the start; "
                 "no free floor next to it connects to where the robot stands"
             )
+        xy = reachable
     return np.array([xy[0], xy[1], 0.0])

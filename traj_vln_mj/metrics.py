@@ -41,7 +41,7 @@ passes the scene's walkable grid).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from enum import StrEnum
 
@@ -137,7 +137,7 @@ class EpisodeMetrics:
         return asdict(self)
 
 
-def mean_max(values) -> dict[str, float] | None:
+def mean_max(values: Iterable[float | None]) -> dict[str, float] | None:
     """``{"mean": ..., "max": ...}`` of the non-None ``values``; None when there are none."""
     kept = [float(v) for v in values if v is not None]
     if not kept:

@@ -16,12 +16,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import Intrinsics
+
+if TYPE_CHECKING:
+    from traj_vln_mj.robot import PinocchioCameras
 
 #: Upper bounds of deploy's watchdog settings (seconds).
 WATCHDOG_BOUNDS: dict[str, float] = {
@@ -151,7 +154,9 @@ def check_one_robot(writers: Iterable[Any], topic: str, domain: int) -> list[Any
     return found
 
 
-def check_frames_identity(identity: Mapping[str, Any], *, domain: int, writers: Iterable[Any]):
+def check_frames_identity(
+    identity: Mapping[str, Any], *, domain: int, writers: Iterable[Any]
+) -> None:
     """The twin serving the frames (its ``/identity``) must be the one publishing the odometry
     of the robot being commanded, on the same domain."""
     if int(identity.get("domain", -1)) != int(domain):
@@ -168,7 +173,7 @@ def check_frames_identity(identity: Mapping[str, Any], *, domain: int, writers: 
         )
 
 
-def camera_heights(cameras, names: Iterable[str]) -> dict[str, float]:
+def camera_heights(cameras: PinocchioCameras, names: Iterable[str]) -> dict[str, float]:
     """Each camera's optical centre height above the floor (m) with the robot standing (a
     :class:`~traj_vln_mj.robot.PinocchioCameras`)."""
     from traj_vln_mj.robot.body_state import BodyState

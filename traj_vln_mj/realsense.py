@@ -73,7 +73,7 @@ class RecordingEndedError(RealsenseError):
 def import_realsense() -> Any:
     """The ``pyrealsense2`` module, or :class:`RealsenseError` naming the install command."""
     try:
-        import pyrealsense2 as rs  # type: ignore[import-not-found]
+        import pyrealsense2 as rs
     except ImportError as exc:
         raise RealsenseError(
             f"the RealSense library is not importable ({exc}); install it with {INSTALL_HINT}"
@@ -196,6 +196,14 @@ class _Device:
             if not aligned:
                 self._align = rs.align(rs.stream.color)
 
+    def next(self) -> Frame:
+        """The next frame (a recording) or the newest (a live camera)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the stream."""
+        raise NotImplementedError
+
     def _to_frame(self, colour: Any, depth: Any | None, frameset: Any | None = None) -> Frame:
         rs = self.rs
         k = self.intrinsics
@@ -236,7 +244,9 @@ class _Device:
 class _Live(_Device):
     """A live camera through a pipeline (colour rgb8 + depth z16 at the same size)."""
 
-    def __init__(self, rs: Any, camera: str, serial: str | None, *, width, height, fps) -> None:
+    def __init__(
+        self, rs: Any, camera: str, serial: str | None, *, width: int, height: int, fps: int
+    ) -> None:
         self.rs, self.camera = rs, camera
         self.pipe = rs.pipeline()
         cfg = rs.config()

@@ -24,7 +24,7 @@ import contextlib
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -34,6 +34,16 @@ from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.interrupts import received, received_name
 from traj_vln_mj.viz.caption import caption_for, draw_caption, draw_placeholder, label_panel
 from traj_vln_mj.viz.topdown import draw_topdown
+
+if TYPE_CHECKING:  # the episode loop drives the recorder
+    from imageio.core.format import Format
+
+    from traj_vln_mj.episode import CallRecord, EpisodeResult
+    from traj_vln_mj.scene.episodes import Episode
+    from traj_vln_mj.scene.loader import Scene
+
+#: The latest look-down: (down RGB (h, w, 3) uint8, its pixel trajectory (k, 2)).
+LastDown = tuple[np.ndarray, np.ndarray]
 
 #: Simulated seconds per video frame (the loop renders every 4 control periods of 0.1 s).
 VIDEO_PERIOD_S = 0.4
@@ -53,14 +63,14 @@ def draw_trajectory(rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return img
 
 
-def planner_config(planner) -> dict[str, Any]:
+def planner_config(planner: object) -> dict[str, Any]:
     """What ``episode.json`` records about the planner under ``config.planner``: its name, the
     (width, height) each image reaches the MODEL at (``images.model_sizes()``: after the VLM
     processor's own resize, not only the loop's rounding) and the planner's ``run_config()`` if it
     has one (VLM: checkpoint, token budgets, greedy decoding)."""
     out: dict[str, Any] = {"name": getattr(planner, "name", type(planner).__name__)}
     images = getattr(planner, "images", None)
-    if hasattr(images, "model_sizes"):
+    if images is not None and hasattr(images, "model_sizes"):
         out["image_sizes"] = images.model_sizes()
     describe = getattr(planner, "run_config", None)
     if callable(describe):
@@ -81,7 +91,7 @@ class RunRecorder:
         self.out_dir = out_dir
         self.tmp = temp_dir(out_dir.parent, prefix=f".{out_dir.name}.tmp-")  # umask's mode
         self.video = video
-        self._writer = None
+        self._writer: Format.Writer | None = None
         self._placeholder: np.ndarray | None = None
         # video frames on the fixed simulated-time grid, waiting for their call to finish (the
         # caption says what the call executed): (forward, last_down, call index, time)
@@ -98,7 +108,7 @@ class RunRecorder:
     def add_video_frame(
         self,
         forward_rgb: np.ndarray,
-        last_down,
+        last_down: LastDown | None,
         *,
         time_s: float | None = None,
         calls: list | None = None,
@@ -128,7 +138,7 @@ class RunRecorder:
                 self._next_tick = tick + 1
         self._flush(len(self._calls))
 
-    def _emit(self, entry) -> None:
+    def _emit(self, entry: tuple[np.ndarray, LastDown | None, int, float | None]) -> None:
         self._pending.append(entry)
         self._held = entry
         self._latest_emitted = entry is self._latest
@@ -144,7 +154,12 @@ class RunRecorder:
             self._write_frame(*self._pending.pop(0))
 
     def compose_frame(
-        self, forward_rgb: np.ndarray, last_down, record, time_s, down_call: int | None = None
+        self,
+        forward_rgb: np.ndarray,
+        last_down: LastDown | None,
+        record: CallRecord | None,
+        time_s: float | None,
+        down_call: int | None = None,
     ) -> np.ndarray:
         """One video frame: forward | down (its trajectory drawn, labelled with the call that
         looked down, ``down_call``; or a placeholder) over the caption of ``record`` (uint8 RGB,
@@ -164,7 +179,13 @@ class RunRecorder:
         caption = draw_caption(caption_for(record, time_s), 2 * w)
         return np.concatenate([np.concatenate([forward_rgb, down], axis=1), caption], axis=0)
 
-    def _write_frame(self, forward_rgb, last_down, index: int, time_s) -> None:
+    def _write_frame(
+        self,
+        forward_rgb: np.ndarray,
+        last_down: LastDown | None,
+        index: int,
+        time_s: float | None,
+    ) -> None:
         record = self._calls[index] if index < len(self._calls) else None
         down_call = None
         if last_down is not None:  # the call whose look-down this is (its frame's own array)
@@ -203,7 +224,16 @@ class RunRecorder:
             self._writer.close()
             self._writer = None
 
-    def finish(self, result, *, scene, episode, config, run_config: dict, planner) -> Path:
+    def finish(
+        self,
+        result: EpisodeResult,
+        *,
+        scene: Scene | None,
+        episode: Episode | None,
+        config: object,
+        run_config: dict,
+        planner: object,
+    ) -> Path:
         """Write episode.json, metrics.json, map.png (and close the video); move into place."""
         try:
             if result.termination == "interrupted":  # exit now: the unfinished call's video is cut
@@ -214,7 +244,9 @@ class RunRecorder:
             payload = {
                 "config": {"episode": config, **run_config, "planner": planner_config(planner)},
                 "scene": getattr(scene, "name", str(scene)),
-                "scene_placement": scene.info() if hasattr(scene, "info") else None,
+                "scene_placement": scene.info()
+                if scene is not None and hasattr(scene, "info")
+                else None,
                 "episode_id": getattr(episode, "episode_id", None),
                 "instruction": result.instruction,
                 "planner": getattr(planner, "name", type(planner).__name__),

@@ -409,9 +409,9 @@ class PlannerQueue:
     def _cached(self, stage: Stage, calls: list[Call], run: Any) -> list[str]:
         """``run()`` with stage 1's caches handed over (:class:`KeepsStage1Cache`): given back
         before a stage 2, kept after a stage 1 (calls without a session take no part)."""
-        if not self._keeps_cache:
-            return run()
         caches, planner = self.caches, self.planner
+        if not self._keeps_cache or caches is None:  # _keeps_cache implies caches
+            return run()
         sessions = [c.session for c in calls if c.session]
         if stage is Stage.STAGE2:
             for call in calls:

@@ -78,7 +78,7 @@ def loco_apis() -> tuple[LocoApi, ...]:
         def _RegistApi(self, api_id: int, proxy: int) -> None:  # noqa: N802, ARG002
             registered.append(int(api_id))
 
-    LocoClient.Init(_Recorder())  # type: ignore[arg-type]
+    LocoClient.Init(_Recorder())
     names = {
         int(v): _camel(k)
         for k, v in vars(api).items()

@@ -34,13 +34,18 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from http.server import BaseHTTPRequestHandler, HTTPServer
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from traj_vln_mj.errors import TrajVlnError
 from traj_vln_mj.geometry import Intrinsics, invert_transform, world_T_base_from_pose2d
 from traj_vln_mj.sensors import Frame
+
+if TYPE_CHECKING:  # the twin serves its frames through this module
+    import mujoco
+
+    from traj_vln_mj.twin import Twin
 
 HOST = "127.0.0.1"
 
@@ -112,12 +117,12 @@ def decode_frame(payload: bytes) -> Frame:
 class FrameServer:
     """Renders the twin's cameras at the true pose on request (one rendering thread)."""
 
-    def __init__(self, twin, *, port: int = 0) -> None:
+    def __init__(self, twin: Twin, *, port: int = 0) -> None:
         self.twin = twin
         self.port = port
         self._httpd: HTTPServer | None = None
         self._thread: threading.Thread | None = None
-        self._data = None
+        self._data: mujoco.MjData | None = None
 
     def render(self, camera: str, depth: bool) -> bytes:
         """Render ``camera`` from a snapshot of the simulation (call on the server thread)."""
@@ -126,8 +131,8 @@ class FrameServer:
         world = self.twin.world
         if self._data is None:
             self._data = mujoco.MjData(world.model)
-        qpos, pose, t = self.twin.snapshot()
         d = self._data
+        qpos, pose, t = self.twin.snapshot()
         d.qpos[:] = qpos
         d.time = t
         mujoco.mj_kinematics(world.model, d)
@@ -148,7 +153,7 @@ class FrameServer:
         server = self
 
         class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args) -> None:  # quiet
+            def log_message(self, *args: object) -> None:  # quiet
                 pass
 
             def _send(self, code: int, body: bytes, ctype: str) -> None:
@@ -158,7 +163,7 @@ class FrameServer:
                 self.end_headers()
                 self.wfile.write(body)
 
-            def _fault(self, q) -> None:
+            def _fault(self, q: dict[str, list[str]]) -> None:
                 try:
                     fsm = int(q["fsm"][0]) if "fsm" in q else None
                     motor = int(q["motor"][0]) if "motor" in q else None
@@ -226,6 +231,8 @@ class FrameServer:
                 self.render(camera, True)
         finally:
             warm.set()
+        if self._httpd is None:  # start() binds it before the thread runs
+            raise RuntimeError("the frame server is not bound")
         self._httpd.serve_forever()
 
     def close(self) -> None:

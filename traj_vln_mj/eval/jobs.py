@@ -184,7 +184,7 @@ def build_jobs(
         )
     if profiles is not None and int(profiles) < 1:
         raise ConfigError(f"--profile-sweep must be a whole number >= 1, got {profiles}")
-    draws = [None] if profiles is None else list(range(int(profiles)))
+    draws: list[int | None] = [None] if profiles is None else list(range(int(profiles)))
     wpcs = sorted({int(w) for w in waypoints})
     if not wpcs or wpcs[0] < 1:
         raise ConfigError(f"waypoints per call must be >= 1, got {list(waypoints)}")

@@ -43,7 +43,9 @@ class SweepRow(NamedTuple):
     @property
     def ne_spread(self) -> float | None:
         """max - min NE (m) over the profiles."""
-        return None if self.ne_max is None else self.ne_max - self.ne_min
+        if self.ne_max is None or self.ne_min is None:
+            return None
+        return self.ne_max - self.ne_min
 
 
 class WorstProfile(NamedTuple):
@@ -114,8 +116,8 @@ def _num(value: float | None, scale: float = 1.0, decimals: int = 2) -> str:
 
 def format_sweep_table(rows: Sequence[SweepRow], worst: WorstProfile | None) -> str:
     """The table: per episode and scene SR min / max / spread (%), NE max / min / spread (m)."""
-    head = ("scene", "episode", "profiles", "SR min", "SR max", "SR spread", "NE max", "NE min")
-    head = (*head, "NE spread")
+    head: tuple[str, ...] = ("scene", "episode", "profiles", "SR min", "SR max", "SR spread")
+    head += ("NE max", "NE min", "NE spread")
     body = [
         (
             r.scene,
@@ -134,7 +136,7 @@ def format_sweep_table(rows: Sequence[SweepRow], worst: WorstProfile | None) -> 
         max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(head)
     ]
 
-    def line(cells) -> str:
+    def line(cells: Sequence[str]) -> str:
         return "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()
 
     lines = [line(head)]

@@ -306,17 +306,17 @@ def run_jobs(
         for slot in range(pool.size):
             if slot in in_flight or not queue:
                 continue
-            busy = [slot_scene[s] for s in in_flight if slot_scene[s] is not None]
+            busy = [scene for s in in_flight if (scene := slot_scene[s]) is not None]
             job, attempt = queue.pop_for(slot_scene[slot], busy)
             pool.submit(slot, job, attempt)
             in_flight[slot] = (job, attempt)
             started[slot] = time.monotonic()
             slot_scene[slot] = job.scene_source
-        events = pool.wait(0.5)
-        for event in events:
+        arrived = pool.wait(0.5)
+        for event in arrived:
             if isinstance(event, Started) and event.slot in in_flight:
                 started[event.slot] = time.monotonic()
-        events = [e for e in events if not isinstance(e, Started)]
+        events = [e for e in arrived if not isinstance(e, Started)]
         if timeout is not None:
             now = time.monotonic()
             late = {e.slot for e in events}

@@ -225,7 +225,7 @@ def plot_summary(
         ox, oy = (k % 2) * pw, legend_h + (k // 2) * ph
         left, right, top, bottom = 70, 20, 34, 60
         x0, x1, y0, y1 = ox + left, ox + pw - right, oy + top, oy + ph - bottom
-        values = []
+        values: list[float] = []
         for r in rows:
             iv = r.metrics.get(name)
             if iv is not None and iv.mean is not None:
@@ -238,12 +238,12 @@ def plot_summary(
         elif values and min(values) >= 0:  # NE, collisions: not below 0
             lo = max(lo, 0.0)
 
-        def py(v: float, lo=lo, hi=hi, y0=y0, y1=y1) -> int:
+        def py(v: float, lo: float = lo, hi: float = hi, y0: int = y0, y1: int = y1) -> int:
             return int(round(y1 - (y1 - y0) * (v - lo) / max(hi - lo, 1e-9)))
 
-        top = 100.0 if name in ("sr", "ndtw") else hi
+        tick_top = 100.0 if name in ("sr", "ndtw") else hi
         for t in _nice_ticks(lo, hi):
-            if lo <= t <= min(hi, top):
+            if lo <= t <= min(hi, tick_top):
                 cv2.line(img, (x0, py(t)), (x1, py(t)), (215, 215, 215), 1)
                 cv2.putText(img, f"{t:g}", (ox + 8, py(t) + 5), font, 0.42, black, 1, cv2.LINE_AA)
         cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
