@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -37,6 +38,10 @@ def atomic_write_png(path: str | Path, image: np.ndarray, *, rgb: bool = True) -
     return atomic_write_bytes(path, encode_png(image, rgb=rgb))
 
 
-def write_all(files: Mapping[str | Path, bytes]) -> list[Path]:
+#: A file path key: ``str``, ``Path`` or both (a Mapping is invariant in its key type).
+_PathKey = TypeVar("_PathKey", bound=str | Path)
+
+
+def write_all(files: Mapping[_PathKey, bytes]) -> list[Path]:
     """Write several prepared files, each atomically; returns their paths."""
     return [atomic_write_bytes(p, data) for p, data in files.items()]
