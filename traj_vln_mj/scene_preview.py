@@ -11,6 +11,7 @@ is the command line.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,7 +47,7 @@ class Preview:
     views: dict[str, np.ndarray] = field(repr=False)
 
 
-def _fmt(v) -> str:
+def _fmt(v: np.ndarray | Sequence[float]) -> str:
     return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TypeVar
 
 from traj_vln_mj.atomic import (  # noqa: F401  (re-exported for the extrinsics modules)
     atomic_write_bytes,
@@ -17,7 +18,10 @@ from traj_vln_mj.atomic import (  # noqa: F401  (re-exported for the extrinsics 
 )
 from traj_vln_mj.image_io import atomic_write_png, encode_png  # noqa: F401  (re-exported)
 
+#: A file path key: ``str``, ``Path`` or both (a Mapping is invariant in its key type).
+_PathKey = TypeVar("_PathKey", bound=str | Path)
 
-def write_all(files: Mapping[str | Path, bytes]) -> list[Path]:
+
+def write_all(files: Mapping[_PathKey, bytes]) -> list[Path]:
     """Write several prepared files, each atomically; returns their paths."""
     return [atomic_write_bytes(p, data) for p, data in files.items()]

@@ -52,7 +52,8 @@ import math
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -61,6 +62,14 @@ from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import deproject_pixels, world_T_base_from_pose2d, yaw_to_quat_xyzw
 from traj_vln_mj.image_io import encode_png
 from traj_vln_mj.metrics import SUCCESS_DISTANCE
+
+if TYPE_CHECKING:  # rerun is the optional viz extra; the episode and world import this module
+    import rerun.blueprint as rrb
+    from rerun import RecordingStream
+
+    from traj_vln_mj.episode import CallRecord, EpisodeIO, EpisodeResult
+    from traj_vln_mj.scene.loader import Scene
+    from traj_vln_mj.world import World
 
 #: Install hint named by the one-line error when the Rerun SDK is missing.
 INSTALL_HINT = 'pip install -e ".[viz]"'
@@ -75,7 +84,7 @@ FORWARD_CAMERA = "neck"
 DOWN_CAMERA = "head"
 
 
-def require_rerun():
+def require_rerun() -> ModuleType:
     """The ``rerun`` module, or a :class:`ConfigError` naming the extra to install."""
     try:
         import rerun
@@ -155,22 +164,31 @@ class SimulatedWorld(Protocol):
         """The true base frame in the world (4x4, metres)."""
 
 
-def robot_view(target: Any) -> RobotView:
+def robot_view(target: SimulatedWorld | EpisodeIO) -> RobotView:
     """:class:`RobotView` of a simulated ``World`` (:class:`SimulatedWorld`) or of an
     ``EpisodeIO`` (a robot: its own camera model, mounts and odometry are all the truth it has;
     floor at z = 0)."""
     if isinstance(target, SimulatedWorld):
+        world = target
+
+        def world_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+            return world.base_T_cam(camera, mounts)
+
         return RobotView(
-            time=lambda: float(target.data.time),
-            base_T_cam=lambda camera, mounts=None: target.base_T_cam(camera, mounts),
-            mounts=target.mounts,
-            floor_z=float(target.world_T_base()[2, 3]),
-            scene=target.scene,
+            time=lambda: float(world.data.time),
+            base_T_cam=world_base_T_cam,
+            mounts=world.mounts,
+            floor_z=float(world.world_T_base()[2, 3]),
+            scene=world.scene,
         )
     io = target
+
+    def io_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+        return io.cameras.base_T_cam(camera, io.plant.body_state())
+
     return RobotView(
         time=lambda: float(io.plant.time),
-        base_T_cam=lambda camera, mounts=None: io.cameras.base_T_cam(camera, io.plant.body_state()),
+        base_T_cam=io_base_T_cam,
         mounts=io.mounts,
         floor_z=0.0,
         scene=io.scene,
@@ -185,7 +203,9 @@ class EpisodeRecording:
     ``believed_mounts``: the mounts the robot plans with when they differ from the truth, or None.
     """
 
-    def __init__(self, path: str | Path, target, *, believed_mounts: dict | None = None) -> None:
+    def __init__(
+        self, path: str | Path, target: World | EpisodeIO, *, believed_mounts: dict | None = None
+    ) -> None:
         self.rr = require_rerun()
         self.path = Path(path)
         self.robot = robot_view(target)
@@ -193,7 +213,7 @@ class EpisodeRecording:
         self.floor_z = self.robot.floor_z
         self._calls: list[dict[str, Any]] = []
 
-    def on_call(self, record) -> None:
+    def on_call(self, record: CallRecord) -> None:
         """Note the call's end time and the true (and believed) camera extrinsics now."""
         note = {
             "t_end": self.robot.time(),
@@ -206,7 +226,9 @@ class EpisodeRecording:
 
     # -- writing ---------------------------------------------------------------------------------
 
-    def finish(self, result: Any, *, scene: Any = None, path: str | Path | None = None) -> Path:
+    def finish(
+        self, result: EpisodeResult, *, scene: Scene | None = None, path: str | Path | None = None
+    ) -> Path:
         """Write the recording of ``result`` (an ``EpisodeResult``) to ``path`` (default
         :attr:`path`); returns the file written."""
         rr = self.rr
@@ -234,7 +256,7 @@ class EpisodeRecording:
 
         return atomic_write_with(self.path, save)  # the umask's mode, like the run's other files
 
-    def blueprint(self):
+    def blueprint(self) -> rrb.Blueprint:
         """The viewer layout: the 3D world, the planner's two views, the twists, the text."""
         import rerun.blueprint as rrb
 
@@ -267,7 +289,7 @@ class EpisodeRecording:
             collapse_panels=False,
         )
 
-    def _log_scene(self, rec, scene) -> None:
+    def _log_scene(self, rec: RecordingStream, scene: Scene) -> None:
         rr = self.rr
         mesh = scene.mesh
         if mesh.n_faces <= MESH_FACE_LIMIT:
@@ -306,7 +328,7 @@ class EpisodeRecording:
                 static=True,
             )
 
-    def _log_walkable_plane(self, rec, scene) -> None:
+    def _log_walkable_plane(self, rec: RecordingStream, scene: Scene) -> None:
         """The walkable map (``WalkableGrid.to_image``) as a textured quad on the floor."""
         rr = self.rr
         grid = scene.walkable
@@ -327,7 +349,7 @@ class EpisodeRecording:
             static=True,
         )
 
-    def _log_paths(self, rec, result) -> None:
+    def _log_paths(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         z = self.floor_z + 0.02
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
@@ -371,7 +393,7 @@ class EpisodeRecording:
                 static=True,
             )
 
-    def _log_robot(self, rec: Any, result: Any) -> None:
+    def _log_robot(self, rec: RecordingStream, result: EpisodeResult) -> None:
         """The true base pose every control period, and a G1-sized box on it."""
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
@@ -398,7 +420,7 @@ class EpisodeRecording:
         i = int(np.searchsorted(poses[:, 0], t + 1e-9, side="right")) - 1
         return poses[max(i, 0), 1:]
 
-    def _log_calls(self, rec, result) -> None:
+    def _log_calls(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         poses = np.asarray(result.poses, np.float64).reshape(-1, 4)
         t_start = float(poses[0, 0]) if len(poses) else 0.0
@@ -466,7 +488,7 @@ class EpisodeRecording:
         ("execution_end_s", "execution ends (settled)"),
     )
 
-    def _log_call_times(self, rec, record) -> None:
+    def _log_call_times(self, rec: RecordingStream, record: CallRecord) -> None:
         """One ``timing`` event at each of the call's times (capture, answer, execution)."""
         rr = self.rr
         latency = sum(e.get("latency_s", 0.0) for e in getattr(record, "latency", ()) or ())
@@ -480,9 +502,17 @@ class EpisodeRecording:
                 line += f" (latency {latency:.2f} s)"
             rec.log("timing", rr.TextLog(line))
 
-    def _log_down(self, rec, record, note, poses) -> None:
+    def _log_down(
+        self,
+        rec: RecordingStream,
+        record: CallRecord,
+        note: dict[str, Any] | None,
+        poses: np.ndarray,
+    ) -> None:
         rr = self.rr
         down = record.down_frame
+        if down is None:  # the caller logs only calls with a down frame
+            return
         rec.set_time("sim_time", duration=float(down.time))
         k = down.intrinsics
         pinhole = rr.Pinhole(
@@ -563,7 +593,7 @@ class EpisodeRecording:
                 rr.LineStrips3D([true_ok], colors=[(40, 180, 255)], radii=0.01),
             )
 
-    def _log_summary(self, rec, result) -> None:
+    def _log_summary(self, rec: RecordingStream, result: EpisodeResult) -> None:
         """The instruction and the outcome (termination, measures) as static text."""
         rr = self.rr
         lines = [f"**instruction**: {result.instruction}", f"**termination**: {result.termination}"]
@@ -579,7 +609,7 @@ class EpisodeRecording:
             static=True,
         )
 
-    def _log_control(self, rec, result) -> None:
+    def _log_control(self, rec: RecordingStream, result: EpisodeResult) -> None:
         rr = self.rr
         twists = getattr(result, "twists", None)
         if twists is not None and len(twists):
