@@ -398,7 +398,6 @@ def _main(argv: list[str] | None) -> int:
     )
     args = parser.parse_args(argv)
 
-
     src = Path(args.source)
     if src.suffix in (".json", ".gz") and src.is_file():
         if not args.scene:

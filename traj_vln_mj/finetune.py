@@ -145,7 +145,6 @@ def train_lora(
     import torch
     from peft import LoraConfig, get_peft_model
 
-
     settings = settings or LoraSettings()
     folder = Path(data_dir)
     samples = read_samples(folder)

@@ -588,7 +588,6 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m traj_vln_mj.recording capture OUT ...``: 0 written, 2 bad input."""
     import sys
 
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "capture":
         print("usage: python -m traj_vln_mj.recording capture OUT [--help]", file=sys.stderr)

@@ -135,7 +135,6 @@ def write_preview(preview: Preview, out_dir: str | Path) -> dict[str, Path]:
     """
     import cv2
 
-
     out = Path(out_dir)
     stem = preview.scene.name
     if preview.episode is not None:

@@ -187,7 +187,6 @@ def create_app(
     from fastapi.responses import JSONResponse
     from starlette.exceptions import HTTPException
 
-
     check_servable(planner)
     app = FastAPI(title="traj_vln_mj planner server", version="1")
     session_caches = SessionCache(caches)
@@ -683,7 +682,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--max-request-mb and --timeout-s must be > 0")
 
     import uvicorn
-
 
     try:
         queue = QueueConfig(

@@ -230,7 +230,6 @@ def _processor(arch: str, tokenizer: Any) -> Any:
     from transformers import Qwen2_5_VLProcessor, Qwen3VLProcessor
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-
     _ensure_video_mixin_exported()
     patch = 16 if arch == "qwen3vl" else 14
     image_processor = Qwen2VLImageProcessorPil(

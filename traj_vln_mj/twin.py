@@ -660,7 +660,6 @@ class Twin:
         from unitree_sdk2py.idl.unitree_hg.msg.dds_ import LowState_
         from unitree_sdk2py.rpc.server import Server
 
-
         twin = self
 
         class SportServer(Server):

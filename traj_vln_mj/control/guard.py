@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import math
 from enum import StrEnum
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from traj_vln_mj.errors import ConfigError
+
+if TYPE_CHECKING:
+    from traj_vln_mj.robot.physics_model import ObstacleScene
 
 
 class Guard(StrEnum):
@@ -147,7 +150,7 @@ class ContactFootprint:
         return ContactMove(pos, False)
 
 
-def scene_footprint(scene) -> ContactFootprint:
+def scene_footprint(scene: ObstacleScene) -> ContactFootprint:
     """The :class:`ContactFootprint` of ``scene`` (its walkable grid's resolution, origin, floor
     mask and robot radius; the blocked cells before inflation)."""
     grid = scene.walkable

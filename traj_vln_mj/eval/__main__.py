@@ -168,7 +168,6 @@ def measurement_identity(args: EvalArgs) -> dict:
     the metrics settings (DTW method, executed-path sampling, success distance)."""
     from dataclasses import asdict
 
-
     plant = getattr(args, "plant", "kinematic")
     return {
         "plant": str(getattr(plant, "value", plant)),
@@ -185,7 +184,6 @@ def profile_identity(args: EvalArgs) -> dict:
     if getattr(args, "profile_sweep", None) is None:
         return {}
     import hashlib
-
 
     digest = hashlib.sha256(DEFAULT_RANGES_PATH.read_bytes()).hexdigest()[:16]
     return {"profile_ranges": digest}
@@ -241,7 +239,6 @@ def execute(args: EvalArgs) -> int:
         load_profile_ranges()  # a broken ranges file is bad input before any job runs
     mounts, believed = load_cameras(args)
     if args.plant == "physics":  # a missing policy package is bad input, before any job runs
-
         require_policy()
     if args.rerun:
         if not args.save_runs:

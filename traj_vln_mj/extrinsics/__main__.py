@@ -314,7 +314,6 @@ def _joint_cfg(args, target):
 def _mat_offset(offset):
     import math
 
-
     if offset is None:
         return None
     x, y, yaw = offset

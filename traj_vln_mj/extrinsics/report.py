@@ -394,7 +394,6 @@ def run_joint_fit(
     import json
     from pathlib import Path
 
-
     cfg = cfg or JointFitConfig()
     tol = tol or Tolerance()
     old = ps.mounts[ps.camera]

@@ -173,20 +173,31 @@ def robot_view(target: Any) -> RobotView:
     ``EpisodeIO`` (a robot: its own camera model, mounts and odometry are all the truth it has;
     floor at z = 0)."""
     if isinstance(target, SimulatedWorld):
+        world = target
+
+        def world_time() -> float:
+            return float(world.data.time)
+
+        def world_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+            return world.base_T_cam(camera, mounts)
+
         return RobotView(
-            time=lambda: float(target.data.time),
-            base_T_cam=lambda camera, mounts=None: target.base_T_cam(camera, mounts),
-            mounts=target.mounts,
-            floor_z=float(target.world_T_base()[2, 3]),
-            scene=target.scene,
+            time=world_time,
+            base_T_cam=world_base_T_cam,
+            mounts=world.mounts,
+            floor_z=float(world.world_T_base()[2, 3]),
+            scene=world.scene,
         )
     io = target
+
+    def robot_time() -> float:
+        return float(io.plant.time)
+
+    def robot_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+        return io.cameras.base_T_cam(camera, io.plant.body_state())
+
     return RobotView(
-        time=lambda: float(io.plant.time),
-        base_T_cam=lambda camera, mounts=None: io.cameras.base_T_cam(camera, io.plant.body_state()),
-        mounts=io.mounts,
-        floor_z=0.0,
-        scene=io.scene,
+        time=robot_time, base_T_cam=robot_base_T_cam, mounts=io.mounts, floor_z=0.0, scene=io.scene
     )
 
 
