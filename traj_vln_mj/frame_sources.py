@@ -11,7 +11,7 @@ and ``recording capture``'s ``--camera`` opens.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 from traj_vln_mj.frames import CameraSource, FrameSource
 from traj_vln_mj.realsense import RealsenseFrames
@@ -39,8 +39,9 @@ def _realsense_frames(args: FrameSourceArgs) -> FrameSource:
     return RealsenseFrames.from_serials(args.realsense, (G1.HEAD_CAMERA, G1.NECK_CAMERA))
 
 
-#: Frame sources by ``--camera`` value.
-FRAME_SOURCES: dict[CameraSource, Callable[[FrameSourceArgs], FrameSource]] = {
+#: Frame sources by ``--camera`` value: each returns a :class:`FrameSource` (typed ``Any``: deploy
+#: also binds the twin's to the robot, ``TwinFrames.bind``).
+FRAME_SOURCES: dict[CameraSource, Callable[[FrameSourceArgs], Any]] = {
     CameraSource.TWIN: _twin_frames,
     CameraSource.REALSENSE: _realsense_frames,
 }
