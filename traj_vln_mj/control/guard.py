@@ -31,7 +31,7 @@ import numpy as np
 from traj_vln_mj.errors import ConfigError
 
 if TYPE_CHECKING:
-    from traj_vln_mj.scene.loader import Scene
+    from traj_vln_mj.robot.physics_model import ObstacleScene
 
 
 class Guard(StrEnum):
@@ -150,7 +150,7 @@ class ContactFootprint:
         return ContactMove(pos, False)
 
 
-def scene_footprint(scene: Scene) -> ContactFootprint:
+def scene_footprint(scene: ObstacleScene) -> ContactFootprint:
     """The :class:`ContactFootprint` of ``scene`` (its walkable grid's resolution, origin, floor
     mask and robot radius; the blocked cells before inflation)."""
     grid = scene.walkable

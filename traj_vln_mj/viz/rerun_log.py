@@ -171,11 +171,14 @@ def robot_view(target: SimulatedWorld | EpisodeIO) -> RobotView:
     if isinstance(target, SimulatedWorld):
         world = target
 
+        def world_time() -> float:
+            return float(world.data.time)
+
         def world_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
             return world.base_T_cam(camera, mounts)
 
         return RobotView(
-            time=lambda: float(world.data.time),
+            time=world_time,
             base_T_cam=world_base_T_cam,
             mounts=world.mounts,
             floor_z=float(world.world_T_base()[2, 3]),
@@ -183,15 +186,14 @@ def robot_view(target: SimulatedWorld | EpisodeIO) -> RobotView:
         )
     io = target
 
-    def io_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
+    def robot_time() -> float:
+        return float(io.plant.time)
+
+    def robot_base_T_cam(camera: str, mounts: dict | None = None) -> np.ndarray:
         return io.cameras.base_T_cam(camera, io.plant.body_state())
 
     return RobotView(
-        time=lambda: float(io.plant.time),
-        base_T_cam=io_base_T_cam,
-        mounts=io.mounts,
-        floor_z=0.0,
-        scene=io.scene,
+        time=robot_time, base_T_cam=robot_base_T_cam, mounts=io.mounts, floor_z=0.0, scene=io.scene
     )
 
 
