@@ -51,7 +51,7 @@ _REAL_PARSE_ARGS = argparse.ArgumentParser.parse_args
 _REAL_PARSE_KNOWN = argparse.ArgumentParser.parse_known_args
 
 
-class _Caught(Exception):
+class _CaughtParseError(Exception):
     """Raised by the patched parse: carries how to build and run the parser."""
 
     def __init__(self, parser: argparse.ArgumentParser, parse: Callable[[list[str]], Any]) -> None:
@@ -70,14 +70,14 @@ def _tyro_stub(f: Any, *_: Any, **kwargs: Any) -> Any:
     def parse(argv: list[str]) -> Any:
         return _REAL_TYRO_CLI(f, args=argv, **run_kw)
 
-    raise _Caught(parser, parse)
+    raise _CaughtParseError(parser, parse)
 
 
 def _argparse_stub(self: argparse.ArgumentParser, *_: Any, **__: Any) -> Any:
     def parse(argv: list[str]) -> Any:
         return _REAL_PARSE_ARGS(self, argv)
 
-    raise _Caught(self, parse)
+    raise _CaughtParseError(self, parse)
 
 
 @contextmanager
@@ -90,14 +90,14 @@ def _patched() -> Iterator[None]:
         yield
 
 
-def catch_parser(name: str) -> _Caught:
+def catch_parser(name: str) -> _CaughtParseError:
     """The parser entry point ``name`` builds (its ``main`` stopped at the parse)."""
     module_name, prefix = ENTRY_POINTS[name]
     module = importlib.import_module(module_name)
     with _patched():
         try:
             module.main([*prefix, "--help"])
-        except _Caught as caught:
+        except _CaughtParseError as caught:
             return caught
     raise RuntimeError(f"{name}: main returned without parsing its command line")
 
@@ -133,10 +133,12 @@ def _dummy(action: argparse.Action) -> list[str]:
     return [value] * count
 
 
-def _least_argv(parser: argparse.ArgumentParser) -> list[str]:
+def _least_argv(
+    parser: argparse.ArgumentParser, also: tuple[argparse.Action, ...] = ()
+) -> list[str]:
     argv: list[str] = []
     for action in _actions(parser):
-        if _is_required(action):
+        if _is_required(action) or action in also:
             argv += [*action.option_strings[:1], *_dummy(action)]
     return argv
 
@@ -145,9 +147,7 @@ def _actions(parser: argparse.ArgumentParser) -> list[argparse.Action]:
     return [
         a
         for a in parser._actions
-        if a.dest != "help"
-        and a.nargs != argparse.PARSER
-        and a.help != argparse.SUPPRESS
+        if a.dest != "help" and a.nargs != argparse.PARSER and a.help != argparse.SUPPRESS
     ]
 
 
@@ -169,15 +169,44 @@ def _value_of(result: Any, dest: str) -> Any:
     return value
 
 
-def _describe(action: argparse.Action, result: Any) -> dict[str, Any]:
-    required = _is_required(action)
+def _choices(action: argparse.Action) -> list[str] | None:
+    """The accepted values, less tyro's ``None`` of an optional field (its default unset)."""
+    if not action.choices:
+        return None
+    return sorted(str(c) for c in action.choices if str(c) != "None")
+
+
+def _needs_one(
+    parser: argparse.ArgumentParser,
+    parse: Callable[[list[str]], Any],
+    action: argparse.Action,
+    prefix: list[str],
+) -> bool:
+    """Whether a variable-length positional refuses to be empty (argparse's ``+``; tyro's
+    ``*`` with a constructor refusing none): probed by parsing without it."""
+    if action.nargs == "+":
+        return True
+    argv = [*prefix]
+    for other in _actions(parser):
+        if other is not action and _is_required(other):
+            argv += [*other.option_strings[:1], *_dummy(other)]
+    try:
+        _quiet_parse(parse, argv)
+    except (SystemExit, Exception):
+        return True
+    return False
+
+
+def _describe(action: argparse.Action, result: Any, needs_one: bool) -> dict[str, Any]:
+    required = _is_required(action) or needs_one
+    nargs = "+" if needs_one else _nargs(action)
     return {
         "takes_value": action.nargs != 0,
         "repeatable": "append" in type(action).__name__.lower(),
-        "nargs": _nargs(action),
+        "nargs": nargs,
         "required": required,
         "default": "<required>" if required else _jsonable(_value_of(result, action.dest)),
-        "choices": sorted(str(c) for c in action.choices) if action.choices else None,
+        "choices": _choices(action),
     }
 
 
@@ -198,11 +227,16 @@ def describe_parser(
                 name: describe_parser(sub, parse, [*prefix, name]) for name, sub in subs.items()
             }
         }
-    result = _quiet_parse(parse, [*prefix, *_least_argv(parser)])
+    one_or_more = tuple(
+        a
+        for a in _actions(parser)
+        if not a.option_strings and a.nargs in ("*", "+") and _needs_one(parser, parse, a, prefix)
+    )
+    result = _quiet_parse(parse, [*prefix, *_least_argv(parser, one_or_more)])
     options: dict[str, Any] = {}
     positionals: list[dict[str, Any]] = []
     for action in _actions(parser):
-        info = _describe(action, result)
+        info = _describe(action, result, action in one_or_more)
         if not action.option_strings:
             positionals.append(info)
         for option in action.option_strings:
@@ -214,6 +248,27 @@ def capture(name: str) -> dict[str, Any]:
     """Entry point ``name``'s command line as JSON-able data."""
     caught = catch_parser(name)
     return describe_parser(caught.parser, caught.parse, [])
+
+
+def differences(got: Any, want: Any, path: str = "") -> list[str]:
+    """Readable differences between two captures (``path: got != want``)."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        out: list[str] = []
+        for key in sorted(set(got) | set(want)):
+            if key not in want:
+                out.append(f"{path}/{key}: new")
+            elif key not in got:
+                out.append(f"{path}/{key}: missing")
+            else:
+                out += differences(got[key], want[key], f"{path}/{key}")
+        return out
+    if isinstance(got, list) and isinstance(want, list) and len(got) == len(want):
+        return [
+            d
+            for i, (g, w) in enumerate(zip(got, want, strict=True))
+            for d in differences(g, w, f"{path}[{i}]")
+        ]
+    return [] if got == want else [f"{path}: {got!r} != {want!r}"]
 
 
 def capture_all() -> dict[str, Any]:

@@ -28,16 +28,16 @@ def test_golden_names_every_entry_point() -> None:
 @pytest.mark.parametrize("name", sorted(golden_cli.ENTRY_POINTS))
 def test_entry_point_matches_golden(name: str) -> None:
     """The parser entry point ``name`` builds today gives the golden flags, defaults, choices."""
-    assert golden_cli.capture(name) == GOLDEN[name]
+    assert golden_cli.differences(golden_cli.capture(name), GOLDEN[name]) == []
 
 
-def _argparse_toy(default: int) -> golden_cli._Caught:
+def _argparse_toy(default: int) -> golden_cli._CaughtParseError:
     parser = argparse.ArgumentParser()
     parser.add_argument("out")
     parser.add_argument("--max-calls", type=int, default=default)
     parser.add_argument("--plant", choices=["kinematic", "physics"], default="kinematic")
     parser.add_argument("--insecure", action="store_true")
-    return golden_cli._Caught(parser, parser.parse_args)
+    return golden_cli._CaughtParseError(parser, parser.parse_args)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,16 +48,15 @@ class _Toy:
     insecure: tyro.conf.FlagCreatePairsOff[bool] = False
 
 
-def _describe(caught: golden_cli._Caught) -> dict[str, Any]:
+def _describe(caught: golden_cli._CaughtParseError) -> dict[str, Any]:
     return golden_cli.describe_parser(caught.parser, caught.parse, [])
 
 
 def test_capture_is_backend_neutral_and_sees_a_changed_default() -> None:
     """An argparse parser and a tyro dataclass with the same flags capture alike; a changed
     default (80 -> 81) or spelling does not."""
-    with golden_cli._patched():
-        with pytest.raises(golden_cli._Caught) as tyro_caught:
-            tyro.cli(_Toy, args=[])
+    with golden_cli._patched(), pytest.raises(golden_cli._CaughtParseError) as tyro_caught:
+        tyro.cli(_Toy, args=[])
     tyro_side = _describe(tyro_caught.value)
     assert _describe(_argparse_toy(80)) == tyro_side
     assert _describe(_argparse_toy(81)) != tyro_side
