@@ -37,6 +37,7 @@ import numpy as np
 from traj_vln_mj.control.base import CoastingPlant, Plant, PlantKind, PlantStep, SimulatedPlant
 from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
+from traj_vln_mj.control.registry import ControllerSpec
 from traj_vln_mj.control.settle import SettleRule
 from traj_vln_mj.control.stall import StallConfig, StallDetector
 from traj_vln_mj.errors import EpisodeError, PlanParseError, PlantError, UnreachableGoalError
@@ -116,6 +117,8 @@ class EpisodeConfig:
     believed_response: str | None = None
     #: Corrections (on odometry, while settling) of a turn or stop that settles off target.
     max_corrections: int = 20
+    #: Which controller turns plans into twists (``--controller``, ``--controller-config``).
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
 
     def __post_init__(self) -> None:
         try:
