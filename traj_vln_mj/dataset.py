@@ -43,18 +43,26 @@ the previous exported call (the first call of an episode and the STOP call are a
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
+from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.config_tree import (
+    ControllerBlock,
+    EpisodeBlocks,
+    PlantBlock,
+    TimingBlock,
+    episode_config,
+)
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.interrupts import (
     SignalInterrupt,
@@ -65,7 +73,7 @@ from traj_vln_mj.interrupts import (
     signal_flags,
     signal_name,
 )
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
+from traj_vln_mj.outcomes import Termination, signal_exit_code
 from traj_vln_mj.planners.card import PolicyCard, card_from_dict, load_card
 from traj_vln_mj.planners.chat import stage1_messages, stage2_messages
 
@@ -231,11 +239,12 @@ def export_samples(
     ``planning``: the loop's timing (:class:`~traj_vln_mj.episode.EpisodeConfig`; used when
     ``config`` is None). Returns the dataset info (also written to ``dataset_info.json``).
     """
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.episode import PlanningMode, run_episode
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.planners.base import ImageConfig
 
-    config = config or EpisodeConfig(planner_latency=planner_latency, planning=planning)
+    timing = TimingBlock(planner_latency=planner_latency, planning=PlanningMode(planning))
+    config = config or episode_config(EpisodeBlocks(timing=timing))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card = card or card_from_dict({"checkpoint": "unused"})
@@ -333,8 +342,7 @@ def main(argv: list[str] | None = None) -> int:
             return _main(argv)
         except TrajVlnError as exc:
             if received() is None:
-                print(f"error: {exc}", file=sys.stderr)
-                return BAD_INPUT_EXIT
+                return cli.bad_input(exc)
             signum = received()
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None) or received() or 2
@@ -345,64 +353,35 @@ def main(argv: list[str] | None = None) -> int:
         return signal_exit_code(signum)
 
 
-def _main(argv: list[str] | None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m traj_vln_mj.dataset", description="Export teacher samples for fine-tuning."
-    )
-    parser.add_argument(
-        "source",
-        help="a scene name or scene path (its episodes), or an "
-        "episodes .json/.json.gz with --scene",
-    )
-    parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--scene", default=None, help="the scene of an episodes file")
-    parser.add_argument(
-        "--card",
-        default=None,
-        help="policy card whose prompts/image sizes to use (default: paper's)",
-    )
-    parser.add_argument("--every-actions", type=int, default=4)
-    parser.add_argument(
-        "--patch-multiple",
-        type=int,
-        default=32,
-        help="image side multiple: 32 (Qwen3-VL) or 28 (Qwen2.5-VL)",
-    )
-    parser.add_argument("--max-episodes", type=int, default=None)
-    parser.add_argument(
-        "--plant",
-        choices=("kinematic", "physics", "response"),
-        default="kinematic",
-        help="what realises the twists: kinematic (exact), physics (the G1 on its policy) or "
-        "response (the G1 controller's measured response)",
-    )
-    parser.add_argument(
-        "--guard",
-        choices=("on", "off"),
-        default="on",
-        help="simulation-only safety net: on keeps the robot off obstacles before contact, off "
-        "lets it touch them (it stops at the bump, or collides on the physics plant)",
-    )
-    parser.add_argument(
-        "--planner-latency",
-        default="0",
-        help="seconds each planner attempt takes in simulated time: 0, SECONDS, "
-        "lognormal:MEDIAN:SIGMA, measured or trace:RUN_DIR",
-    )
-    parser.add_argument(
-        "--planning",
-        choices=("sync", "async"),
-        default="sync",
-        help="sync: settle, capture, think, act; async: follow the plan while the next is made",
-    )
-    args = parser.parse_args(argv)
+@dataclass(frozen=True, kw_only=True)
+class DatasetArgs:
+    """Export teacher samples for fine-tuning."""
 
+    source: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SOURCE")]
+    """A scene name or scene path (its episodes), or an episodes .json/.json.gz with --scene."""
+    out: str
+    """Output folder."""
+    scene: str | None = None
+    """The scene of an episodes file."""
+    card: str | None = None
+    """Policy card whose prompts/image sizes to use (default: paper's)."""
+    every_actions: int = 4
+    patch_multiple: int = 32
+    """Image side multiple: 32 (Qwen3-VL) or 28 (Qwen2.5-VL)."""
+    max_episodes: int | None = None
+    plant: Annotated[PlantBlock, tyro.conf.OmitArgPrefixes] = PlantBlock()
+    timing: Annotated[TimingBlock, tyro.conf.OmitArgPrefixes] = TimingBlock()
+    controller: Annotated[ControllerBlock, tyro.conf.OmitArgPrefixes] = ControllerBlock()
+
+
+def _main(argv: list[str] | None) -> int:
+    args = cli.parse(DatasetArgs, argv, prog="python -m traj_vln_mj.dataset")
     from traj_vln_mj.scene import load_scene
 
     src = Path(args.source)
     if src.suffix in (".json", ".gz") and src.is_file():
         if not args.scene:
-            parser.error("an episodes file needs --scene SCENE")
+            raise ConfigError("an episodes file needs --scene SCENE")
         scene = load_scene(args.scene, episodes=src)
     else:
         scene = load_scene(args.source)
@@ -414,10 +393,9 @@ def _main(argv: list[str] | None) -> int:
         every_actions=args.every_actions,
         patch_multiple=args.patch_multiple,
         max_episodes=args.max_episodes,
-        plant=args.plant,
-        guard=args.guard,
-        planner_latency=args.planner_latency,
-        planning=args.planning,
+        plant=args.plant.plant,
+        guard=args.plant.guard,
+        config=episode_config(EpisodeBlocks(timing=args.timing, controller=args.controller)),
     )
     for key in ("samples", "episodes"):
         print(f"{key}: {info[key]}")

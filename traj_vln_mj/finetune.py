@@ -17,7 +17,6 @@ On a GPU use ``--device cuda --dtype bfloat16``; the same code runs on CPU with 
 
 from __future__ import annotations
 
-import argparse
 import math
 import random
 import sys
@@ -25,8 +24,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
+
+from traj_vln_mj import cli
 from traj_vln_mj.errors import ConfigError
 
 #: LoRA targets: the LLM's projections (the vision tower's modules live under ``visual``).
@@ -240,23 +242,41 @@ def train_lora(
     )
 
 
+@dataclass(frozen=True, kw_only=True)
+class FinetuneArgs:
+    """LoRA fine-tuning on exported samples."""
+
+    model: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")]
+    """Checkpoint directory, card .toml or card name."""
+    data: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DATA")]
+    """Folder written by python -m traj_vln_mj.dataset."""
+    out: str
+    """Adapter directory to write."""
+    steps: int = 100
+    lr: float = 1e-4
+    rank: int = 32
+    alpha: int = 64
+    grad_accum: int = 1
+    max_samples: int | None = None
+    device: str | None = None
+    """auto | cpu | cuda | cuda:N."""
+    dtype: str | None = None
+    """auto | bfloat16 | float32."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI (see the module doc)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m traj_vln_mj.finetune", description="LoRA fine-tuning on exported samples."
+    return cli.run(
+        FinetuneArgs,
+        execute,
+        argv,
+        prog="python -m traj_vln_mj.finetune",
+        signals=cli.Signals.RAISE,
     )
-    parser.add_argument("model", help="checkpoint directory, card .toml or card name")
-    parser.add_argument("data", help="folder written by python -m traj_vln_mj.dataset")
-    parser.add_argument("--out", required=True, help="adapter directory to write")
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--lr", type=float, default=1e-4)
-    parser.add_argument("--rank", type=int, default=32)
-    parser.add_argument("--alpha", type=int, default=64)
-    parser.add_argument("--grad-accum", type=int, default=1)
-    parser.add_argument("--max-samples", type=int, default=None)
-    parser.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N")
-    parser.add_argument("--dtype", default=None, help="auto | bfloat16 | float32")
-    args = parser.parse_args(argv)
+
+
+def execute(args: FinetuneArgs) -> int:
+    """Train the adapter the arguments describe; print its losses and path."""
     options = {k: v for k, v in (("device", args.device), ("dtype", args.dtype)) if v}
     result = train_lora(
         args.model,

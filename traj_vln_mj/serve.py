@@ -67,7 +67,6 @@ next request; a queued call whose client already got 504 is skipped.
 """
 
 # No `from __future__ import annotations`: FastAPI must resolve the request models' annotations.
-import argparse
 import asyncio
 import contextlib
 import ipaddress
@@ -80,10 +79,12 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from traj_vln_mj.errors import ConfigError, TrajVlnError
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+import tyro
+
+from traj_vln_mj import cli
+from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.planners.auth import TOKEN_ENV, ServerTokens, readable_by_others, server_tokens
 from traj_vln_mj.planners.session_cache import SessionCache, SessionCacheConfig
 from traj_vln_mj.planners.wire import (  # noqa: F401
@@ -607,117 +608,100 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
     return out
 
 
+#: How the access log's lines look on stderr.
+AccessLogFormat = Literal["text", "json"]
+ACCESS_LOG_FORMATS: tuple[AccessLogFormat, ...] = ("text", "json")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServeArgs:
+    """Serve a planner over HTTP."""
+
+    planner: str
+    """Planner spec: checkpoint dir, card .toml, card name, teacher, ..."""
+    host: str = DEFAULT_HOST
+    """Address to bind (default 127.0.0.1: this machine only)."""
+    port: int = DEFAULT_PORT
+    token_file: Path | None = None
+    """Bearer tokens clients must send, one per line, [name:]token (else $TRAJVLN_PLANNER_TOKEN)."""
+    insecure: tyro.conf.FlagCreatePairsOff[bool] = False
+    """Serve a non-loopback --host without a token (anyone reaching it drives the planner)."""
+    max_request_mb: float = 32.0
+    timeout_s: float = 120.0
+    max_queued: int = 64
+    """Evaluation calls that may wait (more: 503)."""
+    max_robot_queued: int = 8
+    """Robot calls that may wait (more: 503)."""
+    max_batch: int = 8
+    """Most calls answered by one batch call."""
+    gather_ms: float = 5.0
+    """How long a batch waits for more calls."""
+    session_cache_mb: float = 2048.0
+    """Memory for the sessions' stage-1 caches."""
+    session_cache_entries: int = 64
+    """Most stage-1 caches kept."""
+    session_max_age_s: float = 300.0
+    """A stage-1 cache older is dropped."""
+    shutdown_grace_s: float = 30.0
+    """On SIGINT/SIGTERM, seconds to finish the calls already taken."""
+    access_log: AccessLogFormat = "text"
+    """Access log lines on stderr: text, or one JSON object per line."""
+    option: Annotated[
+        tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="KEY=VALUE")
+    ] = ()
+    """Planner option, e.g. device=cpu (repeatable)."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry point (see the module doc)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m traj_vln_mj.serve", description="Serve a planner over HTTP."
+    """CLI entry point (see the module doc); uvicorn's own graceful shutdown takes the signals."""
+    return cli.run(
+        ServeArgs, serve, argv, prog="python -m traj_vln_mj.serve", signals=cli.Signals.OWN
     )
-    parser.add_argument(
-        "--planner",
-        required=True,
-        help="planner spec: checkpoint dir, card .toml, card name, teacher, ...",
-    )
-    parser.add_argument(
-        "--host",
-        default=DEFAULT_HOST,
-        help="address to bind (default 127.0.0.1: this machine only)",
-    )
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT)
-    parser.add_argument(
-        "--token-file",
-        type=Path,
-        help=f"bearer tokens clients must send, one per line, [name:]token (else ${TOKEN_ENV})",
-    )
-    parser.add_argument(
-        "--insecure",
-        action="store_true",
-        help="serve a non-loopback --host without a token (anyone reaching it drives the planner)",
-    )
-    parser.add_argument("--max-request-mb", type=float, default=32.0)
-    parser.add_argument("--timeout-s", type=float, default=120.0)
-    parser.add_argument(
-        "--max-queued", type=int, default=64, help="evaluation calls that may wait (more: 503)"
-    )
-    parser.add_argument(
-        "--max-robot-queued", type=int, default=8, help="robot calls that may wait (more: 503)"
-    )
-    parser.add_argument(
-        "--max-batch", type=int, default=8, help="most calls answered by one batch call"
-    )
-    parser.add_argument(
-        "--gather-ms", type=float, default=5.0, help="how long a batch waits for more calls"
-    )
-    parser.add_argument(
-        "--session-cache-mb",
-        type=float,
-        default=2048.0,
-        help="memory for the sessions' stage-1 caches",
-    )
-    parser.add_argument(
-        "--session-cache-entries", type=int, default=64, help="most stage-1 caches kept"
-    )
-    parser.add_argument(
-        "--session-max-age-s", type=float, default=300.0, help="a stage-1 cache older is dropped"
-    )
-    parser.add_argument(
-        "--shutdown-grace-s",
-        type=float,
-        default=30.0,
-        help="on SIGINT/SIGTERM, seconds to finish the calls already taken",
-    )
-    parser.add_argument(
-        "--access-log",
-        choices=ACCESS_LOG_FORMATS,
-        default="text",
-        help="access log lines on stderr: text, or one JSON object per line",
-    )
-    parser.add_argument(
-        "--option",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="planner option, e.g. device=cpu (repeatable)",
-    )
-    args = parser.parse_args(argv)
+
+
+def _build_app(args: ServeArgs) -> tuple[Any, Any, Any, str | None]:
+    """(planner, app, tokens, bind warning) of the arguments; bad input raises before the model
+    loads where it can."""
     if args.max_request_mb <= 0 or args.timeout_s <= 0:
-        parser.error("--max-request-mb and --timeout-s must be > 0")
-
-    import uvicorn
-
+        raise ConfigError("--max-request-mb and --timeout-s must be > 0")
+    queue = QueueConfig(
+        max_queued=args.max_queued,
+        max_robot_queued=args.max_robot_queued,
+        max_batch=args.max_batch,
+        gather_s=args.gather_ms / 1e3,
+    )
+    caches = SessionCacheConfig(
+        max_entries=args.session_cache_entries,
+        max_bytes=max(1, int(args.session_cache_mb * 2**20)),
+        max_age_s=args.session_max_age_s,
+    )
+    if not args.shutdown_grace_s >= 0:
+        raise ConfigError(f"--shutdown-grace-s must be >= 0, got {args.shutdown_grace_s:g}")
+    tokens = server_tokens(args.token_file)
+    warning = check_bind(args.host, args.port, tokens, args.insecure)  # before the model loads
     from traj_vln_mj.planners import make_planner
 
+    planner = make_planner(args.planner, **_parse_options(list(args.option)))
     try:
-        queue = QueueConfig(
-            max_queued=args.max_queued,
-            max_robot_queued=args.max_robot_queued,
-            max_batch=args.max_batch,
-            gather_s=args.gather_ms / 1e3,
+        app = create_app(
+            planner,
+            max_request_bytes=int(args.max_request_mb * 2**20),
+            timeout_s=args.timeout_s,
+            tokens=tokens,
+            queue=queue,
+            caches=caches,
         )
-        caches = SessionCacheConfig(
-            max_entries=args.session_cache_entries,
-            max_bytes=max(1, int(args.session_cache_mb * 2**20)),
-            max_age_s=args.session_max_age_s,
-        )
-        if not args.shutdown_grace_s >= 0:
-            raise ConfigError(f"--shutdown-grace-s must be >= 0, got {args.shutdown_grace_s:g}")
-        tokens = server_tokens(args.token_file)
-        warning = check_bind(args.host, args.port, tokens, args.insecure)  # before the model loads
-        planner = make_planner(args.planner, **_parse_options(args.option))
-        try:
-            app = create_app(
-                planner,
-                max_request_bytes=int(args.max_request_mb * 2**20),
-                timeout_s=args.timeout_s,
-                tokens=tokens,
-                queue=queue,
-                caches=caches,
-            )
-        except BaseException:
-            planner.close()
-            raise
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return BAD_INPUT_EXIT
+    except BaseException:
+        planner.close()
+        raise
+    return planner, app, tokens, warning
+
+
+def serve(args: ServeArgs) -> int:
+    """Serve until SIGINT/SIGTERM (uvicorn's graceful shutdown); returns the exit code."""
+    import uvicorn
+
+    planner, app, tokens, warning = _build_app(args)
     if args.token_file is not None and readable_by_others(args.token_file):
         warning = f"warning: other users can read the token file {args.token_file}; chmod 600 it"
     if warning is not None:
@@ -741,11 +725,6 @@ def main(argv: list[str] | None = None) -> int:
         app.close(args.shutdown_grace_s + args.timeout_s)
         planner.close()
     return 0
-
-
-#: How the access log's lines look on stderr.
-AccessLogFormat = Literal["text", "json"]
-ACCESS_LOG_FORMATS: tuple[AccessLogFormat, ...] = ("text", "json")
 
 
 class _AccessFormatter(logging.Formatter):

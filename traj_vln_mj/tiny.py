@@ -25,12 +25,15 @@ Everything here is heavy (torch, transformers) and imported inside the functions
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
+import tyro
+
+from traj_vln_mj import cli
 from traj_vln_mj.errors import UnknownNameError
 
 #: The special tokens of the real Qwen2.5-VL / Qwen3-VL tokenizers, in their real order.
@@ -345,23 +348,33 @@ def write_tiny_card(
     return card
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI: ``python -m traj_vln_mj.tiny OUT_DIR --arch qwen3vl|qwen25vl [--card CARD.toml]``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m traj_vln_mj.tiny", description=__doc__.split("\n")[0]
-    )
-    parser.add_argument("out_dir", help="checkpoint directory to write")
-    parser.add_argument("--arch", default="qwen3vl", choices=sorted(ARCHES))
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--card", default=None, help="also write a policy card (.toml) pointing at the checkpoint"
-    )
-    args = parser.parse_args(argv)
+@dataclass(frozen=True, kw_only=True)
+class TinyArgs:
+    """Write a tiny random VLM checkpoint (and optionally its policy card)."""
+
+    out_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="OUT_DIR")]
+    """Checkpoint directory to write."""
+    arch: Literal["qwen25vl", "qwen3vl"] = "qwen3vl"
+    """Architecture of the checkpoint."""
+    seed: int = 0
+    card: str | None = None
+    """Also write a policy card (.toml) pointing at the checkpoint."""
+
+
+def execute(args: TinyArgs) -> int:
+    """Write the checkpoint (and card) the arguments name; print their paths."""
     out = write_tiny_checkpoint(args.out_dir, args.arch, seed=args.seed)
     print(f"checkpoint: {out}")
     if args.card:
         print(f"card: {write_tiny_card(args.card, out, args.arch)}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: ``python -m traj_vln_mj.tiny OUT_DIR --arch qwen3vl|qwen25vl [--card CARD.toml]``."""
+    return cli.run(
+        TinyArgs, execute, argv, prog="python -m traj_vln_mj.tiny", signals=cli.Signals.RAISE
+    )
 
 
 if __name__ == "__main__":

@@ -23,17 +23,20 @@ odometry alone and is kept.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
 import sys
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import numpy as np
+import tyro
 
+from traj_vln_mj import cli
+from traj_vln_mj.atomic import atomic_write_text
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.odometry import relative_pose2d
 from traj_vln_mj.control.response import (
@@ -43,7 +46,7 @@ from traj_vln_mj.control.response import (
     load_response_profile,
     profile_to_toml,
 )
-from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.errors import ConfigError
 
 #: Metres of residual per radian of yaw residual (weights the yaw rate against linear speeds).
 YAW_WEIGHT = 0.3
@@ -529,33 +532,40 @@ def fit_profile(
 # -- command line --------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True, kw_only=True)
+class IdentifyArgs:
+    """Fit a response profile (assets/g1/response.toml format) from run folders' episode.json
+    (timed twists and odometry)."""
+
+    logs: Annotated[tuple[str, ...], tyro.conf.Positional, cli.one_or_more("LOGS")]
+    """Run folders, episode.json files or their parents."""
+    out: Path
+    """Profile TOML to write."""
+    base: Path | None = None
+    """Start profile (default shipped)."""
+    fit: str = ",".join(ALL_GROUPS)
+    """What to fit: groups command, tracking, sway or section.key names (comma-separated)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: fit and write the profile; exit 0, or 2 with one line on bad input."""
-    parser = argparse.ArgumentParser(
+    return cli.run(
+        IdentifyArgs,
+        execute,
+        argv,
         prog="python -m traj_vln_mj.control.identify",
-        description="Fit a response profile (assets/g1/response.toml format) from run folders' "
-        "episode.json (timed twists and odometry).",
+        signals=cli.Signals.RAISE,
+        description=IdentifyArgs.__doc__,
     )
-    parser.add_argument("logs", nargs="+", help="run folders, episode.json files or their parents")
-    parser.add_argument("--out", required=True, type=Path, help="profile TOML to write")
-    parser.add_argument("--base", type=Path, default=None, help="start profile (default shipped)")
-    parser.add_argument(
-        "--fit",
-        default=",".join(ALL_GROUPS),
-        help="what to fit: groups command, tracking, sway or section.key names (comma-separated)",
-    )
-    args = parser.parse_args(argv)
-    from traj_vln_mj.atomic import atomic_write_text
 
-    try:
-        base = load_response_profile(args.base)
-        names = parse_fit(args.fit)
-        paths = find_logs(args.logs)
-        logs = [load_log(p) for p in paths]
-        result = fit_profile(logs, base, fit=names)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+
+def execute(args: IdentifyArgs) -> int:
+    """Fit the profile the arguments describe and write it (atomically); print the residuals."""
+    base = load_response_profile(args.base)
+    names = parse_fit(args.fit)
+    paths = find_logs(args.logs)
+    logs = [load_log(p) for p in paths]
+    result = fit_profile(logs, base, fit=names)
     source = args.base or "the shipped profile"
     comments = {
         f"{s}.{f.name}": f"kept from {source}"

@@ -8,31 +8,43 @@ folder), printing their paths. Exit code 0, or 2 for bad input (a one-line ``err
 
 from __future__ import annotations
 
-import argparse
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Union
 
-from traj_vln_mj.errors import TrajVlnError, UnknownNameError
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT
-from traj_vln_mj.scene.up_axis import UP_AXIS_CHOICES
+import tyro
 
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m traj_vln_mj.scene", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
-    show = sub.add_parser("show", help="preview a scene: objects, episodes, areas, map, views")
-    show.add_argument("scene", help="shipped scene name, scene folder / scene.toml, or mesh file")
-    show.add_argument("--episode", help="episode id: its storey, start, goal and reference path")
-    show.add_argument("--out", type=Path, default=Path("."), help="output folder (default: .)")
-    show.add_argument(
-        "--up-axis", choices=UP_AXIS_CHOICES, default=None, help="mesh up axis (default auto)"
-    )
-    show.add_argument("--scale", type=float, default=None, help="metres per mesh file unit")
-    return p
+from traj_vln_mj import cli
+from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.scene.up_axis import UpAxisChoice
 
 
-def show(args: argparse.Namespace) -> list[str]:
+@dataclass(frozen=True, kw_only=True)
+class Show:
+    """Preview a scene: objects, episodes, areas, map, views."""
+
+    scene: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENE")]
+    """Shipped scene name, scene folder / scene.toml, or mesh file."""
+    episode: str | None = None
+    """Episode id: its storey, start, goal and reference path."""
+    out: Path = Path(".")
+    """Output folder (default: .)."""
+    up_axis: UpAxisChoice | None = None
+    """Mesh up axis (default auto)."""
+    scale: float | None = None
+    """Metres per mesh file unit."""
+
+
+#: The subcommands (only ``show`` today; the suppressed None makes tyro keep the subcommand
+#: level, a union needing two members).
+SceneCommand = Union[  # noqa: UP007
+    Annotated[Show, tyro.conf.subcommand("show")], Annotated[None, tyro.conf.Suppress]
+]
+
+
+def show(args: Show) -> list[str]:
     """Run ``show``; returns the lines to print (the written paths last)."""
     from traj_vln_mj.scene.loader import load_scene
     from traj_vln_mj.scene.mesh_import import SceneWarning
@@ -53,16 +65,22 @@ def show(args: argparse.Namespace) -> list[str]:
     return [*preview.lines, "wrote:", *(f"  {name}: {p}" for name, p in paths.items())]
 
 
+def execute(args: Show) -> int:
+    """Run the subcommand; print its lines; exit code 0."""
+    print("\n".join(show(args)))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
-    args = _parser().parse_args(argv)
-    try:
-        lines = show(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return BAD_INPUT_EXIT
-    print("\n".join(lines))
-    return 0
+    return cli.run(
+        SceneCommand,  # type: ignore[arg-type]
+        execute,
+        argv,
+        prog="python -m traj_vln_mj.scene",
+        signals=cli.Signals.RAISE,
+        description=__doc__,
+    )
 
 
 if __name__ == "__main__":

@@ -10,10 +10,14 @@ atomically; nothing is written when any spec fails.
 
 from __future__ import annotations
 
-import argparse
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
+import tyro
+
+from traj_vln_mj import cli
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.scene.episodes import (
     MIN_SHIPPED_GEODESIC,
@@ -60,13 +64,32 @@ def author(name: str) -> Path:
     return cfg.episodes
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line entry point."""
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("scenes", nargs="+")
-    for name in ap.parse_args(argv).scenes:
+@dataclass(frozen=True, kw_only=True)
+class AuthoringArgs:
+    """Author shipped scenes' episodes.json from their [[episode_specs]]."""
+
+    scenes: Annotated[tuple[str, ...], tyro.conf.Positional, cli.one_or_more("SCENE")]
+    """Shipped scene names."""
+
+
+def execute(args: AuthoringArgs) -> int:
+    """Author every named scene's episodes; print the files written."""
+    for name in args.scenes:
         print(author(name))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point; 0, or 2 with one line on bad input."""
+    return cli.run(
+        AuthoringArgs,
+        execute,
+        argv,
+        prog="python -m traj_vln_mj.scene.authoring",
+        signals=cli.Signals.RAISE,
+        description=__doc__,
+    )
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
