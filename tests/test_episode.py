@@ -301,7 +301,7 @@ def test_the_shipped_example_config_parses():
 
     cfg = Path(__file__).resolve().parents[1] / "configs" / "run.toml"
     args = parse_args(["--config", str(cfg), "--max-calls", "3"])
-    assert (args.scene, args.episode, args.planner, args.max_calls) == (
+    assert (args.scene, args.episode, args.planner.planner, args.loop.max_calls) == (
         "apartment_1",
         "a1_0",
         "teacher",

@@ -135,8 +135,20 @@ def _leaves(cls: type) -> Iterator[tuple[tuple[str, ...], dataclasses.Field[Any]
             yield (f.name,), f
 
 
+def _coerce(current: Any, value: Any, name: str) -> Any:
+    """``value`` as the enum ``current`` is one of (TOML has strings), else unchanged."""
+    if not isinstance(current, enum.Enum) or isinstance(value, enum.Enum):
+        return value
+    try:
+        return type(current)(value)
+    except ValueError:
+        valid = ", ".join(str(m.value) for m in type(current))
+        raise ConfigError(f"{name} {value!r} is not one of {valid}") from None
+
+
 def _replace_path(obj: Any, path: tuple[str, ...], value: Any) -> Any:
     if len(path) == 1:
+        value = _coerce(getattr(obj, path[0]), value, path[0])
         return dataclasses.replace(obj, **{path[0]: value})
     inner = _replace_path(getattr(obj, path[0]), path[1:], value)
     return dataclasses.replace(obj, **{path[0]: inner})

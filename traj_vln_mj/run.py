@@ -16,16 +16,27 @@ the signal (:mod:`traj_vln_mj.interrupts`).
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any
 
 import tyro
 
+from traj_vln_mj import cli
+from traj_vln_mj.config_tree import (
+    CameraBlock,
+    ControllerBlock,
+    EpisodeBlock,
+    EpisodeBlocks,
+    PlannerBlock,
+    PlantBlock,
+    TimingBlock,
+    episode_config,
+)
+from traj_vln_mj.episode import EpisodeConfig
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
 from traj_vln_mj.interrupts import (
     SignalEvent,
@@ -36,12 +47,14 @@ from traj_vln_mj.interrupts import (
     signal_flags,
 )
 from traj_vln_mj.interrupts import signal_name as name_of_signal
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT, Termination, signal_exit_code
+from traj_vln_mj.outcomes import Termination, signal_exit_code
+from traj_vln_mj.scene import list_scenes
+from traj_vln_mj.scene.up_axis import UpAxisChoice
 
 DEFAULT_SCENE = "apartment_1"
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class RunArgs:
     """Run one Traj-VLN episode in a MuJoCo scene with the G1 and write a run folder."""
 
@@ -51,11 +64,7 @@ class RunArgs:
         str | None, tyro.conf.Positional, tyro.conf.arg(metavar="INSTRUCTION")
     ] = None
     """The navigation instruction (default: the episode's, with --episode)."""
-    planner: str = "teacher"
-    """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
-    planner_token_file: Path | None = None
-    """File holding the token of a --planner http:// server that needs one (else the environment
-    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
+    planner: Annotated[PlannerBlock, tyro.conf.OmitArgPrefixes] = PlannerBlock()
     episode: str | None = None
     """Episode id from the scene's episodes (start, goal, instruction, reference path)."""
     start: tuple[float, float, float] | None = None
@@ -65,48 +74,40 @@ class RunArgs:
     out: Path | None = None
     """Run folder (default runs/<time>-<scene>)."""
     seed: int = 0
-    max_calls: int = 80
-    """Most planner calls in the episode."""
-    waypoints_per_call: int = 1
-    """Waypoints executed per trajectory prediction (the paper's best: 1)."""
-    max_moves_per_call: int = 8
-    """Pixel-goal execution: most 0.25 m moves per conversation."""
-    execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
-    mounts: Path | None = None
-    """Camera mounts TOML the simulator renders with (default assets/g1/mounts.toml)."""
-    believed_mounts: Path | None = None
-    """Mounts TOML the robot plans and deprojects with (calibration-error study)."""
-    robot_xml: Path | None = None
-    """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
-    depth_noise: bool = False
-    """Add D435-like stereo depth noise."""
-    plant: Literal["kinematic", "physics", "response"] = "kinematic"
-    """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
-    its pretrained locomotion policy; needs the physics extra, see README) or response (the
-    kinematic base behind the G1 controller's measured response, assets/g1/response.toml)."""
-    guard: Literal["on", "off"] = "on"
-    """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
-    grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
-    bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
-    planner_latency: str = "0"
-    """Seconds each planner attempt takes in simulated time (the robot keeps stepping
-    meanwhile): 0 (none, the paper's protocol), SECONDS, lognormal:MEDIAN:SIGMA, measured (each
-    call's wall time) or trace:RUN_DIR (an earlier run's, e.g. a deploy run's; docs/deploy.md)."""
-    planning: Literal["sync", "async"] = "sync"
-    """sync: stop, wait until settled, capture, think, act (the paper's loop); async: follow the
-    current plan while the next call is made (at most one in flight)."""
+    loop: Annotated[EpisodeBlock, tyro.conf.OmitArgPrefixes] = EpisodeBlock()
+    timing: Annotated[TimingBlock, tyro.conf.OmitArgPrefixes] = TimingBlock()
+    controller: Annotated[ControllerBlock, tyro.conf.OmitArgPrefixes] = ControllerBlock()
+    plant: Annotated[PlantBlock, tyro.conf.OmitArgPrefixes] = PlantBlock()
+    cameras: Annotated[CameraBlock, tyro.conf.OmitArgPrefixes] = CameraBlock()
     video: bool = True
     rerun: bool = False
     """Also write episode.rrd, a Rerun recording (needs the viz extra: pip install -e ".[viz]")."""
     config: Path | None = None
     """TOML file with any of these options."""
-    up_axis: Literal["auto", "x", "-x", "y", "-y", "z", "-z"] | None = None
+    up_axis: UpAxisChoice | None = None
     """Up axis of a mesh file (default auto: detected from the geometry; write --up-axis=-z)."""
     scale: float | None = None
     """Scale of a bare mesh file."""
 
+    def episode_config(self) -> EpisodeConfig:
+        """The episode's :class:`EpisodeConfig` (:func:`config_tree.episode_config`)."""
+        blocks = EpisodeBlocks(episode=self.loop, timing=self.timing, controller=self.controller)
+        return episode_config(blocks, seed=self.seed)
 
-def _load_config_file(path: Path) -> dict:
+
+#: Options of a --config TOML whose values are tuples or paths (TOML has neither).
+_TUPLE_KEYS = ("start", "goal")
+_PATH_KEYS = (
+    "out",
+    "mounts",
+    "believed_mounts",
+    "robot_xml",
+    "planner_token_file",
+    "controller_config",
+)
+
+
+def _load_config_file(path: Path) -> dict[str, Any]:
     try:
         with path.open("rb") as f:
             raw = tomllib.load(f)
@@ -114,40 +115,33 @@ def _load_config_file(path: Path) -> dict:
         raise ConfigError(f"config file {path} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    valid = {f.name for f in dataclasses.fields(RunArgs)}
+    valid = set(cli.leaf_names(RunArgs))
     unknown = sorted(set(raw) - valid)
     if unknown:
         raise ConfigError(
             f"{path}: unknown option(s) {', '.join(unknown)}; valid: {', '.join(sorted(valid))}"
         )
+    for key in _TUPLE_KEYS:
+        if key in raw:
+            raw[key] = tuple(raw[key])
+    for key in _PATH_KEYS:
+        if key in raw:
+            raw[key] = Path(raw[key])
     return raw
 
 
 def parse_args(argv: list[str] | None) -> RunArgs:
     """Command line (and an optional --config TOML underneath it) -> :class:`RunArgs`."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = cli.argv_or_sys(argv)
     defaults = RunArgs()
     if "--config" in argv:
         i = argv.index("--config")
         if i + 1 >= len(argv):
             raise ConfigError("--config needs a TOML file path")
-        raw = _load_config_file(Path(argv[i + 1]))
-        for key in ("start", "goal"):
-            if key in raw:
-                raw[key] = tuple(raw[key])
-        for key in ("out", "mounts", "believed_mounts", "robot_xml"):
-            if key in raw:
-                raw[key] = Path(raw[key])
-        defaults = dataclasses.replace(defaults, **raw)
-    from traj_vln_mj.scene import list_scenes
-
+        defaults = cli.replace_flat(defaults, _load_config_file(Path(argv[i + 1])))
     description = f"{RunArgs.__doc__}\n\nShipped scenes: {', '.join(list_scenes())}."
-    return tyro.cli(
-        RunArgs,
-        args=argv,
-        default=defaults,
-        description=description,
-        prog="python -m traj_vln_mj.run",
+    return cli.parse(
+        RunArgs, argv, prog="python -m traj_vln_mj.run", description=description, default=defaults
     )
 
 
@@ -159,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             result = execute(args)
         except TrajVlnError as exc:
             if received() is None:
-                print(f"error: {exc}", file=sys.stderr)
-                return BAD_INPUT_EXIT
+                return cli.bad_input(exc)
             return _interrupted(None, received())
         except KeyboardInterrupt as exc:
             out = exc.out_dir if isinstance(exc, RunInterruptedError) else None
@@ -200,7 +193,7 @@ class RunInterruptedError(KeyboardInterrupt):
 def execute(args: RunArgs):
     """Run the episode the arguments describe; returns its
     :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.episode import run_episode
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.planners.cancel import Cancellable
     from traj_vln_mj.robot import load_mounts
@@ -224,36 +217,29 @@ def execute(args: RunArgs):
     print(scene.describe(), file=sys.stderr)
     if args.instruction is None and episode is None:
         raise ConfigError("give an INSTRUCTION, or --episode ID to take the episode's")
-    config = EpisodeConfig(
-        max_calls=args.max_calls,
-        waypoints_per_call=args.waypoints_per_call,
-        max_moves_per_call=args.max_moves_per_call,
-        execution=args.execution,
-        seed=args.seed,
-        planner_latency=args.planner_latency,
-        planning=args.planning,
-    )
-    mounts = load_mounts(args.mounts) if args.mounts else None
-    believed = load_mounts(args.believed_mounts) if args.believed_mounts else None
+    config = args.episode_config()
+    cams = args.cameras
+    mounts = load_mounts(cams.mounts) if cams.mounts else None
+    believed = load_mounts(cams.believed_mounts) if cams.believed_mounts else None
     if believed is not None:
         check_believed_mounts(
             believed,
             mounts or load_mounts(),
             cameras=(config.down_camera,),
-            robot_xml=args.robot_xml,
+            robot_xml=cams.robot_xml,
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
-    planner = make_planner(args.planner, token_file=args.planner_token_file)
+    planner = make_planner(args.planner.planner, token_file=args.planner.planner_token_file)
     if isinstance(planner, Cancellable) and planner.cancel is None:
         planner.cancel = SignalEvent()  # a signal stops a VLM's decoding at its next token
     world = build_world(
         scene,
         mounts=mounts,
-        robot_xml=args.robot_xml,
-        depth_noise=args.depth_noise,
+        robot_xml=cams.robot_xml,
+        depth_noise=cams.depth_noise,
         seed=args.seed,
-        plant=args.plant,
-        guard=args.guard,
+        plant=args.plant.plant,
+        guard=args.plant.guard,
     )
     try:
         checkpoint()  # a signal while the world was built: nothing was recorded
@@ -278,7 +264,10 @@ def execute(args: RunArgs):
             on_call=recording.on_call if recording is not None else None,
             believed_mounts=believed,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
-            run_config={"run": dataclasses.asdict(args)},
+            run_config={
+                "run": cli.flat_dict(args),
+                "config_tree": cli.config_tree(run=args, episode=config),
+            },
             video=args.video,
         )
         if recording is not None and result.out_dir is not None:
