@@ -110,7 +110,7 @@ def test_believed_mounts_reach_the_workers_episodes(tmp_path):
     """The same episode with a believed pitch error ends elsewhere than with the true mounts."""
     from traj_vln_mj.episode import EpisodeConfig
     from traj_vln_mj.eval.jobs import build_jobs
-    from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, episode_settings
+    from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings
     from traj_vln_mj.extrinsics.mount_edit import perturbed_mounts
     from traj_vln_mj.robot import load_mounts
 
@@ -119,7 +119,7 @@ def test_believed_mounts_reach_the_workers_episodes(tmp_path):
     ne = {}
     for name, believed in (("right", None), ("wrong", wrong)):
         settings = WorkerSettings(
-            episode=episode_settings(EpisodeConfig(max_calls=3)), believed_mounts=believed
+            episode=EpisodeConfig(max_calls=3), believed_mounts=believed
         )
         worker = EvalWorker(settings)
         try:

@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from traj_vln_mj.config_tree import CameraBlock
 from traj_vln_mj.eval.__main__ import EvalArgs, identity
 from traj_vln_mj.metrics import MetricsConfig
 from traj_vln_mj.sensors import DepthNoise
 
 
 def _args(**kw) -> EvalArgs:
-    return EvalArgs(episodes=("plain_room",), out=Path("unused"), **kw)
+    cameras = CameraBlock(**kw)
+    return EvalArgs(episodes=("plain_room",), out=Path("unused"), cameras=cameras)
 
 
 def test_identity_names_plant_depth_noise_and_metrics():

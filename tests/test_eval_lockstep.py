@@ -9,6 +9,7 @@ import pytest
 from eval_support import read_lines, stable
 from tiny_support import tiny_card
 
+from traj_vln_mj.episode import EpisodeConfig
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import build_jobs
 from traj_vln_mj.eval.lockstep import Batcher, LockstepWorker
@@ -149,7 +150,7 @@ def test_lockstep_vlm_episodes_equal_sequential(tmp_path_factory, jobs):
     """The tiny VLM: three episodes in lockstep share one planner, whose calls are answered in
     batches of up to three, and every record (metrics, termination, ...) is the sequential one."""
     card = tiny_card(tmp_path_factory, "qwen3vl")
-    settings = WorkerSettings(planner=str(card), episode=(("max_calls", 3),))
+    settings = WorkerSettings(planner=str(card), episode=EpisodeConfig(max_calls=3))
     lockstep = LockstepWorker(settings, 3)
     try:
         together = [stable(r) for r in lockstep.run_all(jobs[:4])]

@@ -230,12 +230,12 @@ def test_depth_is_16_bit_millimetres():
 def test_eval_save_runs_writes_a_recording_per_run_folder(tmp_path):
     from traj_vln_mj.episode import EpisodeConfig
     from traj_vln_mj.eval.jobs import build_jobs
-    from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings, episode_settings
+    from traj_vln_mj.eval.worker import EvalWorker, WorkerSettings
 
     (job,) = [j for j in build_jobs(["plain_room"]) if j.episode_id == "plain_1"]
     settings = WorkerSettings(
         planner="teacher",
-        episode=episode_settings(EpisodeConfig(max_calls=3)),
+        episode=EpisodeConfig(max_calls=3),
         runs_dir=str(tmp_path / "runs"),
         rerun=True,
     )

@@ -15,7 +15,8 @@ def test_run_takes_both_flags_and_refuses_a_bad_latency_with_exit_2(capsys):
     args = parse_args(
         ["plain_room", "go", "--planner-latency", "lognormal:1:0.3", "--planning", "async"]
     )
-    assert (args.planner_latency, args.planning) == ("lognormal:1:0.3", "async")
+    assert (args.timing.planner_latency, args.timing.planning) == ("lognormal:1:0.3", "async")
+    assert args.episode_config().latency.describe() == "lognormal:1:0.3"
     assert main(["plain_room", "go", "--planner-latency", "soon"]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "planner latency 'soon'" in err and "lognormal:MEDIAN:SIGMA" in err
@@ -34,11 +35,16 @@ def test_eval_takes_both_flags_and_they_enter_its_identity():
     assert "planner_latency" not in identity(default)  # old results still resume
 
 
-def test_the_eval_worker_rebuilds_the_timing_settings():
-    from traj_vln_mj.eval.worker import episode_settings
+def test_the_eval_worker_settings_carry_the_timing_across_processes():
+    """WorkerSettings.episode is the EpisodeConfig itself; it survives pickling (a worker
+    process or a Ray actor gets it) with its parsed latency."""
+    import pickle
+
+    from traj_vln_mj.eval.worker import WorkerSettings
 
     cfg = EpisodeConfig(planner_latency="0.75", planning="async")
-    rebuilt = EpisodeConfig(**dict(episode_settings(cfg)))
+    rebuilt = pickle.loads(pickle.dumps(WorkerSettings(episode=cfg))).episode
+    assert rebuilt == cfg
     assert rebuilt.latency.seconds == 0.75
     assert rebuilt.planning is PlanningMode.ASYNC
 

@@ -17,21 +17,45 @@ refuse the corrected rerun.
 
 from __future__ import annotations
 
+import hashlib
 import signal
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any
 
 import tyro
 
+from traj_vln_mj import cli
+from traj_vln_mj.config_tree import (
+    CameraBlock,
+    ControllerBlock,
+    EpisodeBlock,
+    EpisodeBlocks,
+    PlannerBlock,
+    PlantBlock,
+    TimingBlock,
+    episode_config,
+)
+from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.guard import Guard
+from traj_vln_mj.episode import EpisodeConfig, PlanningMode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
+from traj_vln_mj.eval.jobs import build_jobs, parse_sweep
+from traj_vln_mj.eval.runner import EvalOutcome, evaluate
+from traj_vln_mj.eval.summary import format_table, summarise, write_summary
+from traj_vln_mj.eval.sweep import plot_summary, plot_sweep, sweep_points, write_sweep_json
 from traj_vln_mj.eval.thresholds import Thresholds, check_thresholds
+from traj_vln_mj.eval.worker import WorkerSettings
 from traj_vln_mj.interrupts import exit_with, received, signal_flags, signal_name
+from traj_vln_mj.metrics import MetricsConfig
 from traj_vln_mj.outcomes import EvalExit, signal_exit_code
+from traj_vln_mj.robot import load_mounts, robot_spec
+from traj_vln_mj.robot.mounts import check_believed_mounts
+from traj_vln_mj.sensors import DepthNoise
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class EvalArgs:
     """Evaluate a planner over many episodes, in local worker processes or on a Ray cluster."""
 
@@ -39,11 +63,7 @@ class EvalArgs:
     """Episode files (.json ours, .json.gz VLN-CE) or shipped scene names."""
     out: Path
     """Output folder: results.jsonl, summary.json, sweep.png. Rerun with it to resume."""
-    planner: str = "teacher"
-    """teacher | pixel-goal | a checkpoint directory | a policy card | http://HOST:PORT."""
-    planner_token_file: Path | None = None
-    """File holding the token of a --planner http:// server that needs one (else the environment
-    variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
+    planner: Annotated[PlannerBlock, tyro.conf.OmitArgPrefixes] = PlannerBlock()
     workers: int = 1
     """Worker processes (or Ray actors); each builds its own planner and renderer."""
     lockstep: int = 1
@@ -53,32 +73,13 @@ class EvalArgs:
     """Run the workers on Ray: a cluster ADDRESS (ray://HOST:10001, HOST:6379, auto) or 'local'."""
     sweep: str | None = None
     """Comma-separated waypoints-per-call values, e.g. 1,2,4,8 (Fig. 4 sweep plot)."""
-    waypoints_per_call: int = 1
-    """Waypoints executed per trajectory prediction when there is no --sweep."""
     seed: int = 0
     """Run seed; each episode's seed derives from it and the episode id."""
-    max_calls: int = 80
-    """Most planner calls per episode."""
-    max_moves_per_call: int = 8
-    """Pixel-goal execution: most 0.25 m moves per conversation."""
-    execution: Literal["auto", "trajectory", "pixel-goal"] = "auto"
-    depth_noise: bool = False
-    """Add D435-like stereo depth noise (seeded per episode)."""
-    planner_latency: str = "0"
-    """Seconds each planner attempt takes in simulated time (the robot keeps stepping
-    meanwhile): 0 (none, the paper's protocol), SECONDS, lognormal:MEDIAN:SIGMA, measured (each
-    call's wall time) or trace:RUN_DIR (an earlier run's, e.g. a deploy run's; docs/deploy.md)."""
-    planning: Literal["sync", "async"] = "sync"
-    """sync: stop, wait until settled, capture, think, act (the paper's loop); async: follow the
-    current plan while the next call is made (at most one in flight)."""
-    plant: Literal["kinematic", "physics", "response"] = "kinematic"
-    """What realises the twists: kinematic (mink, exact), physics (the G1 walking in MuJoCo on
-    its locomotion policy; needs the physics extra) or response (the kinematic base behind the
-    G1 controller's measured response, assets/g1/response.toml)."""
-    guard: Literal["on", "off"] = "on"
-    """Simulation-only safety net: on keeps the robot off obstacles before contact (the walkable
-    grid refuses or slides the move); off lets it touch them (kinematic/response: it stops at the
-    bump; physics: it collides and may trip). Contacts: contact_times in episode.json."""
+    loop: Annotated[EpisodeBlock, tyro.conf.OmitArgPrefixes] = EpisodeBlock()
+    timing: Annotated[TimingBlock, tyro.conf.OmitArgPrefixes] = TimingBlock()
+    controller: Annotated[ControllerBlock, tyro.conf.OmitArgPrefixes] = ControllerBlock()
+    plant: Annotated[PlantBlock, tyro.conf.OmitArgPrefixes] = PlantBlock()
+    cameras: Annotated[CameraBlock, tyro.conf.OmitArgPrefixes] = CameraBlock()
     profile_sweep: int | None = None
     """With --plant response: run every episode under N response profiles, each value drawn
     uniformly over its plausible range (assets/g1/response_ranges.toml, seeded by --seed); report
@@ -102,12 +103,6 @@ class EvalArgs:
     it the worker is killed and the episode retried once."""
     progress: bool = True
     """Show the progress bar (stderr)."""
-    mounts: Path | None = None
-    """Camera mounts TOML the simulator renders with (default assets/g1/mounts.toml)."""
-    believed_mounts: Path | None = None
-    """Mounts TOML the robot plans and deprojects with (calibration error at scale)."""
-    robot_xml: Path | None = None
-    """Another G1 MJCF (e.g. MuJoCo Menagerie's) with the official body names."""
     min_sr: float | None = None
     """CI gate: exit 3 unless the overall SR (fraction, failed episodes count 0) is >= this."""
     min_ndtw: float | None = None
@@ -118,128 +113,119 @@ class EvalArgs:
     """CI gate: most overall NE (m; a failed episode counts its start geodesic, else inf)."""
 
 
-def identity(args: EvalArgs) -> dict:
+def identity(args: EvalArgs) -> dict[str, Any]:
     """The settings results depend on (stored in OUT/run.json; a resume must match them)."""
     return {
-        "planner": args.planner,
+        "planner": args.planner.planner,
         "seed": args.seed,
-        "max_calls": args.max_calls,
-        "max_moves_per_call": args.max_moves_per_call,
-        "execution": args.execution,
+        "max_calls": args.loop.max_calls,
+        "max_moves_per_call": args.loop.max_moves_per_call,
+        "execution": str(args.loop.execution.value),
         **timing_identity(args),
         **measurement_identity(args),
         **profile_identity(args),
         **camera_identity(args),
+        **controller_identity(args),
     }
 
 
-def timing_identity(args: EvalArgs) -> dict:
+def timing_identity(args: EvalArgs) -> dict[str, Any]:
     """The planner latency and planning mode, where they differ from the defaults (so results
     from before they existed still resume)."""
     out = {}
-    if getattr(args, "planner_latency", "0") not in ("0", "0.0"):
-        out["planner_latency"] = str(args.planner_latency)
-    if getattr(args, "planning", "sync") != "sync":
-        out["planning"] = str(args.planning)
+    if args.timing.planner_latency not in ("0", "0.0"):
+        out["planner_latency"] = str(args.timing.planner_latency)
+    if args.timing.planning != PlanningMode.SYNC:
+        out["planning"] = str(args.timing.planning.value)
     return out
 
 
-def measurement_identity(args: EvalArgs) -> dict:
+def measurement_identity(args: EvalArgs) -> dict[str, Any]:
     """How results are measured: the plant, the depth-noise model (its parameters, or "none") and
     the metrics settings (DTW method, executed-path sampling, success distance)."""
-    from dataclasses import asdict
-
-    from traj_vln_mj.metrics import MetricsConfig
-    from traj_vln_mj.sensors import DepthNoise
-
-    plant = getattr(args, "plant", "kinematic")
     return {
-        "plant": str(getattr(plant, "value", plant)),
+        "plant": str(args.plant.plant.value),
         # the guard off changes the results (absent when on: folders from before the option)
-        **({"guard": "off"} if str(getattr(args, "guard", "on")) == "off" else {}),
-        "depth_noise": asdict(DepthNoise()) if args.depth_noise else "none",
+        **({"guard": "off"} if args.plant.guard == Guard.OFF else {}),
+        "depth_noise": asdict(DepthNoise()) if args.cameras.depth_noise else "none",
         **MetricsConfig().as_dict(),
     }
 
 
-def profile_identity(args: EvalArgs) -> dict:
+def controller_identity(args: EvalArgs) -> dict[str, Any]:
+    """The controller and its settings file by content, where they differ from the defaults
+    (absent for the follower with its defaults: folders from before the option resume)."""
+    spec = args.controller
+    if spec.controller == "follower" and spec.controller_config is None:
+        return {}
+    return {"controller": spec.controller, "controller_config": _digest(spec.controller_config)}
+
+
+def profile_identity(args: EvalArgs) -> dict[str, Any]:
     """A profile sweep's ranges file by content (absent without a sweep; the number of draws is
     not part of it: draw i is the same for any N, so a larger N resumes a smaller one)."""
-    if getattr(args, "profile_sweep", None) is None:
+    if args.profile_sweep is None:
         return {}
-    import hashlib
-
     from traj_vln_mj.control.profile_ranges import DEFAULT_RANGES_PATH
 
     digest = hashlib.sha256(DEFAULT_RANGES_PATH.read_bytes()).hexdigest()[:16]
     return {"profile_ranges": digest}
 
 
-def camera_identity(args: EvalArgs) -> dict:
+def _digest(path: Path | None) -> str | None:
+    """A file's content digest (sha256, 16 hex digits; None: no file)."""
+    return None if path is None else hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def camera_identity(args: EvalArgs) -> dict[str, Any]:
     """The camera files results depend on, by content (sha256; None: the shipped default)."""
-    import hashlib
-
-    def digest(path: Path | None) -> str | None:
-        return None if path is None else hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-
+    cams = args.cameras
     return {
-        "mounts": digest(args.mounts),
-        "believed_mounts": digest(args.believed_mounts),
-        "robot_xml": digest(args.robot_xml),
+        "mounts": _digest(cams.mounts),
+        "believed_mounts": _digest(cams.believed_mounts),
+        "robot_xml": _digest(cams.robot_xml),
     }
 
 
-def load_cameras(args: EvalArgs) -> tuple[dict | None, dict | None]:
+def load_cameras(args: EvalArgs) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
     """(mounts, believed mounts) of the arguments, checked against the robot model up front."""
-    from traj_vln_mj.episode import EpisodeConfig
-    from traj_vln_mj.robot import load_mounts, robot_spec
-    from traj_vln_mj.robot.mounts import check_believed_mounts
-
-    mounts = load_mounts(args.mounts) if args.mounts is not None else None
-    robot_spec(mounts or load_mounts(), args.robot_xml)  # --robot-xml and --mounts parents
+    cams = args.cameras
+    mounts = load_mounts(cams.mounts) if cams.mounts is not None else None
+    robot_spec(mounts or load_mounts(), cams.robot_xml)  # --robot-xml and --mounts parents
     believed = None
-    if args.believed_mounts is not None:
-        believed = load_mounts(args.believed_mounts)
+    if cams.believed_mounts is not None:
+        believed = load_mounts(cams.believed_mounts)
         check_believed_mounts(
             believed,
             mounts or load_mounts(),
             cameras=(EpisodeConfig().down_camera,),
-            robot_xml=args.robot_xml,
+            robot_xml=cams.robot_xml,
         )
     return mounts, believed
 
 
-def execute(args: EvalArgs) -> int:
-    """Run the evaluation the arguments describe; returns the exit code."""
-    from traj_vln_mj.episode import EpisodeConfig
-    from traj_vln_mj.eval.jobs import build_jobs, parse_sweep
-    from traj_vln_mj.eval.runner import evaluate
-    from traj_vln_mj.eval.summary import format_table, summarise, write_summary
-    from traj_vln_mj.eval.sweep import (
-        plot_summary,
-        plot_sweep,
-        sweep_points,
-        write_sweep_json,
-    )
-    from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
-
-    sweep = parse_sweep(args.sweep)
+def check_inputs(args: EvalArgs) -> Thresholds:
+    """Bad input found before any job runs (a ConfigError); returns the CI gate."""
     gate = Thresholds(
         min_sr=args.min_sr, min_ndtw=args.min_ndtw, min_spl=args.min_spl, max_ne=args.max_ne
     )
     if args.profile_sweep is not None:
-        if args.plant != "response":
+        if args.plant.plant != PlantKind.RESPONSE:
             raise ConfigError(
                 f"--profile-sweep draws response profiles: use it with --plant response, "
-                f"not {args.plant}"
+                f"not {args.plant.plant}"
             )
         if args.profile_sweep < 1:
             raise ConfigError(f"--profile-sweep must be >= 1, got {args.profile_sweep}")
         from traj_vln_mj.control.profile_ranges import load_profile_ranges
 
         load_profile_ranges()  # a broken ranges file is bad input before any job runs
-    mounts, believed = load_cameras(args)
-    if args.plant == "physics":  # a missing policy package is bad input, before any job runs
+    return gate
+
+
+def check_extras(args: EvalArgs) -> None:
+    """A missing optional package is bad input, before any job runs."""
+    if args.plant.plant == PlantKind.PHYSICS:
         from traj_vln_mj.control.locomotion import require_policy
 
         require_policy()
@@ -249,41 +235,48 @@ def execute(args: EvalArgs) -> int:
         from traj_vln_mj.viz.rerun_log import require_rerun
 
         require_rerun()
-    config = EpisodeConfig(
-        max_calls=args.max_calls,
-        max_moves_per_call=args.max_moves_per_call,
-        execution=args.execution,
-        waypoints_per_call=args.waypoints_per_call,
-        planner_latency=args.planner_latency,
-        planning=args.planning,
-    )
-    jobs = build_jobs(
-        args.episodes,
-        waypoints=sweep or (args.waypoints_per_call,),
-        seed=args.seed,
-        scene=args.scene,
-        scene_root=args.scene_root,
-        profiles=args.profile_sweep,
-    )
-    settings = WorkerSettings(
-        planner=args.planner,
-        planner_token_file=str(args.planner_token_file) if args.planner_token_file else None,
-        episode=episode_settings(config),
-        depth_noise=args.depth_noise,
-        plant=args.plant,
-        guard=args.guard,
+
+
+def worker_settings(args: EvalArgs) -> WorkerSettings:
+    """What every worker gets: the planner, the built EpisodeConfig, the world's settings."""
+    mounts, believed = load_cameras(args)
+    check_extras(args)
+    blocks = EpisodeBlocks(episode=args.loop, timing=args.timing, controller=args.controller)
+    token = args.planner.planner_token_file
+    return WorkerSettings(
+        planner=args.planner.planner,
+        planner_token_file=str(token) if token else None,
+        episode=episode_config(blocks),
+        depth_noise=args.cameras.depth_noise,
+        plant=args.plant.plant,
+        guard=args.plant.guard,
         profile_seed=args.seed,
         runs_dir=str(args.out / "runs") if args.save_runs else None,
         video=args.video,
         rerun=args.rerun,
         mounts=mounts,
         believed_mounts=believed,
-        robot_xml=str(args.robot_xml) if args.robot_xml is not None else None,
+        robot_xml=str(args.cameras.robot_xml) if args.cameras.robot_xml is not None else None,
         lockstep=args.lockstep,
+    )
+
+
+def execute(args: EvalArgs) -> int:
+    """Run the evaluation the arguments describe; returns the exit code."""
+    sweep = parse_sweep(args.sweep)
+    gate = check_inputs(args)
+    settings = worker_settings(args)
+    jobs = build_jobs(
+        args.episodes,
+        waypoints=sweep or (args.loop.waypoints_per_call,),
+        seed=args.seed,
+        scene=args.scene,
+        scene_root=args.scene_root,
+        profiles=args.profile_sweep,
     )
     n_scenes = len({j.scene for j in jobs})
     print(
-        f"{len(jobs)} episode runs in {n_scenes} scene(s), planner {args.planner}, "
+        f"{len(jobs)} episode runs in {n_scenes} scene(s), planner {args.planner.planner}, "
         f"{args.workers} worker(s){' on Ray ' + args.ray if args.ray else ''} -> {args.out}",
         file=sys.stderr,
     )
@@ -295,6 +288,7 @@ def execute(args: EvalArgs) -> int:
             workers=args.workers,
             ray=args.ray,
             identity=identity(args),
+            config_tree=cli.config_tree(eval=args, episode=settings.episode),
             limit=args.limit,
             retry_failed=args.retry_failed,
             progress=args.progress,
@@ -308,54 +302,80 @@ def execute(args: EvalArgs) -> int:
             file=sys.stderr,
         )
         return signal_exit_code(signum)
+    return report(args, outcome, n_jobs=len(jobs), sweep=sweep, gate=gate)
+
+
+def report(
+    args: EvalArgs, outcome: EvalOutcome, *, n_jobs: int, sweep: Any, gate: Thresholds
+) -> int:
+    """Write the summary (and sweep) files, print the tables and failures; the exit code."""
     print(f"ran {outcome.ran}, skipped {outcome.skipped} already finished", file=sys.stderr)
-    if args.plant != "kinematic":
+    if args.plant.plant != PlantKind.KINEMATIC:
         falls = sum(int(r.get("falls") or 0) for r in outcome.records)
         n = len(outcome.records)
-        print(f"plant {args.plant}: {falls} falls in {n} episodes", file=sys.stderr)
+        print(f"plant {args.plant.plant}: {falls} falls in {n} episodes", file=sys.stderr)
     rows = summarise(outcome.records)
     write_summary(rows, args.out / "summary.json")
     if rows:
         plot_summary(rows, args.out / "summary.png")
     print(format_table(rows))
     if args.profile_sweep is not None:
-        from traj_vln_mj.eval.profile_sweep import (
-            append_sweep_panel,
-            format_sweep_table,
-            sweep_rows,
-            worst_profile,
-        )
-
-        table, worst = sweep_rows(outcome.records), worst_profile(outcome.records)
-        print(format_sweep_table(table, worst))
-        if rows:
-            append_sweep_panel(args.out / "summary.png", table, worst)
+        report_profile_sweep(args, outcome.records, rows)
     if sweep is not None:
         points = sweep_points(rows)
         if points:
             write_sweep_json(points, args.out / "sweep.json")
             print(f"sweep plot: {plot_sweep(points, args.out / 'sweep.png')}")
-    failed = [r for r in outcome.records if r.get("status") != "ok"]
+    failed = report_failures(outcome.records)
+    missing = n_jobs - len(outcome.records)
+    if missing:
+        print(f"{missing} episode runs not run yet (--limit); rerun to continue", file=sys.stderr)
+    if gate.bounds():
+        code = report_gate(outcome.records, gate)
+        if code is not None:
+            return code
+    return EvalExit.EPISODES_FAILED if failed else EvalExit.OK
+
+
+def report_profile_sweep(args: EvalArgs, records: list[dict[str, Any]], rows: Any) -> None:
+    """The profile sweep's table (printed) and panel (added to summary.png)."""
+    from traj_vln_mj.eval.profile_sweep import (
+        append_sweep_panel,
+        format_sweep_table,
+        sweep_rows,
+        worst_profile,
+    )
+
+    table, worst = sweep_rows(records), worst_profile(records)
+    print(format_sweep_table(table, worst))
+    if rows:
+        append_sweep_panel(args.out / "summary.png", table, worst)
+
+
+def report_failures(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Print the first ten failed episodes (and how many more); returns the failed records."""
+    failed = [r for r in records if r.get("status") != "ok"]
     for rec in failed[:10]:
         print(f"failed {rec['key']} ({rec['status']}): {rec.get('error')}", file=sys.stderr)
     if len(failed) > 10:
         print(
             f"... and {len(failed) - 10} more failed episodes (see results.jsonl)", file=sys.stderr
         )
-    missing = len(jobs) - len(outcome.records)
-    if missing:
-        print(f"{missing} episode runs not run yet (--limit); rerun to continue", file=sys.stderr)
-    if gate.bounds():
-        misses = check_thresholds(outcome.records, gate)
-        for miss in misses:
-            print(f"threshold missed: {miss.describe()}", file=sys.stderr)
-        if misses:
-            return EvalExit.THRESHOLD_MISSED
-        print(
-            "thresholds met: " + ", ".join(f"--{k}-{m} {v:g}" for m, k, v in gate.bounds()),
-            file=sys.stderr,
-        )
-    return EvalExit.EPISODES_FAILED if failed else EvalExit.OK
+    return failed
+
+
+def report_gate(records: list[dict[str, Any]], gate: Thresholds) -> int | None:
+    """Print the thresholds missed (exit code THRESHOLD_MISSED) or met (None)."""
+    misses = check_thresholds(records, gate)
+    for miss in misses:
+        print(f"threshold missed: {miss.describe()}", file=sys.stderr)
+    if misses:
+        return EvalExit.THRESHOLD_MISSED
+    print(
+        "thresholds met: " + ", ".join(f"--{k}-{m} {v:g}" for m, k, v in gate.bounds()),
+        file=sys.stderr,
+    )
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -363,16 +383,10 @@ def main(argv: list[str] | None = None) -> int:
     SIGTERM 143; it only sets a flag, checked between scheduling steps and episodes)."""
     with signal_flags():
         try:
-            args = tyro.cli(
-                EvalArgs,
-                args=list(sys.argv[1:] if argv is None else argv),
-                prog="python -m traj_vln_mj.eval",
-            )
-            code = execute(args)
+            code = execute(cli.parse(EvalArgs, argv, prog="python -m traj_vln_mj.eval"))
         except TrajVlnError as exc:
             if received() is None:
-                print(f"error: {exc}", file=sys.stderr)
-                return EvalExit.BAD_INPUT
+                return cli.bad_input(exc)
             code = None
         except KeyboardInterrupt:  # before or after the episodes (during them: execute's)
             code = None

@@ -404,10 +404,14 @@ def check_manifest(out: Path, identity: dict[str, Any], *, has_results: bool = T
     return False
 
 
-def write_manifest(out: Path, identity: dict[str, Any]) -> Path:
-    """Store the settings results depend on (``run.json``), before the first result line."""
+def write_manifest(
+    out: Path, identity: dict[str, Any], config_tree: dict[str, Any] | None = None
+) -> Path:
+    """Store the settings results depend on (``run.json``), before the first result line;
+    ``config_tree``: the resolved command line (kept, never compared on resume)."""
+    tree = {} if config_tree is None else {"config_tree": config_tree}
     return atomic_write_json(
-        out / MANIFEST_NAME, {"identity": identity, "created": time.time()}, sort_keys=True
+        out / MANIFEST_NAME, {"identity": identity, "created": time.time(), **tree}, sort_keys=True
     )
 
 
@@ -419,6 +423,7 @@ def evaluate(
     workers: int = 1,
     ray: str | None = None,
     identity: dict[str, Any] | None = None,
+    config_tree: dict[str, Any] | None = None,
     limit: int | None = None,
     retry_failed: bool = False,
     progress: bool = True,
@@ -468,7 +473,7 @@ def evaluate(
         def sink(record: dict[str, Any]) -> None:
             nonlocal ran, manifest
             if not manifest:  # the first result locks the folder to these settings
-                write_manifest(out, identity)
+                write_manifest(out, identity, config_tree)
                 manifest = True
             results.append(record)
             latest[record["key"]] = record

@@ -16,11 +16,14 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.guard import Guard
+from traj_vln_mj.episode import EpisodeConfig
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import SCHEMA
 from traj_vln_mj.outcomes import Termination
@@ -59,20 +62,20 @@ class WorkerSettings:
 
     ``planner_factory`` builds the worker's planner (default: ``make_planner(planner)``); a
     picklable top-level callable, so it can be replaced in tests or by a caller's own planner.
-    ``episode`` holds :class:`traj_vln_mj.episode.EpisodeConfig` fields other than
-    ``waypoints_per_call`` and ``seed`` (which come from the job).
+    ``episode`` is the :class:`traj_vln_mj.episode.EpisodeConfig` every episode runs with, its
+    ``waypoints_per_call`` and ``seed`` replaced by the job's (it pickles: plain frozen data).
     """
 
     planner: str = "teacher"
     planner_token_file: str | None = None
     """The token file of a planner server (``--planner-token-file``; read by each worker)."""
     planner_factory: PlannerFactory | None = None
-    episode: tuple[tuple[str, Any], ...] = ()
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     depth_noise: bool = False
-    plant: str = "kinematic"
+    plant: PlantKind = PlantKind.KINEMATIC
     """Which plant realises the twists (``kinematic``, ``physics``, ``response``; see
     ``build_world``)."""
-    guard: str = "on"
+    guard: Guard = Guard.ON
     """``on``: the simulation keeps the robot off obstacles before contact; ``off``: contact
     (:mod:`traj_vln_mj.control.guard`)."""
     profile_seed: int = 0
@@ -182,7 +185,7 @@ class EvalWorker:
 
     def run(self, job: Job, attempt: int = 1) -> dict[str, Any]:
         """Run one job and return its result record (``status`` ok or error)."""
-        from traj_vln_mj.episode import EpisodeConfig, run_episode
+        from traj_vln_mj.episode import run_episode
         from traj_vln_mj.scene.episodes import validate_episode
 
         record = base_record(job, attempt)
@@ -196,10 +199,8 @@ class EvalWorker:
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )
-            config = EpisodeConfig(
-                **dict(self.settings.episode),
-                waypoints_per_call=job.waypoints_per_call,
-                seed=job.seed,
+            config = replace(
+                self.settings.episode, waypoints_per_call=job.waypoints_per_call, seed=job.seed
             )
             _reseed(world, job.seed)
             out_dir = None
@@ -336,15 +337,3 @@ def crashed_record(job: Job, attempt: int, reason: str) -> dict[str, Any]:
     record = base_record(job, attempt)
     record.update(status="crashed", error=reason)
     return record
-
-
-def episode_settings(config: Any) -> tuple[tuple[str, Any], ...]:
-    """EpisodeConfig -> the (name, value) pairs a worker rebuilds it from (job fields dropped)."""
-    from dataclasses import fields
-
-    base = replace(config, waypoints_per_call=1, seed=0)
-    return tuple(
-        (f.name, getattr(base, f.name))
-        for f in fields(base)
-        if f.name not in ("waypoints_per_call", "seed")
-    )
