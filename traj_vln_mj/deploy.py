@@ -61,17 +61,21 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, NamedTuple
 
 import tyro
 
+from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.config_tree import ControllerBlock, EpisodeBlocks, TimingBlock, episode_config
 from traj_vln_mj.control.sdk_base import WALKING_FSM_IDS, SdkBaseConfig
+from traj_vln_mj.episode import EpisodeConfig, PlanningMode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
+from traj_vln_mj.outcomes import INTERRUPTED_EXIT
+from traj_vln_mj.planners.base import ExecutionMode
 
 #: Exit code of a failure during the episode (the robot was stopped first).
 FAILURE_EXIT = 1
@@ -112,7 +116,7 @@ FRAME_SOURCES: dict[CameraSource, Callable[[Any], Any]] = {
 }
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class DeployArgs:
     """Run the Traj-VLN episode loop on a G1 (or its DDS twin) through the Unitree SDK."""
 
@@ -160,9 +164,10 @@ class DeployArgs:
     """Most control periods per planner call."""
     waypoints_per_call: int = 1
     """Waypoints executed per trajectory prediction (the paper's best: 1)."""
-    planning: Literal["sync", "async"] = "sync"
+    planning: Annotated[PlanningMode, tyro.conf.EnumChoicesFromValues] = PlanningMode.SYNC
     """sync: stop, wait until settled, capture, think, act; async: keep following the current
     plan while the planner thinks (the call runs beside the control loop; docs/deploy.md)."""
+    controller: Annotated[ControllerBlock, tyro.conf.OmitArgPrefixes] = ControllerBlock()
     out: Path | None = None
     """Run folder (default runs/<time>-deploy)."""
     realsense: tuple[str, ...] = ()
@@ -395,11 +400,7 @@ def _interrupt(signum, frame) -> None:  # noqa: ARG001
 
 def parse_args(argv: list[str] | None) -> DeployArgs:
     """Command line -> :class:`DeployArgs`."""
-    return tyro.cli(
-        DeployArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        prog="python -m traj_vln_mj.deploy",
-    )
+    return cli.parse(DeployArgs, argv, prog="python -m traj_vln_mj.deploy")
 
 
 def _say(line: str) -> None:
@@ -407,21 +408,47 @@ def _say(line: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit code (see the module docstring)."""
+    """Entry point; returns the exit code (see the module docstring). Signals are deploy's own
+    (:data:`cli.Signals.OWN`): before the robot is commanded SIGTERM interrupts at once, during
+    the episode the StopMove-first handler of :func:`execute` takes both."""
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         args = parse_args(argv)
         prepared = prepare(args)
     except TrajVlnError as exc:
-        _say(f"error: {exc}")
-        return BAD_INPUT_EXIT
+        return cli.bad_input(exc)
     except KeyboardInterrupt:
         return INTERRUPTED_EXIT
     if args.preflight:
-        prepared[-1].close()
+        prepared.planner.close()
         _say("preflight: every check passed; nothing was sent (run without --preflight to walk)")
         return 0
-    return execute(args, *prepared)
+    return execute(args, prepared)
+
+
+class Configuration(NamedTuple):
+    """What :func:`check_configuration` found: the mounts, their cameras and heights (m), the
+    SDK base's config, the follower with deploy's caps and the run folder."""
+
+    mounts: dict[str, Any]
+    cameras: Any
+    heights: dict[str, float]
+    base_config: SdkBaseConfig
+    follower: Any
+    out: Path
+
+
+class Prepared(NamedTuple):
+    """Everything :func:`prepare` checked and opened: the SDK base (nothing sent yet), the
+    follower, the mounts with the device's intrinsics, the frame source, the planner and the
+    run folder."""
+
+    base: Any
+    follower: Any
+    mounts: dict[str, Any]
+    frames: Any
+    planner: Any
+    out: Path
 
 
 def _device_serials(args: DeployArgs) -> dict[str, str]:
@@ -436,10 +463,10 @@ def _device_serials(args: DeployArgs) -> dict[str, str]:
     return serials
 
 
-def check_configuration(args: DeployArgs):
+def check_configuration(args: DeployArgs) -> Configuration:
     """Every check that needs neither the robot nor the frame source: the flags, the watchdog
     bounds, the run and recording folders, the mounts (cameras, parent bodies, through the
-    robot model), the caps. Returns (mounts, cameras, camera heights, base config, follower)."""
+    robot model), the caps. Mutates nothing."""
     from traj_vln_mj.control.follower import FollowerConfig
     from traj_vln_mj.preflight import camera_heights, check_watchdog_bounds
     from traj_vln_mj.robot import PinocchioCameras, load_mounts
@@ -461,7 +488,7 @@ def check_configuration(args: DeployArgs):
         from traj_vln_mj.viz.rerun_log import require_rerun
 
         require_rerun()  # a missing viz extra is bad input, before the robot is commanded
-    out = args.out = run_dir(args)
+    out = run_dir(args)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
     if args.record is not None:
@@ -498,7 +525,7 @@ def check_configuration(args: DeployArgs):
     follower = dataclasses.replace(
         defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
     )
-    return mounts, cameras, heights, base_config, follower
+    return Configuration(mounts, cameras, heights, base_config, follower, out)
 
 
 def check_frames(args: DeployArgs, frames, mounts, heights):
@@ -519,18 +546,18 @@ def check_frames(args: DeployArgs, frames, mounts, heights):
     }
 
 
-def prepare(args: DeployArgs):
+def prepare(args: DeployArgs) -> Prepared:
     """Everything checked before the robot is commanded: the configuration (before any RPC),
     one robot on the domain, the frames' identity and intrinsics, the robot's FSM state and
-    odometry, the planner. Raises a one-line error; sends no command."""
+    odometry, the planner. Raises a one-line error; sends no command; mutates nothing."""
     from traj_vln_mj.control.sdk_base import ODOM_TOPIC, SdkBase, import_sdk, topic_writers
     from traj_vln_mj.preflight import check_frames_identity, check_one_robot
 
     import_sdk()
-    mounts, _cameras, heights, base_config, follower = check_configuration(args)
+    checked = check_configuration(args)
     frames = FRAME_SOURCES[args.camera](args)
-    mounts = check_frames(args, frames, mounts, heights)
-    base = SdkBase(base_config)  # DDS joined; nothing sent yet
+    mounts = check_frames(args, frames, checked.mounts, checked.heights)
+    base = SdkBase(checked.base_config)  # DDS joined; nothing sent yet
     writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
     if args.camera is CameraSource.TWIN:
         identity = frames.identity()
@@ -543,14 +570,28 @@ def prepare(args: DeployArgs):
     fsm = base.require_walking()  # the first RPC (a query)
     base.wait_odometry(max(2.0, args.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
-    return base, follower, mounts, frames, planner
+    return Prepared(base, checked.follower, mounts, frames, planner, checked.out)
 
 
-def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
+def episode_config_of(args: DeployArgs, follower: Any) -> EpisodeConfig:
+    """Deploy's EpisodeConfig: trajectory execution with the capped follower."""
+    blocks = EpisodeBlocks(timing=TimingBlock(planning=args.planning), controller=args.controller)
+    return episode_config(
+        blocks,
+        max_calls=args.max_calls,
+        max_steps_per_call=args.max_steps_per_call,
+        waypoints_per_call=args.waypoints_per_call,
+        execution=ExecutionMode.TRAJECTORY,
+        follower=follower,
+    )
+
+
+def execute(args: DeployArgs, prepared: Prepared) -> int:
     """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
-    from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
-    from traj_vln_mj.planners.base import ExecutionMode
+    from traj_vln_mj.episode import EpisodeIO, run_episode
     from traj_vln_mj.robot import PinocchioCameras
+
+    base, follower, mounts, frames, planner, out = prepared
 
     watched = WatchedPlanner(planner)
     watchdog = Watchdog(
@@ -601,29 +642,25 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             )
             io = record_io(io, recording)
             watched = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
-        config = EpisodeConfig(
-            max_calls=args.max_calls,
-            max_steps_per_call=args.max_steps_per_call,
-            waypoints_per_call=args.waypoints_per_call,
-            execution=ExecutionMode.TRAJECTORY,
-            follower=follower,
-            planning=args.planning,
-        )
+        config = episode_config_of(args, follower)
         rrd = None
         if args.rerun:
             from traj_vln_mj.viz.rerun_log import EpisodeRecording
 
-            rrd = EpisodeRecording(Path(args.out) / "episode.rrd", io)
+            rrd = EpisodeRecording(out / "episode.rrd", io)
         watchdog.start()
         result = run_episode(
             io,
             watched,
             config,
             instruction=args.instruction,
-            out_dir=args.out,
+            out_dir=out,
             on_call=rrd.on_call if rrd is not None else None,
             progress=_say,
-            run_config={"deploy": dataclasses.asdict(args)},
+            run_config={
+                "deploy": {**cli.flat_dict(args), "out": out},
+                "config_tree": cli.config_tree(deploy=replace(args, out=out), episode=config),
+            },
             video=args.video,
         )
         if rrd is not None and result.out_dir is not None:
@@ -648,7 +685,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
                 recording.close()
             except Exception as exc:  # noqa: BLE001 - the run folder is still written
                 _say(f"error: the recording {args.record} could not be finished: {exc}")
-    folder = Path(result.out_dir if result is not None and result.out_dir else args.out)
+    folder = Path(result.out_dir if result is not None and result.out_dir else out)
     name = _signal_name(signals)
     if name is not None and error is None:
         error = f"interrupted ({name})"
