@@ -41,6 +41,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_json
 from traj_vln_mj.errors import TrajVlnError, UnknownNameError
 from traj_vln_mj.robot.body_state import BodyState
@@ -592,13 +593,17 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] != "capture":
         print("usage: python -m traj_vln_mj.recording capture OUT [--help]", file=sys.stderr)
         return BAD_INPUT_EXIT
-    args = tyro.cli(CaptureArgs, args=argv[1:], prog="python -m traj_vln_mj.recording capture")
-    try:
-        out = capture(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return BAD_INPUT_EXIT
-    print(out)
+    return cli.run(
+        CaptureArgs,
+        _capture_main,
+        argv[1:],
+        prog="python -m traj_vln_mj.recording capture",
+        signals=cli.Signals.RAISE,
+    )
+
+
+def _capture_main(args: CaptureArgs) -> int:
+    print(capture(args))
     return 0
 
 

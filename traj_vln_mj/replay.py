@@ -36,8 +36,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
-from traj_vln_mj.errors import TrajVlnError
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj import cli
 from traj_vln_mj.recording import Recording, RecordingError, is_recording
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.sensors import Frame
@@ -454,16 +453,14 @@ def run_replay(args: ReplayArgs) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: 0 replayed (failed calls are in replay.json), 2 bad input."""
-    args = tyro.cli(
-        ReplayArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        prog="python -m traj_vln_mj.replay",
+    return cli.run(
+        ReplayArgs, execute, argv, prog="python -m traj_vln_mj.replay", signals=cli.Signals.RAISE
     )
-    try:
-        out = run_replay(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return BAD_INPUT_EXIT
+
+
+def execute(args: ReplayArgs) -> int:
+    """Replay the calls; print each call's answers (stderr) and the replay folder."""
+    out = run_replay(args)
     summary = json.loads((out / REPLAY_FILE).read_text(encoding="utf-8"))
     for c in summary["calls"]:
         same = c["matches_live"]

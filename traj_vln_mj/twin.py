@@ -51,6 +51,7 @@ from typing import Annotated, Any, NamedTuple
 import numpy as np
 import tyro
 
+from traj_vln_mj import cli
 from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.guard import Guard
@@ -794,12 +795,12 @@ def _parse(argv: list[str] | None) -> TwinArgs:
     from traj_vln_mj.scene import list_scenes
 
     desc = f"{TwinArgs.__doc__}\n\nShipped scenes: {', '.join(list_scenes())}."
-    return tyro.cli(TwinArgs, args=argv, description=desc, prog="python -m traj_vln_mj.twin")
+    return cli.parse(TwinArgs, argv, description=desc, prog="python -m traj_vln_mj.twin")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: serve until SIGINT / SIGTERM; 0 on a clean stop, 2 on bad input."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """Entry point: serve until SIGINT / SIGTERM (the twin's own graceful stop,
+    :data:`cli.Signals.OWN`); 0 on a clean stop, 2 on bad input."""
     try:
         args = _parse(argv)
         import_sdk()
@@ -827,7 +828,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         twin.start()
     except (TrajVlnError, SdkError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)  # SdkError is no TrajVlnError: same line
         return BAD_INPUT_EXIT
     done = threading.Event()
 

@@ -21,7 +21,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from traj_vln_mj.errors import TrajVlnError
+from traj_vln_mj import cli
 
 
 @dataclass(kw_only=True)
@@ -587,22 +587,28 @@ def _capture(args: Capture) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit code 0 ok, 1 check failed, 2 bad input."""
-    args = tyro.cli(Command, args=argv)  # type: ignore[call-overload]
-    try:
-        if isinstance(args, Check):
-            return _check(args)
-        if isinstance(args, Fit):
-            return _fit(args)
-        if isinstance(args, Sensitivity):
-            return _sensitivity(args)
-        if isinstance(args, Target):
-            return _target_cmd(args)
-        if isinstance(args, Calibrate):
-            return _calibrate(args)
-        return _capture(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return cli.run(
+        Command,  # type: ignore[arg-type]
+        _dispatch,
+        argv,
+        prog="python -m traj_vln_mj.extrinsics",
+        signals=cli.Signals.RAISE,
+    )
+
+
+def _dispatch(args: Check | Fit | Sensitivity | Target | Capture | Calibrate) -> int:
+    """Run the subcommand ``args`` is."""
+    if isinstance(args, Check):
+        return _check(args)
+    if isinstance(args, Fit):
+        return _fit(args)
+    if isinstance(args, Sensitivity):
+        return _sensitivity(args)
+    if isinstance(args, Target):
+        return _target_cmd(args)
+    if isinstance(args, Calibrate):
+        return _calibrate(args)
+    return _capture(args)
 
 
 if __name__ == "__main__":
