@@ -586,15 +586,10 @@ def episode_config_of(args: DeployArgs, follower: Any) -> EpisodeConfig:
     )
 
 
-def execute(args: DeployArgs, prepared: Prepared) -> int:
-    """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
-    from traj_vln_mj.episode import EpisodeIO, run_episode
-    from traj_vln_mj.robot import PinocchioCameras
-
-    base, follower, mounts, frames, planner, out = prepared
-
-    watched = WatchedPlanner(planner)
-    watchdog = Watchdog(
+def make_watchdog(args: DeployArgs, base: Any, watched: WatchedPlanner) -> Watchdog:
+    """The watchdog over the planner (its timeout, a remote one's /health), the odometry and
+    the robot's state (motor errors, FSM outside walking)."""
+    return Watchdog(
         base,
         watched,
         planner_timeout=args.planner_timeout,
@@ -603,14 +598,14 @@ def execute(args: DeployArgs, prepared: Prepared) -> int:
         report=_say,
         robot_check=lambda: robot_state_problem(base, tuple(args.walking_fsm)),
     )
-    code = FAILURE_EXIT
-    result = None
-    error = None
-    recording = None
 
+
+def install_stop_first_handler(watchdog: Watchdog, base: Any) -> list[int]:
+    """SIGINT/SIGTERM -> StopMove first (deploy's own handler, :data:`cli.Signals.OWN`); returns
+    the list the received signals are appended to."""
     signals: list[int] = []
 
-    def stop_then_interrupt(signum, frame) -> None:  # noqa: ARG001
+    def stop_then_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
         # The watchdog thread sends StopMove at once and halts the base (no twist after it); no
         # RPC here: the main thread may be inside the SDK holding its locks. The loop is then
         # interrupted at its next control step (at most one period away) or at once when it
@@ -625,6 +620,23 @@ def execute(args: DeployArgs, prepared: Prepared) -> int:
 
     signal.signal(signal.SIGINT, stop_then_interrupt)
     signal.signal(signal.SIGTERM, stop_then_interrupt)
+    return signals
+
+
+def execute(args: DeployArgs, prepared: Prepared) -> int:
+    """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
+    from traj_vln_mj.episode import EpisodeIO, run_episode
+    from traj_vln_mj.robot import PinocchioCameras
+
+    base, follower, mounts, frames, planner, out = prepared
+
+    watched = WatchedPlanner(planner)
+    watchdog = make_watchdog(args, base, watched)
+    code = FAILURE_EXIT
+    result = None
+    error = None
+    recording = None
+    signals = install_stop_first_handler(watchdog, base)
     try:
         io = EpisodeIO(
             plant=base,

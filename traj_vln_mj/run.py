@@ -21,7 +21,7 @@ import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import tyro
 
@@ -48,7 +48,9 @@ from traj_vln_mj.interrupts import (
 )
 from traj_vln_mj.interrupts import signal_name as name_of_signal
 from traj_vln_mj.outcomes import Termination, signal_exit_code
-from traj_vln_mj.scene import list_scenes
+from traj_vln_mj.robot import load_mounts
+from traj_vln_mj.robot.mounts import check_believed_mounts
+from traj_vln_mj.scene import list_scenes, load_scene
 from traj_vln_mj.scene.up_axis import UpAxisChoice
 
 DEFAULT_SCENE = "apartment_1"
@@ -190,19 +192,23 @@ class RunInterruptedError(KeyboardInterrupt):
         self.signum = signum
 
 
-def execute(args: RunArgs):
-    """Run the episode the arguments describe; returns its
-    :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
-    from traj_vln_mj.episode import run_episode
-    from traj_vln_mj.planners import make_planner
-    from traj_vln_mj.planners.cancel import Cancellable
-    from traj_vln_mj.robot import load_mounts
-    from traj_vln_mj.robot.mounts import check_believed_mounts
-    from traj_vln_mj.scene import load_scene
-    from traj_vln_mj.world import build_world
+class RunPlan(NamedTuple):
+    """What :func:`plan_run` resolved from the arguments (nothing built yet): the scene on the
+    storey the episode starts on, the episode (or None), the EpisodeConfig, the true and
+    believed mounts (None: the shipped ones / the true ones) and the run folder."""
 
+    scene: Any
+    episode: Any
+    config: EpisodeConfig
+    mounts: dict[str, Any] | None
+    believed: dict[str, Any] | None
+    out: Path
+
+
+def plan_run(args: RunArgs) -> RunPlan:
+    """Every check that needs no world: the scene, the episode, the mounts. Bad input raises."""
     if args.rerun:
-        from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
+        from traj_vln_mj.viz.rerun_log import require_rerun
 
         require_rerun()  # a missing viz extra is bad input, before anything runs
     overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
@@ -229,12 +235,24 @@ def execute(args: RunArgs):
             robot_xml=cams.robot_xml,
         )
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scene.name}"
+    return RunPlan(scene, episode, config, mounts, believed, out)
+
+
+def execute(args: RunArgs) -> Any:
+    """Run the episode the arguments describe; returns its
+    :class:`~traj_vln_mj.episode.EpisodeResult` (``out_dir`` is the run folder)."""
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.planners.cancel import Cancellable
+    from traj_vln_mj.world import build_world
+
+    plan = plan_run(args)
     planner = make_planner(args.planner.planner, token_file=args.planner.planner_token_file)
     if isinstance(planner, Cancellable) and planner.cancel is None:
         planner.cancel = SignalEvent()  # a signal stops a VLM's decoding at its next token
+    cams = args.cameras
     world = build_world(
-        scene,
-        mounts=mounts,
+        plan.scene,
+        mounts=plan.mounts,
         robot_xml=cams.robot_xml,
         depth_noise=cams.depth_noise,
         seed=args.seed,
@@ -244,40 +262,54 @@ def execute(args: RunArgs):
     try:
         checkpoint()  # a signal while the world was built: nothing was recorded
         print(
-            f"scene {scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
+            f"scene {plan.scene.name}: planner {planner.name}, {world.model.ngeom} geoms",
             file=sys.stderr,
         )
-        recording = (
-            EpisodeRecording(out / "episode.rrd", world, believed_mounts=believed)
-            if args.rerun
-            else None
-        )
-        result = run_episode(
-            world,
-            planner,
-            config,
-            episode=episode,
-            instruction=args.instruction,
-            start=args.start,
-            goal=args.goal,
-            out_dir=out,
-            on_call=recording.on_call if recording is not None else None,
-            believed_mounts=believed,
-            progress=lambda line: print(line, file=sys.stderr, flush=True),
-            run_config={
-                "run": cli.flat_dict(args),
-                "config_tree": cli.config_tree(run=args, episode=config),
-            },
-            video=args.video,
-        )
-        if recording is not None and result.out_dir is not None:
-            recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
+        result = run_in_world(args, plan, world, planner)
     except KeyboardInterrupt as exc:
         signum = exc.signum if isinstance(exc, SignalInterrupt) else None
-        raise RunInterruptedError(out, signum) from None
+        raise RunInterruptedError(plan.out, signum) from None
     finally:
         world.close()
         planner.close()
+    report(result)
+    return result
+
+
+def run_in_world(args: RunArgs, plan: RunPlan, world: Any, planner: Any) -> Any:
+    """The episode in the built world (with its Rerun recording under --rerun)."""
+    from traj_vln_mj.episode import run_episode
+
+    recording = None
+    if args.rerun:
+        from traj_vln_mj.viz.rerun_log import EpisodeRecording
+
+        recording = EpisodeRecording(plan.out / "episode.rrd", world, believed_mounts=plan.believed)
+    result = run_episode(
+        world,
+        planner,
+        plan.config,
+        episode=plan.episode,
+        instruction=args.instruction,
+        start=args.start,
+        goal=args.goal,
+        out_dir=plan.out,
+        on_call=recording.on_call if recording is not None else None,
+        believed_mounts=plan.believed,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+        run_config={
+            "run": cli.flat_dict(args),
+            "config_tree": cli.config_tree(run=args, episode=plan.config),
+        },
+        video=args.video,
+    )
+    if recording is not None and result.out_dir is not None:
+        recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
+    return result
+
+
+def report(result: Any) -> None:
+    """The episode's closing lines on stderr: termination and measures, an interruption."""
     if result.metrics is not None:
         m = result.metrics
         print(
@@ -292,7 +324,6 @@ def execute(args: RunArgs):
     if result.termination == Termination.INTERRUPTED or signum is not None:
         name = result.signal or name_of_signal(signum or 2)
         print(f"interrupted ({name}): the record is in {result.out_dir}", file=sys.stderr)
-    return result
 
 
 if __name__ == "__main__":
