@@ -64,7 +64,7 @@ def _tyro_stub(f: Any, *_: Any, **kwargs: Any) -> Any:
     kw = {k: v for k, v in kwargs.items() if k in ("prog", "description", "default", "config")}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        parser = tyro.extras.get_parser(f, **kw)
+        parser: Any = tyro.extras.get_parser(f, **kw)
     run_kw = {k: v for k, v in kwargs.items() if k != "args"}
 
     def parse(argv: list[str]) -> Any:

@@ -50,10 +50,9 @@ def show(args: Show) -> list[str]:
     from traj_vln_mj.scene.mesh_import import SceneWarning
     from traj_vln_mj.scene.preview import make_preview, write_preview
 
-    overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SceneWarning)  # the preview prints them as lines
-        scene = load_scene(args.scene, **overrides)
+        scene = load_scene(args.scene, up_axis=args.up_axis or None, scale=args.scale or None)
     episode = None
     if args.episode is not None:
         by_id = {e.episode_id: e for e in scene.episodes}
