@@ -22,6 +22,10 @@ from typing import Annotated, Literal
 import tyro
 
 from traj_vln_mj import cli
+from traj_vln_mj.control.base import PlantKind
+
+#: The plants the extrinsics tools render with (``--plant``).
+ExtrinsicsPlant = Literal[PlantKind.KINEMATIC, PlantKind.PHYSICS]
 
 
 @dataclass(kw_only=True)
@@ -44,7 +48,7 @@ class _Common:
     depth_noise: bool = False
     """Rendered frames: add D435-like stereo depth noise."""
     seed: int = 0
-    plant: Literal["kinematic", "physics"] = "kinematic"
+    plant: Annotated[ExtrinsicsPlant, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """Rendered frames: the robot posed in the stand pose, or standing on its locomotion policy
     (pelvis lower and tilted; base_T_cam then uses the body state it was rendered in)."""
 
@@ -167,7 +171,7 @@ class Sensitivity:
     episode_scale: float = 3.0
     """Episodes use the amounts times this (small errors rarely change an episode)."""
     max_calls: int = 40
-    plant: Literal["kinematic", "physics"] = "kinematic"
+    plant: Annotated[ExtrinsicsPlant, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """What realises the teacher episodes' twists: kinematic (exact) or physics (the G1 on its
     locomotion policy: sway and tracking error on top of the mount error)."""
     update_doc: Path | None = None

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.errors import CalibrationError
 from traj_vln_mj.extrinsics.check import (
     CheckResult,
@@ -73,7 +74,7 @@ def gather(
     robot_xml=None,
     depth_noise: bool = False,
     seed: int = 0,
-    plant: str = "kinematic",
+    plant: PlantKind = PlantKind.KINEMATIC,
     recording_frame: int = -1,
 ) -> Inputs:
     """Load the believed mounts and one frame (recorded, or rendered with ``render_with``).

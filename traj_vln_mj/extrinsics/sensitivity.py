@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.extrinsics.mount_edit import PARAMETERS, perturbed_mount
 from traj_vln_mj.geometry import (
@@ -159,13 +160,14 @@ def episode_effects(
     episodes: int | None = None,
     max_calls: int = 40,
     seed: int = 0,
-    plant: str = "kinematic",
+    plant: PlantKind = PlantKind.KINEMATIC,
 ) -> list[EpisodeRow]:
     """Teacher episodes of ``scene_names`` (the first ``episodes`` of each; None: all) per
     perturbation and a baseline ``none`` row: the world renders ``mounts``; the robot deprojects
     with the perturbed ones (its ``base_T_cam`` and its intrinsics). ``plant``: what realises the
     twists (``kinematic`` or ``physics``, see ``build_world``)."""
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
+    from traj_vln_mj.config_tree import EpisodeBlock, EpisodeBlocks, episode_config
+    from traj_vln_mj.episode import run_episode
     from traj_vln_mj.eval.summary import mean_interval
     from traj_vln_mj.planners import make_planner
     from traj_vln_mj.scene import load_scene
@@ -173,7 +175,7 @@ def episode_effects(
 
     names = [scene_names] if isinstance(scene_names, str) else list(scene_names)
     cases = [("none", 0.0)] + list(amounts.items())
-    cfg = EpisodeConfig(max_calls=max_calls, seed=seed)
+    cfg = episode_config(EpisodeBlocks(episode=EpisodeBlock(max_calls=max_calls)), seed=seed)
     srs: dict[str, list[float]] = {name: [] for name, _ in cases}
     nes: dict[str, list[float]] = {name: [] for name, _ in cases}
     for scene_name in names:
