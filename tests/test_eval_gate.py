@@ -118,9 +118,7 @@ def test_believed_mounts_reach_the_workers_episodes(tmp_path):
     wrong = perturbed_mounts(load_mounts(), "head", pitch=math.radians(4), z=0.06)
     ne = {}
     for name, believed in (("right", None), ("wrong", wrong)):
-        settings = WorkerSettings(
-            episode=EpisodeConfig(max_calls=3), believed_mounts=believed
-        )
+        settings = WorkerSettings(episode=EpisodeConfig(max_calls=3), believed_mounts=believed)
         worker = EvalWorker(settings)
         try:
             record = worker.run(job)
