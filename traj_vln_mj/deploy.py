@@ -61,13 +61,15 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, NamedTuple
 
 import tyro
 
+from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.config_tree import ControllerBlock, EpisodeBlocks, TimingBlock, episode_config
 from traj_vln_mj.control.follower import FollowerConfig
 from traj_vln_mj.control.sdk_base import (
     ODOM_TOPIC,
@@ -78,11 +80,11 @@ from traj_vln_mj.control.sdk_base import (
     import_sdk,
     topic_writers,
 )
-from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, run_episode
+from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, PlanningMode, run_episode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.frame_sources import FRAME_SOURCES
 from traj_vln_mj.frames import CameraSource
-from traj_vln_mj.outcomes import BAD_INPUT_EXIT, INTERRUPTED_EXIT
+from traj_vln_mj.outcomes import INTERRUPTED_EXIT
 from traj_vln_mj.planners import make_planner
 from traj_vln_mj.planners.base import ExecutionMode
 from traj_vln_mj.preflight import (
@@ -111,7 +113,7 @@ FAILURE_EXIT = 1
 DEFAULT_FRAMES_URL = "http://127.0.0.1:8766"
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class DeployArgs:
     """Run the Traj-VLN episode loop on a G1 (or its DDS twin) through the Unitree SDK."""
 
@@ -159,9 +161,10 @@ class DeployArgs:
     """Most control periods per planner call."""
     waypoints_per_call: int = 1
     """Waypoints executed per trajectory prediction (the paper's best: 1)."""
-    planning: Literal["sync", "async"] = "sync"
+    planning: Annotated[PlanningMode, tyro.conf.EnumChoicesFromValues] = PlanningMode.SYNC
     """sync: stop, wait until settled, capture, think, act; async: keep following the current
     plan while the planner thinks (the call runs beside the control loop; docs/deploy.md)."""
+    controller: Annotated[ControllerBlock, tyro.conf.OmitArgPrefixes] = ControllerBlock()
     out: Path | None = None
     """Run folder (default runs/<time>-deploy)."""
     realsense: tuple[str, ...] = ()
@@ -391,11 +394,7 @@ def _interrupt(signum, frame) -> None:  # noqa: ARG001
 
 def parse_args(argv: list[str] | None) -> DeployArgs:
     """Command line -> :class:`DeployArgs`."""
-    return tyro.cli(
-        DeployArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        prog="python -m traj_vln_mj.deploy",
-    )
+    return cli.parse(DeployArgs, argv, prog="python -m traj_vln_mj.deploy")
 
 
 def _say(line: str) -> None:
@@ -403,21 +402,47 @@ def _say(line: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit code (see the module docstring)."""
+    """Entry point; returns the exit code (see the module docstring). Signals are deploy's own
+    (:data:`cli.Signals.OWN`): before the robot is commanded SIGTERM interrupts at once, during
+    the episode the StopMove-first handler of :func:`execute` takes both."""
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         args = parse_args(argv)
         prepared = prepare(args)
     except TrajVlnError as exc:
-        _say(f"error: {exc}")
-        return BAD_INPUT_EXIT
+        return cli.bad_input(exc)
     except KeyboardInterrupt:
         return INTERRUPTED_EXIT
     if args.preflight:
-        prepared[-1].close()
+        prepared.planner.close()
         _say("preflight: every check passed; nothing was sent (run without --preflight to walk)")
         return 0
-    return execute(args, *prepared)
+    return execute(args, prepared)
+
+
+class Configuration(NamedTuple):
+    """What :func:`check_configuration` found: the mounts, their cameras and heights (m), the
+    SDK base's config, the follower with deploy's caps and the run folder."""
+
+    mounts: dict[str, Any]
+    cameras: Any
+    heights: dict[str, float]
+    base_config: SdkBaseConfig
+    follower: Any
+    out: Path
+
+
+class Prepared(NamedTuple):
+    """Everything :func:`prepare` checked and opened: the SDK base (nothing sent yet), the
+    follower, the mounts with the device's intrinsics, the frame source, the planner and the
+    run folder."""
+
+    base: Any
+    follower: Any
+    mounts: dict[str, Any]
+    frames: Any
+    planner: Any
+    out: Path
 
 
 def _device_serials(args: DeployArgs) -> dict[str, str]:
@@ -432,10 +457,10 @@ def _device_serials(args: DeployArgs) -> dict[str, str]:
     return serials
 
 
-def check_configuration(args: DeployArgs):
+def check_configuration(args: DeployArgs) -> Configuration:
     """Every check that needs neither the robot nor the frame source: the flags, the watchdog
     bounds, the run and recording folders, the mounts (cameras, parent bodies, through the
-    robot model), the caps. Returns (mounts, cameras, camera heights, base config, follower)."""
+    robot model), the caps. Mutates nothing."""
 
     if args.camera is None:
         raise ConfigError(
@@ -451,7 +476,7 @@ def check_configuration(args: DeployArgs):
         raise ConfigError(f"--listen must be in (0, 10] s, got {args.listen}")
     if args.rerun:
         require_rerun()  # a missing viz extra is bad input, before the robot is commanded
-    out = args.out = run_dir(args)
+    out = run_dir(args)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"run folder {out} exists and is not empty; give a new --out")
     if args.record is not None:
@@ -484,7 +509,7 @@ def check_configuration(args: DeployArgs):
     follower = dataclasses.replace(
         defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
     )
-    return mounts, cameras, heights, base_config, follower
+    return Configuration(mounts, cameras, heights, base_config, follower, out)
 
 
 def check_frames(args: DeployArgs, frames, mounts, heights):
@@ -503,16 +528,16 @@ def check_frames(args: DeployArgs, frames, mounts, heights):
     }
 
 
-def prepare(args: DeployArgs):
+def prepare(args: DeployArgs) -> Prepared:
     """Everything checked before the robot is commanded: the configuration (before any RPC),
     one robot on the domain, the frames' identity and intrinsics, the robot's FSM state and
-    odometry, the planner. Raises a one-line error; sends no command."""
+    odometry, the planner. Raises a one-line error; sends no command; mutates nothing."""
 
     import_sdk()
-    mounts, _cameras, heights, base_config, follower = check_configuration(args)
+    checked = check_configuration(args)
     frames = FRAME_SOURCES[args.camera](args)
-    mounts = check_frames(args, frames, mounts, heights)
-    base = SdkBase(base_config)  # DDS joined; nothing sent yet
+    mounts = check_frames(args, frames, checked.mounts, checked.heights)
+    base = SdkBase(checked.base_config)  # DDS joined; nothing sent yet
     writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
     if args.camera is CameraSource.TWIN:
         identity = frames.identity()
@@ -524,14 +549,26 @@ def prepare(args: DeployArgs):
     fsm = base.require_walking()  # the first RPC (a query)
     base.wait_odometry(max(2.0, args.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
-    return base, follower, mounts, frames, planner
+    return Prepared(base, checked.follower, mounts, frames, planner, checked.out)
 
 
-def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
-    """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
+def episode_config_of(args: DeployArgs, follower: Any) -> EpisodeConfig:
+    """Deploy's EpisodeConfig: trajectory execution with the capped follower."""
+    blocks = EpisodeBlocks(timing=TimingBlock(planning=args.planning), controller=args.controller)
+    return episode_config(
+        blocks,
+        max_calls=args.max_calls,
+        max_steps_per_call=args.max_steps_per_call,
+        waypoints_per_call=args.waypoints_per_call,
+        execution=ExecutionMode.TRAJECTORY,
+        follower=follower,
+    )
 
-    watched = WatchedPlanner(planner)
-    watchdog = Watchdog(
+
+def make_watchdog(args: DeployArgs, base: Any, watched: WatchedPlanner) -> Watchdog:
+    """The watchdog over the planner (its timeout, a remote one's /health), the odometry and
+    the robot's state (motor errors, FSM outside walking)."""
+    return Watchdog(
         base,
         watched,
         planner_timeout=args.planner_timeout,
@@ -540,14 +577,14 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
         report=_say,
         robot_check=lambda: robot_state_problem(base, tuple(args.walking_fsm)),
     )
-    code = FAILURE_EXIT
-    result = None
-    error = None
-    recording = None
 
+
+def install_stop_first_handler(watchdog: Watchdog, base: Any) -> list[int]:
+    """SIGINT/SIGTERM -> StopMove first (deploy's own handler, :data:`cli.Signals.OWN`); returns
+    the list the received signals are appended to."""
     signals: list[int] = []
 
-    def stop_then_interrupt(signum, frame) -> None:  # noqa: ARG001
+    def stop_then_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
         # The watchdog thread sends StopMove at once and halts the base (no twist after it); no
         # RPC here: the main thread may be inside the SDK holding its locks. The loop is then
         # interrupted at its next control step (at most one period away) or at once when it
@@ -562,6 +599,21 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
 
     signal.signal(signal.SIGINT, stop_then_interrupt)
     signal.signal(signal.SIGTERM, stop_then_interrupt)
+    return signals
+
+
+def execute(args: DeployArgs, prepared: Prepared) -> int:
+    """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
+
+    base, follower, mounts, frames, planner, out = prepared
+
+    watched = WatchedPlanner(planner)
+    watchdog = make_watchdog(args, base, watched)
+    code = FAILURE_EXIT
+    result = None
+    error = None
+    recording = None
+    signals = install_stop_first_handler(watchdog, base)
     try:
         io = EpisodeIO(
             plant=base,
@@ -577,27 +629,23 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
             )
             io = record_io(io, recording)
             watched = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
-        config = EpisodeConfig(
-            max_calls=args.max_calls,
-            max_steps_per_call=args.max_steps_per_call,
-            waypoints_per_call=args.waypoints_per_call,
-            execution=ExecutionMode.TRAJECTORY,
-            follower=follower,
-            planning=args.planning,
-        )
+        config = episode_config_of(args, follower)
         rrd = None
         if args.rerun:
-            rrd = EpisodeRecording(Path(args.out) / "episode.rrd", io)
+            rrd = EpisodeRecording(out / "episode.rrd", io)
         watchdog.start()
         result = run_episode(
             io,
             watched,
             config,
             instruction=args.instruction,
-            out_dir=args.out,
+            out_dir=out,
             on_call=rrd.on_call if rrd is not None else None,
             progress=_say,
-            run_config={"deploy": dataclasses.asdict(args)},
+            run_config={
+                "deploy": {**cli.flat_dict(args), "out": out},
+                "config_tree": cli.config_tree(deploy=replace(args, out=out), episode=config),
+            },
             video=args.video,
         )
         if rrd is not None and result.out_dir is not None:
@@ -622,7 +670,7 @@ def execute(args: DeployArgs, base, follower, mounts, frames, planner) -> int:
                 recording.close()
             except Exception as exc:  # noqa: BLE001 - the run folder is still written
                 _say(f"error: the recording {args.record} could not be finished: {exc}")
-    folder = Path(result.out_dir if result is not None and result.out_dir else args.out)
+    folder = Path(result.out_dir if result is not None and result.out_dir else out)
     name = _signal_name(signals)
     if name is not None and error is None:
         error = f"interrupted ({name})"

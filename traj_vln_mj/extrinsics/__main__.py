@@ -21,8 +21,10 @@ from typing import Annotated, Literal
 
 import tyro
 
+from traj_vln_mj import cli
+from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
-from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 from traj_vln_mj.extrinsics.calibrate import GuidedRobot, SimulatedRobot, check_poses, record_poses
 from traj_vln_mj.extrinsics.calibration_scene import build_rig
 from traj_vln_mj.extrinsics.check import check_markdown
@@ -56,6 +58,9 @@ from traj_vln_mj.realsense import RealsenseFrames
 from traj_vln_mj.recording import check_recording_target
 from traj_vln_mj.robot import PinocchioCameras, load_mounts
 
+#: The plants the extrinsics tools render with (``--plant``).
+ExtrinsicsPlant = Literal[PlantKind.KINEMATIC, PlantKind.PHYSICS]
+
 
 @dataclass(kw_only=True)
 class _Common:
@@ -77,7 +82,7 @@ class _Common:
     depth_noise: bool = False
     """Rendered frames: add D435-like stereo depth noise."""
     seed: int = 0
-    plant: Literal["kinematic", "physics"] = "kinematic"
+    plant: Annotated[ExtrinsicsPlant, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """Rendered frames: the robot posed in the stand pose, or standing on its locomotion policy
     (pelvis lower and tilted; base_T_cam then uses the body state it was rendered in)."""
 
@@ -200,7 +205,7 @@ class Sensitivity:
     episode_scale: float = 3.0
     """Episodes use the amounts times this (small errors rarely change an episode)."""
     max_calls: int = 40
-    plant: Literal["kinematic", "physics"] = "kinematic"
+    plant: Annotated[ExtrinsicsPlant, tyro.conf.EnumChoicesFromValues] = PlantKind.KINEMATIC
     """What realises the teacher episodes' twists: kinematic (exact) or physics (the G1 on its
     locomotion policy: sway and tracking error on top of the mount error)."""
     update_doc: Path | None = None
@@ -552,22 +557,28 @@ def _capture(args: Capture) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit code 0 ok, 1 check failed, 2 bad input."""
-    args = tyro.cli(Command, args=argv)  # type: ignore[call-overload]
-    try:
-        if isinstance(args, Check):
-            return _check(args)
-        if isinstance(args, Fit):
-            return _fit(args)
-        if isinstance(args, Sensitivity):
-            return _sensitivity(args)
-        if isinstance(args, Target):
-            return _target_cmd(args)
-        if isinstance(args, Calibrate):
-            return _calibrate(args)
-        return _capture(args)
-    except TrajVlnError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return cli.run(
+        Command,  # type: ignore[arg-type]
+        _dispatch,
+        argv,
+        prog="python -m traj_vln_mj.extrinsics",
+        signals=cli.Signals.RAISE,
+    )
+
+
+def _dispatch(args: Check | Fit | Sensitivity | Target | Capture | Calibrate) -> int:
+    """Run the subcommand ``args`` is."""
+    if isinstance(args, Check):
+        return _check(args)
+    if isinstance(args, Fit):
+        return _fit(args)
+    if isinstance(args, Sensitivity):
+        return _sensitivity(args)
+    if isinstance(args, Target):
+        return _target_cmd(args)
+    if isinstance(args, Calibrate):
+        return _calibrate(args)
+    return _capture(args)
 
 
 if __name__ == "__main__":
