@@ -49,8 +49,16 @@ def shipped_episodes(limit: int | None):
     return out[:limit] if limit is not None else out
 
 
-def run_config(name: str, episodes) -> dict[str, float]:
-    """Run one configuration over ``episodes``; its figures."""
+def run_config(
+    name: str,
+    episodes,
+    *,
+    plant_config=None,
+    turn_errors: list[tuple[float, float]] | None = None,
+) -> dict[str, float]:
+    """Run one configuration over ``episodes``; its figures. ``plant_config``: the plant's
+    settings (default the shipped ones); ``turn_errors``: gets each turn's (error, commanded)
+    in degrees appended."""
     plant, settings, min_sr = CONFIGS[name]
     sr, falls, turn_ok, turn_max, wp_means, wp_max = [], 0, [], 0.0, [], 0.0
     ne, ndtw, collisions, sim_s = [], [], [], 0.0
@@ -61,7 +69,7 @@ def run_config(name: str, episodes) -> dict[str, float]:
             floor = scene.for_start(episode=ep)
             key = (floor.name, id(floor.walkable))
             if key not in worlds:
-                worlds[key] = (floor, build_world(floor, plant=plant))
+                worlds[key] = (floor, build_world(floor, plant=plant, plant_config=plant_config))
             result = run_episode(
                 worlds[key][1],
                 make_planner("teacher"),
@@ -81,6 +89,8 @@ def run_config(name: str, episodes) -> dict[str, float]:
                     limit = max(2.0, 0.05 * abs(call.turn["commanded_deg"]))
                     turn_ok.append(call.turn["error_deg"] <= limit)
                     turn_max = max(turn_max, call.turn["error_deg"])
+                    if turn_errors is not None:
+                        turn_errors.append((call.turn["error_deg"], call.turn["commanded_deg"]))
             if m.waypoint_error_m is not None:
                 wp_means.append(m.waypoint_error_m["mean"])
                 wp_max = max(wp_max, m.waypoint_error_m["max"])

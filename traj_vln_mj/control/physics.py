@@ -86,6 +86,10 @@ class PhysicsPlantConfig:
     #: IMU / joint-state latency and noise, camera-IMU offset (default: the G1 profile's
     #: ``[sensing]``; all 0: ``body_state()`` is the truth).
     sensing: SensorTiming = field(default_factory=lambda: _shipped_sensing())
+    #: MuJoCo's no-slip solver iterations (``model.opt.noslip_iterations``, set by the plant):
+    #: without them MuJoCo's soft friction lets the standing robot's soles creep (its heading
+    #: drifts about 2 deg/s after a turn while a real G1 stands still); 0: MuJoCo's default.
+    noslip_iterations: int = 3
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -96,6 +100,8 @@ class PhysicsPlantConfig:
             )
         if self.settle_s < 0:
             raise ConfigError(f"settle_s must be >= 0, got {self.settle_s}")
+        if self.noslip_iterations < 0:
+            raise ConfigError(f"noslip_iterations must be >= 0, got {self.noslip_iterations}")
 
 
 def _shipped_drift() -> OdometryDriftConfig:
@@ -156,6 +162,7 @@ class PhysicsPlant:
             )
         self.model = model
         self.data = data
+        model.opt.noslip_iterations = self.config.noslip_iterations
         self.walkable = walkable
         self.floor_z = float(floor_z)
         self.controller = LocomotionController(
