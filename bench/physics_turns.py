@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from timing_suite import run_config, shipped_episodes  # noqa: E402
 
 import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
-from timing_suite import run_config, shipped_episodes  # noqa: E402
 from traj_vln_mj.control.follower import Twist  # noqa: E402
 from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig  # noqa: E402
 from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402

@@ -1116,51 +1116,62 @@ class _Loop:
         }
 
     def _hold_yaw(self, target: float, tolerance: float) -> None:
-        """Wait until settled, closing the loop on odometry meanwhile: once the believed
-        response has come to rest, a robot more than ``tolerance`` (rad) off ``target`` (it
-        coasted otherwise than believed, or creeps while standing) turns again, at most
-        ``max_corrections`` times: predicted as the turn itself, or slowly on odometry once a
-        predicted correction fell short (the robot stops sooner than believed)."""
+        """Settle with a steady heading, then, while the settled odometry yaw is more than
+        ``tolerance`` (rad) off ``target`` (the robot coasted otherwise than believed, or its
+        pelvis settled back over its feet), turn again and settle again, at most
+        ``max_corrections`` times. A correction is predicted as the turn itself until one
+        fails to halve the error (the robot responds otherwise than believed) or the body
+        touched something; from then on corrections are slow timed turns on odometry
+        (:meth:`_correct_yaw`); a slow correction that touches ends the corrections."""
+        corrections, last = 0, None  # last: the error before the last correction
+        touches = len(self.collision_times)
+        slow = blocked = False
+        gain = 1.0  # settled yaw change per commanded slow-turn angle, as last observed
+        while not self.fell:
+            self._settle_heading(tolerance)
+            err = wrap_angle(target - float(self.plant.odometry()[2]))
+            if abs(err) <= tolerance or blocked or corrections >= self.config.max_corrections:
+                return
+            if last is not None and abs(err) > 0.5 * abs(last):
+                if slow:  # the last slow turn did too little (or too much): rescale the next
+                    gain = min(1.5, max(0.3, gain * (last - err) / last))
+                slow = True
+            slow = slow or len(self.collision_times) > touches
+            corrections += 1
+            last = err
+            if slow:
+                before = len(self.collision_times)
+                self._correct_yaw(err / gain)
+                blocked = len(self.collision_times) > before
+            else:
+                self._turn_once(target)
+
+    def _settle_heading(self, tolerance: float) -> None:
+        """Send zero twists until settled with the heading steady within a quarter of
+        ``tolerance`` (rad), at most twice the settle rule's ``max_wait_s`` (a G1's pelvis settles
+        over its feet for a few seconds after a turn, the last degree slower than ``yaw_rate``)."""
         rule = self.config.settle
         dt = self.config.follower.dt
-        waited, corrections, limit = 0.0, 0, self.config.max_corrections
-        last: float | None = None  # the error before the last predicted correction
-        touching = len(self.collision_times)
-        while not self.fell:
-            if len(self.collision_times) > touching:
-                limit = corrections  # the body touches something: stop turning, just settle
-            err = wrap_angle(target - float(self.plant.odometry()[2]))
-            believed_at_rest = abs(float(self.predictor.rest_after(None, dt)[2])) < 0.1 * tolerance
-            if believed_at_rest and abs(err) > tolerance:
-                if corrections >= limit:
-                    return  # the next settle wait (a sync capture's) waits on
-                corrections += 1
-                # predicted corrections while the belief holds; once one fell short by more
-                # than half (the robot stops sooner than believed), slow ones on odometry
-                if last is not None and err * last > 0 and abs(err) > 0.5 * abs(last):
-                    self._correct_yaw(target, tolerance)
-                else:
-                    last = err
-                    self._turn_once(target)
-                waited = 0.0
-                continue
-            if rule.settled(self.odometry[-200:]) or waited >= rule.max_wait_s - 1e-9:
-                self._waited_until = self.plant.time
-                return
+        waited = 0.0
+        while not self.fell and waited < 2.0 * rule.max_wait_s - 1e-9:
+            rows = self.odometry[-200:]
+            if rule.settled(rows) and rule.heading_steady(rows, 0.25 * tolerance):
+                break
             self._apply(Twist())
             waited += dt
+        self._waited_until = self.plant.time
 
-    def _correct_yaw(self, target: float, tolerance: float) -> None:
-        """Close the loop on odometry: turn slowly (just above the believed dead band) toward
-        ``target`` until within a third of ``tolerance`` (rad)."""
+    def _correct_yaw(self, angle: float) -> None:
+        """Turn ``angle`` (rad) slowly, open loop: just above the believed dead band for as
+        many control periods as that rate needs (at least one); the settled odometry judges it.
+        A short turn on odometry would stop before the feet move (the pelvis twists over them
+        and settles back), so the duration, not the odometry, ends it."""
         cfg = self.config.follower
-        slow = 1.3 * self.predictor.profile.command.dead_band_yaw
-        for _ in range(self.config.max_steps_per_call):
-            err = wrap_angle(target - float(self.plant.odometry()[2]))
-            if abs(err) <= tolerance / 3:
-                return
-            wz = math.copysign(min(cfg.max_wz, max(slow, cfg.heading_gain * abs(err))), err)
-            if not self._apply(Twist(0.0, 0.0, wz)):
+        rate = min(cfg.max_wz, 1.3 * self.predictor.profile.command.dead_band_yaw)
+        periods = max(1, round(abs(angle) / (rate * cfg.dt)))
+        twist = Twist(0.0, 0.0, math.copysign(rate, angle))
+        for _ in range(periods):
+            if not self._apply(twist):
                 return
 
     def _turn_tolerance(self, angle: float) -> float:

@@ -1,0 +1,131 @@
+"""The physics plant's standing robot stands still after a turn (issue 24's physics turns).
+
+MuJoCo's soft friction lets a standing body's contacts creep under a steady tangential load: with
+its default (``noslip_iterations=0``) the G1's soles slide about 4 mm/s after a turn and its
+heading drifts about 1.6 deg/s, so a settled turn walks off its target while the robot waits for
+the planner. A real G1 standing on StopMove does not rotate. The shipped plant runs MuJoCo's
+no-slip solver: the soles hold, and what is left is the pelvis settling over its feet (under a
+degree a second, fading).
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+
+from traj_vln_mj.control.follower import Twist  # noqa: E402
+from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy  # noqa: E402
+from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig  # noqa: E402
+from traj_vln_mj.errors import ConfigError  # noqa: E402
+from traj_vln_mj.robot import attach_robot  # noqa: E402
+from traj_vln_mj.robot.physics_model import make_physics_ready  # noqa: E402
+
+DT = 0.02  # s: one policy step per apply
+SOLES = ("left_ankle_roll_link", "right_ankle_roll_link")
+
+
+@pytest.fixture(scope="module")
+def model() -> mujoco.MjModel:
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 0.1])
+    attach_robot(spec, {})
+    make_physics_ready(spec)
+    return spec.compile()
+
+
+@pytest.fixture(scope="module")
+def policy() -> OnnxPolicy:
+    try:
+        return OnnxPolicy()
+    except LocomotionPolicyError as err:
+        pytest.skip(str(err))
+
+
+def _stand_after_turn(model, policy, noslip: int) -> tuple[float, float]:
+    """Turn 1.5 s at 0.5 rad/s, then stand 2.5 s on a zero command; the soles' mean travel (mm)
+    and the true heading change (deg) from 0.5 s to 2.5 s after the stop."""
+    plant = PhysicsPlant(
+        model,
+        mujoco.MjData(model),
+        config=PhysicsPlantConfig(noslip_iterations=noslip),
+        policy=policy,
+    )
+    assert model.opt.noslip_iterations == noslip
+    plant.reset(np.zeros(3))
+    for _ in range(75):
+        plant.apply(Twist(0.0, 0.0, 0.5), DT)
+    for _ in range(25):
+        plant.apply(Twist(), DT)
+    ids = [model.body(n).id for n in SOLES]
+    soles, yaws = [], []
+    for _ in range(100):
+        plant.apply(Twist(), DT)
+        soles.append(plant.data.xpos[ids, :2].copy())
+        yaws.append(float(plant.true_pose2d()[2]))
+    steps = np.linalg.norm(np.diff(np.asarray(soles), axis=0), axis=-1)  # (99, 2) m
+    assert not plant.fell
+    return 1000.0 * float(steps.sum(axis=0).mean()), math.degrees(np.unwrap(yaws)[-1] - yaws[0])
+
+
+def test_the_standing_robots_soles_hold_after_a_turn(model, policy):
+    """Soft friction (noslip 0) slides the soles by millimetres and turns the robot by degrees
+    over 2 s of standing (measured 6.7 mm, 2.4 deg); the shipped plant's soles move under 1 mm
+    and it turns under 1.2 deg (0.4 mm, 0.85 deg: the pelvis settling over its feet)."""
+    slid, turned = _stand_after_turn(model, policy, 0)
+    assert slid > 3.0 and abs(turned) > 2.0, (slid, turned)
+    slid, turned = _stand_after_turn(model, policy, PhysicsPlantConfig().noslip_iterations)
+    assert slid < 1.0 and abs(turned) < 1.2, (slid, turned)
+
+
+def test_a_negative_noslip_count_is_refused():
+    with pytest.raises(ConfigError, match="noslip_iterations must be >= 0"):
+        PhysicsPlantConfig(noslip_iterations=-1)
+
+
+#: A 15 degree turn left, a 90 degree turn right, then STOP.
+TURNS = ["←", "→→→→→→", "STOP"]
+#: Simulated seconds each planner call takes (the robot stands on a settled turn meanwhile).
+LATENCY_S = 2.0
+
+
+def _yaw_at(poses: np.ndarray, t: float) -> float:
+    """The true yaw (rad, unwrapped) of the logged poses ``(t, x, y, yaw)`` at time ``t``."""
+    return float(np.interp(t, poses[:, 0], np.unwrap(poses[:, 3])))
+
+
+def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant():
+    """Each turn settles within max(2 deg, 5 %) of its commanded angle, and the robot still
+    heads there when the next planner answer arrives, 2 s of standing later (before the fix,
+    the creeping, sliding robot walked off a settled 90 degree turn by more than 5 deg)."""
+    from tests.timing_support import Scripted, plain_episode, plain_world
+    from traj_vln_mj.episode import EpisodeConfig, run_episode
+
+    world = plain_world("physics")
+    try:
+        result = run_episode(
+            world,
+            Scripted(TURNS),
+            EpisodeConfig(max_calls=len(TURNS), planner_latency=str(LATENCY_S)),
+            episode=plain_episode(),
+            video=False,
+        )
+    finally:
+        world.close()
+    poses = np.asarray(result.poses, dtype=np.float64)
+    checked = []
+    for call, after in zip(result.calls, result.calls[1:], strict=False):
+        if call.turn is None:
+            continue
+        commanded = call.turn["commanded_deg"]
+        limit = max(2.0, 0.05 * abs(commanded))
+        target = _yaw_at(poses, call.execution_start_s) + math.radians(commanded)
+        held = math.degrees(abs(_yaw_at(poses, after.answer_time_s) - target))
+        checked.append((commanded, call.turn["error_deg"], held))
+        assert call.turn["error_deg"] <= limit and held <= limit, checked
+    # commanded from the capture-time yaw: the robot may have moved a little since
+    np.testing.assert_allclose([c[0] for c in checked], [15.0, -90.0], atol=1.5)
