@@ -16,14 +16,15 @@ import mujoco
 import numpy as np
 import pytest
 
-pytest.importorskip("onnxruntime")
-
-from traj_vln_mj.control.follower import Twist  # noqa: E402
-from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy  # noqa: E402
-from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig  # noqa: E402
-from traj_vln_mj.errors import ConfigError  # noqa: E402
-from traj_vln_mj.robot import attach_robot  # noqa: E402
-from traj_vln_mj.robot.physics_model import make_physics_ready  # noqa: E402
+from tests.timing_support import Scripted, plain_episode, plain_world
+from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy, require_policy
+from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
+from traj_vln_mj.control.settle import SettleRule
+from traj_vln_mj.episode import EpisodeConfig, run_episode
+from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.robot import attach_robot
+from traj_vln_mj.robot.physics_model import make_physics_ready
 
 DT = 0.02  # s: one policy step per apply
 SOLES = ("left_ankle_roll_link", "right_ankle_roll_link")
@@ -42,7 +43,14 @@ def model() -> mujoco.MjModel:
 def policy() -> OnnxPolicy:
     try:
         return OnnxPolicy()
-    except LocomotionPolicyError as err:
+    except LocomotionPolicyError as err:  # the physics extra is optional
+        pytest.skip(str(err))
+
+
+def _require_policy() -> None:
+    try:
+        require_policy()
+    except LocomotionPolicyError as err:  # the physics extra is optional
         pytest.skip(str(err))
 
 
@@ -87,6 +95,23 @@ def test_a_negative_noslip_count_is_refused():
         PhysicsPlantConfig(noslip_iterations=-1)
 
 
+def test_a_heading_is_steady_while_the_yaw_stays_near_its_last_value():
+    """Over the last hold_s (0.5 s): a yaw within ``within`` of the last sample is steady, one
+    that crept 0.6 deg/s (slower than the settle rule's 0.02 rad/s) by 0.3 deg is not."""
+    rule = SettleRule()
+    t = np.arange(0.0, 2.0, 0.1)
+    creep = np.column_stack([t, 0 * t, 0 * t, np.radians(0.6) * t])
+    assert rule.settled(creep)  # slower than the settle rule's yaw rate
+    assert not rule.heading_steady(creep, np.radians(0.25))  # 0.3 deg in the last 0.5 s
+    assert rule.heading_steady(creep, np.radians(0.35))
+    steady = creep.copy()
+    steady[-6:, 3] = steady[-6, 3] + np.radians([0.1, -0.1, 0.2, -0.2, 0.0, 0.05])
+    assert rule.heading_steady(steady, np.radians(0.25))
+    assert not rule.heading_steady(np.zeros((0, 4)), 1.0)
+    wrapped = np.array([[0.0, 0, 0, math.pi - 0.001], [0.1, 0, 0, -math.pi + 0.001]])
+    assert rule.heading_steady(wrapped, 0.01)  # across +-pi: 0.002 rad apart
+
+
 #: A 15 degree turn left, a 90 degree turn right, then STOP.
 TURNS = ["←", "→→→→→→", "STOP"]
 #: Simulated seconds each planner call takes (the robot stands on a settled turn meanwhile).
@@ -101,10 +126,8 @@ def _yaw_at(poses: np.ndarray, t: float) -> float:
 def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant():
     """Each turn settles within max(2 deg, 5 %) of its commanded angle, and the robot still
     heads there when the next planner answer arrives, 2 s of standing later (before the fix,
-    the creeping, sliding robot walked off a settled 90 degree turn by more than 5 deg)."""
-    from tests.timing_support import Scripted, plain_episode, plain_world
-    from traj_vln_mj.episode import EpisodeConfig, run_episode
-
+    the sliding robot crept 3.4 deg off a settled 15 degree turn)."""
+    _require_policy()
     world = plain_world("physics")
     try:
         result = run_episode(

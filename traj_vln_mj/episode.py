@@ -1134,7 +1134,8 @@ class _Loop:
                 return
             if last is not None and abs(err) > 0.5 * abs(last):
                 if slow:  # the last slow turn did too little (or too much): rescale the next
-                    gain = min(1.5, max(0.3, gain * (last - err) / last))
+                    observed = gain * (last - err) / last  # settled change per commanded
+                    gain = min(1.5, max(0.3, 0.5 * gain, min(2.0 * gain, observed)))
                 slow = True
             slow = slow or len(self.collision_times) > touches
             corrections += 1
