@@ -36,7 +36,7 @@ from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig  # noqa
 from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
 from traj_vln_mj.planners.base import ExecutionMode, ImageConfig  # noqa: E402
 from traj_vln_mj.scene import load_scene  # noqa: E402
-from traj_vln_mj.world import build_world  # noqa: E402
+from traj_vln_mj.world import World, build_world  # noqa: E402
 
 #: The scripted turns: 15, 30, 45 and 90 degrees, alternating sides, then STOP.
 TURN_ANSWERS = ("←", "→→", "←←←", "→→→→→→", "STOP")
@@ -105,9 +105,9 @@ def creep(plant: PhysicsPlant, start: np.ndarray) -> dict[str, float]:
     }
 
 
-def scripted_turns(world) -> list[dict]:
+def scripted_turns(world: World) -> list[dict]:
     """The settled records of the scripted turns on plain_0."""
-    episode = {e.episode_id: e for e in world.scene.episodes}["plain_0"]
+    episode = {e.episode_id: e for e in load_scene("plain_room").episodes}["plain_0"]
     result = run_episode(
         world,
         ScriptedTurns(),
@@ -121,10 +121,13 @@ def scripted_turns(world) -> list[dict]:
 def measure(config: PhysicsPlantConfig, episodes: list) -> dict[str, float]:
     """Every figure of the module doc for one plant configuration."""
     out: dict[str, float] = {}
-    world = build_world(load_scene("plain_room"), plant="physics", plant_config=config)
+    scene = load_scene("plain_room")
+    world = build_world(scene, plant="physics", plant_config=config)
     try:
         plant = world.plant
-        episode = {e.episode_id: e for e in world.scene.episodes}["plain_0"]
+        if not isinstance(plant, PhysicsPlant):
+            raise TypeError(f"build_world gave a {type(plant).__name__}, not a PhysicsPlant")
+        episode = {e.episode_id: e for e in scene.episodes}["plain_0"]
         out.update(creep(plant, np.array([*episode.start[:2], episode.start_yaw])))
         turns = scripted_turns(world)
     finally:

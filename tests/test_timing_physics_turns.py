@@ -54,7 +54,9 @@ def _require_policy() -> None:
         pytest.skip(str(err))
 
 
-def _stand_after_turn(model, policy, noslip: int) -> tuple[float, float]:
+def _stand_after_turn(
+    model: mujoco.MjModel, policy: OnnxPolicy, noslip: int
+) -> tuple[float, float]:
     """Turn 1.5 s at 0.5 rad/s, then stand 2.5 s on a zero command; the soles' mean travel (mm)
     and the true heading change (deg) from 0.5 s to 2.5 s after the stop."""
     plant = PhysicsPlant(
@@ -80,7 +82,9 @@ def _stand_after_turn(model, policy, noslip: int) -> tuple[float, float]:
     return 1000.0 * float(steps.sum(axis=0).mean()), math.degrees(np.unwrap(yaws)[-1] - yaws[0])
 
 
-def test_the_standing_robots_soles_hold_after_a_turn(model, policy):
+def test_the_standing_robots_soles_hold_after_a_turn(
+    model: mujoco.MjModel, policy: OnnxPolicy
+) -> None:
     """Soft friction (noslip 0) slides the soles by millimetres and turns the robot by degrees
     over 2 s of standing (measured 6.7 mm, 2.4 deg); the shipped plant's soles move under 1 mm
     and it turns under 1.2 deg (0.4 mm, 0.85 deg: the pelvis settling over its feet)."""
@@ -90,12 +94,12 @@ def test_the_standing_robots_soles_hold_after_a_turn(model, policy):
     assert slid < 1.0 and abs(turned) < 1.2, (slid, turned)
 
 
-def test_a_negative_noslip_count_is_refused():
+def test_a_negative_noslip_count_is_refused() -> None:
     with pytest.raises(ConfigError, match="noslip_iterations must be >= 0"):
         PhysicsPlantConfig(noslip_iterations=-1)
 
 
-def test_a_heading_is_steady_while_the_yaw_stays_near_its_last_value():
+def test_a_heading_is_steady_while_the_yaw_stays_near_its_last_value() -> None:
     """Over the last hold_s (0.5 s): a yaw within ``within`` of the last sample is steady, one
     that crept 0.6 deg/s (slower than the settle rule's 0.02 rad/s) by 0.3 deg is not."""
     rule = SettleRule()
@@ -123,7 +127,7 @@ def _yaw_at(poses: np.ndarray, t: float) -> float:
     return float(np.interp(t, poses[:, 0], np.unwrap(poses[:, 3])))
 
 
-def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant():
+def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant() -> None:
     """Each turn settles within max(2 deg, 5 %) of its commanded angle, and the robot still
     heads there when the next planner answer arrives, 2 s of standing later (before the fix,
     the sliding robot crept 3.4 deg off a settled 15 degree turn)."""

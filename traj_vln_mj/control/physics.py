@@ -24,6 +24,10 @@ error, sway and falls are whatever the simulated robot does.
   before the policy sees it. ``front_end=None``: the bare policy holds the last twist.
 - Guard off (``grid_guard=False``): nothing stops the robot before contact; contacts (onsets of a
   robot geom touching an obstacle box) are kept in :attr:`PhysicsPlant.contact_times`.
+- Contacts: MuJoCo's no-slip solver (``PhysicsPlantConfig.noslip_iterations``, set on the model)
+  keeps standing soles where they are; with MuJoCo's soft friction alone they creep under the
+  policy's standing posture (its hips hold a small opposed twist): about 4 mm/s, turning the
+  standing robot 1.6 deg/s after a turn (``bench/physics_turns.py`` measures both).
 - Falls: pelvis below ``fall_height`` above the floor or torso tilted more than ``fall_tilt_deg``
   from upright sets ``PlantStep.fell`` (and :attr:`PhysicsPlant.fell` for the rest of the episode).
 
@@ -54,6 +58,7 @@ from traj_vln_mj.robot.physics_model import FOOT_BODIES, OBSTACLE_PREFIX, Physic
 
 if TYPE_CHECKING:
     from traj_vln_mj.control.response import CommandResponse
+    from traj_vln_mj.scene.walkable import WalkableGrid
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -147,11 +152,11 @@ class PhysicsPlant:
         self,
         model: mujoco.MjModel,
         data: mujoco.MjData,
-        walkable=None,
+        walkable: WalkableGrid | None = None,
         *,
         floor_z: float = 0.0,
         config: PhysicsPlantConfig | None = None,
-        policy=None,
+        policy: OnnxPolicy | None = None,
         prefix: str = "",
     ) -> None:
         self.config = config or PhysicsPlantConfig()
@@ -476,6 +481,8 @@ class PhysicsPlant:
     def _normal_at(self, xy: np.ndarray) -> np.ndarray:
         """Unit vector (world xy) of increasing signed clearance, away from obstacles."""
         self._signed_clearance()
+        if self._normals is None:  # internal: _signed_clearance sets it
+            raise RuntimeError("clearance normals not computed")
         n = self._normals[self._cell(xy)]
         norm = float(np.linalg.norm(n))
         return n / norm if norm > 1e-9 else np.zeros(2)
