@@ -20,7 +20,7 @@ from tests.timing_support import Scripted, plain_episode, plain_world
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy, require_policy
 from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
-from traj_vln_mj.control.settle import SettleRule
+from traj_vln_mj.control.settle import SettleRule, heading_steady
 from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.robot import attach_robot
@@ -102,18 +102,18 @@ def test_a_negative_noslip_count_is_refused() -> None:
 def test_a_heading_is_steady_while_the_yaw_stays_near_its_last_value() -> None:
     """Over the last hold_s (0.5 s): a yaw within ``within`` of the last sample is steady, one
     that crept 0.6 deg/s (slower than the settle rule's 0.02 rad/s) by 0.3 deg is not."""
-    rule = SettleRule()
     t = np.arange(0.0, 2.0, 0.1)
     creep = np.column_stack([t, 0 * t, 0 * t, np.radians(0.6) * t])
-    assert rule.settled(creep)  # slower than the settle rule's yaw rate
-    assert not rule.heading_steady(creep, np.radians(0.25))  # 0.3 deg in the last 0.5 s
-    assert rule.heading_steady(creep, np.radians(0.35))
+    assert SettleRule().settled(creep)  # slower than the settle rule's yaw rate
+    assert not heading_steady(creep, within=np.radians(0.25), hold_s=0.5)  # 0.3 deg in 0.5 s
+    assert heading_steady(creep, within=np.radians(0.35), hold_s=0.5)
+    assert heading_steady(creep, within=np.radians(0.25), hold_s=0.3)  # 0.18 deg in 0.3 s
     steady = creep.copy()
     steady[-6:, 3] = steady[-6, 3] + np.radians([0.1, -0.1, 0.2, -0.2, 0.0, 0.05])
-    assert rule.heading_steady(steady, np.radians(0.25))
-    assert not rule.heading_steady(np.zeros((0, 4)), 1.0)
+    assert heading_steady(steady, within=np.radians(0.25), hold_s=0.5)
+    assert not heading_steady(np.zeros((0, 4)), within=1.0, hold_s=0.5)
     wrapped = np.array([[0.0, 0, 0, math.pi - 0.001], [0.1, 0, 0, -math.pi + 0.001]])
-    assert rule.heading_steady(wrapped, 0.01)  # across +-pi: 0.002 rad apart
+    assert heading_steady(wrapped, within=0.01, hold_s=0.5)  # across +-pi: 0.002 rad apart
 
 
 #: A 15 degree turn left, a 90 degree turn right, then STOP.

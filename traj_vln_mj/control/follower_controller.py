@@ -13,12 +13,17 @@ response profile is given (not on the kinematic plant, which has neither latency
   times. Without ``stop_at_end`` (async planning) the plan is followed plainly: a newer plan
   replaces it. Without a believed profile the request ends when the follower stops.
 - a :class:`~traj_vln_mj.control.controller.TurnRequest`: turn in place, stopping in time for the
-  predicted coast; then hold still until the robot stands (``ControlInput.settled``), meanwhile
-  a robot more than half the accepted max(2 deg, 5 %) off once the believed response is at rest
-  turns again (predicted like the turn, or slowly just above the believed dead band on odometry
-  once a predicted correction fell short), at most ``max_corrections`` times, none once the
-  body touched something (``ControlInput.contacts`` grew); with no correction left the request
-  ends at once (the next capture's settle waits on).
+  predicted coast; then hold still until the robot stands (``ControlInput.settled``) with its
+  heading steady (:func:`~traj_vln_mj.control.settle.heading_steady`: within a quarter of the
+  tolerance over ``heading_hold_s``; a G1's pelvis settles back over its feet for seconds after
+  a turn), at most ``heading_wait_s``; a settled yaw more than half the accepted
+  max(2 deg, 5 %) off turns again, at most ``max_corrections`` times, and holds again. A
+  correction is predicted like the turn until one fails to halve the error (the robot answers
+  otherwise than believed) or the body touched something (``ControlInput.contacts`` grew);
+  from then on corrections are slow timed turns (just above the believed dead band, for the
+  periods the angle needs at the gain last observed: a turn stopped on odometry would end
+  before the feet step, the pelvis twisting over them and settling back); a slow correction
+  that touches ends the corrections.
 
 Frames and units as in the protocol: odometry poses (x, y, yaw) m / rad, twists in the base
 frame now (m/s, rad/s).
@@ -37,6 +42,7 @@ from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import FollowerConfig, Twist, WaypointFollower, turn_twist
 from traj_vln_mj.control.response import ResponseProfile
+from traj_vln_mj.control.settle import heading_steady
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import wrap_angle
 
@@ -46,8 +52,8 @@ class _Phase(Enum):
     FOLLOW = "follow"  # following the plan's waypoints
     CHECK = "check"  # a stop was sent: once settled, correct or finish
     TURN = "turn"  # turning toward the target yaw (predicted)
-    HOLD = "hold"  # after a turn: correct once the believed response rests off target
-    CORRECT = "correct"  # a slow turn on odometry (a predicted correction fell short)
+    HOLD = "hold"  # after a turn: settle, then correct when the settled yaw is off target
+    CORRECT = "correct"  # a slow timed turn (a predicted correction fell short, or a touch)
 
 
 def turn_tolerance(angle_rad: float) -> float:
@@ -82,15 +88,19 @@ class FollowerController:
         """The follower's limits and gains (:class:`FollowerConfig`) and the controller's own:
         ``max_corrections`` of a stop or turn that settles off target, ``coast_prediction``
         (stop in time for the believed latency and coast; off: stop when there), ``max_steps``
-        control periods at most per follow, turn or correction."""
+        control periods at most per follow, turn or correction; a turn is judged once its
+        heading stayed steady for ``heading_hold_s`` seconds, waiting at most
+        ``heading_wait_s`` seconds."""
 
         max_corrections: int = 20
         coast_prediction: bool = True
         max_steps: int = 200
+        heading_hold_s: float = 0.5
+        heading_wait_s: float = 4.0
 
         def __post_init__(self) -> None:
             super().__post_init__()
-            for name in ("max_corrections", "max_steps"):
+            for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
                 if getattr(self, name) < 0:
                     raise ConfigError(f"follower {name} must be >= 0, got {getattr(self, name)}")
 
@@ -108,9 +118,16 @@ class FollowerController:
         self._target_yaw = 0.0
         self._tolerance = 0.0
         self._corrections = 0
-        self._limit = 0
         self._last_error: float | None = None
         self._contacts: int | None = None
+        self._hold_since: float | None = None
+        self._headings: list[tuple[float, float, float, float]] = []
+        self._slow = False
+        self._blocked = False
+        self._gain = 1.0
+        self._correct_left = 0
+        self._correct_wz = 0.0
+        self._correct_contacts = 0
 
     # -- the protocol -----------------------------------------------------------------------------
 
@@ -137,9 +154,12 @@ class FollowerController:
         self._tolerance = turn_tolerance(turn.angle_rad)
         self._steps = 0
         self._corrections = 0
-        self._limit = self.config.max_corrections
         self._last_error = None
         self._contacts = None
+        self._hold_since = None
+        self._headings = []
+        self._slow = self._blocked = False
+        self._gain = 1.0
         self._phase = _Phase.TURN
 
     def step(self, state: ControlInput) -> Twist | None:
@@ -265,46 +285,68 @@ class FollowerController:
         return scaled_twist(twist, rest, abs(err), lambda t, k: Twist(0.0, 0.0, t.wz * k))
 
     def _hold(self, state: ControlInput) -> Twist | None:
-        """While the loop waits until settled: once the believed response rests more than the
-        tolerance off the target, turn again (predicted, or slowly once one fell short)."""
-        predictor = self.predictor
-        if predictor is None:
+        """Hold still until settled with a steady heading (at most ``heading_wait_s``); then
+        finish, or correct a settled yaw more than the tolerance off the target."""
+        if self.predictor is None:
             return self._finish(state)
         if self._contacts is None:
-            self._contacts = state.contacts
-        if state.contacts > self._contacts:
-            self._limit = self._corrections  # the body touches something: stop turning
+            self._contacts = state.contacts  # touches from here on make corrections slow
+        cfg = self.config
+        if self._hold_since is None:
+            self._hold_since = state.t_s
+            self._headings = []
+        self._headings.append((state.t_s, 0.0, 0.0, float(state.odom_pose[2])))
+        held = state.t_s - self._hold_since
+        steady = heading_steady(
+            self._headings, within=0.25 * self._tolerance, hold_s=cfg.heading_hold_s
+        )
+        judged = state.settled and steady and held >= cfg.heading_hold_s - 1e-9
+        if not judged and held < cfg.heading_wait_s - 1e-9:
+            return Twist()
+        self._hold_since = None
         err = wrap_angle(self._target_yaw - float(state.odom_pose[2]))
-        tol = self._tolerance
-        at_rest = abs(float(predictor.rest_after(None, self.dt)[2])) < 0.1 * tol
-        if not (at_rest and abs(err) > tol):
-            return self._finish(state)
-        if self._corrections >= self._limit:
-            self._phase = _Phase.IDLE  # no correction left: done now
+        done = self._blocked or self._corrections >= cfg.max_corrections
+        if abs(err) <= self._tolerance or done:
+            self._phase = _Phase.IDLE
             return None
-        self._corrections += 1
-        last = self._last_error
-        self._steps = 0
-        if last is not None and err * last > 0 and abs(err) > 0.5 * abs(last):
-            self._phase = _Phase.CORRECT
-        else:
-            self._last_error = err
-            self._phase = _Phase.TURN
+        self._start_correction(err, state.contacts)
         return None
 
-    def _correct(self, state: ControlInput) -> Twist | None:
-        """Turn slowly (just above the believed dead band) toward the target on odometry until
-        within a third of the tolerance."""
-        cfg = self.config
+    def _start_correction(self, err: float, contacts: int) -> None:
+        """Correct the settled error ``err`` (rad): predicted, or slowly (see the module doc)."""
+        last = self._last_error
+        if last is not None and abs(err) > 0.5 * abs(last):
+            if self._slow:  # the last slow turn did too little (or too much): rescale the next
+                observed = self._gain * (last - err) / last  # settled change per commanded
+                self._gain = min(1.5, max(0.3, 0.5 * self._gain, min(2.0 * self._gain, observed)))
+            self._slow = True
+        self._slow = self._slow or (self._contacts is not None and contacts > self._contacts)
+        self._corrections += 1
+        self._last_error = err
+        self._steps = 0
+        if not self._slow:
+            self._phase = _Phase.TURN
+            return
         predictor = self.predictor
-        err = wrap_angle(self._target_yaw - float(state.odom_pose[2]))
-        if predictor is None or self._steps >= cfg.max_steps or abs(err) <= self._tolerance / 3:
+        assert predictor is not None  # internal: only called with a predictor
+        cfg = self.config
+        rate = min(cfg.max_wz, 1.3 * predictor.profile.command.dead_band_yaw)
+        angle = err / self._gain
+        self._correct_left = max(1, round(abs(angle) / (rate * cfg.dt)))
+        self._correct_wz = math.copysign(rate, angle)
+        self._correct_contacts = contacts
+        self._phase = _Phase.CORRECT
+
+    def _correct(self, state: ControlInput) -> Twist | None:
+        """A slow timed turn: the periods :meth:`_start_correction` set, then hold again; one
+        that touched something is the last."""
+        if self._correct_left <= 0 or self._steps >= self.config.max_steps:
+            self._blocked = state.contacts > self._correct_contacts
             self._phase = _Phase.HOLD
             return None
-        slow = 1.3 * predictor.profile.command.dead_band_yaw
-        wz = math.copysign(min(cfg.max_wz, max(slow, cfg.heading_gain * abs(err))), err)
+        self._correct_left -= 1
         self._steps += 1
-        return Twist(0.0, 0.0, wz)
+        return Twist(0.0, 0.0, self._correct_wz)
 
     def _finish(self, state: ControlInput) -> Twist | None:
         """Hold still until the robot stands; then the request is done."""

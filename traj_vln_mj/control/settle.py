@@ -4,7 +4,7 @@ Settled: the robot's odometry moved slower than ``speed`` (m/s) and turned slowe
 ``yaw_rate`` (rad/s) over every control period of the last ``hold_s`` seconds. A wait for it
 (:meth:`SettleRule.max_wait_s`) gives up after ``max_wait_s`` (the robot may sway in place). The
 sync planning mode waits for it before every capture; turns and waypoint stops are recorded
-settled, a turn once its heading is also steady (:meth:`SettleRule.heading_steady`). Odometry
+settled, a turn once its heading is also steady (:func:`heading_steady`). Odometry
 samples are rows ``(t, x, y, yaw)``, seconds, metres, radians.
 """
 
@@ -56,16 +56,18 @@ class SettleRule:
         dyaw = np.abs(np.angle(np.exp(1j * np.diff(window[:, 3]))))[ok] / dt[ok]
         return bool(np.all(step < self.speed) and np.all(dyaw < self.yaw_rate))
 
-    def heading_steady(self, odometry: list | np.ndarray, within: float) -> bool:
-        """Whether the odometry yaw of rows ``(t, x, y, yaw)`` stayed within ``within`` (rad) of
-        its last value over the last ``hold_s`` seconds (a turn is judged on a steady heading:
-        a standing G1 keeps settling over its feet, slower than ``yaw_rate``, for a second)."""
-        rows = np.asarray(odometry, dtype=np.float64).reshape(-1, 4)
-        if len(rows) == 0:
-            return False
-        window = rows[rows[:, 0] >= rows[-1, 0] - self.hold_s - 1e-9]
-        off = np.abs(np.angle(np.exp(1j * (window[:, 3] - rows[-1, 3]))))
-        return bool(np.max(off) <= within)
+
+def heading_steady(odometry: list | np.ndarray, *, within: float, hold_s: float) -> bool:
+    """Whether the odometry yaw of rows ``(t, x, y, yaw)`` stayed within ``within`` (rad) of its
+    last value over the last ``hold_s`` seconds. A turn is judged on a steady heading: a
+    standing G1 keeps settling over its feet for a second or two, slower than the settle rule's
+    ``yaw_rate``."""
+    rows = np.asarray(odometry, dtype=np.float64).reshape(-1, 4)
+    if len(rows) == 0:
+        return False
+    window = rows[rows[:, 0] >= rows[-1, 0] - hold_s - 1e-9]
+    off = np.abs(np.angle(np.exp(1j * (window[:, 3] - rows[-1, 3]))))
+    return bool(np.max(off) <= within)
 
 
-__all__ = ["SettleRule"]
+__all__ = ["SettleRule", "heading_steady"]
