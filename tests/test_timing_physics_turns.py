@@ -11,15 +11,19 @@ degree a second, fading).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
 import pytest
 
 from tests.timing_support import Scripted, plain_episode, plain_world
+from traj_vln_mj.control.controller import ControlInput, TurnRequest
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.follower_controller import FollowerController
 from traj_vln_mj.control.locomotion import LocomotionPolicyError, OnnxPolicy, require_policy
 from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
+from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.control.settle import SettleRule, heading_steady
 from traj_vln_mj.episode import EpisodeConfig, run_episode
 from traj_vln_mj.errors import ConfigError
@@ -156,3 +160,36 @@ def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant() -> 
         assert call.turn["error_deg"] <= limit and held <= limit, checked
     # commanded from the capture-time yaw: the robot may have moved a little since
     np.testing.assert_allclose([c[0] for c in checked], [15.0, -90.0], atol=1.5)
+
+
+def _hold_replies(yaw_deg_at: Callable[[float], float], seconds: float) -> list[Twist | None]:
+    """FollowerController's replies to a 15 degree turn request whose odometry yaw is
+    ``yaw_deg_at(t)`` and which the loop calls settled throughout, per 0.1 s period."""
+    controller = FollowerController(profile=load_response_profile())
+    controller.request_turn(TurnRequest(angle_rad=math.radians(15.0), from_yaw_rad=0.0))
+    replies: list[Twist | None] = []
+    for k in range(round(seconds / 0.1)):
+        t = 0.1 * k
+        pose = np.array([0.0, 0.0, math.radians(yaw_deg_at(t))])
+        state = ControlInput(t_s=t, odom_pose=pose, body=None, settled=True)
+        twist = controller.step(state)
+        replies.append(twist)
+        controller.sent(twist, 0.1)
+        if twist is None:
+            break
+    return replies
+
+
+def test_a_turn_is_judged_once_its_heading_is_steady() -> None:
+    """At the target and steady: done after heading_hold_s (0.5 s) of holding still. Creeping
+    0.6 deg/s (slower than the settle rule's 1.15 deg/s): held still (zero twists) until
+    heading_wait_s (4 s), then the settled 2.4 deg miss is corrected (a turn back)."""
+    steady = _hold_replies(lambda t: 15.0, 2.0)
+    assert steady[-1] is None and all(r == Twist() for r in steady[:-1])
+    assert 5 <= len(steady) - 1 <= 7  # about 0.5 s of holding still
+    creeping = _hold_replies(lambda t: 15.0 + 0.6 * t, 4.5)
+    first_move = next(i for i, r in enumerate(creeping) if r != Twist())
+    assert all(r == Twist() for r in creeping[:first_move])
+    assert 0.1 * first_move == pytest.approx(4.0, abs=0.15)
+    move = creeping[first_move]
+    assert move is not None and move.wz < 0  # back toward 15 deg
