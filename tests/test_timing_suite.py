@@ -2,7 +2,8 @@
 teacher under 1 s planner latency on the response plant, sync and async, meets the issue's
 targets (SR, every turn within max(2 deg, 5 %), waypoint error); on the physics plant SR, falls
 and waypoint error meet them, and at least 80 % of the turns settle within the tolerance (the
-policy's standing yaw creep keeps every-turn out of reach so far: README, time in the loop)."""
+walking policy's pelvis settling back over its feet after each correction keeps every-turn out
+of reach so far: README, time in the loop)."""
 
 from __future__ import annotations
 
