@@ -154,6 +154,7 @@ def test_the_shipped_follower_settles_and_holds_turns_on_the_physics_plant() -> 
             continue
         commanded = call.turn["commanded_deg"]
         limit = max(2.0, 0.05 * abs(commanded))
+        assert call.execution_start_s is not None and after.answer_time_s is not None
         target = _yaw_at(poses, call.execution_start_s) + math.radians(commanded)
         held = math.degrees(abs(_yaw_at(poses, after.answer_time_s) - target))
         checked.append((commanded, call.turn["error_deg"], held))

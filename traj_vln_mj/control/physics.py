@@ -447,7 +447,8 @@ class PhysicsPlant:
         horizon = max(dt, self.config.guard_lookahead_s)
         start = np.array([x, y])
         end = start + world_v * horizon
-        if grid.segment_free(start, end) or self._clearance_at(end) >= self._clearance_at(start):
+        free = grid.segment_free(tuple(start.tolist()), tuple(end.tolist()))
+        if free or self._clearance_at(end) >= self._clearance_at(start):
             return twist, False
         normal = self._normal_at(start)
         into = float(world_v @ normal)
@@ -462,15 +463,21 @@ class PhysicsPlant:
         if self._clearance is None:
             from scipy import ndimage
 
-            grid = self.walkable
+            grid = self._grid()
             outside = ndimage.distance_transform_edt(~grid.free) * grid.resolution
             self._clearance = grid.clearance - outside
             gi, gj = np.gradient(self._clearance)  # along rows (y) and columns (x)
             self._normals = np.stack([gj, gi], axis=-1)
         return self._clearance
 
+    def _grid(self) -> WalkableGrid:
+        """The walkable grid (internal: only called where the grid guard runs, with a grid)."""
+        if self.walkable is None:
+            raise RuntimeError("the grid guard needs a walkable grid")
+        return self.walkable
+
     def _cell(self, xy: np.ndarray) -> tuple[int, int]:
-        grid = self.walkable
+        grid = self._grid()
         i, j = np.clip(grid.world_to_cell(xy), 0, np.array(grid.shape) - 1)
         return int(i), int(j)
 
