@@ -24,6 +24,10 @@ error, sway and falls are whatever the simulated robot does.
   before the policy sees it. ``front_end=None``: the bare policy holds the last twist.
 - Guard off (``grid_guard=False``): nothing stops the robot before contact; contacts (onsets of a
   robot geom touching an obstacle box) are kept in :attr:`PhysicsPlant.contact_times`.
+- Contacts: MuJoCo's no-slip solver (``PhysicsPlantConfig.noslip_iterations``, set on the model)
+  keeps standing soles where they are; with MuJoCo's soft friction alone they creep under the
+  policy's standing posture (its hips hold a small opposed twist): about 4 mm/s, turning the
+  standing robot 1.6 deg/s after a turn (``bench/physics_turns.py`` measures both).
 - Falls: pelvis below ``fall_height`` above the floor or torso tilted more than ``fall_tilt_deg``
   from upright sets ``PlantStep.fell`` (and :attr:`PhysicsPlant.fell` for the rest of the episode).
 
@@ -88,6 +92,10 @@ class PhysicsPlantConfig:
     #: IMU / joint-state latency and noise, camera-IMU offset (default: the G1 profile's
     #: ``[sensing]``; all 0: ``body_state()`` is the truth).
     sensing: SensorTiming = field(default_factory=lambda: _shipped_sensing())
+    #: MuJoCo's no-slip solver iterations (``model.opt.noslip_iterations``, set by the plant):
+    #: without them MuJoCo's soft friction lets the standing robot's soles creep (its heading
+    #: drifts about 2 deg/s after a turn while a real G1 stands still); 0: MuJoCo's default.
+    noslip_iterations: int = 3
 
     def __post_init__(self) -> None:
         dt = self.physics.control_dt
@@ -98,6 +106,8 @@ class PhysicsPlantConfig:
             )
         if self.settle_s < 0:
             raise ConfigError(f"settle_s must be >= 0, got {self.settle_s}")
+        if self.noslip_iterations < 0:
+            raise ConfigError(f"noslip_iterations must be >= 0, got {self.noslip_iterations}")
 
 
 def _shipped_drift() -> OdometryDriftConfig:
@@ -152,6 +162,7 @@ class PhysicsPlant:
             )
         self.model = model
         self.data = data
+        model.opt.noslip_iterations = self.config.noslip_iterations
         self.walkable = walkable
         self.floor_z = float(floor_z)
         self.controller = LocomotionController(
@@ -431,7 +442,8 @@ class PhysicsPlant:
         horizon = max(dt, self.config.guard_lookahead_s)
         start = np.array([x, y])
         end = start + world_v * horizon
-        if grid.segment_free(start, end) or self._clearance_at(end) >= self._clearance_at(start):
+        free = grid.segment_free(tuple(start.tolist()), tuple(end.tolist()))
+        if free or self._clearance_at(end) >= self._clearance_at(start):
             return twist, False
         normal = self._normal_at(start)
         into = float(world_v @ normal)
