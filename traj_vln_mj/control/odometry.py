@@ -31,12 +31,15 @@ class OdometryDriftConfig:
     ``position_rw``: std (m) of the position error added per sqrt(metre walked), per base axis.
     ``yaw_rw_per_m``: std (rad) of the heading error per sqrt(metre walked).
     ``yaw_rw_per_s``: std (rad) of the heading error per sqrt(second) (gyro bias random walk).
+    ``yaw_bias_per_m``: a steady heading error (rad, signed) per metre walked (a biased gait
+    odometry; the fault suite's ``odometry-drift``).
     ``seed``: seed of the noise; every :meth:`OdometryDrift.reset` restarts it.
     """
 
     position_rw: float = 0.0
     yaw_rw_per_m: float = 0.0
     yaw_rw_per_s: float = 0.0
+    yaw_bias_per_m: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -44,11 +47,14 @@ class OdometryDriftConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"odometry {name} must be a finite number >= 0, got {value}")
+        if not math.isfinite(self.yaw_bias_per_m):
+            raise ConfigError(f"odometry yaw_bias_per_m must be finite, got {self.yaw_bias_per_m}")
 
     @property
     def enabled(self) -> bool:
         """Whether the estimate drifts at all."""
-        return self.position_rw > 0 or self.yaw_rw_per_m > 0 or self.yaw_rw_per_s > 0
+        rates = (self.position_rw, self.yaw_rw_per_m, self.yaw_rw_per_s, self.yaw_bias_per_m)
+        return any(rate != 0 for rate in rates)
 
 
 def relative_pose2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -104,7 +110,7 @@ class OdometryDrift:
         noise = self._rng.standard_normal(3)
         delta[:2] += cfg.position_rw * math.sqrt(dist) * noise[:2]
         yaw_var = cfg.yaw_rw_per_m**2 * dist + cfg.yaw_rw_per_s**2 * max(dt, 0.0)
-        delta[2] += math.sqrt(yaw_var) * noise[2]
+        delta[2] += math.sqrt(yaw_var) * noise[2] + cfg.yaw_bias_per_m * dist
         self._estimate = compose_pose2d(self._estimate, delta)
         self._truth = truth.copy()
         return self.estimate

@@ -90,6 +90,13 @@ class WorkerSettings:
     lockstep: int = 1
     """Episodes a worker runs at once, their planner calls answered together in batches
     (:mod:`traj_vln_mj.eval.lockstep`; 1: one episode at a time)."""
+    response_profile: Any = None
+    """The simulated response profile of ``plant="response"`` (a
+    :class:`~traj_vln_mj.control.response.ResponseProfile`; None: the shipped one): the fault
+    suite's conditions (:mod:`traj_vln_mj.faults`)."""
+    unmapped_boxes: tuple[tuple[float, float, float, float], ...] = ()
+    """Boxes ``(x, y, half_x, half_y)`` (world m) the robot touches with the guard off but the
+    scene's map does not hold (kinematic and response plants; the fault suite's ``blocked``)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -193,6 +200,12 @@ class EvalWorker:
             world = self._world_for(job)
             if job.profile is not None:
                 record["profile_values"] = self._use_profile(world, job.profile)
+            elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
+                from traj_vln_mj.faults.conditions import apply_conditions
+
+                apply_conditions(
+                    world, self.settings.response_profile, self.settings.unmapped_boxes
+                )
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )
