@@ -207,7 +207,8 @@ def load_settings(spec: ControllerSpec) -> ControllerSettings:
             raise ConfigError(f"--controller-config {str(path)!r}: not TOML ({exc})") from None
         base_dir = path.parent
     source = f"controller {spec.name!r} config" + (f" {str(spec.config)!r}" if spec.config else "")
-    config, profile_path = read_settings(cls.Config, raw, source=source, base_dir=base_dir)
+    config_cls: type = cls.Config  # type: ignore[attr-defined]  # checked by load_class
+    config, profile_path = read_settings(config_cls, raw, source=source, base_dir=base_dir)
     return ControllerSettings(cls, config, profile_path)
 
 

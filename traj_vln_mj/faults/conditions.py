@@ -62,14 +62,14 @@ def _footprint_of(plant: Any) -> ContactFootprint:
 
 
 def with_boxes(footprint: ContactFootprint, boxes: tuple[Box, ...]) -> np.ndarray:
-    """The footprint's blocked cells (H, W) with every cell whose centre lies in a box set."""
+    """The footprint's blocked cells (H, W) with every cell whose centre lies in a box (edges included) set."""
     blocked = footprint.blocked.copy()
     h, w = blocked.shape
     jj, ii = np.meshgrid(np.arange(w), np.arange(h))
     cx = footprint.origin[0] + jj * footprint.resolution
     cy = footprint.origin[1] + ii * footprint.resolution
     for x, y, hx, hy in boxes:
-        blocked |= (np.abs(cx - x) <= hx) & (np.abs(cy - y) <= hy)
+        blocked |= (np.abs(cx - x) <= hx + 1e-9) & (np.abs(cy - y) <= hy + 1e-9)
     return blocked
 
 

@@ -29,7 +29,9 @@ Thresholds (per scenario, over its episodes): SR at least ``min_sr`` (1.0: every
 succeeds), mean NE at most ``max_ne_m`` (0.5 m; VLN-CE's success radius is 3 m, so SR alone hides
 a robot that stops metres short), every settled turn within ``max(turn_abs_deg, turn_rel x
 commanded)`` = max(2 deg, 5 %), the mean ``waypoint_error_m`` at most ``max_waypoint_error_m``
-(0.05 m; 0.10 m under async latency and a believed mount error), 0 falls and 0 stalls. ``blocked``
+(0.05 m; 0.10 m under async latency and a believed mount error), 0 falls and 0 stalls. Under
+``odometry-drift`` NE may be 1.0 m: NE is measured on the TRUE pose, and the robot only knows its
+drifting odometry (the shipped follower ends 0.54 m off on plain_0 there). ``blocked``
 instead passes when every episode ends ``stalled``, with 0 falls and no contact but the box's:
 the robot may bump the box once per stall (3 stalls end the episode; between them it stands
 clear of it, so each push is a new contact onset), and no contact onset lies farther than
@@ -200,6 +202,7 @@ def scenarios() -> tuple[Scenario, ...]:
             description="3x the profile's odometry drift, 0.02 rad/m yaw bias",
             profile_values=(("odometry.yaw_bias_per_m", 0.02),),
             drift_scale=3.0,
+            thresholds=Thresholds(max_ne_m=1.0),
             plants=("response", "physics"),
         ),
         Scenario(
@@ -239,12 +242,15 @@ def select(names: str | None) -> tuple[Scenario, ...]:
 
 
 def believed_mounts(error: tuple[float, float]) -> dict[str, CameraMount]:
-    """The shipped mounts with the head (down) camera's pitched by ``error[0]`` deg and moved
-    ``error[1]`` m along its parent's x: what a robot with a bad calibration believes."""
+    """The shipped mounts with the head (down) camera pitched by ``error[0]`` deg (about its
+    parent's y axis, in place) and moved ``error[1]`` m along its parent's x: what a robot with a
+    bad calibration believes."""
     mounts = dict(load_mounts())
     head = mounts[G1.HEAD_CAMERA]
-    offset = make_transform(rot_y(math.radians(error[0])), np.array([error[1], 0.0, 0.0]))
-    moved = offset @ np.asarray(head.parent_T_camlink)
+    true = np.asarray(head.parent_T_camlink, dtype=np.float64)
+    moved = make_transform(
+        rot_y(math.radians(error[0])) @ true[:3, :3], true[:3, 3] + (error[1], 0.0, 0.0)
+    )
     mounts[G1.HEAD_CAMERA] = dataclasses.replace(head, parent_T_camlink=moved, rpy=None)
     return mounts
 

@@ -22,7 +22,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from traj_vln_mj.control.registry import ControllerSpec, resolved
-from traj_vln_mj.episode import EpisodeConfig
+from traj_vln_mj.episode import EpisodeConfig, PlanningMode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job, build_jobs
 from traj_vln_mj.eval.runner import evaluate
@@ -99,7 +99,9 @@ def episode_config(scenario: Scenario, controller: ControllerSpec) -> EpisodeCon
             "this episode loop runs only the shipped follower (no EpisodeConfig.controller)"
         )
     return EpisodeConfig(
-        planner_latency=scenario.planner_latency, planning=scenario.planning, **extra
+        planner_latency=scenario.planner_latency,
+        planning=PlanningMode(scenario.planning),
+        **extra,
     )
 
 
@@ -219,7 +221,7 @@ def _episode_facts(record: dict[str, Any]) -> EpisodeFacts:
     return EpisodeFacts(turns, stalls, elsewhere)
 
 
-def _mean(values: Sequence[float]) -> float | None:
+def _mean(values: Sequence[float | None]) -> float | None:
     kept = [v for v in values if v is not None and math.isfinite(v)]
     return float(np.mean(kept)) if kept else None
 

@@ -1,0 +1,178 @@
+"""The fault suite's parts without running episodes: scenarios, conditions, judging, outputs,
+and the command line's bad input (exit 2, nothing written)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from traj_vln_mj.control.guard import ContactFootprint
+from traj_vln_mj.control.response import load_response_profile
+from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.faults.__main__ import main
+from traj_vln_mj.faults.conditions import with_boxes
+from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
+from traj_vln_mj.faults.scenarios import (
+    FAULT_EPISODES_PATH,
+    believed_mounts,
+    scenario_names,
+    select,
+)
+from traj_vln_mj.faults.suite import judge
+from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.mounts import load_mounts
+from traj_vln_mj.scene.episodes import load_episodes
+
+ISSUE_NAMES = (
+    "latency-0.5-sync",
+    "latency-1.5-sync",
+    "latency-3-sync",
+    "latency-1.5-async",
+    "deadband-low",
+    "deadband-high",
+    "latency-split",
+    "lapse-1s",
+    "blocked",
+    "odometry-drift",
+    "imu-60ms",
+    "mount-error",
+    "doorway",
+    "sharp-turns",
+)
+
+
+def test_every_named_scenario_exists_and_selection_keeps_suite_order() -> None:
+    assert set(ISSUE_NAMES) <= set(scenario_names())
+    chosen = select("doorway,nominal")
+    assert [s.name for s in chosen] == ["nominal", "doorway"]
+    with pytest.raises(UnknownNameError, match="latency-split"):
+        select("nominal,latency-9")
+
+
+def test_simulated_profiles_change_only_the_robot() -> None:
+    """deadband-high takes the ranges' high ends; latency-split 0.5 s / 0 s; odometry-drift 3x
+    the rates and a bias; nominal leaves the plant's profile alone."""
+    base = load_response_profile()
+    by = {s.name: s for s in select(None)}
+    assert by["nominal"].simulated_profile() is None
+    high = by["deadband-high"].simulated_profile()
+    assert high is not None and high.command.dead_band_linear == pytest.approx(0.20)
+    low = by["deadband-low"].simulated_profile()
+    assert low is not None and low.command.dead_band_linear == pytest.approx(0.12)
+    split = by["latency-split"].simulated_profile()
+    assert split is not None
+    assert (split.command.latency_s, split.command.start_hold_s) == (0.5, 0.0)
+    drift = by["odometry-drift"].simulated_profile()
+    assert drift is not None
+    assert drift.odometry.position_rw == pytest.approx(3 * base.odometry.position_rw)
+    assert drift.odometry.yaw_bias_per_m == pytest.approx(0.02)
+    imu = by["imu-60ms"].simulated_profile()
+    assert imu is not None and imu.sensing.imu_latency_s == pytest.approx(0.06)
+
+
+def test_believed_mount_error_is_3_deg_and_5_cm() -> None:
+    true = load_mounts()[G1.HEAD_CAMERA].parent_T_camlink
+    off = believed_mounts((3.0, 0.05))[G1.HEAD_CAMERA].parent_T_camlink
+    assert np.linalg.norm(off[:3, 3] - true[:3, 3]) == pytest.approx(0.05, abs=1e-3)
+    cos = (np.trace(true[:3, :3].T @ off[:3, :3]) - 1) / 2
+    assert math.degrees(math.acos(np.clip(cos, -1, 1))) == pytest.approx(3.0, abs=1e-6)
+
+
+def test_unmapped_box_blocks_footprint_cells_inside_it_only() -> None:
+    fp = ContactFootprint(np.zeros((20, 20), bool), origin=np.zeros(2), resolution=0.1, radius=0.2)
+    blocked = with_boxes(fp, ((1.0, 0.5, 0.2, 0.1),))
+    ii, jj = np.nonzero(blocked)
+    assert set(jj) == {8, 9, 10, 11, 12} and set(ii) == {4, 5, 6}
+    fp.blocked = blocked
+    # the box cells reach y = 0.65; the 0.2 m disc touches them from y = 0.8, not from 0.9
+    assert fp.overlaps(np.array([1.0, 0.8])) and not fp.overlaps(np.array([1.0, 0.9]))
+
+
+def test_fault_episodes_load_in_their_scenes() -> None:
+    eps = load_episodes(FAULT_EPISODES_PATH)
+    ids = {e.episode_id for e in eps}
+    assert {"doorway_0", "doorway_1", "doorway_2", "sharp_0", "sharp_1", "sharp_2"} <= ids
+    assert all(len(e.reference_path) > 5 for e in eps)
+
+
+def _record(sr: float, ne: float, **extra: object) -> dict:
+    return {
+        "key": "s/e/w1",
+        "status": "ok",
+        "termination": extra.pop("termination", "stop"),
+        "falls": 0,
+        "contacts": 0,
+        "metrics": {"sr": sr, "ne": ne, "waypoint_error_m": {"mean": 0.01, "max": 0.02}},
+        **extra,
+    }
+
+
+def test_judge_applies_the_thresholds(tmp_path: Path) -> None:
+    """SR, NE and the turn bound max(2 deg, 5 %) decide; a 90 deg turn may be 4.5 deg off."""
+    nominal = select("nominal")[0]
+    ok = judge(nominal, [_record(1.0, 0.2)])
+    assert ok.passed and ok.sr == 1.0 and ok.ne_m == pytest.approx(0.2)
+    far = judge(nominal, [_record(1.0, 0.8)])
+    assert not far.passed and "ne_m" in far.misses[0]
+    run = tmp_path / "run"
+    run.mkdir()
+    turns = [
+        {"turn": {"commanded_deg": 90.0, "error_deg": 4.0}, "executed": "turn"},
+        {"turn": {"commanded_deg": 15.0, "error_deg": 1.9}, "executed": "turn"},
+    ]
+    (run / "episode.json").write_text(json.dumps({"calls": turns, "contact_times": []}))
+    assert judge(nominal, [_record(1.0, 0.1, run_dir=str(run))]).passed
+    turns[1]["turn"]["error_deg"] = 2.5
+    (run / "episode.json").write_text(json.dumps({"calls": turns, "contact_times": []}))
+    bad = judge(nominal, [_record(1.0, 0.1, run_dir=str(run))])
+    assert not bad.passed and bad.turn_error_deg_max == pytest.approx(4.0)
+
+
+def test_blocked_passes_on_stalled_with_contacts_only_at_the_box(tmp_path: Path) -> None:
+    blocked = select("blocked")[0]
+    run = tmp_path / "run"
+    run.mkdir()
+    poses = {"columns": ["t", "x", "y", "yaw"], "values": [[0, 0, 0, 0], [1, 2.0, 2.0, 0]]}
+    episode = {"calls": [], "contact_times": [1.0], "poses": poses}
+    (run / "episode.json").write_text(json.dumps(episode))
+    box = [[2.3, 2.0, 0.35, 0.35]]
+    rec = _record(0.0, 4.0, termination="stalled", run_dir=str(run), unmapped_boxes=box)
+    assert judge(blocked, [rec]).passed
+    assert not judge(blocked, [{**rec, "termination": "stop"}]).passed
+    far = [[5.0, 5.0, 0.35, 0.35]]
+    assert not judge(blocked, [{**rec, "unmapped_boxes": far}]).passed
+
+
+def test_outputs_follow_the_schema(tmp_path: Path) -> None:
+    nominal, doorway = select("nominal,doorway")
+    results = [judge(nominal, [_record(1.0, 0.1)]), judge(doorway, [_record(0.0, 3.0)])]
+    header = {"controller": {"name": "x"}, "controller_config": None, "plant": "response"}
+    paths = write_outputs(results, header, tmp_path)
+    data = json.loads(paths["json"].read_text())
+    assert data["passed"] is False and not suite_passed(results)
+    keys = {"name", "episodes", "sr", "ne_m", "turn_error_deg_max", "waypoint_error_m_mean"}
+    assert keys | {"stalls", "falls", "passed", "thresholds"} <= set(data["scenarios"][0])
+    assert paths["png"].stat().st_size > 1000 and "| doorway |" in paths["md"].read_text()
+    assert "FAIL" in format_table(results)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--scenarios", "nope"],
+        ["--controller", "no_such_module_xyz:Thing"],
+        ["--episodes-per-scenario", "4", "--scenarios", "nominal"],
+    ],
+)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")
+    assert not out.exists()
