@@ -1,8 +1,8 @@
 """A small closed loop for controller tests: a controller against a plant, no episode loop.
 
-It does what the loop does around a :class:`~traj_vln_mj.control.controller.Controller`: one
-command per period, :meth:`sent` after each, and, when the controller says done, zero twists
-until the odometry stands (the settle rule) and another :meth:`step` (at most ``rounds``).
+It does what the loop (``execution.py``) does around a
+:class:`~traj_vln_mj.control.controller.Controller`: one command per period, :meth:`sent` after
+each, the settle rule's verdict in ``ControlInput.settled``, and a settle after a plan.
 """
 
 from __future__ import annotations
@@ -49,36 +49,32 @@ def drive(
     plant: FreeFloorBase | ResponsePlant,
     request: Plan | TurnRequest,
     *,
-    max_steps: int = 600,
-    rounds: int = 5,
+    max_steps: int = 1200,
     settle: SettleRule | None = None,
 ) -> Run:
-    """Run ``request`` to its end through ``plant`` (see the module doc)."""
+    """Run ``request`` until the controller says done, as the loop's ``run_request`` does: each
+    period the settle rule's verdict goes in ``ControlInput.settled`` (a zero twist is holding
+    still, the wait goes on); after a plan the robot settles."""
     rule = settle or SettleRule()
     run = Run()
-    pose = odometry(plant)
-    run.odometry.append((plant.time, *map(float, pose)))
+    run.odometry.append((plant.time, *map(float, odometry(plant))))
     if isinstance(request, Plan):
         controller.set_plan(request)
     else:
         controller.request_turn(request)
-    dt = controller.dt
-    steps = 0
-    for _ in range(rounds):
-        while steps < max_steps:
-            twist = controller.step(ControlInput(plant.time, odometry(plant), None))
-            if twist is None:
-                break
-            _send(controller, plant, twist, dt, run)
-            steps += 1
-        else:
-            return run
+    waited = 0.0
+    for _ in range(max_steps):
+        settled = rule.settled(run.odometry[-200:]) or waited >= rule.max_wait_s - 1e-9
+        twist = controller.step(ControlInput(plant.time, odometry(plant), None, settled=settled))
+        if twist is None:
+            break
+        _send(controller, plant, twist, controller.dt, run)
+        waited = waited + controller.dt if twist == Twist() else 0.0
+    if isinstance(request, Plan):
         waited = 0.0
         while not rule.settled(run.odometry[-200:]) and waited < rule.max_wait_s - 1e-9:
-            _send(controller, plant, Twist(), dt, run)
-            waited += dt
-        if controller.step(ControlInput(plant.time, odometry(plant), None)) is None:
-            return run
+            _send(controller, plant, Twist(), controller.dt, run)
+            waited += controller.dt
     return run
 
 

@@ -35,14 +35,12 @@ from typing import Any
 
 import numpy as np
 
-from traj_vln_mj.control.coast import CoastPredictor
-from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.pure_pursuit import (
+    PathController,
     nearest_arc_length,
     point_at,
     polyline_lengths,
-    scale_to_rest,
     to_base,
     turn_in_time,
 )
@@ -77,8 +75,12 @@ class MpcConfig:
     heading_gain: float = 2.0
     reach_tolerance_m: float = 0.05
     turn_tolerance_rad: float = math.radians(0.5)
+    #: Walks or turns again after the robot came to rest off target, at most this often.
+    max_corrections: int = 5
 
     def __post_init__(self) -> None:
+        if self.max_corrections < 0:
+            raise ConfigError(f"mpc max_corrections must be >= 0, got {self.max_corrections}")
         if self.horizon < 2:
             raise ConfigError(f"mpc horizon must be >= 2, got {self.horizon}")
         for name in ("dt_s", "v_max", "w_max", "heading_gain", "reach_tolerance_m"):
@@ -176,7 +178,7 @@ class UnicycleMpc:
         return u.T
 
 
-class MpcController:
+class MpcController(PathController):
     """The unicycle MPC (see the module doc); implements
     :class:`~traj_vln_mj.control.controller.Controller`."""
 
@@ -187,92 +189,66 @@ class MpcController:
     ) -> None:
         self.config = config or MpcConfig()
         cfg = self.config
+        super().__init__(
+            profile,
+            reach_tolerance_m=cfg.reach_tolerance_m,
+            max_corrections=cfg.max_corrections,
+            dead_band_margin=cfg.dead_band_margin,
+        )
         self.dt = cfg.dt_s
-        self.profile = profile
-        self.predictor = CoastPredictor(profile) if profile is not None else None
         latency = profile.command.latency_s if profile is not None and cfg.model_latency else 0.0
         delay = min(cfg.horizon - 1, round(latency / cfg.dt_s))
         band = profile.command.dead_band_linear if profile is not None else 0.0
-        band_w = profile.command.dead_band_yaw if profile is not None else 0.0
-        #: The speed's lower bound while moving (m/s) and the slowest turning rate (rad/s).
+        #: The speed's lower bound while moving (m/s).
         self.v_min = min(cfg.v_max, cfg.dead_band_margin * band) if cfg.model_dead_band else 0.0
-        self.min_wz = min(cfg.w_max, cfg.dead_band_margin * band_w)
+        self.min_wz = min(cfg.w_max, self.min_wz)
         self.problem = UnicycleMpc(cfg, delay)
         self._in_flight: deque[tuple[float, float]] = deque(maxlen=max(1, delay))
-        self._path: np.ndarray | None = None
-        self._turn: TurnRequest | None = None
-        self._s = 0.0
         self._last = np.zeros(2)
 
     def reset(self) -> None:
         """No request; the believed robot stands, nothing in flight."""
-        self._path, self._turn, self._s, self._last = None, None, 0.0, np.zeros(2)
+        super().reset()
+        self._last = np.zeros(2)
         self._in_flight.clear()
-        if self.predictor is not None:
-            self.predictor.reset()
-
-    def set_plan(self, plan: Plan) -> None:
-        """Track the capture position -> ``plan.odom_waypoints`` polyline."""
-        pts = np.asarray(plan.odom_waypoints, dtype=np.float64).reshape(-1, 2)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        start = np.asarray(plan.capture_odom_pose, dtype=np.float64)[:2]
-        self._path = np.vstack([start, pts]) if len(pts) else None
-        self._turn, self._s = None, 0.0
-
-    def request_turn(self, turn: TurnRequest) -> None:
-        """Turn in place to ``turn.target_yaw_rad``."""
-        self._path, self._turn = None, turn
 
     def sent(self, twist: Twist | None, dt: float) -> None:
         """Keep the commands in flight and the believed response in step with what went out."""
         sent = (0.0, 0.0) if twist is None else (twist.vx, twist.wz)
         self._in_flight.append(sent)
         self._last = np.asarray(sent)
-        if self.predictor is None:
-            return
-        if twist is None:
-            self.predictor.waited(dt)
-        else:
-            self.predictor.sent(twist, dt)
+        super().sent(twist, dt)
 
-    def step(self, state: ControlInput) -> Twist | None:
-        """One period: the MPC's first control, a turn in place, or None when done."""
-        pose = np.asarray(state.odom_pose, dtype=np.float64)
+    def _path_command(self, pose: np.ndarray) -> Twist | None:
+        """The MPC's first free control, a turn toward the path, or None at the goal."""
         cfg = self.config
-        if self._turn is not None:
-            return self._turn_toward(pose, self._turn.target_yaw_rad)
-        if self._path is None:
+        path = self._path
+        if path is None:
             return None
-        goal_base = to_base(pose, self._path[-1])
-        remaining = float(np.linalg.norm(goal_base))
-        if remaining <= cfg.reach_tolerance_m:
+        goal_base = to_base(pose, path[-1])
+        if float(np.linalg.norm(goal_base)) <= cfg.reach_tolerance_m:
             return None
-        self._s = nearest_arc_length(self._path, pose[:2], self._s)
-        ahead = to_base(
-            pose, point_at(self._path, min(self._s + 0.3, polyline_lengths(self._path)[-1]))
-        )
+        self._s = nearest_arc_length(path, pose[:2], self._s)
+        total = float(polyline_lengths(path)[-1])
+        ahead = to_base(pose, point_at(path, min(self._s + 0.3, total)))
         bearing = math.atan2(ahead[1], ahead[0])
         if abs(bearing) > cfg.rotate_to_heading_rad:
-            return self._turn_toward(pose, float(pose[2]) + bearing)
-        u = self.problem.solve(
-            pose, self._reference(), np.asarray(self._in_flight), self._last, self.v_min
-        )
+            return self._turn_command(pose, float(pose[2]) + bearing) or Twist()
+        reference = self._reference(path, total)
+        u = self.problem.solve(pose, reference, np.asarray(self._in_flight), self._last, self.v_min)
         k = self.problem.delay
         twist = Twist(float(u[k, 0]), 0.0, float(u[k, 1]))
-        return self._stop_in_time(twist, goal_base, remaining)
+        if not cfg.model_dead_band:
+            return twist
+        return self._stop_in_time(twist, goal_base)
 
-    def _reference(self) -> np.ndarray:
+    def _reference(self, path: np.ndarray, total: float) -> np.ndarray:
         """(N, 2) reference points along the path from the nearest point at ``v_max``."""
         cfg = self.config
-        total = polyline_lengths(self._path)[-1] if self._path is not None else 0.0
         s = np.minimum(self._s + cfg.v_max * cfg.dt_s * np.arange(1, cfg.horizon + 1), total)
-        return (
-            np.array([point_at(self._path, float(v)) for v in s])
-            if self._path is not None
-            else np.zeros((cfg.horizon, 2))
-        )
+        return np.array([point_at(path, float(v)) for v in s])
 
-    def _turn_toward(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
+    def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
         cfg = self.config
         return turn_in_time(
             float(pose[2]),
@@ -283,19 +259,6 @@ class MpcController:
             dt=self.dt,
             tolerance=cfg.turn_tolerance_rad,
             predictor=self.predictor,
-        )
-
-    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray, remaining: float) -> Twist | None:
-        predictor = self.predictor
-        if predictor is None or not self.config.model_dead_band or twist.vx <= 0:
-            return twist
-        along = goal_base / remaining
-
-        def rest(t: Twist | None) -> float:
-            return float(predictor.rest_after(t, self.dt)[:2] @ along)
-
-        return scale_to_rest(
-            twist, rest, remaining, lambda t, k: Twist(t.vx * k, 0.0, t.wz), stop_margin=0.01
         )
 
 

@@ -22,7 +22,8 @@ toward it (rotate to heading). The request is done within ``reach_tolerance_m`` 
 waypoint; with a believed profile the controller stops early enough that the predicted coast
 (:class:`~traj_vln_mj.control.coast.CoastPredictor`, fed with what :meth:`sent` reports) ends on
 the waypoint. Turn requests turn in place, stopping in time for the predicted latency and coast
-(:func:`turn_in_time`).
+(:func:`turn_in_time`). A stop or turn that came to rest off target is corrected once the robot
+stands (:class:`PathController`).
 
 Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the base frame now
 (m/s, rad/s).
@@ -39,6 +40,7 @@ import numpy as np
 from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.follower_controller import turn_tolerance
 from traj_vln_mj.control.response import ResponseProfile
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import wrap_angle
@@ -70,8 +72,14 @@ class PurePursuitConfig:
     heading_gain: float = 2.0
     reach_tolerance_m: float = 0.05
     turn_tolerance_rad: float = math.radians(0.5)
+    #: Walks or turns again after the robot came to rest off target, at most this often.
+    max_corrections: int = 5
 
     def __post_init__(self) -> None:
+        if self.max_corrections < 0:
+            raise ConfigError(
+                f"pure-pursuit max_corrections must be >= 0, got {self.max_corrections}"
+            )
         positive = (
             "rate_hz",
             "max_vx",
@@ -209,7 +217,143 @@ def turn_in_time(
     )
 
 
-class PurePursuitController:
+class PathController:
+    """What pure pursuit and the MPC share: the request, the believed response fed with what
+    :meth:`sent` reports, and the finish of a stop or turn.
+
+    A subclass gives :meth:`_path_command` (the twist along ``self._path`` from the pose, None:
+    stop now) and :meth:`_turn_command`. When one says stop, with a believed profile and a plan
+    that stops at its end (or a turn), the controller holds still (zero twists) until the loop
+    says the robot stands (``ControlInput.settled``), then walks or turns again if it came to
+    rest off target (the last waypoint farther than ``reach_tolerance_m``; a turn more than half
+    the accepted max(2 deg, 5 %) off), at most ``max_corrections`` times and none once the body
+    touched something (``ControlInput.contacts`` grew); else the request is done (None).
+    """
+
+    dt: float
+
+    def __init__(
+        self,
+        profile: ResponseProfile | None,
+        *,
+        reach_tolerance_m: float,
+        max_corrections: int,
+        dead_band_margin: float,
+    ) -> None:
+        self.profile = profile
+        self.predictor = CoastPredictor(profile) if profile is not None else None
+        band_w = profile.command.dead_band_yaw if profile is not None else 0.0
+        #: Slowest yaw rate (rad/s) that turns the believed robot.
+        self.min_wz = dead_band_margin * band_w
+        self._reach = reach_tolerance_m
+        self._max_corrections = max_corrections
+        self._path: np.ndarray | None = None
+        self._turn: TurnRequest | None = None
+        self._stop_at_end = True
+        self._s = 0.0
+        self._holding = False
+        self._corrections = 0
+        self._contacts: int | None = None
+
+    def reset(self) -> None:
+        """No request; the believed robot stands."""
+        self._path, self._turn, self._s, self._holding = None, None, 0.0, False
+        if self.predictor is not None:
+            self.predictor.reset()
+
+    def _new_request(self) -> None:
+        self._s, self._holding, self._corrections, self._contacts = 0.0, False, 0, None
+
+    def set_plan(self, plan: Plan) -> None:
+        """Follow the capture position -> ``plan.odom_waypoints`` polyline (none: stand)."""
+        pts = np.asarray(plan.odom_waypoints, dtype=np.float64).reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        start = np.asarray(plan.capture_odom_pose, dtype=np.float64)[:2]
+        self._path = np.vstack([start, pts]) if len(pts) else None
+        self._turn, self._stop_at_end = None, plan.stop_at_end
+        self._new_request()
+
+    def request_turn(self, turn: TurnRequest) -> None:
+        """Turn in place to ``turn.target_yaw_rad``."""
+        self._path, self._turn = None, turn
+        self._new_request()
+
+    def sent(self, twist: Twist | None, dt: float) -> None:
+        """Keep the believed response in step with what went out."""
+        if self.predictor is None:
+            return
+        if twist is None:
+            self.predictor.waited(dt)
+        else:
+            self.predictor.sent(twist, dt)
+
+    def step(self, state: ControlInput) -> Twist | None:
+        """One period: a twist, a zero twist while holding still, or None when done."""
+        pose = np.asarray(state.odom_pose, dtype=np.float64)
+        if self._path is None and self._turn is None:
+            return None
+        if self._contacts is None:
+            self._contacts = state.contacts
+        if self._holding:
+            if not state.settled:
+                return Twist()
+            self._holding = False
+            touched = state.contacts > self._contacts
+            if not self._off_target(pose) or touched or self._corrections >= self._max_corrections:
+                return self._finish()
+            self._corrections += 1
+        if self._turn is not None:
+            twist = self._turn_command(pose, self._turn.target_yaw_rad)
+        else:
+            twist = self._path_command(pose)
+        if twist is not None:
+            return twist
+        holds = self.predictor is not None and (self._turn is not None or self._stop_at_end)
+        if not holds:
+            return self._finish()
+        self._holding = True
+        return Twist()
+
+    def _finish(self) -> None:
+        self._path, self._turn = None, None
+        return None
+
+    def _off_target(self, pose: np.ndarray) -> bool:
+        if self._turn is not None:
+            err = wrap_angle(self._turn.target_yaw_rad - float(pose[2]))
+            return abs(err) > turn_tolerance(self._turn.angle_rad)
+        if self._path is None:
+            return False
+        return float(np.linalg.norm(self._path[-1] - pose[:2])) > self._reach
+
+    def _path_command(self, pose: np.ndarray) -> Twist | None:
+        raise NotImplementedError
+
+    def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
+        raise NotImplementedError
+
+    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray) -> Twist | None:
+        """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
+        last waypoint (along-track, base frame now)."""
+        predictor = self.predictor
+        remaining = float(np.linalg.norm(goal_base))
+        if predictor is None or twist.vx <= 0 or not self._stop_at_end:
+            return twist
+        along = goal_base / remaining
+
+        def rest(t: Twist | None) -> float:
+            return float(predictor.rest_after(t, self.dt)[:2] @ along)
+
+        return scale_to_rest(
+            twist,
+            rest,
+            remaining,
+            lambda t, k: Twist(t.vx * k, t.vy * k, t.wz),
+            stop_margin=0.01,
+        )
+
+
+class PurePursuitController(PathController):
     """Regulated pure pursuit (see the module doc); implements
     :class:`~traj_vln_mj.control.controller.Controller`."""
 
@@ -219,70 +363,45 @@ class PurePursuitController:
         self, config: PurePursuitConfig | None = None, *, profile: ResponseProfile | None = None
     ) -> None:
         self.config = config or PurePursuitConfig()
-        self.dt = self.config.dt
-        self.profile = profile
-        self.predictor = CoastPredictor(profile) if profile is not None else None
-        margin = self.config.dead_band_margin
+        cfg = self.config
+        super().__init__(
+            profile,
+            reach_tolerance_m=cfg.reach_tolerance_m,
+            max_corrections=cfg.max_corrections,
+            dead_band_margin=cfg.dead_band_margin,
+        )
+        self.dt = cfg.dt
         band_v = profile.command.dead_band_linear if profile is not None else 0.0
-        band_w = profile.command.dead_band_yaw if profile is not None else 0.0
-        #: Slowest linear speed (m/s) and yaw rate (rad/s) that moves the believed robot.
-        self.min_speed = min(self.config.max_vx, max(self.config.min_speed, margin * band_v))
-        self.min_wz = min(self.config.max_wz, margin * band_w)
-        self._path: np.ndarray | None = None
-        self._turn: TurnRequest | None = None
-        self._s = 0.0
+        #: Slowest linear speed (m/s) that moves the believed robot.
+        self.min_speed = min(cfg.max_vx, max(cfg.min_speed, cfg.dead_band_margin * band_v))
+        self.min_wz = min(cfg.max_wz, self.min_wz)
         self._speed = 0.0
 
-    def reset(self) -> None:
-        """No request; the believed robot stands."""
-        self._path, self._turn, self._s, self._speed = None, None, 0.0, 0.0
-        if self.predictor is not None:
-            self.predictor.reset()
-
-    def set_plan(self, plan: Plan) -> None:
-        """Follow the capture position -> ``plan.odom_waypoints`` polyline."""
-        pts = np.asarray(plan.odom_waypoints, dtype=np.float64).reshape(-1, 2)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        start = np.asarray(plan.capture_odom_pose, dtype=np.float64)[:2]
-        self._path = np.vstack([start, pts]) if len(pts) else None
-        self._turn, self._s = None, 0.0
-
-    def request_turn(self, turn: TurnRequest) -> None:
-        """Turn in place to ``turn.target_yaw_rad``."""
-        self._path, self._turn = None, turn
-
     def sent(self, twist: Twist | None, dt: float) -> None:
-        """Keep the believed response in step with what went out."""
+        """Keep the believed response and the last speed (the lookahead's) in step."""
         self._speed = 0.0 if twist is None else math.hypot(twist.vx, twist.vy)
-        if self.predictor is None:
-            return
-        if twist is None:
-            self.predictor.waited(dt)
-        else:
-            self.predictor.sent(twist, dt)
+        super().sent(twist, dt)
 
-    def step(self, state: ControlInput) -> Twist | None:
-        """One period: the twist toward the lookahead point, a turn, or None when done."""
-        pose = np.asarray(state.odom_pose, dtype=np.float64)
+    def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
         cfg = self.config
-        if self._turn is not None:
-            return turn_in_time(
-                float(pose[2]),
-                self._turn.target_yaw_rad,
-                max_wz=cfg.max_wz,
-                min_wz=self.min_wz,
-                gain=cfg.heading_gain,
-                dt=self.dt,
-                tolerance=cfg.turn_tolerance_rad,
-                predictor=self.predictor,
-            )
+        return turn_in_time(
+            float(pose[2]),
+            target_yaw,
+            max_wz=cfg.max_wz,
+            min_wz=self.min_wz,
+            gain=cfg.heading_gain,
+            dt=self.dt,
+            tolerance=cfg.turn_tolerance_rad,
+            predictor=self.predictor,
+        )
+
+    def _path_command(self, pose: np.ndarray) -> Twist | None:
         if self._path is None:
             return None
         goal_base = to_base(pose, self._path[-1])
-        if float(np.linalg.norm(goal_base)) <= cfg.reach_tolerance_m:
+        if float(np.linalg.norm(goal_base)) <= self.config.reach_tolerance_m:
             return None
-        twist = self._pursue(pose)
-        return self._stop_in_time(twist, goal_base)
+        return self._stop_in_time(self._pursue(pose), goal_base)
 
     def _pursue(self, pose: np.ndarray) -> Twist:
         """The regulated pure-pursuit twist from ``pose`` along the current path."""
@@ -308,26 +427,6 @@ class PurePursuitController:
             speed = max(self.min_speed, min(speed, cfg.max_wz / abs(kappa)))
         return Twist(speed, 0.0, wz)
 
-    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray) -> Twist | None:
-        """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
-        last waypoint (along-track, base frame now)."""
-        predictor = self.predictor
-        remaining = float(np.linalg.norm(goal_base))
-        if predictor is None or twist.vx <= 0:
-            return twist
-        along = goal_base / remaining
-
-        def rest(t: Twist | None) -> float:
-            return float(predictor.rest_after(t, self.dt)[:2] @ along)
-
-        return scale_to_rest(
-            twist,
-            rest,
-            remaining,
-            lambda t, k: Twist(t.vx * k, t.vy * k, t.wz),
-            stop_margin=0.01,
-        )
-
 
 def regulated_speed(
     config: PurePursuitConfig, kappa: float, remaining_m: float, min_speed: float
@@ -344,6 +443,7 @@ def regulated_speed(
 
 
 __all__ = [
+    "PathController",
     "PurePursuitConfig",
     "PurePursuitController",
     "nearest_arc_length",
