@@ -1,12 +1,19 @@
 """Controllers for the tests (``--controller tests.controllers_support:NAME``).
 
-``StandController`` never moves (registry tests).
+``StandController`` never moves (registry tests); the seeded faulty controllers below each have
+one fault the fault suite is meant to catch (tests/test_faults_suite.py).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
+from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.follower_controller import FollowerController
 from traj_vln_mj.control.response import ResponseProfile
 
 
@@ -37,3 +44,80 @@ class StandController:
         return None
 
     def sent(self, twist: object, dt: float) -> None: ...
+
+
+# -- seeded faulty controllers: each fails the fault-suite scenario meant to catch it ----------
+
+
+class TurnsOpenLoop(FollowerController):
+    """Turns on the believed latency and coast alone: never corrects a turn once the robot
+    stands, so a robot whose latency differs from the belief ends off target (caught by
+    ``latency-split``). (Ignoring the latency outright fails ``nominal`` already: a 30 deg turn
+    settled 7.2 deg off on the shipped profile.)"""
+
+    def request_turn(self, turn: TurnRequest) -> None:
+        super().request_turn(turn)
+        self._limit = 0
+
+
+class DeadBandNearWaypoints(FollowerController):
+    """Within 0.4 m of the last waypoint commands 0.195 m/s: above the believed dead band
+    (0.19 m/s), inside the robot's at the range's high end (caught by ``deadband-high``)."""
+
+    def step(self, state: ControlInput) -> Twist | None:
+        twist = super().step(state)
+        targets = self._targets
+        if twist is None or twist == Twist() or not len(targets) or self._turning():
+            return twist
+        off = float(np.linalg.norm(targets[-1] - np.asarray(state.odom_pose)[:2]))
+        speed = math.hypot(twist.vx, twist.vy)
+        if off < 0.4 and speed > 1e-9:
+            k = 0.195 / speed
+            return Twist(twist.vx * k, twist.vy * k, twist.wz)
+        return twist
+
+    def _turning(self) -> bool:
+        return self._phase.value in ("turn", "hold", "correct")
+
+
+class FollowsBaseWaypoints(FollowerController):
+    """Places ``base_waypoints`` from the pose at its first step instead of following the
+    odometry-placed plan (caught by ``latency-1.5-async``: the plan is 1.5 s old)."""
+
+    def set_plan(self, plan: Plan) -> None:
+        self._late: Plan | None = plan
+
+    def step(self, state: ControlInput) -> Twist | None:
+        late = getattr(self, "_late", None)
+        if late is not None:
+            self._late = None
+            pts = np.asarray(late.base_waypoints, dtype=np.float64).reshape(-1, 2)
+            world = _place(np.asarray(state.odom_pose, dtype=np.float64), pts)
+            super().set_plan(
+                Plan(
+                    odom_waypoints=world,
+                    base_waypoints=pts,
+                    capture_odom_pose=np.asarray(state.odom_pose),
+                    stop_at_end=late.stop_at_end,
+                )
+            )
+        return super().step(state)
+
+
+def _place(pose: np.ndarray, base_xy: np.ndarray) -> np.ndarray:
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    rot = np.array([[c, -s], [s, c]])
+    return base_xy @ rot.T + pose[:2]
+
+
+class CutsCorners(FollowerController):
+    """Drives at full speed straight for the last waypoint while turning (no turn in place, no
+    slowing down, the stop not predicted): sweeps wide arcs through doorways (caught by
+    ``doorway``)."""
+
+    def step(self, state: ControlInput) -> Twist | None:
+        twist = super().step(state)
+        if twist is None or twist == Twist() or self._phase.value != "follow":
+            return twist
+        cfg = self.config
+        return Twist(cfg.max_vx, 0.0, twist.wz)

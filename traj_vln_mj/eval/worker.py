@@ -23,6 +23,7 @@ from typing import Any
 
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import SCHEMA
+from traj_vln_mj.faults.conditions import apply_conditions
 from traj_vln_mj.outcomes import Termination
 
 PlannerFactory = Callable[[], Any]
@@ -201,8 +202,6 @@ class EvalWorker:
             if job.profile is not None:
                 record["profile_values"] = self._use_profile(world, job.profile)
             elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
-                from traj_vln_mj.faults.conditions import apply_conditions
-
                 apply_conditions(
                     world, self.settings.response_profile, self.settings.unmapped_boxes
                 )

@@ -17,6 +17,7 @@ from typing import Literal
 
 import tyro
 
+from traj_vln_mj.control.locomotion import require_policy
 from traj_vln_mj.control.registry import ControllerSpec, resolved
 from traj_vln_mj.errors import TrajVlnError
 from traj_vln_mj.faults.report import format_table, header_of, suite_passed, write_outputs
@@ -61,9 +62,7 @@ def execute(args: FaultArgs) -> int:
         out=args.out,
         seed=args.seed,
     )
-    if args.plant == "physics":
-        from traj_vln_mj.control.locomotion import require_policy
-
+    if args.plant == "physics":  # a missing policy package is bad input, before anything runs
         require_policy()
     try:
         results = run_suite(chosen, suite)

@@ -62,7 +62,8 @@ def _footprint_of(plant: Any) -> ContactFootprint:
 
 
 def with_boxes(footprint: ContactFootprint, boxes: tuple[Box, ...]) -> np.ndarray:
-    """The footprint's blocked cells (H, W) with every cell whose centre lies in a box (edges included) set."""
+    """The footprint's blocked cells (H, W) with every cell whose centre lies in a box (edges
+    included) set."""
     blocked = footprint.blocked.copy()
     h, w = blocked.shape
     jj, ii = np.meshgrid(np.arange(w), np.arange(h))

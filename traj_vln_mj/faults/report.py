@@ -9,6 +9,7 @@ skipped; drawn with matplotlib when it is installed, else with PIL.
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -111,8 +112,6 @@ def plot(results: Sequence[ScenarioResult], path: Path) -> Path:
 
 
 def _plot_matplotlib(results: Sequence[ScenarioResult], path: Path) -> Path:
-    import io
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,8 +133,6 @@ def _plot_matplotlib(results: Sequence[ScenarioResult], path: Path) -> Path:
 
 
 def _plot_pil(results: Sequence[ScenarioResult], path: Path) -> Path:
-    import io
-
     from PIL import Image, ImageDraw
 
     width, height, bar = 60 + 70 * len(results), 320, 50
