@@ -1,10 +1,10 @@
 """The fault suite's outputs: the table on stdout, ``faults.json``, ``faults.md``, ``faults.png``.
 
 ``faults.json``: ``{controller, controller_config, plant, passed, scenarios: [{name, episodes,
-sr, ne_m, turn_error_deg_max, waypoint_error_m_mean, stalls, falls, passed, thresholds, misses,
-reason}]}`` (``passed`` null: skipped on this plant, ``reason`` says why; the suite passes when
-no scenario failed). ``faults.png``: one bar per scenario (NE, m), green passed, red failed, grey
-skipped; drawn with matplotlib when it is installed, else with PIL.
+sr, ne_m, turn_error_deg_max, waypoint_error_m_mean, tracking_error_m_mean, stalls, falls, passed,
+thresholds, misses, reason}]}`` (``passed`` null: skipped on this plant, ``reason`` says why; the
+suite passes when no scenario failed). ``faults.png``: one bar per scenario (NE, m), green
+passed, red failed, grey skipped; drawn with matplotlib when it is installed, else with PIL.
 """
 
 from __future__ import annotations
@@ -17,7 +17,18 @@ from typing import Any
 from traj_vln_mj.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from traj_vln_mj.faults.suite import ScenarioResult, SuiteSettings
 
-_COLUMNS = ("scenario", "n", "SR", "NE m", "turn max deg", "wp err m", "stalls", "falls", "result")
+_COLUMNS = (
+    "scenario",
+    "n",
+    "SR",
+    "NE m",
+    "turn max deg",
+    "wp err m",
+    "track m",
+    "stalls",
+    "falls",
+    "result",
+)
 
 
 def suite_passed(results: Sequence[ScenarioResult]) -> bool:
@@ -38,6 +49,7 @@ def _cells(r: ScenarioResult) -> list[str]:
         _num(r.ne_m),
         _num(r.turn_error_deg_max),
         _num(r.waypoint_error_m_mean, 3),
+        _num(r.tracking_error_m_mean, 3),
         str(r.stalls),
         str(r.falls),
         verdict,

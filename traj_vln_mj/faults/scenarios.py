@@ -21,7 +21,7 @@ scenario passes when its :class:`Thresholds` hold over its episodes. The values 
 ``odometry-drift``     three times the profile's drift rates and 0.02 rad/m yaw bias
 ``imu-60ms``           the IMU (attitude) sample is 60 ms old
 ``mount-error``        the believed head mount is 3 deg (pitch) and 5 cm (x) off
-``doorway``            episodes through doorways (``assets/faults/episodes.json``)
+``doorway``            episodes through doorways, 4 waypoints a plan (a plan bends)
 ``sharp-turns``        episodes with sharp turns around furniture
 =====================  ============================================================
 
@@ -29,9 +29,15 @@ Thresholds (per scenario, over its episodes): SR at least ``min_sr`` (1.0: every
 succeeds), mean NE at most ``max_ne_m`` (0.5 m; VLN-CE's success radius is 3 m, so SR alone hides
 a robot that stops metres short), every settled turn within ``max(turn_abs_deg, turn_rel x
 commanded)`` = max(2 deg, 5 %), the mean ``waypoint_error_m`` at most ``max_waypoint_error_m``
-(0.05 m; 0.10 m under async latency and a believed mount error), 0 falls and 0 stalls. Under
+(0.05 m; 0.10 m under async latency and a believed mount error), the mean tracking error at
+most ``max_tracking_error_m`` (0.10 m: per plan, the robot's largest odometry distance from the
+plan's polyline, capture position then waypoints, while it follows it; the shipped follower's is
+0.02 m in sync planning and 0.07 m under 1.5 s async latency, a controller that re-places the
+waypoints from its pose when the plan arrives 0.15 m), 0 falls and 0 stalls. Under
 ``odometry-drift`` NE may be 1.0 m: NE is measured on the TRUE pose, and the robot only knows its
-drifting odometry (the shipped follower ends 0.54 m off on plain_0 there). ``blocked``
+drifting odometry (the shipped follower ends 0.54 m off on plain_0 there). Every scenario but
+``blocked`` also allows 0 collisions (a control period whose move the guard refused or slid: the
+real robot would have touched something). ``blocked``
 instead passes when every episode ends ``stalled``, with 0 falls and no contact but the box's:
 the robot may bump the box once per stall (3 stalls end the episode; between them it stands
 clear of it, so each push is a new contact onset), and no contact onset lies farther than
@@ -75,7 +81,11 @@ class Thresholds:
     turn_abs_deg: float | None = 2.0
     turn_rel: float = 0.05
     max_waypoint_error_m: float | None = 0.05
+    #: Mean over the plans of the robot's largest odometry distance from the plan's polyline.
+    max_tracking_error_m: float | None = 0.10
     max_falls: int = 0
+    #: Most control periods whose move the guard refused or slid (the robot would have touched).
+    max_collisions: int | None = 0
     max_stalls: int | None = 0
     #: Every episode must end with this termination (``blocked``: ``stalled``).
     termination: str | None = None
@@ -107,6 +117,8 @@ class Scenario:
     box_at: float | None = None
     box_half: tuple[float, float] = (0.35, 0.35)
     thresholds: Thresholds = field(default_factory=Thresholds)
+    #: Waypoints executed per stage-2 answer (the doorway: 4, so a path bends inside a plan).
+    waypoints_per_call: int = 1
     #: Plants it runs on (others: skipped, with the reason).
     plants: tuple[str, ...] = ("response", "physics", "kinematic")
 
@@ -192,6 +204,7 @@ def scenarios() -> tuple[Scenario, ...]:
                 max_ne_m=None,
                 max_waypoint_error_m=None,
                 max_stalls=None,
+                max_collisions=None,
                 termination="stalled",
                 max_contacts_elsewhere=0,
             ),
@@ -217,7 +230,12 @@ def scenarios() -> tuple[Scenario, ...]:
             mount_error=(3.0, 0.05),
             thresholds=_LOOSE,
         ),
-        Scenario(name="doorway", description="through doorways", episodes="doorway"),
+        Scenario(
+            name="doorway",
+            description="through doorways, 4 waypoints a plan",
+            episodes="doorway",
+            waypoints_per_call=4,
+        ),
         Scenario(name="sharp-turns", description="sharp turns", episodes="sharp"),
     )
 

@@ -60,6 +60,7 @@ class ScenarioResult:
     ne_m: float | None
     turn_error_deg_max: float | None
     waypoint_error_m_mean: float | None
+    tracking_error_m_mean: float | None
     stalls: int
     falls: int
     passed: bool | None
@@ -79,11 +80,12 @@ def _episode_sources(scenario: Scenario, count: int) -> list[tuple[str, str]]:
 
 
 def scenario_jobs(scenario: Scenario, count: int, seed: int) -> list[Job]:
-    """The scenario's first ``count`` episodes as eval jobs (one waypoint per call)."""
+    """The scenario's first ``count`` episodes as eval jobs (``waypoints_per_call`` each)."""
     wanted = _episode_sources(scenario, count)
     sources = sorted({str(FAULT_EPISODES_PATH) if s == "faults" else s for s, _ in wanted})
     ids = {e for _, e in wanted}
-    jobs = [j for j in build_jobs(sources, seed=seed) if j.episode_id in ids]
+    waypoints = (scenario.waypoints_per_call,)
+    jobs = [j for j in build_jobs(sources, waypoints=waypoints, seed=seed) if j.episode_id in ids]
     order = [e for _, e in wanted]
     return sorted(jobs, key=lambda j: order.index(j.episode_id))
 
@@ -177,6 +179,7 @@ def _skipped(scenario: Scenario, reason: str) -> ScenarioResult:
         ne_m=None,
         turn_error_deg_max=None,
         waypoint_error_m_mean=None,
+        tracking_error_m_mean=None,
         stalls=0,
         falls=0,
         passed=None,
@@ -186,12 +189,48 @@ def _skipped(scenario: Scenario, reason: str) -> ScenarioResult:
 
 
 class EpisodeFacts(NamedTuple):
-    """What a result's run folder adds: the settled turns, the stalls, and the contact onsets
-    away from the episode's unmapped boxes."""
+    """What a result's run folder adds: the settled turns, the stalls, the contact onsets away
+    from the episode's unmapped boxes and the plans' tracking errors (m, see
+    :func:`tracking_errors`)."""
 
     turns: list[dict[str, float]]
     stalls: int
     contacts_elsewhere: int
+    tracking: list[float]
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    length = float(ab @ ab)
+    u = 0.0 if length < 1e-12 else float(np.clip((p - a) @ ab / length, 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + u * ab)))
+
+
+def tracking_errors(calls: list[dict[str, Any]], odometry: np.ndarray) -> list[float]:
+    """Per executed plan: the largest distance (m, odometry frame) of the robot's odometry
+    position, from the plan's execution start to the next plan's, from the plan's polyline (the
+    odometry position at its capture, then its ``waypoints_world``). A controller that follows
+    the plan it was given stays on it; one that re-places the waypoints from where the robot is
+    later (or cuts across) does not. ``odometry``: rows (t, x, y, yaw)."""
+    starts = [c.get("execution_start_s") for c in calls]
+    out = []
+    for i, call in enumerate(calls):
+        points, t0 = call.get("waypoints_world"), call.get("execution_start_s")
+        captured = call.get("down_capture_time_s")
+        if not points or t0 is None or captured is None or not len(odometry):
+            continue
+        t1 = next((s for s in starts[i + 1 :] if s is not None), odometry[-1, 0])
+        k = min(int(np.searchsorted(odometry[:, 0], captured)), len(odometry) - 1)
+        poly = np.vstack([odometry[k, 1:3], np.asarray(points, dtype=np.float64)[:, :2]])
+        rows = odometry[(odometry[:, 0] >= t0) & (odometry[:, 0] <= t1)][:, 1:3]
+        if len(rows):
+            out.append(
+                max(
+                    min(_segment_distance(p, poly[j], poly[j + 1]) for j in range(len(poly) - 1))
+                    for p in rows
+                )
+            )
+    return out
 
 
 #: A contact within this distance (m) of an unmapped box's edge counts as the box's.
@@ -201,7 +240,7 @@ BOX_CONTACT_MARGIN_M = 0.5
 def _episode_facts(record: dict[str, Any]) -> EpisodeFacts:
     run_dir = record.get("run_dir")
     if not run_dir or not (Path(run_dir) / "episode.json").is_file():
-        return EpisodeFacts([], 0, int(record.get("contacts") or 0))
+        return EpisodeFacts([], 0, int(record.get("contacts") or 0), [])
     data = json.loads((Path(run_dir) / "episode.json").read_text(encoding="utf-8"))
     calls = data.get("calls") or []
     turns = [c["turn"] for c in calls if c.get("turn")]
@@ -218,7 +257,9 @@ def _episode_facts(record: dict[str, Any]) -> EpisodeFacts:
             for x, y, hx, hy in record.get("unmapped_boxes") or []
         )
         elsewhere += 0 if near else 1
-    return EpisodeFacts(turns, stalls, elsewhere)
+    odo = data.get("odometry") or {}
+    odometry = np.asarray(odo.get("values") or [], dtype=np.float64).reshape(-1, 4)
+    return EpisodeFacts(turns, stalls, elsewhere, tracking_errors(calls, odometry))
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -238,8 +279,15 @@ def judge(scenario: Scenario, records: list[dict[str, Any]]) -> ScenarioResult:
     ne = _mean([m["ne"] for m in metrics if m.get("ne") is not None])
     wp = _mean([(m.get("waypoint_error_m") or {}).get("mean") for m in metrics])
     turn_max = max((float(t["error_deg"]) for t in turns), default=None)
+    tracking = _mean([e for f in facts for e in f.tracking])
     elsewhere = max((f.contacts_elsewhere for f in facts), default=0)
+    collisions = sum(int(m.get("collisions") or 0) for m in metrics)
     misses = _misses(th, records, turns, sr, ne, wp, stalls, falls, elsewhere)
+    bound = th.max_tracking_error_m
+    if bound is not None and tracking is not None and tracking > bound:
+        misses.append(f"tracking_error_m_mean {tracking:.3f} (max {bound})")
+    if th.max_collisions is not None and collisions > th.max_collisions:
+        misses.append(f"collisions {collisions} (max {th.max_collisions})")
     return ScenarioResult(
         name=scenario.name,
         episodes=len(records),
@@ -247,6 +295,7 @@ def judge(scenario: Scenario, records: list[dict[str, Any]]) -> ScenarioResult:
         ne_m=ne,
         turn_error_deg_max=turn_max,
         waypoint_error_m_mean=wp,
+        tracking_error_m_mean=tracking,
         stalls=stalls,
         falls=falls,
         passed=not misses,
