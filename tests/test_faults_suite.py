@@ -56,7 +56,7 @@ def test_a_seeded_fault_fails_its_scenario_and_passes_nominal(
 
 
 @pytest.mark.parametrize("controller", ["follower", "pure-pursuit", "mpc"])
-@pytest.mark.parametrize("plant", ["kinematic", "response"])
+@pytest.mark.parametrize("plant", ["kinematic", pytest.param("response", marks=pytest.mark.study)])
 def test_the_shipped_controllers_finish_plain_0(
     tmp_path: Path, controller: str, plant: str
 ) -> None:

@@ -300,7 +300,8 @@ class PathController:
             self._holding = False
             touched = state.contacts > self._contacts
             if not self._off_target(pose) or touched or self._corrections >= self._max_corrections:
-                return self._finish()
+                self._finish()
+                return None
             self._corrections += 1
         if self._turn is not None:
             twist = self._turn_command(pose, self._turn.target_yaw_rad)
@@ -310,13 +311,14 @@ class PathController:
             return twist
         holds = self.predictor is not None and (self._turn is not None or self._stop_at_end)
         if not holds:
-            return self._finish()
+            self._finish()
+            return None
         self._holding = True
         return Twist()
 
     def _finish(self) -> None:
+        """The request is done: drop it."""
         self._path, self._turn = None, None
-        return None
 
     def _off_target(self, pose: np.ndarray) -> bool:
         if self._turn is not None:
