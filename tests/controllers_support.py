@@ -121,3 +121,40 @@ class CutsCorners(FollowerController):
             return twist
         cfg = self.config
         return Twist(cfg.max_vx, 0.0, twist.wz)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CreepConfig:
+    """Settings of :class:`CreepController`."""
+
+    dt: float = 0.1
+    vx: float = 0.3
+    steps: int = 4
+
+
+class CreepController:
+    """Sends ``vx`` straight ahead for ``steps`` periods per request, then is done: a controller
+    whose every twist a test can recognise on the wire (deploy) or in the record (run)."""
+
+    Config = CreepConfig
+
+    def __init__(self, config: CreepConfig, *, profile: ResponseProfile | None = None) -> None:
+        self.config, self.dt = config, config.dt
+        self._left = 0
+
+    def reset(self) -> None:
+        self._left = 0
+
+    def set_plan(self, plan: Plan) -> None:
+        self._left = self.config.steps
+
+    def request_turn(self, turn: TurnRequest) -> None:
+        self._left = self.config.steps
+
+    def step(self, state: ControlInput) -> Twist | None:
+        if self._left <= 0:
+            return None
+        self._left -= 1
+        return Twist(self.config.vx, 0.0, 0.0)
+
+    def sent(self, twist: Twist | None, dt: float) -> None: ...

@@ -374,3 +374,34 @@ def test_lost_odometry_stops_the_robot_and_ends_the_episode(rig, tmp_path):
         lambda: any(_is_stop_move(c) and c["wall"] >= paused for c in _velocities_since(twin, n0)),
         10.0,
     )
+
+
+@pytest.mark.slow
+def test_deploy_runs_a_controller_named_module_class_and_clips_it_to_the_caps(rig, tmp_path):
+    """``deploy --controller tests.controllers_support:CreepController``: the twin receives the
+    test controller's own twists, clipped by deploy's ``--max-vx`` cap, and the run folder
+    records the controller with its settings."""
+    twin, url, _ = rig
+    cfg = tmp_path / "creep.toml"
+    cfg.write_text("vx = 0.45\nsteps = 2\n")
+    n0 = len(twin.commands("SetVelocity"))
+    extra = ["--max-calls", "3", "--max-vx", "0.3"]
+    controller = ["--controller", "tests.controllers_support:CreepController"]
+    proc = _deploy(
+        twin, url, tmp_path / "run", *extra, *controller, "--controller-config", str(cfg)
+    )
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode in RUN_EXIT_CODES.values(), err
+    episode = json.loads((tmp_path / "run" / "episode.json").read_text())
+    recorded = episode["config"]["controller"]
+    assert recorded["class"] == "tests.controllers_support:CreepController", recorded
+    assert recorded["settings"]["vx"] == 0.45
+    moving = [
+        c["params"]["velocity"]
+        for c in _velocities_since(twin, n0)
+        if any(abs(v) > 0 for v in c["params"]["velocity"])
+    ]
+    recorded_moving = [v[1:] for v in episode["twists"]["values"] if any(abs(x) > 0 for x in v[1:])]
+    assert recorded_moving, f"the tiny planner moved nothing: {err}"
+    assert len(moving) == len(recorded_moving), err  # every one the controller sent, and no other
+    np.testing.assert_allclose(moving, [[0.3, 0.0, 0.0]] * len(moving), atol=1e-9)

@@ -38,7 +38,7 @@ from traj_vln_mj.control.base import Plant, PlantKind, SimulatedPlant
 from traj_vln_mj.control.controller import Controller, Plan, TurnRequest
 from traj_vln_mj.control.follower import FollowerConfig
 from traj_vln_mj.control.follower_controller import FollowerController
-from traj_vln_mj.control.registry import ControllerSpec, make_controller
+from traj_vln_mj.control.registry import ControllerSpec, describe, make_controller
 from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.control.settle import SettleRule
 from traj_vln_mj.conversation import (
@@ -229,6 +229,8 @@ class EpisodeResult:
     contact_times: list[float] = field(default_factory=list)
     #: The signal that interrupted the episode (``"SIGINT"``, ``"SIGTERM"``), else None.
     signal: str | None = None
+    #: The controller that ran, with every setting (:func:`control.registry.describe`).
+    controller: dict[str, Any] = field(default_factory=dict)
 
 
 #: Timestamps above this (s) are system-clock epoch times (2001 on), not an episode's clock.
@@ -746,6 +748,7 @@ class _Loop:
             collision_times=log.collision_times,
             fall_times=log.fall_times,
             contact_times=list(getattr(self.plant, "contact_times", ())),
+            controller=describe(self.controller, self.config.controller),
         )
 
     def _metrics(

@@ -242,7 +242,12 @@ class RunRecorder:
             self.finish_video(result.calls)
             poses = result.poses
             payload = {
-                "config": {"episode": config, **run_config, "planner": planner_config(planner)},
+                "config": {
+                    "episode": config,
+                    **run_config,
+                    "planner": planner_config(planner),
+                    "controller": result.controller,
+                },
                 "scene": getattr(scene, "name", str(scene)),
                 "scene_placement": scene.info()
                 if scene is not None and hasattr(scene, "info")

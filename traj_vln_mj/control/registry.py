@@ -252,3 +252,25 @@ def resolved(spec: ControllerSpec) -> dict[str, Any]:
         "profile": str(settings.profile_path),
         "profile_sha256": hashlib.sha256(settings.profile_path.read_bytes()).hexdigest()[:16],
     }
+
+
+def describe(controller: Controller, spec: ControllerSpec) -> dict[str, Any]:
+    """What a run folder records of the controller that really ran: the ``--controller`` name,
+    its class, every setting of its ``config`` (defaults and the loop's own values included: the
+    shipped follower takes deploy's caps) and the believed profile it was built with."""
+    config = getattr(controller, "config", None)
+    settings = (
+        {f.name: _plain(getattr(config, f.name)) for f in dataclasses.fields(config)}
+        if config is not None and dataclasses.is_dataclass(config)
+        else {}
+    )
+    cls = type(controller)
+    out: dict[str, Any] = {
+        "name": spec.name,
+        "class": f"{cls.__module__}:{cls.__qualname__}",
+        "settings": settings,
+        "config_file": None if spec.config is None else str(spec.config),
+    }
+    if spec.config is not None:
+        out["config_sha256"] = hashlib.sha256(Path(spec.config).read_bytes()).hexdigest()[:16]
+    return out
