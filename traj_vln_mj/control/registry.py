@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
-import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from traj_vln_mj.control.response import (
     load_response_profile,
 )
 from traj_vln_mj.errors import ConfigError, UnknownNameError
+from traj_vln_mj.toml_config import read_toml
 
 #: Shipped controllers: name -> "module:Class" (imported when chosen).
 _SHIPPED: dict[str, str] = {
@@ -199,12 +199,7 @@ def load_settings(spec: ControllerSpec) -> ControllerSettings:
     base_dir = None
     if spec.config is not None:
         path = Path(spec.config)
-        try:
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"--controller-config {str(path)!r}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"--controller-config {str(path)!r}: not TOML ({exc})") from None
+        raw = read_toml(path, what="--controller-config")
         base_dir = path.parent
     source = f"controller {spec.name!r} config" + (f" {str(spec.config)!r}" if spec.config else "")
     config_cls: type = cls.Config  # type: ignore[attr-defined]  # checked by load_class
