@@ -157,12 +157,14 @@ def record_error(record: CallRecord, exc: BaseException) -> None:
 class Waypoints(NamedTuple):
     """A stage-2 trajectory deprojected: ``uv`` (K, 2) pixels with valid depth, ``base`` (K, 3)
     their points in the base frame at capture, ``odom`` (K, 3) the same placed in the odometry
-    frame (None when the capture-time pose is unknown), ``down`` the frame it was drawn on."""
+    frame (None when the capture-time pose is unknown), ``down`` the frame it was drawn on and
+    ``ok`` (N,) which of the answer's N pixels had valid depth."""
 
     uv: np.ndarray
     base: np.ndarray
     odom: np.ndarray | None
     down: Frame
+    ok: np.ndarray
 
 
 class Answer(NamedTuple):
@@ -411,7 +413,7 @@ class Conversation:
             world_T_base = world_T_base_from_pose2d(*pose)
             pts_odom = transform_points(world_T_base, pts_base) if len(pts_base) else pts_base
             record.waypoints_world = pts_odom.tolist()
-        return Waypoints(uv[ok], pts_base, pts_odom, down)
+        return Waypoints(uv[ok], pts_base, pts_odom, down, ok)
 
     def placement_pose(self, down: Frame) -> np.ndarray | None:
         """The odometry pose the waypoints are placed from: the down frame's capture-time one

@@ -29,17 +29,28 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import tyro
 
+from traj_vln_mj.conversation import (
+    CallRecord,
+    Conversation,
+    ConversationIO,
+    PlannerRaisedError,
+    record_error,
+)
 from traj_vln_mj.errors import TrajVlnError
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.planners.base import Planner
+from traj_vln_mj.recorder import draw_trajectory
 from traj_vln_mj.recording import Recording, RecordingError, is_recording
+from traj_vln_mj.robot import PinocchioCameras
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.mounts import CameraMount
 from traj_vln_mj.sensors import Frame
 
 REPLAY_FILE = "replay.json"
@@ -85,29 +96,45 @@ class CallPlan:
 
 
 @dataclass
-class ReplayCall:
-    """What the planner answered on one call and where its trajectory lands (JSON-ready)."""
+class ReplayedCall:
+    """One replayed call: the conversation's :class:`~traj_vln_mj.conversation.CallRecord` (the
+    episode loop's record), the frames it was asked on, which deprojected pixels had valid depth,
+    the gap (s) between the down frame and the recorded state it was deprojected with, whether
+    the answers are the live run's (None: nothing recorded to compare) and its image's name."""
 
-    index: int
-    forward_time: float | None
-    down_time: float | None
-    stage1_text: str | None = None
-    stage1_parsed: str | None = None
-    stage2_text: str | None = None
-    pixels_norm: list[list[float]] | None = None
-    pixels: list[list[float]] | None = None
-    waypoints_base: list[list[float]] | None = None
-    waypoints_odom: list[list[float]] | None = None
-    skipped_pixels: int = 0
+    record: CallRecord
+    plan: CallPlan
     pixel_ok: list[bool] | None = None
-    base_T_cam: list[list[float]] | None = None
     state_gap_s: float | None = None
-    attempts: dict[str, int] = field(default_factory=dict)
-    error: str | None = None
-    live_stage1: str | None = None
-    live_stage2: str | None = None
     matches_live: bool | None = None
     image: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The call as ``replay.json`` lists it (times on the recording's clock, waypoints in
+        the base frame at capture and in the odometry frame)."""
+        r = self.record
+        return {
+            "index": r.index,
+            "forward_time": r.capture_time_s,
+            "down_time": r.down_capture_time_s,
+            "stage1_text": r.stage1_text,
+            "stage1_parsed": r.stage1_parsed,
+            "stage2_text": r.stage2_text,
+            "pixels_norm": r.pixels_norm,
+            "pixels": r.pixels,
+            "waypoints_base": r.waypoints_base,
+            "waypoints_odom": r.waypoints_world or None,
+            "skipped_pixels": r.skipped_pixels,
+            "pixel_ok": self.pixel_ok,
+            "base_T_cam": r.base_T_cam,
+            "state_gap_s": self.state_gap_s,
+            "attempts": r.stage_attempts(),
+            "error": r.error,
+            "live_stage1": self.plan.live.get("stage1"),
+            "live_stage2": self.plan.live.get("stage2"),
+            "matches_live": self.matches_live,
+            "image": self.image,
+        }
 
 
 # -- inputs ---------------------------------------------------------------------------------------
@@ -218,137 +245,90 @@ def plan_calls(rec: Recording, args: ReplayArgs) -> list[CallPlan]:
 # -- asking ---------------------------------------------------------------------------------------
 
 
-def _ask(ask, parse, retries: int):
-    """(text, parsed or None, attempts, parse error or None) with the loop's retry rule."""
-    from traj_vln_mj.errors import PlanParseError
+class RecordedIO(ConversationIO):
+    """A replay's side of the conversation: the current call's recorded frames, the down frame
+    carrying the recorded robot state nearest its time (body state and odometry pose), so it is
+    deprojected with the ``base_T_cam`` and placed from the pose the robot had then."""
 
-    text, error = None, None
-    for attempt in range(1, retries + 2):
-        text = ask()
-        if not isinstance(text, str):
-            error, text = f"the planner answered {type(text).__name__}, not text", repr(text)
-            continue
-        try:
-            return text, parse(text), attempt, None
-        except PlanParseError as exc:
-            error = str(exc)
-    return text, None, retries + 1, error
+    def __init__(self, states: Recording) -> None:
+        self.states = states
+        self.plan: CallPlan | None = None
+        self.state_gap_s: float | None = None
+
+    def capture(self, camera: str, *, depth: bool) -> Frame | None:
+        plan = self.plan
+        if plan is None:
+            return None
+        if not depth:
+            return plan.forward
+        down = plan.down
+        if down is None:
+            return None
+        state, gap = self.states.state_at(down.time)
+        self.state_gap_s = gap if state is not None else None
+        return replace(
+            down,
+            body_state=state.body if state is not None else None,
+            odometry_pose2d=state.odometry if state is not None else None,
+        )
 
 
 def replay_calls(
     plans: list[CallPlan],
-    planner,
+    planner: Planner,
     *,
     instruction: str,
-    mounts: dict,
+    mounts: dict[str, CameraMount],
     states: Recording,
     args: ReplayArgs,
-) -> list[tuple[ReplayCall, CallPlan]]:
-    """Ask ``planner`` on every planned call, as the episode loop does (see module docstring)."""
-    from traj_vln_mj.episode import resize_rgb, uniform_history
-    from traj_vln_mj.geometry import (
-        denormalize_pixels,
-        deproject_pixels,
-        transform_points,
-        world_T_base_from_pose2d,
+) -> list[ReplayedCall]:
+    """Ask ``planner`` on every planned call with the episode loop's conversation (see the
+    module docstring); one failed call does not end the replay."""
+    io = RecordedIO(states)
+    conversation = Conversation(
+        planner,
+        io,
+        instruction=instruction,
+        cameras=PinocchioCameras(mounts=mounts),
+        intrinsics_mounts=mounts,
+        forward_camera=args.forward_camera,
+        down_camera=args.down_camera,
+        max_parse_retries=args.max_parse_retries,
     )
-    from traj_vln_mj.grammar import LookDown, Turn, parse_stage1, parse_trajectory
-    from traj_vln_mj.planners.base import Stage1Request, Stage2Request
-    from traj_vln_mj.robot import PinocchioCameras
-    from traj_vln_mj.robot.mounts import believed_intrinsics
-
-    cameras = PinocchioCameras(mounts=mounts)
-    images = planner.images
-    history: list[np.ndarray] = []
-    out: list[tuple[ReplayCall, CallPlan]] = []
     planner.reset(instruction)
-    for plan in plans:
-        fwd, down = plan.forward, plan.down
-        call = ReplayCall(
-            index=plan.index,
-            forward_time=fwd.time if fwd is not None else None,
-            down_time=down.time if down is not None else None,
-            live_stage1=plan.live.get("stage1"),
-            live_stage2=plan.live.get("stage2"),
+    return [replay_call(conversation, io, plan) for plan in plans]
+
+
+def replay_call(conversation: Conversation, io: RecordedIO, plan: CallPlan) -> ReplayedCall:
+    """One call of ``plan`` through ``conversation``; errors are recorded, never raised."""
+    io.plan, io.state_gap_s = plan, None
+    record = CallRecord(index=plan.index, pose_before=[])
+    out = ReplayedCall(record=record, plan=plan)
+    try:
+        answer = conversation.call(record)
+        if answer.waypoints is not None:
+            out.pixel_ok = answer.waypoints.ok.tolist()
+    except PlannerRaisedError as exc:  # the planner boundary: the replay goes on
+        record_error(record, exc.original)
+    except Exception as exc:  # a broken frame or mount: this call fails, the replay goes on
+        record_error(record, exc)
+    out.state_gap_s = io.state_gap_s if record.down_capture_time_s is not None else None
+    if plan.live:
+        out.matches_live = record.stage1_text == plan.live.get("stage1") and (
+            record.stage2_text == plan.live.get("stage2")
         )
-        out.append((call, plan))
-        hist = [
-            resize_rgb(h, images.rounded(images.history_size))
-            for h in uniform_history(history, images.history_count)
-        ]
-        history.append(fwd.rgb)
-        req1 = Stage1Request(
-            instruction=instruction,
-            history=tuple(hist),
-            current=resize_rgb(fwd.rgb, images.rounded(images.current_size)),
-            call_index=plan.index,
-        )
-        try:
-            text, action, n, err = _ask(
-                lambda r=req1: planner.stage1(r), parse_stage1, args.max_parse_retries
-            )
-            call.stage1_text, call.attempts["stage1"] = text, n
-            if action is None:
-                call.error = f"PlanParseError: {err}"
-                continue
-            call.stage1_parsed = (
-                f"Turn({action.steps})" if isinstance(action, Turn) else type(action).__name__
-            )
-            if not isinstance(action, LookDown):
-                continue
-            if down is None:
-                call.error = f"no {args.down_camera} frame was recorded for this call"
-                continue
-            state, gap = states.state_at(down.time)
-            body = state.body if state is not None else None
-            call.state_gap_s = gap if state is not None else None
-            base_T_cam = cameras.base_T_cam(args.down_camera, body)
-            call.base_T_cam = base_T_cam.tolist()
-            req2 = Stage2Request(
-                stage1=req1,
-                stage1_answer=text,
-                down=resize_rgb(down.rgb, images.rounded(images.down_size)),
-            )
-            scale = float(planner.coord_scale)
-            text2, uv_norm, n2, err2 = _ask(
-                lambda r=req2: planner.stage2(r),
-                lambda t, s=scale: parse_trajectory(t, scale=s),
-                args.max_parse_retries,
-            )
-            call.stage2_text, call.attempts["stage2"] = text2, n2
-            if uv_norm is None:
-                call.error = f"PlanParseError: {err2}"
-                continue
-            uv = denormalize_pixels(uv_norm, down.intrinsics)
-            k = believed_intrinsics(mounts, args.down_camera, down.intrinsics)
-            pts = deproject_pixels(uv, down.depth, k, base_T_cam)
-            ok = np.all(np.isfinite(pts), axis=1)
-            call.pixels_norm, call.pixels = uv_norm.tolist(), uv.tolist()
-            call.skipped_pixels = int((~ok).sum())
-            call.pixel_ok = ok.tolist()
-            call.waypoints_base = pts[ok].tolist()
-            if state is not None and ok.any():
-                odom_T_base = world_T_base_from_pose2d(*state.odometry)
-                call.waypoints_odom = transform_points(odom_T_base, pts[ok]).tolist()
-        except Exception as exc:  # the planner boundary: one failed call does not end the replay
-            call.error = f"{type(exc).__name__}: {exc}"
-        finally:
-            if plan.live:
-                call.matches_live = call.stage1_text == call.live_stage1 and (
-                    call.stage2_text == call.live_stage2
-                )
     return out
 
 
 # -- drawing --------------------------------------------------------------------------------------
 
 
-def draw_call(call: ReplayCall, plan: CallPlan) -> np.ndarray:
+def draw_call(replayed: ReplayedCall) -> np.ndarray:
     """The forward view with the stage-1 answer beside the down view with the trajectory and the
     waypoints' base-frame (x, y) in metres; RGB uint8."""
     import cv2
 
-    from traj_vln_mj.recorder import draw_trajectory
+    call, plan, pixel_ok = replayed.record, replayed.plan, replayed.pixel_ok
 
     def caption(img: np.ndarray, text: str) -> np.ndarray:
         band = np.full((28, img.shape[1], 3), 255, np.uint8)
@@ -362,7 +342,7 @@ def draw_call(call: ReplayCall, plan: CallPlan) -> np.ndarray:
         if call.pixels is not None:
             uv = np.asarray(call.pixels)
             down = draw_trajectory(down, uv)
-            ok_uv = uv[np.asarray(call.pixel_ok, dtype=bool)] if call.pixel_ok else uv[:0]
+            ok_uv = uv[np.asarray(pixel_ok, dtype=bool)] if pixel_ok else uv[:0]
             for (u, v), p in zip(ok_uv, call.waypoints_base or [], strict=True):
                 cv2.putText(
                     down,
@@ -422,10 +402,10 @@ def run_replay(args: ReplayArgs) -> Path:
         planner.close()
     tmp = temp_dir(out.parent, f".{out.name}.tmp-")
     try:
-        for call, plan in results:
-            call.image = f"call_{call.index:03d}.png"
-            (tmp / call.image).write_bytes(encode_png(draw_call(call, plan)))
-        matches = [c.matches_live for c, _ in results if c.matches_live is not None]
+        for call in results:
+            call.image = f"call_{call.record.index:03d}.png"
+            (tmp / call.image).write_bytes(encode_png(draw_call(call)))
+        matches = [c.matches_live for c in results if c.matches_live is not None]
         atomic_write_json(
             tmp / REPLAY_FILE,
             jsonable(
@@ -435,7 +415,7 @@ def run_replay(args: ReplayArgs) -> Path:
                     "planner": getattr(planner, "name", args.planner),
                     "instruction": instruction,
                     "mounts": str(mounts_path) if mounts_path else "shipped",
-                    "calls": [asdict(c) for c, _ in results],
+                    "calls": [c.to_json() for c in results],
                     "matches_live": all(matches) if matches else None,
                     "args": asdict(args),
                 }
