@@ -189,3 +189,39 @@ def test_a_robot_link_failure_ends_as_robot_error_with_the_record_kept(tmp_path)
     assert result.calls[-1].error_type == "PlantError" and "stale" in result.calls[-1].error
     assert len(result.twists) == 4 and len(plant.commands) == 3
     assert json.loads((out / "episode.json").read_text())["termination"] == "robot_error"
+
+
+def test_the_world_and_scene_call_forms_warn_and_run_the_same_episode():
+    """run_episode(world) and run_episode(scene) are deprecated shims: a DeprecationWarning, and
+    the same episode as run_episode(world.episode_io())."""
+    from traj_vln_mj.planners import make_planner
+    from traj_vln_mj.scene import load_scene
+    from traj_vln_mj.world import build_world
+
+    scene = load_scene("plain_room")
+    episode = next(e for e in scene.episodes if e.episode_id == "plain_0")
+    config = EpisodeConfig(max_calls=3)
+    world = build_world(scene)
+    try:
+        io_result = run_episode(
+            world.episode_io(), make_planner("teacher"), config, episode=episode
+        )
+        with pytest.warns(DeprecationWarning, match=r"world\.episode_io"):
+            world_result = run_episode(world, make_planner("teacher"), config, episode=episode)
+    finally:
+        world.close()
+    with pytest.warns(DeprecationWarning, match="a scene"):
+        scene_result = run_episode(scene, make_planner("teacher"), config, episode=episode)
+    assert len(io_result.calls) == 3
+    np.testing.assert_array_equal(world_result.poses, io_result.poses)
+    np.testing.assert_array_equal(scene_result.poses, io_result.poses)
+
+
+def test_world_no_longer_imports_the_episode_loop():
+    """EpisodeIO lives below world (episode_io.py): importing world loads no episode module."""
+    import subprocess
+    import sys
+
+    code = "import sys, traj_vln_mj.world; print('traj_vln_mj.episode' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

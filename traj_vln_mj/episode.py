@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 from pathlib import Path
@@ -52,6 +54,7 @@ from traj_vln_mj.conversation import (
     resize_rgb,
     uniform_history,
 )
+from traj_vln_mj.episode_io import EpisodeIO
 from traj_vln_mj.episode_log import (
     EpisodeLog,
     VideoLog,
@@ -78,12 +81,12 @@ from traj_vln_mj.planner_latency import PlannerLatency, parse_planner_latency
 from traj_vln_mj.planners.base import ExecutionMode, Planner, Privileged
 from traj_vln_mj.planners.members import complete_planner
 from traj_vln_mj.robot.constants import G1
-from traj_vln_mj.sensors import Frame, FrameSource
+from traj_vln_mj.sensors import Frame
+from traj_vln_mj.world import World, build_world
 
-if TYPE_CHECKING:  # pinocchio is imported where the camera model is built
+if TYPE_CHECKING:
     from traj_vln_mj.recorder import RunRecorder
-    from traj_vln_mj.robot.extrinsics import PinocchioCameras
-    from traj_vln_mj.scene import Episode
+    from traj_vln_mj.scene import Episode, Scene
 
 T = TypeVar("T")
 
@@ -179,24 +182,6 @@ class EpisodeConfig:
         for name in ("max_calls", "waypoints_per_call", "max_moves_per_call"):
             if getattr(self, name) < 1:
                 raise EpisodeError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True, kw_only=True)
-class EpisodeIO:
-    """What the loop drives and reads.
-
-    ``plant``: realises twists, reports odometry and body state. ``frames``: RGB-D frames.
-    ``cameras``: the robot's camera model (``base_T_cam(camera, body_state)``), built from
-    ``mounts``, the mounts the robot BELIEVES (``believed``: they differ from the rendered truth).
-    ``scene``: the simulated scene (walkable grid, objects) or None on a real robot.
-    """
-
-    plant: Plant
-    frames: FrameSource
-    cameras: PinocchioCameras
-    mounts: dict
-    believed: bool = False
-    scene: Any = None
 
 
 @dataclass
@@ -311,7 +296,7 @@ def resolve_goal(
 
 
 def run_episode(
-    target: Any,
+    target: EpisodeIO | World | Scene,
     planner: Planner,
     config: EpisodeConfig | None = None,
     *,
@@ -328,24 +313,20 @@ def run_episode(
 ) -> EpisodeResult:
     """Run one episode; write the run folder when ``out_dir`` is given (see :mod:`recorder`).
 
-    ``target``: a scene (a world is built for it), a :class:`~traj_vln_mj.world.World`, or an
-    :class:`EpisodeIO` (a plant and frame source without a scene: the real robot, the twin).
-    ``planner`` needs ``stage1``, ``stage2``, ``images`` and ``coord_scale``; ``execution``,
-    ``reset``, ``close`` and ``name`` are optional (:mod:`traj_vln_mj.planners.members`).
-    Ctrl-C ends the episode as ``interrupted`` with its partial record kept.
+    ``target``: an :class:`EpisodeIO`: ``world.episode_io(believed_mounts)`` in simulation, or
+    a plant and frame source without a scene (the real robot, the twin). Deprecated for one
+    release (a ``DeprecationWarning``): a :class:`~traj_vln_mj.world.World` (its
+    ``episode_io(believed_mounts)`` is used) or a scene (a world is built for it, closed after);
+    ``believed_mounts`` only applies to these. ``planner`` needs ``stage1``, ``stage2``,
+    ``images`` and ``coord_scale``; ``execution``, ``reset``, ``close`` and ``name`` are optional
+    (:mod:`traj_vln_mj.planners.members`). Ctrl-C ends the episode as ``interrupted`` with its
+    partial record kept.
     """
-    from traj_vln_mj.world import World, build_world
-
     planner = complete_planner(planner)  # a planner missing a required member: refused here
     config = config or EpisodeConfig()
-    own_world = not isinstance(target, World | EpisodeIO)
-    world = build_world(target, seed=config.seed) if own_world else target
-    try:
-        if isinstance(world, EpisodeIO):
-            io = world
-        else:
-            io = world.episode_io(believed_mounts)
-            world.sensors.reseed(config.seed)  # a reused world gives the same episode
+    with _episode_io(target, config, believed_mounts) as io:
+        if io.reseed is not None:
+            io.reseed(config.seed)  # a reused world gives the same episode
         where = _episode_start(io, episode, instruction, start, goal, progress)
         recorder = None
         if out_dir is not None:
@@ -364,9 +345,32 @@ def run_episode(
                 planner=planner,
             )
         return result
+
+
+@contextmanager
+def _episode_io(
+    target: EpisodeIO | World | Scene, config: EpisodeConfig, believed_mounts: dict | None
+) -> Iterator[EpisodeIO]:
+    """``target`` as an :class:`EpisodeIO`; the deprecated World and Scene forms warn (a world
+    built here for a scene is closed after)."""
+    if isinstance(target, EpisodeIO):
+        yield target
+        return
+    what = "a World" if isinstance(target, World) else "a scene"
+    warnings.warn(
+        f"run_episode({what}) is deprecated; pass world.episode_io(believed_mounts) "
+        "(build_world(scene) first for a scene)",
+        DeprecationWarning,
+        stacklevel=4,
+    )
+    if isinstance(target, World):
+        yield target.episode_io(believed_mounts)
+        return
+    world = build_world(target, seed=config.seed)
+    try:
+        yield world.episode_io(believed_mounts)
     finally:
-        if own_world:
-            world.close()
+        world.close()
 
 
 class EpisodeStart(NamedTuple):
@@ -616,17 +620,23 @@ class _Loop:
         )
         self.asynchronous = self.execution.asynchronous
         self.io = _LoopIO(io, config, self.execution, self.true_pose, self.simulated)
-        self.conversation = Conversation(
-            planner,
+        self.conversation = self._conversation(io)
+        self.reference: np.ndarray | None = None
+
+    def _conversation(self, io: EpisodeIO) -> Conversation:
+        """The episode's conversation: frames and latency through the loop, the robot's
+        (believed) camera model and intrinsics."""
+        config = self.config
+        return Conversation(
+            self.planner,
             self.io,
-            instruction=spec.instruction,
+            instruction=self.spec.instruction,
             cameras=io.cameras,
             intrinsics_mounts=io.mounts if io.believed else None,
             forward_camera=config.forward_camera,
             down_camera=config.down_camera,
             max_parse_retries=config.max_parse_retries,
         )
-        self.reference: np.ndarray | None = None
 
     def _execution_mode(self, planner: Planner) -> ExecutionMode:
         mode = self.config.execution

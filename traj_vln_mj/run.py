@@ -267,7 +267,7 @@ def execute(args: RunArgs):
             else None
         )
         result = run_episode(
-            world,
+            world.episode_io(believed),
             planner,
             config,
             episode=episode,
@@ -276,7 +276,6 @@ def execute(args: RunArgs):
             goal=args.goal,
             out_dir=out,
             on_call=recording.on_call if recording is not None else None,
-            believed_mounts=believed,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
             run_config={"run": dataclasses.asdict(args)},
             video=args.video,

@@ -13,9 +13,10 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.base import PlantKind, SimulatedPlant
 from traj_vln_mj.control.guard import Guard, parse_guard
 from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
+from traj_vln_mj.episode_io import EpisodeIO
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import world_T_base_from_pose2d
 from traj_vln_mj.robot import (
@@ -31,6 +32,7 @@ from traj_vln_mj.sensors import CameraSpec, DepthNoise, MujocoFrames, RgbdSensor
 
 if TYPE_CHECKING:
     from traj_vln_mj.control.physics import PhysicsPlantConfig
+    from traj_vln_mj.scene import Scene
 
 #: Absolute near clipping distance (m) of every camera: nearer geometry is not rendered.
 NEAR_CLIP_M = 0.02
@@ -45,12 +47,13 @@ class World:
     :class:`~traj_vln_mj.sensors.FrameSource`) and the robot's camera model.
     """
 
-    scene: object
+    scene: Scene
     mounts: dict[str, CameraMount]
     model: mujoco.MjModel
     data: mujoco.MjData
     sensors: RgbdSensors
-    plant: KinematicPlant
+    #: The simulated plant (kinematic, response or physics; each knows its floor height).
+    plant: SimulatedPlant
     robot_xml: str | Path | None = None
     #: camera models by what they depend on (each mount's parent and parent_T_camlink)
     _cameras: dict[tuple, PinocchioCameras] = field(default_factory=dict, repr=False)
@@ -69,7 +72,8 @@ class World:
 
     def world_T_base(self) -> np.ndarray:
         """The TRUE base frame: on the floor under the pelvis, yaw only."""
-        return world_T_base_from_pose2d(*self.plant.true_pose2d(), self.plant.floor_z)
+        floor_z = float(getattr(self.plant, "floor_z", 0.0))
+        return world_T_base_from_pose2d(*self.plant.true_pose2d(), floor_z)
 
     def cameras(self, mounts: dict[str, CameraMount] | None = None) -> PinocchioCameras:
         """The robot's camera model for ``mounts`` (default: the true mounts), built once."""
@@ -89,10 +93,9 @@ class World:
         """
         return self.cameras(mounts).base_T_cam(camera, self.plant.body_state())
 
-    def episode_io(self, believed_mounts: dict[str, CameraMount] | None = None):
-        """What the episode loop drives: plant, frames, and the robot's (believed) cameras."""
-        from traj_vln_mj.episode import EpisodeIO
-
+    def episode_io(self, believed_mounts: dict[str, CameraMount] | None = None) -> EpisodeIO:
+        """What the episode loop drives: plant, frames, and the robot's (believed) cameras
+        (``believed_mounts``: the mounts the robot believes; None: the true ones)."""
         mounts = believed_mounts or self.mounts
         return EpisodeIO(
             plant=self.plant,
@@ -101,6 +104,7 @@ class World:
             mounts=mounts,
             believed=believed_mounts is not None,
             scene=self.scene,
+            reseed=self.sensors.reseed,
         )
 
     def close(self) -> None:

@@ -220,13 +220,12 @@ class EvalWorker:
                     out_dir / "episode.rrd", world, believed_mounts=self.settings.believed_mounts
                 )
             result = run_episode(
-                world,
+                world.episode_io(self.settings.believed_mounts),
                 self.planner,
                 config,
                 episode=job.episode,
                 out_dir=out_dir,
                 video=self.settings.video,
-                believed_mounts=self.settings.believed_mounts,
                 on_call=recording.on_call if recording is not None else None,
             )
             if recording is not None and result.out_dir is not None:

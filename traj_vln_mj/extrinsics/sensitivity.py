@@ -193,7 +193,7 @@ def episode_effects(
                     planner = make_planner("teacher")
                     try:
                         res = run_episode(
-                            world, planner, cfg, episode=ep, believed_mounts=believed, video=False
+                            world.episode_io(believed), planner, cfg, episode=ep, video=False
                         )
                     finally:
                         planner.close()
