@@ -21,6 +21,29 @@ pytest.importorskip("pyrealsense2", exc_type=ImportError)
 
 MOUNTS = Path(__file__).resolve().parents[1] / "assets" / "g1" / "mounts.toml"
 SCRIPT_SPEC = "test-replay-script"
+#: The keys of every call in replay.json (as before replay shared the loop's conversation).
+REPLAY_CALL_KEYS = [
+    "index",
+    "forward_time",
+    "down_time",
+    "stage1_text",
+    "stage1_parsed",
+    "stage2_text",
+    "pixels_norm",
+    "pixels",
+    "waypoints_base",
+    "waypoints_odom",
+    "skipped_pixels",
+    "pixel_ok",
+    "base_T_cam",
+    "state_gap_s",
+    "attempts",
+    "error",
+    "live_stage1",
+    "live_stage2",
+    "matches_live",
+    "image",
+]
 
 
 class _ScriptedPlanner:
@@ -89,6 +112,7 @@ def test_replay_of_a_recorded_episode_gives_its_answers_and_its_waypoints(script
     rep = json.loads((tmp_path / "r" / "replay.json").read_text())
     assert rep["matches_live"] is True and rep["instruction"] == "walk to the blue box"
     calls = rep["calls"]
+    assert all(list(c) == REPLAY_CALL_KEYS for c in calls)  # replay.json's calls unchanged
     assert [c["stage1_text"] for c in calls] == [c.stage1_text for c in live]
     assert [c["stage2_text"] for c in calls] == [c.stage2_text for c in live]
     for c, lc in zip(calls, live, strict=True):

@@ -25,9 +25,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+from traj_vln_mj.dataset import read_samples
 from traj_vln_mj.errors import ConfigError
+from traj_vln_mj.planners.vlm import load_vlm, resolve_card
 
 #: LoRA targets: the LLM's projections (the vision tower's modules live under ``visual``).
 LLM_LORA_TARGETS = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
@@ -141,36 +143,80 @@ def train_lora(
 ) -> TrainResult:
     """LoRA-train ``model_spec`` on the samples of ``data_dir``; see the module doc."""
     import torch
-    from peft import LoraConfig, get_peft_model
-
-    from traj_vln_mj.dataset import read_samples
-    from traj_vln_mj.planners.vlm import load_vlm, resolve_card
 
     settings = settings or LoraSettings()
     folder = Path(data_dir)
+    samples = _samples(folder, max_samples)
+    random.seed(settings.seed)
+    torch.manual_seed(settings.seed)
+    card = resolve_card(model_spec, **model_options)
+    trainee = _trainee(card, settings)
+    if log:
+        n, total = trainee.trainable_params, trainee.total_params
+        log(f"trainable: {n} of {total} parameters ({100 * n / total:.2f} %)")
+    encoded = [encode_sample(s, folder, trainee.loaded.processor) for s in samples]
+    initial = _mean_loss(trainee, encoded)
+    t0 = time.perf_counter()
+    losses = _train_steps(trainee, encoded, settings, log)
+    seconds = time.perf_counter() - t0
+    final = _mean_loss(trainee, encoded)
+    if log:
+        log(f"mean loss over the samples: {initial:.4f} -> {final:.4f}")
+    adapter_dir = None
+    if out_dir is not None:
+        adapter_dir = Path(out_dir)
+        trainee.model.save_pretrained(adapter_dir, safe_serialization=True)
+    return TrainResult(
+        losses=losses,
+        adapter_dir=adapter_dir,
+        trainable_params=trainee.trainable_params,
+        total_params=trainee.total_params,
+        seconds=seconds,
+        samples=len(samples),
+        initial_loss=initial,
+        final_loss=final,
+    )
+
+
+class _Trainee(NamedTuple):
+    """The model being trained (LoRA-wrapped), what loaded it (processor, device, dtype), its
+    trainable parameters and the parameter counts."""
+
+    model: Any
+    loaded: Any
+    trainable: list[Any]
+    trainable_params: int
+    total_params: int
+
+
+def _samples(folder: Path, max_samples: int | None) -> list[dict[str, Any]]:
+    """The exported samples of ``folder`` (at most ``max_samples``); refused when none."""
     samples = read_samples(folder)
     if max_samples is not None:
         samples = samples[:max_samples]
     if not samples:
         raise ConfigError(f"{folder / 'samples.jsonl'} has no samples")
-    random.seed(settings.seed)
-    torch.manual_seed(settings.seed)
-    card = resolve_card(model_spec, **model_options)
+    return samples
+
+
+def _trainee(card: Any, settings: LoraSettings) -> _Trainee:
+    """Load ``card`` for training: everything frozen but fresh LoRA adapters on the LLM (or the
+    card's own adapter, trained further)."""
+    from peft import LoraConfig, get_peft_model
+
     loaded = load_vlm(card, trainable=True)
     model = loaded.model
     for p in model.parameters():
         p.requires_grad_(False)
     if card.adapter is None:
-        model = get_peft_model(
-            model,
-            LoraConfig(
-                r=settings.rank,
-                lora_alpha=settings.alpha,
-                lora_dropout=settings.dropout,
-                target_modules=settings.target_modules,
-                bias="none",
-            ),
+        lora = LoraConfig(
+            r=settings.rank,
+            lora_alpha=settings.alpha,
+            lora_dropout=settings.dropout,
+            target_modules=settings.target_modules,
+            bias="none",
         )
+        model = get_peft_model(model, lora)
     else:  # continue training the card's adapter
         for name, p in model.named_parameters():
             if "lora_" in name:
@@ -179,27 +225,43 @@ def train_lora(
     trainable = [p for p in model.parameters() if p.requires_grad]
     n_train = sum(p.numel() for p in trainable)
     n_total = sum(p.numel() for p in model.parameters())
-    if log:
-        log(f"trainable: {n_train} of {n_total} parameters ({100 * n_train / n_total:.2f} %)")
+    return _Trainee(model, loaded, trainable, n_train, n_total)
+
+
+def _on_device(trainee: _Trainee, encoded: Any) -> Any:
+    """An encoded sample on the model's device (images in its dtype)."""
+    batch = encoded.to(trainee.loaded.device)
+    if "pixel_values" in batch:
+        batch["pixel_values"] = batch["pixel_values"].to(trainee.loaded.dtype)
+    return batch
+
+
+def _mean_loss(trainee: _Trainee, encoded: list[Any]) -> float:
+    """Mean loss over every sample, without dropout."""
+    import torch
+
+    model = trainee.model
+    model.eval()
+    with torch.no_grad():
+        values = [float(model(**_on_device(trainee, enc)).loss) for enc in encoded]
+    model.train()
+    return sum(values) / len(values)
+
+
+def _train_steps(
+    trainee: _Trainee,
+    encoded: list[Any],
+    settings: LoraSettings,
+    log: Callable[[str], None] | None,
+) -> list[float]:
+    """``settings.steps`` AdamW steps of ``grad_accum`` samples each (shuffled epochs); the loss
+    of every step."""
+    import torch
+
+    model, trainable = trainee.model, trainee.trainable
     optim = torch.optim.AdamW(trainable, lr=settings.lr, weight_decay=settings.weight_decay)
-    encoded = [encode_sample(s, folder, loaded.processor) for s in samples]
-
-    def mean_loss() -> float:
-        model.eval()
-        with torch.no_grad():
-            values = []
-            for enc in encoded:
-                batch = enc.to(loaded.device)
-                if "pixel_values" in batch:
-                    batch["pixel_values"] = batch["pixel_values"].to(loaded.dtype)
-                values.append(float(model(**batch).loss))
-        model.train()
-        return sum(values) / len(values)
-
-    initial = mean_loss()
     order: list[int] = []
     losses: list[float] = []
-    t0 = time.perf_counter()
     for step in range(settings.steps):
         optim.zero_grad(set_to_none=True)
         total = 0.0
@@ -207,10 +269,7 @@ def train_lora(
             if not order:
                 order = list(range(len(encoded)))
                 random.shuffle(order)
-            batch = encoded[order.pop()].to(loaded.device)
-            if "pixel_values" in batch:
-                batch["pixel_values"] = batch["pixel_values"].to(loaded.dtype)
-            loss = model(**batch).loss / settings.grad_accum
+            loss = model(**_on_device(trainee, encoded[order.pop()])).loss / settings.grad_accum
             loss.backward()
             total += float(loss.detach())
         torch.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm)
@@ -220,24 +279,7 @@ def train_lora(
         losses.append(total)
         if log:
             log(f"step {step + 1}/{settings.steps}: loss {total:.4f}")
-    seconds = time.perf_counter() - t0
-    final = mean_loss()
-    if log:
-        log(f"mean loss over the samples: {initial:.4f} -> {final:.4f}")
-    adapter_dir = None
-    if out_dir is not None:
-        adapter_dir = Path(out_dir)
-        model.save_pretrained(adapter_dir, safe_serialization=True)
-    return TrainResult(
-        losses=losses,
-        adapter_dir=adapter_dir,
-        trainable_params=n_train,
-        total_params=n_total,
-        seconds=seconds,
-        samples=len(samples),
-        initial_loss=initial,
-        final_loss=final,
-    )
+    return losses
 
 
 def main(argv: list[str] | None = None) -> int:

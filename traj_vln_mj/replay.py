@@ -31,7 +31,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import numpy as np
 import tyro
@@ -140,16 +140,24 @@ class ReplayedCall:
 # -- inputs ---------------------------------------------------------------------------------------
 
 
-def resolve_source(path: Path) -> tuple[Recording, Path | None]:
-    """(the recording, the run folder or None) of a recording or a deploy run folder."""
+class ReplaySource(NamedTuple):
+    """What a replay reads: the ``recording`` and the deploy ``run`` folder it belongs to (None
+    when a recording folder was given)."""
+
+    recording: Recording
+    run: Path | None
+
+
+def resolve_source(path: Path) -> ReplaySource:
+    """The recording (and run folder) of a recording or a deploy run folder."""
     path = Path(path)
     if is_recording(path):
-        return Recording.open(path), None
+        return ReplaySource(Recording.open(path), None)
     episode = path / "episode.json"
     if episode.is_file():
         for candidate in _recordings_of_run(path, episode):
             if is_recording(candidate):
-                return Recording.open(candidate), path
+                return ReplaySource(Recording.open(candidate), path)
         raise RecordingError(
             f"run {path} recorded no frames (deploy without --record); replay reads a recording"
         )
