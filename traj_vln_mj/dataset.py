@@ -271,8 +271,7 @@ def export_samples(
             for ep in eps:
                 checkpoint()  # between episodes: a signal ends the export, the record kept
                 sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-                io = world.episode_io()
-                result = run_episode(io, teacher, config, episode=ep, on_call=sampler)
+                result = run_episode(world, teacher, config, episode=ep, on_call=sampler)
                 terminations.append(result.termination)
                 if result.termination == Termination.INTERRUPTED:
                     break  # its samples are left out: the export holds whole episodes only
