@@ -27,7 +27,7 @@ import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeAlias, TypeVar
 
 import numpy as np
 
@@ -48,7 +48,7 @@ if TYPE_CHECKING:  # pinocchio is imported where the camera model is built
     from traj_vln_mj.robot.extrinsics import PinocchioCameras
 
 T = TypeVar("T")
-Stage1Action = Stop | Turn | LookDown
+Stage1Action: TypeAlias = Stop | Turn | LookDown
 
 
 class CallOutcome(StrEnum):
@@ -125,7 +125,7 @@ class CallRecord:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (requests and frames left out)."""
-        out = asdict(replace(self, **dict.fromkeys(self._TRANSIENT)))
+        out = asdict(replace(self, stage1_request=None, stage2_request=None, down_frame=None))
         for key in self._TRANSIENT:
             out.pop(key)
         return out

@@ -220,9 +220,12 @@ class EpisodeResult:
 _EPOCH_2001 = 978307200.0
 
 
-def reference_through(walkable, start_xy: np.ndarray, waypoints: list[np.ndarray]) -> np.ndarray:
-    """Geodesic reference path (N, 2) from ``start_xy`` through ``waypoints`` in order."""
-    pieces = []
+def reference_through(
+    walkable: Any, start_xy: np.ndarray, waypoints: list[np.ndarray]
+) -> np.ndarray:
+    """Geodesic reference path (N, 2) from ``start_xy`` through ``waypoints`` in order
+    (``walkable``: the scene's :class:`~traj_vln_mj.scene.WalkableGrid`)."""
+    pieces: list[np.ndarray] = []
     start = np.asarray(start_xy, dtype=np.float64)[:2]
     for goal in waypoints:
         piece = np.asarray(walkable.shortest_path(start, np.asarray(goal)[:2]), dtype=np.float64)
@@ -231,7 +234,9 @@ def reference_through(walkable, start_xy: np.ndarray, waypoints: list[np.ndarray
     return np.concatenate(pieces) if pieces else start[None]
 
 
-def check_reachable(walkable, start_xy, goal_xy, what: str = "goal") -> None:
+def check_reachable(
+    walkable: Any, start_xy: np.ndarray, goal_xy: np.ndarray, what: str = "goal"
+) -> None:
     """Raise :class:`UnreachableGoalError` when ``goal_xy`` cannot be walked to from the start."""
     s = np.asarray(start_xy, dtype=np.float64)[:2]
     g = np.asarray(goal_xy, dtype=np.float64)[:2]
@@ -255,7 +260,12 @@ class GoalSpec(NamedTuple):
 
 
 def resolve_goal(
-    scene, *, episode=None, instruction: str | None = None, goal_xy=None, start_xy=None
+    scene: Any,
+    *,
+    episode: Episode | None = None,
+    instruction: str | None = None,
+    goal_xy: Any = None,
+    start_xy: Any = None,
 ) -> GoalSpec:
     """The goal from an episode, an explicit goal or grounding the instruction.
 
@@ -275,7 +285,8 @@ def resolve_goal(
                 f"is ({snapped[0]:.2f}, {snapped[1]:.2f})"
             )
         goal = np.array([g[0], g[1], 0.0])
-        subgoals, grounded = [goal], []
+        subgoals: list[np.ndarray] = [goal]
+        grounded: list[dict[str, Any]] = []
     elif episode is not None and instruction is None:
         goal = np.asarray(episode.goals[0], dtype=np.float64)
         subgoals, grounded = [goal], []
@@ -439,7 +450,9 @@ def controller_for(config: EpisodeConfig, plant: Plant) -> Controller:
     return FollowerController(settings, profile=profile)
 
 
-def _resolve_start(scene, episode, start) -> np.ndarray:
+def _resolve_start(
+    scene: Any, episode: Episode | None, start: tuple[float, float, float] | None
+) -> np.ndarray:
     if start is not None:
         pose = np.asarray(start, dtype=np.float64)
     elif episode is not None:
@@ -582,7 +595,7 @@ class _Loop:
         progress: Callable[[str], None] | None,
     ) -> None:
         self.plant = io.plant
-        self.scene = io.scene
+        self.scene: Any = io.scene  # walkable grid calls take arrays (typed Sequence[float])
         self.planner = planner
         self.config = config
         self.spec = spec
@@ -600,7 +613,8 @@ class _Loop:
                 "planner's own time passes (use --planner-latency 0)"
             )
         self.mode = self._execution_mode(planner)
-        self.true_pose = self.plant.true_pose2d if self.simulated else self.plant.odometry
+        plant = self.plant
+        self.true_pose = plant.true_pose2d if isinstance(plant, SimulatedPlant) else plant.odometry
         video = VideoLog(
             recorder,
             io.frames,

@@ -240,7 +240,7 @@ def episode_metrics(
     poses: np.ndarray,
     *,
     goal: np.ndarray,
-    geodesic: Callable[[np.ndarray, np.ndarray], float],
+    geodesic: Callable[..., float],
     reference: np.ndarray,
     measure: MetricsConfig,
     calls: list[CallRecord],
@@ -263,4 +263,5 @@ def episode_metrics(
         path_sampling_m=measure.path_sampling_m,
         **counts,
     )
-    return replace(metrics, **call_measures(calls))
+    measures: dict[str, Any] = call_measures(calls)
+    return replace(metrics, **measures)

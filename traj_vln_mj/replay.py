@@ -277,7 +277,7 @@ class RecordedIO(ConversationIO):
         return replace(
             down,
             body_state=state.body if state is not None else None,
-            odometry_pose2d=state.odometry if state is not None else None,
+            odometry_pose2d=np.asarray(state.odometry) if state is not None else None,
         )
 
 
@@ -343,6 +343,8 @@ def draw_call(replayed: ReplayedCall) -> np.ndarray:
         cv2.putText(band, text[:90], (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, 16)
         return np.concatenate([band, img], axis=0)
 
+    if plan.forward is None:  # plan_calls keeps only calls with a forward frame
+        raise RecordingError(f"call {call.index} has no forward frame to draw")
     fwd = plan.forward.rgb
     panels = [caption(fwd, f"call {call.index}: {call.stage1_text!r} -> {call.stage1_parsed}")]
     if plan.down is not None:

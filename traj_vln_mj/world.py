@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -73,7 +73,8 @@ class World:
     def world_T_base(self) -> np.ndarray:
         """The TRUE base frame: on the floor under the pelvis, yaw only."""
         floor_z = float(getattr(self.plant, "floor_z", 0.0))
-        return world_T_base_from_pose2d(*self.plant.true_pose2d(), floor_z)
+        x, y, yaw = (float(v) for v in self.plant.true_pose2d())
+        return world_T_base_from_pose2d(x, y, yaw, floor_z)
 
     def cameras(self, mounts: dict[str, CameraMount] | None = None) -> PinocchioCameras:
         """The robot's camera model for ``mounts`` (default: the true mounts), built once."""
@@ -152,7 +153,17 @@ def make_sensors(
     return RgbdSensors(model, cams, seed=seed)
 
 
-def _kinematic_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+#: What a world builder makes: the compiled model, its data and the plant.
+WorldParts = tuple[mujoco.MjModel, mujoco.MjData, SimulatedPlant]
+
+
+def _kinematic_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> tuple[mujoco.MjModel, mujoco.MjData, KinematicPlant]:
     from traj_vln_mj.scene.cache_model import cached_model  # a cached scene is ready at once
 
     model = cached_model(
@@ -175,7 +186,7 @@ def _kinematic_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     return model, data, kin
 
 
-def _footprint(scene, guard: Guard):
+def _footprint(scene: Scene, guard: Guard) -> Any:
     """The guard off: the scene's uninflated obstacle cells the footprint stops at (else None)."""
     if guard is Guard.ON:
         return None
@@ -184,7 +195,13 @@ def _footprint(scene, guard: Guard):
     return scene_footprint(scene)
 
 
-def _physics_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+def _physics_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> WorldParts:
     """The scene with obstacle collision boxes and the physics-ready G1 on its policy (the guard
     off: no walkable-grid second line)."""
     import dataclasses
@@ -206,7 +223,13 @@ def _physics_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     return model, data, PhysicsPlant(model, data, scene.walkable, floor_z=floor_z, config=config)
 
 
-def _response_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+def _response_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> WorldParts:
     """The kinematic world behind the locomotion controller's response (``config``: a
     :class:`~traj_vln_mj.control.response.ResponseProfile`, default the shipped one)."""
     from traj_vln_mj.control.response import ResponsePlant
@@ -224,7 +247,7 @@ _WORLD_BUILDERS = {
 
 
 def build_world(
-    scene,
+    scene: Scene,
     *,
     mounts: dict[str, CameraMount] | None = None,
     mounts_path: str | Path | None = None,
