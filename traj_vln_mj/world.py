@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import mujoco
 import numpy as np
@@ -235,7 +235,9 @@ def _response_world(
     from traj_vln_mj.control.response import ResponsePlant
 
     model, data, kin = _kinematic_world(scene, mounts, robot_xml, None, guard)
-    return model, data, ResponsePlant(kin, config)
+    # a SimulatedPlant at run time; its read-only properties do not match the protocol's
+    # attributes for mypy
+    return model, data, cast(SimulatedPlant, ResponsePlant(kin, config))
 
 
 #: How :func:`build_world` builds the model, data and plant of each plant kind it simulates.
