@@ -81,7 +81,7 @@ class Execution:
         return ControlInput(
             t_s=float(plant.time),
             odom_pose=plant.odometry(),
-            body=None,  # not read per period: see ControlInput
+            body=plant.body_state(),
             settled=settled,
             contacts=len(self.log.collision_times),
         )

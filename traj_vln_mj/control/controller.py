@@ -71,10 +71,8 @@ class TurnRequest:
 
 class ControlInput(NamedTuple):
     """What the controller sees each period: the time ``t_s`` (the plant's clock, s), the
-    odometry pose ``odom_pose`` (x, y, yaw) and the estimator's body state ``body``. The episode
-    loop passes None for ``body`` for now: reading the body state every control period from the
-    real robot (``rt/lowstate`` decoded on the SDK base) delayed the base's SetVelocity calls
-    past their RPC timeout in the deploy tests, and the shipped follower does not use it.
+    odometry pose ``odom_pose`` (x, y, yaw) and the estimator's body state (None when the plant
+    reports none).
 
     ``settled``: the loop's settle rule says the robot stands now (or it has held still for the
     rule's ``max_wait_s``): the loop owns that rule, and a controller that corrects a stop or
