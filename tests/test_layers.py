@@ -35,39 +35,9 @@ ALLOWED: dict[tuple[str, str], str] = {
     ),
 }
 
-#: In-function imports of the loop split's files (episode / world / replay, issue 23's "loop"
-#: part), which another change rewrites; delete an entry when its import has gone.
-PENDING: dict[str, frozenset[str]] = {
-    "episode.py": frozenset(
-        {"traj_vln_mj.control.response", "traj_vln_mj.recorder", "traj_vln_mj.world"}
-    ),
-    "world.py": frozenset(
-        {
-            "traj_vln_mj.control.guard",
-            "traj_vln_mj.control.physics",
-            "traj_vln_mj.control.response",
-            "traj_vln_mj.episode",
-            "traj_vln_mj.robot.physics_model",
-            "traj_vln_mj.scene.cache_model",
-        }
-    ),
-    "replay.py": frozenset(
-        {
-            "traj_vln_mj.atomic",
-            "traj_vln_mj.episode",
-            "traj_vln_mj.errors",
-            "traj_vln_mj.extrinsics.outputs",
-            "traj_vln_mj.geometry",
-            "traj_vln_mj.grammar",
-            "traj_vln_mj.planners",
-            "traj_vln_mj.planners.base",
-            "traj_vln_mj.recorder",
-            "traj_vln_mj.robot",
-            "traj_vln_mj.robot.mounts",
-            "traj_vln_mj.serve",
-        }
-    ),
-}
+#: In-function imports still waiting for a move (none left; kept so a future migration can name
+#: its pending files here, with an entry deleted once its import has gone).
+PENDING: dict[str, frozenset[str]] = {}
 
 #: Optional third-party libraries no entry point may import before it needs them.
 HEAVY = (

@@ -27,7 +27,7 @@ import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeAlias, TypeVar
 
 import numpy as np
 
@@ -48,7 +48,7 @@ if TYPE_CHECKING:  # pinocchio is imported where the camera model is built
     from traj_vln_mj.robot.extrinsics import PinocchioCameras
 
 T = TypeVar("T")
-Stage1Action = Stop | Turn | LookDown
+Stage1Action: TypeAlias = Stop | Turn | LookDown
 
 
 class CallOutcome(StrEnum):
@@ -125,7 +125,7 @@ class CallRecord:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (requests and frames left out)."""
-        out = asdict(replace(self, **dict.fromkeys(self._TRANSIENT)))
+        out = asdict(replace(self, stage1_request=None, stage2_request=None, down_frame=None))
         for key in self._TRANSIENT:
             out.pop(key)
         return out
@@ -157,12 +157,14 @@ def record_error(record: CallRecord, exc: BaseException) -> None:
 class Waypoints(NamedTuple):
     """A stage-2 trajectory deprojected: ``uv`` (K, 2) pixels with valid depth, ``base`` (K, 3)
     their points in the base frame at capture, ``odom`` (K, 3) the same placed in the odometry
-    frame (None when the capture-time pose is unknown), ``down`` the frame it was drawn on."""
+    frame (None when the capture-time pose is unknown), ``down`` the frame it was drawn on and
+    ``ok`` (N,) which of the answer's N pixels had valid depth."""
 
     uv: np.ndarray
     base: np.ndarray
     odom: np.ndarray | None
     down: Frame
+    ok: np.ndarray
 
 
 class Answer(NamedTuple):
@@ -411,7 +413,7 @@ class Conversation:
             world_T_base = world_T_base_from_pose2d(*pose)
             pts_odom = transform_points(world_T_base, pts_base) if len(pts_base) else pts_base
             record.waypoints_world = pts_odom.tolist()
-        return Waypoints(uv[ok], pts_base, pts_odom, down)
+        return Waypoints(uv[ok], pts_base, pts_odom, down, ok)
 
     def placement_pose(self, down: Frame) -> np.ndarray | None:
         """The odometry pose the waypoints are placed from: the down frame's capture-time one

@@ -266,7 +266,7 @@ def run_in_world(args: RunArgs, plan: RunPlan, world: Any, planner: Any) -> Any:
     if args.rerun:
         recording = EpisodeRecording(plan.out / "episode.rrd", world, believed_mounts=plan.believed)
     result = run_episode(
-        world,
+        world.episode_io(plan.believed),
         planner,
         plan.config,
         episode=plan.episode,
@@ -275,7 +275,6 @@ def run_in_world(args: RunArgs, plan: RunPlan, world: Any, planner: Any) -> Any:
         goal=args.goal,
         out_dir=plan.out,
         on_call=recording.on_call if recording is not None else None,
-        believed_mounts=plan.believed,
         progress=lambda line: print(line, file=sys.stderr, flush=True),
         run_config={
             "run": cli.flat_dict(args),

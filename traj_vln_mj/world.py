@@ -8,14 +8,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, cast
 
 import mujoco
 import numpy as np
 
-from traj_vln_mj.control.base import PlantKind
-from traj_vln_mj.control.guard import Guard, parse_guard
+from traj_vln_mj.control.base import PlantKind, SimulatedPlant
+from traj_vln_mj.control.guard import Guard, parse_guard, scene_footprint
+from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
 from traj_vln_mj.control.plant import KinematicPlant, PlantConfig
+from traj_vln_mj.control.response import ResponsePlant
+from traj_vln_mj.episode_io import EpisodeIO
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import world_T_base_from_pose2d
 from traj_vln_mj.robot import (
@@ -27,10 +30,13 @@ from traj_vln_mj.robot import (
     stand_qpos,
 )
 from traj_vln_mj.robot.model import world_T_body_mujoco
+from traj_vln_mj.robot.physics_model import add_scene_obstacles, compile_physics_ready
+from traj_vln_mj.scene.cache_model import cached_model
 from traj_vln_mj.sensors import CameraSpec, DepthNoise, MujocoFrames, RgbdSensors
 
 if TYPE_CHECKING:
     from traj_vln_mj.control.physics import PhysicsPlantConfig
+    from traj_vln_mj.scene import Scene
 
 #: Absolute near clipping distance (m) of every camera: nearer geometry is not rendered.
 NEAR_CLIP_M = 0.02
@@ -45,12 +51,13 @@ class World:
     :class:`~traj_vln_mj.sensors.FrameSource`) and the robot's camera model.
     """
 
-    scene: object
+    scene: Scene
     mounts: dict[str, CameraMount]
     model: mujoco.MjModel
     data: mujoco.MjData
     sensors: RgbdSensors
-    plant: KinematicPlant
+    #: The simulated plant (kinematic, response or physics; each knows its floor height).
+    plant: SimulatedPlant
     robot_xml: str | Path | None = None
     #: camera models by what they depend on (each mount's parent and parent_T_camlink)
     _cameras: dict[tuple, PinocchioCameras] = field(default_factory=dict, repr=False)
@@ -69,7 +76,9 @@ class World:
 
     def world_T_base(self) -> np.ndarray:
         """The TRUE base frame: on the floor under the pelvis, yaw only."""
-        return world_T_base_from_pose2d(*self.plant.true_pose2d(), self.plant.floor_z)
+        floor_z = float(getattr(self.plant, "floor_z", 0.0))
+        x, y, yaw = (float(v) for v in self.plant.true_pose2d())
+        return world_T_base_from_pose2d(x, y, yaw, floor_z)
 
     def cameras(self, mounts: dict[str, CameraMount] | None = None) -> PinocchioCameras:
         """The robot's camera model for ``mounts`` (default: the true mounts), built once."""
@@ -89,10 +98,9 @@ class World:
         """
         return self.cameras(mounts).base_T_cam(camera, self.plant.body_state())
 
-    def episode_io(self, believed_mounts: dict[str, CameraMount] | None = None):
-        """What the episode loop drives: plant, frames, and the robot's (believed) cameras."""
-        from traj_vln_mj.episode import EpisodeIO
-
+    def episode_io(self, believed_mounts: dict[str, CameraMount] | None = None) -> EpisodeIO:
+        """What the episode loop drives: plant, frames, and the robot's (believed) cameras
+        (``believed_mounts``: the mounts the robot believes; None: the true ones)."""
         mounts = believed_mounts or self.mounts
         return EpisodeIO(
             plant=self.plant,
@@ -101,6 +109,7 @@ class World:
             mounts=mounts,
             believed=believed_mounts is not None,
             scene=self.scene,
+            reseed=self.sensors.reseed,
         )
 
     def close(self) -> None:
@@ -148,8 +157,17 @@ def make_sensors(
     return RgbdSensors(model, cams, seed=seed)
 
 
-def _kinematic_world(scene, mounts, robot_xml, config, guard=Guard.ON):
-    from traj_vln_mj.scene.cache_model import cached_model  # a cached scene is ready at once
+#: What a world builder makes: the compiled model, its data and the plant.
+WorldParts = tuple[mujoco.MjModel, mujoco.MjData, SimulatedPlant]
+
+
+def _kinematic_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> tuple[mujoco.MjModel, mujoco.MjData, KinematicPlant]:
 
     model = cached_model(
         scene,
@@ -171,25 +189,27 @@ def _kinematic_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     return model, data, kin
 
 
-def _footprint(scene, guard: Guard):
+def _footprint(scene: Scene, guard: Guard) -> Any:
     """The guard off: the scene's uninflated obstacle cells the footprint stops at (else None)."""
     if guard is Guard.ON:
         return None
-    from traj_vln_mj.control.guard import scene_footprint
 
     return scene_footprint(scene)
 
 
-def _physics_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+def _physics_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> WorldParts:
     """The scene with obstacle collision boxes and the physics-ready G1 on its policy (the guard
     off: no walkable-grid second line)."""
     import dataclasses
 
-    from traj_vln_mj.control.physics import PhysicsPlant, PhysicsPlantConfig
-
     if guard is Guard.OFF:
         config = dataclasses.replace(config or PhysicsPlantConfig(), grid_guard=False)
-    from traj_vln_mj.robot.physics_model import add_scene_obstacles, compile_physics_ready
 
     spec = scene.make_spec()
     add_scene_obstacles(spec, scene)
@@ -202,13 +222,20 @@ def _physics_world(scene, mounts, robot_xml, config, guard=Guard.ON):
     return model, data, PhysicsPlant(model, data, scene.walkable, floor_z=floor_z, config=config)
 
 
-def _response_world(scene, mounts, robot_xml, config, guard=Guard.ON):
+def _response_world(
+    scene: Scene,
+    mounts: dict[str, CameraMount],
+    robot_xml: str | Path | None,
+    config: Any,
+    guard: Guard = Guard.ON,
+) -> WorldParts:
     """The kinematic world behind the locomotion controller's response (``config``: a
     :class:`~traj_vln_mj.control.response.ResponseProfile`, default the shipped one)."""
-    from traj_vln_mj.control.response import ResponsePlant
 
     model, data, kin = _kinematic_world(scene, mounts, robot_xml, None, guard)
-    return model, data, ResponsePlant(kin, config)
+    # a SimulatedPlant at run time; its read-only properties do not match the protocol's
+    # attributes for mypy
+    return model, data, cast(SimulatedPlant, ResponsePlant(kin, config))
 
 
 #: How :func:`build_world` builds the model, data and plant of each plant kind it simulates.
@@ -220,7 +247,7 @@ _WORLD_BUILDERS = {
 
 
 def build_world(
-    scene,
+    scene: Scene,
     *,
     mounts: dict[str, CameraMount] | None = None,
     mounts_path: str | Path | None = None,
