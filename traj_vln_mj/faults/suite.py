@@ -21,12 +21,14 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.guard import Guard
 from traj_vln_mj.control.registry import ControllerSpec, resolved
 from traj_vln_mj.episode import EpisodeConfig, PlanningMode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job, build_jobs
 from traj_vln_mj.eval.runner import evaluate
-from traj_vln_mj.eval.worker import WorkerSettings, episode_settings
+from traj_vln_mj.eval.worker import WorkerSettings
 from traj_vln_mj.faults.conditions import Box
 from traj_vln_mj.faults.scenarios import (
     EPISODES,
@@ -92,18 +94,10 @@ def scenario_jobs(scenario: Scenario, count: int, seed: int) -> list[Job]:
 
 def episode_config(scenario: Scenario, controller: ControllerSpec) -> EpisodeConfig:
     """The scenario's episode settings, with the controller where the loop takes one."""
-    names = {f.name for f in dataclasses.fields(EpisodeConfig)}
-    extra: dict[str, Any] = {}
-    if "controller" in names:
-        extra["controller"] = controller
-    elif controller != ControllerSpec():
-        raise ConfigError(
-            "this episode loop runs only the shipped follower (no EpisodeConfig.controller)"
-        )
     return EpisodeConfig(
         planner_latency=scenario.planner_latency,
         planning=PlanningMode(scenario.planning),
-        **extra,
+        controller=controller,
     )
 
 
@@ -124,9 +118,9 @@ def _settings(
     mounts = believed_mounts(scenario.mount_error) if scenario.mount_error else None
     return WorkerSettings(
         planner="teacher",
-        episode=episode_settings(episode_config(scenario, suite.controller)),
-        plant=suite.plant,
-        guard=scenario.guard,
+        episode=episode_config(scenario, suite.controller),
+        plant=PlantKind(suite.plant),
+        guard=Guard(scenario.guard),
         runs_dir=str(out / "runs"),
         believed_mounts=mounts,
         response_profile=scenario.simulated_profile(),
