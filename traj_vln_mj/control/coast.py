@@ -48,6 +48,14 @@ class CoastPredictor:
         """``dt`` seconds passed with nothing sent."""
         self.model.advance(dt)
 
+    def observe(self, twist: Twist | None, dt: float) -> None:
+        """What went out in the last ``dt`` seconds: :meth:`sent` for a twist, :meth:`waited`
+        for None (nothing sent, the last command lapses): a controller's ``sent``."""
+        if twist is None:
+            self.waited(dt)
+        else:
+            self.sent(twist, dt)
+
     def rest_after(self, twist: Twist | None, dt: float) -> np.ndarray:
         """Displacement (dx, dy, dyaw) from now until the robot stands, if it sends ``twist``
         for ``dt`` seconds (None: nothing more) and then a zero twist."""

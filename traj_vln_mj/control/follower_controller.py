@@ -172,12 +172,8 @@ class FollowerController:
 
     def sent(self, twist: Twist | None, dt: float) -> None:
         """Keep the believed response in step with what went out."""
-        if self.predictor is None:
-            return
-        if twist is None:
-            self.predictor.waited(dt)
-        else:
-            self.predictor.sent(twist, dt)
+        if self.predictor is not None:
+            self.predictor.observe(twist, dt)
 
     # -- plans ------------------------------------------------------------------------------------
 

@@ -189,12 +189,7 @@ class MpcController(PathController):
     ) -> None:
         self.config = config or MpcConfig()
         cfg = self.config
-        super().__init__(
-            profile,
-            reach_tolerance_m=cfg.reach_tolerance_m,
-            max_corrections=cfg.max_corrections,
-            dead_band_margin=cfg.dead_band_margin,
-        )
+        super().__init__(profile, cfg)
         self.dt = cfg.dt_s
         latency = profile.command.latency_s if profile is not None and cfg.model_latency else 0.0
         delay = min(cfg.horizon - 1, round(latency / cfg.dt_s))

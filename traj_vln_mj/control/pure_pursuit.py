@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -217,6 +218,17 @@ def turn_in_time(
     )
 
 
+class PathSettings(Protocol):
+    """The settings a :class:`PathController` reads from its subclass's config."""
+
+    @property
+    def reach_tolerance_m(self) -> float: ...
+    @property
+    def max_corrections(self) -> int: ...
+    @property
+    def dead_band_margin(self) -> float: ...
+
+
 class PathController:
     """What pure pursuit and the MPC share: the request, the believed response fed with what
     :meth:`sent` reports, and the finish of a stop or turn.
@@ -232,21 +244,14 @@ class PathController:
 
     dt: float
 
-    def __init__(
-        self,
-        profile: ResponseProfile | None,
-        *,
-        reach_tolerance_m: float,
-        max_corrections: int,
-        dead_band_margin: float,
-    ) -> None:
+    def __init__(self, profile: ResponseProfile | None, settings: PathSettings) -> None:
         self.profile = profile
         self.predictor = CoastPredictor(profile) if profile is not None else None
         band_w = profile.command.dead_band_yaw if profile is not None else 0.0
         #: Slowest yaw rate (rad/s) that turns the believed robot.
-        self.min_wz = dead_band_margin * band_w
-        self._reach = reach_tolerance_m
-        self._max_corrections = max_corrections
+        self.min_wz = settings.dead_band_margin * band_w
+        self._reach = settings.reach_tolerance_m
+        self._max_corrections = settings.max_corrections
         self._path: np.ndarray | None = None
         self._turn: TurnRequest | None = None
         self._stop_at_end = True
@@ -280,12 +285,8 @@ class PathController:
 
     def sent(self, twist: Twist | None, dt: float) -> None:
         """Keep the believed response in step with what went out."""
-        if self.predictor is None:
-            return
-        if twist is None:
-            self.predictor.waited(dt)
-        else:
-            self.predictor.sent(twist, dt)
+        if self.predictor is not None:
+            self.predictor.observe(twist, dt)
 
     def step(self, state: ControlInput) -> Twist | None:
         """One period: a twist, a zero twist while holding still, or None when done."""
@@ -366,12 +367,7 @@ class PurePursuitController(PathController):
     ) -> None:
         self.config = config or PurePursuitConfig()
         cfg = self.config
-        super().__init__(
-            profile,
-            reach_tolerance_m=cfg.reach_tolerance_m,
-            max_corrections=cfg.max_corrections,
-            dead_band_margin=cfg.dead_band_margin,
-        )
+        super().__init__(profile, cfg)
         self.dt = cfg.dt
         band_v = profile.command.dead_band_linear if profile is not None else 0.0
         #: Slowest linear speed (m/s) that moves the believed robot.
