@@ -86,7 +86,7 @@ from traj_vln_mj.frame_sources import FRAME_SOURCES
 from traj_vln_mj.frames import CameraSource
 from traj_vln_mj.outcomes import INTERRUPTED_EXIT
 from traj_vln_mj.planners import make_planner
-from traj_vln_mj.planners.base import ExecutionMode
+from traj_vln_mj.planners.base import ExecutionMode, Planner, Stage1Request, Stage2Request
 from traj_vln_mj.preflight import (
     camera_heights,
     check_frames_identity,
@@ -103,7 +103,7 @@ from traj_vln_mj.recording import (
     check_recording_target,
     record_io,
 )
-from traj_vln_mj.robot import PinocchioCameras, load_mounts
+from traj_vln_mj.robot import CameraMount, PinocchioCameras, load_mounts
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.viz.rerun_log import EpisodeRecording, require_rerun
 
@@ -217,10 +217,10 @@ class WatchedPlanner:
     def reset(self, instruction: str) -> None:
         self._watched(self._planner.reset, instruction)
 
-    def stage1(self, request) -> str:
+    def stage1(self, request: Stage1Request) -> str:
         return self._watched(self._planner.stage1, request)
 
-    def stage2(self, request) -> str:
+    def stage2(self, request: Stage2Request) -> str:
         return self._watched(self._planner.stage2, request)
 
     def close(self) -> None:
@@ -243,7 +243,7 @@ class Watchdog:
 
     def __init__(
         self,
-        base,
+        base: SdkBase,
         planner: WatchedPlanner,
         *,
         planner_timeout: float,
@@ -307,8 +307,11 @@ class Watchdog:
 
     def _run_robot(self) -> None:
         """Every ``robot_period`` s: the robot check; its first problem halts the base for good."""
+        check = self.robot_check
+        if check is None:  # the thread starts only with a check
+            return
         while not self._stop.wait(self.robot_period):
-            problem = self.robot_check()
+            problem = check()
             if problem is not None:
                 self._fire("robot_state", problem, fatal=True)
                 return
@@ -342,7 +345,7 @@ class Watchdog:
                     self._fire("planner_lost", "the planner server does not answer", halt=True)
 
 
-def robot_state_problem(base, walking: tuple[int, ...]) -> str | None:
+def robot_state_problem(base: SdkBase, walking: tuple[int, ...]) -> str | None:
     """Why the robot is no longer in deploy's hands, or None: a motor error word on
     ``rt/lowstate``, or an FSM state outside ``walking`` (the remote's damp button, another
     program's takeover). An unanswered ``GetFsmId`` is not a problem here (the odometry
@@ -379,7 +382,7 @@ def _is_http(spec: str) -> bool:
     return spec.startswith(("http://", "https://"))
 
 
-def _make_planner(args: DeployArgs):
+def _make_planner(args: DeployArgs) -> Planner:
     token_file = args.planner_token_file
     if _is_http(args.planner):
         return make_planner(
@@ -388,7 +391,7 @@ def _make_planner(args: DeployArgs):
     return make_planner(args.planner, token_file=token_file)
 
 
-def _interrupt(signum, frame) -> None:  # noqa: ARG001
+def _interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
     raise KeyboardInterrupt
 
 
@@ -422,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
 
 class Configuration(NamedTuple):
     """What :func:`check_configuration` found: the mounts, their cameras and heights (m), the
-    SDK base's config, the follower with deploy's caps and the run folder."""
+    SDK base's config, the follower with deploy's caps, the run folder and the frame source."""
 
     mounts: dict[str, Any]
     cameras: Any
@@ -430,6 +433,7 @@ class Configuration(NamedTuple):
     base_config: SdkBaseConfig
     follower: Any
     out: Path
+    camera: CameraSource
 
 
 class Prepared(NamedTuple):
@@ -462,7 +466,8 @@ def check_configuration(args: DeployArgs) -> Configuration:
     bounds, the run and recording folders, the mounts (cameras, parent bodies, through the
     robot model), the caps. Mutates nothing."""
 
-    if args.camera is None:
+    camera = args.camera
+    if camera is None:
         raise ConfigError(
             "--camera is required: realsense (the robot's cameras) or twin (the frames of the "
             "DDS twin deploy commands)"
@@ -509,10 +514,12 @@ def check_configuration(args: DeployArgs) -> Configuration:
     follower = dataclasses.replace(
         defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
     )
-    return Configuration(mounts, cameras, heights, base_config, follower, out)
+    return Configuration(mounts, cameras, heights, base_config, follower, out, camera)
 
 
-def check_frames(args: DeployArgs, frames, mounts, heights):
+def check_frames(
+    args: DeployArgs, frames: Any, mounts: dict[str, CameraMount], heights: dict[str, float]
+) -> dict[str, CameraMount]:
     """The frame source's cameras and intrinsics against the mounts (plausibility, overridden
     by ``--accept-mounts``); returns the mounts with the DEVICE's own intrinsics (what deploy
     deprojects with)."""
@@ -535,7 +542,7 @@ def prepare(args: DeployArgs) -> Prepared:
 
     import_sdk()
     checked = check_configuration(args)
-    frames = FRAME_SOURCES[args.camera](args)
+    frames = FRAME_SOURCES[checked.camera](args)
     mounts = check_frames(args, frames, checked.mounts, checked.heights)
     base = SdkBase(checked.base_config)  # DDS joined; nothing sent yet
     writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
@@ -608,6 +615,7 @@ def execute(args: DeployArgs, prepared: Prepared) -> int:
     base, follower, mounts, frames, planner, out = prepared
 
     watched = WatchedPlanner(planner)
+    asked: Planner = watched  # what the episode asks (a recording wraps it)
     watchdog = make_watchdog(args, base, watched)
     code = FAILURE_EXIT
     result = None
@@ -628,7 +636,7 @@ def execute(args: DeployArgs, prepared: Prepared) -> int:
                 args.record, instruction=args.instruction, source="deploy", mounts=args.mounts
             )
             io = record_io(io, recording)
-            watched = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
+            asked = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
         config = episode_config_of(args, follower)
         rrd = None
         if args.rerun:
@@ -636,7 +644,7 @@ def execute(args: DeployArgs, prepared: Prepared) -> int:
         watchdog.start()
         result = run_episode(
             io,
-            watched,
+            asked,
             config,
             instruction=args.instruction,
             out_dir=out,
@@ -708,7 +716,7 @@ def run_dir(args: DeployArgs) -> Path:
     return args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-deploy"
 
 
-def _stop_safely(base) -> int | None:
+def _stop_safely(base: SdkBase) -> int | None:
     """StopMove until the robot accepts it (3 tries); never raises (the exit path must not
     fail). Returns the last code (None: dry run, or the call itself failed)."""
     code = None
@@ -725,7 +733,13 @@ def _stop_safely(base) -> int | None:
 
 
 def write_deploy_log(
-    folder: Path, *, base, watchdog: Watchdog, error, stop_code, signal_name: str | None = None
+    folder: Path,
+    *,
+    base: SdkBase,
+    watchdog: Watchdog,
+    error: str | None,
+    stop_code: int | None,
+    signal_name: str | None = None,
 ) -> Path:
     """``deploy.json`` in the run folder (made if the episode failed before writing one): every
     command the base sent (dry run: would have sent) with wall times and the robot's codes, the

@@ -43,6 +43,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -75,6 +76,7 @@ from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.robot import load_mounts
 from traj_vln_mj.robot.constants import G1
+from traj_vln_mj.robot.body_state import BodyState
 from traj_vln_mj.robot.model import body_state_mujoco
 from traj_vln_mj.scene import list_scenes, load_scene
 from traj_vln_mj.twin_api import (
@@ -243,11 +245,11 @@ class TwinConfig:
 # -- plant adapters (the Plant protocol; KinematicPlant before it implements it) ------------------
 
 
-def _odometry(plant) -> np.ndarray:
+def _odometry(plant: Any) -> np.ndarray:  # any plant of Twin.plant
     return np.asarray(plant.odometry() if hasattr(plant, "odometry") else plant.pose2d)
 
 
-def _true_pose(plant) -> np.ndarray:
+def _true_pose(plant: Any) -> np.ndarray:
     return np.asarray(plant.true_pose2d() if hasattr(plant, "true_pose2d") else plant.pose2d)
 
 
@@ -325,7 +327,7 @@ class Twin:
         self._log = _CommandLog(self.out_dir / "commands.jsonl")
         self._apis = loco_apis()
         self._last_odom = _odometry(self.plant)
-        self._frames = None
+        self._frames: FrameServer | None = None
         #: Per-start identity (a fresh one every start): the frames carry it, deploy checks it.
         self.instance = uuid.uuid4().hex
         self.participant: str | None = None
@@ -372,7 +374,7 @@ class Twin:
         self._record(api, name, parameter, answer, t)
         return int(answer.code), answer.data if answer.code == 0 else ""
 
-    def handler(self, api: int, name: str):
+    def handler(self, api: int, name: str) -> Callable[[str], tuple[int, str]]:
         """The SDK server handler of one API (``parameter`` -> ``(code, data)``)."""
         return lambda parameter: self._serve(api, name, parameter)
 
@@ -509,7 +511,7 @@ class Twin:
             q = G1.STAND_JOINT_POSITIONS.get(name, 0.0) + delta
             qpos[int(model.joint(name).qposadr[0])] = min(hi, max(lo, q))
 
-    def _body_state(self):
+    def _body_state(self) -> BodyState:
         if hasattr(self.plant, "body_state"):
             return self.plant.body_state()
 
@@ -525,7 +527,7 @@ class Twin:
     def _joint_torques(self) -> dict[str, float]:
         """Actuator torques per joint (Nm) from the physics plant; empty for the others."""
         model, data = getattr(self.plant, "model", None), getattr(self.plant, "data", None)
-        if self.plant.kind is not PlantKind.PHYSICS or model is None:
+        if self.plant.kind is not PlantKind.PHYSICS or model is None or data is None:
             return {}
         if self._tau_dofs is None:
             names = [model.joint(j).name for j in range(model.njnt)]
@@ -570,7 +572,7 @@ class Twin:
         )
         self._latest = (encode_sport_state(odom), low)
 
-    def _fsm_message(self):
+    def _fsm_message(self) -> Any:  # an FSM state sample (twin_api.fsm_state_type)
         with self._lock:
             twist = self._timeline.twist_at_now()
         task, since = self.arm_task if self.arm_task is not None else (-1, self.now())
@@ -581,13 +583,20 @@ class Twin:
             task_time=self.now() - since,
         )
 
+    def _latest_state(self) -> tuple[Any, Any]:
+        """(SportModeState_, LowState_) of the last step (the publish loop writes only once set)."""
+        latest = self._latest
+        if latest is None:
+            raise RuntimeError("no simulated state yet")
+        return latest
+
     def _publish_loop(self) -> None:
         """Every topic at its own rate, from the latest simulated state."""
         cfg = self.config
         topics = [
-            (1.0 / cfg.odom_hz, lambda: self._odom_pub.Write(self._latest[0])),
-            (1.0 / cfg.lf_odom_hz, lambda: self._lf_pub.Write(self._latest[0])),
-            (1.0 / cfg.lowstate_hz, lambda: self._low_pub.Write(self._latest[1])),
+            (1.0 / cfg.odom_hz, lambda: self._odom_pub.Write(self._latest_state()[0])),
+            (1.0 / cfg.lf_odom_hz, lambda: self._lf_pub.Write(self._latest_state()[0])),
+            (1.0 / cfg.lowstate_hz, lambda: self._low_pub.Write(self._latest_state()[1])),
             (1.0 / cfg.fsm_hz, lambda: self._fsm_pub.Write(self._fsm_message())),
         ]
         due = [self.now()] * len(topics)
@@ -694,8 +703,9 @@ class Twin:
             thread.start()
             self._threads.append(thread)
         if self.config.frames:
-            self._frames = FrameServer(self, port=self.config.frames_port)
-            self.frames_url = self._frames.start()
+            frames = FrameServer(self, port=self.config.frames_port)
+            self._frames = frames
+            self.frames_url = frames.start()
         return self
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -830,7 +840,7 @@ def main(argv: list[str] | None = None) -> int:
         return BAD_INPUT_EXIT
     done = threading.Event()
 
-    def _stop(signum, frame) -> None:  # noqa: ARG001
+    def _stop(signum: int, frame: object) -> None:  # noqa: ARG001
         done.set()
 
     signal.signal(signal.SIGTERM, _stop)
