@@ -33,21 +33,25 @@ import contextlib
 import json
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, TextIO
 
 import numpy as np
 import tyro
 
 from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_json
+from traj_vln_mj.control.base import PlantStep
+from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
 from traj_vln_mj.errors import ConfigError, TrajVlnError, UnknownNameError
 from traj_vln_mj.frame_sources import FRAME_SOURCES
 from traj_vln_mj.frames import CameraSource, Frame
+from traj_vln_mj.geometry import Intrinsics
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
+from traj_vln_mj.planners.base import Stage1Request, Stage2Request
 from traj_vln_mj.realsense import (
     RECORDING_SUFFIX,
     RealsenseFrames,
@@ -195,7 +199,7 @@ class RecordingWriter:
         self.mounts = Path(mounts) if mounts is not None else None
         self._writers: dict[str, Any] = {}
         self._states = (self.folder / STATE_FILE).open("w", encoding="utf-8")
-        self._calls = None
+        self._calls: TextIO | None = None
         self.n_states = 0
         self.closed = False
 
@@ -221,9 +225,10 @@ class RecordingWriter:
         """Append a planner request to ``calls.jsonl`` (see :class:`RecordingPlanner`)."""
         if self._calls is None:
             self._calls = (self.folder / CALLS_FILE).open("w", encoding="utf-8")
+        calls = self._calls
         line = {"wall": wall, "stage": stage, "call": call, "answer": answer, "error": error}
-        self._calls.write(json.dumps(line) + "\n")
-        self._calls.flush()
+        calls.write(json.dumps(line) + "\n")
+        calls.flush()
 
     def close(self) -> Path:
         """Finish every camera file, copy the mounts, write ``recording.json``; the folder."""
@@ -271,7 +276,7 @@ class RecordingWriter:
     def __enter__(self) -> RecordingWriter:
         return self
 
-    def __exit__(self, exc_type, *exc: object) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
         if exc_type is None:
             self.close()
         else:
@@ -301,7 +306,7 @@ class RecordingPlant:
         self._plant.reset(pose2d)
         self._writer.state(sample_plant(self._plant, "reset"))
 
-    def apply(self, twist, dt: float):
+    def apply(self, twist: Twist, dt: float) -> PlantStep:
         step = self._plant.apply(twist, dt)
         command = tuple(float(v) for v in twist.as_tuple())
         self._writer.state(sample_plant(self._plant, "apply", command=command))  # type: ignore[arg-type]
@@ -331,7 +336,7 @@ class RecordingFrames:
         cams = self._frames.cameras
         return tuple(cams() if callable(cams) else cams)
 
-    def intrinsics(self, camera: str):
+    def intrinsics(self, camera: str) -> Intrinsics:
         return self._frames.intrinsics(camera)
 
     def frame(self, camera: str, *, depth: bool = True) -> Frame:
@@ -355,7 +360,13 @@ class RecordingPlanner:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._planner, name)
 
-    def _ask(self, stage: int, call: int, fn, request) -> Any:
+    def _ask(
+        self,
+        stage: int,
+        call: int,
+        fn: Callable[[Stage1Request | Stage2Request], str],
+        request: Stage1Request | Stage2Request,
+    ) -> Any:
         wall = time.time()
         try:
             answer = fn(request)
@@ -368,10 +379,10 @@ class RecordingPlanner:
     def reset(self, instruction: str) -> None:
         self._planner.reset(instruction)
 
-    def stage1(self, request) -> str:
+    def stage1(self, request: Stage1Request) -> str:
         return self._ask(1, int(request.call_index), self._planner.stage1, request)
 
-    def stage2(self, request) -> str:
+    def stage2(self, request: Stage2Request) -> str:
         return self._ask(2, int(request.stage1.call_index), self._planner.stage2, request)
 
     def close(self) -> None:
@@ -475,7 +486,7 @@ class Recording:
         name = self.manifest.get("mounts")
         return self.folder / name if name else None
 
-    def frame_source(self, cameras: tuple[str, ...] | None = None):
+    def frame_source(self, cameras: tuple[str, ...] | None = None) -> RealsenseFrames:
         """A :class:`~traj_vln_mj.realsense.RealsenseFrames` playing back ``cameras`` (all)."""
 
         files = self.manifest["cameras"]
