@@ -27,7 +27,7 @@ import dataclasses
 import json
 import math
 import sys
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, NamedTuple
@@ -37,6 +37,7 @@ import tyro
 
 from traj_vln_mj import cli
 from traj_vln_mj.atomic import atomic_write_text
+from traj_vln_mj.control.base import Plant
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.odometry import relative_pose2d
 from traj_vln_mj.control.response import (
@@ -170,7 +171,7 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
 
 
 def record_step_log(
-    plant,
+    plant: Plant,
     schedule: Sequence[tuple[Twist, float]],
     *,
     dt: float = 0.1,
@@ -184,7 +185,9 @@ def record_step_log(
     its torso's: the cameras ride on the torso, and the response plant sways its torso through
     the pelvis, the waist fixed)."""
     plant.reset(np.zeros(3) if start is None else np.asarray(start, dtype=np.float64))
-    twists, odom, body = [], [], []
+    twists: list[list[float]] = []
+    odom: list[list[float]] = []
+    body: list[list[float]] = []
 
     def sample() -> None:
         t = float(plant.time)
@@ -213,6 +216,8 @@ def log_from_dict(payload: dict, source: str = "log") -> ResponseLog:
     """A :class:`ResponseLog` from an ``episode.json``-shaped dict (:func:`record_step_log`)."""
     twists = _series(payload, "twists", ("t", "vx", "vy", "wz"), source)
     odometry = _series(payload, "odometry", ("t", "x", "y", "yaw"), source)
+    if twists is None or odometry is None:
+        raise ConfigError(f"{source}: no 'twists' and 'odometry' series")
     body = _series(payload, "body", ("t", "pelvis_roll", "pelvis_pitch"), source)
     return ResponseLog(twists, odometry, body, source)
 
@@ -220,7 +225,12 @@ def log_from_dict(payload: dict, source: str = "log") -> ResponseLog:
 # -- the model on a log --------------------------------------------------------------------------
 
 
-def replay(profile: ResponseProfile, log: ResponseLog, *, on_sample: Callable | None = None):
+def replay(
+    profile: ResponseProfile,
+    log: ResponseLog,
+    *,
+    on_sample: Callable[[int, ResponseModel], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Replay ``log``'s commands through the model; (M - 1, 3) predicted and measured base-frame
     mean velocities (vx, vy, wz) over each odometry interval, and the interval lengths (s).
 
@@ -292,7 +302,12 @@ def _get(profile: ResponseProfile, section: str, key: str) -> float:
 # -- fitting -------------------------------------------------------------------------------------
 
 
-def _fit_continuous(profile, logs, names, max_nfev: int = 200) -> ResponseProfile:
+def _fit_continuous(
+    profile: ResponseProfile,
+    logs: Sequence[ResponseLog],
+    names: Collection[str],
+    max_nfev: int = 200,
+) -> ResponseProfile:
     """Levenberg-Marquardt on the logarithms of the named ``tracking`` parameters (all
     positive), clipped to their bounds; a result worse than the start is discarded."""
     from scipy.optimize import least_squares
@@ -304,7 +319,7 @@ def _fit_continuous(profile, logs, names, max_nfev: int = 200) -> ResponseProfil
     hi = np.array([p[3] for p in params])
     x0 = np.log(np.clip([_get(profile, s, k) for s, k, _, _ in params], lo, hi))
 
-    def make(x):
+    def make(x: np.ndarray) -> ResponseProfile:
         p = profile
         for (s, k, _, _), v in zip(params, np.clip(np.exp(x), lo, hi), strict=True):
             p = _set(p, s, k, v)
@@ -324,7 +339,15 @@ def _fit_continuous(profile, logs, names, max_nfev: int = 200) -> ResponseProfil
     return fitted if _rms(velocity_residuals(fitted, logs)) <= _rms(start) else profile
 
 
-def _fit_grid(profile, logs, section, key, values, refit=frozenset(), max_nfev=20):
+def _fit_grid(
+    profile: ResponseProfile,
+    logs: Sequence[ResponseLog],
+    section: str,
+    key: str,
+    values: Iterable[float],
+    refit: Collection[str] = frozenset(),
+    max_nfev: int = 20,
+) -> ResponseProfile:
     """Best value of ``section.key`` among ``values``; at each the ``refit`` parameters are
     refitted by least squares (a delay trades against the time constants)."""
     best, best_cost = profile, _rms(velocity_residuals(profile, logs))
@@ -342,7 +365,7 @@ def _around(value: float, half: float, step: float, upper: float) -> np.ndarray:
     return np.arange(max(0.0, value - half), min(upper, value + half) + 1e-9, step)
 
 
-def _command_magnitudes(logs, key) -> np.ndarray:
+def _command_magnitudes(logs: Sequence[ResponseLog], key: str) -> np.ndarray:
     values = []
     for log in logs:
         c = log.twists[:, 1:4]
@@ -351,7 +374,9 @@ def _command_magnitudes(logs, key) -> np.ndarray:
     return mags[mags > 1e-4]
 
 
-def _fit_dead_band(profile, logs, key) -> tuple[ResponseProfile, str | None]:
+def _fit_dead_band(
+    profile: ResponseProfile, logs: Sequence[ResponseLog], key: str
+) -> tuple[ResponseProfile, str | None]:
     """Midway between command magnitudes, the best cut; None note when the logs cannot tell."""
     mags = _command_magnitudes(logs, key)
     if len(mags) == 0:
@@ -372,7 +397,9 @@ def _fit_dead_band(profile, logs, key) -> tuple[ResponseProfile, str | None]:
     return _set(profile, "command", key, round(value, 4)), f"{min(good):.3f}-{max(good):.3f}"
 
 
-def _sinusoid(t: np.ndarray, y: np.ndarray, freqs: np.ndarray):
+def _sinusoid(
+    t: np.ndarray, y: np.ndarray, freqs: np.ndarray
+) -> list[tuple[float, float, float]]:
     """Least squares ``a sin(wt) + b cos(wt) + c + d t`` per frequency: (explained variance of
     the sinusoid, amplitude, phase)."""
     out = []
@@ -395,7 +422,7 @@ def fit_sway(profile: ResponseProfile, logs: Sequence[ResponseLog]) -> tuple[Res
             continue
         gait = np.full(len(log.odometry), np.nan)
 
-        def mark(k, model, gait=gait):
+        def mark(k: int, model: ResponseModel, gait: np.ndarray = gait) -> None:
             if model.walking and model._envelope > 0.9:
                 gait[k] = model._gait_t
 
