@@ -239,7 +239,7 @@ def create_app(
             payload = await asyncio.to_thread(build)
         except (_BadHeaderError, BadImageError) as exc:
             return None, error(400, str(exc))
-        facts = {"priority": priority.name.lower(), "session": session or None}
+        facts: dict[str, object] = {"priority": priority.name.lower(), "session": session or None}
         request.scope[_CALL_KEY] = facts
         call = Call(stage, payload, session=session, client=client, priority=priority)
         try:
@@ -583,7 +583,8 @@ def serve_in_thread(
         log_level="warning",
         lifespan="off",
         access_log=False,
-        timeout_graceful_shutdown=shutdown_grace_s,
+        # uvicorn annotates int | None; it is an asyncio.timeout() delay (float seconds)
+        timeout_graceful_shutdown=shutdown_grace_s,  # type: ignore[arg-type]
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
@@ -717,7 +718,8 @@ def serve(args: ServeArgs) -> int:
                 port=args.port,
                 log_level="info",
                 access_log=False,
-                timeout_graceful_shutdown=args.shutdown_grace_s,
+                # uvicorn annotates int | None; float seconds work (asyncio.timeout)
+                timeout_graceful_shutdown=args.shutdown_grace_s,  # type: ignore[arg-type]
             )
     finally:
         app.close(args.shutdown_grace_s + args.timeout_s)
