@@ -339,9 +339,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return _main(argv)
         except TrajVlnError as exc:
-            if received() is None:
+            got = received()
+            if got is None:
                 return cli.bad_input(exc)
-            signum = received()
+            signum = got
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None) or received() or 2
         print(

@@ -289,6 +289,7 @@ def execute(args: FinetuneArgs) -> int:
             alpha=args.alpha,
             grad_accum=args.grad_accum,
         ),
+        log=print,
         **options,
     )
     print(f"initial_loss: {result.initial_loss:.4f}")

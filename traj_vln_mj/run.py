@@ -202,8 +202,8 @@ def plan_run(args: RunArgs) -> RunPlan:
     """Every check that needs no world: the scene, the episode, the mounts. Bad input raises."""
     if args.rerun:
         require_rerun()  # a missing viz extra is bad input, before anything runs
-    overrides = {k: v for k, v in (("up_axis", args.up_axis), ("scale", args.scale)) if v}
-    scene = load_scene(args.scene, **overrides)
+    # an unset (or 0) override is load_scene's default, None
+    scene = load_scene(args.scene, up_axis=args.up_axis or None, scale=args.scale or None)
     episode = scene.episode(args.episode)
     scene = scene.for_start(episode=episode, pose=args.start)  # the storey it starts on
     print(scene.describe(), file=sys.stderr)

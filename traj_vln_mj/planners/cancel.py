@@ -13,14 +13,22 @@ import threading
 from typing import Any, Protocol, runtime_checkable
 
 
+class CancelEvent(Protocol):
+    """What a planner reads of its cancel event: a :class:`threading.Event`, or an event-like
+    view such as :class:`~traj_vln_mj.interrupts.SignalEvent`."""
+
+    def is_set(self) -> bool:
+        """True once the call should stop."""
+
+
 @runtime_checkable
 class Cancellable(Protocol):
     """A planner whose calls stop early once ``cancel`` is set (None: no event given)."""
 
-    cancel: threading.Event | None
+    cancel: threading.Event | CancelEvent | None
 
 
-def stopping_criteria(cancel: threading.Event | None) -> Any:
+def stopping_criteria(cancel: CancelEvent | None) -> Any:
     """A transformers ``StoppingCriteriaList`` that ends ``generate`` at the next decoding step
     once ``cancel`` is set (None for no event: ``generate``'s default)."""
     if cancel is None:
@@ -40,4 +48,4 @@ def stopping_criteria(cancel: threading.Event | None) -> Any:
     return StoppingCriteriaList([_OnEvent()])
 
 
-__all__ = ["Cancellable", "stopping_criteria"]
+__all__ = ["CancelEvent", "Cancellable", "stopping_criteria"]
