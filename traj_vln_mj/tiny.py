@@ -29,7 +29,7 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
@@ -41,6 +41,9 @@ from traj_vln_mj.planners.vlm import (
     _ensure_video_mixin_exported,
     _images_only_video_processor,
 )
+
+if TYPE_CHECKING:  # transformers is heavy: imported where it is used
+    from transformers import PretrainedConfig, PreTrainedModel
 
 #: The special tokens of the real Qwen2.5-VL / Qwen3-VL tokenizers, in their real order.
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -145,8 +148,10 @@ def _train_tokenizer(vocab_size: int = 640) -> Any:
     merges = [tuple(m) if isinstance(m, list) else tuple(m.split(" ", 1)) for m in state["merges"]]
     qtok = Qwen2Tokenizer(
         vocab=state["vocab"],
-        merges=merges,
-        unk_token=None,
+        # transformers annotates merges as str | list[str] and unk_token as str; the tokenizers BPE
+        # takes (a, b) pairs, and None is Qwen2's "no unknown token"
+        merges=merges,  # type: ignore[arg-type]
+        unk_token=None,  # type: ignore[arg-type]
         eos_token="<|im_end|>",
         pad_token="<|endoftext|>",
     )
@@ -203,7 +208,7 @@ def _configs(arch: str, tokenizer: Any) -> Any:
             "num_position_embeddings": 64,  # a perfect square (8 x 8 grid, interpolated)
             "deepstack_visual_indexes": [1],  # within depth
         }
-        cfg = Qwen3VLConfig(text_config=text, vision_config=vision, **ids)
+        cfg: PretrainedConfig = Qwen3VLConfig(text_config=text, vision_config=vision, **ids)
     elif arch == "qwen25vl":
         from transformers import Qwen2_5_VLConfig
 
@@ -286,6 +291,7 @@ def write_tiny_checkpoint(path: str | Path, arch: str = "qwen3vl", *, seed: int 
     tokenizer = _train_tokenizer()
     cfg, eos, pad = _configs(arch, tokenizer)
     torch.manual_seed(seed)
+    Model: type[PreTrainedModel]
     if arch == "qwen3vl":
         from transformers import Qwen3VLForConditionalGeneration as Model
     else:

@@ -19,16 +19,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
 
 from traj_vln_mj import cli
 from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.sdk_base import SdkBase, SdkBaseConfig
 from traj_vln_mj.errors import ConfigError, UnknownNameError
-from traj_vln_mj.extrinsics.calibrate import GuidedRobot, SimulatedRobot, check_poses, record_poses
+from traj_vln_mj.extrinsics.calibrate import (
+    GuidedRobot,
+    PosedRobot,
+    SimulatedRobot,
+    check_poses,
+    record_poses,
+)
 from traj_vln_mj.extrinsics.calibration_scene import build_rig
 from traj_vln_mj.extrinsics.check import check_markdown
 from traj_vln_mj.extrinsics.commands import (
+    Inputs,
     default_mounts_path,
     fit_markdown,
     gather,
@@ -249,11 +257,11 @@ Command = (
 )
 
 
-def _target(path):
+def _target(path: Path | None) -> CalibrationTarget:
     return load_target(path) if path else CalibrationTarget()
 
 
-def _inputs(args: _Common, target):
+def _inputs(args: _Common, target: CalibrationTarget) -> Inputs:
     return gather(
         args.camera,
         args.mounts or default_mounts_path(),
@@ -300,12 +308,11 @@ def _fit(args: Fit) -> int:
     return 0
 
 
-def _joint_cfg(args, target):
+def _joint_cfg(args: Fit | Calibrate, target: CalibrationTarget) -> JointFitConfig:
     if (args.prior_sigma_mm is None) != (args.prior_sigma_deg is None):
         raise ConfigError("give both --prior-sigma-mm and --prior-sigma-deg, or neither")
-    if args.prior_sigma_mm is not None and not (
-        args.prior_sigma_mm > 0 and args.prior_sigma_deg > 0
-    ):
+    mm, deg = args.prior_sigma_mm, args.prior_sigma_deg  # both given or neither (above)
+    if mm is not None and deg is not None and not (mm > 0 and deg > 0):
         raise ConfigError("--prior-sigma-mm and --prior-sigma-deg must be > 0")
     return JointFitConfig(
         placement=Placement(args.placement),
@@ -316,7 +323,7 @@ def _joint_cfg(args, target):
     )
 
 
-def _mat_offset(offset):
+def _mat_offset(offset: tuple[float, float, float] | None) -> np.ndarray | None:
     import math
 
     if offset is None:
@@ -381,7 +388,7 @@ def _calibrate(args: Calibrate) -> int:
             plant = SdkBase(SdkBaseConfig(interface=args.iface, domain=args.domain, dry_run=True))
             plant.wait_odometry(2.0)
         frames = RealsenseFrames.from_serials(args.realsense, (args.camera,))
-        robot = GuidedRobot(frames=frames, plant=plant, camera=args.camera)
+        robot: PosedRobot = GuidedRobot(frames=frames, plant=plant, camera=args.camera)
     else:
         true_mounts = load_mounts(args.render_with) if args.render_with else load_mounts()
         rig = build_rig(
@@ -492,7 +499,7 @@ def _sensitivity(args: Sensitivity) -> int:
     }
     for name, data in files.items():
         atomic_write_bytes(args.out / name, data)
-    if doc is not None:
+    if doc is not None and args.update_doc is not None:  # doc is read from --update-doc
         command = " ".join(["python -m traj_vln_mj.extrinsics sensitivity", *argv_of(args)])
         atomic_write_bytes(args.update_doc, splice_markdown(doc, tables, command).encode())
     print(md)

@@ -15,6 +15,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -33,7 +34,7 @@ from traj_vln_mj.extrinsics.check import (
     rendered_intrinsics,
     reprojection_rms,
 )
-from traj_vln_mj.extrinsics.detect import detect_target
+from traj_vln_mj.extrinsics.detect import Detections, detect_target
 from traj_vln_mj.extrinsics.fit import FitResult, fit_frame, mount_from_base_T_cam
 from traj_vln_mj.extrinsics.frames_io import (
     RgbdFrame,
@@ -73,7 +74,7 @@ def gather(
     frames: str | Path | None = None,
     render_with: str | Path | None = None,
     target: CalibrationTarget | None = None,
-    robot_xml=None,
+    robot_xml: str | Path | None = None,
     depth_noise: bool = False,
     seed: int = 0,
     plant: PlantKind = PlantKind.KINEMATIC,
@@ -167,7 +168,7 @@ def run_check(
     tolerance_m: float = 0.02,
     min_markers: int = 4,
     expected_fov_deg: tuple[float, float] | None = None,
-    robot_xml=None,
+    robot_xml: str | Path | None = None,
 ) -> CheckResult:
     """Check the believed mount against the frame; write ``check.json`` + ``check.md`` +
     ``check_overlay.png`` to ``out`` if given (nothing on error)."""
@@ -216,7 +217,7 @@ def run_check(
 
 def draw_overlay(
     rgb: np.ndarray,
-    det,
+    det: Detections,
     target: CalibrationTarget,
     intrinsics: Intrinsics,
     base_T_cam: np.ndarray,
@@ -270,7 +271,13 @@ def draw_overlay(
 # --- fit -----------------------------------------------------------------------------------------
 
 
-def _errors_summary(frame, det, target, k, T) -> dict:
+def _errors_summary(
+    frame: RgbdFrame,
+    det: Detections,
+    target: CalibrationTarget,
+    k: Intrinsics,
+    T: np.ndarray,  # noqa: N803 - base_T_cam
+) -> dict:
     errs = marker_errors(frame, det, target, k, T)
     norms = [e.error_norm for e in errs]
     return {
@@ -289,7 +296,7 @@ def fit_report(
     k = inputs.frame.intrinsics
     before, after = inputs.believed_base_T_cam, res.fitted_base_T_cam
     old = inputs.mounts[inputs.camera]
-    rep = {
+    rep: dict[str, Any] = {
         "camera": inputs.camera,
         "source": inputs.frame.source,
         "mode": res.mode,
@@ -351,7 +358,7 @@ def fit_markdown(rep: dict) -> str:
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
 
-    def row(name, d, errs=None):
+    def row(name: str, d: dict, errs: dict | None = None) -> str:
         p = d.get("pose", d)
         e = (
             f"{errs['mean_marker_error_mm']:.1f} / {errs['max_marker_error_mm']:.1f}"
