@@ -75,8 +75,8 @@ from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.geometry import wrap_angle
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 from traj_vln_mj.robot import load_mounts
-from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.body_state import BodyState
+from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.model import body_state_mujoco
 from traj_vln_mj.scene import list_scenes, load_scene
 from traj_vln_mj.twin_api import (

@@ -397,9 +397,7 @@ def _fit_dead_band(
     return _set(profile, "command", key, round(value, 4)), f"{min(good):.3f}-{max(good):.3f}"
 
 
-def _sinusoid(
-    t: np.ndarray, y: np.ndarray, freqs: np.ndarray
-) -> list[tuple[float, float, float]]:
+def _sinusoid(t: np.ndarray, y: np.ndarray, freqs: np.ndarray) -> list[tuple[float, float, float]]:
     """Least squares ``a sin(wt) + b cos(wt) + c + d t`` per frequency: (explained variance of
     the sinusoid, amplitude, phase)."""
     out = []
