@@ -189,3 +189,14 @@ def test_load_log_reads_the_recorders_columns(tmp_path):
     path.write_text(json.dumps({"twists": {"columns": ["t", "x"], "values": []}}))
     with pytest.raises(ConfigError, match="columns"):
         load_log(path)
+
+
+@pytest.mark.parametrize("missing", ["twists", "odometry"])
+def test_log_from_dict_without_a_series_is_a_config_error(missing):
+    payload = {
+        "twists": {"columns": ["t", "vx", "vy", "wz"], "values": [[0, 0.1, 0, 0], [1, 0.1, 0, 0]]},
+        "odometry": {"columns": ["t", "x", "y", "yaw"], "values": [[0, 0, 0, 0], [1, 0.1, 0, 0]]},
+    }
+    del payload[missing]
+    with pytest.raises(ConfigError, match="no 'twists' and 'odometry'"):
+        log_from_dict(payload, "synthetic")
