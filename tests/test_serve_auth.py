@@ -254,11 +254,11 @@ class _FakeUvicorn:
 def _fake_serving(monkeypatch) -> _FakeUvicorn:
     import uvicorn
 
-    import traj_vln_mj.planners as planners
+    import traj_vln_mj.serve as serve
 
     fake = _FakeUvicorn()
     monkeypatch.setattr(uvicorn, "run", fake.run)
-    monkeypatch.setattr(planners, "make_planner", lambda spec, **options: _Counting())
+    monkeypatch.setattr(serve, "make_planner", lambda spec, **options: _Counting())
     return fake
 
 
