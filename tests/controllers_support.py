@@ -57,7 +57,7 @@ class TurnsOpenLoop(FollowerController):
 
     def request_turn(self, turn: TurnRequest) -> None:
         super().request_turn(turn)
-        self._limit = 0
+        self._corrections = self.config.max_corrections  # none left: the settled yaw stands
 
 
 class DeadBandNearWaypoints(FollowerController):
