@@ -13,6 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 from tiny_support import stage1_request, stage2_request
+from twin_support import wait_until
 
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.planners.auth import TOKEN_ENV, TokenError, client_token, server_tokens
@@ -293,7 +294,6 @@ def test_the_server_process_logs_each_client_by_name_and_never_a_token(tmp_path,
     """``python -m traj_vln_mj.serve`` itself (uvicorn's logs at info level included), serving a
     relay of an open in-process fake server so that no model has to load."""
     import socket
-    import time
 
     monkeypatch.delenv(TOKEN_ENV, raising=False)
     planner = _Counting()
@@ -312,13 +312,14 @@ def test_the_server_process_logs_each_client_by_name_and_never_a_token(tmp_path,
         )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):  # bounded: at most ~60 s
+
+        def healthy() -> bool:
             try:
-                if httpx.get(url + "/health", timeout=1).status_code == 200:
-                    break
+                return httpx.get(url + "/health", timeout=1).status_code == 200
             except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
+                return False
+
+        if not wait_until(healthy, 60.0, interval=0.2):
             pytest.fail(f"the server did not start: {log.read_text()}")
         for token, status in ((ROBOT, 200), (LAPTOP, 200), (WRONG, 401), (None, 401)):
             headers = {"Authorization": f"Bearer {token}"} if token else {}

@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.twin_support import wait_until
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.planners import wire
 from traj_vln_mj.planners.auth import server_tokens
@@ -142,11 +143,8 @@ class _CacheKeeping(_GatedBatch):
 
 def _until(predicate, what: str, timeout_s: float = 10.0) -> None:
     """Wait (bounded) until ``predicate()`` holds."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting until {what}")
-        time.sleep(0.002)
+    if not wait_until(predicate, timeout_s, interval=0.002):
+        pytest.fail(f"timed out waiting until {what}")
 
 
 class _Post(threading.Thread):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 import traceback
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
@@ -178,18 +179,19 @@ class Answer(NamedTuple):
     waypoints: Waypoints | None = None
 
 
-class ConversationIO:
+class ConversationIO(ABC):
     """Where a conversation's frames come from and what an attempt costs.
 
-    The defaults are an offline replay's: no truth for privileged planners, the planner asked
-    directly, an attempt takes its wall time, no clock, the robot never falls. The episode loop
+    A source gives :meth:`capture`; the other defaults are an offline replay's: no truth for
+    privileged planners, the planner asked directly, an attempt takes its wall time, no clock,
+    the robot never falls. The episode loop
     overrides them (simulated latency, capture from the frame source, the simulator's truth).
     """
 
+    @abstractmethod
     def capture(self, camera: str, *, depth: bool) -> Frame | None:
         """A frame of ``camera`` now, with the capture-time body state and odometry pose
         (None: no such frame; the call then ends EMPTY)."""
-        raise NotImplementedError
 
     def privileged(self, down: Frame | None, base_T_cam: np.ndarray | None) -> Privileged | None:
         """Simulator truth for privileged planners (None off simulation)."""
@@ -213,9 +215,11 @@ class ConversationIO:
 
     def seen(self, forward: Frame) -> None:
         """Stage 1 was answered on ``forward`` (the loop adds a video frame)."""
+        return None  # a replay records no video
 
     def spent(self, key: str, seconds: float) -> None:
         """``seconds`` of wall time went to ``key`` (``planning``)."""
+        return None  # a replay keeps no wall clock
 
 
 class Conversation:

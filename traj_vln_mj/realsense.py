@@ -34,6 +34,7 @@ import contextlib
 import math
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -152,7 +153,7 @@ def _identity_extrinsics(ext: Any) -> bool:
 # -- one device -----------------------------------------------------------------------------------
 
 
-class _Device:
+class _Device(ABC):
     """Common part of a live camera and a recording: profiles, intrinsics, frame assembly."""
 
     rs: Any
@@ -162,9 +163,9 @@ class _Device:
     depth_scale: float
     _align: Any | None
 
+    @abstractmethod
     def close(self) -> None:
         """Stop the device (each kind of device closes its own way)."""
-        raise NotImplementedError
 
     def _setup_profiles(self, colour_profile: Any, depth_profile: Any | None, scale: float) -> None:
         rs = self.rs
@@ -185,9 +186,9 @@ class _Device:
             if not aligned:
                 self._align = rs.align(rs.stream.color)
 
+    @abstractmethod
     def next(self) -> Frame:
         """The next frame (a recording) or the newest (a live camera)."""
-        raise NotImplementedError
 
     def _to_frame(self, colour: Any, depth: Any | None, frameset: Any | None = None) -> Frame:
         rs = self.rs

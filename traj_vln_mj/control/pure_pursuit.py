@@ -32,6 +32,7 @@ Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the b
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -229,7 +230,7 @@ class PathSettings(Protocol):
     def dead_band_margin(self) -> float: ...
 
 
-class PathController:
+class PathController(ABC):
     """What pure pursuit and the MPC share: the request, the believed response fed with what
     :meth:`sent` reports, and the finish of a stop or turn.
 
@@ -329,11 +330,13 @@ class PathController:
             return False
         return float(np.linalg.norm(self._path[-1] - pose[:2])) > self._reach
 
+    @abstractmethod
     def _path_command(self, pose: np.ndarray) -> Twist | None:
-        raise NotImplementedError
+        """The twist toward the plan from odometry ``pose``; None when it is reached."""
 
+    @abstractmethod
     def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
-        raise NotImplementedError
+        """The in-place turn toward odometry yaw ``target_yaw``; None when it is reached."""
 
     def _stop_in_time(self, twist: Twist, goal_base: np.ndarray) -> Twist | None:
         """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
