@@ -21,8 +21,10 @@ and :data:`~traj_vln_mj.outcomes.BAD_INPUT_EXIT` (2). The signal behaviour is th
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
+import io
 import sys
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -69,7 +71,30 @@ def parse(
         kwargs["description"] = description
     if default is not None:
         kwargs["default"] = default
-    return tyro.cli(cls, args=argv_or_sys(argv), **kwargs)
+    tyro_stderr = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(tyro_stderr):
+            parsed = tyro.cli(cls, args=argv_or_sys(argv), **kwargs)
+    except SystemExit as exc:
+        rejected = _config_error_in(exc)
+        if rejected is not None:
+            raise rejected from None  # one line (the caller's bad_input), not tyro's box
+        sys.stderr.write(tyro_stderr.getvalue())
+        raise
+    sys.stderr.write(tyro_stderr.getvalue())
+    return parsed
+
+
+def _config_error_in(exc: BaseException) -> TrajVlnError | None:
+    """The :class:`TrajVlnError` a config's own validation raised while tyro built it (tyro
+    reports a ``ValueError`` of a constructor in a box and exits 2; the error is in the exit's
+    context chain), or None (help, a usage error)."""
+    seen: BaseException | None = exc.__context__
+    while seen is not None:
+        if isinstance(seen, TrajVlnError):
+            return seen
+        seen = seen.__context__
+    return None
 
 
 def signal_context(signals: Signals) -> AbstractContextManager[None]:
@@ -173,16 +198,42 @@ def leaf_names(cls: type) -> list[str]:
     return [path[-1] for path, _ in _leaves(cls)]
 
 
+#: The marker of ``tyro.conf.Suppress`` (a field that is no flag).
+_SUPPRESS_MARKER = typing.get_args(tyro.conf.Suppress[int])[1]
+_ARG_CONFIG = type(tyro.conf.arg())
+
+
+def _flag_name(cls: type, f: dataclasses.Field[Any]) -> str | None:
+    """The flag name of field ``f`` of ``cls`` with underscores (its ``tyro.conf.arg(name=...)``
+    or the field's name), or None when it is ``tyro.conf.Suppress``-ed."""
+    hint = typing.get_type_hints(cls, include_extras=True).get(f.name)
+    if typing.get_origin(hint) is not typing.Annotated:
+        return f.name
+    name = f.name
+    for meta in typing.get_args(hint)[1:]:
+        if meta is _SUPPRESS_MARKER:
+            return None
+        given = getattr(meta, "name", None) if isinstance(meta, _ARG_CONFIG) else None
+        if isinstance(given, str):
+            name = given.replace("-", "_")
+    return name
+
+
 def flat_dict(obj: Any) -> dict[str, Any]:
-    """A dataclass with nested blocks as one flat ``{leaf name: value}`` dict (the shape the
-    entry points' flat argument dataclasses had: episode.json's ``config.run``)."""
+    """A dataclass with nested blocks as one flat ``{flag name: value}`` dict (the shape the
+    entry points' flat argument dataclasses had: episode.json's ``config.run``, deploy's
+    ``config.deploy``): a field renamed with ``tyro.conf.arg(name=...)`` is keyed by that name
+    (``iface``), a ``tyro.conf.Suppress``-ed one is left out."""
     out: dict[str, Any] = {}
     for f in dataclasses.fields(obj):
+        name = _flag_name(type(obj), f)
+        if name is None:
+            continue
         value = getattr(obj, f.name)
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             out.update(flat_dict(value))
         else:
-            out[f.name] = value
+            out[name] = value
     return out
 
 

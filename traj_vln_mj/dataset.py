@@ -49,7 +49,7 @@ import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import IO, Annotated, Any
 
 import numpy as np
 import tyro
@@ -247,16 +247,45 @@ def export_samples(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card = card or card_from_dict({"checkpoint": "unused"})
-    images = ImageConfig(
+    images = image_config(card, patch_multiple)
+    eps = episodes_to_export(scene, episodes, max_episodes)
+    teacher = make_planner(
+        "teacher", images=images, coord_scale=card.coord_scale, decimals=card.decimals
+    )
+    export = _Export(card, out, str(getattr(scene, "name", "scene")), every_actions)
+    interrupted: SignalInterrupt | None = None
+    world = build_world(scene, plant=plant, guard=guard, seed=config.seed)
+    try:
+        with (out / "samples.jsonl").open("a" if append else "w", encoding="utf-8") as fh:
+            export.run(world, teacher, config, eps, fh)
+    except SignalInterrupt as exc:
+        interrupted = exc
+    finally:
+        teacher.close()
+        world.close()
+    info = dataset_info(export, images, episodes=len(eps), plant=plant, guard=guard)
+    atomic_write_json(out / "dataset_info.json", info)
+    if interrupted is not None or received() is not None:
+        raise interrupted or SignalInterrupt(received() or 2)
+    return info
+
+
+def image_config(card: PolicyCard, patch_multiple: int) -> ImageConfig:
+    """The images the card's model sees (history, current, down), sides a multiple of
+    ``patch_multiple`` px."""
+    return ImageConfig(
         history_count=card.history_count,
         history_size=card.history_size,
         current_size=card.current_size,
         down_size=card.down_size,
         patch_multiple=patch_multiple,
     )
-    teacher = make_planner(
-        "teacher", images=images, coord_scale=card.coord_scale, decimals=card.decimals
-    )
+
+
+def episodes_to_export(
+    scene: Any, episodes: Iterable[Any] | None, max_episodes: int | None
+) -> list[Any]:
+    """``episodes`` (default the scene's), at most ``max_episodes``; none is a ConfigError."""
     eps = list(episodes if episodes is not None else scene.episodes)
     if max_episodes is not None:
         eps = eps[:max_episodes]
@@ -265,41 +294,52 @@ def export_samples(
             f"scene {getattr(scene, 'name', scene)!r} has no episodes to export; "
             "give an episodes file"
         )
-    scene_name = str(getattr(scene, "name", "scene"))
-    counts: dict[str, int] = {"trajectory": 0, "turn": 0, "stop": 0}
-    terminations: list[str] = []
-    jsonl = out / "samples.jsonl"
+    return eps
 
-    simulated = plant != "kinematic" or guard != "on"
-    world = build_world(scene, plant=plant, guard=guard) if simulated else scene
-    interrupted: SignalInterrupt | None = None
-    try:
-        with jsonl.open("a" if append else "w", encoding="utf-8") as fh:
-            for ep in eps:
-                checkpoint()  # between episodes: a signal ends the export, the record kept
-                sampler = _Sampler(card, out, scene_name, str(ep.episode_id), every_actions)
-                result = run_episode(world, teacher, config, episode=ep, on_call=sampler)
-                terminations.append(result.termination)
-                if result.termination == Termination.INTERRUPTED:
-                    break  # its samples are left out: the export holds whole episodes only
-                for s in sampler.samples:
-                    counts[s["kind"]] += 1
-                    fh.write(json.dumps(s, ensure_ascii=False) + "\n")
-            checkpoint()
-    except SignalInterrupt as exc:
-        interrupted = exc
-    finally:
-        teacher.close()
-        if world is not scene:
-            world.close()
-    info = {
+
+@dataclass
+class _Export:
+    """The episodes' samples as they are written: counts per kind and each termination."""
+
+    card: PolicyCard
+    out_dir: Path
+    scene_name: str
+    every_actions: int
+    counts: dict[str, int] = field(default_factory=lambda: {"trajectory": 0, "turn": 0, "stop": 0})
+    terminations: list[str] = field(default_factory=list)
+
+    def run(self, world: Any, teacher: Any, config: Any, eps: list[Any], fh: IO[str]) -> None:
+        """Each episode on ``world`` (reseeded by the loop), its samples appended to ``fh``; a
+        signal ends the export between episodes, an interrupted episode's samples left out."""
+        for ep in eps:
+            checkpoint()  # between episodes: a signal ends the export, the record kept
+            sampler = _Sampler(
+                self.card, self.out_dir, self.scene_name, str(ep.episode_id), self.every_actions
+            )
+            result = run_episode(world.episode_io(), teacher, config, episode=ep, on_call=sampler)
+            self.terminations.append(result.termination)
+            if result.termination == Termination.INTERRUPTED:
+                break  # its samples are left out: the export holds whole episodes only
+            for s in sampler.samples:
+                self.counts[s["kind"]] += 1
+                fh.write(json.dumps(s, ensure_ascii=False) + "\n")
+        checkpoint()
+
+
+def dataset_info(
+    export: _Export, images: ImageConfig, *, episodes: int, plant: str, guard: str
+) -> dict[str, Any]:
+    """``dataset_info.json``: format, counts, terminations, image sizes, the prompts' card and
+    the signal that ended the export early (None; the samples hold the finished episodes)."""
+    card = export.card
+    return {
         "format": "jsonl+images; messages in the Hugging Face multimodal chat format "
         "(see traj_vln_mj.dataset)",
-        "samples": sum(counts.values()),
-        "kinds": counts,
-        "episodes": len(eps),
-        "terminations": terminations,
-        "every_actions": every_actions,
+        "samples": sum(export.counts.values()),
+        "kinds": export.counts,
+        "episodes": episodes,
+        "terminations": export.terminations,
+        "every_actions": export.every_actions,
         "plant": plant,
         "guard": guard,
         "images": {
@@ -311,13 +351,8 @@ def export_samples(
         "coord_scale": card.coord_scale,
         "decimals": card.decimals,
         "card": str(card.source) if card.source else None,
-        # the signal that ended the export early (the samples hold the finished episodes)
         "signal": received_name(),
     }
-    atomic_write_json(out / "dataset_info.json", info)
-    if interrupted is not None or received() is not None:
-        raise interrupted or SignalInterrupt(received() or 2)
-    return info
 
 
 def read_samples(folder: str | Path) -> list[dict[str, Any]]:

@@ -63,7 +63,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, NamedTuple, cast
 
 import tyro
 
@@ -73,14 +73,19 @@ from traj_vln_mj.config_tree import ControllerBlock, EpisodeBlocks, TimingBlock,
 from traj_vln_mj.control.follower import FollowerConfig
 from traj_vln_mj.control.sdk_base import (
     ODOM_TOPIC,
-    WALKING_FSM_IDS,
     SdkBase,
     SdkBaseConfig,
     SdkError,
     import_sdk,
     topic_writers,
 )
-from traj_vln_mj.episode import EpisodeConfig, EpisodeIO, PlanningMode, run_episode
+from traj_vln_mj.episode import (
+    EpisodeConfig,
+    EpisodeIO,
+    EpisodeResult,
+    PlanningMode,
+    run_episode,
+)
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.frame_sources import FRAME_SOURCES
 from traj_vln_mj.frames import CameraSource
@@ -113,6 +118,12 @@ FAILURE_EXIT = 1
 DEFAULT_FRAMES_URL = "http://127.0.0.1:8766"
 
 
+#: The SDK base's settings as deploy's flags default them: the config's own defaults, but no
+#: interface: ``--iface`` is required (deploy never guesses the robot's network; the config's
+#: default ``lo`` is a local twin's).
+BASE_FLAG_DEFAULTS = SdkBaseConfig(interface=cast(str, tyro.MISSING))
+
+
 @dataclass(frozen=True, kw_only=True)
 class DeployArgs:
     """Run the Traj-VLN episode loop on a G1 (or its DDS twin) through the Unitree SDK."""
@@ -126,31 +137,19 @@ class DeployArgs:
     variable TRAJVLN_PLANNER_TOKEN); docs/deploy.md."""
     mounts: Path
     """The robot's calibrated camera mounts (e.g. fitted/mounts.toml from the extrinsics fit)."""
-    iface: str
-    """DDS network interface: the one on the robot's network (e.g. eth0); lo for a local twin."""
-    domain: int = 0
-    """DDS domain id (the robot: 0)."""
+    base: Annotated[
+        SdkBaseConfig, tyro.conf.OmitArgPrefixes, tyro.conf.arg(default=BASE_FLAG_DEFAULTS)
+    ]
+    """How the SDK base reaches the robot and what it allows: --iface (required), --domain,
+    --dry-run, the caps --max-vx --max-vy --max-wz, --command-duration, --odom-timeout,
+    --walking-fsm."""
     camera: Annotated[CameraSource | None, tyro.conf.EnumChoicesFromValues] = None
     """Frame source (required): realsense (the robot's cameras) or twin (a DDS twin's frames;
     they must come from the twin deploy commands)."""
     frames_url: str = DEFAULT_FRAMES_URL
     """The twin's frame server (--camera twin); the twin prints it."""
-    dry_run: bool = False
-    """Run the loop and log the twists, send nothing to the robot."""
     planner_timeout: float = 20.0
     """Seconds without a planner answer before StopMove (and the call fails); at most 120."""
-    odom_timeout: float = 0.5
-    """Seconds without odometry before StopMove (the episode then ends); at most 2."""
-    max_vx: float = 0.4
-    """Forward speed cap (m/s), at most the follower's 0.5."""
-    max_vy: float = 0.2
-    """Lateral speed cap (m/s), at most the follower's 0.3."""
-    max_wz: float = 0.6
-    """Yaw rate cap (rad/s), at most the follower's 0.8."""
-    command_duration: float = 0.25
-    """Seconds each SetVelocity stays valid (just above the control period); at most 1."""
-    walking_fsm: tuple[int, ...] = WALKING_FSM_IDS
-    """FSM ids in which the robot walks; deploy refuses to start in any other."""
     max_calls: int = 80
     """Most planner calls in the episode."""
     video: bool = True
@@ -473,8 +472,8 @@ def check_configuration(args: DeployArgs) -> Configuration:
             "DDS twin deploy commands)"
         )
     check_watchdog_bounds(
-        command_duration=args.command_duration,
-        odom_timeout=args.odom_timeout,
+        command_duration=args.base.command_duration,
+        odom_timeout=args.base.odom_timeout,
         planner_timeout=args.planner_timeout,
     )
     if not 0 < args.listen <= 10:
@@ -498,21 +497,12 @@ def check_configuration(args: DeployArgs) -> Configuration:
     if args.camera is CameraSource.REALSENSE:
         check_serials(mounts, _device_serials(args), str(args.mounts))
     defaults = FollowerConfig()
-    base_config = SdkBaseConfig(
-        interface=args.iface,
-        domain=args.domain,
-        walking_fsm_ids=tuple(args.walking_fsm),
-        max_vx=args.max_vx,
-        max_vy=args.max_vy,
-        max_wz=args.max_wz,
-        command_duration=args.command_duration,
-        odom_timeout=args.odom_timeout,
-        rpc_timeout=defaults.dt,  # never a command older than one control period
-        dry_run=args.dry_run,
-    )
+    # never a command older than one control period
+    base_config = replace(args.base, rpc_timeout=defaults.dt)
     base_config.check_caps(defaults)
+    caps = base_config  # the follower runs with the caps as its limits
     follower = dataclasses.replace(
-        defaults, max_vx=args.max_vx, max_vy=args.max_vy, max_wz=args.max_wz
+        defaults, max_vx=caps.max_vx, max_vy=caps.max_vy, max_wz=caps.max_wz
     )
     return Configuration(mounts, cameras, heights, base_config, follower, out, camera)
 
@@ -545,16 +535,17 @@ def prepare(args: DeployArgs) -> Prepared:
     frames = FRAME_SOURCES[checked.camera](args)
     mounts = check_frames(args, frames, checked.mounts, checked.heights)
     base = SdkBase(checked.base_config)  # DDS joined; nothing sent yet
-    writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, args.domain)
+    domain = args.base.domain
+    writers = check_one_robot(topic_writers(ODOM_TOPIC, args.listen), ODOM_TOPIC, domain)
     if args.camera is CameraSource.TWIN:
         identity = frames.identity()
-        check_frames_identity(identity, domain=args.domain, writers=writers)
-        frames.bind(args.domain, identity["instance"])
+        check_frames_identity(identity, domain=domain, writers=writers)
+        frames.bind(domain, identity["instance"])
     planner = _make_planner(args)  # a remote planner: its server must answer /health
 
     planner_config(planner)  # imports the VLM processor now (seconds), not on the way out
     fsm = base.require_walking()  # the first RPC (a query)
-    base.wait_odometry(max(2.0, args.odom_timeout))
+    base.wait_odometry(max(2.0, args.base.odom_timeout))
     _say(f"robot in FSM state {fsm}; planner {planner.name}; frames {args.camera}")
     return Prepared(base, checked.follower, mounts, frames, planner, checked.out)
 
@@ -579,10 +570,10 @@ def make_watchdog(args: DeployArgs, base: Any, watched: WatchedPlanner) -> Watch
         base,
         watched,
         planner_timeout=args.planner_timeout,
-        odom_timeout=args.odom_timeout,
+        odom_timeout=args.base.odom_timeout,
         health=http_health(args.planner) if _is_http(args.planner) else None,
         report=_say,
-        robot_check=lambda: robot_state_problem(base, tuple(args.walking_fsm)),
+        robot_check=lambda: robot_state_problem(base, args.base.walking_fsm_ids),
     )
 
 
@@ -609,85 +600,151 @@ def install_stop_first_handler(watchdog: Watchdog, base: Any) -> list[int]:
     return signals
 
 
+@dataclass
+class _EpisodeState:
+    """How far :func:`execute`'s episode got (filled in as it goes, read however it ended):
+    the recording opened, the result, the exit code and the error that ended the run."""
+
+    recording: RecordingWriter | None = None
+    result: EpisodeResult | None = None
+    code: int = FAILURE_EXIT
+    error: str | None = None
+
+
+class AskedIO(NamedTuple):
+    """What the episode drives (``io``: the robot, perhaps recorded) and asks (``planner``:
+    the watched planner, perhaps recorded; the watchdog keeps watching it)."""
+
+    io: EpisodeIO
+    planner: Planner
+
+
 def execute(args: DeployArgs, prepared: Prepared) -> int:
     """Run the episode; StopMove on every way out; write the run folder. Returns the exit code."""
 
-    base, follower, mounts, frames, planner, out = prepared
-
-    watched = WatchedPlanner(planner)
-    asked: Planner = watched  # what the episode asks (a recording wraps it)
-    watchdog = make_watchdog(args, base, watched)
-    code = FAILURE_EXIT
-    result = None
-    error = None
-    recording = None
-    signals = install_stop_first_handler(watchdog, base)
+    watched = WatchedPlanner(prepared.planner)
+    watchdog = make_watchdog(args, prepared.base, watched)
+    state = _EpisodeState()
+    signals = install_stop_first_handler(watchdog, prepared.base)
     try:
-        io = EpisodeIO(
-            plant=base,
-            frames=frames,
-            cameras=PinocchioCameras(mounts=mounts),
-            mounts=mounts,
-            believed=True,
-            scene=None,
-        )
-        if args.record is not None:
-            recording = RecordingWriter(
-                args.record, instruction=args.instruction, source="deploy", mounts=args.mounts
-            )
-            io = record_io(io, recording)
-            asked = RecordingPlanner(watched, recording)  # the watchdog keeps watching it
-        config = episode_config_of(args, follower)
-        rrd = None
-        if args.rerun:
-            rrd = EpisodeRecording(out / "episode.rrd", io)
-        watchdog.start()
-        result = run_episode(
-            io,
-            asked,
-            config,
-            instruction=args.instruction,
-            out_dir=out,
-            on_call=rrd.on_call if rrd is not None else None,
-            progress=_say,
-            run_config={
-                "deploy": {**cli.flat_dict(args), "out": out},
-                "config_tree": cli.config_tree(deploy=replace(args, out=out), episode=config),
-            },
-            video=args.video,
-        )
-        if rrd is not None and result.out_dir is not None:
-            rrd.finish(result, path=Path(result.out_dir) / "episode.rrd")
-        code = result.termination.exit_code
-        if result.calls and result.calls[-1].error and code != 0:
-            error = result.calls[-1].error  # e.g. robot_error: the robot link failed
-        _say(f"{result.termination}" + (f": {error}" if error else ""))
+        run_watched(args, prepared, watched, watchdog, state)
     except KeyboardInterrupt:
-        code = INTERRUPTED_EXIT
-        error = f"interrupted ({_signal_name(signals) or 'KeyboardInterrupt'})"
+        state.code = INTERRUPTED_EXIT
+        state.error = f"interrupted ({_signal_name(signals) or 'KeyboardInterrupt'})"
         _say("interrupted: StopMove sent")
     except Exception as exc:  # any failure: stop the robot, one line, exit 1
-        error = f"{type(exc).__name__}: {exc}"
-        _say(f"error: {error}; StopMove sent")
+        state.error = f"{type(exc).__name__}: {exc}"
+        _say(f"error: {state.error}; StopMove sent")
     finally:
-        watchdog.close()
-        stop_code = _stop_safely(base)
-        planner.close()
-        if recording is not None:
-            try:
-                recording.close()
-            except Exception as exc:  # noqa: BLE001 - the run folder is still written
-                _say(f"error: the recording {args.record} could not be finished: {exc}")
-    folder = Path(result.out_dir if result is not None and result.out_dir else out)
-    name = _signal_name(signals)
-    if name is not None and error is None:
-        error = f"interrupted ({name})"
-    write_deploy_log(
-        folder, base=base, watchdog=watchdog, error=error, stop_code=stop_code, signal_name=name
+        stop_code = shut_down(args, prepared, watchdog, state.recording)
+    write_records(prepared, watchdog, state, stop_code=stop_code, signal_name=_signal_name(signals))
+    return state.code
+
+
+def asked_io(
+    args: DeployArgs, prepared: Prepared, watched: WatchedPlanner, state: _EpisodeState
+) -> AskedIO:
+    """The robot's plant and frames, and the planner; with ``--record`` both recorded (the
+    recording is kept in ``state``, closed on the way out)."""
+    io = EpisodeIO(
+        plant=prepared.base,
+        frames=prepared.frames,
+        cameras=PinocchioCameras(mounts=prepared.mounts),
+        mounts=prepared.mounts,
+        believed=True,
+        scene=None,
     )
-    record_signal(folder / "episode.json", name)
+    if args.record is None:
+        return AskedIO(io, watched)
+    state.recording = RecordingWriter(
+        args.record, instruction=args.instruction, source="deploy", mounts=args.mounts
+    )
+    return AskedIO(record_io(io, state.recording), RecordingPlanner(watched, state.recording))
+
+
+def run_config_of(args: DeployArgs, prepared: Prepared, config: EpisodeConfig) -> dict[str, Any]:
+    """episode.json's ``config``: deploy's flags (``deploy``, flat, by flag name) and the
+    resolved config tree (the SDK base's config as it ran, ``rpc_timeout`` included)."""
+    resolved = replace(args, out=prepared.out, base=prepared.base.config)
+    return {
+        "deploy": {**cli.flat_dict(args), "out": prepared.out},
+        "config_tree": cli.config_tree(deploy=resolved, episode=config),
+    }
+
+
+def run_watched(
+    args: DeployArgs,
+    prepared: Prepared,
+    watched: WatchedPlanner,
+    watchdog: Watchdog,
+    state: _EpisodeState,
+) -> None:
+    """The episode with the watchdog running; its result, code and error go into ``state``."""
+    asked = asked_io(args, prepared, watched, state)
+    config = episode_config_of(args, prepared.follower)
+    rrd = EpisodeRecording(prepared.out / "episode.rrd", asked.io) if args.rerun else None
+    watchdog.start()
+    state.result = result = run_episode(
+        asked.io,
+        asked.planner,
+        config,
+        instruction=args.instruction,
+        out_dir=prepared.out,
+        on_call=rrd.on_call if rrd is not None else None,
+        progress=_say,
+        run_config=run_config_of(args, prepared, config),
+        video=args.video,
+    )
+    if rrd is not None and result.out_dir is not None:
+        rrd.finish(result, path=Path(result.out_dir) / "episode.rrd")
+    state.code = result.termination.exit_code
+    if result.calls and result.calls[-1].error and state.code != 0:
+        state.error = result.calls[-1].error  # e.g. robot_error: the robot link failed
+    _say(f"{result.termination}" + (f": {state.error}" if state.error else ""))
+
+
+def shut_down(
+    args: DeployArgs, prepared: Prepared, watchdog: Watchdog, recording: RecordingWriter | None
+) -> int | None:
+    """The way out, however the episode ended: the watchdog stopped, StopMove sent, the planner
+    closed, the recording finished (a failure there is reported, never raised). Returns the
+    final StopMove's code."""
+    watchdog.close()
+    stop_code = _stop_safely(prepared.base)
+    prepared.planner.close()
+    if recording is not None:
+        try:
+            recording.close()
+        except Exception as exc:  # noqa: BLE001 - the run folder is still written
+            _say(f"error: the recording {args.record} could not be finished: {exc}")
+    return stop_code
+
+
+def write_records(
+    prepared: Prepared,
+    watchdog: Watchdog,
+    state: _EpisodeState,
+    *,
+    stop_code: int | None,
+    signal_name: str | None,
+) -> None:
+    """``deploy.json`` and episode.json's ``signal`` in the run folder (the episode's, else
+    ``--out``); prints the folder."""
+    result = state.result
+    folder = Path(result.out_dir if result is not None and result.out_dir else prepared.out)
+    error = state.error
+    if signal_name is not None and error is None:
+        error = f"interrupted ({signal_name})"
+    write_deploy_log(
+        folder,
+        base=prepared.base,
+        watchdog=watchdog,
+        error=error,
+        stop_code=stop_code,
+        signal_name=signal_name,
+    )
+    record_signal(folder / "episode.json", signal_name)
     print(folder)
-    return code
 
 
 def _signal_name(signals: list[int]) -> str | None:

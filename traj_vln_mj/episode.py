@@ -24,6 +24,7 @@ moves (the paper's pixel-goal evaluation). How an episode ends is a
 from __future__ import annotations
 
 import math
+import numbers
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -63,7 +64,7 @@ from traj_vln_mj.episode_log import (
     turn_record,
     waypoint_error,
 )
-from traj_vln_mj.errors import EpisodeError, PlantError, UnreachableGoalError
+from traj_vln_mj.errors import ConfigError, EpisodeError, PlantError, UnreachableGoalError
 from traj_vln_mj.execution import Execution, stand_plan
 from traj_vln_mj.geometry import (
     invert_transform,
@@ -161,6 +162,10 @@ class EpisodeConfig:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
 
     def __post_init__(self) -> None:
+        for name in ("max_calls", "waypoints_per_call", "max_moves_per_call"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
         try:
             object.__setattr__(self, "execution", ExecutionMode(self.execution))
         except ValueError:
@@ -180,9 +185,6 @@ class EpisodeConfig:
     def latency(self) -> PlannerLatency:
         """The parsed :attr:`planner_latency`."""
         return self._latency  # type: ignore[attr-defined]
-        for name in ("max_calls", "waypoints_per_call", "max_moves_per_call"):
-            if getattr(self, name) < 1:
-                raise EpisodeError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass

@@ -44,7 +44,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple
@@ -212,21 +212,36 @@ def parse_velocity(parameter: str) -> tuple[Twist, float]:
 class TwinConfig:
     """Settings of the twin (see the module docstring). ``rate_hz``: simulation steps per second;
     ``*_hz``: topic rates (:data:`DEFAULT_RATES_HZ`; a topic repeats the latest simulated state
-    between steps); ``limits``: the controller's speed limits and dead band."""
+    between steps); ``limits``: the controller's speed limits and dead band.
 
-    interface: str = "lo"
+    Embedded by the twin's command line (:class:`TwinArgs`): the ``tyro.conf.arg`` names are
+    its flags (``--iface``, ``--walking-fsm``, ``--fsm``); ``frames`` is the inverted
+    ``--no-frames`` of :class:`TwinArgs`, ``limits`` no flag."""
+
+    interface: Annotated[str, tyro.conf.arg(name="iface")] = "lo"
+    """DDS network interface (lo: this machine only)."""
     domain: int = 0
+    """DDS domain id (0..232); use a unique one per test."""
     rate_hz: float = 50.0
-    walking_fsm_ids: tuple[int, ...] = WALKING_FSM_IDS
-    start_fsm: int = DEFAULT_START_FSM
-    frames: bool = True
+    """Simulation rate (Hz, >= 50)."""
+    walking_fsm_ids: Annotated[tuple[int, ...], tyro.conf.arg(name="walking_fsm")] = WALKING_FSM_IDS
+    """FSM ids in which SetVelocity is accepted."""
+    start_fsm: Annotated[int, tyro.conf.arg(name="fsm")] = DEFAULT_START_FSM
+    """FSM id at start (1: damping; 500: already walking)."""
+    frames: tyro.conf.Suppress[bool] = True
     frames_port: int = DEFAULT_FRAMES_PORT
+    """TCP port of the frame server on 127.0.0.1 (0: any free one; the URL is printed)."""
     start: tuple[float, float, float] | None = None
+    """Start pose X Y YAW (world m, rad); default the scene's."""
     odom_hz: float = DEFAULT_RATES_HZ["odom"]
+    """rt/odommodestate rate (Hz; the robot's: about 500)."""
     lf_odom_hz: float = DEFAULT_RATES_HZ["lf_odom"]
+    """rt/lf/odommodestate rate (Hz; the robot's: about 20)."""
     lowstate_hz: float = DEFAULT_RATES_HZ["lowstate"]
+    """rt/lowstate rate (Hz; the robot's: 500, lower here for the CPU)."""
     fsm_hz: float = DEFAULT_RATES_HZ["fsm"]
-    limits: SpeedLimits = G1_SPEED_LIMITS
+    """FSM state topic (rt/sportmodestate) rate (Hz; assumed)."""
+    limits: tyro.conf.Suppress[SpeedLimits] = G1_SPEED_LIMITS
 
     def __post_init__(self) -> None:
         if not self.rate_hz >= 50.0:
@@ -760,7 +775,7 @@ class TwinPlant(StrEnum):
     PHYSICS = "physics"
 
 
-@dataclass(kw_only=True)
+@dataclass(frozen=True, kw_only=True)
 class TwinArgs:
     """The simulated G1 behind the Unitree SDK's DDS interface (loopback by default)."""
 
@@ -771,34 +786,18 @@ class TwinArgs:
     guard: Annotated[Guard, tyro.conf.EnumChoicesFromValues] = Guard.ON
     """Simulation-only safety net: on keeps the robot off obstacles before contact; off lets it
     touch them (it stops at the bump; physics: collides and may trip)."""
-    iface: str = "lo"
-    """DDS network interface (lo: this machine only)."""
-    domain: int = 0
-    """DDS domain id (0..232); use a unique one per test."""
     out: Path = Path("twin_out")
     """Folder for commands.jsonl (every command received)."""
-    rate_hz: float = 50.0
-    """Simulation rate (Hz, >= 50)."""
-    odom_hz: float = DEFAULT_RATES_HZ["odom"]
-    """rt/odommodestate rate (Hz; the robot's: about 500)."""
-    lf_odom_hz: float = DEFAULT_RATES_HZ["lf_odom"]
-    """rt/lf/odommodestate rate (Hz; the robot's: about 20)."""
-    lowstate_hz: float = DEFAULT_RATES_HZ["lowstate"]
-    """rt/lowstate rate (Hz; the robot's: 500, lower here for the CPU)."""
-    fsm_hz: float = DEFAULT_RATES_HZ["fsm"]
-    """FSM state topic (rt/sportmodestate) rate (Hz; assumed)."""
-    fsm: int = DEFAULT_START_FSM
-    """FSM id at start (1: damping; 500: already walking)."""
-    walking_fsm: tuple[int, ...] = WALKING_FSM_IDS
-    """FSM ids in which SetVelocity is accepted."""
-    start: tuple[float, float, float] | None = None
-    """Start pose X Y YAW (world m, rad); default the scene's."""
     mounts: Path | None = None
     """Camera mounts TOML the twin renders with (the TRUE mounts; default assets/g1/mounts.toml)."""
-    frames_port: int = DEFAULT_FRAMES_PORT
-    """TCP port of the frame server on 127.0.0.1 (0: any free one; the URL is printed)."""
+    twin: Annotated[TwinConfig, tyro.conf.OmitArgPrefixes] = TwinConfig()
+    """The twin's DDS, rates, FSM, frame server and start pose."""
     no_frames: bool = False
     """Do not serve camera frames."""
+
+    def config(self) -> TwinConfig:
+        """The twin's settings: :attr:`twin` with ``--no-frames`` (the inverted flag) applied."""
+        return replace(self.twin, frames=not self.no_frames)
 
 
 def _parse(argv: list[str] | None) -> TwinArgs:
@@ -806,38 +805,41 @@ def _parse(argv: list[str] | None) -> TwinArgs:
     return cli.parse(TwinArgs, argv, description=desc, prog="python -m traj_vln_mj.twin")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point: serve until SIGINT / SIGTERM (the twin's own graceful stop,
-    :data:`cli.Signals.OWN`); 0 on a clean stop, 2 on bad input."""
-    try:
-        args = _parse(argv)
-        import_sdk()
-        config = TwinConfig(
-            interface=args.iface,
-            domain=args.domain,
-            rate_hz=args.rate_hz,
-            walking_fsm_ids=tuple(args.walking_fsm),
-            start_fsm=args.fsm,
-            frames=not args.no_frames,
-            frames_port=args.frames_port,
-            start=args.start,
-            odom_hz=args.odom_hz,
-            lf_odom_hz=args.lf_odom_hz,
-            lowstate_hz=args.lowstate_hz,
-            fsm_hz=args.fsm_hz,
-        )
-        twin = build_twin(
-            args.scene,
-            config=config,
-            out_dir=args.out,
-            plant=PlantKind(args.plant.value),
-            mounts=args.mounts,
-            guard=args.guard,
-        )
-        twin.start()
-    except (TrajVlnError, SdkError) as exc:
-        print(f"error: {exc}", file=sys.stderr)  # SdkError is no TrajVlnError: same line
-        return BAD_INPUT_EXIT
+def start_twin(args: TwinArgs) -> Twin:
+    """The twin of ``args`` built and serving (one-line errors: bad input, the SDK missing)."""
+    import_sdk()
+    twin = build_twin(
+        args.scene,
+        config=args.config(),
+        out_dir=args.out,
+        plant=PlantKind(args.plant.value),
+        mounts=args.mounts,
+        guard=args.guard,
+    )
+    twin.start()
+    return twin
+
+
+def ready_line(twin: Twin, args: TwinArgs) -> str:
+    """The one JSON line printed on stdout once the twin serves (see the module docstring)."""
+    config = twin.config
+    return json.dumps(
+        {
+            "ready": True,
+            "frames_url": twin.frames_url,
+            "domain": config.domain,
+            "interface": config.interface,
+            "rate_hz": config.rate_hz,
+            "fsm": twin.fsm,
+            "commands": str(args.out / "commands.jsonl"),
+            **twin.identity(),
+        }
+    )
+
+
+def serve_until_signal(twin: Twin, ready: str) -> None:
+    """Print ``ready`` (once the handlers are in: a signal right after it stops gracefully), serve
+    until SIGINT / SIGTERM, then close the twin and leave the DDS domain."""
     done = threading.Event()
 
     def _stop(signum: int, frame: object) -> None:  # noqa: ARG001
@@ -845,27 +847,25 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    print(
-        json.dumps(
-            {
-                "ready": True,
-                "frames_url": twin.frames_url,
-                "domain": config.domain,
-                "interface": config.interface,
-                "rate_hz": config.rate_hz,
-                "fsm": twin.fsm,
-                "commands": str(args.out / "commands.jsonl"),
-                **twin.identity(),
-            }
-        ),
-        flush=True,
-    )
+    print(ready, flush=True)
     try:
         while not done.wait(0.5):
             pass
     finally:
         twin.close()
         leave_domain()  # its writers vanish from the domain now, not after the lease
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: serve until SIGINT / SIGTERM (the twin's own graceful stop,
+    :data:`cli.Signals.OWN`); 0 on a clean stop, 2 on bad input."""
+    try:
+        args = _parse(argv)
+        twin = start_twin(args)
+    except (TrajVlnError, SdkError) as exc:
+        print(f"error: {exc}", file=sys.stderr)  # SdkError is no TrajVlnError: same line
+        return BAD_INPUT_EXIT
+    serve_until_signal(twin, ready_line(twin, args))
     return 0
 
 

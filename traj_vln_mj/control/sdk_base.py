@@ -28,9 +28,10 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Annotated, Any, NamedTuple
 
 import numpy as np
+import tyro
 
 from traj_vln_mj.control.base import PlantKind, PlantStep
 from traj_vln_mj.control.follower import FollowerConfig, Twist
@@ -367,18 +368,31 @@ class SdkBaseConfig:
     :meth:`SdkBase.odometry` raises. ``rpc_timeout``: seconds the SDK waits for a
     ``SetVelocity`` answer, at most the control period (:meth:`check_caps`): a command whose
     answer has not come by then is followed by ``StopMove``.
+
+    Embedded by ``deploy``'s command line (:class:`~traj_vln_mj.deploy.DeployArgs`): the
+    ``tyro.conf.arg`` names are its flags (``--iface``, ``--walking-fsm``); ``rpc_timeout`` is
+    no flag (deploy sets it to the control period).
     """
 
-    interface: str = "lo"
+    interface: Annotated[str, tyro.conf.arg(name="iface")] = "lo"
+    """DDS network interface: the one on the robot's network (e.g. eth0); lo for a local twin."""
     domain: int = 0
-    walking_fsm_ids: tuple[int, ...] = WALKING_FSM_IDS
+    """DDS domain id (the robot: 0)."""
+    walking_fsm_ids: Annotated[tuple[int, ...], tyro.conf.arg(name="walking_fsm")] = WALKING_FSM_IDS
+    """FSM ids in which the robot walks; deploy refuses to start in any other."""
     max_vx: float = 0.4
+    """Forward speed cap (m/s), at most the follower's 0.5."""
     max_vy: float = 0.2
+    """Lateral speed cap (m/s), at most the follower's 0.3."""
     max_wz: float = 0.6
+    """Yaw rate cap (rad/s), at most the follower's 0.8."""
     command_duration: float = 0.25
+    """Seconds each SetVelocity stays valid (just above the control period); at most 1."""
     odom_timeout: float = 0.5
-    rpc_timeout: float = 0.1
+    """Seconds without odometry before StopMove (the episode then ends); at most 2."""
+    rpc_timeout: tyro.conf.Suppress[float] = 0.1
     dry_run: bool = False
+    """Run the loop and log the twists, send nothing to the robot."""
 
     def __post_init__(self) -> None:
         for name in ("max_vx", "max_wz", "command_duration", "odom_timeout", "rpc_timeout"):

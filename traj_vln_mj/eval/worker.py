@@ -25,7 +25,7 @@ from traj_vln_mj.control.base import PlantKind
 from traj_vln_mj.control.guard import Guard
 from traj_vln_mj.control.profile_ranges import draw_profile
 from traj_vln_mj.control.response import ResponsePlant
-from traj_vln_mj.episode import EpisodeConfig, run_episode
+from traj_vln_mj.episode import EpisodeConfig, EpisodeResult, run_episode
 from traj_vln_mj.eval.jobs import Job
 from traj_vln_mj.eval.results import SCHEMA
 from traj_vln_mj.faults.conditions import apply_conditions
@@ -200,46 +200,7 @@ class EvalWorker:
         record["worker"] = f"{os.uname().nodename}:{os.getpid()}"
         t0 = time.perf_counter()
         try:
-            world = self._world_for(job)
-            if job.profile is not None:
-                record["profile_values"] = self._use_profile(world, job.profile)
-            elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
-                apply_conditions(
-                    world, self.settings.response_profile, self.settings.unmapped_boxes
-                )
-            validate_episode(
-                job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
-            )
-            config = replace(
-                self.settings.episode, waypoints_per_call=job.waypoints_per_call, seed=job.seed
-            )
-            _reseed(world, job.seed)
-            out_dir = None
-            if self.settings.runs_dir is not None:
-                out_dir = (
-                    Path(self.settings.runs_dir)
-                    / job.scene
-                    / job.episode_id
-                    / (f"w{job.waypoints_per_call}")
-                )
-                if job.profile is not None:
-                    out_dir = out_dir / f"p{job.profile}"
-            recording = None
-            if out_dir is not None and self.settings.rerun:
-                recording = EpisodeRecording(
-                    out_dir / "episode.rrd", world, believed_mounts=self.settings.believed_mounts
-                )
-            result = run_episode(
-                world.episode_io(self.settings.believed_mounts),
-                self.planner,
-                config,
-                episode=job.episode,
-                out_dir=out_dir,
-                video=self.settings.video,
-                on_call=recording.on_call if recording is not None else None,
-            )
-            if recording is not None and result.out_dir is not None:
-                recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
+            result = self._run_episode(job, record)
         except _SceneUnavailableError as exc:
             record.update(status="error", error=str(exc))
         except Exception as exc:
@@ -247,24 +208,58 @@ class EvalWorker:
                 status="error", error=_describe(exc), traceback=traceback.format_exc(limit=20)
             )
         else:
-            record.update(
-                status="ok",
-                termination=result.termination,
-                falls=result.falls,
-                contacts=len(getattr(result, "contact_times", ())),
-                metrics=result.metrics.as_dict() if result.metrics is not None else None,
-                run_dir=str(result.out_dir) if result.out_dir is not None else None,
-            )
-            if result.metrics is None:
-                record.update(status="error", error="the episode has no goal, so no metrics")
-            elif result.termination is Termination.PLANNER_ERROR:
-                # the planner raised: the episode is recorded, and it counts as failed
-                last = result.calls[-1]
-                record.update(status="error", error=last.error, traceback=last.error_traceback)
+            record.update(result_fields(result))
         if record["status"] != "ok" and record.get("start_geodesic_m") is None:
             record["start_geodesic_m"] = self._start_geodesic(job)
         record["wall_s"] = round(time.perf_counter() - t0, 4)
         return record
+
+    def _prepared_world(self, job: Job, record: dict[str, Any]) -> Any:
+        """The job's world with its conditions (a profile draw, recorded in ``record``, or the
+        fault suite's response profile and unmapped boxes), its episode validated on it."""
+        world = self._world_for(job)
+        if job.profile is not None:
+            record["profile_values"] = self._use_profile(world, job.profile)
+        elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
+            apply_conditions(world, self.settings.response_profile, self.settings.unmapped_boxes)
+        validate_episode(
+            job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
+        )
+        return world
+
+    def _out_dir(self, job: Job) -> Path | None:
+        """The job's run folder (``runs_dir/SCENE/EPISODE/wN[/pK]``), None without runs_dir."""
+        if self.settings.runs_dir is None:
+            return None
+        out_dir = Path(self.settings.runs_dir) / job.scene / job.episode_id
+        out_dir = out_dir / f"w{job.waypoints_per_call}"
+        return out_dir / f"p{job.profile}" if job.profile is not None else out_dir
+
+    def _run_episode(self, job: Job, record: dict[str, Any]) -> EpisodeResult:
+        """The job's episode on its world (reseeded from the job), recorded as asked."""
+        world = self._prepared_world(job, record)
+        config = replace(
+            self.settings.episode, waypoints_per_call=job.waypoints_per_call, seed=job.seed
+        )
+        _reseed(world, job.seed)
+        out_dir = self._out_dir(job)
+        recording = None
+        if out_dir is not None and self.settings.rerun:
+            recording = EpisodeRecording(
+                out_dir / "episode.rrd", world, believed_mounts=self.settings.believed_mounts
+            )
+        result = run_episode(
+            world.episode_io(self.settings.believed_mounts),
+            self.planner,
+            config,
+            episode=job.episode,
+            out_dir=out_dir,
+            video=self.settings.video,
+            on_call=recording.on_call if recording is not None else None,
+        )
+        if recording is not None and result.out_dir is not None:
+            recording.finish(result, path=Path(result.out_dir) / "episode.rrd")
+        return result
 
     def _use_profile(self, world: Any, index: int) -> dict[str, float]:
         """Give the world's response plant profile draw ``index``; returns the drawn values."""
@@ -305,6 +300,25 @@ class _SceneUnavailableError(Exception):
 def _describe(exc: BaseException, context: str | None = None) -> str:
     text = f"{type(exc).__name__}: {exc}"
     return f"{context}: {text}" if context else text
+
+
+def result_fields(result: EpisodeResult) -> dict[str, Any]:
+    """The fields of a finished episode's record: ``status`` ok with its measures, or error
+    (no goal, so no metrics; or the planner raised: recorded, and counted as failed)."""
+    fields: dict[str, Any] = {
+        "status": "ok",
+        "termination": result.termination,
+        "falls": result.falls,
+        "contacts": len(getattr(result, "contact_times", ())),
+        "metrics": result.metrics.as_dict() if result.metrics is not None else None,
+        "run_dir": str(result.out_dir) if result.out_dir is not None else None,
+    }
+    if result.metrics is None:
+        fields.update(status="error", error="the episode has no goal, so no metrics")
+    elif result.termination is Termination.PLANNER_ERROR:
+        last = result.calls[-1]
+        fields.update(status="error", error=last.error, traceback=last.error_traceback)
+    return fields
 
 
 def base_record(job: Job, attempt: int) -> dict[str, Any]:
