@@ -12,6 +12,9 @@ from tiny_support import tiny_card
 from traj_vln_mj.dataset import call_actions, export_samples, main, read_samples
 from traj_vln_mj.grammar import parse_stage1, parse_trajectory
 
+# the export drives the loop through world.episode_io(), not run_episode's deprecated scene form
+pytestmark = pytest.mark.filterwarnings("error:run_episode:DeprecationWarning")
+
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
