@@ -7,7 +7,9 @@ import ast
 import dataclasses
 import signal
 import typing
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -117,7 +119,9 @@ def test_twin_no_frames_keeps_its_meaning() -> None:
         (twin._parse, ["plain_room", "--rate-hz", "10"], "twin rate_hz must be >= 50"),
     ],
 )
-def test_an_embedded_configs_own_check_is_one_config_error(parse, argv, message) -> None:
+def test_an_embedded_configs_own_check_is_one_config_error(
+    parse: Callable[[list[str]], Any], argv: list[str], message: str
+) -> None:
     """A value the embedded config refuses comes out of the parse as its ConfigError (the entry
     point prints it as one line), not as tyro's boxed usage error."""
     with pytest.raises(ConfigError, match=message) as exc:
@@ -125,7 +129,9 @@ def test_an_embedded_configs_own_check_is_one_config_error(parse, argv, message)
     assert "\n" not in str(exc.value)
 
 
-def test_deploy_and_twin_refuse_a_bad_config_value_in_one_line(capsys) -> None:
+def test_deploy_and_twin_refuse_a_bad_config_value_in_one_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     """The entry points themselves: one ``error:`` line on stderr and exit 2."""
     assert twin.main(["plain_room", "--odom-hz", "0"]) == 2
     sigterm = signal.getsignal(signal.SIGTERM)  # deploy's main installs its own

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from traj_vln_mj.config_tree import EpisodeBlock, EpisodeBlocks, episode_config
@@ -13,8 +15,9 @@ from traj_vln_mj.errors import ConfigError
 @pytest.mark.parametrize("value", [0, -3])
 def test_a_count_below_one_is_refused_naming_the_field(name: str, value: int) -> None:
     """0 or a negative count is a ConfigError at construction, one line saying >= 1 is valid."""
+    kwargs: dict[str, Any] = {name: value}
     with pytest.raises(ConfigError) as exc:
-        EpisodeConfig(**{name: value})
+        EpisodeConfig(**kwargs)
     assert str(exc.value) == f"{name} must be an integer >= 1, got {value}"
 
 
@@ -22,6 +25,7 @@ def test_one_and_more_are_accepted_and_non_integers_refused() -> None:
     """1 is the least valid count; a float or a bool is no count."""
     assert EpisodeConfig(max_calls=1, waypoints_per_call=1, max_moves_per_call=1).max_calls == 1
     assert EpisodeConfig(waypoints_per_call=5).waypoints_per_call == 5
+    bad: Any
     for bad in (1.5, True):
         with pytest.raises(ConfigError, match="waypoints_per_call must be an integer >= 1"):
             EpisodeConfig(waypoints_per_call=bad)
