@@ -88,7 +88,11 @@ def bench_episodes(world, episodes, config: EpisodeConfig | None = None) -> dict
     split = {"rendering": 0.0, "planning": 0.0, "control": 0.0}
     for ep in episodes:
         result = run_episode(
-            world, make_planner("teacher"), config or EpisodeConfig(), episode=ep, video=False
+            world.episode_io(),
+            make_planner("teacher"),
+            config or EpisodeConfig(),
+            episode=ep,
+            video=False,
         )
         sim += result.metrics.sim_time_s
         wall += result.timing["total"]
@@ -118,7 +122,7 @@ def bench_rerun_overhead(world, episodes) -> dict[str, float]:
                 t0 = time.perf_counter()
                 recording = EpisodeRecording(Path(tmp) / f"{k}.rrd", world) if rerun else None
                 result = run_episode(
-                    world,
+                    world.episode_io(),
                     make_planner("teacher"),
                     EpisodeConfig(),
                     episode=ep,
