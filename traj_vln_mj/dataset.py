@@ -63,6 +63,8 @@ from traj_vln_mj.config_tree import (
     TimingBlock,
     episode_config,
 )
+from traj_vln_mj.control.base import PlantKind
+from traj_vln_mj.control.guard import Guard
 from traj_vln_mj.episode import PlanningMode, run_episode
 from traj_vln_mj.errors import ConfigError, TrajVlnError
 from traj_vln_mj.image_io import atomic_write_png
@@ -228,8 +230,8 @@ def export_samples(
     config: Any = None,
     max_episodes: int | None = None,
     append: bool = False,
-    plant: str = "kinematic",
-    guard: str = "on",
+    plant: PlantKind = PlantKind.KINEMATIC,
+    guard: Guard = Guard.ON,
     planner_latency: str = "0",
     planning: str = "sync",
 ) -> dict[str, Any]:
@@ -327,7 +329,7 @@ class _Export:
 
 
 def dataset_info(
-    export: _Export, images: ImageConfig, *, episodes: int, plant: str, guard: str
+    export: _Export, images: ImageConfig, *, episodes: int, plant: PlantKind, guard: Guard
 ) -> dict[str, Any]:
     """``dataset_info.json``: format, counts, terminations, image sizes, the prompts' card and
     the signal that ended the export early (None; the samples hold the finished episodes)."""
@@ -340,8 +342,8 @@ def dataset_info(
         "episodes": episodes,
         "terminations": export.terminations,
         "every_actions": export.every_actions,
-        "plant": plant,
-        "guard": guard,
+        "plant": PlantKind(plant).value,
+        "guard": Guard(guard).value,
         "images": {
             "history_count": images.history_count,
             "history_size": list(images.rounded(images.history_size)),
