@@ -194,3 +194,47 @@ def test_a_turn_is_judged_once_its_heading_is_steady() -> None:
     assert 0.1 * first_move == pytest.approx(4.0, abs=0.15)
     move = creeping[first_move]
     assert move is not None and move.wz < 0  # back toward 15 deg
+
+
+def _turn_against_furniture(gain: float, seconds: float = 60.0) -> tuple[float, int]:
+    """FollowerController turning 30 degrees in place on a fake plant whose odometry yaw moves
+    by the commanded ``wz * dt`` with no latency (the believed profile expects some, so the turn
+    stops short and corrections follow); once the robot first holds still, its arm brushes a box
+    every period and the yaw moves ``gain`` times the commanded. Returns the settled error (deg)
+    and the number of corrections (runs of turning twists after the first hold)."""
+    controller = FollowerController(profile=load_response_profile())
+    controller.request_turn(TurnRequest(angle_rad=math.radians(30.0), from_yaw_rad=0.0))
+    yaw, contacts, corrections, dt = 0.0, 0, 0, controller.dt
+    held = moving = False
+    for k in range(round(seconds / dt)):
+        pose = np.array([0.0, 0.0, yaw])
+        state = ControlInput(t_s=k * dt, odom_pose=pose, body=None, settled=True, contacts=contacts)
+        twist = controller.step(state)
+        if twist is None:
+            return math.degrees(abs(math.radians(30.0) - yaw)), corrections
+        controller.sent(twist, dt)
+        turning = twist.wz != 0.0
+        held = held or not turning
+        corrections += int(held and turning and not moving)
+        moving = turning
+        yaw += (gain if held else 1.0) * twist.wz * dt
+        contacts += int(held)  # touching from the first hold on
+    raise AssertionError("the turn never finished")
+
+
+def test_touching_furniture_while_turning_slowly_in_place_does_not_end_the_corrections() -> None:
+    """A slow in-place correction that touches furniture but turns the robot is no collision
+    course: the corrections go on until the turn settles within half the accepted
+    max(2 deg, 5 %) (before, the first touching slow correction ended them, the turn left off by
+    degrees). One that touches and gets nowhere (the body is held) ends them after
+    ``max_touch_stalls`` (3) tries, not ``max_corrections`` (20)."""
+    error, corrections = _turn_against_furniture(gain=0.5)
+    assert error <= 1.0 and corrections >= 2, (error, corrections)
+    error, corrections = _turn_against_furniture(gain=0.0)
+    stalls = FollowerController.Config().max_touch_stalls
+    assert stalls == 3 and corrections == stalls and error > 2.0, (error, corrections)
+
+
+def test_a_touch_stall_count_below_one_is_refused() -> None:
+    with pytest.raises(ConfigError, match="max_touch_stalls must be >= 1, got 0"):
+        FollowerController.Config(max_touch_stalls=0)

@@ -22,8 +22,11 @@ response profile is given (not on the kinematic plant, which has neither latency
   otherwise than believed) or the body touched something (``ControlInput.contacts`` grew);
   from then on corrections are slow timed turns (just above the believed dead band, for the
   periods the angle needs at the gain last observed: a turn stopped on odometry would end
-  before the feet step, the pelvis twisting over them and settling back); a slow correction
-  that touches ends the corrections.
+  before the feet step, the pelvis twisting over them and settling back). A touch while
+  turning slowly in place is no collision course (an arm brushing furniture): the corrections
+  go on; a slow correction that touched and did not bring the settled yaw at least 10 % nearer
+  the target counts as a stall, and ``max_touch_stalls`` stalls end the corrections (the body is
+  held).
 
 Frames and units as in the protocol: odometry poses (x, y, yaw) m / rad, twists in the base
 frame now (m/s, rad/s).
@@ -90,19 +93,25 @@ class FollowerController:
         (stop in time for the believed latency and coast; off: stop when there), ``max_steps``
         control periods at most per follow, turn or correction; a turn is judged once its
         heading stayed steady for ``heading_hold_s`` seconds, waiting at most
-        ``heading_wait_s`` seconds."""
+        ``heading_wait_s`` seconds; ``max_touch_stalls`` slow corrections that touched
+        something and got nowhere end a turn's corrections."""
 
         max_corrections: int = 20
         coast_prediction: bool = True
         max_steps: int = 200
         heading_hold_s: float = 0.5
         heading_wait_s: float = 4.0
+        max_touch_stalls: int = 3
 
         def __post_init__(self) -> None:
             super().__post_init__()
             for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
                 if getattr(self, name) < 0:
                     raise ConfigError(f"follower {name} must be >= 0, got {getattr(self, name)}")
+            if self.max_touch_stalls < 1:
+                raise ConfigError(
+                    f"follower max_touch_stalls must be >= 1, got {self.max_touch_stalls}"
+                )
 
     def __init__(self, config: Config | None = None, *, profile: ResponseProfile | None = None):
         self.config = config or FollowerController.Config()
@@ -123,7 +132,8 @@ class FollowerController:
         self._hold_since: float | None = None
         self._headings: list[tuple[float, float, float, float]] = []
         self._slow = False
-        self._blocked = False
+        self._touched = False
+        self._touch_stalls = 0
         self._gain = 1.0
         self._correct_left = 0
         self._correct_wz = 0.0
@@ -158,7 +168,8 @@ class FollowerController:
         self._contacts = None
         self._hold_since = None
         self._headings = []
-        self._slow = self._blocked = False
+        self._slow = self._touched = False
+        self._touch_stalls = 0
         self._gain = 1.0
         self._phase = _Phase.TURN
 
@@ -301,7 +312,11 @@ class FollowerController:
             return Twist()
         self._hold_since = None
         err = wrap_angle(self._target_yaw - float(state.odom_pose[2]))
-        done = self._blocked or self._corrections >= cfg.max_corrections
+        if self._touched and abs(err) > 0.9 * abs(self._last_error or 0.0):
+            self._touch_stalls += 1  # a slow correction touched and got nowhere
+        self._touched = False
+        stalled = self._touch_stalls >= cfg.max_touch_stalls
+        done = stalled or self._corrections >= cfg.max_corrections
         if abs(err) <= self._tolerance or done:
             self._phase = _Phase.IDLE
             return None
@@ -334,10 +349,10 @@ class FollowerController:
         self._phase = _Phase.CORRECT
 
     def _correct(self, state: ControlInput) -> Twist | None:
-        """A slow timed turn: the periods :meth:`_start_correction` set, then hold again; one
-        that touched something is the last."""
+        """A slow timed turn: the periods :meth:`_start_correction` set, then hold again
+        (noting whether it touched something: a stall when it also got nowhere)."""
         if self._correct_left <= 0 or self._steps >= self.config.max_steps:
-            self._blocked = state.contacts > self._correct_contacts
+            self._touched = state.contacts > self._correct_contacts
             self._phase = _Phase.HOLD
             return None
         self._correct_left -= 1
