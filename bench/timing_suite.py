@@ -7,10 +7,13 @@ Run: ``python bench/timing_suite.py [--episodes N] [--only NAME ...]``. Configur
 - ``physics``: ``--plant physics`` (the G1 walking on its policy; needs the physics extra).
 
 For each it prints ``name: value`` lines: episodes, SR, falls, NE, nDTW, collisions and
-simulated seconds per episode, the largest turn error and its
-share within max(2 deg, 5 %) of the commanded angle, the mean and max ``waypoint_error_m``,
-and whether the targets hold (``CONFIG_targets_met: 1``; response SR >= 0.9, physics SR >= 0.8
-with 0 falls, every turn within max(2 deg, 5 %), ``waypoint_error_m`` mean <= 0.03 m).
+simulated seconds per episode, the largest turn error and its share within max(2 deg, 5 %) of
+the commanded angle, the mean simulated seconds from a turn's start until the follower judged
+it settled (``turn_s_mean``), the largest drift of the odometry yaw against the true yaw over
+one turn (``turn_odometry_drift_deg_max``: part of every turn error, which the follower, closing
+the loop on odometry, cannot see), the mean and max ``waypoint_error_m``, and whether the
+targets hold (``CONFIG_targets_met: 1``; response SR >= 0.9, physics SR >= 0.8 with 0 falls,
+every turn within max(2 deg, 5 %), ``waypoint_error_m`` mean <= 0.03 m).
 ``--episodes N`` takes the first N episodes of the shipped scenes (in order), for CI.
 """
 
@@ -23,16 +26,22 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from typing import Any  # noqa: E402
+
 import numpy as np  # noqa: E402
 
 import traj_vln_mj  # noqa: E402,F401  (headless GL backend first)
-from traj_vln_mj.episode import EpisodeConfig, run_episode  # noqa: E402
+from traj_vln_mj.control.physics import PhysicsPlantConfig  # noqa: E402
+from traj_vln_mj.control.plant import PlantConfig  # noqa: E402
+from traj_vln_mj.episode import EpisodeConfig, EpisodeResult, run_episode  # noqa: E402
 from traj_vln_mj.planners import make_planner  # noqa: E402
 from traj_vln_mj.scene import list_scenes, load_scene  # noqa: E402
+from traj_vln_mj.scene.episodes import Episode  # noqa: E402
+from traj_vln_mj.scene.loader import Scene  # noqa: E402
 from traj_vln_mj.world import build_world  # noqa: E402
 
 #: name -> (plant, EpisodeConfig settings, minimum SR).
-CONFIGS = {
+CONFIGS: dict[str, tuple[str, dict[str, Any], float]] = {
     "response_sync": ("response", {"planner_latency": "1.0", "planning": "sync"}, 0.9),
     "response_async": ("response", {"planner_latency": "1.0", "planning": "async"}, 0.9),
     "physics": ("physics", {}, 0.8),
@@ -40,20 +49,33 @@ CONFIGS = {
 WAYPOINT_ERROR_TARGET_M = 0.03
 
 
-def shipped_episodes(limit: int | None):
+def shipped_episodes(limit: int | None) -> list[tuple[Scene, Episode]]:
     """(scene, episode) of every shipped scene's episodes, in order; the first ``limit``."""
-    out = []
+    out: list[tuple[Scene, Episode]] = []
     for name in list_scenes():
         scene = load_scene(name)
         out += [(scene, ep) for ep in scene.episodes]
     return out[:limit] if limit is not None else out
 
 
+def odometry_yaw_drift(result: EpisodeResult, t0: float, t1: float) -> float:
+    """|odometry yaw change - true yaw change| (deg) from ``t0`` to ``t1`` (simulated s) of an
+    episode result: how far the robot's own heading estimate drifted over a turn."""
+    if result.odometry is None:
+        return 0.0
+    change = []
+    for log in (result.odometry, result.poses):
+        rows = np.asarray(log, dtype=np.float64)
+        yaw = np.unwrap(rows[:, 3])
+        change.append(np.interp(t1, rows[:, 0], yaw) - np.interp(t0, rows[:, 0], yaw))
+    return float(np.degrees(abs(change[0] - change[1])))
+
+
 def run_config(
     name: str,
-    episodes,
+    episodes: list[tuple[Scene, Episode]],
     *,
-    plant_config=None,
+    plant_config: PlantConfig | PhysicsPlantConfig | None = None,
     turn_errors: list[tuple[float, float]] | None = None,
 ) -> dict[str, float]:
     """Run one configuration over ``episodes``; its figures. ``plant_config``: the plant's
@@ -61,6 +83,8 @@ def run_config(
     in degrees appended."""
     plant, settings, min_sr = CONFIGS[name]
     sr, falls, turn_ok, turn_max, wp_means, wp_max = [], 0, [], 0.0, [], 0.0
+    turn_s: list[float] = []
+    turn_drift = 0.0
     ne, ndtw, collisions, sim_s = [], [], [], 0.0
     t0 = time.perf_counter()
     worlds: dict[tuple[str, int], tuple] = {}  # (the storey's scene, kept alive; its world)
@@ -78,6 +102,8 @@ def run_config(
                 video=False,
             )
             m = result.metrics
+            if m is None:  # the planner was interrupted: no metrics (never with the teacher)
+                raise RuntimeError(f"episode {ep.episode_id} gave no metrics")
             sr.append(m.sr)
             falls += m.falls
             ne.append(m.ne)
@@ -89,6 +115,12 @@ def run_config(
                     limit = max(2.0, 0.05 * abs(call.turn["commanded_deg"]))
                     turn_ok.append(call.turn["error_deg"] <= limit)
                     turn_max = max(turn_max, call.turn["error_deg"])
+                    if call.execution_start_s is not None and call.execution_end_s is not None:
+                        turn_s.append(call.execution_end_s - call.execution_start_s)
+                        drift = odometry_yaw_drift(
+                            result, call.execution_start_s, call.execution_end_s
+                        )
+                        turn_drift = max(turn_drift, drift)
                     if turn_errors is not None:
                         turn_errors.append((call.turn["error_deg"], call.turn["commanded_deg"]))
             if m.waypoint_error_m is not None:
@@ -108,6 +140,8 @@ def run_config(
         "turns": float(len(turn_ok)),
         "turns_within_tolerance": float(np.mean(turn_ok)) if turn_ok else 1.0,
         "turn_error_deg_max": turn_max,
+        "turn_s_mean": float(np.mean(turn_s)) if turn_s else 0.0,
+        "turn_odometry_drift_deg_max": turn_drift,
         "waypoint_error_m_mean": float(np.mean(wp_means)) if wp_means else 0.0,
         "waypoint_error_m_max": wp_max,
         "wall_s": time.perf_counter() - t0,
