@@ -5,7 +5,8 @@ its default (``noslip_iterations=0``) the G1's soles slide about 4 mm/s after a 
 heading drifts about 1.6 deg/s, so a settled turn walks off its target while the robot waits for
 the planner. A real G1 standing on StopMove does not rotate. The shipped plant runs MuJoCo's
 no-slip solver: the soles hold, and what is left is the pelvis settling over its feet (under a
-degree a second, fading).
+degree a second, fading). The follower judges a turn on a steady heading and keeps correcting
+slowly in place while an arm brushes furniture (a touch there is no collision course).
 """
 
 from __future__ import annotations
