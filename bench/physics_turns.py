@@ -109,7 +109,7 @@ def scripted_turns(world: World) -> list[dict]:
     """The settled records of the scripted turns on plain_0."""
     episode = {e.episode_id: e for e in load_scene("plain_room").episodes}["plain_0"]
     result = run_episode(
-        world,
+        world.episode_io(),
         ScriptedTurns(),
         EpisodeConfig(max_calls=len(TURN_ANSWERS)),
         episode=episode,

@@ -95,7 +95,7 @@ def run_config(
             if key not in worlds:
                 worlds[key] = (floor, build_world(floor, plant=plant, plant_config=plant_config))
             result = run_episode(
-                worlds[key][1],
+                worlds[key][1].episode_io(),
                 make_planner("teacher"),
                 EpisodeConfig(**settings),
                 episode=ep,
