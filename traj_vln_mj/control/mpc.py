@@ -77,10 +77,17 @@ class MpcConfig:
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
+    #: Twists at most per walk, turn or correction (then it stops and is judged at rest).
+    max_steps: int = 200
+    #: A turn is judged once its heading stayed steady this long (s), waiting at most
+    #: ``heading_wait_s``.
+    heading_hold_s: float = 0.5
+    heading_wait_s: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.max_corrections < 0:
-            raise ConfigError(f"mpc max_corrections must be >= 0, got {self.max_corrections}")
+        for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"mpc {name} must be >= 0, got {getattr(self, name)}")
         if self.horizon < 2:
             raise ConfigError(f"mpc horizon must be >= 2, got {self.horizon}")
         for name in ("dt_s", "v_max", "w_max", "heading_gain", "reach_tolerance_m"):
@@ -218,10 +225,8 @@ class MpcController(PathController):
         """The MPC's first free control, a turn toward the path, or None at the goal."""
         cfg = self.config
         path = self._path
-        if path is None:
-            return None
-        goal_base = to_base(pose, path[-1])
-        if float(np.linalg.norm(goal_base)) <= cfg.reach_tolerance_m:
+        goal = self._goal_base(pose)
+        if path is None or goal is None:
             return None
         self._s = nearest_arc_length(path, pose[:2], self._s)
         total = float(polyline_lengths(path)[-1])
@@ -235,7 +240,7 @@ class MpcController(PathController):
         twist = Twist(float(u[k, 0]), 0.0, float(u[k, 1]))
         if not cfg.model_dead_band:
             return twist
-        return self._stop_in_time(twist, goal_base)
+        return self._stop_in_time(twist, *goal)
 
     def _reference(self, path: np.ndarray, total: float) -> np.ndarray:
         """(N, 2) reference points along the path from the nearest point at ``v_max``."""

@@ -35,6 +35,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import Enum
 from typing import Protocol
 
 import numpy as np
@@ -43,7 +44,8 @@ from traj_vln_mj.control.coast import CoastPredictor
 from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.follower_controller import turn_tolerance
-from traj_vln_mj.control.response import ResponseProfile
+from traj_vln_mj.control.response import ResponseProfile, integrate_pose2d
+from traj_vln_mj.control.settle import heading_steady
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.geometry import wrap_angle
 
@@ -57,9 +59,9 @@ class PurePursuitConfig:
     rate_hz: float = 10.0
     max_vx: float = 0.5
     max_wz: float = 0.8
-    lookahead_time_s: float = 1.5
+    lookahead_time_s: float = 1.0
     min_lookahead_m: float = 0.3
-    max_lookahead_m: float = 0.9
+    max_lookahead_m: float = 0.6
     #: Curvature regulation: arcs tighter than this radius (m) are driven slower.
     min_radius_m: float = 0.9
     #: Proximity regulation: slow down over the last this many metres of the path.
@@ -69,19 +71,32 @@ class PurePursuitConfig:
     #: With a believed profile the slowest speed is this times its dead band (m/s and rad/s).
     dead_band_margin: float = 1.3
     #: Turn in place toward the lookahead point while it is more than this far off (rad).
-    rotate_to_heading_rad: float = 0.785
+    rotate_to_heading_rad: float = 0.3
     #: Yaw-rate gain of turning in place (rad/s per rad of error).
     heading_gain: float = 2.0
-    reach_tolerance_m: float = 0.05
+    #: With a believed profile: pursue from the pose the robot will have when this command takes
+    #: effect (the commands in flight over the believed latency), not from the pose now.
+    predict_latency: bool = True
+    #: With a believed profile: command the yaw rate that realises the arc with its tracking
+    #: gains (``wz = v kappa gain_vx / gain_wz``).
+    model_gains: bool = True
+    #: The last waypoint counts as reached within this (m), or once the robot is past the line
+    #: through it across the path's final direction.
+    reach_tolerance_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
+    #: Twists at most per walk, turn or correction (then it stops and is judged at rest).
+    max_steps: int = 200
+    #: A turn is judged once its heading stayed steady this long (s), waiting at most
+    #: ``heading_wait_s``.
+    heading_hold_s: float = 0.5
+    heading_wait_s: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.max_corrections < 0:
-            raise ConfigError(
-                f"pure-pursuit max_corrections must be >= 0, got {self.max_corrections}"
-            )
+        for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"pure-pursuit {name} must be >= 0, got {getattr(self, name)}")
         positive = (
             "rate_hz",
             "max_vx",
@@ -228,6 +243,43 @@ class PathSettings(Protocol):
     def max_corrections(self) -> int: ...
     @property
     def dead_band_margin(self) -> float: ...
+    @property
+    def max_steps(self) -> int: ...
+    @property
+    def heading_hold_s(self) -> float: ...
+    @property
+    def heading_wait_s(self) -> float: ...
+
+
+def final_direction(path_xy: np.ndarray) -> np.ndarray:
+    """Unit direction (odometry frame) of the polyline's last segment of non-zero length."""
+    for i in range(len(path_xy) - 1, 0, -1):
+        step = path_xy[i] - path_xy[i - 1]
+        norm = float(np.linalg.norm(step))
+        if norm > 1e-9:
+            return step / norm
+    return np.array([1.0, 0.0])
+
+
+def pulse_periods(angle: float, rate: float, gain: float, dt: float) -> int:
+    """Periods of a timed turn at ``rate`` (rad/s) that turn ``angle`` (rad) when the robot
+    turns ``gain`` times what is commanded (at least one)."""
+    return max(1, round(abs(angle) / (gain * rate * dt)))
+
+
+def observed_gain(gain: float, commanded: float, change: float) -> float:
+    """The next timed turn's gain after one that commanded ``commanded`` (rad, signed) turned
+    the settled heading by ``change``: their ratio, within [0.5, 2] times ``gain`` and [0.3, 1.5]
+    (a pulse the dead band or the gait start swallowed doubles the next one)."""
+    ratio = change / commanded if abs(commanded) > 1e-12 else gain
+    return float(np.clip(ratio, max(0.3, 0.5 * gain), min(1.5, 2.0 * gain)))
+
+
+class _Phase(Enum):
+    IDLE = "idle"  # no request, or it is done
+    MOVE = "move"  # walking the path, or a predicted turn
+    PULSE = "pulse"  # a timed turn correction (periods left in _pulse_left)
+    HOLD = "hold"  # holding still until judged at rest; then finish or correct
 
 
 class PathController(ABC):
@@ -235,12 +287,23 @@ class PathController(ABC):
     :meth:`sent` reports, and the finish of a stop or turn.
 
     A subclass gives :meth:`_path_command` (the twist along ``self._path`` from the pose, None:
-    stop now) and :meth:`_turn_command`. When one says stop, with a believed profile and a plan
-    that stops at its end (or a turn), the controller holds still (zero twists) until the loop
-    says the robot stands (``ControlInput.settled``), then walks or turns again if it came to
-    rest off target (the last waypoint farther than ``reach_tolerance_m``; a turn more than half
-    the accepted max(2 deg, 5 %) off), at most ``max_corrections`` times and none once the body
-    touched something (``ControlInput.contacts`` grew); else the request is done (None).
+    stop now) and :meth:`_turn_command`. A walk, turn or correction sends at most ``max_steps``
+    twists. When one says stop, with a believed profile and a plan that stops at its end (or a
+    turn), the controller holds still (zero twists) until it judges the robot at rest: the loop
+    says it stands (``ControlInput.settled``), after a turn also with its heading steady
+    (:func:`~traj_vln_mj.control.settle.heading_steady`: within a quarter of the tolerance over
+    ``heading_hold_s``; at most ``heading_wait_s``). Then it corrects a robot that came to rest
+    off target, at most ``max_corrections`` times and none once the body touched something
+    (``ControlInput.contacts`` grew); else the request is done (None):
+
+    - a stop farther than ``reach_tolerance_m`` from the last waypoint walks a straight path from
+      where the robot stands to it (turning toward it first when it is behind);
+    - a turn more than half the accepted max(2 deg, 5 %) off turns again, predicted like the turn
+      until a correction fails to halve the error (the robot answers otherwise than believed);
+      from then on each correction is a timed turn at the slowest yaw rate that turns the
+      believed robot, for the periods the angle needs at the gain the last one showed
+      (:func:`pulse_periods`, :func:`observed_gain`): a predicted stop cannot be right when the
+      believed latency is not the robot's.
     """
 
     dt: float
@@ -251,24 +314,35 @@ class PathController(ABC):
         band_w = profile.command.dead_band_yaw if profile is not None else 0.0
         #: Slowest yaw rate (rad/s) that turns the believed robot.
         self.min_wz = settings.dead_band_margin * band_w
-        self._reach = settings.reach_tolerance_m
-        self._max_corrections = settings.max_corrections
+        self._settings = settings
         self._path: np.ndarray | None = None
         self._turn: TurnRequest | None = None
         self._stop_at_end = True
         self._s = 0.0
-        self._holding = False
+        self._phase = _Phase.IDLE
+        self._steps = 0
         self._corrections = 0
         self._contacts: int | None = None
+        self._hold_since = 0.0
+        self._headings: list[tuple[float, float, float, float]] = []
+        self._last_error: float | None = None
+        self._slow = False
+        self._gain = 1.0
+        self._pulse_left = 0
+        self._pulse_angle = 0.0
 
     def reset(self) -> None:
         """No request; the believed robot stands."""
-        self._path, self._turn, self._s, self._holding = None, None, 0.0, False
+        self._path, self._turn, self._s, self._phase = None, None, 0.0, _Phase.IDLE
         if self.predictor is not None:
             self.predictor.reset()
 
     def _new_request(self) -> None:
-        self._s, self._holding, self._corrections, self._contacts = 0.0, False, 0, None
+        self._s, self._steps, self._corrections, self._contacts = 0.0, 0, 0, None
+        self._last_error, self._slow, self._gain, self._pulse_left = None, False, 1.0, 0
+        self._phase = (
+            _Phase.MOVE if self._path is not None or self._turn is not None else _Phase.IDLE
+        )
 
     def set_plan(self, plan: Plan) -> None:
         """Follow the capture position -> ``plan.odom_waypoints`` polyline (none: stand)."""
@@ -291,44 +365,90 @@ class PathController(ABC):
 
     def step(self, state: ControlInput) -> Twist | None:
         """One period: a twist, a zero twist while holding still, or None when done."""
-        pose = np.asarray(state.odom_pose, dtype=np.float64)
-        if self._path is None and self._turn is None:
+        if self._phase is _Phase.IDLE:
             return None
         if self._contacts is None:
             self._contacts = state.contacts
-        if self._holding:
-            if not state.settled:
+        pose = np.asarray(state.odom_pose, dtype=np.float64)
+        if self._phase is _Phase.HOLD:
+            if not self._at_rest(state):
                 return Twist()
-            self._holding = False
-            touched = state.contacts > self._contacts
-            if not self._off_target(pose) or touched or self._corrections >= self._max_corrections:
-                self._finish()
-                return None
-            self._corrections += 1
-        if self._turn is not None:
-            twist = self._turn_command(pose, self._turn.target_yaw_rad)
-        else:
-            twist = self._path_command(pose)
+            if not self._correct(state, pose):
+                return self._finish()
+        if self._phase is _Phase.PULSE:
+            if self._pulse_left > 0:
+                self._pulse_left -= 1
+                return Twist(0.0, 0.0, math.copysign(self.min_wz, self._pulse_angle))
+            return self._hold(state)
+        twist = None
+        if self._steps < self._settings.max_steps:
+            if self._turn is not None:
+                twist = self._turn_command(pose, self._turn.target_yaw_rad)
+            else:
+                twist = self._path_command(pose)
         if twist is not None:
+            self._steps += 1
             return twist
         holds = self.predictor is not None and (self._turn is not None or self._stop_at_end)
-        if not holds:
-            self._finish()
-            return None
-        self._holding = True
-        return Twist()
+        return self._hold(state) if holds else self._finish()
 
     def _finish(self) -> None:
         """The request is done: drop it."""
-        self._path, self._turn = None, None
+        self._path, self._turn, self._phase = None, None, _Phase.IDLE
 
-    def _off_target(self, pose: np.ndarray) -> bool:
+    def _hold(self, state: ControlInput) -> Twist:
+        """Hold still from now until :meth:`_at_rest`."""
+        self._phase, self._hold_since, self._headings = _Phase.HOLD, state.t_s, []
+        return Twist()
+
+    def _at_rest(self, state: ControlInput) -> bool:
+        """Whether a hold may judge where the robot came to rest (see the class doc)."""
+        if self._turn is None:
+            return state.settled
+        cfg = self._settings
+        self._headings.append((state.t_s, 0.0, 0.0, float(state.odom_pose[2])))
+        held = state.t_s - self._hold_since
+        within = 0.25 * turn_tolerance(self._turn.angle_rad)
+        steady = heading_steady(self._headings, within=within, hold_s=cfg.heading_hold_s)
+        judged = state.settled and steady and held >= cfg.heading_hold_s - 1e-9
+        return judged or held >= cfg.heading_wait_s - 1e-9
+
+    def _correct(self, state: ControlInput, pose: np.ndarray) -> bool:
+        """Start a correction of where the robot came to rest (True), or none is due."""
+        touched = self._contacts is not None and state.contacts > self._contacts
+        if touched or self._corrections >= self._settings.max_corrections:
+            return False
         if self._turn is not None:
             err = wrap_angle(self._turn.target_yaw_rad - float(pose[2]))
-            return abs(err) > turn_tolerance(self._turn.angle_rad)
-        if self._path is None:
-            return False
-        return float(np.linalg.norm(self._path[-1] - pose[:2])) > self._reach
+            if abs(err) <= turn_tolerance(self._turn.angle_rad):
+                return False
+            self._correct_turn(err)
+        else:
+            path = self._path
+            if (
+                path is None
+                or np.linalg.norm(path[-1] - pose[:2]) <= self._settings.reach_tolerance_m
+            ):
+                return False
+            self._path, self._s, self._phase = np.vstack([pose[:2], path[-1]]), 0.0, _Phase.MOVE
+        self._corrections += 1
+        self._steps = 0
+        return True
+
+    def _correct_turn(self, err: float) -> None:
+        """A predicted or a timed correction of the settled heading error ``err`` (rad)."""
+        last = self._last_error
+        if last is not None and abs(err) > 0.5 * abs(last):
+            if self._slow:
+                self._gain = observed_gain(self._gain, self._pulse_angle, last - err)
+            self._slow = True
+        self._last_error = err
+        if not self._slow or self.min_wz <= 0:
+            self._phase = _Phase.MOVE
+            return
+        n = pulse_periods(err, self.min_wz, self._gain, self.dt)
+        self._pulse_left, self._pulse_angle = n, math.copysign(n * self.min_wz * self.dt, err)
+        self._phase = _Phase.PULSE
 
     @abstractmethod
     def _path_command(self, pose: np.ndarray) -> Twist | None:
@@ -338,14 +458,30 @@ class PathController(ABC):
     def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
         """The in-place turn toward odometry yaw ``target_yaw``; None when it is reached."""
 
-    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray) -> Twist | None:
+    def _goal_base(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last waypoint and the path's final direction in the base frame of ``pose``; None
+        when it is reached: within ``reach_tolerance_m``, or past the line through it across
+        the final direction (a unicycle passing beside the goal would otherwise circle back to
+        it; a correction walks back once the robot stands)."""
+        path = self._path
+        if path is None:
+            return None
+        goal_base = to_base(pose, path[-1])
+        c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+        d = final_direction(path)
+        along = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+        reached = float(np.linalg.norm(goal_base)) <= self._settings.reach_tolerance_m
+        if reached or float(goal_base @ along) <= 0.0:
+            return None
+        return goal_base, along
+
+    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray, along: np.ndarray) -> Twist | None:
         """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
-        last waypoint (along-track, base frame now)."""
+        line through the last waypoint across the final direction ``along`` (base frame now)."""
         predictor = self.predictor
-        remaining = float(np.linalg.norm(goal_base))
         if predictor is None or twist.vx <= 0 or not self._stop_at_end:
             return twist
-        along = goal_base / remaining
+        remaining = float(goal_base @ along)
 
         def rest(t: Twist | None) -> float:
             return float(predictor.rest_after(t, self.dt)[:2] @ along)
@@ -357,6 +493,53 @@ class PathController(ABC):
             lambda t, k: Twist(t.vx * k, t.vy * k, t.wz),
             stop_margin=0.01,
         )
+
+    def _arrival_pose(self, pose: np.ndarray) -> np.ndarray:
+        """Where the believed robot will be when a command sent now takes effect: ``pose``
+        moved by what the commands in flight do over the believed latency (``pose`` without a
+        profile)."""
+        predictor = self.predictor
+        if predictor is None or predictor.profile.command.latency_s <= 0:
+            return pose
+        rows = predictor.model.clone().advance(predictor.profile.command.latency_s)
+        moved = integrate_pose2d(np.zeros(3), rows)
+        c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+        return np.array(
+            [
+                pose[0] + c * moved[0] - s * moved[1],
+                pose[1] + s * moved[0] + c * moved[1],
+                pose[2] + moved[2],
+            ]
+        )
+
+
+class DeadBandModulator:
+    """Yaw rates inside the dead band, realised on average (m/s and rad/s).
+
+    A commanded yaw rate slower than ``level`` (the slowest that turns the believed robot) would
+    not turn it at all: a pure-pursuit arc that needs 0.1 rad/s would drive straight. Such a
+    rate goes out as ``+-level`` or 0 each period, whichever keeps the angle sent closest to the
+    angle asked for (first-order sigma-delta: the residual, asked minus sent, stays within
+    ``level * dt / 2``); rates at or above ``level`` go out unchanged and clear the residual.
+    """
+
+    def __init__(self, level: float) -> None:
+        self.level = level
+        self.residual = 0.0
+
+    def reset(self) -> None:
+        """Nothing owed."""
+        self.residual = 0.0
+
+    def __call__(self, wz: float, dt: float) -> float:
+        """The yaw rate to send for one period of ``dt`` s when ``wz`` is asked for."""
+        if self.level <= 0 or abs(wz) >= self.level:
+            self.residual = 0.0
+            return wz
+        owed = self.residual + wz * dt
+        out = math.copysign(self.level, owed) if abs(owed) >= 0.5 * self.level * dt else 0.0
+        self.residual = owed - out * dt
+        return out
 
 
 class PurePursuitController(PathController):
@@ -376,7 +559,17 @@ class PurePursuitController(PathController):
         #: Slowest linear speed (m/s) that moves the believed robot.
         self.min_speed = min(cfg.max_vx, max(cfg.min_speed, cfg.dead_band_margin * band_v))
         self.min_wz = min(cfg.max_wz, self.min_wz)
+        #: Commanded yaw rate per commanded speed for a realised curvature of 1 (the believed
+        #: tracking gains: the robot realises ``gain_wz * wz`` and ``gain_vx * vx``).
+        self.curvature_scale = 1.0
+        if profile is not None and cfg.model_gains:
+            self.curvature_scale = profile.tracking.gain_vx / profile.tracking.gain_wz
+        self.yaw_modulator = DeadBandModulator(self.min_wz)
         self._speed = 0.0
+
+    def _new_request(self) -> None:
+        super()._new_request()
+        self.yaw_modulator.reset()
 
     def sent(self, twist: Twist | None, dt: float) -> None:
         """Keep the believed response and the last speed (the lookahead's) in step."""
@@ -397,12 +590,11 @@ class PurePursuitController(PathController):
         )
 
     def _path_command(self, pose: np.ndarray) -> Twist | None:
-        if self._path is None:
+        goal = self._goal_base(pose)
+        if goal is None:
             return None
-        goal_base = to_base(pose, self._path[-1])
-        if float(np.linalg.norm(goal_base)) <= self.config.reach_tolerance_m:
-            return None
-        return self._stop_in_time(self._pursue(pose), goal_base)
+        ahead = self._arrival_pose(pose) if self.config.predict_latency else pose
+        return self._stop_in_time(self._pursue(ahead), *goal)
 
     def _pursue(self, pose: np.ndarray) -> Twist:
         """The regulated pure-pursuit twist from ``pose`` along the current path."""
@@ -422,11 +614,11 @@ class PurePursuitController(PathController):
             return Twist(0.0, 0.0, math.copysign(rate, bearing))
         kappa = 2.0 * target[1] / dist**2
         speed = regulated_speed(cfg, kappa, polyline_lengths(path)[-1] - self._s, self.min_speed)
-        wz = speed * kappa
+        wz = speed * kappa * self.curvature_scale
         if abs(wz) > cfg.max_wz:
             wz = math.copysign(cfg.max_wz, wz)
-            speed = max(self.min_speed, min(speed, cfg.max_wz / abs(kappa)))
-        return Twist(speed, 0.0, wz)
+            speed = max(self.min_speed, min(speed, cfg.max_wz / abs(kappa * self.curvature_scale)))
+        return Twist(speed, 0.0, self.yaw_modulator(wz, self.dt))
 
 
 def regulated_speed(
