@@ -38,6 +38,7 @@ import numpy as np
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.pure_pursuit import (
     PathController,
+    flipped,
     nearest_arc_length,
     point_at,
     polyline_lengths,
@@ -74,6 +75,8 @@ class MpcConfig:
     rotate_to_heading_rad: float = 0.785
     heading_gain: float = 2.0
     reach_tolerance_m: float = 0.05
+    #: A robot that came to rest farther than this (m) from the last waypoint walks to it again.
+    correct_beyond_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
@@ -90,7 +93,14 @@ class MpcConfig:
                 raise ConfigError(f"mpc {name} must be >= 0, got {getattr(self, name)}")
         if self.horizon < 2:
             raise ConfigError(f"mpc horizon must be >= 2, got {self.horizon}")
-        for name in ("dt_s", "v_max", "w_max", "heading_gain", "reach_tolerance_m"):
+        for name in (
+            "dt_s",
+            "v_max",
+            "w_max",
+            "heading_gain",
+            "reach_tolerance_m",
+            "correct_beyond_m",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"mpc {name} must be a finite number > 0, got {value}")
@@ -228,16 +238,21 @@ class MpcController(PathController):
         goal = self._goal_base(pose)
         if path is None or goal is None:
             return None
-        self._s = nearest_arc_length(path, pose[:2], self._s)
+        # a correction to a waypoint behind walks backward: the problem of the flipped pose
+        sign = -1.0 if self._reverse else 1.0
+        own = flipped(pose) if self._reverse else pose
+        self._s = nearest_arc_length(path, own[:2], self._s)
         total = float(polyline_lengths(path)[-1])
-        ahead = to_base(pose, point_at(path, min(self._s + 0.3, total)))
+        ahead = to_base(own, point_at(path, min(self._s + 0.3, total)))
         bearing = math.atan2(ahead[1], ahead[0])
         if abs(bearing) > cfg.rotate_to_heading_rad:
             return self._turn_command(pose, float(pose[2]) + bearing) or Twist()
         reference = self._reference(path, total)
-        u = self.problem.solve(pose, reference, np.asarray(self._in_flight), self._last, self.v_min)
+        flip = np.array([sign, 1.0])
+        in_flight = np.asarray(self._in_flight, dtype=np.float64).reshape(-1, 2) * flip
+        u = self.problem.solve(own, reference, in_flight, self._last * flip, self.v_min)
         k = self.problem.delay
-        twist = Twist(float(u[k, 0]), 0.0, float(u[k, 1]))
+        twist = Twist(sign * float(u[k, 0]), 0.0, float(u[k, 1]))
         if not cfg.model_dead_band:
             return twist
         return self._stop_in_time(twist, *goal)

@@ -80,9 +80,13 @@ class PurePursuitConfig:
     #: With a believed profile: command the yaw rate that realises the arc with its tracking
     #: gains (``wz = v kappa gain_vx / gain_wz``).
     model_gains: bool = True
-    #: The last waypoint counts as reached within this (m), or once the robot is past the line
+    #: A walk ends within this (m) of the last waypoint, or once the robot is past the line
     #: through it across the path's final direction.
-    reach_tolerance_m: float = 0.10
+    reach_tolerance_m: float = 0.05
+    #: A robot that came to rest farther than this (m) from the last waypoint walks to it again
+    #: (a unicycle corrects a few centimetres only by turning: the next capture would look
+    #: elsewhere).
+    correct_beyond_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
@@ -107,6 +111,7 @@ class PurePursuitConfig:
             "approach_distance_m",
             "heading_gain",
             "reach_tolerance_m",
+            "correct_beyond_m",
             "turn_tolerance_rad",
         )
         for name in positive:
@@ -240,6 +245,8 @@ class PathSettings(Protocol):
     @property
     def reach_tolerance_m(self) -> float: ...
     @property
+    def correct_beyond_m(self) -> float: ...
+    @property
     def max_corrections(self) -> int: ...
     @property
     def dead_band_margin(self) -> float: ...
@@ -259,6 +266,12 @@ def final_direction(path_xy: np.ndarray) -> np.ndarray:
         if norm > 1e-9:
             return step / norm
     return np.array([1.0, 0.0])
+
+
+def flipped(pose: np.ndarray) -> np.ndarray:
+    """``pose`` (x, y, yaw) turned about by pi: a walk backward is a walk forward of the flipped
+    pose with ``vx`` negated (the yaw rate is the same)."""
+    return np.array([pose[0], pose[1], wrap_angle(float(pose[2]) + math.pi)])
 
 
 def pulse_periods(angle: float, rate: float, gain: float, dt: float) -> int:
@@ -296,8 +309,9 @@ class PathController(ABC):
     off target, at most ``max_corrections`` times and none once the body touched something
     (``ControlInput.contacts`` grew); else the request is done (None):
 
-    - a stop farther than ``reach_tolerance_m`` from the last waypoint walks a straight path from
-      where the robot stands to it (turning toward it first when it is behind);
+    - a stop farther than ``correct_beyond_m`` from the last waypoint walks a straight path from
+      where the robot stands to it, backward when it is behind the robot (the heading the plan
+      left it with is kept: the next capture looks where the plan looked; see :func:`flipped`);
     - a turn more than half the accepted max(2 deg, 5 %) off turns again, predicted like the turn
       until a correction fails to halve the error (the robot answers otherwise than believed);
       from then on each correction is a timed turn at the slowest yaw rate that turns the
@@ -330,6 +344,8 @@ class PathController(ABC):
         self._gain = 1.0
         self._pulse_left = 0
         self._pulse_angle = 0.0
+        #: A correction walks backward to a waypoint behind the robot (its heading kept).
+        self._reverse = False
 
     def reset(self) -> None:
         """No request; the believed robot stands."""
@@ -340,6 +356,7 @@ class PathController(ABC):
     def _new_request(self) -> None:
         self._s, self._steps, self._corrections, self._contacts = 0.0, 0, 0, None
         self._last_error, self._slow, self._gain, self._pulse_left = None, False, 1.0, 0
+        self._reverse = False
         self._phase = (
             _Phase.MOVE if self._path is not None or self._turn is not None else _Phase.IDLE
         )
@@ -427,10 +444,11 @@ class PathController(ABC):
             path = self._path
             if (
                 path is None
-                or np.linalg.norm(path[-1] - pose[:2]) <= self._settings.reach_tolerance_m
+                or np.linalg.norm(path[-1] - pose[:2]) <= self._settings.correct_beyond_m
             ):
                 return False
             self._path, self._s, self._phase = np.vstack([pose[:2], path[-1]]), 0.0, _Phase.MOVE
+            self._reverse = float(to_base(pose, path[-1])[0]) < 0.0
         self._corrections += 1
         self._steps = 0
         return True
@@ -461,8 +479,9 @@ class PathController(ABC):
     def _goal_base(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The last waypoint and the path's final direction in the base frame of ``pose``; None
         when it is reached: within ``reach_tolerance_m``, or past the line through it across
-        the final direction (a unicycle passing beside the goal would otherwise circle back to
-        it; a correction walks back once the robot stands)."""
+        the final direction (a unicycle passing beside it would otherwise circle back to it; a
+        robot that came to rest farther than ``correct_beyond_m`` walks back, see the class
+        doc)."""
         path = self._path
         if path is None:
             return None
@@ -479,7 +498,7 @@ class PathController(ABC):
         """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
         line through the last waypoint across the final direction ``along`` (base frame now)."""
         predictor = self.predictor
-        if predictor is None or twist.vx <= 0 or not self._stop_at_end:
+        if predictor is None or (twist.vx == 0 and twist.vy == 0) or not self._stop_at_end:
             return twist
         remaining = float(goal_base @ along)
 
@@ -594,7 +613,10 @@ class PurePursuitController(PathController):
         if goal is None:
             return None
         ahead = self._arrival_pose(pose) if self.config.predict_latency else pose
-        return self._stop_in_time(self._pursue(ahead), *goal)
+        if not self._reverse:
+            return self._stop_in_time(self._pursue(ahead), *goal)
+        back = self._pursue(flipped(ahead))
+        return self._stop_in_time(Twist(-back.vx, 0.0, back.wz), *goal)
 
     def _pursue(self, pose: np.ndarray) -> Twist:
         """The regulated pure-pursuit twist from ``pose`` along the current path."""
@@ -636,11 +658,16 @@ def regulated_speed(
 
 
 __all__ = [
+    "DeadBandModulator",
     "PathController",
     "PurePursuitConfig",
     "PurePursuitController",
+    "final_direction",
+    "flipped",
     "nearest_arc_length",
+    "observed_gain",
     "point_at",
+    "pulse_periods",
     "regulated_speed",
     "scale_to_rest",
     "turn_in_time",
