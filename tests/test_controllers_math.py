@@ -114,13 +114,13 @@ def test_turn_request_within_tolerance(cls: type, profile: object) -> None:
 
 
 def test_pure_pursuit_minimum_speed_is_above_the_believed_dead_band() -> None:
-    """With a believed profile no moving command is inside its dead band, but the last one
-    (lowered so the predicted coast ends on the waypoint)."""
+    """With a believed profile no moving command is inside its dead band but the stop's own
+    (lowered so the predicted coast ends on the waypoint: the last 0.3 s of moving commands)."""
     controller = PurePursuitController(profile=PROFILE)
     plant = make_plant(PROFILE)
     plant.reset(np.zeros(3))
     run = drive(controller, plant, straight_plan(0.6))
     band = PROFILE.command.dead_band_linear
     moving = [t.vx for t in run.twists if t.vx > 0]
-    assert len(moving) > 3 and min(moving[:-1]) >= controller.min_speed - 1e-9
+    assert len(moving) > 6 and min(moving[:-3]) >= controller.min_speed - 1e-9
     assert controller.min_speed == pytest.approx(1.3 * band)

@@ -18,12 +18,31 @@ and never below the minimum effective speed: ``min_speed`` or, with a believed r
 ``dead_band_margin`` times its ``dead_band_linear`` (slower commands do not move the real G1). The
 yaw rate is ``v kappa``, clipped to ``max_wz`` (the speed is then lowered to keep the arc). While
 the lookahead point is more than ``rotate_to_heading_rad`` off the heading the robot turns in place
-toward it (rotate to heading). The request is done within ``reach_tolerance_m`` of the last
-waypoint; with a believed profile the controller stops early enough that the predicted coast
-(:class:`~traj_vln_mj.control.coast.CoastPredictor`, fed with what :meth:`sent` reports) ends on
-the waypoint. Turn requests turn in place, stopping in time for the predicted latency and coast
-(:func:`turn_in_time`). A stop or turn that came to rest off target is corrected once the robot
-stands (:class:`PathController`).
+toward it (rotate to heading).
+
+With a believed profile (the G1 acts ``latency_s`` late and lags its commands) the controller
+
+- pursues from the pose the robot will have when this command takes effect: the odometry pose
+  moved by what the commands in flight do over the believed latency (``predict_latency``);
+- commands the yaw rate that realises the arc with the believed tracking gains, ``wz = v kappa
+  gain_vx / gain_wz`` (``model_gains``: the G1 realises 0.8 of a speed and 0.9 of a yaw rate);
+- realises yaw rates inside the believed yaw dead band on average (``modulate_yaw``,
+  :class:`DeadBandModulator`): a gentle arc would otherwise be driven straight;
+- stops early enough that the predicted coast
+  (:class:`~traj_vln_mj.control.coast.CoastPredictor`, fed with what :meth:`sent` reports) ends on
+  the line through the last waypoint across the path's final direction.
+
+A walk is done within ``reach_tolerance_m`` of the last waypoint or once the robot is past that
+line (a unicycle passing beside the waypoint would otherwise circle back to it). Turn requests
+turn in place, stopping in time for the predicted latency and coast (:func:`turn_in_time`). A
+stop or turn that came to rest off target is corrected once the robot stands
+(:class:`PathController`: a stop by walking straight back to the waypoint, a turn by predicted,
+then timed turns).
+
+Defaults differ from Nav2's where the G1's lag asks for it: a lookahead of 1.0 s (0.3-0.6 m,
+Nav2 1.5 s, 0.3-0.9 m) and rotate to heading above 0.3 rad (Nav2 0.785): a long lookahead or a
+walk started 40 deg off the path sweeps wide arcs while the robot answers 0.5 s late, and the G1
+turns in place cheaply.
 
 Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the base frame now
 (m/s, rad/s).
@@ -52,9 +71,10 @@ from traj_vln_mj.geometry import wrap_angle
 
 @dataclass(frozen=True, kw_only=True)
 class PurePursuitConfig:
-    """Settings of :class:`PurePursuitController` (m, s, rad; Nav2's RPP defaults where it has
-    them: lookahead time 1.5 s, lookahead 0.3-0.9 m, min radius 0.9 m, approach 0.6 m, rotate to
-    heading above 0.785 rad)."""
+    """Settings of :class:`PurePursuitController` (m, s, rad; Nav2's RPP defaults where the G1's
+    lag does not ask otherwise: min radius 0.9 m, approach 0.6 m, min lookahead 0.3 m; lookahead
+    time 1.0 s and max lookahead 0.6 m (Nav2: 1.5 s, 0.9 m), rotate to heading above 0.3 rad
+    (Nav2: 0.785); see the module doc)."""
 
     rate_hz: float = 10.0
     max_vx: float = 0.5
@@ -80,12 +100,15 @@ class PurePursuitConfig:
     #: With a believed profile: command the yaw rate that realises the arc with its tracking
     #: gains (``wz = v kappa gain_vx / gain_wz``).
     model_gains: bool = True
+    #: With a believed profile: yaw rates inside its dead band are realised on average by
+    #: periods at +-(margin x dead band) (:class:`DeadBandModulator`).
+    modulate_yaw: bool = True
     #: A walk ends within this (m) of the last waypoint, or once the robot is past the line
     #: through it across the path's final direction.
     reach_tolerance_m: float = 0.05
     #: A robot that came to rest farther than this (m) from the last waypoint walks to it again
-    #: (a unicycle corrects a few centimetres only by turning: the next capture would look
-    #: elsewhere).
+    #: (the follower accepts 0.15 m; a few centimetres walked from standing at the slowest
+    #: effective speed overshoot about as far).
     correct_beyond_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
@@ -312,6 +335,8 @@ class PathController(ABC):
     - a stop farther than ``correct_beyond_m`` from the last waypoint walks a straight path from
       where the robot stands to it, backward when it is behind the robot (the heading the plan
       left it with is kept: the next capture looks where the plan looked; see :func:`flipped`);
+      a correction that did not halve the miss is the last (the robot stops otherwise than
+      believed: another would miss as far the other way);
     - a turn more than half the accepted max(2 deg, 5 %) off turns again, predicted like the turn
       until a correction fails to halve the error (the robot answers otherwise than believed);
       from then on each correction is a timed turn at the slowest yaw rate that turns the
@@ -442,11 +467,13 @@ class PathController(ABC):
             self._correct_turn(err)
         else:
             path = self._path
-            if (
-                path is None
-                or np.linalg.norm(path[-1] - pose[:2]) <= self._settings.correct_beyond_m
-            ):
+            if path is None:
                 return False
+            miss = float(np.linalg.norm(path[-1] - pose[:2]))
+            last = self._last_error
+            if miss <= self._settings.correct_beyond_m or (last is not None and miss > 0.5 * last):
+                return False
+            self._last_error = miss
             self._path, self._s, self._phase = np.vstack([pose[:2], path[-1]]), 0.0, _Phase.MOVE
             self._reverse = float(to_base(pose, path[-1])[0]) < 0.0
         self._corrections += 1
@@ -533,17 +560,20 @@ class PathController(ABC):
 
 
 class DeadBandModulator:
-    """Yaw rates inside the dead band, realised on average (m/s and rad/s).
+    """Yaw rates inside the dead band, realised on average (rad/s).
 
     A commanded yaw rate slower than ``level`` (the slowest that turns the believed robot) would
     not turn it at all: a pure-pursuit arc that needs 0.1 rad/s would drive straight. Such a
-    rate goes out as ``+-level`` or 0 each period, whichever keeps the angle sent closest to the
-    angle asked for (first-order sigma-delta: the residual, asked minus sent, stays within
-    ``level * dt / 2``); rates at or above ``level`` go out unchanged and clear the residual.
+    rate ``wz`` goes out as ``+-level`` in some periods and as itself in the others (the
+    believed robot ignores it there; one whose dead band is lower than believed turns with it),
+    choosing ``+-level`` whenever the angle asked for and not yet realised by the believed robot
+    reaches half a period's worth at ``level`` (first-order sigma-delta: that residual stays
+    within ``level * dt / 2``). Rates at or above ``level`` go out unchanged and clear it.
     """
 
     def __init__(self, level: float) -> None:
         self.level = level
+        #: Angle (rad) asked for and not realised by the believed robot.
         self.residual = 0.0
 
     def reset(self) -> None:
@@ -556,7 +586,10 @@ class DeadBandModulator:
             self.residual = 0.0
             return wz
         owed = self.residual + wz * dt
-        out = math.copysign(self.level, owed) if abs(owed) >= 0.5 * self.level * dt else 0.0
+        if abs(owed) < 0.5 * self.level * dt:
+            self.residual = owed
+            return wz
+        out = math.copysign(self.level, owed)
         self.residual = owed - out * dt
         return out
 
@@ -583,7 +616,7 @@ class PurePursuitController(PathController):
         self.curvature_scale = 1.0
         if profile is not None and cfg.model_gains:
             self.curvature_scale = profile.tracking.gain_vx / profile.tracking.gain_wz
-        self.yaw_modulator = DeadBandModulator(self.min_wz)
+        self.yaw_modulator = DeadBandModulator(self.min_wz if cfg.modulate_yaw else 0.0)
         self._speed = 0.0
 
     def _new_request(self) -> None:
