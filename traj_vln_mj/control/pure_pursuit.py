@@ -416,7 +416,8 @@ class PathController(ABC):
             if not self._at_rest(state):
                 return Twist()
             if not self._correct(state, pose):
-                return self._finish()
+                self._finish()
+                return None
         if self._phase is _Phase.PULSE:
             if self._pulse_left > 0:
                 self._pulse_left -= 1
@@ -431,8 +432,10 @@ class PathController(ABC):
         if twist is not None:
             self._steps += 1
             return twist
-        holds = self.predictor is not None and (self._turn is not None or self._stop_at_end)
-        return self._hold(state) if holds else self._finish()
+        if self.predictor is not None and (self._turn is not None or self._stop_at_end):
+            return self._hold(state)
+        self._finish()
+        return None
 
     def _finish(self) -> None:
         """The request is done: drop it."""
