@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.controller_harness import drive, straight_plan
+from tests.controller_harness import drive, make_plant, odometry, straight_plan
 from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
 from traj_vln_mj.control.profile_ranges import with_values
@@ -22,7 +22,7 @@ from traj_vln_mj.control.pure_pursuit import (
     observed_gain,
     pulse_periods,
 )
-from traj_vln_mj.control.response import FreeFloorBase, ResponsePlant, load_response_profile
+from traj_vln_mj.control.response import FreeFloorBase, load_response_profile
 
 PROFILE = load_response_profile()
 #: The robot acts 0.5 s late with no start hold; the controllers believe 0.15 s and 0.35 s.
@@ -95,12 +95,12 @@ def test_turn_settles_within_tolerance_when_the_latency_is_not_the_believed(
     turn overshoots, and the timed corrections bring the settled heading within the accepted
     max(2 deg, 5 %) (the fault suite's ``latency-split``; predicted corrections alone stayed
     about 3 deg off)."""
-    plant = ResponsePlant(FreeFloorBase(), SPLIT)
+    plant = make_plant(SPLIT)
     plant.reset(np.zeros(3))
     drive(cls(profile=PROFILE), plant, TurnRequest(angle_rad=math.radians(degrees), from_yaw_rad=0))
     for _ in range(30):  # let it settle fully before judging
         plant.apply(Twist(), 0.1)
-    assert abs(math.degrees(plant.odometry()[2]) - degrees) < max(2.0, 0.05 * abs(degrees))
+    assert abs(math.degrees(odometry(plant)[2]) - degrees) < max(2.0, 0.05 * abs(degrees))
 
 
 @pytest.mark.parametrize("cls", _controllers(), ids=["pure-pursuit", "mpc"])
@@ -110,7 +110,7 @@ def test_stop_beyond_the_waypoint_walks_back_keeping_the_heading(cls: type) -> N
     correction, missing as far the other way (the same late stop), is the last: the final miss
     is no larger than the overshoot."""
     late = with_values(PROFILE, {"command.latency_s": 0.7, "command.start_hold_s": 0.0})
-    plant = ResponsePlant(FreeFloorBase(), late)
+    plant = make_plant(late)
     plant.reset(np.zeros(3))
     run = drive(cls(profile=PROFILE), plant, straight_plan(1.5))
     overshoot = run.path()[:, 0].max() - 1.5
@@ -128,7 +128,7 @@ def test_sub_dead_band_yaw_rates_turn_the_robot_on_a_wide_arc() -> None:
     pts = np.column_stack([3.0 * np.sin(th), 3.0 * (1 - np.cos(th))])
     plan = Plan(odom_waypoints=pts, base_waypoints=pts, capture_odom_pose=np.zeros(3))
     controller = PurePursuitController(PurePursuitConfig(max_vx=0.25), profile=PROFILE)
-    plant = ResponsePlant(FreeFloorBase(), PROFILE)
+    plant = make_plant(PROFILE)
     plant.reset(np.zeros(3))
     run = drive(controller, plant, plan)
     path = run.path()
