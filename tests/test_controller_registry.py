@@ -107,5 +107,5 @@ def test_resolved_records_name_class_and_every_setting(tmp_path: Path) -> None:
     assert out["name"] == "pure-pursuit"
     assert out["class"] == "traj_vln_mj.control.pure_pursuit:PurePursuitController"
     assert out["settings"]["max_vx"] == 0.4
-    assert out["settings"]["lookahead_time_s"] == 1.5
+    assert out["settings"]["lookahead_time_s"] == 1.0
     assert len(out["profile_sha256"]) == 16
