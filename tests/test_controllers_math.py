@@ -13,11 +13,10 @@ import pytest
 
 from tests.controller_harness import drive, make_plant, straight_plan
 from traj_vln_mj.control.controller import Plan, TurnRequest
+from traj_vln_mj.control.path_controller import nearest_arc_length, point_at
 from traj_vln_mj.control.pure_pursuit import (
     PurePursuitConfig,
     PurePursuitController,
-    nearest_arc_length,
-    point_at,
     regulated_speed,
 )
 from traj_vln_mj.control.response import load_response_profile

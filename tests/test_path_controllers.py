@@ -12,15 +12,17 @@ import pytest
 from tests.controller_harness import drive, make_plant, odometry, straight_plan
 from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
+from traj_vln_mj.control.path_controller import (
+    final_direction,
+    flipped,
+    observed_gain,
+    pulse_periods,
+)
 from traj_vln_mj.control.profile_ranges import with_values
 from traj_vln_mj.control.pure_pursuit import (
     DeadBandModulator,
     PurePursuitConfig,
     PurePursuitController,
-    final_direction,
-    flipped,
-    observed_gain,
-    pulse_periods,
 )
 from traj_vln_mj.control.response import FreeFloorBase, load_response_profile
 

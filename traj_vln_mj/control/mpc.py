@@ -18,9 +18,13 @@ controls are the commands already sent in that window (the robot has not acted o
 prediction starts where they will have taken it). With ``model_dead_band``, ``v`` is at least
 ``dead_band_margin`` times the profile's ``dead_band_linear`` while the goal is further than the
 reach tolerance, and the final stop is made in time for the predicted coast
-(:func:`~traj_vln_mj.control.pure_pursuit.scale_to_rest`). While the path's next point is more
+(:func:`~traj_vln_mj.control.path_controller.scale_to_rest`). While the path's next point is more
 than ``rotate_to_heading_rad`` off the heading, and for turn requests, the robot turns in place
-(:func:`~traj_vln_mj.control.pure_pursuit.turn_in_time`).
+(:func:`~traj_vln_mj.control.path_controller.turn_in_time`). A walk ends within
+``reach_tolerance_m`` of the last waypoint or past the line through it across the path; how a
+stop or turn that came to rest off target is corrected (a walk back, backward to a waypoint
+behind the robot: this problem solved for the flipped pose with ``v`` negated; timed turns once
+a predicted correction fails) is :class:`~traj_vln_mj.control.path_controller.PathController`'s.
 
 Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the base frame now
 (m/s, rad/s).
@@ -36,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.control.pure_pursuit import (
+from traj_vln_mj.control.path_controller import (
     PathController,
     flipped,
     nearest_arc_length,
