@@ -125,7 +125,8 @@ def test_stop_beyond_the_waypoint_walks_back_keeping_the_heading(cls: type) -> N
 
 def test_sub_dead_band_yaw_rates_turn_the_robot_on_a_wide_arc() -> None:
     """A 3 m radius arc at 0.25 m/s needs 0.083 rad/s, inside the robot's 0.15 rad/s yaw dead
-    band: the modulated yaw rates keep it within 6 cm of the circle."""
+    band: the modulated yaw rates keep it within 2 cm of the circle (1.6 cm; without
+    ``modulate_yaw`` the pursuit's own feedback strays 2.6 cm)."""
     th = np.linspace(0, 0.6, 7)[1:]
     pts = np.column_stack([3.0 * np.sin(th), 3.0 * (1 - np.cos(th))])
     plan = Plan(odom_waypoints=pts, base_waypoints=pts, capture_odom_pose=np.zeros(3))
@@ -135,5 +136,5 @@ def test_sub_dead_band_yaw_rates_turn_the_robot_on_a_wide_arc() -> None:
     run = drive(controller, plant, plan)
     path = run.path()
     radius = np.hypot(path[:, 0], path[:, 1] - 3.0)
-    assert np.abs(radius - 3.0).max() < 0.06
+    assert np.abs(radius - 3.0).max() < 0.02
     assert 0 < max(abs(t.wz) for t in run.twists) < 0.3
