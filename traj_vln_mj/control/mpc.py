@@ -18,9 +18,13 @@ controls are the commands already sent in that window (the robot has not acted o
 prediction starts where they will have taken it). With ``model_dead_band``, ``v`` is at least
 ``dead_band_margin`` times the profile's ``dead_band_linear`` while the goal is further than the
 reach tolerance, and the final stop is made in time for the predicted coast
-(:func:`~traj_vln_mj.control.pure_pursuit.scale_to_rest`). While the path's next point is more
+(:func:`~traj_vln_mj.control.path_controller.scale_to_rest`). While the path's next point is more
 than ``rotate_to_heading_rad`` off the heading, and for turn requests, the robot turns in place
-(:func:`~traj_vln_mj.control.pure_pursuit.turn_in_time`).
+(:func:`~traj_vln_mj.control.path_controller.turn_in_time`). A walk ends within
+``reach_tolerance_m`` of the last waypoint or past the line through it across the path; how a
+stop or turn that came to rest off target is corrected (a walk back, backward to a waypoint
+behind the robot: this problem solved for the flipped pose with ``v`` negated; timed turns once
+a predicted correction fails) is :class:`~traj_vln_mj.control.path_controller.PathController`'s.
 
 Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the base frame now
 (m/s, rad/s).
@@ -36,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.control.pure_pursuit import (
+from traj_vln_mj.control.path_controller import (
     PathController,
+    flipped,
     nearest_arc_length,
     point_at,
     polyline_lengths,
@@ -74,16 +79,32 @@ class MpcConfig:
     rotate_to_heading_rad: float = 0.785
     heading_gain: float = 2.0
     reach_tolerance_m: float = 0.05
+    #: A robot that came to rest farther than this (m) from the last waypoint walks to it again.
+    correct_beyond_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
+    #: Twists at most per walk, turn or correction (then it stops and is judged at rest).
+    max_steps: int = 200
+    #: A turn is judged once its heading stayed steady this long (s), waiting at most
+    #: ``heading_wait_s``.
+    heading_hold_s: float = 0.5
+    heading_wait_s: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.max_corrections < 0:
-            raise ConfigError(f"mpc max_corrections must be >= 0, got {self.max_corrections}")
+        for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"mpc {name} must be >= 0, got {getattr(self, name)}")
         if self.horizon < 2:
             raise ConfigError(f"mpc horizon must be >= 2, got {self.horizon}")
-        for name in ("dt_s", "v_max", "w_max", "heading_gain", "reach_tolerance_m"):
+        for name in (
+            "dt_s",
+            "v_max",
+            "w_max",
+            "heading_gain",
+            "reach_tolerance_m",
+            "correct_beyond_m",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"mpc {name} must be a finite number > 0, got {value}")
@@ -218,24 +239,27 @@ class MpcController(PathController):
         """The MPC's first free control, a turn toward the path, or None at the goal."""
         cfg = self.config
         path = self._path
-        if path is None:
+        goal = self._goal_base(pose)
+        if path is None or goal is None:
             return None
-        goal_base = to_base(pose, path[-1])
-        if float(np.linalg.norm(goal_base)) <= cfg.reach_tolerance_m:
-            return None
-        self._s = nearest_arc_length(path, pose[:2], self._s)
+        # a correction to a waypoint behind walks backward: the problem of the flipped pose
+        sign = -1.0 if self._reverse else 1.0
+        own = flipped(pose) if self._reverse else pose
+        self._s = nearest_arc_length(path, own[:2], self._s)
         total = float(polyline_lengths(path)[-1])
-        ahead = to_base(pose, point_at(path, min(self._s + 0.3, total)))
+        ahead = to_base(own, point_at(path, min(self._s + 0.3, total)))
         bearing = math.atan2(ahead[1], ahead[0])
         if abs(bearing) > cfg.rotate_to_heading_rad:
             return self._turn_command(pose, float(pose[2]) + bearing) or Twist()
         reference = self._reference(path, total)
-        u = self.problem.solve(pose, reference, np.asarray(self._in_flight), self._last, self.v_min)
+        flip = np.array([sign, 1.0])
+        in_flight = np.asarray(self._in_flight, dtype=np.float64).reshape(-1, 2) * flip
+        u = self.problem.solve(own, reference, in_flight, self._last * flip, self.v_min)
         k = self.problem.delay
-        twist = Twist(float(u[k, 0]), 0.0, float(u[k, 1]))
+        twist = Twist(sign * float(u[k, 0]), 0.0, float(u[k, 1]))
         if not cfg.model_dead_band:
             return twist
-        return self._stop_in_time(twist, goal_base)
+        return self._stop_in_time(twist, *goal)
 
     def _reference(self, path: np.ndarray, total: float) -> np.ndarray:
         """(N, 2) reference points along the path from the nearest point at ``v_max``."""

@@ -18,12 +18,31 @@ and never below the minimum effective speed: ``min_speed`` or, with a believed r
 ``dead_band_margin`` times its ``dead_band_linear`` (slower commands do not move the real G1). The
 yaw rate is ``v kappa``, clipped to ``max_wz`` (the speed is then lowered to keep the arc). While
 the lookahead point is more than ``rotate_to_heading_rad`` off the heading the robot turns in place
-toward it (rotate to heading). The request is done within ``reach_tolerance_m`` of the last
-waypoint; with a believed profile the controller stops early enough that the predicted coast
-(:class:`~traj_vln_mj.control.coast.CoastPredictor`, fed with what :meth:`sent` reports) ends on
-the waypoint. Turn requests turn in place, stopping in time for the predicted latency and coast
-(:func:`turn_in_time`). A stop or turn that came to rest off target is corrected once the robot
-stands (:class:`PathController`).
+toward it (rotate to heading).
+
+With a believed profile (the G1 acts ``latency_s`` late and lags its commands) the controller
+
+- pursues from the pose the robot will have when this command takes effect: the odometry pose
+  moved by what the commands in flight do over the believed latency (``predict_latency``);
+- commands the yaw rate that realises the arc with the believed tracking gains, ``wz = v kappa
+  gain_vx / gain_wz`` (``model_gains``: the G1 realises 0.8 of a speed and 0.9 of a yaw rate);
+- realises yaw rates inside the believed yaw dead band on average (``modulate_yaw``,
+  :class:`DeadBandModulator`): a gentle arc would otherwise be driven straight;
+- stops early enough that the predicted coast
+  (:class:`~traj_vln_mj.control.coast.CoastPredictor`, fed with what :meth:`sent` reports) ends on
+  the line through the last waypoint across the path's final direction.
+
+A walk is done within ``reach_tolerance_m`` of the last waypoint or once the robot is past that
+line (a unicycle passing beside the waypoint would otherwise circle back to it). Turn requests
+turn in place, stopping in time for the predicted latency and coast (:func:`turn_in_time`). A
+stop or turn that came to rest off target is corrected once the robot stands
+(:class:`PathController`: a stop by walking straight back to the waypoint, a turn by predicted,
+then timed turns).
+
+Defaults differ from Nav2's where the G1's lag asks for it: a lookahead of 1.0 s (0.3-0.6 m,
+Nav2 1.5 s, 0.3-0.9 m) and rotate to heading above 0.3 rad (Nav2 0.785): a long lookahead or a
+walk started 40 deg off the path sweeps wide arcs while the robot answers 0.5 s late, and the G1
+turns in place cheaply.
 
 Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the base frame now
 (m/s, rad/s).
@@ -32,34 +51,37 @@ Frames and units: odometry-frame poses ``(x, y, yaw)`` (m, rad); twists in the b
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from traj_vln_mj.control.coast import CoastPredictor
-from traj_vln_mj.control.controller import ControlInput, Plan, TurnRequest
 from traj_vln_mj.control.follower import Twist
-from traj_vln_mj.control.follower_controller import turn_tolerance
+from traj_vln_mj.control.path_controller import (
+    PathController,
+    flipped,
+    nearest_arc_length,
+    point_at,
+    polyline_lengths,
+    to_base,
+    turn_in_time,
+)
 from traj_vln_mj.control.response import ResponseProfile
 from traj_vln_mj.errors import ConfigError
-from traj_vln_mj.geometry import wrap_angle
 
 
 @dataclass(frozen=True, kw_only=True)
 class PurePursuitConfig:
-    """Settings of :class:`PurePursuitController` (m, s, rad; Nav2's RPP defaults where it has
-    them: lookahead time 1.5 s, lookahead 0.3-0.9 m, min radius 0.9 m, approach 0.6 m, rotate to
-    heading above 0.785 rad)."""
+    """Settings of :class:`PurePursuitController` (m, s, rad; Nav2's RPP defaults where the G1's
+    lag does not ask otherwise: min radius 0.9 m, approach 0.6 m, min lookahead 0.3 m; lookahead
+    time 1.0 s and max lookahead 0.6 m (Nav2: 1.5 s, 0.9 m), rotate to heading above 0.3 rad
+    (Nav2: 0.785); see the module doc)."""
 
     rate_hz: float = 10.0
     max_vx: float = 0.5
     max_wz: float = 0.8
-    lookahead_time_s: float = 1.5
+    lookahead_time_s: float = 1.0
     min_lookahead_m: float = 0.3
-    max_lookahead_m: float = 0.9
+    max_lookahead_m: float = 0.6
     #: Curvature regulation: arcs tighter than this radius (m) are driven slower.
     min_radius_m: float = 0.9
     #: Proximity regulation: slow down over the last this many metres of the path.
@@ -69,19 +91,39 @@ class PurePursuitConfig:
     #: With a believed profile the slowest speed is this times its dead band (m/s and rad/s).
     dead_band_margin: float = 1.3
     #: Turn in place toward the lookahead point while it is more than this far off (rad).
-    rotate_to_heading_rad: float = 0.785
+    rotate_to_heading_rad: float = 0.3
     #: Yaw-rate gain of turning in place (rad/s per rad of error).
     heading_gain: float = 2.0
+    #: With a believed profile: pursue from the pose the robot will have when this command takes
+    #: effect (the commands in flight over the believed latency), not from the pose now.
+    predict_latency: bool = True
+    #: With a believed profile: command the yaw rate that realises the arc with its tracking
+    #: gains (``wz = v kappa gain_vx / gain_wz``).
+    model_gains: bool = True
+    #: With a believed profile: yaw rates inside its dead band are realised on average by
+    #: periods at +-(margin x dead band) (:class:`DeadBandModulator`).
+    modulate_yaw: bool = True
+    #: A walk ends within this (m) of the last waypoint, or once the robot is past the line
+    #: through it across the path's final direction.
     reach_tolerance_m: float = 0.05
+    #: A robot that came to rest farther than this (m) from the last waypoint walks to it again
+    #: (the follower accepts 0.15 m; a few centimetres walked from standing at the slowest
+    #: effective speed overshoot about as far).
+    correct_beyond_m: float = 0.10
     turn_tolerance_rad: float = math.radians(0.5)
     #: Walks or turns again after the robot came to rest off target, at most this often.
     max_corrections: int = 5
+    #: Twists at most per walk, turn or correction (then it stops and is judged at rest).
+    max_steps: int = 200
+    #: A turn is judged once its heading stayed steady this long (s), waiting at most
+    #: ``heading_wait_s``.
+    heading_hold_s: float = 0.5
+    heading_wait_s: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.max_corrections < 0:
-            raise ConfigError(
-                f"pure-pursuit max_corrections must be >= 0, got {self.max_corrections}"
-            )
+        for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"pure-pursuit {name} must be >= 0, got {getattr(self, name)}")
         positive = (
             "rate_hz",
             "max_vx",
@@ -92,6 +134,7 @@ class PurePursuitConfig:
             "approach_distance_m",
             "heading_gain",
             "reach_tolerance_m",
+            "correct_beyond_m",
             "turn_tolerance_rad",
         )
         for name in positive:
@@ -109,254 +152,39 @@ class PurePursuitConfig:
         return 1.0 / self.rate_hz
 
 
-def polyline_lengths(path_xy: np.ndarray) -> np.ndarray:
-    """Cumulative arc length (m) at each vertex of an (N, 2) polyline (0 first)."""
-    seg = np.linalg.norm(np.diff(path_xy, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(seg)])
+class DeadBandModulator:
+    """Yaw rates inside the dead band, realised on average (rad/s).
 
-
-def nearest_arc_length(path_xy: np.ndarray, xy: np.ndarray, from_s: float) -> float:
-    """Arc length (m) of the point of the polyline nearest ``xy``, not before ``from_s``."""
-    cum = polyline_lengths(path_xy)
-    best_s, best_d = from_s, math.inf
-    for i in range(len(path_xy) - 1):
-        a, b = path_xy[i], path_xy[i + 1]
-        length = cum[i + 1] - cum[i]
-        if cum[i + 1] < from_s or length < 1e-12:
-            continue
-        u = float(np.clip((xy - a) @ (b - a) / length**2, 0.0, 1.0))
-        s = max(from_s, cum[i] + u * length)
-        point = point_at(path_xy, s)
-        d = float(np.linalg.norm(point - xy))
-        if d < best_d - 1e-12:
-            best_s, best_d = s, d
-    return best_s
-
-
-def point_at(path_xy: np.ndarray, s: float) -> np.ndarray:
-    """The polyline's point at arc length ``s`` (m; clipped at the start, extended along the
-    last segment beyond the end, as Nav2 extrapolates the path for the lookahead)."""
-    cum = polyline_lengths(path_xy)
-    if s >= cum[-1]:
-        last = path_xy[-1] - path_xy[-2]
-        norm = float(np.linalg.norm(last))
-        extra = (s - cum[-1]) * last / norm if norm > 1e-9 else np.zeros(2)
-        return path_xy[-1] + extra
-    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(path_xy) - 2))
-    length = cum[i + 1] - cum[i]
-    u = 0.0 if length < 1e-12 else (s - cum[i]) / length
-    return path_xy[i] + u * (path_xy[i + 1] - path_xy[i])
-
-
-def to_base(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """``xy`` (odometry frame) in the base frame of ``pose`` (x, y, yaw)."""
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    dx, dy = float(xy[0] - pose[0]), float(xy[1] - pose[1])
-    return np.array([c * dx + s * dy, -s * dx + c * dy])
-
-
-def scale_to_rest(
-    twist: Twist,
-    rest: Callable[[Twist | None], float],
-    goal: float,
-    scaled: Callable[[Twist, float], Twist],
-    *,
-    stop_margin: float,
-) -> Twist | None:
-    """``twist`` when the robot sending it once more comes to rest before ``goal`` (``rest``:
-    the predicted along-track rest distance after sending a twist, None: nothing more); None
-    when resting now already comes within ``stop_margin`` of it; else the twist scaled (by
-    bisection, ``scaled(twist, k)``, k in [0, 1]) whose predicted rest is ``goal``."""
-    if rest(twist) <= goal:
-        return twist
-    if rest(None) >= goal - stop_margin:
-        return None
-    lo, hi = 0.0, 1.0
-    for _ in range(6):
-        mid = 0.5 * (lo + hi)
-        if rest(scaled(twist, mid)) > goal:
-            hi = mid
-        else:
-            lo = mid
-    return scaled(twist, lo)
-
-
-def turn_in_time(
-    yaw: float,
-    target_yaw: float,
-    *,
-    max_wz: float,
-    min_wz: float,
-    gain: float,
-    dt: float,
-    tolerance: float,
-    predictor: CoastPredictor | None,
-) -> Twist | None:
-    """One period of a turn in place toward odometry yaw ``target_yaw`` (rad): None within
-    ``tolerance`` or when the predicted coast (``predictor``: the believed latency and stop)
-    already carries the robot there; else the yaw rate ``gain * error`` in ``[min_wz, max_wz]``,
-    never overshooting within one period, lowered so the predicted rest lands on the target."""
-    err = wrap_angle(target_yaw - yaw)
-    if abs(err) <= tolerance:
-        return None
-    sign = 1.0 if err >= 0 else -1.0
-    rate = min(max_wz, max(min_wz, gain * abs(err)))
-    if predictor is None:
-        rate = min(rate, abs(err) / dt)
-    twist = Twist(0.0, 0.0, sign * rate)
-    if predictor is None:
-        return twist
-
-    def rest(t: Twist | None) -> float:
-        return sign * float(predictor.rest_after(t, dt)[2])
-
-    return scale_to_rest(
-        twist,
-        rest,
-        abs(err),
-        lambda t, k: Twist(0.0, 0.0, t.wz * k),
-        stop_margin=0.2 * tolerance,
-    )
-
-
-class PathSettings(Protocol):
-    """The settings a :class:`PathController` reads from its subclass's config."""
-
-    @property
-    def reach_tolerance_m(self) -> float: ...
-    @property
-    def max_corrections(self) -> int: ...
-    @property
-    def dead_band_margin(self) -> float: ...
-
-
-class PathController(ABC):
-    """What pure pursuit and the MPC share: the request, the believed response fed with what
-    :meth:`sent` reports, and the finish of a stop or turn.
-
-    A subclass gives :meth:`_path_command` (the twist along ``self._path`` from the pose, None:
-    stop now) and :meth:`_turn_command`. When one says stop, with a believed profile and a plan
-    that stops at its end (or a turn), the controller holds still (zero twists) until the loop
-    says the robot stands (``ControlInput.settled``), then walks or turns again if it came to
-    rest off target (the last waypoint farther than ``reach_tolerance_m``; a turn more than half
-    the accepted max(2 deg, 5 %) off), at most ``max_corrections`` times and none once the body
-    touched something (``ControlInput.contacts`` grew); else the request is done (None).
+    A commanded yaw rate slower than ``level`` (the slowest that turns the believed robot) would
+    not turn it at all: a pure-pursuit arc that needs 0.1 rad/s would drive straight. Such a
+    rate ``wz`` goes out as ``+-level`` in some periods and as itself in the others (the
+    believed robot ignores it there; one whose dead band is lower than believed turns with it),
+    choosing ``+-level`` whenever the angle asked for and not yet realised by the believed robot
+    reaches half a period's worth at ``level`` (first-order sigma-delta: that residual stays
+    within ``level * dt / 2``). Rates at or above ``level`` go out unchanged and clear it.
     """
 
-    dt: float
-
-    def __init__(self, profile: ResponseProfile | None, settings: PathSettings) -> None:
-        self.profile = profile
-        self.predictor = CoastPredictor(profile) if profile is not None else None
-        band_w = profile.command.dead_band_yaw if profile is not None else 0.0
-        #: Slowest yaw rate (rad/s) that turns the believed robot.
-        self.min_wz = settings.dead_band_margin * band_w
-        self._reach = settings.reach_tolerance_m
-        self._max_corrections = settings.max_corrections
-        self._path: np.ndarray | None = None
-        self._turn: TurnRequest | None = None
-        self._stop_at_end = True
-        self._s = 0.0
-        self._holding = False
-        self._corrections = 0
-        self._contacts: int | None = None
+    def __init__(self, level: float) -> None:
+        self.level = level
+        #: Angle (rad) asked for and not realised by the believed robot.
+        self.residual = 0.0
 
     def reset(self) -> None:
-        """No request; the believed robot stands."""
-        self._path, self._turn, self._s, self._holding = None, None, 0.0, False
-        if self.predictor is not None:
-            self.predictor.reset()
+        """Nothing owed."""
+        self.residual = 0.0
 
-    def _new_request(self) -> None:
-        self._s, self._holding, self._corrections, self._contacts = 0.0, False, 0, None
-
-    def set_plan(self, plan: Plan) -> None:
-        """Follow the capture position -> ``plan.odom_waypoints`` polyline (none: stand)."""
-        pts = np.asarray(plan.odom_waypoints, dtype=np.float64).reshape(-1, 2)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        start = np.asarray(plan.capture_odom_pose, dtype=np.float64)[:2]
-        self._path = np.vstack([start, pts]) if len(pts) else None
-        self._turn, self._stop_at_end = None, plan.stop_at_end
-        self._new_request()
-
-    def request_turn(self, turn: TurnRequest) -> None:
-        """Turn in place to ``turn.target_yaw_rad``."""
-        self._path, self._turn = None, turn
-        self._new_request()
-
-    def sent(self, twist: Twist | None, dt: float) -> None:
-        """Keep the believed response in step with what went out."""
-        if self.predictor is not None:
-            self.predictor.observe(twist, dt)
-
-    def step(self, state: ControlInput) -> Twist | None:
-        """One period: a twist, a zero twist while holding still, or None when done."""
-        pose = np.asarray(state.odom_pose, dtype=np.float64)
-        if self._path is None and self._turn is None:
-            return None
-        if self._contacts is None:
-            self._contacts = state.contacts
-        if self._holding:
-            if not state.settled:
-                return Twist()
-            self._holding = False
-            touched = state.contacts > self._contacts
-            if not self._off_target(pose) or touched or self._corrections >= self._max_corrections:
-                self._finish()
-                return None
-            self._corrections += 1
-        if self._turn is not None:
-            twist = self._turn_command(pose, self._turn.target_yaw_rad)
-        else:
-            twist = self._path_command(pose)
-        if twist is not None:
-            return twist
-        holds = self.predictor is not None and (self._turn is not None or self._stop_at_end)
-        if not holds:
-            self._finish()
-            return None
-        self._holding = True
-        return Twist()
-
-    def _finish(self) -> None:
-        """The request is done: drop it."""
-        self._path, self._turn = None, None
-
-    def _off_target(self, pose: np.ndarray) -> bool:
-        if self._turn is not None:
-            err = wrap_angle(self._turn.target_yaw_rad - float(pose[2]))
-            return abs(err) > turn_tolerance(self._turn.angle_rad)
-        if self._path is None:
-            return False
-        return float(np.linalg.norm(self._path[-1] - pose[:2])) > self._reach
-
-    @abstractmethod
-    def _path_command(self, pose: np.ndarray) -> Twist | None:
-        """The twist toward the plan from odometry ``pose``; None when it is reached."""
-
-    @abstractmethod
-    def _turn_command(self, pose: np.ndarray, target_yaw: float) -> Twist | None:
-        """The in-place turn toward odometry yaw ``target_yaw``; None when it is reached."""
-
-    def _stop_in_time(self, twist: Twist, goal_base: np.ndarray) -> Twist | None:
-        """With a believed profile: ``twist`` lowered (or None) so the predicted rest ends on the
-        last waypoint (along-track, base frame now)."""
-        predictor = self.predictor
-        remaining = float(np.linalg.norm(goal_base))
-        if predictor is None or twist.vx <= 0 or not self._stop_at_end:
-            return twist
-        along = goal_base / remaining
-
-        def rest(t: Twist | None) -> float:
-            return float(predictor.rest_after(t, self.dt)[:2] @ along)
-
-        return scale_to_rest(
-            twist,
-            rest,
-            remaining,
-            lambda t, k: Twist(t.vx * k, t.vy * k, t.wz),
-            stop_margin=0.01,
-        )
+    def __call__(self, wz: float, dt: float) -> float:
+        """The yaw rate to send for one period of ``dt`` s when ``wz`` is asked for."""
+        if self.level <= 0 or abs(wz) >= self.level:
+            self.residual = 0.0
+            return wz
+        owed = self.residual + wz * dt
+        if abs(owed) < 0.5 * self.level * dt:
+            self.residual = owed
+            return wz
+        out = math.copysign(self.level, owed)
+        self.residual = owed - out * dt
+        return out
 
 
 class PurePursuitController(PathController):
@@ -376,7 +204,17 @@ class PurePursuitController(PathController):
         #: Slowest linear speed (m/s) that moves the believed robot.
         self.min_speed = min(cfg.max_vx, max(cfg.min_speed, cfg.dead_band_margin * band_v))
         self.min_wz = min(cfg.max_wz, self.min_wz)
+        #: Commanded yaw rate per commanded speed for a realised curvature of 1 (the believed
+        #: tracking gains: the robot realises ``gain_wz * wz`` and ``gain_vx * vx``).
+        self.curvature_scale = 1.0
+        if profile is not None and cfg.model_gains:
+            self.curvature_scale = profile.tracking.gain_vx / profile.tracking.gain_wz
+        self.yaw_modulator = DeadBandModulator(self.min_wz if cfg.modulate_yaw else 0.0)
         self._speed = 0.0
+
+    def _new_request(self) -> None:
+        super()._new_request()
+        self.yaw_modulator.reset()
 
     def sent(self, twist: Twist | None, dt: float) -> None:
         """Keep the believed response and the last speed (the lookahead's) in step."""
@@ -397,12 +235,14 @@ class PurePursuitController(PathController):
         )
 
     def _path_command(self, pose: np.ndarray) -> Twist | None:
-        if self._path is None:
+        goal = self._goal_base(pose)
+        if goal is None:
             return None
-        goal_base = to_base(pose, self._path[-1])
-        if float(np.linalg.norm(goal_base)) <= self.config.reach_tolerance_m:
-            return None
-        return self._stop_in_time(self._pursue(pose), goal_base)
+        ahead = self._arrival_pose(pose) if self.config.predict_latency else pose
+        if not self._reverse:
+            return self._stop_in_time(self._pursue(ahead), *goal)
+        back = self._pursue(flipped(ahead))
+        return self._stop_in_time(Twist(-back.vx, 0.0, back.wz), *goal)
 
     def _pursue(self, pose: np.ndarray) -> Twist:
         """The regulated pure-pursuit twist from ``pose`` along the current path."""
@@ -422,11 +262,11 @@ class PurePursuitController(PathController):
             return Twist(0.0, 0.0, math.copysign(rate, bearing))
         kappa = 2.0 * target[1] / dist**2
         speed = regulated_speed(cfg, kappa, polyline_lengths(path)[-1] - self._s, self.min_speed)
-        wz = speed * kappa
+        wz = speed * kappa * self.curvature_scale
         if abs(wz) > cfg.max_wz:
             wz = math.copysign(cfg.max_wz, wz)
-            speed = max(self.min_speed, min(speed, cfg.max_wz / abs(kappa)))
-        return Twist(speed, 0.0, wz)
+            speed = max(self.min_speed, min(speed, cfg.max_wz / abs(kappa * self.curvature_scale)))
+        return Twist(speed, 0.0, self.yaw_modulator(wz, self.dt))
 
 
 def regulated_speed(
@@ -444,12 +284,8 @@ def regulated_speed(
 
 
 __all__ = [
-    "PathController",
+    "DeadBandModulator",
     "PurePursuitConfig",
     "PurePursuitController",
-    "nearest_arc_length",
-    "point_at",
     "regulated_speed",
-    "scale_to_rest",
-    "turn_in_time",
 ]
