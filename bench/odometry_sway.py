@@ -54,17 +54,17 @@ class RecordingDrift(OdometryDrift):
 
     def __init__(self, config: OdometryDriftConfig) -> None:
         super().__init__(config)
-        self.log: list[tuple[float, float, float, float]] = []
+        self.log: list[list[float]] = []
         self._t = 0.0
 
     def reset(self, true_pose2d: np.ndarray) -> np.ndarray:
         self.log, self._t = [], 0.0
-        self.log.append((0.0, *(float(v) for v in true_pose2d)))
+        self.log.append([0.0, *(float(v) for v in true_pose2d)])
         return super().reset(true_pose2d)
 
     def update(self, true_pose2d: np.ndarray, dt: float) -> np.ndarray:
         self._t += dt
-        self.log.append((self._t, *(float(v) for v in true_pose2d)))
+        self.log.append([self._t, *(float(v) for v in true_pose2d)])
         return super().update(true_pose2d, dt)
 
 
@@ -188,8 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = turns(args.episodes)
     for r in rows:
-        keys = ("error_deg", "drift_deg", "seconds", "path_m", "path_gait_window_m")
-        keys += ("net_travel_m", "yaw_sigma_deg")
+        keys = ["error_deg", "drift_deg", "seconds", "path_m", "path_gait_window_m"]
+        keys += ["net_travel_m", "yaw_sigma_deg"]
         text = " ".join(f"{k}={float(r[k]):.3f}" for k in keys)
         print(f"turn {r['episode']} {float(r['commanded_deg']):+.0f}: {text}")
     if rows:
