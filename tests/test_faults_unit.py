@@ -6,15 +6,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
+import mujoco
 import numpy as np
 import pytest
 
-from traj_vln_mj.control.guard import ContactFootprint
+from traj_vln_mj.control.guard import scene_footprint
 from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.faults.__main__ import main
-from traj_vln_mj.faults.conditions import with_boxes
 from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
 from traj_vln_mj.faults.scenarios import (
     FAULT_EPISODES_PATH,
@@ -25,6 +26,7 @@ from traj_vln_mj.faults.scenarios import (
 from traj_vln_mj.faults.suite import judge
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import load_mounts
+from traj_vln_mj.robot.physics_model import OBSTACLE_PREFIX, WithUnmappedBoxes, add_scene_obstacles
 from traj_vln_mj.scene.episodes import load_episodes
 
 ISSUE_NAMES = (
@@ -82,14 +84,36 @@ def test_believed_mount_error_is_3_deg_and_5_cm() -> None:
     assert math.degrees(math.acos(np.clip(cos, -1, 1))) == pytest.approx(3.0, abs=1e-6)
 
 
-def test_unmapped_box_blocks_footprint_cells_inside_it_only() -> None:
-    fp = ContactFootprint(np.zeros((20, 20), bool), origin=np.zeros(2), resolution=0.1, radius=0.2)
-    blocked = with_boxes(fp, ((1.0, 0.5, 0.2, 0.1),))
+class _BareScene:
+    """A 2 m x 2 m floor at 0.1 m cells with no obstacles (an ObstacleScene)."""
+
+    walkable = SimpleNamespace(
+        origin=np.zeros(2), resolution=0.1, robot_radius=0.2, floor=None, free=np.ones((20, 20))
+    )
+
+    def obstacle_cells(self) -> tuple[np.ndarray, tuple[float, float]]:
+        return np.zeros((20, 20), bool), (0.05, 1.4)
+
+
+def test_an_unmapped_box_is_contact_geometry_the_walkable_grid_does_not_hold() -> None:
+    """The cells whose centres lie in the box (edges included) block the guard-off footprint and
+    become one physics collision box, while the walkable grid stays the scene's."""
+    scene = _BareScene()
+    boxed = WithUnmappedBoxes(scene, ((1.0, 0.5, 0.2, 0.1),))
+    assert boxed.walkable is scene.walkable
+    blocked, band = boxed.obstacle_cells()
     ii, jj = np.nonzero(blocked)
-    assert set(jj) == {8, 9, 10, 11, 12} and set(ii) == {4, 5, 6}
-    fp.blocked = blocked
+    assert set(jj) == {8, 9, 10, 11, 12} and set(ii) == {4, 5, 6} and band == (0.05, 1.4)
+    fp = scene_footprint(boxed)
     # the box cells reach y = 0.65; the 0.2 m disc touches them from y = 0.8, not from 0.9
     assert fp.overlaps(np.array([1.0, 0.8])) and not fp.overlaps(np.array([1.0, 0.9]))
+    spec = mujoco.MjSpec()
+    assert add_scene_obstacles(spec, boxed) == 1
+    model = spec.compile()
+    geom = model.geom(f"{OBSTACLE_PREFIX}0")
+    # 5 x 3 cells of 0.1 m around (1.0, 0.5), spanning the 0.05-1.4 m band
+    np.testing.assert_allclose(geom.pos, [1.0, 0.5, 0.725], atol=1e-9)
+    np.testing.assert_allclose(geom.size, [0.25, 0.15, 0.675], atol=1e-9)
 
 
 def test_fault_episodes_load_in_their_scenes() -> None:

@@ -30,7 +30,12 @@ from traj_vln_mj.robot import (
     stand_qpos,
 )
 from traj_vln_mj.robot.model import world_T_body_mujoco
-from traj_vln_mj.robot.physics_model import add_scene_obstacles, compile_physics_ready
+from traj_vln_mj.robot.physics_model import (
+    Box,
+    WithUnmappedBoxes,
+    add_scene_obstacles,
+    compile_physics_ready,
+)
 from traj_vln_mj.scene.cache_model import cached_model
 from traj_vln_mj.sensors import CameraSpec, DepthNoise, MujocoFrames, RgbdSensors
 
@@ -167,6 +172,7 @@ def _kinematic_world(
     robot_xml: str | Path | None,
     config: Any,
     guard: Guard = Guard.ON,
+    boxes: tuple[Box, ...] = (),
 ) -> tuple[mujoco.MjModel, mujoco.MjData, KinematicPlant]:
 
     model = cached_model(
@@ -184,17 +190,22 @@ def _kinematic_world(
         stand_qpos=stand_qpos(model),
         floor_z=float(getattr(scene, "floor_z", 0.0)),
         config=config,
-        footprint=_footprint(scene, guard),
+        footprint=_footprint(scene, guard, boxes),
     )
     return model, data, kin
 
 
-def _footprint(scene: Scene, guard: Guard) -> Any:
-    """The guard off: the scene's uninflated obstacle cells the footprint stops at (else None)."""
+def _footprint(scene: Scene, guard: Guard, boxes: tuple[Box, ...] = ()) -> Any:
+    """The guard off: the scene's uninflated obstacle cells and ``boxes`` the footprint stops at
+    (else None)."""
     if guard is Guard.ON:
+        if boxes:
+            raise ConfigError(
+                "unmapped boxes on the kinematic or response plant need the guard off (--guard off)"
+            )
         return None
 
-    return scene_footprint(scene)
+    return scene_footprint(WithUnmappedBoxes(scene, boxes))
 
 
 def _physics_world(
@@ -203,16 +214,17 @@ def _physics_world(
     robot_xml: str | Path | None,
     config: Any,
     guard: Guard = Guard.ON,
+    boxes: tuple[Box, ...] = (),
 ) -> WorldParts:
-    """The scene with obstacle collision boxes and the physics-ready G1 on its policy (the guard
-    off: no walkable-grid second line)."""
+    """The scene with obstacle collision boxes (``boxes`` among them) and the physics-ready G1 on
+    its policy (the guard off: no walkable-grid second line)."""
     import dataclasses
 
     if guard is Guard.OFF:
         config = dataclasses.replace(config or PhysicsPlantConfig(), grid_guard=False)
 
     spec = scene.make_spec()
-    add_scene_obstacles(spec, scene)
+    add_scene_obstacles(spec, WithUnmappedBoxes(scene, boxes))
     model = compile_with_robot(spec, mounts, robot_xml=robot_xml)
     physics = config.physics if config is not None else None
     source = str(robot_xml or "the bundled G1")
@@ -228,11 +240,12 @@ def _response_world(
     robot_xml: str | Path | None,
     config: Any,
     guard: Guard = Guard.ON,
+    boxes: tuple[Box, ...] = (),
 ) -> WorldParts:
     """The kinematic world behind the locomotion controller's response (``config``: a
     :class:`~traj_vln_mj.control.response.ResponseProfile`, default the shipped one)."""
 
-    model, data, kin = _kinematic_world(scene, mounts, robot_xml, None, guard)
+    model, data, kin = _kinematic_world(scene, mounts, robot_xml, None, guard, boxes)
     # a SimulatedPlant at run time; its read-only properties do not match the protocol's
     # attributes for mypy
     return model, data, cast(SimulatedPlant, ResponsePlant(kin, config))
@@ -257,6 +270,7 @@ def build_world(
     plant: PlantKind | str = PlantKind.KINEMATIC,
     plant_config: PlantConfig | PhysicsPlantConfig | None = None,
     guard: Guard | str = Guard.ON,
+    unmapped_boxes: tuple[Box, ...] = (),
 ) -> World:
     """Compile ``scene`` with the G1 and the camera mounts (default ``assets/g1/mounts.toml``).
 
@@ -266,6 +280,10 @@ def build_world(
     :class:`~traj_vln_mj.control.physics.PhysicsPlantConfig`) as ``plant_config``.
     ``guard``: ``on`` (the simulation keeps the robot off obstacles before contact) or ``off``
     (contact happens: :mod:`traj_vln_mj.control.guard`).
+    ``unmapped_boxes``: obstacles ``(x, y, half_x, half_y)`` (world m) the robot's body meets but
+    the scene's walkable grid does not hold (:class:`~traj_vln_mj.robot.physics_model.
+    WithUnmappedBoxes`): the physics world's collision boxes, the kinematic and response plants'
+    contact footprint (those need the guard off).
     """
     try:
         kind = PlantKind(plant)
@@ -274,7 +292,9 @@ def build_world(
         known = ", ".join(k.value for k in _WORLD_BUILDERS)
         raise ConfigError(f"plant {plant!r} cannot be simulated here; use one of {known}") from None
     mounts = mounts or load_mounts(mounts_path or DEFAULT_MOUNTS_PATH)
-    model, data, the_plant = builder(scene, mounts, robot_xml, plant_config, parse_guard(guard))
+    model, data, the_plant = builder(
+        scene, mounts, robot_xml, plant_config, parse_guard(guard), tuple(unmapped_boxes)
+    )
     sensors = make_sensors(model, mounts, depth_noise=depth_noise, seed=seed)
     return World(
         scene=scene,

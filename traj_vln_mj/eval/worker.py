@@ -106,8 +106,9 @@ class WorkerSettings:
     :class:`~traj_vln_mj.control.response.ResponseProfile`; None: the shipped one): the fault
     suite's conditions (:mod:`traj_vln_mj.faults`)."""
     unmapped_boxes: tuple[tuple[float, float, float, float], ...] = ()
-    """Boxes ``(x, y, half_x, half_y)`` (world m) the robot touches with the guard off but the
-    scene's map does not hold (kinematic and response plants; the fault suite's ``blocked``)."""
+    """Boxes ``(x, y, half_x, half_y)`` (world m) the robot's body meets but the scene's map does
+    not hold (``build_world``'s ``unmapped_boxes``: physics collision boxes; the kinematic and
+    response plants need the guard off; the fault suite's ``blocked``)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -180,6 +181,7 @@ class EvalWorker:
                 seed=job.seed,
                 plant=self.settings.plant,
                 guard=self.settings.guard,
+                unmapped_boxes=self.settings.unmapped_boxes,
             )
         return self._world
 
@@ -203,10 +205,8 @@ class EvalWorker:
             world = self._world_for(job)
             if job.profile is not None:
                 record["profile_values"] = self._use_profile(world, job.profile)
-            elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
-                apply_conditions(
-                    world, self.settings.response_profile, self.settings.unmapped_boxes
-                )
+            elif self.settings.response_profile is not None:
+                apply_conditions(world, self.settings.response_profile)
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )

@@ -15,7 +15,8 @@ cameras. Walking under a torque-level policy also needs (measured, ``shared/refe
 
 :func:`make_physics_ready` writes all of that into a world spec that already holds the robot;
 :func:`add_obstacle_boxes` gives the physics scene collision geometry where the walkable grid saw
-obstacles (scene meshes are visual-only). Units: N m, kg m^2, s, metres.
+obstacles (scene meshes are visual-only); :class:`WithUnmappedBoxes` adds boxes the grid does not
+know. Units: N m, kg m^2, s, metres.
 """
 
 from __future__ import annotations
@@ -282,6 +283,50 @@ class ObstacleScene(Protocol):
         """Blocked cells before inflation (H, W) bool and the height band (world z, m)."""
 
 
+#: An unmapped box: ``(x, y, half_x, half_y)``, axis-aligned in the world, metres.
+Box = tuple[float, float, float, float]
+
+
+def box_cells(
+    shape: tuple[int, int], *, origin_xy: np.ndarray, resolution: float, boxes: tuple[Box, ...]
+) -> np.ndarray:
+    """Bool ``shape`` (H, W) mask of the grid cells (the :func:`add_obstacle_boxes` convention)
+    whose centre lies inside one of ``boxes`` (edges included)."""
+    h, w = shape
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    cx = float(origin_xy[0]) + jj * resolution
+    cy = float(origin_xy[1]) + ii * resolution
+    out = np.zeros((h, w), dtype=bool)
+    for x, y, hx, hy in boxes:
+        out |= (np.abs(cx - x) <= hx + 1e-9) & (np.abs(cy - y) <= hy + 1e-9)
+    return out
+
+
+@dataclass(frozen=True)
+class WithUnmappedBoxes:
+    """``scene`` with ``boxes`` in its obstacle cells but NOT in its walkable grid: an obstacle
+    the robot's body meets (the physics world's collision boxes, the guard-off contact footprint
+    of the kinematic and response plants) that the map the planner and the metrics read does not
+    hold (the fault suite's ``blocked``). An :class:`ObstacleScene`."""
+
+    scene: ObstacleScene
+    boxes: tuple[Box, ...]
+
+    @property
+    def walkable(self) -> Any:
+        """The scene's walkable grid, unchanged."""
+        return self.scene.walkable
+
+    def obstacle_cells(self) -> tuple[np.ndarray, tuple[float, float]]:
+        """The scene's blocked cells with the boxes' cells set, and its height band."""
+        blocked, band = self.scene.obstacle_cells()
+        grid = self.scene.walkable
+        inside = box_cells(
+            blocked.shape, origin_xy=grid.origin, resolution=grid.resolution, boxes=self.boxes
+        )
+        return np.asarray(blocked, dtype=bool) | inside, band
+
+
 def add_scene_obstacles(spec: mujoco.MjSpec, scene: ObstacleScene) -> int:
     """Give ``spec`` (the scene's world spec) collision boxes where ``scene``'s geometry blocks the
     robot's height band (``scene.obstacle_cells()``, :func:`add_obstacle_boxes`); the scene
@@ -318,7 +363,10 @@ def compile_physics_ready(
 
 
 __all__ = [
+    "Box",
+    "WithUnmappedBoxes",
     "add_scene_obstacles",
+    "box_cells",
     "compile_physics_ready",
     "ObstacleScene",
     "ARMATURE_KGM2",
