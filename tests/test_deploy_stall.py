@@ -41,6 +41,21 @@ def test_motion_above_the_thresholds_or_a_command_in_the_dead_band_is_no_stall()
     assert _feed(StallDetector(CFG), Twist(0.1, 0.05, 0.1), still) == []  # in the dead band
 
 
+def test_a_robot_swaying_in_place_stalls_on_its_net_motion():
+    """A legged body pushing against an obstacle sways 0.06 m sideways and 5 deg (a 1 s period)
+    but gets nowhere: its net motion over the window is under the thresholds, so it stalls; the
+    same sway while walking 0.29 m/s is no stall."""
+    sway = [
+        np.array(
+            [0.0, 0.06 * math.sin(math.pi * i / 5), math.radians(5) * math.sin(math.pi * i / 5)]
+        )
+        for i in range(40)
+    ]
+    assert _feed(StallDetector(CFG), Twist(0.4, 0.0, 0.0), sway) == [1.5, 3.1]
+    walking = [p + np.array([0.029 * i, 0.0, 0.0]) for i, p in enumerate(sway)]
+    assert _feed(StallDetector(CFG), Twist(0.4, 0.0, 0.0), walking) == []
+
+
 def test_a_pause_in_the_command_restarts_the_grace_and_three_stalls_exhaust():
     d = StallDetector(CFG)
     still = np.zeros(3)

@@ -2,7 +2,8 @@
 
 A stall: for ``window_s`` seconds every command asked for motion (``hypot(vx, vy)`` above the
 linear dead band, or ``|wz|`` above the yaw dead band) while odometry moved less than
-``min_distance_m`` and turned less than ``min_turn_rad``. A command counts only once it has been
+``min_distance_m`` and turned less than ``min_turn_rad`` from the window's start to its end (net:
+a walking body sways in place). A command counts only once it has been
 in force longer than the controller's latency plus its gait start hold (the believed response
 profile's ``latency_s + start_hold_s``): a robot that has not started yet is not stalled.
 
@@ -119,8 +120,11 @@ class StallDetector:
         t0, p0 = self._samples[0]
         if t - t0 < cfg.window_s - 1e-9:
             return False
-        moved = max(float(np.hypot(*(p[:2] - p0[:2]))) for _, p in self._samples)
-        turned = max(abs(wrap_angle(float(p[2] - p0[2]))) for _, p in self._samples)
+        # the NET motion over the window, not the largest excursion in it: a legged body pushing
+        # against an obstacle sways (the physics plant's G1 at the fault suite's box: 0.09 m and
+        # 7 deg median largest excursion in a 1 s window, 0.017 m net) while getting nowhere
+        moved = float(np.hypot(*(pose[:2] - p0[:2])))
+        turned = abs(wrap_angle(float(pose[2] - p0[2])))
         if moved < cfg.min_distance_m and turned < cfg.min_turn_rad:
             self.stalls += 1
             self.reset_call()

@@ -39,9 +39,15 @@ drifting odometry (the shipped follower ends 0.54 m off on plain_0 there). Every
 ``blocked`` also allows 0 collisions (a control period whose move the guard refused or slid: the
 real robot would have touched something). ``blocked``
 instead passes when every episode ends ``stalled``, with 0 falls and no contact but the box's:
-the robot may bump the box once per stall (3 stalls end the episode; between them it stands
-clear of it, so each push is a new contact onset), and no contact onset lies farther than
-``BOX_CONTACT_MARGIN_M`` (0.5 m) beyond the box's edge (it hit nothing else on its way).
+the robot may bump the box once per stall (3 stalls end the episode; on the kinematic and
+response plants it stands clear of the box between them, so each push is a new contact onset; the
+physics G1 stays against it, one onset), and no contact onset lies farther than
+``BOX_CONTACT_MARGIN_M`` (0.5 m) beyond the box's edge (it hit nothing else on its way); SR, NE,
+waypoint and tracking errors are not judged there (a robot pushing a box follows no plan: the
+physics G1 sways 0.1 m against it). The box is real collision geometry on every plant
+(:class:`~traj_vln_mj.robot.physics_model.WithUnmappedBoxes`; on the kinematic and response
+plants the guard-off contact footprint) and unknown to the walkable grid the teacher and the
+metrics read.
 """
 
 from __future__ import annotations
@@ -203,12 +209,12 @@ def scenarios() -> tuple[Scenario, ...]:
                 min_sr=None,
                 max_ne_m=None,
                 max_waypoint_error_m=None,
+                max_tracking_error_m=None,
                 max_stalls=None,
                 max_collisions=None,
                 termination="stalled",
                 max_contacts_elsewhere=0,
             ),
-            plants=("response", "kinematic"),
         ),
         Scenario(
             name="odometry-drift",
