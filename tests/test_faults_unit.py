@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -12,18 +14,21 @@ import mujoco
 import numpy as np
 import pytest
 
+import traj_vln_mj.faults.suite as suite_module
 from traj_vln_mj.control.guard import scene_footprint
 from traj_vln_mj.control.response import load_response_profile
 from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.eval.worker import thread_env
 from traj_vln_mj.faults.__main__ import main
 from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
 from traj_vln_mj.faults.scenarios import (
     FAULT_EPISODES_PATH,
+    Scenario,
     believed_mounts,
     scenario_names,
     select,
 )
-from traj_vln_mj.faults.suite import judge
+from traj_vln_mj.faults.suite import ScenarioResult, SuiteSettings, judge, run_suite
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import load_mounts
 from traj_vln_mj.robot.physics_model import OBSTACLE_PREFIX, WithUnmappedBoxes, add_scene_obstacles
@@ -190,6 +195,7 @@ def test_outputs_follow_the_schema(tmp_path: Path) -> None:
         ["--scenarios", "nope"],
         ["--controller", "no_such_module_xyz:Thing"],
         ["--episodes-per-scenario", "4", "--scenarios", "nominal"],
+        ["--workers", "0", "--scenarios", "nominal"],
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(
@@ -200,3 +206,30 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ")
     assert not out.exists()
+
+
+def test_scenarios_run_side_by_side_and_come_back_in_suite_order(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """With two workers the first scenario finishes only after the second started and finished
+    (it waits for it: both ran at once), yet the results keep the suite's order; the worker
+    processes' thread pools are shared out while the scenarios run, and restored after."""
+    second_done = threading.Event()
+    seen_env: list[str | None] = []
+
+    def fake(scenario: Scenario, suite: SuiteSettings) -> ScenarioResult:
+        if scenario.name == "nominal":
+            assert second_done.wait(timeout=30), "the second scenario never ran beside the first"
+        else:
+            second_done.set()
+        seen_env.append(os.environ.get("OMP_NUM_THREADS"))
+        return judge(scenario, [_record(1.0, 0.1)])
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(suite_module, "run_scenario", fake)
+    chosen = select("nominal,latency-0.5-sync")
+    results = run_suite(chosen, SuiteSettings(out=tmp_path, workers=2))
+    assert [r.name for r in results] == ["nominal", "latency-0.5-sync"]
+    assert all(r.passed for r in results)
+    assert seen_env == [thread_env(2)["OMP_NUM_THREADS"]] * 2
+    assert "OMP_NUM_THREADS" not in os.environ

@@ -48,6 +48,8 @@ class FaultArgs:
     """Output folder: faults.json, faults.md, faults.png, scenarios/NAME (eval folders)."""
     seed: int = 0
     """Run seed (each episode's seed derives from it)."""
+    workers: int = 1
+    """Scenarios run at once, each in its own worker process (the results do not depend on it)."""
 
 
 def execute(args: FaultArgs) -> int:
@@ -61,6 +63,7 @@ def execute(args: FaultArgs) -> int:
         episodes_per_scenario=args.episodes_per_scenario,
         out=args.out,
         seed=args.seed,
+        workers=args.workers,
     )
     if args.plant == "physics":  # a missing policy package is bad input, before anything runs
         require_policy()

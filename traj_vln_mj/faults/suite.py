@@ -5,7 +5,9 @@ teacher planner) into ``OUT/scenarios/NAME`` (``blocked``: one per episode, its 
 that episode's reference path), with the scenario's episode settings, simulated profile, believed
 mounts and guard; the run folders it saves give each episode's settled turns and stalls. A rerun
 with the same ``--out`` resumes (finished episodes are skipped; a folder holds one controller and
-plant's results: eval's run identity refuses another).
+plant's results: eval's run identity refuses another). ``SuiteSettings.workers`` scenarios run at
+once (a thread each driving its own worker process; the CPUs shared out as eval's ``--workers``
+shares them): the scenarios are independent, so the results do not depend on it.
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ import dataclasses
 import json
 import math
 import sys
+import time
 from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -27,8 +31,9 @@ from traj_vln_mj.control.registry import ControllerSpec, resolved
 from traj_vln_mj.episode import EpisodeConfig, PlanningMode
 from traj_vln_mj.errors import ConfigError
 from traj_vln_mj.eval.jobs import Job, build_jobs
+from traj_vln_mj.eval.pool import environment
 from traj_vln_mj.eval.runner import evaluate
-from traj_vln_mj.eval.worker import WorkerSettings
+from traj_vln_mj.eval.worker import WorkerSettings, thread_env
 from traj_vln_mj.faults.conditions import Box
 from traj_vln_mj.faults.scenarios import (
     EPISODES,
@@ -50,6 +55,12 @@ class SuiteSettings:
     episodes_per_scenario: int = 1
     out: Path = Path("faults")
     seed: int = 0
+    #: Scenarios run at once (each in its own worker process).
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -345,16 +356,52 @@ def _misses(
     return out
 
 
+def _timed(scenario: Scenario, suite: SuiteSettings) -> tuple[ScenarioResult, float]:
+    t0 = time.perf_counter()
+    result = run_scenario(scenario, suite)
+    return result, time.perf_counter() - t0
+
+
+def _report(result: ScenarioResult, wall_s: float) -> None:
+    verdict = {True: "pass", False: "FAIL", None: "skipped"}[result.passed]
+    detail = "; ".join(result.misses) or result.reason
+    print(
+        f"{result.name}: {verdict}{' (' + detail + ')' if detail else ''} [{wall_s:.0f} s]",
+        file=sys.stderr,
+    )
+
+
 def run_suite(scenarios: Sequence[Scenario], suite: SuiteSettings) -> list[ScenarioResult]:
-    """Every scenario in order; a line per scenario on stderr as it finishes."""
-    results = []
-    for scenario in scenarios:
-        result = run_scenario(scenario, suite)
-        verdict = {True: "pass", False: "FAIL", None: "skipped"}[result.passed]
-        detail = "; ".join(result.misses) or result.reason
-        print(f"{scenario.name}: {verdict}{' (' + detail + ')' if detail else ''}", file=sys.stderr)
-        results.append(result)
-    return results
+    """Every scenario, ``suite.workers`` at a time; a line per scenario on stderr as it finishes
+    (with its wall seconds); the results in ``scenarios``' order. An interrupt (a signal under
+    :func:`~traj_vln_mj.interrupts.signal_flags`) stops every running scenario at its next safe
+    point and is raised here."""
+    if suite.workers == 1 or len(scenarios) < 2:
+        results = []
+        for scenario in scenarios:
+            result, wall = _timed(scenario, suite)
+            _report(result, wall)
+            results.append(result)
+        return results
+    workers = min(suite.workers, len(scenarios))
+    done: dict[str, ScenarioResult] = {}
+    # each scenario's pool asks for a whole-machine share of one worker: give them a share of
+    # `workers` before they start (thread_env leaves variables that are set alone)
+    with environment(thread_env(workers)), ThreadPoolExecutor(workers) as pool:
+        running: set[Future[tuple[ScenarioResult, float]]] = {
+            pool.submit(_timed, s, suite) for s in scenarios
+        }
+        try:
+            while running:
+                finished, running = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    result, wall = future.result()
+                    _report(result, wall)
+                    done[result.name] = result
+        finally:
+            for future in running:
+                future.cancel()
+    return [done[s.name] for s in scenarios]
 
 
 __all__ = [
