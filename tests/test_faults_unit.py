@@ -17,9 +17,10 @@ import pytest
 import traj_vln_mj.faults.suite as suite_module
 from traj_vln_mj.control.guard import scene_footprint
 from traj_vln_mj.control.response import load_response_profile
-from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
 from traj_vln_mj.eval.worker import thread_env
 from traj_vln_mj.faults.__main__ import main
+from traj_vln_mj.faults.conditions import apply_conditions
 from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
 from traj_vln_mj.faults.scenarios import (
     FAULT_EPISODES_PATH,
@@ -233,3 +234,14 @@ def test_scenarios_run_side_by_side_and_come_back_in_suite_order(
     assert all(r.passed for r in results)
     assert seen_env == [thread_env(2)["OMP_NUM_THREADS"]] * 2
     assert "OMP_NUM_THREADS" not in os.environ
+
+
+def test_unmapped_boxes_cannot_be_added_to_a_built_world() -> None:
+    """The boxes are part of the world's model (build_world compiles them in): a world built
+    without them is refused, one built with them passes (a profile of None changes nothing)."""
+    box = ((1.0, 0.5, 0.2, 0.1),)
+    with pytest.raises(ConfigError, match="build_world"):
+        apply_conditions(SimpleNamespace(unmapped_boxes=()), None, box)
+    world = SimpleNamespace(unmapped_boxes=box, plant=object())
+    apply_conditions(world, None, box)
+    assert world.unmapped_boxes == box

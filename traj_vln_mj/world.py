@@ -64,6 +64,9 @@ class World:
     #: The simulated plant (kinematic, response or physics; each knows its floor height).
     plant: SimulatedPlant
     robot_xml: str | Path | None = None
+    #: Boxes ``(x, y, half_x, half_y)`` (world m) the robot's body meets, unknown to the scene's
+    #: walkable grid (``build_world(unmapped_boxes=...)``).
+    unmapped_boxes: tuple[Box, ...] = ()
     #: camera models by what they depend on (each mount's parent and parent_T_camlink)
     _cameras: dict[tuple, PinocchioCameras] = field(default_factory=dict, repr=False)
 
@@ -304,4 +307,5 @@ def build_world(
         sensors=sensors,
         plant=the_plant,
         robot_xml=robot_xml,
+        unmapped_boxes=tuple(unmapped_boxes),
     )

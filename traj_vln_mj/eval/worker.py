@@ -205,8 +205,10 @@ class EvalWorker:
             world = self._world_for(job)
             if job.profile is not None:
                 record["profile_values"] = self._use_profile(world, job.profile)
-            elif self.settings.response_profile is not None:
-                apply_conditions(world, self.settings.response_profile)
+            elif self.settings.response_profile is not None or self.settings.unmapped_boxes:
+                apply_conditions(
+                    world, self.settings.response_profile, self.settings.unmapped_boxes
+                )
             validate_episode(
                 job.episode, world.scene.walkable, f"{job.source} episode {job.episode_id!r}"
             )
