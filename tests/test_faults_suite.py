@@ -2,8 +2,7 @@
 scenario on the response plant (what a team's CI runs); ``blocked`` ends stalled against the
 unmapped box on the physics plant; each seeded faulty controller (tests/controllers_support.py)
 fails the scenario meant to catch it and passes ``nominal``; the shipped controllers finish
-plain_0 on the kinematic, response and physics plants (the slow or known-failing pairs under
-``-m study``)."""
+plain_0 on the kinematic, response and physics plants."""
 
 from __future__ import annotations
 
@@ -91,28 +90,8 @@ def test_a_seeded_fault_fails_its_scenario_and_passes_nominal(
     assert code == 3 and data["passed"] is False
 
 
-#: pure-pursuit on the physics plant chatters in place (+-0.8 rad/s, reversing every 0.5 s, 2,095
-#: reversals in one episode) and the stall detector stops it three times: SR 0, NE 2.84 m
-_PP_CHATTERS = pytest.mark.xfail(
-    strict=True, reason="pure-pursuit chatters in place on the physics plant: 3 stalls, SR 0"
-)
-
-
-@pytest.mark.parametrize(
-    ("plant", "controller"),
-    [
-        ("kinematic", "follower"),
-        ("kinematic", "pure-pursuit"),
-        ("kinematic", "mpc"),
-        # CI runs it as the whole suite's `nominal` row (test_the_follower_passes_every_scenario)
-        pytest.param("response", "follower", marks=pytest.mark.study),
-        pytest.param("response", "pure-pursuit", marks=pytest.mark.study),  # 52 s, loaded
-        ("response", "mpc"),
-        ("physics", "follower"),
-        pytest.param("physics", "pure-pursuit", marks=[pytest.mark.study, _PP_CHATTERS]),
-        ("physics", "mpc"),
-    ],
-)
+@pytest.mark.parametrize("controller", ["follower", "pure-pursuit", "mpc"])
+@pytest.mark.parametrize("plant", ["kinematic", "response", "physics"])
 def test_the_shipped_controllers_finish_plain_0(
     tmp_path: Path, controller: str, plant: str, request: pytest.FixtureRequest
 ) -> None:
