@@ -5,26 +5,34 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import threading
 from pathlib import Path
+from types import SimpleNamespace
 
+import mujoco
 import numpy as np
 import pytest
 
-from traj_vln_mj.control.guard import ContactFootprint
+import traj_vln_mj.faults.suite as suite_module
+from traj_vln_mj.control.guard import scene_footprint
 from traj_vln_mj.control.response import load_response_profile
-from traj_vln_mj.errors import UnknownNameError
+from traj_vln_mj.errors import ConfigError, UnknownNameError
+from traj_vln_mj.eval.worker import thread_env
 from traj_vln_mj.faults.__main__ import main
-from traj_vln_mj.faults.conditions import with_boxes
+from traj_vln_mj.faults.conditions import apply_conditions
 from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
 from traj_vln_mj.faults.scenarios import (
     FAULT_EPISODES_PATH,
+    Scenario,
     believed_mounts,
     scenario_names,
     select,
 )
-from traj_vln_mj.faults.suite import judge
+from traj_vln_mj.faults.suite import ScenarioResult, SuiteSettings, judge, run_suite
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import load_mounts
+from traj_vln_mj.robot.physics_model import OBSTACLE_PREFIX, WithUnmappedBoxes, add_scene_obstacles
 from traj_vln_mj.scene.episodes import load_episodes
 
 ISSUE_NAMES = (
@@ -82,14 +90,36 @@ def test_believed_mount_error_is_3_deg_and_5_cm() -> None:
     assert math.degrees(math.acos(np.clip(cos, -1, 1))) == pytest.approx(3.0, abs=1e-6)
 
 
-def test_unmapped_box_blocks_footprint_cells_inside_it_only() -> None:
-    fp = ContactFootprint(np.zeros((20, 20), bool), origin=np.zeros(2), resolution=0.1, radius=0.2)
-    blocked = with_boxes(fp, ((1.0, 0.5, 0.2, 0.1),))
+class _BareScene:
+    """A 2 m x 2 m floor at 0.1 m cells with no obstacles (an ObstacleScene)."""
+
+    walkable = SimpleNamespace(
+        origin=np.zeros(2), resolution=0.1, robot_radius=0.2, floor=None, free=np.ones((20, 20))
+    )
+
+    def obstacle_cells(self) -> tuple[np.ndarray, tuple[float, float]]:
+        return np.zeros((20, 20), bool), (0.05, 1.4)
+
+
+def test_an_unmapped_box_is_contact_geometry_the_walkable_grid_does_not_hold() -> None:
+    """The cells whose centres lie in the box (edges included) block the guard-off footprint and
+    become one physics collision box, while the walkable grid stays the scene's."""
+    scene = _BareScene()
+    boxed = WithUnmappedBoxes(scene, ((1.0, 0.5, 0.2, 0.1),))
+    assert boxed.walkable is scene.walkable
+    blocked, band = boxed.obstacle_cells()
     ii, jj = np.nonzero(blocked)
-    assert set(jj) == {8, 9, 10, 11, 12} and set(ii) == {4, 5, 6}
-    fp.blocked = blocked
+    assert set(jj) == {8, 9, 10, 11, 12} and set(ii) == {4, 5, 6} and band == (0.05, 1.4)
+    fp = scene_footprint(boxed)
     # the box cells reach y = 0.65; the 0.2 m disc touches them from y = 0.8, not from 0.9
     assert fp.overlaps(np.array([1.0, 0.8])) and not fp.overlaps(np.array([1.0, 0.9]))
+    spec = mujoco.MjSpec()
+    assert add_scene_obstacles(spec, boxed) == 1
+    model = spec.compile()
+    geom = model.geom(f"{OBSTACLE_PREFIX}0")
+    # 5 x 3 cells of 0.1 m around (1.0, 0.5), spanning the 0.05-1.4 m band
+    np.testing.assert_allclose(geom.pos, [1.0, 0.5, 0.725], atol=1e-9)
+    np.testing.assert_allclose(geom.size, [0.25, 0.15, 0.675], atol=1e-9)
 
 
 def test_fault_episodes_load_in_their_scenes() -> None:
@@ -166,6 +196,7 @@ def test_outputs_follow_the_schema(tmp_path: Path) -> None:
         ["--scenarios", "nope"],
         ["--controller", "no_such_module_xyz:Thing"],
         ["--episodes-per-scenario", "4", "--scenarios", "nominal"],
+        ["--workers", "0", "--scenarios", "nominal"],
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(
@@ -176,3 +207,41 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ")
     assert not out.exists()
+
+
+def test_scenarios_run_side_by_side_and_come_back_in_suite_order(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """With two workers the first scenario finishes only after the second started and finished
+    (it waits for it: both ran at once), yet the results keep the suite's order; the worker
+    processes' thread pools are shared out while the scenarios run, and restored after."""
+    second_done = threading.Event()
+    seen_env: list[str | None] = []
+
+    def fake(scenario: Scenario, suite: SuiteSettings) -> ScenarioResult:
+        if scenario.name == "nominal":
+            assert second_done.wait(timeout=30), "the second scenario never ran beside the first"
+        else:
+            second_done.set()
+        seen_env.append(os.environ.get("OMP_NUM_THREADS"))
+        return judge(scenario, [_record(1.0, 0.1)])
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(suite_module, "run_scenario", fake)
+    chosen = select("nominal,latency-0.5-sync")
+    results = run_suite(chosen, SuiteSettings(out=tmp_path, workers=2))
+    assert [r.name for r in results] == ["nominal", "latency-0.5-sync"]
+    assert all(r.passed for r in results)
+    assert seen_env == [thread_env(2)["OMP_NUM_THREADS"]] * 2
+    assert "OMP_NUM_THREADS" not in os.environ
+
+
+def test_unmapped_boxes_cannot_be_added_to_a_built_world() -> None:
+    """The boxes are part of the world's model (build_world compiles them in): a world built
+    without them is refused, one built with them passes (a profile of None changes nothing)."""
+    box = ((1.0, 0.5, 0.2, 0.1),)
+    with pytest.raises(ConfigError, match="build_world"):
+        apply_conditions(SimpleNamespace(unmapped_boxes=()), None, box)
+    world = SimpleNamespace(unmapped_boxes=box, plant=object())
+    apply_conditions(world, None, box)
+    assert world.unmapped_boxes == box

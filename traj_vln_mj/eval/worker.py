@@ -106,8 +106,9 @@ class WorkerSettings:
     :class:`~traj_vln_mj.control.response.ResponseProfile`; None: the shipped one): the fault
     suite's conditions (:mod:`traj_vln_mj.faults`)."""
     unmapped_boxes: tuple[tuple[float, float, float, float], ...] = ()
-    """Boxes ``(x, y, half_x, half_y)`` (world m) the robot touches with the guard off but the
-    scene's map does not hold (kinematic and response plants; the fault suite's ``blocked``)."""
+    """Boxes ``(x, y, half_x, half_y)`` (world m) the robot's body meets but the scene's map does
+    not hold (``build_world``'s ``unmapped_boxes``: physics collision boxes; the kinematic and
+    response plants need the guard off; the fault suite's ``blocked``)."""
 
     def make_planner(self) -> Any:
         """Build the planner this worker uses for all its episodes."""
@@ -180,6 +181,7 @@ class EvalWorker:
                 seed=job.seed,
                 plant=self.settings.plant,
                 guard=self.settings.guard,
+                unmapped_boxes=self.settings.unmapped_boxes,
             )
         return self._world
 
