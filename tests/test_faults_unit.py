@@ -25,11 +25,13 @@ from traj_vln_mj.faults.report import format_table, suite_passed, write_outputs
 from traj_vln_mj.faults.scenarios import (
     FAULT_EPISODES_PATH,
     Scenario,
+    Thresholds,
     believed_mounts,
     scenario_names,
     select,
 )
 from traj_vln_mj.faults.suite import ScenarioResult, SuiteSettings, judge, run_suite
+from traj_vln_mj.planners.teacher import TeacherPlanner
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import load_mounts
 from traj_vln_mj.robot.physics_model import OBSTACLE_PREFIX, WithUnmappedBoxes, add_scene_obstacles
@@ -245,3 +247,9 @@ def test_unmapped_boxes_cannot_be_added_to_a_built_world() -> None:
     world = SimpleNamespace(unmapped_boxes=box, plant=object())
     apply_conditions(world, None, box)
     assert world.unmapped_boxes == box
+
+
+def test_the_ne_bound_is_the_teachers_stop_distance() -> None:
+    """The teacher says STOP anywhere within its stop distance of the goal, so a tighter NE bound
+    would fail a controller for where the planner chose to stop."""
+    assert Thresholds().max_ne_m == TeacherPlanner().stop_distance == 0.6

@@ -26,9 +26,11 @@ scenario passes when its :class:`Thresholds` hold over its episodes. The values 
 =====================  ============================================================
 
 Thresholds (per scenario, over its episodes): SR at least ``min_sr`` (1.0: every episode
-succeeds), mean NE at most ``max_ne_m`` (0.5 m; VLN-CE's success radius is 3 m, so SR alone hides
-a robot that stops metres short), every settled turn within ``max(turn_abs_deg, turn_rel x
-commanded)`` = max(2 deg, 5 %), the mean ``waypoint_error_m`` at most ``max_waypoint_error_m``
+succeeds), mean NE at most ``max_ne_m`` (0.6 m, the teacher's stop distance: it answers STOP
+anywhere within it, so a controller is judged only when an episode ends farther off; VLN-CE's
+success radius is 3 m, so SR alone hides a robot that stops metres short), every settled turn
+within ``max(turn_abs_deg, turn_rel x commanded)`` = max(2 deg, 5 %), the mean
+``waypoint_error_m`` at most ``max_waypoint_error_m``
 (0.05 m; 0.10 m under async latency and a believed mount error), the mean tracking error at
 most ``max_tracking_error_m`` (0.10 m: per plan, the robot's largest odometry distance from the
 plan's polyline, capture position then waypoints, while it follows it; the shipped follower's is
@@ -63,6 +65,7 @@ from traj_vln_mj.control.profile_ranges import load_profile_ranges, with_values
 from traj_vln_mj.control.response import ResponseProfile, load_response_profile
 from traj_vln_mj.errors import UnknownNameError
 from traj_vln_mj.geometry import make_transform, rot_y
+from traj_vln_mj.planners.teacher import STOP_DISTANCE_M
 from traj_vln_mj.resources import shipped_dir
 from traj_vln_mj.robot.constants import G1
 from traj_vln_mj.robot.mounts import CameraMount, load_mounts
@@ -83,7 +86,7 @@ class Thresholds:
     """When a scenario passes (see the module doc; None: not checked)."""
 
     min_sr: float | None = 1.0
-    max_ne_m: float | None = 0.5
+    max_ne_m: float | None = STOP_DISTANCE_M
     turn_abs_deg: float | None = 2.0
     turn_rel: float = 0.05
     max_waypoint_error_m: float | None = 0.05

@@ -16,7 +16,7 @@ answers in exactly the text a fine-tuned VLM would, so its answers go through th
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
@@ -47,6 +47,10 @@ if TYPE_CHECKING:  # the scene package is heavy (mesh import); only its type is 
     from traj_vln_mj.scene.walkable import WalkableGrid
 
 
+#: The teacher answers STOP anywhere within this distance (m) of the last goal.
+STOP_DISTANCE_M: Final = 0.6
+
+
 class TeacherPlanner:
     """Privileged planner writing the paper's supervision. See the module doc."""
 
@@ -57,7 +61,7 @@ class TeacherPlanner:
         self,
         spec: str = "teacher",
         *,
-        stop_distance: float = 0.6,
+        stop_distance: float = STOP_DISTANCE_M,
         turn_threshold_deg: float = 25.0,
         lookahead: float = 1.2,
         step: float = 0.25,
