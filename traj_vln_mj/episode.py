@@ -840,11 +840,21 @@ class _Loop:
         true0 = float(self.true_pose()[2])
         true_target = true0 + angle + wrap_angle(from_yaw - float(plant.odometry()[2]))
         first = len(self.log.poses)
+        self.execution.stall.reset_call()
         self.controller.request_turn(TurnRequest(angle_rad=angle, from_yaw_rad=from_yaw))
-        self.execution.run_request()
+        self._run_watched(record)
         record.execution_end_s = float(plant.time)
         if self.simulated:
             record.turn = turn_record(self.log.poses, first, true0, true_target, angle)
+
+    def _run_watched(self, record: CallRecord) -> None:
+        """Run the controller's request; a stall during it (a turn's or a plan's) is noted in
+        ``record.executed``, which the fault suite and a reader of ``episode.json`` count."""
+        stall = self.execution.stall
+        stalls = stall.stalls
+        self.execution.run_request()
+        if stall.stalls > stalls:
+            record.executed = f"{record.executed}; stalled: the robot did not move (stopped)"
 
     def _execute_trajectory(self, record: CallRecord, wp: Waypoints) -> CallOutcome:
         self.log.video.last_down = (wp.down.rgb, wp.uv)
@@ -867,13 +877,9 @@ class _Loop:
             self.controller.set_plan(plan)
             return CallOutcome.MOVED
         start_true, start_odometry = self.true_pose(), plant.odometry()
-        stall = self.execution.stall
-        stalls = stall.stalls
-        stall.reset_call()
+        self.execution.stall.reset_call()
         self.controller.set_plan(plan)
-        self.execution.run_request()
-        if stall.stalls > stalls:
-            record.executed = f"{record.executed}; stalled: the robot did not move (stopped)"
+        self._run_watched(record)
         self.execution.settle()
         record.execution_end_s = float(plant.time)
         if self.simulated:
