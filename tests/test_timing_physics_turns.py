@@ -184,12 +184,13 @@ def _hold_replies(yaw_deg_at: Callable[[float], float], seconds: float) -> list[
 
 def test_a_turn_is_judged_once_its_heading_is_steady() -> None:
     """At the target and steady: done after heading_hold_s (0.5 s) of holding still. Creeping
-    0.6 deg/s (slower than the settle rule's 1.15 deg/s): held still (zero twists) until
-    heading_wait_s (4 s), then the settled 2.4 deg miss is corrected (a turn back)."""
+    0.9 deg/s (slower than the settle rule's 1.15 deg/s; 0.45 deg per hold, more than a quarter
+    of the 1.2 deg correction threshold): held still (zero twists) until heading_wait_s (4 s),
+    then the settled 3.6 deg miss is corrected (a turn back)."""
     steady = _hold_replies(lambda t: 15.0, 2.0)
     assert steady[-1] is None and all(r == Twist() for r in steady[:-1])
     assert 5 <= len(steady) - 1 <= 7  # about 0.5 s of holding still
-    creeping = _hold_replies(lambda t: 15.0 + 0.6 * t, 4.5)
+    creeping = _hold_replies(lambda t: 15.0 + 0.9 * t, 4.5)
     first_move = next(i for i, r in enumerate(creeping) if r != Twist())
     assert all(r == Twist() for r in creeping[:first_move])
     assert 0.1 * first_move == pytest.approx(4.0, abs=0.15)
@@ -239,3 +240,51 @@ def test_touching_furniture_while_turning_slowly_in_place_does_not_end_the_corre
 def test_a_touch_stall_count_below_one_is_refused() -> None:
     with pytest.raises(ConfigError, match="max_touch_stalls must be >= 1, got 0"):
         FollowerController.Config(max_touch_stalls=0)
+
+
+def _turn_settling_back(keep: float, seconds: float = 60.0) -> tuple[float, int, float]:
+    """FollowerController turning 30 degrees in place on a fake plant whose odometry yaw moves
+    by the commanded ``wz * dt`` with no latency while turning, and, once the robot holds
+    still, settles back (time constant 0.3 s) to keep ``keep`` of that move (the standing G1
+    rotating back over its feet). Returns the settled error (deg), the number of corrections
+    (moves after the first hold) and the time (s) until the turn is done."""
+    controller = FollowerController(profile=load_response_profile())
+    target = math.radians(30.0)
+    controller.request_turn(TurnRequest(angle_rad=target, from_yaw_rad=0.0))
+    dt = controller.dt
+    yaw = move_start = rest = 0.0
+    corrections, moving, held = 0, False, False
+    for k in range(round(seconds / dt)):
+        state = ControlInput(
+            t_s=k * dt, odom_pose=np.array([0.0, 0.0, yaw]), body=None, settled=True
+        )
+        twist = controller.step(state)
+        if twist is None:
+            return math.degrees(abs(target - yaw)), corrections, k * dt
+        controller.sent(twist, dt)
+        turning = twist.wz != 0.0
+        if turning and not moving:
+            move_start = yaw
+            corrections += int(held)
+        if turning:
+            yaw += twist.wz * dt
+            rest = move_start + keep * (yaw - move_start)
+        else:
+            held = True
+            yaw = rest + (yaw - rest) * math.exp(-dt / 0.3)
+        moving = turning
+    raise AssertionError("the turn never finished")
+
+
+def test_corrections_are_sized_by_the_gain_the_last_one_showed() -> None:
+    """A robot that keeps 60 % of each move once it stands: the second correction aims past the
+    target by the gain the first showed (0.6), so the turn settles within the correction
+    threshold (0.6 of the accepted 2 deg) after two corrections (aimed at the target each time,
+    it takes three)."""
+    error, corrections, _ = _turn_settling_back(0.6)
+    assert error <= 1.2 and corrections == 2, (error, corrections)
+
+
+def test_a_turn_accept_share_outside_zero_to_one_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"turn_accept_share must be in \(0, 1\], got 1.5"):
+        FollowerController.Config(turn_accept_share=1.5)

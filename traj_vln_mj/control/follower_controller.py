@@ -15,18 +15,25 @@ response profile is given (not on the kinematic plant, which has neither latency
 - a :class:`~traj_vln_mj.control.controller.TurnRequest`: turn in place, stopping in time for the
   predicted coast; then hold still until the robot stands (``ControlInput.settled``) with its
   heading steady (:func:`~traj_vln_mj.control.settle.heading_steady`: within a quarter of the
-  tolerance over ``heading_hold_s``; a G1's pelvis settles back over its feet for seconds after
-  a turn), at most ``heading_wait_s``; a settled yaw more than half the accepted
-  max(2 deg, 5 %) off turns again, at most ``max_corrections`` times, and holds again. A
-  correction is predicted like the turn until one fails to halve the error (the robot answers
-  otherwise than believed) or the body touched something (``ControlInput.contacts`` grew);
-  from then on corrections are slow timed turns (just above the believed dead band, for the
-  periods the angle needs at the gain last observed: a turn stopped on odometry would end
-  before the feet step, the pelvis twisting over them and settling back). A touch while
-  turning slowly in place is no collision course (an arm brushing furniture): the corrections
-  go on; a slow correction that touched and did not bring the settled yaw at least 10 % nearer
-  the target counts as a stall, and ``max_touch_stalls`` stalls end the corrections (the body is
-  held).
+  correction threshold over ``heading_hold_s``; a G1's pelvis settles back over its feet for
+  seconds after a turn), at most ``heading_wait_s``; a settled yaw more than
+  ``turn_accept_share`` (0.6) of the accepted max(2 deg, 5 %) off turns again, at most
+  ``max_corrections`` times, and holds again (inside that band the turn is done: chasing the
+  last degree costs a hold of 2-3 s a try and exposes the turn to more odometry drift than it
+  removes). A correction is predicted like the turn, aimed ``err / gain`` past the heading now:
+  the standing G1 keeps only a share of each move once it settles back (about 0.7 on the
+  physics plant), so the gain is the settled change per aimed change the last predicted
+  correction showed (:func:`observed_gain`); a turn's first correction uses the gain the first
+  corrections of this controller's earlier turns showed (averaged, within [0.5, 1]; reset with
+  :meth:`FollowerController.reset`). Corrections stay predicted until one fails to halve the
+  error (the robot answers otherwise than believed) or the body touched something
+  (``ControlInput.contacts`` grew); from then on they are slow timed turns (just above the
+  believed dead band, for the periods the angle needs at the gain last observed: a turn
+  stopped on odometry would end before the feet step, the pelvis twisting over them and
+  settling back). A touch while turning slowly in place is no collision course (an arm
+  brushing furniture): the corrections go on; a slow correction that touched and did not
+  bring the settled yaw at least 10 % nearer the target counts as a stall, and
+  ``max_touch_stalls`` stalls end the corrections (the body is held).
 
 Frames and units as in the protocol: odometry poses (x, y, yaw) m / rad, twists in the base
 frame now (m/s, rad/s).
@@ -59,10 +66,23 @@ class _Phase(Enum):
     CORRECT = "correct"  # a slow timed turn (a predicted correction fell short, or a touch)
 
 
+def turn_accepted(angle_rad: float) -> float:
+    """How far off a settled turn by ``angle_rad`` is accepted (rad): max(2 deg, 5 %)."""
+    return max(math.radians(2.0), 0.05 * abs(angle_rad))
+
+
 def turn_tolerance(angle_rad: float) -> float:
-    """How far off a settled turn by ``angle_rad`` may end before it is corrected (rad): half the
-    accepted max(2 deg, 5 %)."""
-    return 0.5 * max(math.radians(2.0), 0.05 * abs(angle_rad))
+    """Half the accepted error of a settled turn by ``angle_rad`` (rad): the path controllers
+    correct beyond it (the follower beyond ``Config.turn_accept_share`` of the accepted)."""
+    return 0.5 * turn_accepted(angle_rad)
+
+
+def observed_gain(gain: float, commanded: float, change: float) -> float:
+    """The next correction's gain after one that aimed ``commanded`` (rad, signed) and moved
+    the settled heading by ``change``: their ratio, within [0.5, 2] times ``gain`` and
+    [0.3, 1.5] (the standing G1 settles back over its feet by a share of each move)."""
+    ratio = change / commanded if abs(commanded) > 1e-12 else gain
+    return float(min(1.5, min(2.0 * gain, max(0.3, 0.5 * gain, ratio))))
 
 
 def scaled_twist(
@@ -94,7 +114,8 @@ class FollowerController:
         control periods at most per follow, turn or correction; a turn is judged once its
         heading stayed steady for ``heading_hold_s`` seconds, waiting at most
         ``heading_wait_s`` seconds; ``max_touch_stalls`` slow corrections that touched
-        something and got nowhere end a turn's corrections."""
+        something and got nowhere end a turn's corrections; a settled turn is corrected when more
+        than ``turn_accept_share`` of the accepted max(2 deg, 5 %) off."""
 
         max_corrections: int = 20
         coast_prediction: bool = True
@@ -102,9 +123,14 @@ class FollowerController:
         heading_hold_s: float = 0.5
         heading_wait_s: float = 4.0
         max_touch_stalls: int = 3
+        turn_accept_share: float = 0.6
 
         def __post_init__(self) -> None:
             super().__post_init__()
+            if not 0.0 < self.turn_accept_share <= 1.0:
+                raise ConfigError(
+                    f"follower turn_accept_share must be in (0, 1], got {self.turn_accept_share}"
+                )
             for name in ("max_corrections", "max_steps", "heading_hold_s", "heading_wait_s"):
                 if getattr(self, name) < 0:
                     raise ConfigError(f"follower {name} must be >= 0, got {getattr(self, name)}")
@@ -125,6 +151,7 @@ class FollowerController:
         self._steps = 0
         self._attempt = 0
         self._target_yaw = 0.0
+        self._aim_yaw = 0.0
         self._tolerance = 0.0
         self._corrections = 0
         self._last_error: float | None = None
@@ -135,6 +162,8 @@ class FollowerController:
         self._touched = False
         self._touch_stalls = 0
         self._gain = 1.0
+        self._turn_gain = 1.0
+        self._first_gain = 1.0
         self._correct_left = 0
         self._correct_wz = 0.0
         self._correct_contacts = 0
@@ -145,6 +174,7 @@ class FollowerController:
         """No request; the believed response stands."""
         if self.predictor is not None:
             self.predictor.reset()
+        self._first_gain = 1.0
         self.follower.set_waypoints(np.zeros((0, 2)))
         self._phase = _Phase.IDLE
 
@@ -160,8 +190,8 @@ class FollowerController:
     def request_turn(self, turn: TurnRequest) -> None:
         """Turn to the odometry yaw ``turn.target_yaw_rad``; the current plan is dropped."""
         self.follower.set_waypoints(np.zeros((0, 2)))
-        self._target_yaw = turn.target_yaw_rad
-        self._tolerance = turn_tolerance(turn.angle_rad)
+        self._target_yaw = self._aim_yaw = turn.target_yaw_rad
+        self._tolerance = self.config.turn_accept_share * turn_accepted(turn.angle_rad)
         self._steps = 0
         self._corrections = 0
         self._last_error = None
@@ -171,6 +201,7 @@ class FollowerController:
         self._slow = self._touched = False
         self._touch_stalls = 0
         self._gain = 1.0
+        self._turn_gain = self._first_gain
         self._phase = _Phase.TURN
 
     def step(self, state: ControlInput) -> Twist | None:
@@ -264,7 +295,7 @@ class FollowerController:
             self._phase = _Phase.HOLD
             return None
         yaw = float(state.odom_pose[2])
-        target = self._target_yaw
+        target = self._aim_yaw
         twist = turn_twist(yaw, target, cfg)
         if twist is not None and self.predictor is not None:
             twist = self._turn_in_time(twist, wrap_angle(target - yaw))
@@ -324,18 +355,24 @@ class FollowerController:
         return None
 
     def _start_correction(self, err: float, contacts: int) -> None:
-        """Correct the settled error ``err`` (rad): predicted, or slowly (see the module doc)."""
+        """Correct the settled error ``err`` (rad): predicted, aimed ``err / gain`` past the
+        heading now at the gain the last predicted correction showed, or slowly (see the module
+        doc)."""
         last = self._last_error
+        if last is not None and not self._slow:  # the last predicted correction moved it
+            self._turn_gain = observed_gain(self._turn_gain, last / self._turn_gain, last - err)
+            if self._corrections == 1:  # a turn's first correction: a large move, a steady gain
+                self._first_gain = min(1.0, max(0.5, 0.5 * (self._first_gain + self._turn_gain)))
         if last is not None and abs(err) > 0.5 * abs(last):
             if self._slow:  # the last slow turn did too little (or too much): rescale the next
-                observed = self._gain * (last - err) / last  # settled change per commanded
-                self._gain = min(1.5, max(0.3, 0.5 * self._gain, min(2.0 * self._gain, observed)))
+                self._gain = observed_gain(self._gain, last / self._gain, last - err)
             self._slow = True
         self._slow = self._slow or (self._contacts is not None and contacts > self._contacts)
         self._corrections += 1
         self._last_error = err
         self._steps = 0
         if not self._slow:
+            self._aim_yaw = wrap_angle(self._target_yaw - err + err / self._turn_gain)
             self._phase = _Phase.TURN
             return
         predictor = self.predictor
