@@ -90,6 +90,27 @@ def test_safe_points_install_the_flag_handler_only_inside_the_work() -> None:
         cli.run(_Args, body, ["a"], prog="t", signals=cli.Signals.RAISE)
 
 
+def test_raise_raises_on_the_first_sigint_whatever_was_installed_before() -> None:
+    """RAISE gives the body Python's own SIGINT behaviour even under a flag-only handler (what
+    ``interrupts.exit_with`` installs for the whole process, or an earlier test left); the
+    handler is back afterwards."""
+    ignored: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: ignored.append(signum))
+    try:
+
+        def body(_: _Args) -> int:
+            signal.raise_signal(signal.SIGINT)
+            return 0
+
+        with pytest.raises(KeyboardInterrupt):
+            cli.run(_Args, body, ["a"], prog="t", signals=cli.Signals.RAISE)
+        assert ignored == []
+        signal.raise_signal(signal.SIGINT)  # the flag-only handler is back
+        assert ignored == [signal.SIGINT]
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_split_commas_reads_argparse_style_lists() -> None:
     assert cli.split_commas("tracking,sway") == ["tracking", "sway"]
     assert cli.split_commas(["a, b", "c"]) == ["a", "b", "c"]

@@ -14,7 +14,9 @@ and :data:`~traj_vln_mj.outcomes.BAD_INPUT_EXIT` (2). The signal behaviour is th
 - ``SAFE_POINTS``: SIGINT/SIGTERM only set :mod:`traj_vln_mj.interrupts`' flag, the work ends at
   its next safe point (``run``, ``eval``, ``dataset``; their own ``main`` reads the flag).
 - ``RAISE``: the first SIGINT raises ``KeyboardInterrupt`` at once (Python's default), SIGTERM
-  ends the process (short commands: ``scene``, ``tiny``, ``finetune``, ``identify``, ...).
+  ends the process, whatever handlers were installed before
+  (:func:`~traj_vln_mj.interrupts.default_signals`; short commands: ``scene``, ``tiny``,
+  ``finetune``, ``identify``, ...).
 - ``OWN``: the entry point installs its own handlers (``serve`` and ``twin``'s graceful shutdown,
   ``deploy``'s StopMove-first handler); the wrapper leaves the signals alone.
 """
@@ -35,7 +37,7 @@ import tyro
 
 from traj_vln_mj.atomic import jsonable
 from traj_vln_mj.errors import ConfigError, TrajVlnError
-from traj_vln_mj.interrupts import signal_flags
+from traj_vln_mj.interrupts import default_signals, signal_flags
 from traj_vln_mj.outcomes import BAD_INPUT_EXIT
 
 T = TypeVar("T")
@@ -99,7 +101,9 @@ def _config_error_in(exc: BaseException) -> TrajVlnError | None:
 
 def signal_context(signals: Signals) -> AbstractContextManager[None]:
     """The context an entry point's work runs in for ``signals``."""
-    return signal_flags() if signals is Signals.SAFE_POINTS else nullcontext()
+    if signals is Signals.SAFE_POINTS:
+        return signal_flags()
+    return default_signals() if signals is Signals.RAISE else nullcontext()
 
 
 def bad_input(exc: TrajVlnError) -> int:

@@ -91,6 +91,24 @@ def signal_flags(signums: tuple[int, ...] = HANDLED_SIGNALS) -> Iterator[None]:
         _FLAGS.installed -= 1
 
 
+@contextlib.contextmanager
+def default_signals(signums: tuple[int, ...] = HANDLED_SIGNALS) -> Iterator[None]:
+    """Within the block the interpreter's own behaviour, whatever was installed before (the
+    flags of :func:`exit_with`, say): SIGINT raises ``KeyboardInterrupt`` at once, SIGTERM ends
+    the process. The previous handlers come back after it; off the main thread nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in signums}
+    for s in signums:
+        signal.signal(s, signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+
 def exit_with(main: Callable[[], int]) -> NoReturn:
     """``sys.exit(main())`` for an entry point's ``__main__`` block, with the flags installed
     for the rest of the process: a signal before ``main`` installs its own is kept (its first
@@ -139,6 +157,7 @@ __all__ = [
     "SignalEvent",
     "SignalInterrupt",
     "checkpoint",
+    "default_signals",
     "received",
     "received_name",
     "signal_flags",
