@@ -1,9 +1,8 @@
 """The committed timing suite (bench/timing_suite.py) on the first two shipped episodes: the
 teacher under 1 s planner latency on the response plant, sync and async, meets the issue's
-targets (SR, every turn within max(2 deg, 5 %), waypoint error); on the physics plant SR, falls
-and waypoint error meet them, and at least 80 % of the turns settle within the tolerance (the
-walking policy's pelvis settling back over its feet after each correction keeps every-turn out
-of reach so far: README, time in the loop)."""
+targets (SR, every turn within max(2 deg, 5 %), waypoint error), and so does the physics plant
+(SR, 0 falls, waypoint error, every turn within the tolerance: the follower sizes its turn
+corrections by the gain the last one showed; README, time in the loop)."""
 
 from __future__ import annotations
 
@@ -36,4 +35,4 @@ def test_the_timing_suite_meets_its_targets_on_two_episodes(capsys):
         assert lines["physics_sr"] >= 0.8
         assert lines["physics_falls"] == 0
         assert lines["physics_waypoint_error_m_mean"] <= 0.03
-        assert lines["physics_turns_within_tolerance"] >= 0.8
+        assert lines["physics_turns_within_tolerance"] == 1.0, lines
