@@ -213,6 +213,26 @@ def _velocities_since(twin, n0: int) -> list[dict]:
     return twin.commands("SetVelocity")[n0:]
 
 
+def _velocities_of_run(twin, n0: int, run_dir: Path) -> list[dict]:
+    """The twin's SetVelocity log since ``n0`` from this run's first command on: a call that an
+    earlier test's deploy sent and the twin answered late (unanswered within rpc_timeout under
+    load; its StopMove followed it) can be logged after ``n0``, before this run's first command.
+    Both clocks are this machine's epoch seconds (``deploy.json``'s ``sent[].wall``, stamped when
+    the call returned, at most ``rpc_timeout`` (one control period) after the twin logged it; the
+    twin's ``wall``); a run's first command comes seconds after its start (imports, preflight,
+    the first planner call), so RUN_START_MARGIN_S keeps it and drops what came before."""
+    sent = json.loads((run_dir / "deploy.json").read_text())["sent"]
+    got = _velocities_since(twin, n0)
+    if not sent:
+        return got
+    first = float(sent[0]["wall"]) - RUN_START_MARGIN_S
+    return [c for c in got if float(c["wall"]) >= first]
+
+
+#: How much earlier than deploy's own stamp of its first call the twin may have logged it (s).
+RUN_START_MARGIN_S = 0.5
+
+
 def _is_stop_move(c: dict) -> bool:
     return c["params"]["velocity"] == [0.0, 0.0, 0.0] and c["params"]["duration"] == 1.0
 
@@ -229,7 +249,7 @@ def test_deploy_with_the_twin_sends_every_twist_of_its_episode_in_order(rig, tmp
     assert termination in (Termination.MAX_CALLS, Termination.STOP), err
     twists = [v[1:] for v in episode["twists"]["values"]]
     assert twists, f"the tiny planner moved nothing: {err}"
-    got = _velocities_since(twin, n0)
+    got = _velocities_of_run(twin, n0, tmp_path / "run")
     sent = json.loads((tmp_path / "run" / "deploy.json").read_text())["sent"]
     # the twin received exactly what the base sent, in order (watchdog StopMoves included) ...
     assert [c["params"]["velocity"] for c in got] == [s["twist"] for s in sent]
@@ -398,7 +418,7 @@ def test_deploy_runs_a_controller_named_module_class_and_clips_it_to_the_caps(ri
     assert recorded["settings"]["vx"] == 0.45
     moving = [
         c["params"]["velocity"]
-        for c in _velocities_since(twin, n0)
+        for c in _velocities_of_run(twin, n0, tmp_path / "run")
         if any(abs(v) > 0 for v in c["params"]["velocity"])
     ]
     recorded_moving = [v[1:] for v in episode["twists"]["values"] if any(abs(x) > 0 for x in v[1:])]
