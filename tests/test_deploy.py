@@ -213,6 +213,10 @@ def _velocities_since(twin, n0: int) -> list[dict]:
     return twin.commands("SetVelocity")[n0:]
 
 
+#: How much earlier than deploy's own stamp of its first call the twin may have logged it (s).
+RUN_START_MARGIN_S = 0.5
+
+
 def _velocities_of_run(twin, n0: int, run_dir: Path) -> list[dict]:
     """The twin's SetVelocity log since ``n0`` from this run's first command on: a call that an
     earlier test's deploy sent and the twin answered late (unanswered within rpc_timeout under
@@ -227,10 +231,6 @@ def _velocities_of_run(twin, n0: int, run_dir: Path) -> list[dict]:
         return got
     first = float(sent[0]["wall"]) - RUN_START_MARGIN_S
     return [c for c in got if float(c["wall"]) >= first]
-
-
-#: How much earlier than deploy's own stamp of its first call the twin may have logged it (s).
-RUN_START_MARGIN_S = 0.5
 
 
 def _is_stop_move(c: dict) -> bool:

@@ -6,7 +6,7 @@ compiles once, and owns the ``MjData``, the RGB-D sensors and the kinematic plan
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -221,10 +221,8 @@ def _physics_world(
 ) -> WorldParts:
     """The scene with obstacle collision boxes (``boxes`` among them) and the physics-ready G1 on
     its policy (the guard off: no walkable-grid second line)."""
-    import dataclasses
-
     if guard is Guard.OFF:
-        config = dataclasses.replace(config or PhysicsPlantConfig(), grid_guard=False)
+        config = replace(config or PhysicsPlantConfig(), grid_guard=False)
 
     spec = scene.make_spec()
     add_scene_obstacles(spec, WithUnmappedBoxes(scene, boxes))
